@@ -1,0 +1,22 @@
+# Paper size (GPU): DINOv2 ViT-L/14 + CLIP ViT-B/32 text Teacher, ResNet50 Student, 6x256x8 transformer.
+# Point the pretrained keys at local weight files (no hub is assumed).
+name: paper-narrate2nav
+data:
+  name: synthetic
+  image_size: [224, 224]
+  context: 5
+model:
+  d_model: 256
+  vision: {name: dinov2, variant: large, image_size: 224, pretrained: null, frozen: true}
+  text: {name: clip, model: ViT-B-32, pretrained: null, frozen: true}
+  student_vision: {name: resnet50, image_size: 224, pretrained: null}
+  transformer: {layers: 6, heads: 8, ff_mult: 4, dropout: 0.1}
+  projector: [1024, 1024, 1024]
+teacher: {epochs: 267, batch_size: 64, lr: 2.0e-4}
+pretrain: {epochs: 300, batch_size: 64, lr: 2.0e-4}
+finetune: {epochs: 447, batch_size: 64, lr: 2.0e-4}
+trainer:
+  accelerator: gpu
+  devices: 8
+  strategy: ddp
+  precision: bf16-mixed

@@ -1,0 +1,148 @@
+"""Load an experiment: defaults <- ``extends`` chain <- the file <- command-line dotlist overrides."""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+
+from n2n.config.hashing import config_hash
+from n2n.errors import UserError
+
+DEFAULTS = Path(__file__).with_name("defaults.yaml")
+
+
+def read_yaml(path: Path, referrer: str = "") -> dict[str, Any]:
+    """YAML is data: safe_load only, and the top level must be a mapping."""
+    where = f"{referrer}: " if referrer else ""
+    if not path.is_file():
+        raise UserError(f"{where}file '{path}' not found")
+    try:
+        with open(path) as fh:
+            data = yaml.safe_load(fh)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise UserError(f"{path}: invalid YAML{at}: {getattr(exc, 'problem', exc)}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: the top level must be a mapping of keys, got {type(data).__name__}")
+    return data
+
+
+def deep_merge(base: Any, top: Any) -> Any:
+    """Mappings merge key by key; anything else (lists, scalars, null) replaces.
+
+    A plugin slot whose ``name`` changes is replaced whole, so the old plugin's parameters do
+    not leak into the new one.
+    """
+    if not (isinstance(base, dict) and isinstance(top, dict)):
+        return copy.deepcopy(top)
+    if "name" in top and base.get("name") != top["name"]:
+        return copy.deepcopy(top)
+    out = dict(base)
+    for key, value in top.items():
+        out[key] = deep_merge(base[key], value) if key in base else copy.deepcopy(value)
+    return out
+
+
+def load_yaml_tree(path: Path, _stack: tuple[Path, ...] = (), referrer: str = "") -> dict[str, Any]:
+    """A file with its ``extends`` chain merged in (paths relative to the file that names them)."""
+    path = Path(path).resolve()
+    if path in _stack:
+        chain = " -> ".join(p.name for p in (*_stack, path))
+        raise UserError(f"{_stack[-1]}: extends: cycle {chain}")
+    data = read_yaml(path, referrer)
+    extends = data.pop("extends", None)
+    if extends is None:
+        return data
+    parents = [extends] if isinstance(extends, str) else extends
+    if not isinstance(parents, list) or not all(isinstance(p, str) for p in parents):
+        raise UserError(f"{path}: extends: expected a file path or a list of paths")
+    merged: dict[str, Any] = {}
+    for parent in parents:
+        merged = deep_merge(merged, load_yaml_tree(path.parent / parent, (*_stack, path), f"{path}: extends"))
+    return deep_merge(merged, data)
+
+
+def parse_overrides(overrides: Sequence[str]) -> list[tuple[list[str], Any]]:
+    """``a.b=value`` pairs; values are YAML scalars/lists (``null``, ``3``, ``[1, 2]``)."""
+    parsed = []
+    for item in overrides:
+        if "=" not in item:
+            raise UserError(f"override '{item}': expected key.path=value (e.g. model.fusion.name=grouped)")
+        key, raw = item.split("=", 1)
+        if not key or any(not part for part in key.split(".")):
+            raise UserError(f"override '{item}': bad key path '{key}'")
+        try:
+            value = yaml.safe_load(raw) if raw != "" else ""
+        except yaml.YAMLError:
+            raise UserError(f"override '{item}': cannot parse value '{raw}'") from None
+        parsed.append((key.split("."), value))
+    return parsed
+
+
+def apply_overrides(cfg: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    for keys, value in parse_overrides(overrides):
+        patch: Any = value
+        for key in reversed(keys):
+            patch = {key: patch}
+        cfg = deep_merge(cfg, patch)
+    return cfg
+
+
+def resolve_interpolations(cfg: dict[str, Any], source: str) -> dict[str, Any]:
+    """``${a.b}`` references between keys (OmegaConf); no resolvers that run code are registered."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        return OmegaConf.to_container(OmegaConf.create(cfg), resolve=True)  # type: ignore[return-value]
+    except OmegaConfBaseException as exc:
+        key = getattr(exc, "full_key", "") or "?"
+        raise UserError(f"{source}: {key}: {str(exc).splitlines()[0]}") from None
+
+
+@dataclass
+class Experiment:
+    """A fully resolved, validated experiment."""
+
+    cfg: dict[str, Any]
+    source: Path | None = None
+    overrides: list[str] = field(default_factory=list)
+
+    @property
+    def hash(self) -> str:
+        return config_hash(self.cfg)
+
+    @property
+    def name(self) -> str:
+        return self.cfg["name"]
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.cfg, sort_keys=False, default_flow_style=None)
+
+
+def load_experiment(path: str | Path | None, overrides: Sequence[str] = (),
+                    base: dict[str, Any] | None = None) -> Experiment:
+    """Resolve and validate an experiment file (or only defaults + overrides when ``path`` is None)."""
+    from n2n.config.schema import validate
+
+    cfg = read_yaml(DEFAULTS)
+    source = "(defaults)"
+    if base is not None:
+        cfg = deep_merge(cfg, base)
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise UserError(f"experiment file '{path}' not found")
+        cfg = deep_merge(cfg, load_yaml_tree(path))
+        source = str(path)
+        if cfg.get("name") in (None, "experiment"):
+            cfg["name"] = path.stem
+    cfg = apply_overrides(cfg, overrides)
+    cfg = resolve_interpolations(cfg, source)
+    return Experiment(validate(cfg, source), Path(path).resolve() if path else None, list(overrides))

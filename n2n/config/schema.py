@@ -1,0 +1,285 @@
+"""The experiment schema and its validation: every key path, type and plugin name is checked
+before any model is built or any data is read. Errors are one line naming the key path."""
+from __future__ import annotations
+
+import inspect
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from n2n import registry
+from n2n.errors import UserError, did_you_mean, nearest
+
+
+@dataclass(frozen=True)
+class Field:
+    """A plain value: its accepted types, and whether null or a missing value is allowed."""
+
+    types: tuple[type, ...]
+    nullable: bool = False
+    choices: tuple[Any, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Slot:
+    """A plugin slot ``{name: <plugin>, <param>: ...}``; ``injected`` params come from the builder."""
+
+    kind: str
+    nullable: bool = False
+    modality: str | None = None
+    injected: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Passthrough:
+    """Keyword arguments forwarded to a callable (e.g. Lightning's Trainer), checked by name."""
+
+    target: str  # "module:attr"
+    forbidden: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class LoggerTable:
+    """``{<logger plugin>: {params} | null}``."""
+
+
+INT, FLOAT, BOOL, STR = Field((int,)), Field((float, int)), Field((bool,)), Field((str,))
+LIST = Field((list,))
+STAGE_NAMES = ("teacher", "pretrain", "finetune", "eval")
+
+
+def _stage(**extra: Any) -> dict[str, Any]:
+    return {"epochs": INT, "batch_size": INT, "lr": FLOAT, "weight_decay": FLOAT,
+            "scheduler": Field((str,), choices=("cosine", "none")), "warmup_epochs": INT,
+            "limit_batches": Field((int, float), nullable=True), "val_every": INT, **extra}
+
+
+SCHEMA: dict[str, Any] = {
+    "name": STR,
+    "description": STR,
+    "seed": INT,
+    "stages": LIST,
+    "data": Slot("dataset"),
+    "model": {
+        "d_model": INT,
+        "vision": Slot("encoder", modality="vision"),
+        "text": Slot("encoder", nullable=True, modality="text"),
+        "student_vision": Slot("encoder", modality="vision"),
+        "fusion": Slot("fusion", injected=("d_model", "has_actions")),
+        "positional": Slot("positional", injected=("d_model",)),
+        "transformer": {"layers": INT, "heads": INT, "ff_mult": INT, "dropout": FLOAT},
+        "decoder": Slot("decoder", injected=("d_model", "horizon")),
+        "goal_mask_prob": FLOAT,
+        "projector": LIST,
+    },
+    "loss": Slot("loss"),
+    "teacher": _stage(feature_cache=BOOL),
+    "pretrain": _stage(loss=Slot("loss")),
+    "finetune": _stage(freeze_encoder=BOOL),
+    "eval": {"split": STR, "batch_size": INT, "metrics": LIST},
+    "trainer": Passthrough("lightning.pytorch:Trainer",
+                           forbidden=("max_epochs", "logger", "callbacks", "default_root_dir")),
+    "logger": LoggerTable(),
+}
+
+
+# ----------------------------------------------------------------------------- types
+
+def describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp is type(None):
+        return "null"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(describe(a) for a in typing.get_args(tp))
+    if origin in (list, tuple, Sequence, typing.Sequence):
+        args = [a for a in typing.get_args(tp) if a is not Ellipsis]
+        return f"list of {describe(args[0])}" if args else "list"
+    if origin is typing.Literal:
+        return " or ".join(repr(a) for a in typing.get_args(tp))
+    return {int: "int", float: "float", bool: "bool", str: "str", dict: "mapping", Path: "path"}.get(
+        tp, getattr(tp, "__name__", str(tp)))
+
+
+def type_ok(value: Any, tp: Any) -> bool:
+    if tp in (Any, inspect.Parameter.empty):
+        return True
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return any(type_ok(value, a) for a in typing.get_args(tp))
+    if tp is type(None):
+        return value is None
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if tp is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if tp in (str, Path):
+        return isinstance(value, str)
+    if origin in (list, tuple, Sequence, typing.Sequence) or tp in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            return False
+        args = [a for a in typing.get_args(tp) if a is not Ellipsis]
+        return not args or all(type_ok(v, args[0]) for v in value)
+    if origin in (dict, Mapping) or tp is dict:
+        return isinstance(value, dict)
+    if origin is typing.Literal:
+        return value in typing.get_args(tp)
+    return True
+
+
+def _field_ok(value: Any, f: Field) -> bool:
+    return any(type_ok(value, t) for t in f.types)
+
+
+# ----------------------------------------------------------------------------- validation
+
+class Validator:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, path: str, message: str) -> UserError:
+        return UserError(f"{self.source}: {path}: {message}")
+
+    def mapping(self, schema: dict[str, Any], node: Any, path: str) -> dict[str, Any]:
+        if not isinstance(node, dict):
+            raise self.fail(path or "(top level)", f"expected a mapping, got {type(node).__name__}")
+        for key in node:
+            if key not in schema:
+                hint = nearest(key, schema)
+                raise self.fail(_join(path, key), "unknown key" + (f"; did you mean '{_join(path, hint)}'?" if hint
+                                                                 else f"; valid keys: {', '.join(schema)}"))
+        out: dict[str, Any] = {}
+        for key, spec in schema.items():
+            sub = _join(path, key)
+            if key not in node:
+                raise self.fail(sub, "missing required value")
+            out[key] = self.value(spec, node[key], sub)
+        return out
+
+    def value(self, spec: Any, value: Any, path: str) -> Any:
+        if isinstance(spec, dict):
+            return self.mapping(spec, value, path)
+        if isinstance(spec, Field):
+            if value is None:
+                if spec.nullable:
+                    return None
+                raise self.fail(path, "missing required value")
+            if not _field_ok(value, spec):
+                expected = " or ".join(describe(t) for t in spec.types if not (t is int and float in spec.types))
+                raise self.fail(path, f"expected {expected}, got {type(value).__name__} {value!r}")
+            if spec.choices and value not in spec.choices:
+                raise self.fail(path, f"invalid value {value!r}; {did_you_mean(value, spec.choices)}")
+            return value
+        if isinstance(spec, Slot):
+            return self.slot(spec, value, path)
+        if isinstance(spec, Passthrough):
+            return self.passthrough(spec, value, path)
+        if isinstance(spec, LoggerTable):
+            return self.loggers(value, path)
+        raise TypeError(f"bad schema at {path}")
+
+    def slot(self, spec: Slot, value: Any, path: str) -> dict[str, Any] | None:
+        if value is None:
+            if spec.nullable:
+                return None
+            raise self.fail(path, f"missing required value (a {spec.kind}; valid: {', '.join(registry.names(spec.kind))})")
+        if isinstance(value, str):  # shorthand: `loss: mse`
+            value = {"name": value}
+        if not isinstance(value, dict):
+            raise self.fail(path, f"expected a mapping with a 'name' key, got {type(value).__name__}")
+        name = value.get("name")
+        if name is None:
+            raise self.fail(f"{path}.name", f"missing required value; valid: {', '.join(registry.names(spec.kind))}")
+        valid = registry.names(spec.kind)
+        if spec.modality:
+            valid = [n for n in valid if getattr(registry.get(spec.kind, n), "modality", None) == spec.modality]
+        if name not in valid:
+            raise self.fail(f"{path}.name", f"unknown {spec.modality + ' ' if spec.modality else ''}{spec.kind} "
+                                            f"'{name}'; {did_you_mean(name, valid)}")
+        params = {k: v for k, v in value.items() if k != "name"}
+        return {"name": name, **self.plugin_params(spec.kind, name, params, path, spec.injected)}
+
+    def plugin_params(self, kind: str, name: str, params: dict[str, Any], path: str,
+                      injected: tuple[str, ...] = ()) -> dict[str, Any]:
+        signature = registry.signature_params(kind, name)
+        accepted = [k for k in signature if k not in injected]
+        obj = registry.get(kind, name)
+        try:
+            hints = typing.get_type_hints(obj.__init__ if inspect.isclass(obj) else obj)
+        except Exception:
+            hints = {}
+        merged = {**registry.defaults(kind, name), **params}
+        for key in merged:
+            if key not in accepted:
+                hint = nearest(key, accepted)
+                raise self.fail(_join(path, key), f"unknown parameter of {kind} '{name}'"
+                                + (f"; did you mean '{_join(path, hint)}'?" if hint else
+                                   f"; valid: {', '.join(accepted) or '(none)'}"))
+        for key in accepted:
+            param = signature[key]
+            if key not in merged:
+                if param.default is inspect.Parameter.empty:
+                    raise self.fail(_join(path, key), f"missing required value for {kind} '{name}'")
+                merged[key] = _plain(param.default)
+            tp = hints.get(key, inspect.Parameter.empty)
+            if merged[key] == "???":
+                raise self.fail(_join(path, key), f"missing required value ({describe(tp)})")
+            if not type_ok(merged[key], tp):
+                raise self.fail(_join(path, key), f"expected {describe(tp)}, got {type(merged[key]).__name__} {merged[key]!r}")
+        return {k: merged[k] for k in accepted}
+
+    def passthrough(self, spec: Passthrough, value: Any, path: str) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise self.fail(path, f"expected a mapping, got {type(value).__name__}")
+        module, attr = spec.target.split(":")
+        import importlib
+
+        target = getattr(importlib.import_module(module), attr)
+        accepted = [k for k in inspect.signature(target.__init__).parameters if k not in ("self", *spec.forbidden)]
+        for key in value:
+            if key in spec.forbidden:
+                raise self.fail(_join(path, key), "is set by the runner (use the stage's epochs, and the logger section)")
+            if key not in accepted:
+                hint = nearest(key, accepted)
+                raise self.fail(_join(path, key), "unknown Trainer argument" + (f"; did you mean '{_join(path, hint)}'?" if hint else ""))
+        return dict(value)
+
+    def loggers(self, value: Any, path: str) -> dict[str, Any]:
+        if value is None:
+            return {}
+        if not isinstance(value, dict):
+            raise self.fail(path, f"expected a mapping of logger name to its parameters, got {type(value).__name__}")
+        valid = registry.names("logger")
+        out: dict[str, Any] = {}
+        for name, params in value.items():
+            if name not in valid:
+                raise self.fail(_join(path, name), f"unknown logger; {did_you_mean(name, valid)}")
+            if params is None:
+                out[name] = None
+                continue
+            if params is True:
+                params = {}
+            if not isinstance(params, dict):
+                raise self.fail(_join(path, name), f"expected a mapping of parameters or null, got {type(params).__name__}")
+            out[name] = self.plugin_params("logger", name, params, _join(path, name))
+        return out
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else str(key)
+
+
+def _plain(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def validate(cfg: dict[str, Any], source: str) -> dict[str, Any]:
+    out = Validator(source).mapping(SCHEMA, cfg, "")
+    for i, stage in enumerate(out["stages"]):
+        if stage not in STAGE_NAMES:
+            raise UserError(f"{source}: stages[{i}]: unknown stage '{stage}'; {did_you_mean(stage, STAGE_NAMES)}")
+    return out

@@ -1,0 +1,209 @@
+"""A socially aware expert: a DWA-style planner over a fan of (v, w) arcs.
+
+Each candidate command is rolled out for a few seconds (with the expert's own acceleration
+limits) and scored by progress towards a carrot on the reference route, predicted clearance to
+people (constant-velocity prediction, a larger margin in front of walking people), clearance to
+walls, a keep-right preference for oncoming people, and smoothness. Two rules sit on top: follow
+a person walking ahead in the robot's lane (match their speed about 1.6 m behind, pass when they
+slow right down), and wait at the side in front of a bottleneck while someone comes through.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from n2n.data.sim.geometry import point_on_polyline, point_segment_distance, to_robot_frame
+from n2n.data.sim.world import DT, V_MAX, W_MAX, Episode
+
+_V_SET = np.array([0.0, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.95, 1.1, 1.25, 1.4, 1.6])
+_W_SET = np.array([-1.5, -1.0, -0.7, -0.45, -0.25, -0.12, -0.05, 0.0,
+                   0.05, 0.12, 0.25, 0.45, 0.7, 1.0, 1.5])
+
+
+@dataclass(frozen=True)
+class ExpertParams:
+    horizon: float = 3.0          # s of rollout
+    dt: float = 0.2               # s between rollout points
+    accel: float = 1.0            # m/s^2 the expert allows itself (smooth waypoints)
+    decel: float = 2.0
+    w_accel: float = 3.0          # rad/s^2
+    lookahead: float = 4.0        # m along the route to the carrot
+    ped_hard: float = 0.4         # m predicted gap below which a candidate counts as colliding
+    wall_hard: float = 0.08
+    front_margin: float = 0.5     # m extra room in front of a walking person
+    follow_gap: float = 1.6       # m centre to centre behind a leader
+    pass_speed: float = 0.5       # m/s: a leader slower than this gets passed
+    w_goal: float = 1.0
+    w_heading: float = 0.3
+    w_path: float = 0.35
+    w_speed: float = 0.6
+    w_smooth: float = 0.15
+    w_turn: float = 0.1
+    w_ped: float = 2.0
+    w_wall: float = 1.0
+    w_keep_right: float = 1.5
+
+
+@dataclass(frozen=True)
+class ExpertDecision:
+    """The chosen command plus why (used by the narrator and for debugging)."""
+
+    v: float
+    w: float
+    mode: str                 # "cruise", "follow", "wait_bottleneck"
+    v_cap: float
+    leader: int | None        # index of the person being followed
+
+
+def _rollout(x: float, y: float, yaw: float, v0: float, w0: float, vc: np.ndarray,
+             wc: np.ndarray, p: ExpertParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (C, N, 2) and yaws (C, N) of candidates ramping from (v0, w0) to (vc, wc)."""
+    n = int(round(p.horizon / p.dt))
+    t = (np.arange(n) + 1) * p.dt
+    dv = vc[:, None] - v0
+    v = v0 + np.clip(dv, -p.decel * t, p.accel * t)
+    w = w0 + np.clip(wc[:, None] - w0, -p.w_accel * t, p.w_accel * t)
+    yaw_t = yaw + np.cumsum(w * p.dt, axis=1)
+    mid = yaw_t - 0.5 * w * p.dt
+    px = x + np.cumsum(v * np.cos(mid) * p.dt, axis=1)
+    py = y + np.cumsum(v * np.sin(mid) * p.dt, axis=1)
+    return np.stack([px, py], axis=-1), yaw_t, t
+
+
+def _leader(ep: Episode, pose: np.ndarray) -> int | None:
+    c = ep.crowd
+    act = np.flatnonzero(c.active)
+    if not len(act):
+        return None
+    rel = to_robot_frame(c.pos[act], pose)
+    heading = np.array([np.cos(pose[2]), np.sin(pose[2])])
+    along = c.vel[act] @ heading
+    speed = np.linalg.norm(c.vel[act], axis=1)
+    lane = (rel[:, 0] > 0.3) & (rel[:, 0] < 6.0) & (np.abs(rel[:, 1]) < 0.9)
+    cand = np.flatnonzero(lane & (along > 0.7 * speed) & (speed > 0.2))   # walking our way
+    if not len(cand):
+        return None
+    return int(act[cand[np.argmin(rel[cand, 0])]])
+
+
+def _bottleneck_wait(ep: Episode, pos: np.ndarray, cruise: float) -> np.ndarray | None:
+    """The wait point if someone is coming through a bottleneck the robot is about to enter."""
+    c = ep.crowd
+    act = c.active
+    for neck in ep.scene.bottlenecks:
+        a_r = float((pos - neck.center) @ neck.axis)
+        if not (-(neck.half_length + 8.0) < a_r < -(neck.half_length + 0.2)):
+            continue
+        a_p = (c.pos - neck.center) @ neck.axis
+        v_p = c.vel @ neck.axis
+        coming = act & (v_p < -0.2) & (a_p > -neck.half_length - 0.3) & (a_p < neck.half_length + 6.0)
+        if not coming.any():
+            continue
+        # go only if the robot clears the neck well before they reach it
+        t_robot = (neck.half_length - a_r + 0.6) / max(cruise, 0.3)
+        t_ped = (a_p[coming] - neck.half_length) / np.maximum(-v_p[coming], 0.2)
+        if (t_ped < t_robot + 1.5).any():
+            return neck.wait_point
+    return None
+
+
+def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDecision:
+    p = params or ExpertParams()
+    r = ep.robot
+    pose = r.pose
+    scene = ep.scene
+    cruise = scene.cruise_speed
+    dist_goal = ep.distance_to_goal()
+    carrot = point_on_polyline(scene.route, ep.route_cum, ep.route_progress + p.lookahead)
+    v_cap = min(cruise, max(0.35, 0.9 * dist_goal))
+    w_path = p.w_path
+    mode, lead = "cruise", _leader(ep, pose)
+    if lead is not None:
+        speed = float(np.linalg.norm(ep.crowd.vel[lead]))
+        gap = float(np.linalg.norm(ep.crowd.pos[lead] - r.position))
+        if speed >= p.pass_speed:
+            mode = "follow"
+            v_cap = float(np.clip(speed + 0.8 * (gap - p.follow_gap), 0.0, v_cap))
+            w_path = 3.0 * p.w_path
+        else:
+            lead = None
+    wait = _bottleneck_wait(ep, r.position, cruise)
+    if wait is not None:
+        mode = "wait_bottleneck"
+        carrot = wait
+        d_wait = float(np.linalg.norm(wait - r.position))
+        v_cap = min(v_cap, 0.0 if d_wait < 0.25 else max(0.15, 0.8 * d_wait))
+        w_path = 0.0
+
+    vs = np.unique(np.concatenate([_V_SET[_V_SET <= v_cap + 1e-9], [v_cap]]))
+    vc, wc = np.meshgrid(vs, _W_SET, indexing="ij")
+    vc, wc = vc.ravel(), wc.ravel()
+    pts, yaws, t = _rollout(r.x, r.y, r.yaw, r.v, r.w, vc, wc, p)
+    T = t[-1]
+    end = pts[:, -1]
+
+    cost = p.w_goal * np.linalg.norm(end - carrot, axis=1)
+    to_carrot = np.arctan2(carrot[1] - end[:, 1], carrot[0] - end[:, 0])
+    head_err = np.abs((to_carrot - yaws[:, -1] + np.pi) % (2 * np.pi) - np.pi)
+    cost += p.w_heading * np.where(np.linalg.norm(end - carrot, axis=1) > 0.5, head_err, 0.0)
+    if w_path > 0:
+        segs = np.concatenate([scene.route[:-1], scene.route[1:]], axis=1)
+        dpath, _ = point_segment_distance(pts, segs)
+        cost += w_path * dpath.min(-1).mean(-1)
+    cost += p.w_speed * np.abs(vc - v_cap) + p.w_smooth * np.abs(wc - r.w) + p.w_turn * np.abs(wc)
+
+    # people: constant-velocity prediction
+    c = ep.crowd
+    act = np.flatnonzero(c.active)
+    if len(act):
+        pp = c.pos[act][None] + t[:, None, None] * c.vel[act][None]          # (N, P, 2)
+        diff = pts[:, :, None, :] - pp[None]                                  # (C, N, P, 2)
+        dist = np.linalg.norm(diff, axis=-1)
+        gap = dist - c.radius[act] - r.radius
+        speed = np.linalg.norm(c.vel[act], axis=1)
+        vdir = c.vel[act] / np.maximum(speed, 1e-9)[:, None]
+        cos_front = (diff * vdir[None, None]).sum(-1) / np.maximum(dist, 1e-9)
+        margin = p.front_margin * np.clip(cos_front, 0, 1) * np.clip(speed / 0.8, 0, 1)
+        if lead is not None:   # following closely behind the leader is intended
+            margin[..., np.flatnonzero(act == lead)] = 0.0
+        g = gap - margin
+        hit = g < p.ped_hard
+        first = np.where(hit.any(axis=(2)), np.arange(len(t))[None], len(t)).min(axis=1)
+        collides = first < len(t)
+        cost += np.where(collides, 100.0 + 100.0 * (1.0 - first / len(t)), 0.0)
+        decay = 1.0 - 0.5 * t / T
+        cost += p.w_ped * (np.exp(-np.maximum(g, 0) / 0.5) * decay[None, :, None]).max(axis=1).sum(-1)
+        # keep right: an oncoming person should end up on the robot's left
+        heading = np.array([np.cos(r.yaw), np.sin(r.yaw)])
+        rel0 = to_robot_frame(c.pos[act], pose)
+        oncoming = ((c.vel[act] @ heading) < -0.4) & (rel0[:, 0] > 0) & (rel0[:, 0] < 8) \
+            & (np.abs(rel0[:, 1]) < 2.0)
+        if oncoming.any():
+            k = np.argmin(dist[:, :, oncoming], axis=1)                      # (C, Po)
+            ci = np.arange(len(vc))[:, None]
+            d_close = diff[:, :, oncoming][ci, k, np.arange(oncoming.sum())[None]]   # robot - ped
+            yaw_k = yaws[ci, k]
+            side = np.cos(yaw_k) * -d_close[..., 1] - np.sin(yaw_k) * -d_close[..., 0]
+            cost += p.w_keep_right * ((side < 0.2) * np.exp(-dist[:, :, oncoming].min(1) / 1.5)).sum(-1)
+
+    # walls
+    if len(scene.walls):
+        dw, _ = point_segment_distance(pts, scene.walls)
+        gw = dw.min(-1) - r.radius                                            # (C, N)
+        hit = gw < p.wall_hard
+        first = np.where(hit, np.arange(len(t))[None], len(t)).min(axis=1)
+        cost += np.where(first < len(t), 100.0 + 100.0 * (1.0 - first / len(t)), 0.0)
+        cost += p.w_wall * np.exp(-np.maximum(gw, 0) / 0.15).max(axis=1)
+
+    k = int(np.argmin(cost))
+    # the command for this step: the first DT of the ramp to the chosen candidate
+    v = float(np.clip(r.v + np.clip(vc[k] - r.v, -p.decel * DT, p.accel * DT), 0.0, V_MAX))
+    w = float(np.clip(r.w + np.clip(wc[k] - r.w, -p.w_accel * DT, p.w_accel * DT), -W_MAX, W_MAX))
+    return ExpertDecision(v=v, w=w, mode=mode, v_cap=float(v_cap), leader=lead)
+
+
+def expert_action(ep: Episode, params: ExpertParams | None = None) -> tuple[float, float]:
+    """The expert's (v, w) for the current state of `ep` (within the robot's limits)."""
+    d = expert_decision(ep, params)
+    return d.v, d.w

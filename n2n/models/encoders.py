@@ -1,0 +1,256 @@
+"""Vision and text encoders: DINOv2, ResNet, CLIP text, and tiny ones that need no weights.
+
+Vision encoders map images ``(B, T, 3, H, W)`` (uint8 or float in [0, 1]) to ``(B, T, D)``;
+text encoders map ``list[str | None]`` to ``(B, D)``. ``feature_map`` exposes the last
+convolutional / patch layer as ``(B*T, C, h, w)`` for attention maps.
+"""
+from __future__ import annotations
+
+import os
+import zlib
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from n2n.models.weights import WeightSource, resolve_weights
+from n2n.registry import register
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def freeze_(module: nn.Module) -> None:
+    for p in module.parameters():
+        p.requires_grad_(False)
+    module.eval()
+
+
+class VisionEncoder(nn.Module):
+    """Common input handling: dtype, resize, normalisation, (B, T) flattening, freezing."""
+
+    out_dim: int
+    modality = "vision"
+
+    def __init__(self, image_size: Sequence[int] | int | None, frozen: bool, weights: WeightSource):
+        super().__init__()
+        if isinstance(image_size, int):
+            image_size = (image_size, image_size)
+        self.image_size = tuple(image_size) if image_size else None
+        self.frozen = bool(frozen)
+        self.weights = weights
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def cache_identity(self) -> dict:
+        """What the features depend on, for the frozen-feature cache key."""
+        return {"class": type(self).__name__, "config": self.config, "weights": self.weights.digest(),
+                "image_size": self.image_size}
+
+    def train(self, mode: bool = True):  # a frozen encoder stays in eval mode (BN statistics, dropout)
+        super().train(mode and not self.frozen)
+        return self
+
+    def prepare(self, images: Tensor) -> Tensor:
+        x = images.flatten(0, 1) if images.dim() == 5 else images
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        if self.image_size and tuple(x.shape[-2:]) != self.image_size:
+            x = F.interpolate(x, size=self.image_size, mode="bilinear", align_corners=False, antialias=True)
+        return (x - self.mean) / self.std
+
+    def embed(self, x: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def feature_map(self, images: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def forward(self, images: Tensor) -> Tensor:
+        b, t = images.shape[:2]
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+            out = self.embed(self.prepare(images))
+        return out.view(b, t, -1)
+
+
+def _timm():
+    os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
+    import timm
+
+    return timm
+
+
+def _timm_create(arch: str, weights: WeightSource, **kwargs) -> nn.Module:
+    timm = _timm()
+    if weights.kind == "file":
+        return timm.create_model(arch, pretrained=True, pretrained_cfg_overlay=dict(file=weights.value), **kwargs)
+    return timm.create_model(arch, pretrained=weights.kind == "hub", **kwargs)
+
+
+@register("encoder", "dinov2")
+class DinoV2(VisionEncoder):
+    """DINOv2 ViT (timm ``vit_<variant>_patch14_dinov2``); the CLS token is the frame feature."""
+
+    def __init__(self, variant: str = "small", image_size: Sequence[int] | int = 224,
+                 pretrained: str | None = None, frozen: bool = True):
+        weights = resolve_weights(pretrained)
+        super().__init__(image_size, frozen, weights)
+        self.config = {"variant": variant}
+        self.backbone = _timm_create(f"vit_{variant}_patch14_dinov2", weights, num_classes=0,
+                                     img_size=self.image_size, dynamic_img_size=True)
+        self.out_dim = self.backbone.num_features
+        if self.frozen:
+            freeze_(self.backbone)
+
+    def embed(self, x: Tensor) -> Tensor:
+        return self.backbone(x)
+
+    def feature_map(self, images: Tensor) -> Tensor:
+        x = self.prepare(images)
+        tokens = self.backbone.forward_features(x)[:, self.backbone.num_prefix_tokens:]
+        h, w = x.shape[-2] // 14, x.shape[-1] // 14
+        return tokens.transpose(1, 2).reshape(x.shape[0], -1, h, w)
+
+
+class TimmCNN(VisionEncoder):
+    """A timm CNN with global pooling; used for the ResNets."""
+
+    arch = ""
+
+    def __init__(self, image_size: Sequence[int] | int | None = None, pretrained: str | None = None,
+                 frozen: bool = False):
+        weights = resolve_weights(pretrained)
+        super().__init__(image_size, frozen, weights)
+        self.config = {"arch": self.arch}
+        self.backbone = _timm_create(self.arch, weights, num_classes=0)
+        self.out_dim = self.backbone.num_features
+        if self.frozen:
+            freeze_(self.backbone)
+
+    def embed(self, x: Tensor) -> Tensor:
+        return self.backbone(x)
+
+    def feature_map(self, images: Tensor) -> Tensor:
+        return self.backbone.forward_features(self.prepare(images))
+
+
+@register("encoder", "resnet50")
+class ResNet50(TimmCNN):
+    """ResNet50 (timm), 2048-d pooled features; the paper's Student encoder."""
+
+    arch = "resnet50"
+
+
+@register("encoder", "resnet18")
+class ResNet18(TimmCNN):
+    """ResNet18 (timm), 512-d pooled features."""
+
+    arch = "resnet18"
+
+
+@register("encoder", "tiny_cnn")
+class TinyCNN(VisionEncoder):
+    """A few strided conv blocks: CPU-sized, random init, no weights to fetch."""
+
+    def __init__(self, channels: Sequence[int] = (16, 32, 64, 64), out_dim: int = 64,
+                 image_size: Sequence[int] | int | None = None, pretrained: str | None = None,
+                 frozen: bool = False):
+        weights = resolve_weights(pretrained)
+        super().__init__(image_size, frozen, weights)
+        self.config = {"channels": list(channels), "out_dim": out_dim}
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c in channels:
+            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
+            c_in = c
+        self.features = nn.Sequential(*layers)
+        self.head = nn.Linear(c_in, out_dim)
+        self.out_dim = out_dim
+        if weights.kind == "file":
+            from n2n.runner.checkpoints import load_state_dict_file
+
+            self.load_state_dict(load_state_dict_file(weights.value))
+        if self.frozen:
+            freeze_(self)
+
+    def embed(self, x: Tensor) -> Tensor:
+        return self.head(self.features(x).mean(dim=(2, 3)))
+
+    def feature_map(self, images: Tensor) -> Tensor:
+        return self.features(self.prepare(images))
+
+
+class TextEncoder(nn.Module):
+    out_dim: int
+    modality = "text"
+
+    def cache_identity(self) -> dict:
+        return {"class": type(self).__name__, "config": self.config, "weights": self.weights.digest()}
+
+    def train(self, mode: bool = True):
+        super().train(mode and not self.frozen)
+        return self
+
+
+@register("encoder", "clip")
+class ClipText(TextEncoder):
+    """The open_clip text tower (ViT-B-32 by default); the visual tower is dropped after building.
+
+    A missing narration (None) is encoded as the empty string.
+    """
+
+    def __init__(self, model: str = "ViT-B-32", pretrained: str | None = None, frozen: bool = True):
+        super().__init__()
+        os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
+        import open_clip
+
+        self.weights = resolve_weights(pretrained)
+        self.frozen = bool(frozen)
+        self.config = {"model": model}
+        source = self.weights.value if self.weights.kind != "random" else None
+        clip = open_clip.create_model(model, pretrained=source)
+        clip.visual = None  # no text-only factory in open_clip: build, then drop the visual tower
+        self.clip = clip
+        self.tokenizer = open_clip.get_tokenizer(model)
+        self.out_dim = int(clip.text_projection.shape[1]) if clip.text_projection is not None else clip.transformer.width
+        if self.frozen:
+            freeze_(self)
+
+    def forward(self, texts: list[str | None]) -> Tensor:
+        tokens = self.tokenizer([t or "" for t in texts]).to(next(self.parameters()).device)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+            return self.clip.encode_text(tokens).float()
+
+
+@register("encoder", "tiny_text")
+class HashedBagOfWords(TextEncoder):
+    """Hashed bag of words and bigrams (EmbeddingBag): CPU-sized, no weights, no tokenizer files."""
+
+    def __init__(self, buckets: int = 4096, out_dim: int = 64, pretrained: str | None = None,
+                 frozen: bool = False):
+        super().__init__()
+        self.weights = resolve_weights(pretrained)
+        self.frozen = bool(frozen)
+        self.config = {"buckets": buckets, "out_dim": out_dim}
+        self.buckets = buckets
+        self.bag = nn.EmbeddingBag(buckets + 1, out_dim, mode="mean", padding_idx=buckets)
+        self.out_dim = out_dim
+        if self.weights.kind == "file":
+            from n2n.runner.checkpoints import load_state_dict_file
+
+            self.load_state_dict(load_state_dict_file(self.weights.value))
+        if self.frozen:
+            freeze_(self)
+
+    def token_ids(self, text: str | None) -> list[int]:
+        words = "".join(c.lower() if c.isalnum() else " " for c in (text or "")).split()
+        grams = words + [f"{a}_{b}" for a, b in zip(words, words[1:])]
+        # crc32 is stable across processes (str hash is salted), so features are reproducible
+        return [zlib.crc32(g.encode()) % self.buckets for g in grams] or [self.buckets]
+
+    def forward(self, texts: list[str | None]) -> Tensor:
+        ids = [self.token_ids(t) for t in texts]
+        offsets = torch.tensor([0] + [len(i) for i in ids[:-1]]).cumsum(0)
+        flat = torch.tensor([j for i in ids for j in i], dtype=torch.long)
+        device = self.bag.weight.device
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+            return self.bag(flat.to(device), offsets.to(device))

@@ -1,0 +1,66 @@
+"""Where pretrained weights come from: a local file first, a hub tag only when a hub is reachable.
+
+No hub retry loop: with ``HF_HUB_OFFLINE=1`` or no route to the hub we fail within seconds and name
+the config option that would fix it.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+
+from n2n.errors import UserError
+
+WEIGHT_SUFFIXES = (".pt", ".pth", ".bin", ".safetensors", ".ckpt", ".npz")
+HUB_HOST = ("huggingface.co", 443)
+
+
+@dataclass(frozen=True)
+class WeightSource:
+    kind: str  # "random" | "file" | "hub"
+    value: str | None = None
+
+    def digest(self) -> str:
+        """Identity of the weights, for cache keys: file contents hash, tag, or 'random'."""
+        if self.kind == "file":
+            return file_digest(Path(self.value))
+        return f"{self.kind}:{self.value}"
+
+
+def file_digest(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def hub_reachable(timeout: float = 2.0) -> bool:
+    if os.environ.get("HF_HUB_OFFLINE", "0") not in ("", "0", "false", "False"):
+        return False
+    try:
+        with socket.create_connection(HUB_HOST, timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def resolve_weights(pretrained: str | bool | None, option: str = "pretrained") -> WeightSource:
+    """Decide where weights come from. ``option`` names the key; builders prefix it with the slot path."""
+    if pretrained in (None, False, "", "none", "random"):
+        return WeightSource("random")
+    if pretrained is True:
+        pretrained = "default"
+    spec = str(pretrained)
+    path = Path(os.path.expanduser(spec))
+    if path.is_file():
+        return WeightSource("file", str(path.resolve()))
+    if os.sep in spec or spec.endswith(WEIGHT_SUFFIXES):
+        raise UserError(f"{option}: weights file '{spec}' does not exist; "
+                        f"give an existing local file, or null for random init")
+    if not hub_reachable():
+        raise UserError(f"{option}: pretrained weights '{spec}' need the model hub, which is unreachable "
+                        f"(offline or HF_HUB_OFFLINE=1); set {option} to a local weights file, or null for random init")
+    return WeightSource("hub", spec)

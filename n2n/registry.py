@@ -1,0 +1,188 @@
+"""The plugin registry: one decorator, `names`, and `build` (after timm's register/list/create).
+
+Each plugin has a card in the repo's ``registry/<kind>/<name>.yaml``: a one-line description and
+its default parameters. ``build(kind, name, **params)`` merges the card's defaults with the given
+params. Third-party packages join through the ``n2n.plugins`` entry-point group: each entry point
+names a module that is imported at discovery, and its decorators register its plugins.
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import inspect
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, TypeVar
+
+import yaml
+
+from n2n.errors import UserError, did_you_mean
+
+KINDS = ("encoder", "fusion", "positional", "loss", "decoder", "dataset", "metric", "logger", "launcher")
+ENTRY_POINT_GROUP = "n2n.plugins"
+CARDS_DIR = Path(__file__).resolve().parent.parent / "registry"
+# Built-in modules whose import registers n2n's own plugins.
+BUILTIN_MODULES = (
+    "n2n.models.encoders",
+    "n2n.models.fusion",
+    "n2n.models.positional",
+    "n2n.models.losses",
+    "n2n.models.decoders",
+    "n2n.data.dataset",
+    "n2n.analysis.metrics",
+    "n2n.runner.loggers",
+    "n2n.runner.launchers",
+)
+
+T = TypeVar("T")
+
+
+@dataclass
+class Card:
+    """A plugin's description and default parameters."""
+
+    description: str = ""
+    params: dict[str, Any] = field(default_factory=dict)
+    source: str = "(no card)"
+
+
+@dataclass
+class Entry:
+    kind: str
+    name: str
+    obj: Callable[..., Any]
+    card: Card
+
+    @property
+    def qualname(self) -> str:
+        return f"{self.obj.__module__}.{self.obj.__qualname__}"
+
+
+_ENTRIES: dict[str, dict[str, Entry]] = {k: {} for k in KINDS}
+_discovered = False
+
+
+def _qualname(obj: Any) -> str:
+    return f"{getattr(obj, '__module__', '?')}.{getattr(obj, '__qualname__', repr(obj))}"
+
+
+def load_card(kind: str, name: str, card: dict | str | Path | None = None) -> Card:
+    """The card for a plugin: given inline (dict or path) or found in ``registry/<kind>/``."""
+    if isinstance(card, dict):
+        return Card(description=str(card.get("description", "")), params=dict(card.get("params") or {}),
+                    source="(inline)")
+    path = Path(card) if card is not None else CARDS_DIR / kind / f"{name}.yaml"
+    if not path.is_file():
+        return Card()
+    with open(path) as fh:
+        data = yaml.safe_load(fh) or {}
+    return Card(description=str(data.get("description", "")), params=dict(data.get("params") or {}),
+                source=str(path))
+
+
+def register(kind: str, name: str | None = None, *, card: dict | str | Path | None = None
+             ) -> Callable[[T], T]:
+    """Register a class or factory under ``kind``/``name``.
+
+    Registering the same object again (a re-import, a notebook cell run twice) replaces the old
+    entry silently; a different object under a taken name is an error naming both.
+    """
+    if kind not in _ENTRIES:
+        raise ValueError(f"unknown plugin kind '{kind}'; {did_you_mean(kind, KINDS)}")
+
+    def decorator(obj: T) -> T:
+        key = name or getattr(obj, "__name__", None)
+        if not key:
+            raise ValueError(f"cannot register {obj!r} without a name")
+        old = _ENTRIES[kind].get(key)
+        if old is not None and old.qualname != _qualname(obj):
+            raise ValueError(
+                f"{kind} '{key}' is already registered by {old.qualname}; "
+                f"refusing to register {_qualname(obj)} under the same name")
+        _ENTRIES[kind][key] = Entry(kind, key, obj, load_card(kind, key, card))
+        return obj
+
+    return decorator
+
+
+def discover() -> None:
+    """Import the built-in plugin modules and every ``n2n.plugins`` entry point (once)."""
+    global _discovered
+    if _discovered:
+        return
+    _discovered = True
+    for module in BUILTIN_MODULES:
+        if _module_exists(module):  # an area may be absent from a slim build
+            importlib.import_module(module)
+    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            ep.load()
+        except Exception as exc:  # a broken third-party plugin must not break n2n
+            raise UserError(f"plugin entry point '{ep.name}' ({ep.value}) failed to import: {exc}") from exc
+
+
+def _module_exists(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def rediscover() -> None:
+    """Look at entry points again (after installing a plugin package in a running session)."""
+    global _discovered
+    _discovered = False
+    discover()
+
+
+def names(kind: str) -> list[str]:
+    """Sorted names registered under ``kind``."""
+    discover()
+    _check_kind(kind)
+    return sorted(_ENTRIES[kind])
+
+
+def kinds() -> tuple[str, ...]:
+    return KINDS
+
+
+def entry(kind: str, name: str) -> Entry:
+    discover()
+    _check_kind(kind)
+    try:
+        return _ENTRIES[kind][name]
+    except KeyError:
+        raise UserError(f"unknown {kind} '{name}'; {did_you_mean(name, _ENTRIES[kind])}") from None
+
+
+def get(kind: str, name: str) -> Callable[..., Any]:
+    """The registered class or factory."""
+    return entry(kind, name).obj
+
+
+def defaults(kind: str, name: str) -> dict[str, Any]:
+    """The card's default parameters, a fresh copy."""
+    import copy
+
+    return copy.deepcopy(entry(kind, name).card.params)
+
+
+def signature_params(kind: str, name: str) -> dict[str, inspect.Parameter]:
+    """The keyword parameters a plugin's constructor accepts (``**kwargs`` excluded)."""
+    obj = get(kind, name)
+    target = obj.__init__ if inspect.isclass(obj) else obj
+    params = inspect.signature(target).parameters
+    return {k: p for k, p in params.items()
+            if k != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+
+
+def build(kind: str, name: str, **params: Any) -> Any:
+    """Build a plugin: card defaults, overridden by ``params``."""
+    merged = {**defaults(kind, name), **params}
+    return get(kind, name)(**merged)
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in _ENTRIES:
+        raise UserError(f"unknown plugin kind '{kind}'; {did_you_mean(kind, KINDS)}")

@@ -1,0 +1,172 @@
+"""Training loops for each stage; the models themselves are plain nn.Modules (n2n.models)."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+from torch import Tensor
+
+from n2n import registry
+from n2n.models.build import build_projector, build_slot, build_student, build_teacher
+from n2n.models.networks import Student, Teacher
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or inf: the stage stops and is marked failed."""
+
+
+def displacement_errors(pred: Tensor, gt: Tensor) -> tuple[Tensor, Tensor]:
+    """ADE and FDE (batch means) in the units of the waypoints."""
+    dist = (pred - gt).norm(dim=-1)
+    return dist.mean(), dist[:, -1].mean()
+
+
+class StageModule(pl.LightningModule):
+    """Shared optimiser/schedule set-up and the NaN guard."""
+
+    stage = ""
+
+    def __init__(self, cfg: dict[str, Any]):
+        super().__init__()
+        self.cfg = cfg
+        self.stage_cfg = cfg[self.stage]
+        # The resolved config is the hyperparameters: loggers and checkpoints record it.
+        self.save_hyperparameters({"config": cfg, "stage": self.stage})
+
+    def check_finite(self, loss: Tensor) -> Tensor:
+        if not torch.isfinite(loss):
+            raise NonFiniteLossError(f"{self.stage}: loss became {loss.item()} at epoch {self.current_epoch}, "
+                                     f"step {self.global_step}; lower the learning rate ({self.stage}.lr) or check the data")
+        return loss
+
+    def configure_optimizers(self):
+        params = [p for p in self.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=self.stage_cfg["lr"], weight_decay=self.stage_cfg["weight_decay"])
+        if self.stage_cfg["scheduler"] == "none":
+            return opt
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        epochs = max(1, self.stage_cfg["epochs"])
+        warmup = int(total * self.stage_cfg["warmup_epochs"] / epochs)
+
+        def lr_lambda(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / warmup
+            progress = (step - warmup) / max(1, total - warmup)
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    def log_errors(self, prefix: str, pred: Tensor, gt: Tensor, batch_size: int) -> None:
+        ade, fde = displacement_errors(pred.detach(), gt)
+        self.log(f"{prefix}/ade", ade, batch_size=batch_size, prog_bar=prefix == "val", sync_dist=True)
+        self.log(f"{prefix}/fde", fde, batch_size=batch_size, sync_dist=True)
+
+
+class TeacherModule(StageModule):
+    """Stage 1: reproduce the future waypoints from future frames, waypoints and narration (MSE)."""
+
+    stage = "teacher"
+
+    def __init__(self, cfg: dict[str, Any]):
+        super().__init__(cfg)
+        self.teacher: Teacher = build_teacher(cfg)
+        self.loss_fn = build_slot("loss", cfg["loss"], "loss")
+
+    def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
+        pred = self.teacher(batch)
+        loss = self.check_finite(self.loss_fn(pred, batch["future_waypoints"]))
+        bs = pred.shape[0]
+        self.log("train/loss", loss, batch_size=bs, prog_bar=True, sync_dist=True)
+        self.log_errors("train", pred, batch["future_waypoints"], bs)
+        return loss
+
+    def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
+        pred = self.teacher(batch)
+        bs = pred.shape[0]
+        self.log("val/loss", self.loss_fn(pred, batch["future_waypoints"]), batch_size=bs, sync_dist=True)
+        self.log_errors("val", pred, batch["future_waypoints"], bs)
+
+
+class StudentPretrainModule(StageModule):
+    """Stage 2a: Barlow Twins between the Student's and the frozen Teacher's projected ctx tokens.
+
+    Both projectors train; the Teacher does not. A batch may carry ``teacher_ctx`` (the frozen
+    Teacher's ctx, precomputed once per sample), which then replaces the Teacher's forward pass.
+    """
+
+    stage = "pretrain"
+
+    def __init__(self, cfg: dict[str, Any], teacher_state: dict[str, Tensor] | None = None):
+        super().__init__(cfg)
+        self.student: Student = build_student(cfg)
+        self.teacher: Teacher = build_teacher(cfg)
+        if teacher_state is not None:
+            self.teacher.load_state_dict(teacher_state)
+        self.teacher.requires_grad_(False)
+        self.teacher.eval()
+        d, dims = cfg["model"]["d_model"], list(cfg["model"]["projector"])
+        self.proj_student = build_projector(d, dims)
+        self.proj_teacher = build_projector(d, dims)
+        self.loss_fn = build_slot("loss", cfg["pretrain"]["loss"], "pretrain.loss")
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.teacher.eval()  # frozen: no dropout, fixed BN statistics
+        return self
+
+    def teacher_ctx(self, batch: dict[str, Any]) -> Tensor:
+        cached = batch.get("teacher_ctx")
+        if cached is not None:
+            return cached.float()
+        with torch.no_grad():
+            return self.teacher.encode(batch).ctx
+
+    def _loss(self, batch: dict[str, Any]) -> Tensor:
+        z_student = self.proj_student(self.student.encode(batch).ctx)
+        z_teacher = self.proj_teacher(self.teacher_ctx(batch))
+        return self.loss_fn(z_student, z_teacher)
+
+    def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
+        loss = self.check_finite(self._loss(batch))
+        self.log("train/loss", loss, batch_size=len(batch["traj"]), prog_bar=True, sync_dist=True)
+        return loss
+
+    def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
+        if len(batch["traj"]) > 1:
+            self.log("val/loss", self._loss(batch), batch_size=len(batch["traj"]), sync_dist=True)
+
+
+class StudentFinetuneModule(StageModule):
+    """Stage 2b: the Student with its decoder, end to end with the waypoint loss."""
+
+    stage = "finetune"
+
+    def __init__(self, cfg: dict[str, Any], student_state: dict[str, Tensor] | None = None):
+        super().__init__(cfg)
+        self.student: Student = build_student(cfg)
+        if student_state is not None:
+            self.student.load_state_dict(student_state)
+        if cfg["finetune"]["freeze_encoder"]:
+            self.student.vision.requires_grad_(False)
+            self.student.vision.frozen = True
+        self.loss_fn = build_slot("loss", cfg["loss"], "loss")
+
+    def forward(self, batch: dict[str, Any]) -> Tensor:
+        return self.student(batch)
+
+    def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
+        pred = self.student(batch)
+        loss = self.check_finite(self.loss_fn(pred, batch["future_waypoints"]))
+        bs = pred.shape[0]
+        self.log("train/loss", loss, batch_size=bs, prog_bar=True, sync_dist=True)
+        self.log_errors("train", pred, batch["future_waypoints"], bs)
+        return loss
+
+    def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
+        pred = self.student(batch)  # eval mode: the goal is never masked
+        bs = pred.shape[0]
+        self.log("val/loss", self.loss_fn(pred, batch["future_waypoints"]), batch_size=bs, sync_dist=True)
+        self.log_errors("val", pred, batch["future_waypoints"], bs)

@@ -1,0 +1,2 @@
+description: Mean squared error between predicted and true waypoints.
+params: {}

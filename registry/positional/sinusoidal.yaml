@@ -1,0 +1,3 @@
+description: Fixed sine/cosine positional encodings.
+params:
+  max_len: 64
