@@ -263,20 +263,20 @@ def scan_trajectory(root: Path, name: str, decode: bool = True, scenario: str = 
         problems.append(Problem(str(pkl), _strip(pkl, str(exc)), name))
         data = None
     images = image_files(tdir)
-    n_img = len(images)
-    if data is None:
-        return None, problems
-    T = len(data["position"])
-    missing = [i for i in range(T) if i not in images]
-    extra = sorted(i for i in images if i >= T)
-    if missing or extra:
-        detail = []
-        if missing:
-            detail.append(f"missing {len(missing)} frame(s), first {tdir / f'{missing[0]}.jpg'}")
-        if extra:
-            detail.append(f"{len(extra)} frame(s) beyond the last pose, first {images[extra[0]].name}")
-        problems.append(Problem(str(pkl), f"{T} poses but {n_img} images ({'; '.join(detail)})", name))
-    paths = [images[i] for i in range(T) if i in images]
+    if data is not None:
+        T = len(data["position"])
+        missing = [i for i in range(T) if i not in images]
+        extra = sorted(i for i in images if i >= T)
+        if missing or extra:
+            detail = []
+            if missing:
+                detail.append(f"missing {len(missing)} frame(s), first {tdir / f'{missing[0]}.jpg'}")
+            if extra:
+                detail.append(f"{len(extra)} frame(s) beyond the last pose, first {images[extra[0]].name}")
+            problems.append(Problem(str(pkl), f"{T} poses but {len(images)} images ({'; '.join(detail)})", name))
+        paths = [images[i] for i in range(T) if i in images]
+    else:  # still check the frames, so one run of `n2n data check` reports everything
+        paths = [images[i] for i in sorted(images)]
     frame_size: tuple[int, int] | None = None
     if decode:
         sizes: set[tuple[int, int]] = set()
@@ -289,7 +289,7 @@ def scan_trajectory(root: Path, name: str, decode: bool = True, scenario: str = 
         if len(sizes) > 1:
             problems.append(Problem(str(tdir), f"frames of different sizes {sorted(sizes)} in one trajectory", name))
         frame_size = next(iter(sizes)) if len(sizes) == 1 else None
-    if problems:
+    if problems or data is None:
         return None, problems
     return Trajectory(name, data["position"], data["yaw"], paths, scenario, dict(texts or {}), frame_size), []
 

@@ -16,15 +16,14 @@ import numpy as np
 from n2n.data.sim.geometry import point_on_polyline, point_segment_distance, to_robot_frame
 from n2n.data.sim.world import DT, V_MAX, W_MAX, Episode
 
-_V_SET = np.array([0.0, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.95, 1.1, 1.25, 1.4, 1.6])
-_W_SET = np.array([-1.5, -1.0, -0.7, -0.45, -0.25, -0.12, -0.05, 0.0,
-                   0.05, 0.12, 0.25, 0.45, 0.7, 1.0, 1.5])
+_V_SET = np.array([0.0, 0.15, 0.3, 0.5, 0.7, 0.9, 1.1, 1.3, 1.6])
+_W_SET = np.array([-1.5, -0.9, -0.5, -0.25, -0.1, -0.03, 0.0, 0.03, 0.1, 0.25, 0.5, 0.9, 1.5])
 
 
 @dataclass(frozen=True)
 class ExpertParams:
     horizon: float = 3.0          # s of rollout
-    dt: float = 0.2               # s between rollout points
+    dt: float = 0.25              # s between rollout points
     accel: float = 1.0            # m/s^2 the expert allows itself (smooth waypoints)
     decel: float = 2.0
     w_accel: float = 3.0          # rad/s^2
@@ -140,61 +139,68 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
     vc, wc = np.meshgrid(vs, _W_SET, indexing="ij")
     vc, wc = vc.ravel(), wc.ravel()
     pts, yaws, t = _rollout(r.x, r.y, r.yaw, r.v, r.w, vc, wc, p)
-    T = t[-1]
+    n_t = len(t)
     end = pts[:, -1]
+    reach = V_MAX * p.horizon + 1.0     # nothing farther can matter within the horizon
 
-    cost = p.w_goal * np.linalg.norm(end - carrot, axis=1)
-    to_carrot = np.arctan2(carrot[1] - end[:, 1], carrot[0] - end[:, 0])
-    head_err = np.abs((to_carrot - yaws[:, -1] + np.pi) % (2 * np.pi) - np.pi)
-    cost += p.w_heading * np.where(np.linalg.norm(end - carrot, axis=1) > 0.5, head_err, 0.0)
+    to_c = carrot - end
+    d_carrot = np.sqrt((to_c * to_c).sum(-1))
+    cost = p.w_goal * d_carrot
+    head_err = np.abs((np.arctan2(to_c[:, 1], to_c[:, 0]) - yaws[:, -1] + np.pi) % (2 * np.pi) - np.pi)
+    cost += p.w_heading * np.where(d_carrot > 0.5, head_err, 0.0)
     if w_path > 0:
         segs = np.concatenate([scene.route[:-1], scene.route[1:]], axis=1)
-        dpath, _ = point_segment_distance(pts, segs)
+        dpath, _ = point_segment_distance(pts[:, 2::3], segs)
         cost += w_path * dpath.min(-1).mean(-1)
     cost += p.w_speed * np.abs(vc - v_cap) + p.w_smooth * np.abs(wc - r.w) + p.w_turn * np.abs(wc)
 
     # people: constant-velocity prediction
     c = ep.crowd
-    act = np.flatnonzero(c.active)
+    rel_all = c.pos - r.position
+    act = np.flatnonzero(c.active & ((rel_all * rel_all).sum(-1) < (reach + 2.0 * p.horizon) ** 2))
     if len(act):
-        pp = c.pos[act][None] + t[:, None, None] * c.vel[act][None]          # (N, P, 2)
+        pv = c.vel[act]
+        pp = c.pos[act][None] + t[:, None, None] * pv[None]                   # (N, P, 2)
         diff = pts[:, :, None, :] - pp[None]                                  # (C, N, P, 2)
-        dist = np.linalg.norm(diff, axis=-1)
+        dist = np.sqrt((diff * diff).sum(-1))
         gap = dist - c.radius[act] - r.radius
-        speed = np.linalg.norm(c.vel[act], axis=1)
-        vdir = c.vel[act] / np.maximum(speed, 1e-9)[:, None]
-        cos_front = (diff * vdir[None, None]).sum(-1) / np.maximum(dist, 1e-9)
+        speed = np.sqrt((pv * pv).sum(-1))
+        vdir = pv / np.maximum(speed, 1e-9)[:, None]
+        cos_front = (diff * vdir).sum(-1) / np.maximum(dist, 1e-9)
         margin = p.front_margin * np.clip(cos_front, 0, 1) * np.clip(speed / 0.8, 0, 1)
         if lead is not None:   # following closely behind the leader is intended
             margin[..., np.flatnonzero(act == lead)] = 0.0
         g = gap - margin
-        hit = g < p.ped_hard
-        first = np.where(hit.any(axis=(2)), np.arange(len(t))[None], len(t)).min(axis=1)
-        collides = first < len(t)
-        cost += np.where(collides, 100.0 + 100.0 * (1.0 - first / len(t)), 0.0)
-        decay = 1.0 - 0.5 * t / T
+        hit = (g < p.ped_hard).any(axis=2)                                    # (C, N)
+        first = np.where(hit.any(1), hit.argmax(1), n_t)
+        cost += np.where(first < n_t, 100.0 + 100.0 * (1.0 - first / n_t), 0.0)
+        decay = 1.0 - 0.5 * t / t[-1]
         cost += p.w_ped * (np.exp(-np.maximum(g, 0) / 0.5) * decay[None, :, None]).max(axis=1).sum(-1)
         # keep right: an oncoming person should end up on the robot's left
         heading = np.array([np.cos(r.yaw), np.sin(r.yaw)])
         rel0 = to_robot_frame(c.pos[act], pose)
-        oncoming = ((c.vel[act] @ heading) < -0.4) & (rel0[:, 0] > 0) & (rel0[:, 0] < 8) \
+        oncoming = ((pv @ heading) < -0.4) & (rel0[:, 0] > 0) & (rel0[:, 0] < 8) \
             & (np.abs(rel0[:, 1]) < 2.0)
         if oncoming.any():
-            k = np.argmin(dist[:, :, oncoming], axis=1)                      # (C, Po)
+            do = dist[:, :, oncoming]
+            k = np.argmin(do, axis=1)                                         # (C, Po)
             ci = np.arange(len(vc))[:, None]
             d_close = diff[:, :, oncoming][ci, k, np.arange(oncoming.sum())[None]]   # robot - ped
             yaw_k = yaws[ci, k]
             side = np.cos(yaw_k) * -d_close[..., 1] - np.sin(yaw_k) * -d_close[..., 0]
-            cost += p.w_keep_right * ((side < 0.2) * np.exp(-dist[:, :, oncoming].min(1) / 1.5)).sum(-1)
+            cost += p.w_keep_right * ((side < 0.2) * np.exp(-do.min(1) / 1.5)).sum(-1)
 
     # walls
     if len(scene.walls):
-        dw, _ = point_segment_distance(pts, scene.walls)
-        gw = dw.min(-1) - r.radius                                            # (C, N)
-        hit = gw < p.wall_hard
-        first = np.where(hit, np.arange(len(t))[None], len(t)).min(axis=1)
-        cost += np.where(first < len(t), 100.0 + 100.0 * (1.0 - first / len(t)), 0.0)
-        cost += p.w_wall * np.exp(-np.maximum(gw, 0) / 0.15).max(axis=1)
+        dwall, _ = point_segment_distance(r.position, scene.walls)
+        near = scene.walls[dwall < reach]
+        if len(near):
+            dw, _ = point_segment_distance(pts, near)
+            gw = dw.min(-1) - r.radius                                        # (C, N)
+            hit = gw < p.wall_hard
+            first = np.where(hit.any(1), hit.argmax(1), n_t)
+            cost += np.where(first < n_t, 100.0 + 100.0 * (1.0 - first / n_t), 0.0)
+            cost += p.w_wall * np.exp(-np.maximum(gw, 0) / 0.15).max(axis=1)
 
     k = int(np.argmin(cost))
     # the command for this step: the first DT of the ramp to the chosen candidate

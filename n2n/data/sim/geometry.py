@@ -40,7 +40,8 @@ def point_segment_distance(points: np.ndarray, segs: np.ndarray) -> tuple[np.nda
     denom = np.maximum((ab * ab).sum(-1), 1e-12)
     s = np.clip(((p - a) * ab).sum(-1) / denom, 0.0, 1.0)
     closest = a + s[..., None] * ab
-    return np.linalg.norm(p - closest, axis=-1), closest
+    d = p - closest
+    return np.sqrt((d * d).sum(-1)), closest
 
 
 def polyline_arclength(route: np.ndarray) -> np.ndarray:

@@ -1,0 +1,34 @@
+# Two commands matter: `make demo` (the main job) and `make test`.
+VENV   ?= .venv
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+PY      = $(VENV)/bin/python
+STAMP   = $(VENV)/.n2n-installed
+export HF_HUB_OFFLINE ?= 1
+export WANDB_MODE ?= offline
+
+.PHONY: install test test-slow demo bench clean
+
+install: $(STAMP)
+
+# Re-runs only when pyproject.toml changes; pip is told to reuse what is installed.
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test,onnx]'
+	@touch $(STAMP)
+
+test: install
+	$(PY) -m pytest -q -m "not slow" -p no:cacheprovider
+
+test-slow: install
+	$(PY) -m pytest -q -m slow -p no:cacheprovider || [ $$? -eq 5 ]  # 5: none collected
+
+demo: install
+	$(VENV)/bin/n2n sweep experiments/sweeps/quickstart.yaml --out runs/demo
+	$(VENV)/bin/n2n compare runs/demo --out runs/demo/report
+
+bench: install
+	for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf runs .n2n-cache .pytest_cache

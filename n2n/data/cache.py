@@ -1,0 +1,200 @@
+"""The frozen-feature cache: features of a frozen encoder over every frame of a split, computed once.
+
+``frozen_features(encoder, plugin, split, modality)`` returns a ``FeatureTable`` (rows = global
+frame ids of the split). Tables live in ``cache_dir()/features/<key>.npy`` (float16 or float32)
+with a ``<key>.json`` sidecar, written atomically, so later calls and other processes reuse them.
+The key covers the split's content (frames; narrations for text), the loaded image size, the
+encoder's ``cache_identity()`` (class, config, weights digest) and the storage dtype. Random-init
+weights have no digest worth the name, so their parameters are hashed instead.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from n2n.config.hashing import canonical_json
+from n2n.data.paths import atomic_file, cache_subdir, file_lock, read_json, write_json_atomic
+
+log = logging.getLogger("n2n.data")
+
+FEATURES_VERSION = 1
+MODALITIES = ("vision", "text")
+FP16_MAX = float(np.finfo(np.float16).max)
+
+
+class FeatureTable:
+    """Cached features, ``(num_frames, D)``; ``table[ids]`` is a float32 tensor of those rows."""
+
+    def __init__(self, path: Path, key: str, split: str, modality: str, meta: dict[str, Any]):
+        self.path = Path(path)
+        self.key, self.split, self.modality, self.meta = key, split, modality, meta
+        self._array: np.ndarray | None = None
+
+    def __getstate__(self) -> dict:  # reopen the memmap in each DataLoader worker
+        return {**self.__dict__, "_array": None}
+
+    @property
+    def array(self) -> np.ndarray:
+        if self._array is None:
+            self._array = np.load(self.path, mmap_mode="r")
+        return self._array
+
+    def __len__(self) -> int:
+        return int(self.meta["shape"][0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.meta["shape"][1])
+
+    def __getitem__(self, ids: Any) -> torch.Tensor:
+        if isinstance(ids, torch.Tensor):
+            ids = ids.numpy()
+        return torch.from_numpy(np.asarray(self.array[ids], dtype=np.float32))
+
+    def __repr__(self) -> str:
+        return f"FeatureTable({self.modality}, split={self.split!r}, shape={tuple(self.meta['shape'])}, key={self.key})"
+
+
+def _is_frozen(encoder: nn.Module) -> bool:
+    return bool(getattr(encoder, "frozen", False)) and not any(p.requires_grad for p in encoder.parameters())
+
+
+def _param_digest(encoder: nn.Module) -> str:
+    h = hashlib.sha256()
+    for name, tensor in sorted(encoder.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def encoder_identity(encoder: nn.Module) -> dict[str, Any]:
+    """``cache_identity()``, plus a digest of the parameters when the weights are a random init."""
+    ident = dict(encoder.cache_identity())
+    if str(ident.get("weights", "")).startswith("random"):
+        ident["params_digest"] = _param_digest(encoder)
+    return ident
+
+
+def feature_key(encoder: nn.Module, dataset_plugin: Any, split: str, modality: str, dtype: str) -> dict[str, Any]:
+    """What the features depend on; its hash names the cache file."""
+    ds = dataset_plugin.split(split, load_frames="none")
+    fp = getattr(dataset_plugin, "texts_fingerprint" if modality == "text" else "frames_fingerprint", None)
+    content = fp(split) if callable(fp) else dataset_plugin.fingerprint()
+    return {"version": FEATURES_VERSION, "dataset": content, "split": split, "modality": modality,
+            "image_size": list(ds.image_size) if modality == "vision" else None,
+            "encoder": encoder_identity(encoder), "dtype": dtype, "rows": ds.num_frames}
+
+
+def _device(encoder: nn.Module) -> torch.device:
+    for t in list(encoder.parameters()) + list(encoder.buffers()):
+        return t.device
+    return torch.device("cpu")
+
+
+def _encode_batches(encoder: nn.Module, ds: Any, modality: str, batch_size: int, device: torch.device):
+    """Yield (row slice, float32 features) over every frame of the split."""
+    n = ds.num_frames
+    if modality == "vision":
+        for start in range(0, n, batch_size):
+            ids = np.arange(start, min(n, start + batch_size))
+            x = ds.frames(ids).to(device, non_blocking=True).unsqueeze(1)  # (B, 1, 3, H, W)
+            yield slice(start, start + len(ids)), encoder(x).reshape(len(ids), -1).float().cpu().numpy()
+    else:
+        texts = ds.frame_texts()
+        unique = list(dict.fromkeys(texts))  # narrations repeat (and many frames have none): encode once
+        row_of = {t: i for i, t in enumerate(unique)}
+        feats = np.concatenate([encoder(unique[s:s + batch_size]).float().cpu().numpy()
+                                for s in range(0, len(unique), batch_size)])
+        rows = np.array([row_of[t] for t in texts], dtype=np.int64)
+        for start in range(0, n, 4096):
+            yield slice(start, min(n, start + 4096)), feats[rows[start:start + 4096]]
+
+
+def frozen_features(encoder: nn.Module, dataset_plugin: Any, split: str, modality: str | None = None,
+                    batch_size: int = 64, dtype: str = "float16") -> FeatureTable:
+    """Features of a frozen ``encoder`` over every frame of ``split``, from the cache or computed.
+
+    Vision encoders see each frame as ``(B, 1, 3, H, W)``; text encoders each frame's narration
+    (None where there is none). Raises ValueError for an encoder that is not frozen.
+    """
+    modality = modality or getattr(encoder, "modality", None)
+    if modality not in MODALITIES:
+        raise ValueError(f"modality must be one of {MODALITIES}, got {modality!r}")
+    if dtype not in ("float16", "float32"):
+        raise ValueError(f"dtype must be float16 or float32, got {dtype!r}")
+    if not _is_frozen(encoder):
+        raise ValueError(f"{type(encoder).__name__} is not frozen (frozen=False or parameters that require grad); "
+                         f"caching its features would go stale as it trains")
+    ident = feature_key(encoder, dataset_plugin, split, modality, dtype)
+    key = hashlib.sha256(canonical_json(ident).encode()).hexdigest()[:24]
+    folder = cache_subdir("features")
+    npy, sidecar = folder / f"{key}.npy", folder / f"{key}.json"
+    table = _load(npy, sidecar, key, split, modality)
+    if table is None:
+        with file_lock(folder / f"{key}.lock"):
+            table = _load(npy, sidecar, key, split, modality)  # built by another process meanwhile?
+            if table is None:
+                table = _compute(encoder, dataset_plugin, split, modality, batch_size, dtype, ident, key, npy, sidecar)
+    return table
+
+
+def _load(npy: Path, sidecar: Path, key: str, split: str, modality: str) -> FeatureTable | None:
+    meta = read_json(sidecar)
+    if not meta or meta.get("key") != key or not npy.is_file():
+        return None
+    try:
+        arr = np.load(npy, mmap_mode="r")
+    except (OSError, ValueError):
+        return None
+    if list(arr.shape) != list(meta.get("shape", [])):
+        return None
+    return FeatureTable(npy, key, split, modality, meta)
+
+
+def _compute(encoder: nn.Module, plugin: Any, split: str, modality: str, batch_size: int, dtype: str,
+             ident: dict[str, Any], key: str, npy: Path, sidecar: Path) -> FeatureTable:
+    ds = plugin.split(split, load_frames="none")
+    device = _device(encoder)
+    log.info("computing %s features of split '%s' (%d frames) with %s", modality, split, ds.num_frames,
+             type(encoder).__name__)
+    was_training = encoder.training
+    encoder.eval()
+    try:
+        with torch.inference_mode(), atomic_file(npy, suffix=".npy") as tmp:
+            out: np.ndarray | None = None
+            for rows, feats in _encode_batches(encoder, ds, modality, batch_size, device):
+                if out is None:
+                    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.dtype(dtype),
+                                                    shape=(ds.num_frames, feats.shape[1]))
+                if dtype == "float16" and np.abs(feats).max(initial=0.0) > FP16_MAX:
+                    raise OverflowError(f"{type(encoder).__name__} features exceed the float16 range; "
+                                        f"use dtype='float32'")
+                out[rows] = feats
+            if out is None:
+                raise ValueError(f"split '{split}' has no frames")
+            out.flush()
+            shape = list(out.shape)
+            del out  # close the memmap before the file is moved into place
+    finally:
+        encoder.train(was_training)
+    meta = {"key": key, "shape": shape, "dtype": dtype, "identity": ident, "split": split, "modality": modality}
+    write_json_atomic(sidecar, meta)  # written last: a sidecar means the table is complete
+    return FeatureTable(npy, key, split, modality, meta)
+
+
+def feature_provider(encoder: nn.Module, dataset_plugin: Any, modality: str | None = None,
+                     batch_size: int = 64, dtype: str = "float16"):
+    """``split -> FeatureTable``, for ``N2NDataModule(features={...})``."""
+    def provide(split: str) -> FeatureTable:
+        return frozen_features(encoder, dataset_plugin, split, modality, batch_size, dtype)
+
+    return provide
+
+
+__all__: Sequence[str] = ("FeatureTable", "frozen_features", "feature_provider", "feature_key", "encoder_identity")

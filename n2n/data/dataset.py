@@ -1,0 +1,563 @@
+"""Windowed samples over GNM-format trajectories, and the ``gnm`` / ``synthetic`` dataset plugins.
+
+A sample at source frame ``t`` (context ``n``, stride ``s``) holds the frames ``t-n*s .. t`` and
+``t+s .. t+n*s``, the matching waypoints in the robot frame at ``t`` (``R(-yaw_t) (p_k - p_t)``),
+a goal, the narration of ``(traj, t)`` and the global frame ids the caches are indexed by. See
+docs/CONTRACTS.md for the sample dict and docs/data_format.md for the math.
+
+Plugins read nothing in ``__init__`` (configs are validated before any data is read); a split is
+scanned on first use, and the scan (which trajectories are usable) is cached under
+``cache_dir()/index`` so later runs skip the image check.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import shutil
+import sys
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from n2n.config.hashing import canonical_json
+from n2n.data import gnm
+from n2n.data.gnm import Problem, Trajectory
+from n2n.data.paths import atomic_file, cache_dir, cache_subdir, file_lock, read_json, write_json_atomic
+from n2n.errors import UserError
+from n2n.registry import register
+
+log = logging.getLogger("n2n.data")
+
+LOAD_FRAMES = ("both", "past", "future", "none")
+GOALS = ("horizon", "random")
+INDEX_VERSION = 1
+FRAMES_VERSION = 1  # bump when decoding/resizing changes, so old frame caches are not reused
+
+
+class DataWarning(UserWarning):
+    """Data problems that were worked around (skipped trajectories)."""
+
+
+def _digest(obj: Any, length: int = 16) -> str:
+    return hashlib.sha256(canonical_json(obj).encode()).hexdigest()[:length]
+
+
+# ----------------------------------------------------------------------------- shapes
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    fps: float | None                       # source frame rate (dataset.yaml)
+    sample_fps: float | None                # after the stride
+    metric_waypoint_spacing: float | None   # metres per source frame
+    scenarios: tuple[str, ...]
+    splits: tuple[str, ...]
+    context: int
+    stride: int
+    meta: dict = field(default_factory=dict)  # dataset.yaml as read (camera, image_size, ...)
+
+    @property
+    def horizon(self) -> int:
+        return self.context
+
+
+@dataclass
+class SplitIndex:
+    """The usable trajectories of one split and the windows over them."""
+
+    split: str
+    trajectories: list[Trajectory]
+    offsets: np.ndarray        # int64 (K+1,): frame id of each trajectory's frame 0, then the total
+    windows: np.ndarray        # int64 (S, 2): (trajectory index, t)
+    problems: list[Problem]
+    listed: int                # trajectories named in the split file
+    frame_size: tuple[int, int]  # (H, W) as loaded
+    frames_key: str            # identity of the frames table (poses, frames, loaded size)
+    texts_key: str             # frames_key plus the narrations
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.offsets[-1])
+
+
+# ----------------------------------------------------------------------------- frame stores
+
+class DecodedFrames:
+    """Frames decoded from the JPEGs on every access."""
+
+    def __init__(self, paths: list[Path], size: tuple[int, int] | None):
+        self.paths = paths
+        self.size = size
+
+    def get(self, ids: np.ndarray) -> np.ndarray:
+        return np.stack([gnm.decode_image(self.paths[i], self.size) for i in ids])
+
+
+class MemmapFrames:
+    """Frames from the decoded-frame cache: a uint8 (N, 3, H, W) memmap, opened per process."""
+
+    def __init__(self, path: Path, shape: tuple[int, ...]):
+        self.path = Path(path)
+        self.shape = tuple(shape)
+        self._mm: np.memmap | None = None
+
+    def __getstate__(self) -> dict:  # a memmap would pickle as a full copy: reopen in the worker
+        return {**self.__dict__, "_mm": None}
+
+    def get(self, ids: np.ndarray) -> np.ndarray:
+        if self._mm is None:
+            self._mm = np.memmap(self.path, dtype=np.uint8, mode="r", shape=self.shape)
+        return np.asarray(self._mm[ids])
+
+
+def _decode_workers() -> int:
+    return max(1, min(8, os.cpu_count() or 1))
+
+
+def build_frame_cache(paths: list[Path], size: tuple[int, int], key: str) -> MemmapFrames:
+    """The decoded-frame cache of ``paths`` at ``size``: built once (atomically), then reused."""
+    folder = cache_subdir("frames")
+    data, meta = folder / f"{key}.u8", folder / f"{key}.json"
+    shape = (len(paths), 3, int(size[0]), int(size[1]))
+
+    def ready() -> bool:
+        info = read_json(meta)
+        return bool(info) and tuple(info.get("shape", ())) == shape and data.is_file() \
+            and data.stat().st_size == int(np.prod(shape))
+
+    if not ready():
+        with file_lock(folder / f"{key}.lock"):
+            if not ready():  # another process may have built it while we waited
+                log.info("building decoded-frame cache (%d frames at %dx%d) in %s", len(paths), size[0], size[1], data)
+                chunk = 256
+                with atomic_file(data) as tmp, open(tmp, "wb") as fh, \
+                        ThreadPoolExecutor(_decode_workers()) as pool:  # PIL decodes without the GIL
+                    for start in range(0, len(paths), chunk):
+                        for arr in pool.map(lambda p: gnm.decode_image(p, size), paths[start:start + chunk]):
+                            if arr.shape != shape[1:]:
+                                raise UserError(f"frame decoded to {arr.shape}, expected {shape[1:]}")
+                            fh.write(arr.tobytes())
+                write_json_atomic(meta, {"shape": list(shape), "key": key, "version": FRAMES_VERSION,
+                                         "first": str(paths[0]) if paths else None})
+    return MemmapFrames(data, shape)
+
+
+# ----------------------------------------------------------------------------- samples
+
+class WindowDataset(Dataset):
+    """Samples of one split; ``dataset[i]`` or ``dataset[(i, epoch)]`` is the sample dict.
+
+    The epoch only matters for ``goal: random`` (a fresh goal each epoch, the same one for a given
+    (seed, epoch, index)); ``EpochSampler`` in ``n2n.data.datamodule`` passes it.
+    """
+
+    def __init__(self, index: SplitIndex, frames: DecodedFrames | MemmapFrames, *, context: int, stride: int,
+                 scale: float, goal: str, goal_max_offset: int, seed: int, load_frames: str = "both"):
+        if load_frames not in LOAD_FRAMES:
+            raise ValueError(f"load_frames must be one of {LOAD_FRAMES}, got {load_frames!r}")
+        self.index = index
+        self.frame_store = frames
+        self.context, self.stride, self.scale = context, stride, scale
+        self.goal, self.goal_max_offset, self.seed = goal, goal_max_offset, seed
+        self.load_frames = load_frames
+        n, s = context, stride
+        self._past = s * np.arange(-n, 1, dtype=np.int64)
+        self._future = s * np.arange(1, n + 1, dtype=np.int64)
+
+    # --- split-level views, for the caches
+    @property
+    def split(self) -> str:
+        return self.index.split
+
+    @property
+    def num_frames(self) -> int:
+        return self.index.num_frames
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.index.frame_size
+
+    @property
+    def trajectories(self) -> list[Trajectory]:
+        return self.index.trajectories
+
+    def frames(self, ids: Sequence[int] | np.ndarray) -> torch.Tensor:
+        """uint8 (k, 3, H, W) frames by global frame id."""
+        return torch.from_numpy(self.frame_store.get(np.asarray(ids, dtype=np.int64)))
+
+    def frame_texts(self) -> list[str | None]:
+        """The narration of every frame, in frame-id order (None where there is none)."""
+        return [traj.texts.get(f) for traj in self.index.trajectories for f in range(len(traj))]
+
+    def locate(self, frame_id: int) -> tuple[str, int]:
+        """(trajectory name, frame index) of a global frame id."""
+        k = int(np.searchsorted(self.index.offsets, frame_id, side="right") - 1)
+        return self.index.trajectories[k].name, int(frame_id - self.index.offsets[k])
+
+    def with_load_frames(self, load_frames: str) -> "WindowDataset":
+        """The same samples, decoding only the frames ``load_frames`` names."""
+        return WindowDataset(self.index, self.frame_store, context=self.context, stride=self.stride,
+                             scale=self.scale, goal=self.goal, goal_max_offset=self.goal_max_offset,
+                             seed=self.seed, load_frames=load_frames)
+
+    # --- samples
+    def __len__(self) -> int:
+        return len(self.index.windows)
+
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
+        if isinstance(key, (tuple, list)):
+            return self.sample(int(key[0]), int(key[1]))
+        return self.sample(int(key))
+
+    def sample(self, i: int, epoch: int = 0) -> dict[str, Any]:
+        if not 0 <= i < len(self):
+            raise IndexError(f"sample {i} out of range for split '{self.split}' ({len(self)} samples)")
+        k, t = (int(v) for v in self.index.windows[i])
+        traj = self.index.trajectories[k]
+        offset = int(self.index.offsets[k])
+        past, future = t + self._past, t + self._future
+        p = traj.positions
+        c, s = np.cos(traj.yaw[t]), np.sin(traj.yaw[t])
+        rot = np.array([[c, s], [-s, c]])  # R(-yaw_t): world -> robot frame at t
+
+        def local(q: np.ndarray) -> np.ndarray:
+            return ((q - p[t]) @ rot.T * self.scale).astype(np.float32)
+
+        fut_wp = local(p[future])
+        if self.goal == "horizon":
+            goal = fut_wp[-1].copy()
+        else:
+            reach = min(self.goal_max_offset, (len(traj) - 1 - t) // self.stride)
+            steps = int(np.random.default_rng((self.seed, epoch, i)).integers(1, reach + 1))
+            goal = local(p[t + steps * self.stride][None])[0]
+        out: dict[str, Any] = {}
+        want_past = self.load_frames in ("both", "past")
+        want_future = self.load_frames in ("both", "future")
+        if want_past or want_future:
+            ids = np.concatenate([past if want_past else past[:0], future if want_future else future[:0]])
+            frames = self.frames(offset + ids)
+            if want_past:
+                out["past_frames"] = frames[:len(past)]
+            if want_future:
+                out["future_frames"] = frames[len(frames) - len(future):]
+        out.update({
+            "past_frame_ids": torch.from_numpy(offset + past),
+            "future_frame_ids": torch.from_numpy(offset + future),
+            "future_waypoints": torch.from_numpy(fut_wp),
+            "past_waypoints": torch.from_numpy(local(p[past[:-1]])),
+            "goal": torch.from_numpy(goal),
+            "text": traj.texts.get(t),
+            "scenario": traj.scenario,
+            "traj": traj.name,
+            "frame": t,
+            "index": i,
+        })
+        return out
+
+
+# ----------------------------------------------------------------------------- plugins
+
+def _check_positive(name: str, value: Any, kind: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+        raise UserError(f"dataset {kind}: {name} must be a positive number, got {value!r}")
+
+
+def _image_size(value: Sequence[int] | None, kind: str, name: str = "image_size") -> tuple[int, int] | None:
+    if value is None:
+        return None
+    if isinstance(value, (str, bytes)) or len(value) != 2 or not all(
+            isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
+        raise UserError(f"dataset {kind}: {name} must be [H, W] (two positive ints) or null, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+@register("dataset", "gnm")
+class GNMDataset:
+    """A dataset folder in the GNM layout (plus optional n2n extras)."""
+
+    kind = "gnm"
+
+    def __init__(self, root: str, context: int = 5, stride: int = 1, normalize: bool = False,
+                 goal: Literal["horizon", "random"] = "horizon", goal_max_offset: int | None = None,
+                 image_size: Sequence[int] | None = None, strict: bool = False,
+                 metric_waypoint_spacing: float | None = None, split_dir: str | None = None,
+                 cache_frames: bool = True, seed: int = 0):
+        if root in (None, "", "???") and self.kind == "gnm":
+            raise UserError("dataset gnm: root is required (the folder holding <traj>/traj_data.pkl and data_splits/)")
+        for name, value in (("context", context), ("stride", stride)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise UserError(f"dataset {self.kind}: {name} must be an int >= 1, got {value!r}")
+        if goal not in GOALS:
+            raise UserError(f"dataset {self.kind}: goal must be one of {', '.join(GOALS)}, got {goal!r}")
+        if goal_max_offset is not None and (isinstance(goal_max_offset, bool) or not isinstance(goal_max_offset, int)
+                                            or goal_max_offset < 1):
+            raise UserError(f"dataset {self.kind}: goal_max_offset must be an int >= 1 or null, got {goal_max_offset!r}")
+        if metric_waypoint_spacing is not None:
+            _check_positive("metric_waypoint_spacing", metric_waypoint_spacing, self.kind)
+        self._root = Path(os.path.expanduser(str(root))) if root not in (None, "", "???") else None
+        self.context, self.stride, self.normalize = context, stride, bool(normalize)
+        self.goal, self.goal_max_offset = goal, goal_max_offset
+        self.image_size = _image_size(image_size, self.kind)
+        self.strict, self.cache_frames, self.seed = bool(strict), bool(cache_frames), seed
+        self.metric_waypoint_spacing = metric_waypoint_spacing
+        self.split_dir = split_dir
+        self._indexes: dict[str, SplitIndex] = {}
+        self._datasets: dict[str, WindowDataset] = {}
+        self._fingerprint: str | None = None
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(root={str(self._root)!r}, context={self.context}, stride={self.stride})"
+
+    # --- identity
+    @property
+    def root(self) -> Path:
+        assert self._root is not None
+        return self._root
+
+    def load_params(self) -> dict[str, Any]:
+        """The parameters that shape samples (part of the fingerprint)."""
+        return {"context": self.context, "stride": self.stride, "normalize": self.normalize, "goal": self.goal,
+                "goal_max_offset": self.goal_max_offset,
+                "image_size": list(self.image_size) if self.image_size else None,
+                "metric_waypoint_spacing": self.metric_waypoint_spacing, "seed": self.seed,
+                "split_dir": str(self.split_dir) if self.split_dir is not None else None}
+
+    def fingerprint(self) -> str:
+        """Content identity (split files, traj_data bytes, every frame's name/size/mtime, the extras)
+        together with the loading parameters."""
+        if self._fingerprint is None:
+            root = self.root
+            content = {s: gnm.frames_digest(root, gnm.split_file(root, s, self.split_dir),
+                                            gnm.read_split(root, s, self.split_dir))
+                       for s in self.splits()}
+            self._fingerprint = _digest({"kind": self.kind, "content": content, "extras": gnm.extras_digest(root),
+                                         "params": self.load_params()})
+        return self._fingerprint
+
+    def frames_fingerprint(self, split: str) -> str:
+        """Identity of the frames table of ``split`` (its poses, frames and loaded size), for caches
+        that depend on pixels only: loading parameters such as context or goal don't change it."""
+        return self.index(split).frames_key
+
+    def texts_fingerprint(self, split: str) -> str:
+        """``frames_fingerprint`` plus the narrations."""
+        return self.index(split).texts_key
+
+    # --- metadata
+    def splits(self) -> list[str]:
+        return gnm.available_splits(self.root, self.split_dir)
+
+    def has_split(self, name: str) -> bool:
+        return name in self.splits()
+
+    @property
+    def info(self) -> DatasetInfo:
+        root = self.root
+        meta = gnm.read_meta(root)
+        fps = meta.get("fps")
+        scen = gnm.read_scenarios(root)
+        listed = {n for s in self.splits() for n in gnm.read_split(root, s, self.split_dir)}
+        scenarios = sorted({scen.get(n, gnm.UNLABELED) for n in listed})
+        return DatasetInfo(fps=float(fps) if fps else None, sample_fps=float(fps) / self.stride if fps else None,
+                           metric_waypoint_spacing=self._spacing(meta), scenarios=tuple(scenarios),
+                           splits=tuple(self.splits()), context=self.context, stride=self.stride, meta=meta)
+
+    def _spacing(self, meta: dict[str, Any]) -> float | None:
+        if self.metric_waypoint_spacing is not None:  # an explicit option wins over dataset.yaml
+            return float(self.metric_waypoint_spacing)
+        value = meta.get("metric_waypoint_spacing")
+        return float(value) if value else None
+
+    # --- splits
+    def split(self, name: str, load_frames: str = "both") -> WindowDataset:
+        """The samples of split ``name``; ``load_frames`` picks which frames are decoded."""
+        if load_frames not in LOAD_FRAMES:
+            raise UserError(f"load_frames must be one of {', '.join(LOAD_FRAMES)}, got {load_frames!r}")
+        if name not in self._datasets:
+            self._datasets[name] = self._make_dataset(name)
+        ds = self._datasets[name]
+        return ds if load_frames == ds.load_frames else ds.with_load_frames(load_frames)
+
+    def _make_dataset(self, name: str) -> WindowDataset:
+        index = self.index(name)
+        scale = 1.0
+        if self.normalize:
+            spacing = self._spacing(gnm.read_meta(self.root))
+            if spacing is None:
+                raise UserError(f"dataset {self.kind}: normalize: true needs metric_waypoint_spacing; "
+                                f"set it in {self.root / gnm.META} or as the dataset option metric_waypoint_spacing")
+            scale = 1.0 / (spacing * self.stride)  # GNM: one step of the strided trajectory ~ 1 unit
+        paths = [p for traj in index.trajectories for p in traj.image_paths]
+        size = index.frame_size
+        if self.cache_frames:
+            store: DecodedFrames | MemmapFrames = build_frame_cache(paths, size, index.frames_key)
+        else:
+            store = DecodedFrames(paths, self.image_size)
+        return WindowDataset(index, store, context=self.context, stride=self.stride, scale=scale, goal=self.goal,
+                             goal_max_offset=self.goal_max_offset or self.context, seed=self.seed)
+
+    def index(self, split: str) -> SplitIndex:
+        """Scan ``split`` (cached on disk by content), skipping or refusing trajectories with problems."""
+        if split not in self._indexes:
+            self._indexes[split] = self._build_index(split)
+        return self._indexes[split]
+
+    def _build_index(self, split: str) -> SplitIndex:
+        root = self.root
+        names = gnm.read_split(root, split, self.split_dir)
+        if not names:
+            raise UserError(f"{gnm.split_file(root, split, self.split_dir)}: split '{split}' lists no trajectories")
+        digest = gnm.frames_digest(root, gnm.split_file(root, split, self.split_dir), names)
+        scenarios = gnm.read_scenarios(root)
+        texts = gnm.read_narrations(root, keep=names)
+        usable, problems, sizes = self._scan(split, names, digest, scenarios, texts)
+        if problems:
+            bad = len({p.traj or p.path for p in problems})
+            where = f"{bad} of {len(names)} trajectories with problems in split '{split}'"
+            if self.strict:
+                raise UserError(f"{root}: {where} (first: {problems[0]}); run `n2n data check {root}` "
+                                f"for the list, or set strict: false to skip them")
+            warnings.warn(f"skipped {where}; run `n2n data check {root}` (first: {problems[0]})",
+                          DataWarning, stacklevel=3)
+        if not usable:
+            raise UserError(f"{root}: no usable trajectory in split '{split}'; run `n2n data check {root}`")
+        if self.image_size is not None:
+            frame_size = self.image_size
+        else:
+            distinct = sorted({tuple(sizes[t.name]) for t in usable})
+            if len(distinct) != 1:
+                raise UserError(f"{root}: frames in split '{split}' have different sizes {distinct}; "
+                                f"set the dataset option image_size: [H, W]")
+            frame_size = (int(distinct[0][0]), int(distinct[0][1]))
+        lengths = np.array([len(t) for t in usable], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        reach = self.context * self.stride
+        windows = [(k, t) for k, T in enumerate(lengths) for t in range(reach, int(T) - reach)]
+        if not windows:
+            raise UserError(f"{root}: split '{split}' has no window of {2 * reach + 1} frames "
+                            f"(context {self.context}, stride {self.stride}); longest trajectory has {lengths.max()}")
+        frames_key = _digest({"frames": digest, "size": list(frame_size), "version": FRAMES_VERSION}, 20)
+        texts_key = _digest({"frames": frames_key, "narrations": gnm.extras_digest(root, (gnm.NARRATIONS,))}, 20)
+        return SplitIndex(split, usable, offsets, np.array(windows, dtype=np.int64).reshape(-1, 2), problems,
+                          len(names), frame_size, frames_key, texts_key)
+
+    def _scan(self, split: str, names: list[str], digest: str, scenarios: dict[str, str],
+              texts: dict[str, dict[int, str]]) -> tuple[list[Trajectory], list[Problem], dict[str, list[int]]]:
+        """Usable trajectories, problems and frame sizes; the full (decoding) check runs once per content."""
+        key = _digest({"frames": digest, "version": INDEX_VERSION}, 20)
+        path = cache_subdir("index") / f"{key}.json"
+        cached = read_json(path)
+        if not cached or cached.get("version") != INDEX_VERSION:
+            with file_lock(path.with_suffix(".lock")):
+                cached = read_json(path)
+                if not cached or cached.get("version") != INDEX_VERSION:
+                    cached = self._full_scan(split, names)
+                    cached["version"] = INDEX_VERSION
+                    write_json_atomic(path, cached)
+        problems = [Problem.from_json(p) for p in cached["problems"]]
+        usable = []
+        for name in cached["usable"]:
+            traj = gnm.load_trajectory(self.root, name, scenarios.get(name, gnm.UNLABELED), texts.get(name))
+            traj.frame_size = tuple(cached["sizes"][name])
+            usable.append(traj)
+        return usable, problems, cached["sizes"]
+
+    def _full_scan(self, split: str, names: list[str]) -> dict[str, Any]:
+        log.info("checking %d trajectories of split '%s' in %s", len(names), split, self.root)
+        with ThreadPoolExecutor(_decode_workers()) as pool:
+            results = list(pool.map(lambda n: gnm.scan_trajectory(self.root, n, decode=True), names))
+        usable = [t.name for t, _ in results if t is not None]
+        sizes = {t.name: list(t.frame_size or ()) for t, _ in results if t is not None}
+        problems = [p.to_json() for _, probs in results for p in probs]
+        return {"usable": usable, "problems": problems, "sizes": sizes, "listed": len(names)}
+
+
+@register("dataset", "synthetic")
+class SyntheticDataset(GNMDataset):
+    """The procedural social-navigation dataset, generated on first use into
+    ``cache_dir()/datasets/synthetic-<hash of the generator params>`` (or ``root`` when given)."""
+
+    kind = "synthetic"
+
+    def __init__(self, episodes_per_scenario: int = 8, seed: int = 0, image_size: Sequence[int] = (72, 96),
+                 noise: float = 0.0, root: str | None = None, context: int = 5, stride: int = 1,
+                 normalize: bool = False, goal: Literal["horizon", "random"] = "horizon",
+                 goal_max_offset: int | None = None, strict: bool = False,
+                 metric_waypoint_spacing: float | None = None, split_dir: str | None = None,
+                 cache_frames: bool = True, workers: int = 0):
+        size = _image_size(image_size, "synthetic")
+        if size is None:
+            raise UserError("dataset synthetic: image_size must be [H, W]")
+        if isinstance(episodes_per_scenario, bool) or not isinstance(episodes_per_scenario, int) \
+                or episodes_per_scenario < 1:
+            raise UserError(f"dataset synthetic: episodes_per_scenario must be an int >= 1, got {episodes_per_scenario!r}")
+        if isinstance(noise, bool) or not isinstance(noise, (int, float)) or noise < 0:
+            raise UserError(f"dataset synthetic: noise must be a number >= 0, got {noise!r}")
+        # frames are rendered at image_size, so loading needs no resize
+        super().__init__(root=root, context=context, stride=stride, normalize=normalize, goal=goal,
+                         goal_max_offset=goal_max_offset, image_size=None, strict=strict,
+                         metric_waypoint_spacing=metric_waypoint_spacing, split_dir=split_dir,
+                         cache_frames=cache_frames, seed=seed)
+        self.generator = {"episodes_per_scenario": episodes_per_scenario, "seed": seed,
+                          "image_size": list(size), "noise": float(noise)}
+        self.workers = workers
+        self._explicit_root = root is not None
+        self._ready = False
+
+    def generator_key(self) -> str:
+        """Short hash of what the generated data depends on (params and generator version)."""
+        from n2n.data import synth
+
+        return _digest({**self.generator, "version": getattr(synth, "GENERATOR_VERSION", None)}, 10)
+
+    def target(self) -> Path:
+        """Where the data lives (generated or not yet)."""
+        if self._root is not None:
+            return self._root
+        return cache_dir() / "datasets" / f"synthetic-{self.generator_key()}"
+
+    @property
+    def root(self) -> Path:
+        if not self._ready:
+            self._root = self._ensure_generated(self.target())
+            self._ready = True
+        return self._root  # type: ignore[return-value]
+
+    def _ensure_generated(self, target: Path) -> Path:
+        if (target / gnm.META).is_file():
+            return target
+        if target.exists() and any(target.iterdir()):
+            raise UserError(f"dataset synthetic: root {target} exists but holds no {gnm.META}; "
+                            f"point root at an empty folder, at a generated dataset, or set it to null")
+        from n2n.data.synth import synthesize
+
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with file_lock(target.parent / f".{target.name}.lock"):
+            if (target / gnm.META).is_file():  # generated by another process meanwhile
+                return target
+            tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
+            shutil.rmtree(tmp, ignore_errors=True)
+            log.info("generating the synthetic dataset into %s", target)
+            workers = self.workers or max(1, min(4, os.cpu_count() or 1))
+            try:
+                synthesize(out=tmp, episodes_per_scenario=self.generator["episodes_per_scenario"],
+                           seed=self.generator["seed"], image_size=tuple(self.generator["image_size"]),
+                           workers=workers, noise=self.generator["noise"], progress=sys.stderr.isatty())
+                if target.exists():
+                    target.rmdir()  # an empty folder (checked above)
+                os.replace(tmp, target)
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+        return target
+
+    def load_params(self) -> dict[str, Any]:
+        return {**super().load_params(), "generator": self.generator}
+
+    def __repr__(self) -> str:
+        return f"SyntheticDataset({self.generator}, context={self.context}, stride={self.stride})"

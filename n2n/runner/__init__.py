@@ -1,0 +1,1 @@
+"""The runner: staged pipelines, sweeps that reuse shared stages, launchers, loggers, compare."""

@@ -1,0 +1,114 @@
+"""Stage artifacts: a checkpoint file alone is enough to evaluate, export or deploy a model.
+
+``model.pt`` holds ``{"n2n_version", "stage", "stage_hash", "config", "state_dict"}``, all plain
+data, so it loads with ``torch.load(weights_only=True)``. Every public loader accepts a checkpoint
+file, a stage folder, or a run folder.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from n2n import __version__
+from n2n.errors import UserError
+from n2n.io import atomic_torch_save
+
+ARTIFACT = "model.pt"
+
+
+@dataclass
+class Artifact:
+    stage: str
+    stage_hash: str
+    config: dict[str, Any]
+    state_dict: dict[str, torch.Tensor]
+    n2n_version: str
+    path: Path
+
+
+def save_artifact(path: str | Path, *, stage: str, stage_hash: str, config: dict[str, Any],
+                  state_dict: dict[str, torch.Tensor], extra: dict[str, Any] | None = None) -> Path:
+    payload = {"n2n_version": __version__, "stage": stage, "stage_hash": stage_hash, "config": config,
+               "state_dict": {k: v.detach().cpu() for k, v in state_dict.items()}, **(extra or {})}
+    return atomic_torch_save(payload, path)
+
+
+def safe_torch_load(path: str | Path) -> Any:
+    """Never unpickle arbitrary objects: tensors and plain containers only."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise UserError(f"checkpoint '{path}' not found") from None
+    except Exception as exc:
+        raise UserError(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+
+
+def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
+    """A plain state_dict from .safetensors, or a torch file holding one (optionally under 'state_dict')."""
+    path = Path(path)
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    data = safe_torch_load(path)
+    if isinstance(data, dict) and isinstance(data.get("state_dict"), dict):
+        data = data["state_dict"]
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a state_dict")
+    return data
+
+
+def resolve_artifact(path: str | Path, stage: str = "finetune") -> Path:
+    """A checkpoint file, a stage folder, or a run folder (run.json) -> the model.pt to load."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if (path / ARTIFACT).is_file():
+        return path / ARTIFACT
+    record = path / "run.json"
+    if record.is_file():
+        stages = json.loads(record.read_text()).get("stages", {})
+        folder = stages.get(stage)
+        if folder and (Path(folder) / ARTIFACT).is_file():
+            return Path(folder) / ARTIFACT
+        raise UserError(f"{path}: the run has no finished '{stage}' stage; finished: "
+                        f"{', '.join(s for s, f in stages.items() if (Path(f) / ARTIFACT).is_file()) or 'none'}")
+    if not path.exists():
+        raise UserError(f"'{path}' does not exist; give a run folder, a stage folder or a model.pt file")
+    raise UserError(f"'{path}' is neither a checkpoint file, a stage folder (with {ARTIFACT}) nor a run folder (with run.json)")
+
+
+def load_artifact(path: str | Path, stage: str = "finetune") -> Artifact:
+    file = resolve_artifact(path, stage)
+    data = safe_torch_load(file)
+    if not isinstance(data, dict) or "state_dict" not in data or "config" not in data:
+        raise UserError(f"{file}: not an n2n checkpoint (no config/state_dict)")
+    return Artifact(stage=data.get("stage", "?"), stage_hash=data.get("stage_hash", "?"), config=data["config"],
+                    state_dict=data["state_dict"], n2n_version=data.get("n2n_version", "?"), path=file)
+
+
+def load_student(path: str | Path):
+    """(Student in eval mode, its resolved config, the artifact) from a run, stage folder or file."""
+    from n2n.models.build import build_student
+
+    art = load_artifact(path, "finetune")
+    if art.stage not in ("finetune", "pretrain"):
+        raise UserError(f"{art.path}: a '{art.stage}' checkpoint holds no Student; give a finetune stage or run")
+    student = build_student(art.config)
+    student.load_state_dict(art.state_dict)
+    return student.eval(), art.config, art
+
+
+def load_teacher(path: str | Path):
+    from n2n.models.build import build_teacher
+
+    art = load_artifact(path, "teacher")
+    if art.stage != "teacher":
+        raise UserError(f"{art.path}: a '{art.stage}' checkpoint holds no Teacher")
+    teacher = build_teacher(art.config)
+    teacher.load_state_dict(art.state_dict)
+    return teacher.eval(), art.config, art

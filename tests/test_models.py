@@ -1,0 +1,185 @@
+import itertools
+
+import pytest
+import torch
+
+from n2n import registry
+from n2n.models.build import build_projector, build_student, build_teacher
+from n2n.models.tokens import GoalEncoder
+from n2n.training import StudentFinetuneModule, StudentPretrainModule, TeacherModule
+
+N, B, H, W = 5, 4, 24, 32
+
+
+def _tiny_cfg(fusion="early", positional="learned", text=True):
+    return {
+        "data": {"name": "synthetic", "context": N},
+        "model": {
+            "d_model": 32,
+            "vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
+                       "pretrained": None, "frozen": True},
+            "text": {"name": "tiny_text", "buckets": 128, "out_dim": 20, "pretrained": None, "frozen": False} if text else None,
+            "student_vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
+                               "pretrained": None, "frozen": False},
+            "fusion": {"name": fusion, **({"hidden_mult": 2} if fusion == "early" else {})},
+            "positional": {"name": positional, "max_len": 64},
+            "transformer": {"layers": 1, "heads": 4, "ff_mult": 2, "dropout": 0.0},
+            "decoder": {"name": "mlp", "hidden": [32], "dropout": 0.0},
+            "goal_mask_prob": 0.5,
+            "projector": [64, 64],
+        },
+        "loss": {"name": "mse"},
+        **{s: {"epochs": 1, "batch_size": B, "lr": 1e-3, "weight_decay": 0.0, "scheduler": "none",
+               "warmup_epochs": 0, "limit_batches": None, "val_every": 1} for s in ("teacher", "pretrain", "finetune")},
+    }
+
+
+def tiny_cfg(*args, **kwargs):
+    cfg = _tiny_cfg(*args, **kwargs)
+    cfg["pretrain"]["loss"] = {"name": "barlow_twins", "lambd": 0.0051, "eps": 1e-5, "scale": 1.0}
+    cfg["finetune"]["freeze_encoder"] = False
+    return cfg
+
+
+def fake_batch(b=B):
+    return {
+        "past_frames": torch.randint(0, 255, (b, N + 1, 3, H, W), dtype=torch.uint8),
+        "future_frames": torch.randint(0, 255, (b, N, 3, H, W), dtype=torch.uint8),
+        "future_waypoints": torch.randn(b, N, 2),
+        "goal": torch.randn(b, 2),
+        "text": ["a person about 2 m ahead walking toward the robot", None] * (b // 2),
+        "traj": ["t"] * b,
+    }
+
+
+@pytest.mark.parametrize("fusion,positional", list(itertools.product(registry.names("fusion"), registry.names("positional"))))
+def test_teacher_and_student_shapes(fusion, positional):
+    cfg = tiny_cfg(fusion, positional)
+    batch = fake_batch()
+    teacher, student = build_teacher(cfg), build_student(cfg)
+    out = teacher.encode(batch)
+    n_state = N if fusion == "early" else 2 * N
+    assert out.tokens.shape == (B, 1 + n_state + 1 + 1, 32)
+    assert out.ctx.shape == (B, 32)
+    assert teacher(batch).shape == (B, N, 2)
+    s_out = student.encode(batch)
+    assert s_out.tokens.shape == (B, 1 + (N + 1) + 1 + 1, 32)
+    assert student(batch).shape == (B, N, 2)
+    assert student.predict(batch["past_frames"], None).shape == (B, N, 2)
+
+
+def test_text_ablation_removes_the_text_token():
+    cfg = tiny_cfg(text=False)
+    teacher = build_teacher(cfg)
+    assert teacher.text is None
+    assert teacher.encode(fake_batch()).tokens.shape[1] == 1 + N + 1
+
+
+def test_cached_features_replace_the_frozen_encoders():
+    cfg = tiny_cfg()
+    teacher = build_teacher(cfg).eval()
+    batch = fake_batch()
+    feats = teacher.vision(batch["future_frames"])
+    cached = {**batch, "future_feats": feats, "future_frames": None}
+    torch.testing.assert_close(teacher(batch), teacher(cached))
+
+
+def test_goal_mask_rate_and_inference_modes():
+    enc = GoalEncoder(8, mask_prob=0.5).train()
+    torch.manual_seed(1)
+    mask = enc.sample_mask(20000, torch.device("cpu"))
+    assert abs(mask.float().mean().item() - 0.5) < 0.02
+    enc.eval()
+    assert not enc.sample_mask(100, torch.device("cpu")).any()
+    goal = torch.randn(3, 2)
+    assert torch.allclose(enc(None, 3), enc.mask_embedding.expand(3, -1))
+    assert not torch.allclose(enc(goal, 3), enc.mask_embedding.expand(3, -1))
+    with pytest.raises(ValueError):
+        GoalEncoder(8, mask_prob=1.5)
+
+
+def test_no_gradient_reaches_a_frozen_encoder():
+    cfg = tiny_cfg()
+    module = TeacherModule(cfg).train()
+    assert not module.teacher.vision.training  # frozen stays in eval mode (BN statistics)
+    loss = module.training_step(fake_batch(), 0)
+    loss.backward()
+    assert all(p.grad is None for p in module.teacher.vision.parameters())
+    assert any(p.grad is not None for p in module.teacher.transformer.parameters())
+    assert any(p.grad is not None for p in module.teacher.text.parameters())
+
+
+def test_pretrain_trains_student_not_teacher_and_finetune_loads_it():
+    cfg = tiny_cfg()
+    teacher_state = build_teacher(cfg).state_dict()
+    pre = StudentPretrainModule(cfg, teacher_state).train()
+    assert not pre.teacher.training
+    loss = pre.training_step(fake_batch(), 0)
+    loss.backward()
+    assert all(p.grad is None for p in pre.teacher.parameters())
+    assert any(p.grad is not None for p in pre.student.vision.parameters())
+    assert any(p.grad is not None for p in pre.proj_teacher.parameters())
+    fine = StudentFinetuneModule(cfg, pre.student.state_dict())
+    for a, b in zip(fine.student.parameters(), pre.student.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_finetune_can_freeze_the_encoder():
+    cfg = tiny_cfg()
+    cfg["finetune"]["freeze_encoder"] = True
+    fine = StudentFinetuneModule(cfg).train()
+    fine.training_step(fake_batch(), 0).backward()
+    assert all(p.grad is None for p in fine.student.vision.parameters())
+    assert fine.student.decoder.net[0].weight.grad is not None
+
+
+def test_nonfinite_loss_raises():
+    from n2n.training import NonFiniteLossError
+
+    module = TeacherModule(tiny_cfg())
+    batch = fake_batch()
+    batch["future_waypoints"] = torch.full((B, N, 2), float("nan"))
+    with pytest.raises(NonFiniteLossError, match="teacher"):
+        module.training_step(batch, 0)
+
+
+def test_projector_matches_reference_layout():
+    proj = build_projector(32, [64, 64, 16])
+    kinds = [type(m).__name__ for m in proj]
+    assert kinds == ["Linear", "BatchNorm1d", "ReLU", "Linear", "BatchNorm1d", "ReLU", "Linear"]
+    assert proj[0].bias is None
+
+
+# ----------------------------------------------------------------- losses
+
+def reference_barlow_twins(z1, z2, lambd):
+    bn = torch.nn.BatchNorm1d(z1.shape[1], affine=False, eps=1e-10).train()
+    c = bn(z1).T @ bn(z2) / z1.shape[0]
+    on = (torch.diagonal(c) - 1).pow(2).sum()
+    off = (c - torch.diag(torch.diagonal(c))).pow(2).sum()
+    return on + lambd * off
+
+
+def test_barlow_twins_matches_reference():
+    loss = registry.build("loss", "barlow_twins", eps=1e-10)
+    z1, z2 = torch.randn(64, 16), torch.randn(64, 16)
+    torch.testing.assert_close(loss(z1, z2), reference_barlow_twins(z1, z2, 0.0051), rtol=1e-4, atol=1e-4)
+
+
+def test_barlow_twins_falls_as_views_align():
+    loss = registry.build("loss", "barlow_twins")
+    z = torch.randn(128, 32)
+    values = [loss(z, (1 - a) * torch.randn(128, 32) + a * z).item() for a in (0.0, 0.5, 0.9, 1.0)]
+    assert values == sorted(values, reverse=True)
+    assert values[-1] < 0.05 * values[0]
+
+
+def test_barlow_twins_rejects_bad_shapes():
+    loss = registry.build("loss", "barlow_twins")
+    with pytest.raises(ValueError):
+        loss(torch.randn(4, 8), torch.randn(4, 9))
+
+
+def test_mse_loss():
+    mse = registry.build("loss", "mse")
+    assert mse(torch.zeros(2, 5, 2), torch.ones(2, 5, 2)).item() == pytest.approx(1.0)

@@ -1,0 +1,99 @@
+import inspect
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from n2n import registry
+from n2n.errors import UserError
+
+
+def test_core_kinds_have_plugins():
+    for kind, expected in {"encoder": {"dinov2", "resnet50", "resnet18", "clip", "tiny_cnn", "tiny_text"},
+                           "fusion": {"early", "interleaved", "grouped"},
+                           "positional": {"learned", "sinusoidal"},
+                           "loss": {"barlow_twins", "mse"}, "decoder": {"mlp"}}.items():
+        assert expected <= set(registry.names(kind)), kind
+
+
+@pytest.mark.parametrize("kind", registry.KINDS)
+def test_every_plugin_has_a_card_matching_its_signature(kind):
+    for name in registry.names(kind):
+        card = registry.entry(kind, name).card
+        assert card.description, f"{kind}/{name} has no card description"
+        accepted = set(registry.signature_params(kind, name))
+        assert set(card.params) <= accepted, f"{kind}/{name}: card params {set(card.params) - accepted} not accepted"
+
+
+def test_build_uses_card_defaults_and_overrides():
+    loss = registry.build("loss", "barlow_twins")
+    assert loss.lambd == pytest.approx(0.0051)
+    assert registry.build("loss", "barlow_twins", lambd=0.1).lambd == 0.1
+    assert list(loss.parameters()) == []
+
+
+def test_cheap_plugins_build_from_their_cards():
+    d = 16
+    extra = {"fusion": {"d_model": d, "has_actions": True}, "positional": {"d_model": d},
+             "decoder": {"d_model": d, "horizon": 5}}
+    for kind in ("fusion", "positional", "decoder", "loss"):
+        for name in registry.names(kind):
+            assert registry.build(kind, name, **extra.get(kind, {})) is not None
+    for name in ("tiny_cnn", "tiny_text", "resnet18"):
+        assert registry.build("encoder", name) is not None
+
+
+def test_unknown_name_suggests_nearest():
+    with pytest.raises(UserError, match="did you mean 'early'"):
+        registry.get("fusion", "eraly")
+
+
+def test_duplicate_name_names_both_objects():
+    @registry.register("loss", "test_dup_loss")
+    class A(torch.nn.Module):
+        pass
+
+    with pytest.raises(ValueError, match=r"A.*B|already registered by .*A.*B"):
+        @registry.register("loss", "test_dup_loss")
+        class B(torch.nn.Module):
+            pass
+
+
+def test_reregistering_same_object_is_harmless():
+    src = textwrap.dedent("""
+        import torch
+        from n2n.registry import register
+        @register("loss", "test_notebook_loss")
+        class NotebookLoss(torch.nn.Module):
+            pass
+    """)
+    namespace = {"__name__": "notebook_cell"}
+    exec(compile(src, "<cell>", "exec"), namespace)
+    exec(compile(src, "<cell>", "exec"), namespace)  # the cell runs twice: a new class object, same name
+    assert "test_notebook_loss" in registry.names("loss")
+
+
+def test_entry_point_discovery(tmp_path):
+    pkg = tmp_path / "n2n_thirdparty_demo"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text(textwrap.dedent("""
+        import torch
+        from n2n.registry import register
+
+        @register("fusion", "thirdparty_sum", card={"description": "adds the streams", "params": {}})
+        class SumFusion(torch.nn.Module):
+            def __init__(self, d_model: int, has_actions: bool = True):
+                super().__init__()
+    """))
+    dist = tmp_path / "n2n_thirdparty_demo-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: n2n-thirdparty-demo\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[n2n.plugins]\ndemo = n2n_thirdparty_demo\n")
+    code = "from n2n import registry, cli; import json; print(json.dumps(registry.names('fusion')))"
+    env_path = f"{tmp_path}"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**__import__('os').environ, "PYTHONPATH": env_path}, check=True)
+    assert "thirdparty_sum" in json.loads(out.stdout.strip().splitlines()[-1])
