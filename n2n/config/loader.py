@@ -33,7 +33,7 @@ def read_yaml(path: Path, referrer: str = "") -> dict[str, Any]:
     return data
 
 
-def deep_merge(base: Any, top: Any) -> Any:
+def deep_merge(base: Any, top: Any, _depth: int = 0) -> Any:
     """Mappings merge key by key; anything else (lists, scalars, null) replaces.
 
     A plugin slot whose ``name`` changes is replaced whole, so the old plugin's parameters do
@@ -41,11 +41,11 @@ def deep_merge(base: Any, top: Any) -> Any:
     """
     if not (isinstance(base, dict) and isinstance(top, dict)):
         return copy.deepcopy(top)
-    if "name" in top and base.get("name") != top["name"]:
+    if _depth > 0 and "name" in top and base.get("name") != top["name"]:  # (the top level's name is the experiment's)
         return copy.deepcopy(top)
     out = dict(base)
     for key, value in top.items():
-        out[key] = deep_merge(base[key], value) if key in base else copy.deepcopy(value)
+        out[key] = deep_merge(base[key], value, _depth + 1) if key in base else copy.deepcopy(value)
     return out
 
 

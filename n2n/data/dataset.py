@@ -413,6 +413,7 @@ class GNMDataset:
         names = gnm.read_split(root, split, self.split_dir)
         if not names:
             raise UserError(f"{gnm.split_file(root, split, self.split_dir)}: split '{split}' lists no trajectories")
+        self._refuse_leaks(split, names)
         digest = gnm.frames_digest(root, gnm.split_file(root, split, self.split_dir), names)
         scenarios = gnm.read_scenarios(root)
         texts = gnm.read_narrations(root, keep=names)
@@ -446,6 +447,17 @@ class GNMDataset:
         texts_key = _digest({"frames": frames_key, "narrations": gnm.extras_digest(root, (gnm.NARRATIONS,))}, 20)
         return SplitIndex(split, usable, offsets, np.array(windows, dtype=np.int64).reshape(-1, 2), problems,
                           len(names), frame_size, frames_key, texts_key)
+
+    def _refuse_leaks(self, split: str, names: list[str]) -> None:
+        """A trajectory in two splits would let test data into training: refuse it, even when not strict."""
+        held_out = ("test", "val")
+        others = [s for s in self.splits() if s != split and (s in held_out or split in held_out)]
+        for other in others:
+            shared = sorted(set(names) & set(gnm.read_split(self.root, other, self.split_dir)))
+            if shared:
+                raise UserError(f"{self.root}: {len(shared)} trajector{'y is' if len(shared) == 1 else 'ies are'} "
+                                f"in both split '{split}' and split '{other}' (first: {shared[0]}); "
+                                f"remove them from one of {gnm.SPLIT_FILE} files")
 
     def _scan(self, split: str, names: list[str], digest: str, scenarios: dict[str, str],
               texts: dict[str, dict[int, str]]) -> tuple[list[Trajectory], list[Problem], dict[str, list[int]]]:

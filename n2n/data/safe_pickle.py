@@ -7,6 +7,7 @@ both ``numpy.core`` (numpy 1) and ``numpy._core`` (numpy 2) names) and builtin c
 """
 from __future__ import annotations
 
+import _compat_pickle
 import importlib
 import io
 import pickle
@@ -25,7 +26,6 @@ _ALLOWED: frozenset[tuple[str, str]] = frozenset(
     + [("numpy", "ndarray"), ("numpy", "dtype")]
     + [("builtins", n) for n in ("dict", "list", "tuple", "set", "frozenset", "bytearray", "bytes",
                                  "str", "int", "float", "complex", "bool", "slice", "range")]
-    + [("__builtin__", n) for n in ("dict", "list", "tuple", "set", "frozenset")]  # python 2 pickles
     + [("collections", "OrderedDict"), ("_codecs", "encode")]  # protocol <= 2 encodes bytes this way
 )
 
@@ -40,6 +40,10 @@ class RestrictedUnpickler(pickle.Unpickler):
     """Unpickler whose ``find_class`` resolves only the allow-listed globals."""
 
     def find_class(self, module: str, name: str) -> Any:
+        # protocol <= 2 pickles spell some globals the Python 2 way: check (and report) the real name
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
         if (module, name) not in _ALLOWED:
             raise RefusedGlobal(module, name)
         if module.startswith(_NUMPY_CORE):

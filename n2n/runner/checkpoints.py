@@ -73,10 +73,10 @@ def resolve_artifact(path: str | Path, stage: str = "finetune") -> Path:
     if record.is_file():
         stages = json.loads(record.read_text()).get("stages", {})
         folder = stages.get(stage)
-        if folder and (Path(folder) / ARTIFACT).is_file():
-            return Path(folder) / ARTIFACT
+        if folder and (path / folder / ARTIFACT).is_file():  # stored relative to the run folder
+            return path / folder / ARTIFACT
         raise UserError(f"{path}: the run has no finished '{stage}' stage; finished: "
-                        f"{', '.join(s for s, f in stages.items() if (Path(f) / ARTIFACT).is_file()) or 'none'}")
+                        f"{', '.join(s for s, f in stages.items() if (path / f / ARTIFACT).is_file()) or 'none'}")
     if not path.exists():
         raise UserError(f"'{path}' does not exist; give a run folder, a stage folder or a model.pt file")
     raise UserError(f"'{path}' is neither a checkpoint file, a stage folder (with {ARTIFACT}) nor a run folder (with run.json)")

@@ -28,6 +28,9 @@ class SocialForceParams:
     b_wall: float = 0.15
     a_robot: float = 4.0        # people give a moving machine more room than each other
     b_robot: float = 0.45
+    a_anticipate: float = 2.5   # reaction to the robot's predicted closest approach
+    b_anticipate: float = 0.5
+    anticipation: float = 2.0   # s ahead people look for the robot
     cohesion: float = 1.2       # m/s^2 per metre beyond the comfortable group radius
     keep_right: float = 0.5     # m/s^2 sidestep to the right when the robot comes head-on
     speed_factor: float = 1.3   # max speed as a multiple of the preferred speed
@@ -215,6 +218,16 @@ class Crowd:
         cos_r = -(rn * heading).sum(-1)
         rw = p.anisotropy + (1.0 - p.anisotropy) * (1.0 + cos_r) / 2.0
         f_robot = (rmag * rw)[:, None] * rn
+        # anticipation: people steer away from where the robot will be closest to them
+        rel_v = self.vel - robot_vel
+        rv2 = (rel_v * rel_v).sum(-1)
+        t_ca = np.clip(-(rd_vec * rel_v).sum(-1) / np.maximum(rv2, 1e-9), 0.0, p.anticipation)
+        ca = rd_vec + rel_v * t_ca[:, None]
+        d_ca = np.linalg.norm(ca, axis=1)
+        ca_n = np.where(d_ca[:, None] > 1e-6, ca / np.maximum(d_ca, 1e-9)[:, None],
+                        np.stack([-heading[:, 1], heading[:, 0]], axis=1))
+        amag = p.a_anticipate * np.exp((self.radius + robot_radius - d_ca) / p.b_anticipate)
+        f_robot += (amag / (1.0 + t_ca))[:, None] * ca_n * (t_ca > 0)[:, None]
         rspeed = np.linalg.norm(robot_vel)
         if rspeed > 0.2:
             r_head = robot_vel / rspeed

@@ -56,8 +56,9 @@ class ExpertDecision:
 
 
 def _rollout(x: float, y: float, yaw: float, v0: float, w0: float, vc: np.ndarray,
-             wc: np.ndarray, p: ExpertParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Positions (C, N, 2) and yaws (C, N) of candidates ramping from (v0, w0) to (vc, wc)."""
+             wc: np.ndarray, p: ExpertParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (C, N, 2), yaws and speeds (C, N) of candidates ramping from (v0, w0) to
+    (vc, wc), and the rollout times (N,)."""
     n = int(round(p.horizon / p.dt))
     t = (np.arange(n) + 1) * p.dt
     dv = vc[:, None] - v0
@@ -67,7 +68,64 @@ def _rollout(x: float, y: float, yaw: float, v0: float, w0: float, vc: np.ndarra
     mid = yaw_t - 0.5 * w * p.dt
     px = x + np.cumsum(v * np.cos(mid) * p.dt, axis=1)
     py = y + np.cumsum(v * np.sin(mid) * p.dt, axis=1)
-    return np.stack([px, py], axis=-1), yaw_t, t
+    return np.stack([px, py], axis=-1), yaw_t, v, t
+
+
+def _collision_cost(gap: np.ndarray, hard: np.ndarray | float, speed: np.ndarray | None,
+                    cruise: float) -> np.ndarray:
+    """Penalty for candidates whose predicted gap (C, N, K) to any of K obstacles falls below
+    `hard` (scalar or (K,)): earlier and deeper is worse. For people, a collision the robot
+    meets standing still costs much less than one it drives into (people see a stopped robot
+    and walk around it; the constant-velocity prediction ignores that)."""
+    n_t = gap.shape[1]
+    short = hard - gap
+    hit = (short > 0).any(2)
+    any_hit = hit.any(1)
+    first = np.where(any_hit, hit.argmax(1), n_t)
+    depth = np.maximum(short, 0.0).max(axis=(1, 2))
+    pen = 60.0 + 140.0 * (1.0 - first / n_t) + 200.0 * depth
+    if speed is not None:
+        v_hit = speed[np.arange(len(first)), np.minimum(first, n_t - 1)]
+        pen *= (0.15 + v_hit) / (0.15 + cruise)
+    return np.where(any_hit, pen, 0.0)
+
+
+def _hard_limit(gap_now: np.ndarray, hard: float) -> np.ndarray:
+    """Already closer than `hard`? Then the limit is: no closer than now."""
+    return np.minimum(hard, gap_now - 0.03)
+
+
+def _clear_carrot(ep: Episode, pos: np.ndarray, s0: float, lookahead: float) -> np.ndarray:
+    """The farthest point up to `lookahead` along the route that the robot can see in a
+    straight line (so a corner or a doorway does not pull it into a wall)."""
+    scene = ep.scene
+    best = point_on_polyline(scene.route, ep.route_cum, s0 + 0.6)
+    if not len(scene.walls):
+        return point_on_polyline(scene.route, ep.route_cum, s0 + lookahead)
+    for la in (lookahead, 0.75 * lookahead, 0.5 * lookahead, 0.3 * lookahead):
+        c = point_on_polyline(scene.route, ep.route_cum, s0 + la)
+        line = pos + np.linspace(0.0, 1.0, 8)[:, None] * (c - pos)
+        d, _ = point_segment_distance(line, scene.walls)
+        if d.min() > 0.8 * ep.robot.radius:
+            return c
+    return best
+
+
+def _standing_groups(ep: Episode, act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """People standing together are one obstacle (never cut through a conversation):
+    centres (G, 2) and radii (G,)."""
+    c = ep.crowd
+    centres, radii = [], []
+    for g in np.unique(c.group[act]):
+        if g < 0:
+            continue
+        m = act[c.group[act] == g]
+        if len(m) < 2 or (np.linalg.norm(c.vel[m], axis=1) > 0.3).any():
+            continue
+        centre = c.pos[m].mean(0)
+        centres.append(centre)
+        radii.append(float((np.linalg.norm(c.pos[m] - centre, axis=1) + c.radius[m]).max()))
+    return np.array(centres).reshape(-1, 2), np.array(radii)
 
 
 def _leader(ep: Episode, pose: np.ndarray) -> int | None:
@@ -96,10 +154,13 @@ def _bottleneck_wait(ep: Episode, pos: np.ndarray, cruise: float) -> np.ndarray 
             continue
         a_p = (c.pos - neck.center) @ neck.axis
         v_p = c.vel @ neck.axis
-        coming = act & (v_p < -0.2) & (a_p > -neck.half_length - 0.3) & (a_p < neck.half_length + 6.0)
+        coming = act & (v_p < -0.2) & (a_p > a_r + 0.5) & (a_p < neck.half_length + 6.0)
         if not coming.any():
             continue
-        # go only if the robot clears the neck well before they reach it
+        # someone already in or out of the neck on our side: let them pass first
+        if (a_p[coming] < neck.half_length + 0.3).any():
+            return neck.wait_point
+        # otherwise go only if the robot clears the neck well before they reach it
         t_robot = (neck.half_length - a_r + 0.6) / max(cruise, 0.3)
         t_ped = (a_p[coming] - neck.half_length) / np.maximum(-v_p[coming], 0.2)
         if (t_ped < t_robot + 1.5).any():
@@ -114,7 +175,7 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
     scene = ep.scene
     cruise = scene.cruise_speed
     dist_goal = ep.distance_to_goal()
-    carrot = point_on_polyline(scene.route, ep.route_cum, ep.route_progress + p.lookahead)
+    carrot = _clear_carrot(ep, r.position, ep.route_progress, p.lookahead)
     v_cap = min(cruise, max(0.35, 0.9 * dist_goal))
     w_path = p.w_path
     mode, lead = "cruise", _leader(ep, pose)
@@ -138,7 +199,7 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
     vs = np.unique(np.concatenate([_V_SET[_V_SET <= v_cap + 1e-9], [v_cap]]))
     vc, wc = np.meshgrid(vs, _W_SET, indexing="ij")
     vc, wc = vc.ravel(), wc.ravel()
-    pts, yaws, t = _rollout(r.x, r.y, r.yaw, r.v, r.w, vc, wc, p)
+    pts, yaws, vel, t = _rollout(r.x, r.y, r.yaw, r.v, r.w, vc, wc, p)
     n_t = len(t)
     end = pts[:, -1]
     reach = V_MAX * p.horizon + 1.0     # nothing farther can matter within the horizon
@@ -157,10 +218,20 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
     # people: constant-velocity prediction
     c = ep.crowd
     rel_all = c.pos - r.position
-    act = np.flatnonzero(c.active & ((rel_all * rel_all).sum(-1) < (reach + 2.0 * p.horizon) ** 2))
+    # only people who could come within a couple of metres during the horizon
+    sp_all = np.sqrt((c.vel * c.vel).sum(-1))
+    near = np.sqrt((rel_all * rel_all).sum(-1)) < (v_cap + sp_all) * p.horizon + 2.5
+    act = np.flatnonzero(c.active & near)
     if len(act):
         pv = c.vel[act]
+        centres, radii = _standing_groups(ep, act)
         pp = c.pos[act][None] + t[:, None, None] * pv[None]                   # (N, P, 2)
+        if len(centres):
+            dg = pts[:, :, None, :] - centres[None, None]
+            gg = np.sqrt((dg * dg).sum(-1)) - radii - r.radius                # (C, N, G)
+            g_now = np.linalg.norm(centres - r.position, axis=1) - radii - r.radius
+            cost += _collision_cost(gg, _hard_limit(g_now, p.ped_hard), vel, cruise)
+            cost += p.w_ped * np.exp(-np.maximum(gg, 0) / 0.5).max(axis=1).sum(-1)
         diff = pts[:, :, None, :] - pp[None]                                  # (C, N, P, 2)
         dist = np.sqrt((diff * diff).sum(-1))
         gap = dist - c.radius[act] - r.radius
@@ -171,9 +242,12 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
         if lead is not None:   # following closely behind the leader is intended
             margin[..., np.flatnonzero(act == lead)] = 0.0
         g = gap - margin
-        hit = (g < p.ped_hard).any(axis=2)                                    # (C, N)
-        first = np.where(hit.any(1), hit.argmax(1), n_t)
-        cost += np.where(first < n_t, 100.0 + 100.0 * (1.0 - first / n_t), 0.0)
+        d_now = r.position - c.pos[act]
+        n_now = np.linalg.norm(d_now, axis=1)
+        front_now = np.clip((d_now * vdir).sum(-1) / np.maximum(n_now, 1e-9), 0, 1)
+        g_now = n_now - c.radius[act] - r.radius \
+            - p.front_margin * front_now * np.clip(speed / 0.8, 0, 1) * (act != lead)
+        cost += _collision_cost(g, _hard_limit(g_now, p.ped_hard), vel, cruise)
         decay = 1.0 - 0.5 * t / t[-1]
         cost += p.w_ped * (np.exp(-np.maximum(g, 0) / 0.5) * decay[None, :, None]).max(axis=1).sum(-1)
         # keep right: an oncoming person should end up on the robot's left
@@ -197,9 +271,8 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
         if len(near):
             dw, _ = point_segment_distance(pts, near)
             gw = dw.min(-1) - r.radius                                        # (C, N)
-            hit = gw < p.wall_hard
-            first = np.where(hit.any(1), hit.argmax(1), n_t)
-            cost += np.where(first < n_t, 100.0 + 100.0 * (1.0 - first / n_t), 0.0)
+            hard = _hard_limit(np.array([ep.wall_clearance()]), p.wall_hard)
+            cost += _collision_cost(gw[..., None], hard, None, cruise)
             cost += p.w_wall * np.exp(-np.maximum(gw, 0) / 0.15).max(axis=1)
 
     k = int(np.argmin(cost))

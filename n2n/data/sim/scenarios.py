@@ -117,8 +117,12 @@ def _crowd(rng: np.random.Generator) -> _Layout:
         end = mid + (mid - start) / max(np.linalg.norm(mid - start), 1e-6) * 12.0
         peds.append(_walker(rng, [start, mid, end], float(rng.uniform(0.8, 1.2)), "stopping",
                             dwell=np.array([0.0, rng.uniform(3.0, 8.0), 0.0])))
+    centres: list[np.ndarray] = []
     for _ in range(int(rng.integers(1, 3))):                       # standing groups
         centre = np.array([rng.uniform(5.0, dist - 3.0), rng.choice([-1, 1]) * rng.uniform(0.8, 3.5)])
+        if any(np.linalg.norm(centre - c) < 5.0 for c in centres):
+            continue        # two groups side by side would leave a trap-like gap
+        centres.append(centre)
         peds += _standing_group(rng, centre, int(rng.integers(2, 5)), group)
         group += 1
     if rng.random() < 0.6:                                         # a group walking across
@@ -225,7 +229,7 @@ def _narrow_passageway(rng: np.random.Generator) -> _Layout:
         peds += _standing_group(rng, np.array([rng.uniform(xg + thick + 3.0, dist), y]), 1, -1)
     place = str(rng.choice(["a corridor with a narrow doorway", "a hallway that narrows to a gap",
                             "a passage with a bottleneck"]))
-    wait = np.array([xg - 1.8, -(h - 0.6)])   # keep right while people come through
+    wait = np.array([xg - 2.4, -(h - 0.6)])   # keep right while people come through
     neck = (np.array([xg + thick / 2, yc]), np.array([1.0, 0.0]), thick / 2, gap / 2, wait)
     return _Layout(route, peds, place, "indoor", cruise, walls, width, [neck])
 

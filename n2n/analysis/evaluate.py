@@ -1,0 +1,363 @@
+"""Offline evaluation of a Student on a dataset split: predictions, metrics.json, predictions .npz.
+
+``evaluate`` runs the Student goal-directed on every sample of a split, converts waypoints to
+metres in the robot frame, looks up each pedestrian's true future position (``pedestrians.npz``)
+and aggregates the metric plugins per scenario and for ``all``. ``save_predictions`` writes every
+array the metrics need, so ``metrics_from_predictions(path)`` recomputes the same figures from that
+file alone.
+"""
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from n2n.analysis.metrics import DEFAULT_METRICS, aggregate, build_metrics, conventions
+from n2n.errors import UserError
+from n2n.io import atomic_write, atomic_write_json
+
+PEDESTRIANS = "pedestrians.npz"
+TRAJ_DATA = "traj_data.pkl"
+PREDICTIONS_VERSION = 1
+
+
+# ----------------------------------------------------------------------------- shapes
+
+@dataclass
+class Predictions:
+    """Everything the metrics and plots need, per sample, in metres in the robot frame at t.
+
+    ``ped_*`` are NaN-padded to the largest pedestrian count; ``has_peds`` is False for samples
+    whose trajectory has no ``pedestrians.npz``.
+    """
+
+    pred: np.ndarray          # float32 (N, n, 2)
+    gt: np.ndarray            # float32 (N, n, 2)
+    scenario: np.ndarray      # str (N,)
+    traj: np.ndarray          # str (N,)
+    frame: np.ndarray         # int64 (N,)
+    past: np.ndarray          # float32 (N, n, 2) robot positions at t-n .. t-1
+    goal: np.ndarray          # float32 (N, 2)
+    ped_now: np.ndarray       # float32 (N, P, 2) pedestrians at t
+    ped_future: np.ndarray    # float32 (N, n, P, 2) pedestrians at t+1 .. t+n (same steps as gt)
+    ped_radius: np.ndarray    # float32 (N, P)
+    has_peds: np.ndarray      # bool (N,)
+    info: dict[str, Any] = field(default_factory=dict)  # split, dataset, metric names and params
+
+    def __len__(self) -> int:
+        return len(self.pred)
+
+    def subset(self, idx: np.ndarray | Sequence[int]) -> "Predictions":
+        idx = np.asarray(idx)
+        return Predictions(**{f.name: getattr(self, f.name)[idx] for f in fields(self) if f.name != "info"},
+                           info=dict(self.info))
+
+    def find(self, traj: str, frame: int) -> int | None:
+        hits = np.flatnonzero((self.traj == traj) & (self.frame == int(frame)))
+        return int(hits[0]) if len(hits) else None
+
+
+ARRAY_FIELDS = tuple(f.name for f in fields(Predictions) if f.name != "info")
+
+
+def save_predictions_npz(data: Predictions, path: str | Path) -> Path:
+    """Write ``data`` as a compressed .npz (atomically); strings are stored as unicode arrays."""
+    arrays = {name: getattr(data, name) for name in ARRAY_FIELDS}
+    arrays["scenario"] = np.asarray(data.scenario, dtype=str)
+    arrays["traj"] = np.asarray(data.traj, dtype=str)
+    arrays["info"] = np.asarray(json.dumps(data.info, sort_keys=True, default=str))
+    arrays["version"] = np.asarray(PREDICTIONS_VERSION)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return atomic_write(path, lambda fh: fh.write(buffer.getvalue()))
+
+
+def load_predictions(path: str | Path) -> Predictions:
+    """Read a predictions .npz written by ``evaluate(save_predictions=...)``."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = [k for k in (*ARRAY_FIELDS, "info") if k not in npz.files]
+            if missing:
+                raise UserError(f"{path}: not an n2n predictions file (missing {', '.join(missing)})")
+            arrays = {k: npz[k] for k in ARRAY_FIELDS}
+            info = json.loads(str(npz["info"]))
+    except FileNotFoundError:
+        raise UserError(f"predictions file '{path}' not found") from None
+    except (ValueError, OSError) as exc:
+        raise UserError(f"{path}: not a readable .npz ({exc})") from None
+    return Predictions(**arrays, info=info)
+
+
+# ----------------------------------------------------------------------------- scene data
+
+def robot_frame(points: np.ndarray, position: np.ndarray, yaw: float) -> np.ndarray:
+    """World points (..., 2) into the robot frame at (position, yaw): ``R(-yaw) (q - p)``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = np.asarray(points, dtype=np.float64) - position
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+@dataclass
+class Pedestrians:
+    positions: np.ndarray   # float (T, P, 2) world frame, NaN where absent
+    radius: np.ndarray      # float (P,)
+
+
+def load_pedestrians(root: str | Path, traj: str) -> Pedestrians | None:
+    """``<root>/<traj>/pedestrians.npz`` or None when the trajectory has none."""
+    path = Path(root) / traj / PEDESTRIANS
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            pos = np.asarray(npz["positions"], dtype=np.float64)
+            radius = np.asarray(npz["radius"], dtype=np.float64) if "radius" in npz.files \
+                else np.full(pos.shape[1] if pos.ndim == 3 else 0, 0.3)
+    except KeyError:
+        raise UserError(f"{path}: no 'positions' array (expected positions (T, P, 2), velocities, radius (P,))") from None
+    except (ValueError, OSError) as exc:
+        raise UserError(f"{path}: not a readable .npz ({exc})") from None
+    if pos.ndim != 3 or pos.shape[-1] != 2 or radius.shape != (pos.shape[1],):
+        raise UserError(f"{path}: positions must be (T, P, 2) and radius (P,); got {pos.shape} and {radius.shape}")
+    return Pedestrians(pos, radius)
+
+
+class SceneData:
+    """Per-trajectory poses and pedestrians of a dataset folder, read once each."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self._poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._peds: dict[str, Pedestrians | None] = {}
+
+    def poses(self, traj: str) -> tuple[np.ndarray, np.ndarray]:
+        if traj not in self._poses:
+            from n2n.data.safe_pickle import load_traj_data
+
+            data = load_traj_data(self.root / traj / TRAJ_DATA)
+            self._poses[traj] = (data["position"], data["yaw"])
+        return self._poses[traj]
+
+    def pedestrians(self, traj: str) -> Pedestrians | None:
+        if traj not in self._peds:
+            self._peds[traj] = load_pedestrians(self.root, traj)
+        return self._peds[traj]
+
+    def people_around(self, traj: str, t: int, future: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(now (P, 2), future (n, P, 2), radius (P,)) in the robot frame at t; None without data.
+
+        ``future`` holds the local frame indices of the future steps (t + stride * k).
+        """
+        peds = self.pedestrians(traj)
+        if peds is None:
+            return None
+        position, yaw = self.poses(traj)
+        T = len(peds.positions)
+        if T != len(position):
+            raise UserError(f"{self.root / traj / PEDESTRIANS}: {T} time steps but traj_data.pkl has {len(position)}")
+        steps = np.concatenate([[t], np.asarray(future, dtype=np.int64)])
+        pts = robot_frame(peds.positions[steps], position[t], float(yaw[t]))  # NaN stays NaN
+        return pts[0].astype(np.float32), pts[1:].astype(np.float32), peds.radius.astype(np.float32)
+
+
+def _pad_people(items: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None], n: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    P = max([len(it[2]) for it in items if it is not None] + [0])
+    N = len(items)
+    now = np.full((N, P, 2), np.nan, np.float32)
+    fut = np.full((N, n, P, 2), np.nan, np.float32)
+    rad = np.full((N, P), np.nan, np.float32)
+    has = np.zeros(N, dtype=bool)
+    for i, it in enumerate(items):
+        if it is None:
+            continue
+        p = len(it[2])
+        now[i, :p], fut[i, :, :p], rad[i, :p] = it
+        has[i] = True
+    return now, fut, rad, has
+
+
+# ----------------------------------------------------------------------------- metrics
+
+def compute_metrics(data: Predictions, metrics: Sequence[str] | None = None,
+                    metric_params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    """The metrics.json dict of ``data``: rows per scenario and ``all``, plus ``_conventions``.
+
+    Metric names and parameters default to those recorded in ``data.info`` (so a predictions file
+    reproduces its evaluation), then to all four metrics with their card defaults.
+    """
+    names = list(metrics if metrics is not None else data.info.get("metrics", DEFAULT_METRICS))
+    params = metric_params if metric_params is not None else data.info.get("metric_params", {})
+    plugins = build_metrics(names, params)
+    results = {m.name: m.compute(data) for m in plugins}
+    out: dict[str, Any] = aggregate(results, data.scenario)
+    out["_conventions"] = conventions(plugins)
+    info = {k: v for k, v in data.info.items() if k not in ("metrics", "metric_params")}
+    out["_info"] = {**info, "metrics": names, "metric_params": {m.name: m.params() for m in plugins if m.params()}}
+    return out
+
+
+def metrics_from_predictions(path: str | Path, metrics: Sequence[str] | None = None,
+                             metric_params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    """Recompute metrics.json from a predictions .npz alone."""
+    return compute_metrics(load_predictions(path), metrics, metric_params)
+
+
+def write_metrics(metrics: Mapping[str, Any], path: str | Path) -> Path:
+    return atomic_write_json(path, metrics)
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+def resolve_device(device: str | None) -> str:
+    import torch
+
+    if device in (None, "", "auto"):
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if str(device).startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"device '{device}' asked for, but no CUDA device is available; use --device cpu")
+    return str(device)
+
+
+def split_samples(dataset: Any, split: str, load_frames: str = "past") -> Any:
+    """``dataset.split(split)`` decoding only the frames needed (when the plugin supports it)."""
+    has = getattr(dataset, "has_split", None)
+    if callable(has) and not has(split):
+        valid = getattr(dataset, "splits", lambda: [])()
+        raise UserError(f"dataset {getattr(dataset, 'root', dataset)}: no split '{split}'; "
+                        f"valid: {', '.join(valid) or '(none)'}")
+    try:
+        return dataset.split(split, load_frames=load_frames)
+    except TypeError:  # a plugin with the minimal contract: split(name) only
+        return dataset.split(split)
+
+
+def metres_per_unit(samples: Any, dataset: Any, cfg: Mapping[str, Any]) -> float:
+    """The factor turning the split's waypoints into metres (1 unless the data is normalised)."""
+    scale = getattr(samples, "scale", None)
+    if scale is not None:  # WindowDataset knows the factor it applied
+        return 1.0 / float(scale)
+    data_cfg = cfg.get("data", {}) if isinstance(cfg, Mapping) else {}
+    if not data_cfg.get("normalize"):
+        return 1.0
+    info = getattr(dataset, "info", None)
+    spacing = getattr(info, "metric_waypoint_spacing", None) or data_cfg.get("metric_waypoint_spacing")
+    if not spacing:
+        raise UserError("data.normalize is true but the dataset records no metric_waypoint_spacing; "
+                        "set data.metric_waypoint_spacing (metres per frame) to evaluate in metres")
+    return float(spacing) * int(data_cfg.get("stride", getattr(info, "stride", 1)) or 1)
+
+
+def predict_split(student: Any, samples: Any, batch_size: int = 64, device: str = "cpu",
+                  num_workers: int = 0, indices: Sequence[int] | None = None
+                  ) -> Iterable[tuple[dict[str, Any], np.ndarray]]:
+    """Yield (collated batch, predictions (B, n, 2) in the split's units), goal-directed."""
+    import torch
+    from torch.utils.data import DataLoader, Subset
+
+    from n2n.data.datamodule import collate_samples
+
+    ds = Subset(samples, list(indices)) if indices is not None else samples
+    loader = DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=num_workers,
+                        collate_fn=collate_samples)
+    for batch in loader:
+        frames = batch["past_frames"].to(device, non_blocking=True)
+        goal = batch["goal"].to(device)
+        with torch.inference_mode():
+            pred = student.predict(frames, goal)
+        yield batch, pred.float().cpu().numpy()
+
+
+def collect_predictions(student: Any, dataset: Any, cfg: Mapping[str, Any], split: str = "test",
+                        batch_size: int = 64, device: str = "cpu", num_workers: int = 0,
+                        indices: Sequence[int] | None = None) -> Predictions:
+    """Run the Student over a split (or some of its samples) and gather a ``Predictions``."""
+    import torch
+
+    device = resolve_device(device)
+    samples = split_samples(dataset, split)
+    unit = metres_per_unit(samples, dataset, cfg)
+    scene = SceneData(dataset.root)
+    first = next(iter(student.parameters()), None)
+    old_device = first.device if first is not None else torch.device("cpu")
+    was_training = student.training
+    student.to(device).eval()
+    cols: dict[str, list] = {k: [] for k in ("pred", "gt", "past", "goal", "scenario", "traj", "frame", "people")}
+    try:
+        for batch, pred in predict_split(student, samples, batch_size, device, num_workers, indices):
+            cols["pred"].append(pred * unit)
+            cols["gt"].append(batch["future_waypoints"].numpy() * unit)
+            cols["past"].append(batch["past_waypoints"].numpy() * unit)
+            cols["goal"].append(batch["goal"].numpy() * unit)
+            cols["scenario"] += list(batch["scenario"])
+            cols["traj"] += list(batch["traj"])
+            frames = batch["frame"].numpy() if hasattr(batch["frame"], "numpy") else np.asarray(batch["frame"])
+            cols["frame"].append(frames)
+            steps = (batch["future_frame_ids"] - batch["past_frame_ids"][:, -1:]).numpy()
+            for traj, t, st in zip(batch["traj"], frames, steps):
+                cols["people"].append(scene.people_around(traj, int(t), int(t) + st))
+    finally:
+        student.to(old_device).train(was_training)
+    if not cols["pred"]:
+        raise UserError(f"split '{split}' of {dataset.root} has no samples to evaluate")
+    n = cols["pred"][0].shape[1]
+    now, fut, rad, has = _pad_people(cols["people"], n)
+    return Predictions(pred=np.concatenate(cols["pred"]).astype(np.float32),
+                       gt=np.concatenate(cols["gt"]).astype(np.float32),
+                       scenario=np.asarray(cols["scenario"], dtype=str), traj=np.asarray(cols["traj"], dtype=str),
+                       frame=np.concatenate(cols["frame"]).astype(np.int64),
+                       past=np.concatenate(cols["past"]).astype(np.float32),
+                       goal=np.concatenate(cols["goal"]).astype(np.float32),
+                       ped_now=now, ped_future=fut, ped_radius=rad, has_peds=has,
+                       info={"split": split, "dataset": str(dataset.root), "metres_per_unit": unit})
+
+
+def evaluate(student: Any, cfg: Mapping[str, Any], dataset: Any, split: str = "test",
+             metrics: Sequence[str] = DEFAULT_METRICS, batch_size: int = 64, device: str = "cpu",
+             save_predictions: str | Path | None = None, *,
+             metric_params: Mapping[str, Mapping[str, Any]] | None = None,
+             metrics_path: str | Path | None = None, num_workers: int = 0) -> dict[str, Any]:
+    """Evaluate ``student`` on ``dataset.split(split)``; returns the metrics.json dict.
+
+    ``metric_params``: per-metric overrides, e.g. ``{"aoe": {"min_gt_norm": 0.38}, "collision":
+    {"radius": 0.4}}``. ``metrics_path`` writes metrics.json there (atomically);
+    ``save_predictions`` writes the predictions .npz. The Student is returned to its device and
+    mode afterwards.
+    """
+    names = list(metrics)
+    build_metrics(names, metric_params)  # bad names or params fail before the model runs
+    data = collect_predictions(student, dataset, cfg, split, batch_size, device, num_workers)
+    data.info.update({"metrics": names, "metric_params": {k: dict(v) for k, v in (metric_params or {}).items()}})
+    result = compute_metrics(data)
+    if save_predictions is not None:
+        save_predictions_npz(data, save_predictions)
+    if metrics_path is not None:
+        write_metrics(result, metrics_path)
+    return result
+
+
+# ----------------------------------------------------------------------------- printing
+
+def format_metrics_table(metrics: Mapping[str, Any], columns: Sequence[str] = DEFAULT_METRICS) -> str:
+    """A plain-text table: one row per scenario (``all`` last), the metric columns and n."""
+    rows = [k for k in metrics if not k.startswith("_") and k != "all"] + (["all"] if "all" in metrics else [])
+    cols = [c for c in columns if any(c in metrics[r] for r in rows)]
+    header = ["scenario", *cols, "n"]
+    body = []
+    for r in rows:
+        row = metrics[r]
+        body.append([r, *("-" if row.get(c) is None else f"{row[c]:.3f}" for c in cols), str(row.get("n", ""))])
+    widths = [max(len(x) for x in col) for col in zip(header, *body)]
+    line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    out = [line(header), line(["-" * w for w in widths]), *map(line, body)]
+    conv = metrics.get("_conventions", {})
+    if conv:
+        out.append("")
+        out += [f"{k}: {v}" for k, v in conv.items() if k in cols]
+    return "\n".join(out)

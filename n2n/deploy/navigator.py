@@ -1,0 +1,197 @@
+"""Streaming inference: one vision-encoder forward per new frame, the head on cached features.
+
+The Student's vision encoder and ``obs_proj`` act on each frame separately, so the features of
+the last n+1 frames can be kept in a ring buffer; a step encodes only the newest frame and runs
+the transformer and decoder (``Student.head`` / ``Student.decoder``) over the cached window. The
+output equals ``Student.predict`` on the same window of frames.
+
+While the buffer fills (the first n steps after ``reset``), the missing past frames are copies
+of the first frame, as if the robot had stood still before it started: step k (0-based, k < n)
+sees the window ``[I_0] * (n + 1 - (k + 1)) + [I_0 .. I_k]``.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from n2n.errors import UserError
+from n2n.models.build import context_length
+from n2n.models.networks import Student
+
+
+@dataclass(frozen=True)
+class NavigatorSpec:
+    """What a deployment needs to know about a trained Student."""
+
+    context: int                          # n: the model sees n+1 frames and predicts n waypoints
+    image_size: tuple[int, int] | None    # (H, W) of the training frames; None = used as given
+    feature_dim: int                      # d, the width of a cached per-frame feature
+    metres_per_unit: float                # 1.0 unless the run trained on normalised waypoints
+    frame_period_s: float                 # seconds between the frames of the model's window
+
+    def to_json(self) -> dict[str, Any]:
+        return {"context": self.context, "image_size": list(self.image_size) if self.image_size else None,
+                "feature_dim": self.feature_dim, "metres_per_unit": self.metres_per_unit,
+                "frame_period_s": self.frame_period_s}
+
+
+def navigator_spec(student: Student, cfg: dict[str, Any], metres_per_unit: float | None = None) -> NavigatorSpec:
+    data = cfg.get("data", {}) or {}
+    size = data.get("image_size")
+    stride = int(data.get("stride", 1) or 1)
+    units = 1.0 if metres_per_unit is None else float(metres_per_unit)
+    if data.get("normalize") and metres_per_unit is None:
+        # GNM normalisation: one strided step ~ 1 unit (n2n.data.dataset._make_dataset)
+        spacing = data.get("metric_waypoint_spacing")
+        if not spacing:
+            raise UserError("data.normalize is true but the run's config has no data.metric_waypoint_spacing, "
+                            "so waypoints cannot be converted to metres; pass metres_per_unit= to Navigator")
+        units = float(spacing) * stride
+    return NavigatorSpec(context=context_length(cfg), image_size=(int(size[0]), int(size[1])) if size else None,
+                         feature_dim=int(student.obs_proj.out_features), metres_per_unit=units,
+                         frame_period_s=0.5 * stride)  # n2n datasets are recorded at 2 Hz
+
+
+def prepare_image(image: np.ndarray | Tensor, size: tuple[int, int] | None) -> Tensor:
+    """RGB uint8 (H, W, 3) -> uint8 (3, h, w) at the training size (bilinear, antialiased, as
+    PIL's resize that the data loader uses)."""
+    x = torch.as_tensor(np.asarray(image)) if not isinstance(image, Tensor) else image
+    if x.dim() != 3 or x.shape[-1] != 3:
+        raise ValueError(f"expected an RGB image (H, W, 3), got shape {tuple(x.shape)}")
+    if x.dtype != torch.uint8:
+        raise ValueError(f"expected a uint8 image, got {x.dtype}")
+    x = x.permute(2, 0, 1).contiguous()
+    if size is not None and tuple(x.shape[-2:]) != tuple(size):
+        y = F.interpolate(x[None].float(), size=tuple(size), mode="bilinear", align_corners=False, antialias=True)
+        x = y[0].round().clamp_(0, 255).to(torch.uint8)
+    return x
+
+
+def goal_tensor(goal: Sequence[float] | np.ndarray | None, scale: float, device: torch.device) -> Tensor | None:
+    """(x, y) metres in the robot frame -> (1, 2) in model units; None stays None (exploration)."""
+    if goal is None:
+        return None
+    g = np.asarray(goal, dtype=np.float32).reshape(-1)
+    if g.shape != (2,) or not np.isfinite(g).all():
+        raise ValueError(f"goal must be two finite numbers (x, y) in metres, got {goal!r}")
+    return torch.from_numpy(g / scale).to(device)[None]
+
+
+class Navigator:
+    """A trained Student as a streaming policy: ``step(image, goal) -> waypoints (n, 2)``.
+
+    Waypoints and goal are metres in the robot frame at the newest frame (x forward, y left).
+    ``goal=None`` is the exploration mode (the learned mask embedding replaces the goal).
+    """
+
+    def __init__(self, student: Student, cfg: dict[str, Any], device: str | torch.device | None = None,
+                 metres_per_unit: float | None = None):
+        if device is not None:
+            student = student.to(device)
+        self.student = student.eval()
+        self.cfg = cfg
+        self.spec = spec = navigator_spec(student, cfg, metres_per_unit)
+        self.device = next(student.parameters()).device
+        n1 = spec.context + 1
+        self._feats = torch.zeros(n1, spec.feature_dim, device=self.device)
+        self._frames: deque[Tensor] = deque(maxlen=n1)   # for recompute() and checks: n+1 small frames
+        self._head = 0          # ring slot of the oldest feature (the next one to overwrite)
+        self.frames_seen = 0
+        self.last_waypoints: np.ndarray | None = None
+
+    # ------------------------------------------------------------ construction
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device | None = None) -> Navigator:
+        """From a run folder, a stage folder or a model.pt file."""
+        from n2n.runner.checkpoints import load_student
+
+        student, cfg, _ = load_student(path)
+        return cls(student, cfg, device)
+
+    from_run = from_checkpoint
+
+    # ------------------------------------------------------------------ state
+    @property
+    def context(self) -> int:
+        return self.spec.context
+
+    @property
+    def filling(self) -> bool:
+        """True while the window still holds copies of the first frame."""
+        return self.frames_seen < self.spec.context + 1
+
+    def reset(self) -> None:
+        self._feats.zero_()
+        self._frames.clear()
+        self._head = 0
+        self.frames_seen = 0
+        self.last_waypoints = None
+
+    def window_features(self) -> Tensor:
+        """The cached features, oldest first: (n+1, d)."""
+        n1 = self.spec.context + 1
+        order = (self._head + torch.arange(n1, device=self.device)) % n1
+        return self._feats[order]
+
+    def window_frames(self) -> Tensor:
+        """The frames of the current window, oldest first: uint8 (n+1, 3, H, W)."""
+        if not self._frames:
+            raise RuntimeError("no frame yet: call step() first")
+        return torch.stack(list(self._frames))
+
+    # ------------------------------------------------------------------ steps
+    @torch.inference_mode()
+    def encode(self, image: np.ndarray | Tensor) -> Tensor:
+        """One frame -> its feature (d,): the single vision-encoder forward of a step."""
+        x = prepare_image(image, self.spec.image_size).to(self.device)
+        return self.student.frame_features(x[None, None])[0, 0]
+
+    def _push(self, frame: Tensor, feat: Tensor) -> None:
+        n1 = self.spec.context + 1
+        if self.frames_seen == 0:   # fill the window with the first frame
+            self._feats[:] = feat
+            self._frames.extend([frame] * n1)
+            self._head = 0
+        else:
+            self._feats[self._head] = feat
+            self._head = (self._head + 1) % n1
+            self._frames.append(frame)
+        self.frames_seen += 1
+
+    @torch.inference_mode()
+    def step(self, image: np.ndarray | Tensor, goal: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
+        """Add the newest RGB uint8 (H, W, 3) frame and predict the next n waypoints (n, 2) metres."""
+        frame = prepare_image(image, self.spec.image_size).to(self.device)
+        feat = self.student.frame_features(frame[None, None])[0, 0]
+        self._push(frame, feat)
+        return self._decode(goal)
+
+    @torch.inference_mode()
+    def replan(self, goal: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
+        """Predict again from the cached window with another goal (no new frame, no encoder)."""
+        if not self.frames_seen:
+            raise RuntimeError("no frame yet: call step() first")
+        return self._decode(goal)
+
+    @torch.inference_mode()
+    def recompute(self, goal: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
+        """The batch model (``Student.predict``) on the current window: every frame re-encoded.
+        The reference that ``step`` must match, and the baseline the bench compares it with."""
+        frames = self.window_frames()[None]
+        g = goal_tensor(goal, self.spec.metres_per_unit, self.device)
+        out = self.student.predict(frames, g)[0]
+        return (out * self.spec.metres_per_unit).float().cpu().numpy()
+
+    def _decode(self, goal: Sequence[float] | np.ndarray | None) -> np.ndarray:
+        g = goal_tensor(goal, self.spec.metres_per_unit, self.device)
+        ctx = self.student.head(self.window_features()[None], g).ctx
+        out = self.student.decoder(ctx)[0] * self.spec.metres_per_unit
+        self.last_waypoints = out.float().cpu().numpy()
+        return self.last_waypoints

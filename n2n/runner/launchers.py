@@ -1,0 +1,119 @@
+"""Launcher plugins: how a sweep's runs are executed.
+
+``local`` runs sequentially in this process on CPU, or one run per visible GPU in parallel.
+``submitit`` submits a SLURM job array (submitit's local executor when there is no SLURM).
+Concurrent runs that need the same stage wait on its lock instead of training it twice.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+from n2n.errors import UserError
+from n2n.registry import register
+from n2n.runner.jobs import RunJob, dump, execute_job
+
+
+def visible_gpus() -> list[str]:
+    env = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if env is not None:
+        return [d for d in env.split(",") if d.strip()]
+    try:
+        import torch
+
+        return [str(i) for i in range(torch.cuda.device_count())]
+    except Exception:
+        return []
+
+
+@register("launcher", "local")
+class LocalLauncher:
+    """Sequential in-process on CPU; with GPUs, one worker process per GPU (``parallel`` caps it)."""
+
+    def __init__(self, parallel: int | None = None):
+        self.parallel = parallel
+
+    def launch(self, jobs: Sequence[RunJob]) -> list[dict[str, Any]]:
+        gpus = visible_gpus()
+        slots = min(len(gpus), self.parallel or len(gpus)) if gpus else 1
+        if slots <= 1:
+            forced: set[str] = set()
+            return [execute_job(job, forced) for job in jobs]
+        return self._parallel(list(jobs), gpus[:slots])
+
+    def _parallel(self, jobs: list[RunJob], gpus: list[str]) -> list[dict[str, Any]]:
+        results: dict[int, dict[str, Any]] = {}
+        pending = list(enumerate(jobs))
+        running: dict[str, tuple[int, subprocess.Popen, Path]] = {}
+        tmp = Path(tempfile.mkdtemp(prefix="n2n-jobs-"))
+        while pending or running:
+            for gpu in gpus:
+                if gpu not in running and pending:
+                    i, job = pending.pop(0)
+                    spec = dump(job, tmp / f"job{i}.json")
+                    env = {**os.environ, "CUDA_VISIBLE_DEVICES": gpu}
+                    proc = subprocess.Popen([sys.executable, "-m", "n2n.runner.jobs", str(spec)], env=env,
+                                            stdout=subprocess.PIPE, text=True)
+                    running[gpu] = (i, proc, spec)
+            for gpu, (i, proc, _) in list(running.items()):
+                if proc.poll() is not None:
+                    out = (proc.stdout.read() if proc.stdout else "").strip().splitlines()
+                    try:
+                        results[i] = json.loads(out[-1])
+                    except (IndexError, ValueError):
+                        results[i] = {"run": jobs[i].run_name, "status": "failed",
+                                      "error": f"worker exited with code {proc.returncode}"}
+                    del running[gpu]
+            if running:
+                import time
+
+                time.sleep(0.5)
+        return [results[i] for i in range(len(jobs))]
+
+
+@register("launcher", "submitit")
+class SubmititLauncher:
+    """SLURM job arrays through submitit; partition, time and GPUs per job come from the sweep file."""
+
+    def __init__(self, folder: str = "submitit", partition: str | None = None, timeout_min: int = 240,
+                 gpus_per_node: int = 1, tasks_per_node: int = 1, cpus_per_task: int = 8, mem_gb: int | None = None,
+                 array_parallelism: int = 64, cluster: str | None = None, additional: dict | None = None):
+        self.folder, self.cluster = folder, cluster
+        self.params = {"timeout_min": timeout_min, "gpus_per_node": gpus_per_node, "tasks_per_node": tasks_per_node,
+                       "cpus_per_task": cpus_per_task, "slurm_array_parallelism": array_parallelism}
+        if partition:
+            self.params["slurm_partition"] = partition
+        if mem_gb:
+            self.params["mem_gb"] = mem_gb
+        if additional:
+            self.params["slurm_additional_parameters"] = dict(additional)
+
+    def executor(self, out: Path):
+        import submitit
+
+        ex = submitit.AutoExecutor(folder=str(out / self.folder), cluster=self.cluster)
+        # submitit ignores parameters the local executor does not know, with a warning per key
+        params = self.params if ex.cluster == "slurm" else {"timeout_min": self.params["timeout_min"]}
+        ex.update_parameters(**params)
+        return ex
+
+    def launch(self, jobs: Sequence[RunJob]) -> list[dict[str, Any]]:
+        if not jobs:
+            return []
+        try:
+            ex = self.executor(Path(jobs[0].out))
+        except ModuleNotFoundError:
+            raise UserError("launcher submitit: the submitit package is not installed (pip install submitit)") from None
+        handles = ex.map_array(execute_job, list(jobs))
+        results = []
+        for job, handle in zip(jobs, handles):
+            try:
+                results.append(handle.result())
+            except Exception as exc:  # a job killed by SLURM, or a crash in the worker
+                results.append({"run": job.run_name, "status": "failed", "error": str(exc).splitlines()[-1][:300]})
+        return results

@@ -1,0 +1,193 @@
+"""Sweeps: a base experiment, named variants and/or a grid, and seeds, expanded into runs.
+
+Runs share every stage whose hash matches, so e.g. Student-only variants train one Teacher.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from n2n import registry
+from n2n.config.loader import apply_overrides, read_yaml
+from n2n.config.schema import Validator
+from n2n.errors import UserError, did_you_mean, nearest
+from n2n.io import atomic_write_text
+from n2n.runner.jobs import RunJob
+from n2n.runner.pipeline import read_json, stage_status
+from n2n.runner.plan import plan_stages
+
+SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger")
+RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n", "run")
+
+
+@dataclass
+class Sweep:
+    name: str
+    jobs: list[RunJob]
+    launcher: dict[str, Any]
+    source: Path
+
+
+def _variant_entries(raw: Any, path: Path) -> dict[str, tuple[str | None, list[str]]]:
+    """name -> (experiment file or None, overrides)."""
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise UserError(f"{path}: variants: expected a mapping of variant name to overrides")
+    out = {}
+    for name, spec in raw.items():
+        where = f"{path}: variants.{name}"
+        if spec is None:
+            spec = []
+        if isinstance(spec, list):
+            out[str(name)] = (None, [str(s) for s in spec])
+            continue
+        if not isinstance(spec, dict):
+            raise UserError(f"{where}: expected a list of overrides or {{experiment: FILE, overrides: [...]}}")
+        for key in spec:
+            if key not in ("experiment", "overrides"):
+                raise UserError(f"{where}.{key}: unknown key; {did_you_mean(key, ('experiment', 'overrides'))}")
+        exp = spec.get("experiment")
+        exp_path = str((path.parent / exp).resolve()) if exp else None
+        if exp_path and not Path(exp_path).is_file():
+            raise UserError(f"{where}.experiment: file '{exp}' not found (relative to {path.parent})")
+        out[str(name)] = (exp_path, [str(s) for s in spec.get("overrides") or []])
+    return out
+
+
+def _grid_entries(raw: Any, path: Path) -> list[tuple[str, list[str]]]:
+    if raw is None:
+        return [("", [])]
+    if not isinstance(raw, dict) or not all(isinstance(v, list) and v for v in raw.values()):
+        raise UserError(f"{path}: grid: expected a mapping of key path to a non-empty list of values")
+    keys = list(raw)
+    combos = []
+    for values in itertools.product(*(raw[k] for k in keys)):
+        overrides = [f"{k}={_dotlist_value(v)}" for k, v in zip(keys, values)]
+        label = ",".join(f"{k.split('.')[-2] if k.endswith('.name') else k.split('.')[-1]}={v}" for k, v in zip(keys, values))
+        combos.append((label, overrides))
+    return combos
+
+
+def _dotlist_value(v: Any) -> str:
+    import yaml
+
+    return "null" if v is None else yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
+
+
+def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path = "runs",
+               force: bool = False, launcher: str | None = None) -> Sweep:
+    path = Path(path)
+    raw = read_yaml(path)
+    for key in raw:
+        if key not in SWEEP_KEYS:
+            hint = nearest(key, SWEEP_KEYS)
+            raise UserError(f"{path}: {key}: unknown sweep key" + (f"; did you mean '{hint}'?" if hint else
+                                                                  f"; valid: {', '.join(SWEEP_KEYS)}"))
+    if "base" not in raw:
+        raise UserError(f"{path}: base: missing required value (the experiment file the variants start from)")
+    base = (path.parent / str(raw["base"])).resolve()
+    if not base.is_file():
+        raise UserError(f"{path}: base: file '{raw['base']}' not found (relative to {path.parent})")
+    seeds = raw.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
+        raise UserError(f"{path}: seeds: expected a non-empty list of int, got {seeds!r}")
+    common = [str(s) for s in raw.get("overrides") or []]
+    if raw.get("logger") is not None:  # sweep-level logger settings, e.g. the wandb project
+        common += [f"logger.{name}={_dotlist_value(params)}" for name, params in raw["logger"].items()]
+    variants = _variant_entries(raw.get("variants"), path) or {"base": (None, [])}
+    grid = _grid_entries(raw.get("grid"), path)
+    name = str(raw.get("name") or path.stem)
+    jobs = []
+    for (vname, (exp, v_over)), (glabel, g_over) in itertools.product(variants.items(), grid):
+        label = vname if not glabel else (glabel if vname == "base" and len(variants) == 1 else f"{vname}[{glabel}]")
+        for seed in seeds:
+            jobs.append(RunJob(run_name=f"{label}-s{seed}", variant=label, seed=seed,
+                               experiment=exp or str(base), overrides=[*common, *v_over, *g_over, *overrides],
+                               out=str(Path(out).resolve()), group=name, tags=[name, f"seed{seed}"], force=force))
+    launch = dict(raw.get("launcher") or {"name": "local"})
+    if launcher:
+        launch = {"name": launcher} if launch.get("name") != launcher else launch
+    lname = launch.get("name", "local")
+    if lname not in registry.names("launcher"):
+        raise UserError(f"{path}: launcher.name: unknown launcher '{lname}'; {did_you_mean(lname, registry.names('launcher'))}")
+    params = Validator(str(path)).plugin_params("launcher", lname, {k: v for k, v in launch.items() if k != "name"},
+                                                "launcher")
+    return Sweep(name, jobs, {"name": lname, **params}, path)
+
+
+def plan_table(sweep: Sweep) -> tuple[list[tuple[RunJob, list]], dict[str, dict[str, Any]]]:
+    """Every run's stage plans (validating every run's config first) and the distinct stages."""
+    from n2n.runner.stages import build_dataset
+
+    runs, stages = [], {}
+    fingerprints: dict[str, str] = {}
+    out = Path(sweep.jobs[0].out) if sweep.jobs else Path("runs")
+    for job in sweep.jobs:
+        cfg = job.load().cfg
+        key = repr(sorted(cfg["data"].items()))
+        if key not in fingerprints:
+            fingerprints[key] = build_dataset(cfg).fingerprint()
+        plans = plan_stages(cfg, fingerprints[key])
+        runs.append((job, plans))
+        for p in plans:
+            entry = stages.setdefault(p.folder_name, {"stage": p.stage, "runs": [],
+                                                      "status": stage_status(out / "stages" / p.folder_name)})
+            entry["runs"].append(job.run_name)
+    return runs, stages
+
+
+def format_plan(sweep: Sweep) -> str:
+    runs, stages = plan_table(sweep)
+    status = Counter(s["status"] for s in stages.values())
+    lines = [f"sweep {sweep.name}: {len(runs)} runs, {len(stages)} distinct stages "
+             f"({sum(len(s['runs']) for s in stages.values())} stage uses); launcher {sweep.launcher['name']}", "", "runs:"]
+    for job, plans in runs:
+        lines.append(f"  {job.run_name:<32} " + " ".join(p.folder_name for p in plans))
+    lines += ["", "stages:"]
+    for name, s in stages.items():
+        lines.append(f"  {name:<20} {s['status']:<8} used by {len(s['runs'])} run{'s' if len(s['runs']) != 1 else ''}")
+    todo = [n for n, s in stages.items() if s["status"] != "done"]
+    lines += ["", f"finished: {status.get('done', 0)}; will train or evaluate: {len(todo)} "
+                  f"({status.get('partial', 0)} resume from a checkpoint, {status.get('failed', 0)} retry after failure)"]
+    return "\n".join(lines)
+
+
+def collect_results(sweep: Sweep) -> list[dict[str, Any]]:
+    """One row per (variant, seed, scenario) from each finished run's eval metrics."""
+    rows = []
+    for job in sweep.jobs:
+        run_dir = Path(job.out) / "runs" / job.run_name
+        record = read_json(run_dir / "run.json") or {}
+        folder = record.get("stages", {}).get("eval")
+        metrics = read_json(run_dir / folder / "metrics.json") if folder and record.get("status") == "done" else None
+        if not metrics:
+            continue
+        for scenario, values in metrics.items():
+            if scenario.startswith("_") or not isinstance(values, dict):
+                continue
+            rows.append({"variant": job.variant, "seed": job.seed, "scenario": scenario,
+                         **{k: values.get(k) for k in ("aoe", "ade", "fde", "collision", "n")}, "run": job.run_name})
+    return rows
+
+
+def write_results(rows: list[dict[str, Any]], path: Path) -> Path:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=RESULT_COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+    return atomic_write_text(path, buffer.getvalue())
+
+
+def run_sweep(sweep: Sweep) -> tuple[list[dict[str, Any]], Path]:
+    plan_table(sweep)  # validate every run's config before anything trains
+    launcher = registry.build("launcher", sweep.launcher["name"], **{k: v for k, v in sweep.launcher.items() if k != "name"})
+    results = launcher.launch(sweep.jobs)
+    out = Path(sweep.jobs[0].out) if sweep.jobs else Path("runs")
+    csv_path = write_results(collect_results(sweep), out / "results.csv")
+    return results, csv_path

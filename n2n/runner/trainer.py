@@ -1,0 +1,82 @@
+"""Lightning Trainer construction for a stage: checkpoints, progress, loggers, YAML pass-through."""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+
+from n2n import __version__
+from n2n.io import atomic_torch_save
+
+LAST = "last.ckpt"
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Checkpoints go to a temp file first and are renamed into place: a kill -9 mid-write leaves
+    the previous checkpoint intact and never a truncated one."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options=None) -> None:
+        atomic_torch_save(checkpoint, path)
+
+
+class StampCheckpoint(Callback):
+    """Every checkpoint carries its resolved config, stage, stage hash and n2n version."""
+
+    def __init__(self, stage: str, stage_hash: str, config: dict[str, Any]):
+        self.meta = {"version": __version__, "stage": stage, "stage_hash": stage_hash, "config": config}
+
+    def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict[str, Any]) -> None:
+        checkpoint["n2n"] = self.meta
+
+
+class EpochPrinter(Callback):
+    """One line per epoch when there is no terminal for a live progress bar (logs, CI, SLURM)."""
+
+    def __init__(self, label: str):
+        self.label = label
+        self.t0 = time.time()
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        if trainer.global_rank != 0:
+            return
+        shown = {k: float(v) for k, v in trainer.callback_metrics.items() if k in ("train/loss", "val/loss", "val/ade")}
+        parts = " ".join(f"{k} {v:.4f}" for k, v in shown.items())
+        print(f"  {self.label} epoch {trainer.current_epoch + 1}/{trainer.max_epochs} {parts} "
+              f"({time.time() - self.t0:.1f}s)", flush=True)
+
+
+def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list) -> pl.Trainer:
+    stage_cfg = cfg[stage]
+    limit = stage_cfg.get("limit_batches")
+    callbacks: list[Callback] = [
+        ModelCheckpoint(dirpath=folder / "checkpoints", save_last=True, save_top_k=0, every_n_epochs=1),
+        StampCheckpoint(stage, stage_hash, cfg),
+    ]
+    interactive = sys.stdout.isatty()
+    if interactive:
+        from lightning.pytorch.callbacks import RichProgressBar
+
+        callbacks.append(RichProgressBar(leave=False))
+    else:
+        callbacks.append(EpochPrinter(f"{stage}-{stage_hash}"))
+    trainer_args = dict(cfg["trainer"])
+    return pl.Trainer(
+        max_epochs=stage_cfg["epochs"],
+        default_root_dir=str(folder),
+        logger=loggers or False,
+        callbacks=callbacks,
+        plugins=[AtomicCheckpointIO()],
+        enable_progress_bar=interactive,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        check_val_every_n_epoch=stage_cfg["val_every"],
+        limit_train_batches=limit if limit is not None else 1.0,
+        limit_val_batches=limit if limit is not None else 1.0,
+        log_every_n_steps=1,
+        **trainer_args,
+    )

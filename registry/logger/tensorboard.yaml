@@ -1,0 +1,3 @@
+description: TensorBoard event files under <stage folder>/tensorboard (pip install 'n2n[tensorboard]').
+params:
+  log_graph: false

@@ -1,0 +1,155 @@
+"""`n2n data check`: every problem with its file and exit 2, or a summary and 0."""
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from n2n.data import gnm
+from n2n.data.check import check_dataset, run_check
+from n2n.data.check_commands import add_commands
+from n2n.errors import UserError
+
+
+def build(root: Path, T: int = 14, narrate: bool = True) -> Path:
+    names = {"crowd_0000": "crowd", "crowd_0001": "crowd", "frontal_approach_0000": "frontal_approach",
+             "intersection_0000": "intersection"}
+    for k, name in enumerate(names):
+        pos = np.stack([np.arange(T) * 0.5, np.zeros(T)], 1)
+        gnm.write_trajectory(root, name, pos, np.zeros(T), [np.full((16, 16, 3), 10 * k, np.uint8)] * T)
+    gnm.write_splits(root, {"train": ["crowd_0000", "crowd_0001", "frontal_approach_0000"],
+                            "test": ["intersection_0000"]})
+    (root / "scenarios.json").write_text(json.dumps(names))
+    (root / "dataset.yaml").write_text("fps: 2\nmetric_waypoint_spacing: 0.25\n")
+    if narrate:
+        (root / "narrations.jsonl").write_text("".join(
+            json.dumps({"traj": "crowd_0000", "frame": f, "text": f"frame {f}"}) + "\n" for f in range(7)))
+    return root
+
+
+def run(root: Path) -> tuple[int | None, list[str], str | None]:
+    lines: list[str] = []
+    try:
+        return run_check(root, out=lines.append), lines, None
+    except UserError as exc:
+        return None, lines, str(exc)
+
+
+def test_clean_dataset_summary(tmp_path):
+    root = build(tmp_path / "ds")
+    rc, lines, err = run(root)
+    assert rc == 0 and err is None
+    text = "\n".join(lines)
+    assert "no problems found" in text
+    assert "train: 3 trajectories, 42 frames, 12 samples (context 5" in text  # 14 - 10 per trajectory
+    assert "test: 1 trajectories, 14 frames, 4 samples" in text
+    assert "crowd: 2 trajectories, 8 samples" in text and "frontal_approach: 1 trajectories, 4 samples" in text
+    assert "narrations on 7/42 frames (16.7%)" in text and "narrations on 0/14 frames" in text
+    assert "metric_waypoint_spacing 0.25" in text
+    report = check_dataset(root, context=2, stride=2)
+    assert report.ok and report.splits["train"].samples == 3 * (14 - 8)
+
+
+def test_unlabeled_and_unlisted(tmp_path):
+    root = build(tmp_path / "ds", narrate=False)
+    (root / "scenarios.json").unlink()
+    gnm.write_trajectory(root, "stray", np.zeros((3, 2)), np.zeros(3), [np.zeros((16, 16, 3), np.uint8)] * 3)
+    _, lines, err = run(root)
+    assert err is None
+    text = "\n".join(lines)
+    assert "unlabeled: 3 trajectories" in text and "1 trajectory folder(s) in no split, e.g. stray" in text
+
+
+def test_every_problem_is_reported_with_its_file(tmp_path):
+    root = build(tmp_path / "ds")
+    t0, t1, f0, i0 = (root / n for n in ("crowd_0000", "crowd_0001", "frontal_approach_0000", "intersection_0000"))
+    (t0 / "3.jpg").write_bytes(b"garbage")                          # corrupt image
+    (t0 / "5.jpg").unlink()                                         # missing image
+    (t1 / "traj_data.pkl").write_bytes((t1 / "traj_data.pkl").read_bytes()[:25])  # truncated pkl
+    pos = np.zeros((14, 2))
+    pos[4, 1] = np.inf
+    (f0 / "traj_data.pkl").write_bytes(pickle.dumps({"position": pos, "yaw": np.zeros(14)}))  # inf
+
+    class Evil:
+        def __reduce__(self):
+            return (exec, ("import os",))
+
+    (i0 / "traj_data.pkl").write_bytes(pickle.dumps({"position": np.zeros((14, 2)), "yaw": np.zeros(14), "e": Evil()}))
+    with open(root / "data_splits" / "test" / "traj_names.txt", "a") as fh:
+        fh.write("no_such_traj\n")
+    rc, lines, err = run(root)
+    assert rc is None and err is not None and "\n" not in err and "problem(s)" in err
+    text = "\n".join(lines)
+    assert f"{t0 / '3.jpg'}: corrupt image" in text
+    assert f"{t0 / 'traj_data.pkl'}: 14 poses but 13 images" in text and "5.jpg" in text
+    assert f"{t1 / 'traj_data.pkl'}: truncated pickle" in text
+    assert f"{f0 / 'traj_data.pkl'}: 'position' has inf values" in text
+    assert f"{i0 / 'traj_data.pkl'}: refused pickle global 'builtins.exec'" in text
+    assert f"{root / 'no_such_traj'}: trajectory folder listed in the split does not exist" in text
+
+
+def test_missing_pkl_nan_and_mismatch(tmp_path):
+    root = build(tmp_path / "ds")
+    (root / "crowd_0000" / "traj_data.pkl").unlink()
+    pos = np.zeros((14, 2))
+    pos[2] = np.nan
+    (root / "crowd_0001" / "traj_data.pkl").write_bytes(pickle.dumps({"position": pos, "yaw": np.zeros(14)}))
+    (root / "frontal_approach_0000" / "traj_data.pkl").write_bytes(
+        pickle.dumps({"position": np.zeros((14, 2)), "yaw": np.zeros(12)}))
+    _, lines, err = run(root)
+    text = "\n".join(lines)
+    assert err and "3 problem(s) in 3 file(s)" in err
+    assert f"{root / 'crowd_0000' / 'traj_data.pkl'}: missing" in text
+    assert "'position' has NaN values in 1 row(s), first at row 2" in text
+    assert "'position' has 14 rows but 'yaw' has 12" in text
+
+
+def test_split_overlap_bad_extras_and_orphan_narrations(tmp_path):
+    root = build(tmp_path / "ds")
+    (root / "data_splits" / "test" / "traj_names.txt").write_text("intersection_0000\ncrowd_0001\n")
+    (root / "dataset.yaml").write_text("fps: [\n")
+    with open(root / "narrations.jsonl", "a") as fh:
+        fh.write(json.dumps({"traj": "crowd_0000", "frame": 99, "text": "beyond the end"}) + "\n")
+    _, lines, err = run(root)
+    text = "\n".join(lines)
+    assert err is not None
+    assert "trajectory 'crowd_0001' is in both 'test' and 'train'" in text or \
+        "trajectory 'crowd_0001' is in both 'train' and 'test'" in text
+    assert f"{root / 'dataset.yaml'}: not valid YAML" in text
+    assert f"{root / 'narrations.jsonl'}: 1 narration(s) for frames that do not exist" in text
+
+
+def test_no_splits(tmp_path):
+    root = tmp_path / "ds"
+    gnm.write_trajectory(root, "a", np.zeros((3, 2)), np.zeros(3), [np.zeros((16, 16, 3), np.uint8)] * 3)
+    _, lines, err = run(root)
+    assert err and any("no splits found" in line for line in lines)
+    with pytest.raises(UserError, match="not a folder"):
+        run_check(tmp_path / "nope")
+
+
+def test_cli_subcommand(tmp_path, capsys):
+    parser = argparse.ArgumentParser(prog="n2n data")
+    add_commands(parser.add_subparsers(dest="action"))
+    args = parser.parse_args(["check", str(build(tmp_path / "ds")), "--context", "2"])
+    assert args.func(args) == 0
+    assert "no problems found" in capsys.readouterr().out
+    (tmp_path / "ds" / "crowd_0000" / "0.jpg").write_bytes(b"")
+    args = parser.parse_args(["check", str(tmp_path / "ds")])
+    with pytest.raises(UserError):
+        args.func(args)
+
+
+def test_n2n_main_exits_2(tmp_path, capsys):
+    cli = pytest.importorskip("n2n.cli")
+    root = build(tmp_path / "ds")
+    assert cli.main(["data", "check", str(root)]) == 0
+    (root / "crowd_0000" / "0.jpg").write_bytes(b"\x00" * 10)
+    assert cli.main(["data", "check", str(root)]) == 2
+    captured = capsys.readouterr()
+    assert str(root / "crowd_0000" / "0.jpg") in captured.out
+    assert captured.err.startswith("n2n: error:") and captured.err.count("\n") == 1
