@@ -149,29 +149,29 @@ def _key(encoder: nn.Module, plugin: GNMDataset, split: str = "train") -> str:
 
 
 def test_invalidated_by_dataset_content(root):
-    before = _key(cnn(), GNMDataset(root=str(root)))
+    before = _key(cnn(), GNMDataset(root=str(root), context=2))
     rng = np.random.default_rng(5)
     (root / "b" / "traj_data.pkl").write_bytes(pickle.dumps({"position": rng.normal(size=(9, 2)), "yaw": np.zeros(9)}))
-    assert _key(cnn(), GNMDataset(root=str(root))) != before
+    assert _key(cnn(), GNMDataset(root=str(root), context=2)) != before
     from PIL import Image
 
-    plugin = GNMDataset(root=str(root))
+    plugin = GNMDataset(root=str(root), context=2)
     after_pkl = _key(cnn(), plugin)
     Image.fromarray(np.zeros((16, 16, 3), np.uint8)).save(root / "a" / "4.jpg")
-    assert _key(cnn(), GNMDataset(root=str(root))) not in (before, after_pkl)
+    assert _key(cnn(), GNMDataset(root=str(root), context=2)) not in (before, after_pkl)
 
 
 def test_text_features_follow_narrations_only(root):
     text = HashedBagOfWords(buckets=64, out_dim=6, frozen=True)
-    t0 = frozen_features(text, GNMDataset(root=str(root)), "train").key
-    v0 = _key(cnn(), GNMDataset(root=str(root)))
+    t0 = frozen_features(text, GNMDataset(root=str(root), context=2), "train").key
+    v0 = _key(cnn(), GNMDataset(root=str(root), context=2))
     (root / "narrations.jsonl").write_text(json.dumps({"traj": "a", "frame": 2, "text": "nobody"}) + "\n")
-    assert frozen_features(text, GNMDataset(root=str(root)), "train").key != t0
-    assert _key(cnn(), GNMDataset(root=str(root))) == v0  # vision features don't depend on narrations
+    assert frozen_features(text, GNMDataset(root=str(root), context=2), "train").key != t0
+    assert _key(cnn(), GNMDataset(root=str(root), context=2)) == v0  # vision features don't depend on narrations
 
 
 def test_invalidated_by_encoder_params(root):
-    plugin = GNMDataset(root=str(root))
+    plugin = GNMDataset(root=str(root), context=2)
     assert _key(cnn(out_dim=8), plugin) != _key(cnn(out_dim=16), plugin)
     torch.manual_seed(0)
     wider = TinyCNN(channels=(4, 16), out_dim=8, frozen=True)
@@ -179,7 +179,7 @@ def test_invalidated_by_encoder_params(root):
 
 
 def test_invalidated_by_weights_digest(root):
-    plugin = GNMDataset(root=str(root))
+    plugin = GNMDataset(root=str(root), context=2)
     a, b = FakeVision("file:aaaa"), FakeVision("file:bbbb")
     b.load_state_dict(a.state_dict())  # same tensors: only the declared digest differs
     assert _key(a, plugin) != _key(b, plugin)
@@ -192,7 +192,7 @@ def test_invalidated_by_weights_digest(root):
 def test_weights_file_digest(root, tmp_path):
     from n2n.models.weights import resolve_weights
 
-    plugin = GNMDataset(root=str(root))
+    plugin = GNMDataset(root=str(root), context=2)
     enc = cnn()
     f1, f2 = tmp_path / "w1.pt", tmp_path / "w2.pt"
     torch.save(enc.state_dict(), f1)
@@ -205,19 +205,19 @@ def test_weights_file_digest(root, tmp_path):
 
 def test_invalidated_by_image_size(root):
     enc = cnn()
-    small = frozen_features(enc, GNMDataset(root=str(root), image_size=[8, 8]), "train")
-    full = frozen_features(enc, GNMDataset(root=str(root)), "train")
+    small = frozen_features(enc, GNMDataset(root=str(root), context=2, image_size=[8, 8]), "train")
+    full = frozen_features(enc, GNMDataset(root=str(root), context=2), "train")
     assert small.key != full.key and small.meta["identity"]["image_size"] == [8, 8]
 
 
 def test_split_is_part_of_the_key(root):
-    plugin = GNMDataset(root=str(root))
+    plugin = GNMDataset(root=str(root), context=2)
     train, test = frozen_features(cnn(), plugin, "train"), frozen_features(cnn(), plugin, "test")
     assert train.key != test.key and len(test) == 9 and test.split == "test"
 
 
 def test_refuses_trainable_encoders(root):
-    plugin = GNMDataset(root=str(root))
+    plugin = GNMDataset(root=str(root), context=2)
     torch.manual_seed(0)
     with pytest.raises(ValueError, match="not frozen"):
         frozen_features(TinyCNN(channels=(4, 8), out_dim=8, frozen=False), plugin, "train")

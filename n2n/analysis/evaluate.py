@@ -361,3 +361,59 @@ def format_metrics_table(metrics: Mapping[str, Any], columns: Sequence[str] = DE
         out.append("")
         out += [f"{k}: {v}" for k, v in conv.items() if k in cols]
     return "\n".join(out)
+
+
+# ----------------------------------------------------------------------------- runs
+
+@dataclass
+class LoadedRun:
+    """A Student checkpoint with its config and the dataset plugin to evaluate it on."""
+
+    label: str
+    path: Path
+    student: Any
+    cfg: dict[str, Any]
+    artifact: Any
+    dataset: Any
+
+
+def run_label(path: str | Path) -> str:
+    """A short name for a run folder, stage folder or checkpoint: run.json's name, else the folder."""
+    path = Path(path)
+    folder = path.parent if path.is_file() else path
+    for cand in (folder, folder.parent):
+        record = cand / "run.json"
+        if record.is_file():
+            try:
+                rec = json.loads(record.read_text())
+                return str(rec.get("name") or rec.get("variant") or cand.name)
+            except ValueError:
+                break
+    return folder.name or str(path)
+
+
+def dataset_for_run(cfg: Mapping[str, Any], data_dir: str | Path | None = None) -> Any:
+    """The run's own dataset plugin (rebuilt from ``cfg["data"]``), or the ``gnm`` plugin on
+    ``data_dir`` keeping the run's context, stride, normalisation and frame size."""
+    from n2n import registry
+
+    data_cfg = dict(cfg.get("data") or {})
+    if data_dir is None:
+        if "name" not in data_cfg:
+            raise UserError("the checkpoint's config has no data.name; pass --data DIR")
+        name = data_cfg.pop("name")
+        return registry.build("dataset", name, **data_cfg)
+    root = Path(data_dir).expanduser()
+    if not root.is_dir():
+        raise UserError(f"--data {data_dir}: no such folder (give a dataset folder in the GNM layout)")
+    keep = {k: data_cfg[k] for k in ("context", "stride", "normalize", "image_size", "metric_waypoint_spacing")
+            if data_cfg.get(k) is not None}
+    return registry.build("dataset", "gnm", root=str(root), **keep)
+
+
+def load_run(path: str | Path, data_dir: str | Path | None = None, label: str | None = None) -> LoadedRun:
+    """Load a run folder, stage folder or model.pt (``load_student``) and its dataset plugin."""
+    from n2n.runner.checkpoints import load_student
+
+    student, cfg, art = load_student(path)
+    return LoadedRun(label or run_label(path), Path(path), student, cfg, art, dataset_for_run(cfg, data_dir))

@@ -462,7 +462,7 @@ class GNMDataset:
     def _scan(self, split: str, names: list[str], digest: str, scenarios: dict[str, str],
               texts: dict[str, dict[int, str]]) -> tuple[list[Trajectory], list[Problem], dict[str, list[int]]]:
         """Usable trajectories, problems and frame sizes; the full (decoding) check runs once per content."""
-        key = _digest({"frames": digest, "version": INDEX_VERSION}, 20)
+        key = _digest({"frames": digest, "root": str(self.root.resolve()), "version": INDEX_VERSION}, 20)
         path = cache_subdir("index") / f"{key}.json"
         cached = read_json(path)
         if not cached or cached.get("version") != INDEX_VERSION:

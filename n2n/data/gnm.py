@@ -73,6 +73,11 @@ class Trajectory:
     def __len__(self) -> int:
         return len(self.positions)
 
+    @property
+    def folder(self) -> Path | None:
+        """The trajectory's folder (where n2n extras such as scene.json live)."""
+        return self.image_paths[0].parent if self.image_paths else None
+
 
 # ----------------------------------------------------------------------------- splits
 

@@ -50,6 +50,20 @@ class EpochPrinter(Callback):
               f"({time.time() - self.t0:.1f}s)", flush=True)
 
 
+def quiet_lightning() -> None:
+    """Keep the console to n2n's own lines: Lightning's info banners and known-benign warnings go."""
+    import logging
+    import warnings
+
+    for name in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    for pattern in (r".*module\(s\) in eval mode.*",  # frozen encoders are in eval mode on purpose
+                    r".*isinstance\(treespec, LeafSpec\).*",
+                    r".*does not have many workers.*",  # 0 workers is the right choice on small CPUs
+                    r".*The number of training batches .* is smaller than the logging interval.*"):
+        warnings.filterwarnings("ignore", message=pattern)
+
+
 def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list) -> pl.Trainer:
     stage_cfg = cfg[stage]
     limit = stage_cfg.get("limit_batches")
@@ -65,6 +79,9 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
     else:
         callbacks.append(EpochPrinter(f"{stage}-{stage_hash}"))
     trainer_args = dict(cfg["trainer"])
+    quiet_lightning()
+    if limit is not None:
+        trainer_args.update(limit_train_batches=limit, limit_val_batches=limit)
     return pl.Trainer(
         max_epochs=stage_cfg["epochs"],
         default_root_dir=str(folder),
@@ -75,8 +92,6 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
         enable_model_summary=False,
         num_sanity_val_steps=0,
         check_val_every_n_epoch=stage_cfg["val_every"],
-        limit_train_batches=limit if limit is not None else 1.0,
-        limit_val_batches=limit if limit is not None else 1.0,
         log_every_n_steps=1,
         **trainer_args,
     )

@@ -1,0 +1,106 @@
+"""Run an episode and record it at 2 Hz: robot poses, people, the expert's mode, frames."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from n2n.data.sim.camera import CameraModel
+from n2n.data.sim.expert import ExpertDecision, expert_decision
+from n2n.data.sim.world import FPS, STEPS_PER_FRAME, Episode
+
+Policy = Callable[[Episode], "tuple[float, float] | ExpertDecision"]
+
+
+@dataclass
+class EpisodeRecord:
+    """An episode sampled at the frame rate (T frames, P people), world frame."""
+
+    scenario: str
+    seed: int
+    place: str
+    corridor_width: float | None
+    walls: np.ndarray            # (K, 4)
+    goal: np.ndarray             # (2,)
+    route: np.ndarray            # (N, 2)
+    bottlenecks: list[dict[str, Any]]
+    position: np.ndarray         # (T, 2)
+    yaw: np.ndarray              # (T,)
+    v: np.ndarray                # (T,) last command before the frame
+    w: np.ndarray                # (T,)
+    ped_pos: np.ndarray          # (T, P, 2), NaN while absent
+    ped_vel: np.ndarray          # (T, P, 2), NaN while absent
+    radius: np.ndarray           # (P,)
+    height: np.ndarray           # (P,)
+    intention: list[str]         # (P,)
+    group: np.ndarray            # (P,) int
+    mode: list[str]              # (T,) the expert's mode at the frame ("" for other policies)
+    leader: np.ndarray           # (T,) int, the person followed, -1 = none
+    reached_goal: bool
+    min_clearance: float
+    forced_yields: int
+    duration: float              # s simulated
+    fps: float = FPS
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.yaw)
+
+    @property
+    def poses(self) -> np.ndarray:
+        return np.concatenate([self.position, self.yaw[:, None]], axis=1)
+
+
+def record_episode(ep: Episode, camera: CameraModel | None = None, policy: Policy | None = None,
+                   *, max_time: float | None = None, min_frames: int = 11
+                   ) -> tuple[EpisodeRecord, list[np.ndarray]]:
+    """Drive `ep` with `policy` (default: the expert) until it is done (or max_time seconds),
+    recording every STEPS_PER_FRAME steps. Returns the record and the rendered frames (empty
+    without a camera). At least `min_frames` frames are recorded: after the goal the robot
+    holds still."""
+    policy = policy or expert_decision
+    poses, cmds, ppos, pvel, modes, leaders, frames = [], [], [], [], [], [], []
+    while True:
+        if ep.done:
+            v, w, mode, leader = 0.0, 0.0, "arrived" if ep.reached_goal else "timeout", -1
+        else:
+            out = policy(ep)
+            if isinstance(out, ExpertDecision):
+                v, w = out.v, out.w
+                mode, leader = out.mode, (-1 if out.leader is None else out.leader)
+            else:
+                (v, w), mode, leader = out, "", -1
+        if ep.steps % STEPS_PER_FRAME == 0:
+            c = ep.crowd
+            act = c.active[:, None]
+            poses.append(ep.robot.pose)
+            cmds.append((ep.robot.v, ep.robot.w))
+            ppos.append(np.where(act, c.pos, np.nan))
+            pvel.append(np.where(act, c.vel, np.nan))
+            modes.append(mode)
+            leaders.append(leader)
+            if camera is not None:
+                frames.append(ep.render(camera))
+            over = ep.done or (max_time is not None and ep.time >= max_time - 1e-9)
+            if over and len(poses) >= min_frames:
+                break
+        ep.step(v, w)
+    s = ep.scene
+    poses_a = np.array(poses)
+    rec = EpisodeRecord(
+        scenario=s.scenario, seed=s.seed, place=s.place, corridor_width=s.corridor_width,
+        walls=s.walls.copy(), goal=s.goal.copy(), route=s.route.copy(),
+        bottlenecks=[{"center": b.center.tolist(), "axis": b.axis.tolist(),
+                      "half_length": b.half_length, "half_width": b.half_width}
+                     for b in s.bottlenecks],
+        position=poses_a[:, :2].copy(), yaw=poses_a[:, 2].copy(),
+        v=np.array([c[0] for c in cmds]), w=np.array([c[1] for c in cmds]),
+        ped_pos=np.array(ppos).reshape(len(poses), -1, 2),
+        ped_vel=np.array(pvel).reshape(len(poses), -1, 2),
+        radius=ep.crowd.radius.copy(), height=ep.appearance.height.copy(),
+        intention=list(ep.crowd.intention), group=ep.crowd.group.copy(), mode=modes,
+        leader=np.array(leaders, int), reached_goal=ep.reached_goal,
+        min_clearance=float(ep.min_clearance_seen), forced_yields=ep.forced_yields,
+        duration=float(ep.time))
+    return rec, frames

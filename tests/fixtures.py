@@ -1,0 +1,61 @@
+"""Tiny GNM-format datasets written by the tests themselves (no generator, no download)."""
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+SCENARIOS = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
+
+
+def make_gnm(root: Path, n_train: int = 4, n_test: int = 2, T: int = 16, size=(24, 32), seed: int = 0) -> Path:
+    """Curving trajectories whose frames encode the turn rate, so a model can learn something."""
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    names = {"train": [], "test": []}
+    scenarios, narrations = {}, []
+    for i in range(n_train + n_test):
+        split = "train" if i < n_train else "test"
+        name = f"{SCENARIOS[i % 5]}_{i:04d}"
+        names[split].append(name)
+        scenarios[name] = SCENARIOS[i % 5]
+        turn = rng.uniform(-0.3, 0.3)
+        yaw = np.cumsum(np.full(T, turn)) + rng.uniform(-np.pi, np.pi)
+        pos = np.cumsum(0.5 * np.stack([np.cos(yaw), np.sin(yaw)], 1), axis=0)
+        (root / name).mkdir(exist_ok=True)
+        for t in range(T):
+            img = np.full((*size, 3), 90, np.uint8)
+            col = int((turn + 0.3) / 0.6 * (size[1] - 4))
+            img[:, col:col + 4] = (220, 40, 40)
+            img[t % size[0], :, 1] = 200
+            Image.fromarray(img).save(root / name / f"{t}.jpg", quality=95)
+            narrations.append({"traj": name, "frame": t, "text": f"the path bends {'left' if turn > 0 else 'right'}"})
+        with open(root / name / "traj_data.pkl", "wb") as fh:
+            pickle.dump({"position": pos.astype(np.float64), "yaw": yaw.astype(np.float64)}, fh, protocol=4)
+    for split, lst in names.items():
+        (root / "data_splits" / split).mkdir(parents=True, exist_ok=True)
+        (root / "data_splits" / split / "traj_names.txt").write_text("\n".join(lst) + "\n")
+    (root / "scenarios.json").write_text(json.dumps(scenarios))
+    (root / "narrations.jsonl").write_text("\n".join(json.dumps(r) for r in narrations) + "\n")
+    (root / "dataset.yaml").write_text("fps: 2\nmetric_waypoint_spacing: 0.5\n")
+    return root
+
+
+TINY_OVERRIDES = [
+    "model.d_model=32",
+    "model.vision.channels=[8,16]", "model.vision.out_dim=16",
+    "model.student_vision.channels=[8,16]", "model.student_vision.out_dim=16",
+    "model.text.out_dim=16", "model.text.buckets=256",
+    "model.transformer.layers=1", "model.transformer.heads=4",
+    "model.projector=[32,32]", "model.decoder.hidden=[32]",
+    "teacher.epochs=2", "pretrain.epochs=2", "finetune.epochs=2",
+    "teacher.batch_size=16", "pretrain.batch_size=16", "finetune.batch_size=16", "eval.batch_size=32",
+    "eval.metrics=[ade,fde,aoe]",
+]
+
+
+def tiny_overrides(root: Path) -> list[str]:
+    return ["data.name=gnm", f"data.root={root}", "data.image_size=null", *TINY_OVERRIDES]

@@ -1,0 +1,147 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from n2n.cli import main
+from n2n.config import load_experiment
+from n2n.errors import UserError
+
+ROOT = Path(__file__).resolve().parent.parent
+QUICK = ROOT / "experiments" / "quickstart.yaml"
+
+
+def write(path: Path, data) -> Path:
+    path.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    return path
+
+
+def run_cli(args, capsys):
+    code = main(args)
+    return code, capsys.readouterr()
+
+
+def test_quickstart_resolves_with_card_defaults():
+    exp = load_experiment(QUICK)
+    assert exp.cfg["model"]["fusion"] == {"name": "early", "hidden_mult": 2}
+    assert exp.cfg["model"]["vision"]["name"] == "tiny_cnn"
+    assert exp.cfg["loss"] == {"name": "mse"}
+
+
+def test_extends_overrides_and_null_slot(tmp_path):
+    child = write(tmp_path / "child.yaml", {"extends": str(QUICK), "model": {"text": None}})
+    exp = load_experiment(child, ["model.fusion.name=grouped", "teacher.epochs=3"])
+    assert exp.cfg["model"]["text"] is None
+    assert exp.cfg["model"]["fusion"] == {"name": "grouped"}  # early's hidden_mult does not leak in
+    assert exp.cfg["teacher"]["epochs"] == 3
+
+
+def test_relative_extends(tmp_path):
+    (tmp_path / "sub").mkdir()
+    write(tmp_path / "base.yaml", {"extends": str(QUICK), "seed": 7})
+    child = write(tmp_path / "sub" / "child.yaml", {"extends": "../base.yaml"})
+    assert load_experiment(child).cfg["seed"] == 7
+
+
+def test_hash_is_stable_under_key_order_and_location(tmp_path):
+    data = yaml.safe_load(QUICK.read_text())
+    reordered = dict(reversed(list(data.items())))
+    reordered["model"] = dict(reversed(list(data["model"].items())))
+    (tmp_path / "elsewhere").mkdir()
+    a = load_experiment(write(tmp_path / "a.yaml", data))
+    b = load_experiment(write(tmp_path / "elsewhere" / "b.yaml", reordered))
+    assert a.hash == b.hash
+    assert load_experiment(write(tmp_path / "c.yaml", data), ["seed=1"]).hash != a.hash
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["model.fusion.name=eraly"], "model.fusion.name: unknown fusion 'eraly'; did you mean 'early'? valid: early, grouped, interleaved"),
+    (["model.fuson.name=early"], "model.fuson: unknown key; did you mean 'model.fusion'?"),
+    (["teacher.epochs=abc"], "teacher.epochs: expected int, got str 'abc'"),
+    (["model.vision.name=clip"], "model.vision.name: unknown vision encoder 'clip'"),
+    (["model.fusion.hidden_multt=3"], "model.fusion.hidden_multt: unknown parameter of fusion 'early'; did you mean 'model.fusion.hidden_mult'?"),
+    (["model.student_vision.channels=[a, b]"], "model.student_vision.channels: expected list of int"),
+    (["loss=null"], "loss: missing required value"),
+    (["data.name=null"], "data.name: missing required value"),
+    (["trainer.devicess=2"], "trainer.devicess: unknown Trainer argument; did you mean 'trainer.devices'?"),
+    (["stages=[teacher, pretrian]"], "unknown stage 'pretrian'; did you mean 'pretrain'?"),
+    (["logger.wandbb={}"], "logger.wandbb: unknown logger; did you mean 'wandb'?"),
+    (["nonsense"], "expected key.path=value"),
+])
+def test_config_errors_exit_2_with_one_line(overrides, message, capsys):
+    code, out = run_cli(["config", "show", str(QUICK), *overrides], capsys)
+    assert code == 2
+    err = out.err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert message in err
+
+
+def test_missing_required_plugin_param(tmp_path, capsys):
+    exp = write(tmp_path / "e.yaml", {"extends": str(QUICK), "data": {"name": "gnm"}})
+    code, out = run_cli(["config", "show", str(exp)], capsys)
+    assert code == 2 and "data.root: missing required value" in out.err
+
+
+def test_extends_cycle_and_missing_file(tmp_path, capsys):
+    write(tmp_path / "a.yaml", {"extends": "b.yaml"})
+    write(tmp_path / "b.yaml", {"extends": "a.yaml"})
+    code, out = run_cli(["config", "show", str(tmp_path / "a.yaml")], capsys)
+    assert code == 2 and "extends: cycle a.yaml -> b.yaml -> a.yaml" in out.err
+    write(tmp_path / "c.yaml", {"extends": "nowhere.yaml"})
+    code, out = run_cli(["config", "show", str(tmp_path / "c.yaml")], capsys)
+    assert code == 2 and "nowhere.yaml' not found" in out.err
+    code, out = run_cli(["config", "show", str(tmp_path / "absent.yaml")], capsys)
+    assert code == 2 and "not found" in out.err
+
+
+def test_yaml_is_data_not_code(tmp_path, capsys):
+    evil = write(tmp_path / "evil.yaml", "name: !!python/object/apply:os.system ['touch pwned']\n")
+    code, out = run_cli(["config", "show", str(evil)], capsys)
+    assert code == 2 and "invalid YAML" in out.err
+    assert not (Path.cwd() / "pwned").exists()
+
+
+def test_config_show_prints_resolved_yaml(capsys):
+    code, out = run_cli(["config", "show", str(QUICK), "model.text=null"], capsys)
+    assert code == 0
+    body = yaml.safe_load(out.out)
+    assert body["model"]["text"] is None and body["model"]["fusion"]["name"] == "early"
+
+
+def test_registry_list_json(capsys):
+    import json
+
+    code, out = run_cli(["registry", "list", "--json"], capsys)
+    table = json.loads(out.out)
+    assert code == 0 and "early" in table["fusion"] and "barlow_twins" in table["loss"]
+    code, out = run_cli(["registry", "list", "--kind", "fusin"], capsys)
+    assert code == 2 and "did you mean 'fusion'" in out.err
+
+
+def test_summary_json(capsys):
+    import json
+
+    code, out = run_cli(["summary", str(QUICK), "--json"], capsys)
+    counts = json.loads(out.out)
+    assert code == 0 and set(counts) == {"teacher", "student"}
+    assert counts["teacher"]["trainable"] < counts["teacher"]["total"]  # the frozen encoder
+
+
+def test_every_subcommand_has_help():
+    from n2n.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, p in sub.choices.items():
+        assert p.format_help(), name
+    out = subprocess.run([sys.executable, "-m", "n2n.cli", "run", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "--force" in out.stdout
+
+
+def test_cli_usage_error_is_one_line(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["run"])
+    assert exc.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
