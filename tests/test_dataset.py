@@ -420,17 +420,31 @@ def test_info(tmp_path):
     assert info.splits == ("test", "train") and info.scenarios == ("crowd", "unlabeled") and info.horizon == 5
 
 
-def test_synthetic_plugin_generates_into_the_cache_dir(tmp_path):
-    pytest.importorskip("n2n.data.synth", reason="the generator is not part of this build yet")
-    plugin = registry.build("dataset", "synthetic", episodes_per_scenario=1, image_size=[16, 16], context=2)
+def test_synthetic_plugin_generates_into_the_cache_dir(tmp_path, monkeypatch):
+    synth = pytest.importorskip("n2n.data.synth", reason="the generator is not part of this build yet")
+    calls = []
+    real = synth.synthesize
+
+    def short(**kw):  # the plugin's call, with episodes capped so the test stays fast
+        calls.append(kw)
+        return real(**kw, max_seconds=2.0)
+
+    monkeypatch.setattr(synth, "synthesize", short)
+    plugin = registry.build("dataset", "synthetic", episodes_per_scenario=1, image_size=[16, 16], context=2, workers=1)
     assert plugin.target().parent == tmp_path / "cache" / "datasets"
     assert plugin.target().name.startswith("synthetic-")
     ds = plugin.split("train")
     assert plugin.root == plugin.target() and (plugin.root / "dataset.yaml").is_file()
     s = ds[0]
     assert s["past_frames"].shape[-2:] == (16, 16)
+    assert len(calls) == 1 and calls[0]["out"] == plugin.target() and calls[0]["image_size"] == (16, 16)
+    again = registry.build("dataset", "synthetic", episodes_per_scenario=1, image_size=[16, 16], context=2)
+    assert again.split("train")[0]["traj"] == s["traj"] and len(calls) == 1  # generated once
     other = registry.build("dataset", "synthetic", episodes_per_scenario=2, image_size=[16, 16])
     assert other.target() != plugin.target()
+    with pytest.raises(UserError, match="generated with episodes_per_scenario=1"):
+        registry.build("dataset", "synthetic", episodes_per_scenario=2, image_size=[16, 16],
+                       root=str(plugin.root)).split("train")
 
 
 # ----------------------------------------------------------------------------- DataModule

@@ -322,17 +322,19 @@ def evaluate(student: Any, cfg: Mapping[str, Any], dataset: Any, split: str = "t
              metrics: Sequence[str] = DEFAULT_METRICS, batch_size: int = 64, device: str = "cpu",
              save_predictions: str | Path | None = None, *,
              metric_params: Mapping[str, Mapping[str, Any]] | None = None,
-             metrics_path: str | Path | None = None, num_workers: int = 0) -> dict[str, Any]:
+             metrics_path: str | Path | None = None, num_workers: int = 0,
+             info: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Evaluate ``student`` on ``dataset.split(split)``; returns the metrics.json dict.
 
     ``metric_params``: per-metric overrides, e.g. ``{"aoe": {"min_gt_norm": 0.38}, "collision":
     {"radius": 0.4}}``. ``metrics_path`` writes metrics.json there (atomically);
-    ``save_predictions`` writes the predictions .npz. The Student is returned to its device and
-    mode afterwards.
+    ``save_predictions`` writes the predictions .npz; ``info`` adds entries to the ``_info`` record
+    (e.g. the checkpoint). The Student is returned to its device and mode afterwards.
     """
     names = list(metrics)
     build_metrics(names, metric_params)  # bad names or params fail before the model runs
     data = collect_predictions(student, dataset, cfg, split, batch_size, device, num_workers)
+    data.info.update(dict(info or {}))
     data.info.update({"metrics": names, "metric_params": {k: dict(v) for k, v in (metric_params or {}).items()}})
     result = compute_metrics(data)
     if save_predictions is not None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import logging
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -117,11 +117,14 @@ def _encode_batches(encoder: nn.Module, ds: Any, modality: str, batch_size: int,
 
 
 def frozen_features(encoder: nn.Module, dataset_plugin: Any, split: str, modality: str | None = None,
-                    batch_size: int = 64, dtype: str = "float16") -> FeatureTable:
+                    batch_size: int = 64, dtype: str = "float16",
+                    device: str | torch.device | None = None) -> FeatureTable:
     """Features of a frozen ``encoder`` over every frame of ``split``, from the cache or computed.
 
     Vision encoders see each frame as ``(B, 1, 3, H, W)``; text encoders each frame's narration
-    (None where there is none). Raises ValueError for an encoder that is not frozen.
+    (None where there is none). ``device`` (default: CUDA when available, else the encoder's)
+    is where a computation runs; the encoder is moved back afterwards (a DataModule's setup runs
+    before Lightning moves the model). Raises ValueError for an encoder that is not frozen.
     """
     modality = modality or getattr(encoder, "modality", None)
     if modality not in MODALITIES:
@@ -140,7 +143,8 @@ def frozen_features(encoder: nn.Module, dataset_plugin: Any, split: str, modalit
         with file_lock(folder / f"{key}.lock"):
             table = _load(npy, sidecar, key, split, modality)  # built by another process meanwhile?
             if table is None:
-                table = _compute(encoder, dataset_plugin, split, modality, batch_size, dtype, ident, key, npy, sidecar)
+                table = _compute(encoder, dataset_plugin, split, modality, batch_size, dtype, ident, key, npy,
+                                 sidecar, device)
     return table
 
 
@@ -158,13 +162,17 @@ def _load(npy: Path, sidecar: Path, key: str, split: str, modality: str) -> Feat
 
 
 def _compute(encoder: nn.Module, plugin: Any, split: str, modality: str, batch_size: int, dtype: str,
-             ident: dict[str, Any], key: str, npy: Path, sidecar: Path) -> FeatureTable:
+             ident: dict[str, Any], key: str, npy: Path, sidecar: Path,
+             device: str | torch.device | None) -> FeatureTable:
     ds = plugin.split(split, load_frames="none")
-    device = _device(encoder)
+    home = _device(encoder)
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else home
+    device = torch.device(device)
     log.info("computing %s features of split '%s' (%d frames) with %s", modality, split, ds.num_frames,
              type(encoder).__name__)
     was_training = encoder.training
-    encoder.eval()
+    encoder.eval().to(device)
     try:
         with torch.inference_mode(), atomic_file(npy, suffix=".npy") as tmp:
             out: np.ndarray | None = None
@@ -182,17 +190,18 @@ def _compute(encoder: nn.Module, plugin: Any, split: str, modality: str, batch_s
             shape = list(out.shape)
             del out  # close the memmap before the file is moved into place
     finally:
-        encoder.train(was_training)
+        encoder.to(home).train(was_training)
     meta = {"key": key, "shape": shape, "dtype": dtype, "identity": ident, "split": split, "modality": modality}
     write_json_atomic(sidecar, meta)  # written last: a sidecar means the table is complete
     return FeatureTable(npy, key, split, modality, meta)
 
 
 def feature_provider(encoder: nn.Module, dataset_plugin: Any, modality: str | None = None,
-                     batch_size: int = 64, dtype: str = "float16"):
+                     batch_size: int = 64, dtype: str = "float16",
+                     device: str | torch.device | None = None) -> Callable[[str], FeatureTable]:
     """``split -> FeatureTable``, for ``N2NDataModule(features={...})``."""
     def provide(split: str) -> FeatureTable:
-        return frozen_features(encoder, dataset_plugin, split, modality, batch_size, dtype)
+        return frozen_features(encoder, dataset_plugin, split, modality, batch_size, dtype, device)
 
     return provide
 

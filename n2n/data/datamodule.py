@@ -5,6 +5,7 @@ import os
 from typing import Any, Callable, Iterator, Mapping, Union
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
@@ -27,7 +28,9 @@ def collate_samples(batch: list[dict[str, Any]]) -> dict[str, Any]:
         values = [sample[key] for sample in batch]
         first = values[0]
         if isinstance(first, torch.Tensor):
-            out[key] = torch.stack(values)
+            # numpy's single-threaded copy: torch.stack's OpenMP threads stall on a busy CPU
+            out[key] = torch.from_numpy(np.stack([v.numpy() for v in values])) if first.device.type == "cpu" \
+                and not first.requires_grad else torch.stack(values)
         elif isinstance(first, int) and not isinstance(first, bool):
             out[key] = torch.tensor(values, dtype=torch.int64)
         else:

@@ -240,8 +240,8 @@ def _scene_sentence(rec: EpisodeRecord, t: int, n_people: int, say: _Say) -> tup
     count = "nobody" if n_people == 0 else "one person" if n_people == 1 else f"{_num(n_people)} people"
     walls = rec.corridor_width is not None
     where = rec.place
-    lead = say.pick([f"The robot is in {where}", f"This is {where}", f"The scene is {where}",
-                     f"The robot moves through {where}"])
+    lead = say.pick([f"The robot is navigating {where}", f"This is {where}", f"The scene is {where}",
+                     f"The view shows {where}"])
     extra = ""
     if rec.bottlenecks:
         gap = 2 * rec.bottlenecks[0]["half_width"]
@@ -292,7 +292,7 @@ def _trajectory(rec: EpisodeRecord, t: int, units: list[_Unit], parts: list[dict
     lat = float(fut[-1, 1])
     if v_fut < 0.15:
         speed = "stops"
-    elif v_fut < 0.6 * v_now - 0.1:
+    elif v_fut < 0.75 * v_now - 0.05:
         speed = "slows down"
     elif v_fut > 1.3 * v_now + 0.1:
         speed = "speeds up"

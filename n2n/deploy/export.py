@@ -161,18 +161,28 @@ def _export_onnx(graphs: dict[str, nn.Module], inputs: dict[str, tuple[Tensor, .
     names = {"encoder": (["image"], ["feature"]), "head": (["feats", "goal", "goal_present"], ["waypoints"])}
     for name in ("encoder", "head"):
         ins, outs = names[name]
-        try:
-            torch.onnx.export(graphs[name], inputs[name], str(paths[name]), input_names=ins, output_names=outs,
-                              dynamo=True, external_data=False, verbose=False)
-        except Exception as exc:   # the exporter's own errors are long; keep the first line
-            raise UserError(f"ONNX export of the {name} graph failed: {type(exc).__name__}: "
-                            f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''}") from None
+        # the TorchScript-based exporter first: these graphs need nothing newer and it takes ~1 s
+        # where the torch.export-based one takes ~10 s on 2 cores; the latter is the fallback
+        errors = []
+        for dynamo in (False, True):
+            try:
+                kwargs = {"external_data": False} if dynamo else {"opset_version": 17}
+                torch.onnx.export(graphs[name], inputs[name], str(paths[name]), input_names=ins,
+                                  output_names=outs, dynamo=dynamo, verbose=False, **kwargs)
+                break
+            except Exception as exc:   # the exporters' own errors are long; keep the first line
+                text = str(exc).strip()
+                errors.append(f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}")
+        else:
+            raise UserError(f"ONNX export of the {name} graph failed: {'; '.join(errors)}")
 
 
 def load_exported(paths: dict[str, Path], fmt: str) -> dict[str, Any]:
     """Callables name -> f(*tensors) -> numpy, for the exported encoder and head."""
     if fmt == "torchscript":
-        mods = {k: torch.jit.load(str(paths[k])).eval() for k in ("encoder", "head")}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)   # torch.jit's deprecation notice
+            mods = {k: torch.jit.load(str(paths[k])).eval() for k in ("encoder", "head")}
 
         def ts(mod):
             def run(*args: Tensor) -> np.ndarray:

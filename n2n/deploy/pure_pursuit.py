@@ -54,9 +54,11 @@ class PurePursuit:
         return float(np.linalg.norm(pts[k + 1] - pts[k]) / p.waypoint_dt)
 
     def target(self, waypoints: np.ndarray, lookahead: float, origin: np.ndarray | None = None) -> np.ndarray:
-        """The first point past the robot's projection on the path at distance >= lookahead; the
-        path's end when the whole path lies inside the circle."""
-        pts = _path(waypoints, origin)
+        """Where the path leaves the lookahead circle, past the robot's projection on it; the path's
+        end when the whole path lies inside the circle. The sparse waypoints (0.5 s apart) are
+        joined by a Catmull-Rom spline first: on straight chords the target of a curved path would
+        sit off the curve and bias the curvature."""
+        pts = _smooth(_path(waypoints, origin))
         seg0 = _closest_segment(pts)
         for i in range(seg0, len(pts) - 1):
             a, b = pts[i], pts[i + 1]
@@ -105,6 +107,20 @@ def _path(waypoints: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray
     wps = np.asarray(waypoints, dtype=float).reshape(-1, 2)
     start = np.zeros((1, 2)) if origin is None else np.asarray(origin, dtype=float).reshape(1, 2)
     return np.concatenate([start, wps], axis=0)
+
+
+def _smooth(pts: np.ndarray, k: int = 8) -> np.ndarray:
+    """A uniform Catmull-Rom spline through the points, k samples per segment (the end segments'
+    outer neighbours are reflections, so the first and last segments stay straight)."""
+    if len(pts) < 3:
+        return pts
+    ext = np.concatenate([2 * pts[:1] - pts[1:2], pts, 2 * pts[-1:] - pts[-2:-1]])
+    t = np.linspace(0.0, 1.0, k, endpoint=False)[:, None]
+    basis = 0.5 * np.concatenate([-t ** 3 + 2 * t ** 2 - t, 3 * t ** 3 - 5 * t ** 2 + 2,
+                                  -3 * t ** 3 + 4 * t ** 2 + t, t ** 3 - t ** 2], axis=1)   # (k, 4)
+    quads = np.stack([ext[i:i + 4] for i in range(len(pts) - 1)])                       # (S, 4, 2)
+    dense = np.einsum("kj,sjd->skd", basis, quads).reshape(-1, 2)
+    return np.concatenate([dense, pts[-1:]])
 
 
 def _closest_segment(pts: np.ndarray) -> int:

@@ -8,7 +8,7 @@ from typing import Any
 
 import lightning.pytorch as pl
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
-from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.callbacks import Callback
 
 from n2n import __version__
 from n2n.io import atomic_torch_save
@@ -32,6 +32,19 @@ class StampCheckpoint(Callback):
 
     def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict[str, Any]) -> None:
         checkpoint["n2n"] = self.meta
+
+
+class LastCheckpoint(Callback):
+    """``checkpoints/last.ckpt`` after every training epoch, for resuming after a crash or a kill.
+
+    (Lightning's ModelCheckpoint writes ``last`` only alongside a top-k checkpoint; one file is enough.)
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        trainer.save_checkpoint(self.path)
 
 
 class EpochPrinter(Callback):
@@ -68,7 +81,7 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
     stage_cfg = cfg[stage]
     limit = stage_cfg.get("limit_batches")
     callbacks: list[Callback] = [
-        ModelCheckpoint(dirpath=folder / "checkpoints", save_last=True, save_top_k=0, every_n_epochs=1),
+        LastCheckpoint(folder / "checkpoints" / LAST),
         StampCheckpoint(stage, stage_hash, cfg),
     ]
     interactive = sys.stdout.isatty()
@@ -90,6 +103,7 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
         plugins=[AtomicCheckpointIO()],
         enable_progress_bar=interactive,
         enable_model_summary=False,
+        enable_checkpointing=False,  # LastCheckpoint above does it
         num_sanity_val_steps=0,
         check_val_every_n_epoch=stage_cfg["val_every"],
         log_every_n_steps=1,

@@ -116,6 +116,8 @@ class Crowd:
         walking = (dist[:, 0] > 1e-6) & np.isnan(self.dwell_left)
         self.vel[walking] = d[walking] / dist[walking] * self.speed[walking, None]
         self.robot_push = np.zeros(n)   # |robot force| felt at the last step
+        g, counts = np.unique(self.group[self.group >= 0], return_counts=True)
+        self._groups = [int(x) for x in g[counts >= 2]]
 
     # ------------------------------------------------------------------ views
     @property
@@ -131,12 +133,12 @@ class Crowd:
         n = len(self.speed)
         target = self.routes[np.arange(n), self.wp]
         d = target - self.pos
-        dist = np.linalg.norm(d, axis=1)
+        dist = np.hypot(d[:, 0], d[:, 1])
         unit = d / np.maximum(dist, 1e-9)[:, None]
         last = self.wp == self.route_len - 1
         # slow down when arriving where one will stop (dwell point or final stand)
         stops_here = (self.dwell[np.arange(n), self.wp] > 0) | (last & ~self.exit_at_end)
-        scale = np.where(stops_here, np.clip(dist / 1.0, 0.0, 1.0), 1.0)
+        scale = np.where(stops_here, np.minimum(dist, 1.0), 1.0)
         v = unit * (self.speed * scale)[:, None]
         v[~np.isnan(self.dwell_left)] = 0.0
         # a dwelling person pushed away returns to the spot
@@ -153,7 +155,7 @@ class Crowd:
         self.dwell_left[done] = np.nan
         self.wp[done] = np.minimum(self.wp[done] + 1, self.route_len[done] - 1)
         target = self.routes[idx, self.wp]
-        dist = np.linalg.norm(target - self.pos, axis=1)
+        dist = np.hypot(target[:, 0] - self.pos[:, 0], target[:, 1] - self.pos[:, 1])
         has_dwell = self.dwell[idx, self.wp] > 0
         reach = np.where(has_dwell, 0.3, 0.6)
         arrived = ~dwelling & ~done & (dist < reach) & self.active
@@ -175,31 +177,34 @@ class Crowd:
         act = self.active
         v_des = self._desired_velocity()
         force = (v_des - self.vel) / p.tau
-        heading = np.where(np.linalg.norm(self.vel, axis=1, keepdims=True) > 0.1, self.vel, v_des)
-        heading = heading / np.maximum(np.linalg.norm(heading, axis=1, keepdims=True), 1e-9)
+        moving = np.hypot(self.vel[:, 0], self.vel[:, 1])[:, None] > 0.1
+        heading = np.where(moving, self.vel, v_des)
+        heading = heading / np.maximum(np.hypot(heading[:, 0], heading[:, 1]), 1e-9)[:, None]
 
         # person-person repulsion, anisotropic (what is ahead matters more)
-        diff = self.pos[:, None, :] - self.pos[None, :, :]           # i minus j
-        dist = np.linalg.norm(diff, axis=-1)
+        dx = self.pos[:, None, 0] - self.pos[None, :, 0]               # i minus j
+        dy = self.pos[:, None, 1] - self.pos[None, :, 1]
+        dist = np.hypot(dx, dy)
         np.fill_diagonal(dist, np.inf)
-        nij = diff / np.maximum(dist, 1e-9)[..., None]
+        nx, ny = dx / np.maximum(dist, 1e-9), dy / np.maximum(dist, 1e-9)
         same_group = (self.group[:, None] == self.group[None, :]) & (self.group[:, None] >= 0)
         strength = np.where(same_group, p.a_group, p.a_ped)
         rsum = self.radius[:, None] + self.radius[None, :]
         mag = strength * np.exp((rsum - dist) / p.b_ped)
-        cos_phi = -(nij * heading[:, None, :]).sum(-1)
+        cos_phi = -(nx * heading[:, None, 0] + ny * heading[:, None, 1])
         w = p.anisotropy + (1.0 - p.anisotropy) * (1.0 + cos_phi) / 2.0
-        pair = act[:, None] & act[None, :]
-        force += ((mag * w * pair)[..., None] * nij).sum(axis=1)
+        f = mag * w * (act[:, None] & act[None, :])
+        force[:, 0] += (f * nx).sum(axis=1)
+        force[:, 1] += (f * ny).sum(axis=1)
 
         # group cohesion: pulled back towards the group centre when drifting apart
-        for g in np.unique(self.group[(self.group >= 0) & act]):
+        for g in self._groups:
             m = (self.group == g) & act
             if m.sum() < 2:
                 continue
             centre = self.pos[m].mean(axis=0)
             d = centre - self.pos[m]
-            dn = np.linalg.norm(d, axis=1, keepdims=True)
+            dn = np.hypot(d[:, 0], d[:, 1])[:, None]
             comfy = 0.45 + 0.2 * m.sum()
             force[m] += p.cohesion * d / np.maximum(dn, 1e-9) * np.maximum(dn - comfy, 0.0)
 
@@ -212,7 +217,7 @@ class Crowd:
 
         # the robot: people step out of its way, and keep right when it comes head-on
         rd_vec = self.pos - robot_pos
-        rd = np.linalg.norm(rd_vec, axis=1)
+        rd = np.hypot(rd_vec[:, 0], rd_vec[:, 1])
         rn = rd_vec / np.maximum(rd, 1e-9)[:, None]
         rmag = p.a_robot * np.exp((self.radius + robot_radius - rd) / p.b_robot)
         cos_r = -(rn * heading).sum(-1)
@@ -221,25 +226,26 @@ class Crowd:
         # anticipation: people steer away from where the robot will be closest to them
         rel_v = self.vel - robot_vel
         rv2 = (rel_v * rel_v).sum(-1)
-        t_ca = np.clip(-(rd_vec * rel_v).sum(-1) / np.maximum(rv2, 1e-9), 0.0, p.anticipation)
+        t_ca = np.minimum(np.maximum(-(rd_vec * rel_v).sum(-1) / np.maximum(rv2, 1e-9), 0.0),
+                          p.anticipation)
         ca = rd_vec + rel_v * t_ca[:, None]
-        d_ca = np.linalg.norm(ca, axis=1)
+        d_ca = np.hypot(ca[:, 0], ca[:, 1])
         ca_n = np.where(d_ca[:, None] > 1e-6, ca / np.maximum(d_ca, 1e-9)[:, None],
                         np.stack([-heading[:, 1], heading[:, 0]], axis=1))
         amag = p.a_anticipate * np.exp((self.radius + robot_radius - d_ca) / p.b_anticipate)
         f_robot += (amag / (1.0 + t_ca))[:, None] * ca_n * (t_ca > 0)[:, None]
-        rspeed = np.linalg.norm(robot_vel)
+        rspeed = float(np.hypot(robot_vel[0], robot_vel[1]))
         if rspeed > 0.2:
             r_head = robot_vel / rspeed
             head_on = ((heading @ r_head) < -0.7) & (cos_r > 0.8) & (rd < 6.0)
             right = np.stack([heading[:, 1], -heading[:, 0]], axis=1)
             f_robot += (p.keep_right * head_on)[:, None] * right
         force += f_robot
-        self.robot_push = np.where(act, np.linalg.norm(f_robot, axis=1), 0.0)
+        self.robot_push = np.where(act, np.hypot(f_robot[:, 0], f_robot[:, 1]), 0.0)
 
         vel = self.vel + force * dt
         vmax = np.maximum(self.speed * p.speed_factor, p.min_dodge_speed)
-        sp = np.linalg.norm(vel, axis=1)
+        sp = np.hypot(vel[:, 0], vel[:, 1])
         vel *= (np.minimum(sp, vmax) / np.maximum(sp, 1e-9))[:, None]
         vel[~act] = 0.0
         pos = self.pos + vel * dt

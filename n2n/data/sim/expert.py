@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from n2n.data.sim.geometry import point_on_polyline, point_segment_distance, to_robot_frame
+from n2n.data.sim.geometry import (point_on_polyline, point_segment_distance, point_segment_gap,
+                                   to_robot_frame)
 from n2n.data.sim.world import DT, V_MAX, W_MAX, Episode
 
 _V_SET = np.array([0.0, 0.15, 0.3, 0.5, 0.7, 0.9, 1.1, 1.3, 1.6])
@@ -62,8 +63,8 @@ def _rollout(x: float, y: float, yaw: float, v0: float, w0: float, vc: np.ndarra
     n = int(round(p.horizon / p.dt))
     t = (np.arange(n) + 1) * p.dt
     dv = vc[:, None] - v0
-    v = v0 + np.clip(dv, -p.decel * t, p.accel * t)
-    w = w0 + np.clip(wc[:, None] - w0, -p.w_accel * t, p.w_accel * t)
+    v = v0 + np.minimum(np.maximum(dv, -p.decel * t), p.accel * t)
+    w = w0 + np.minimum(np.maximum(wc[:, None] - w0, -p.w_accel * t), p.w_accel * t)
     yaw_t = yaw + np.cumsum(w * p.dt, axis=1)
     mid = yaw_t - 0.5 * w * p.dt
     px = x + np.cumsum(v * np.cos(mid) * p.dt, axis=1)
@@ -105,7 +106,7 @@ def _clear_carrot(ep: Episode, pos: np.ndarray, s0: float, lookahead: float) -> 
     for la in (lookahead, 0.75 * lookahead, 0.5 * lookahead, 0.3 * lookahead):
         c = point_on_polyline(scene.route, ep.route_cum, s0 + la)
         line = pos + np.linspace(0.0, 1.0, 8)[:, None] * (c - pos)
-        d, _ = point_segment_distance(line, scene.walls)
+        d = point_segment_gap(line, scene.walls)
         if d.min() > 0.8 * ep.robot.radius:
             return c
     return best
@@ -116,9 +117,7 @@ def _standing_groups(ep: Episode, act: np.ndarray) -> tuple[np.ndarray, np.ndarr
     centres (G, 2) and radii (G,)."""
     c = ep.crowd
     centres, radii = [], []
-    for g in np.unique(c.group[act]):
-        if g < 0:
-            continue
+    for g in c._groups:
         m = act[c.group[act] == g]
         if len(m) < 2 or (np.linalg.norm(c.vel[m], axis=1) > 0.3).any():
             continue
@@ -184,7 +183,7 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
         gap = float(np.linalg.norm(ep.crowd.pos[lead] - r.position))
         if speed >= p.pass_speed:
             mode = "follow"
-            v_cap = float(np.clip(speed + 0.8 * (gap - p.follow_gap), 0.0, v_cap))
+            v_cap = min(max(speed + 0.8 * (gap - p.follow_gap), 0.0), v_cap)
             w_path = 3.0 * p.w_path
         else:
             lead = None
@@ -205,48 +204,50 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
     reach = V_MAX * p.horizon + 1.0     # nothing farther can matter within the horizon
 
     to_c = carrot - end
-    d_carrot = np.sqrt((to_c * to_c).sum(-1))
+    d_carrot = np.hypot(to_c[:, 0], to_c[:, 1])
     cost = p.w_goal * d_carrot
     head_err = np.abs((np.arctan2(to_c[:, 1], to_c[:, 0]) - yaws[:, -1] + np.pi) % (2 * np.pi) - np.pi)
     cost += p.w_heading * np.where(d_carrot > 0.5, head_err, 0.0)
     if w_path > 0:
         segs = np.concatenate([scene.route[:-1], scene.route[1:]], axis=1)
-        dpath, _ = point_segment_distance(pts[:, 2::3], segs)
+        dpath = point_segment_gap(pts[:, 2::3], segs)
         cost += w_path * dpath.min(-1).mean(-1)
     cost += p.w_speed * np.abs(vc - v_cap) + p.w_smooth * np.abs(wc - r.w) + p.w_turn * np.abs(wc)
 
-    # people: constant-velocity prediction
+    # people: constant-velocity prediction (x and y kept apart: faster than a length-2 axis)
     c = ep.crowd
     rel_all = c.pos - r.position
+    sp_all = np.hypot(c.vel[:, 0], c.vel[:, 1])
     # only people who could come within a couple of metres during the horizon
-    sp_all = np.sqrt((c.vel * c.vel).sum(-1))
-    near = np.sqrt((rel_all * rel_all).sum(-1)) < (v_cap + sp_all) * p.horizon + 2.5
+    near = np.hypot(rel_all[:, 0], rel_all[:, 1]) < (v_cap + sp_all) * p.horizon + 2.5
     act = np.flatnonzero(c.active & near)
+    rx, ry = pts[..., 0], pts[..., 1]                                         # (C, N)
     if len(act):
         pv = c.vel[act]
         centres, radii = _standing_groups(ep, act)
-        pp = c.pos[act][None] + t[:, None, None] * pv[None]                   # (N, P, 2)
         if len(centres):
-            dg = pts[:, :, None, :] - centres[None, None]
-            gg = np.sqrt((dg * dg).sum(-1)) - radii - r.radius                # (C, N, G)
-            g_now = np.linalg.norm(centres - r.position, axis=1) - radii - r.radius
+            gx = rx[..., None] - centres[:, 0]
+            gy = ry[..., None] - centres[:, 1]
+            gg = np.sqrt(gx * gx + gy * gy) - radii - r.radius                # (C, N, G)
+            g_now = np.hypot(*(centres - r.position).T) - radii - r.radius
             cost += _collision_cost(gg, _hard_limit(g_now, p.ped_hard), vel, cruise)
             cost += p.w_ped * np.exp(-np.maximum(gg, 0) / 0.5).max(axis=1).sum(-1)
-        diff = pts[:, :, None, :] - pp[None]                                  # (C, N, P, 2)
-        dist = np.sqrt((diff * diff).sum(-1))
+        ppx = c.pos[act, 0] + t[:, None] * pv[:, 0]                           # (N, P)
+        ppy = c.pos[act, 1] + t[:, None] * pv[:, 1]
+        dxp = rx[..., None] - ppx                                             # (C, N, P)
+        dyp = ry[..., None] - ppy
+        dist = np.sqrt(dxp * dxp + dyp * dyp)
         gap = dist - c.radius[act] - r.radius
-        speed = np.sqrt((pv * pv).sum(-1))
-        vdir = pv / np.maximum(speed, 1e-9)[:, None]
-        cos_front = (diff * vdir).sum(-1) / np.maximum(dist, 1e-9)
-        margin = p.front_margin * np.clip(cos_front, 0, 1) * np.clip(speed / 0.8, 0, 1)
-        if lead is not None:   # following closely behind the leader is intended
-            margin[..., np.flatnonzero(act == lead)] = 0.0
-        g = gap - margin
+        speed = sp_all[act]
+        vx, vy = pv[:, 0] / np.maximum(speed, 1e-9), pv[:, 1] / np.maximum(speed, 1e-9)
+        cos_front = (dxp * vx + dyp * vy) / np.maximum(dist, 1e-9)
+        walking = p.front_margin * np.minimum(speed / 0.8, 1.0) * (act != lead)
+        g = gap - walking * np.minimum(np.maximum(cos_front, 0.0), 1.0)
         d_now = r.position - c.pos[act]
-        n_now = np.linalg.norm(d_now, axis=1)
-        front_now = np.clip((d_now * vdir).sum(-1) / np.maximum(n_now, 1e-9), 0, 1)
-        g_now = n_now - c.radius[act] - r.radius \
-            - p.front_margin * front_now * np.clip(speed / 0.8, 0, 1) * (act != lead)
+        n_now = np.hypot(d_now[:, 0], d_now[:, 1])
+        front_now = np.minimum(np.maximum((d_now[:, 0] * vx + d_now[:, 1] * vy)
+                                          / np.maximum(n_now, 1e-9), 0.0), 1.0)
+        g_now = n_now - c.radius[act] - r.radius - walking * front_now
         cost += _collision_cost(g, _hard_limit(g_now, p.ped_hard), vel, cruise)
         decay = 1.0 - 0.5 * t / t[-1]
         cost += p.w_ped * (np.exp(-np.maximum(g, 0) / 0.5) * decay[None, :, None]).max(axis=1).sum(-1)
@@ -259,17 +260,18 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
             do = dist[:, :, oncoming]
             k = np.argmin(do, axis=1)                                         # (C, Po)
             ci = np.arange(len(vc))[:, None]
-            d_close = diff[:, :, oncoming][ci, k, np.arange(oncoming.sum())[None]]   # robot - ped
+            oi = np.arange(oncoming.sum())[None]
+            ddx = dxp[:, :, oncoming][ci, k, oi]                              # robot - person
+            ddy = dyp[:, :, oncoming][ci, k, oi]
             yaw_k = yaws[ci, k]
-            side = np.cos(yaw_k) * -d_close[..., 1] - np.sin(yaw_k) * -d_close[..., 0]
+            side = -np.cos(yaw_k) * ddy + np.sin(yaw_k) * ddx                 # > 0: person on the left
             cost += p.w_keep_right * ((side < 0.2) * np.exp(-do.min(1) / 1.5)).sum(-1)
 
     # walls
     if len(scene.walls):
-        dwall, _ = point_segment_distance(r.position, scene.walls)
-        near = scene.walls[dwall < reach]
-        if len(near):
-            dw, _ = point_segment_distance(pts, near)
+        near_w = scene.walls[point_segment_gap(r.position, scene.walls) < reach]
+        if len(near_w):
+            dw = point_segment_gap(pts, near_w)
             gw = dw.min(-1) - r.radius                                        # (C, N)
             hard = _hard_limit(np.array([ep.wall_clearance()]), p.wall_hard)
             cost += _collision_cost(gw[..., None], hard, None, cruise)
@@ -277,8 +279,9 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
 
     k = int(np.argmin(cost))
     # the command for this step: the first DT of the ramp to the chosen candidate
-    v = float(np.clip(r.v + np.clip(vc[k] - r.v, -p.decel * DT, p.accel * DT), 0.0, V_MAX))
-    w = float(np.clip(r.w + np.clip(wc[k] - r.w, -p.w_accel * DT, p.w_accel * DT), -W_MAX, W_MAX))
+    v = r.v + min(max(float(vc[k]) - r.v, -p.decel * DT), p.accel * DT)
+    w = r.w + min(max(float(wc[k]) - r.w, -p.w_accel * DT), p.w_accel * DT)
+    v, w = min(max(v, 0.0), V_MAX), min(max(w, -W_MAX), W_MAX)
     return ExpertDecision(v=v, w=w, mode=mode, v_cap=float(v_cap), leader=lead)
 
 

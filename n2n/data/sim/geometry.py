@@ -34,14 +34,26 @@ def point_segment_distance(points: np.ndarray, segs: np.ndarray) -> tuple[np.nda
 
     Returns (dist (..., K), closest point on each segment (..., K, 2)).
     """
-    p = np.asarray(points, dtype=float)[..., None, :]
-    a = segs[:, :2]
-    ab = segs[:, 2:] - a
-    denom = np.maximum((ab * ab).sum(-1), 1e-12)
-    s = np.clip(((p - a) * ab).sum(-1) / denom, 0.0, 1.0)
-    closest = a + s[..., None] * ab
-    d = p - closest
-    return np.sqrt((d * d).sum(-1)), closest
+    cx, cy, dist = _closest(points, segs)
+    return dist, np.stack([cx, cy], axis=-1)
+
+
+def point_segment_gap(points: np.ndarray, segs: np.ndarray) -> np.ndarray:
+    """Like point_segment_distance, distances only (..., K); the hot path of the expert."""
+    return _closest(points, segs)[2]
+
+
+def _closest(points: np.ndarray, segs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    # component-wise: numpy reductions over a length-2 axis are slow
+    p = np.asarray(points, dtype=float)
+    px, py = p[..., 0, None], p[..., 1, None]
+    ax, ay = segs[:, 0], segs[:, 1]
+    bx, by = segs[:, 2] - ax, segs[:, 3] - ay
+    denom = np.maximum(bx * bx + by * by, 1e-12)
+    s = np.minimum(np.maximum(((px - ax) * bx + (py - ay) * by) / denom, 0.0), 1.0)
+    cx, cy = ax + s * bx, ay + s * by
+    dx, dy = px - cx, py - cy
+    return cx, cy, np.sqrt(dx * dx + dy * dy)
 
 
 def polyline_arclength(route: np.ndarray) -> np.ndarray:
@@ -67,8 +79,8 @@ def project_on_polyline(point: np.ndarray, route: np.ndarray, cum: np.ndarray,
 
 def point_on_polyline(route: np.ndarray, cum: np.ndarray, s: float) -> np.ndarray:
     """The point at arc length s (clipped to the ends)."""
-    s = float(np.clip(s, 0.0, cum[-1]))
-    k = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(route) - 2))
+    s = min(max(float(s), 0.0), float(cum[-1]))
+    k = min(max(int(np.searchsorted(cum, s, side="right")) - 1, 0), len(route) - 2)
     seg = cum[k + 1] - cum[k]
     f = 0.0 if seg <= 0 else (s - cum[k]) / seg
     return route[k] + f * (route[k + 1] - route[k])

@@ -162,13 +162,13 @@ class Episode:
         return float(d.min() - self.robot.radius)
 
     def distance_to_goal(self) -> float:
-        return float(np.linalg.norm(self.goal - self.robot.position))
+        return float(np.hypot(self.goal[0] - self.robot.x, self.goal[1] - self.robot.y))
 
     # --------------------------------------------------------------- dynamics
     def step(self, v: float, w: float) -> None:
         """Apply (v, w) for DT seconds; commands are clipped to the robot's limits."""
-        v = float(np.clip(v, 0.0, V_MAX))
-        w = float(np.clip(w, -W_MAX, W_MAX))
+        v = min(max(float(v), 0.0), V_MAX)
+        w = min(max(float(w), -W_MAX), W_MAX)
         r = self.robot
         # exact unicycle arc for a constant command
         if abs(w) > 1e-9:

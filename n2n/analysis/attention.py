@@ -1,0 +1,398 @@
+"""Attention maps of a Student's vision encoder (the paper's Figure 4) and the samples to show.
+
+Two methods, both on the encoder's last convolutional / patch layer and the current frame I_t:
+
+* ``gradcam`` (default): Grad-CAM (Selvaraju et al.) with the L2 norm of the predicted waypoints
+  as the target: channel weights = spatial mean of d||pred|| / dA, map = ReLU(sum_c w_c A_c).
+* ``activation``: the mean absolute activation over channels (``encoder.feature_map``).
+
+The layer is found without knowing the encoder: every submodule whose output has the shape of
+``feature_map`` (or, for a ViT, its patch tokens) is recorded during one forward pass, and the last
+one the prediction depends on (non-zero gradient) is used. Frozen encoders work too: the gradient
+is taken with respect to activations, with the image itself requiring grad.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from n2n.errors import UserError
+
+METHODS = ("gradcam", "activation")
+SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
+GT_STYLE = {"colour_": "#ffffff", "dashed": True}
+PRED_COLOUR = "#ff00ff"
+
+
+# ----------------------------------------------------------------------------- maps
+
+@dataclass
+class AttentionResult:
+    heat: np.ndarray      # float32 (B, H, W) in [0, 1] at the input frame size
+    pred: np.ndarray      # float32 (B, n, 2) in the model's units
+    layer: str            # the module the map was taken from
+
+
+def _normalise(cam: "Any", size: tuple[int, int]) -> np.ndarray:
+    """(B, h, w) -> (B, H, W) bilinear, each map scaled to [0, 1] (a flat map becomes 0)."""
+    import torch.nn.functional as F
+
+    up = F.interpolate(cam[:, None].float(), size=size, mode="bilinear", align_corners=False)[:, 0]
+    lo = up.flatten(1).min(1).values[:, None, None]
+    hi = up.flatten(1).max(1).values[:, None, None]
+    span = hi - lo
+    out = (up - lo) / span.clamp_min(1e-12)
+    return out.where(span > 1e-12, out.new_zeros(())).detach().cpu().numpy().astype(np.float32)
+
+
+def _module_names(module: Any) -> dict[int, str]:
+    return {id(m): name or type(m).__name__ for name, m in module.named_modules()}
+
+
+def gradcam(student: Any, frames: "Any", goal: "Any | None") -> AttentionResult:
+    """Grad-CAM of ||predicted waypoints|| on the current (last) frame; frames (B, T, 3, H, W)."""
+    import torch
+
+    vision = student.vision
+    B, T = frames.shape[:2]
+    with torch.no_grad():
+        shape = tuple(vision.feature_map(frames[:, -1:]).shape[1:])  # (C, h, w)
+    C, h, w = shape
+    names = _module_names(vision)
+    seen: list[tuple[str, torch.Tensor, str]] = []
+
+    def hook(mod, _inp, out):
+        if not isinstance(out, torch.Tensor) or not out.requires_grad or out.shape[0] != B * T:
+            return
+        if out.dim() == 4 and tuple(out.shape[1:]) == shape:
+            kind = "map"
+        elif out.dim() == 3 and out.shape[2] == C and out.shape[1] >= h * w:
+            kind = "tokens"  # a ViT: prefix tokens, then h*w patch tokens
+        else:
+            return
+        out.retain_grad()
+        seen.append((names.get(id(mod), type(mod).__name__), out, kind))
+
+    handles = [m.register_forward_hook(hook) for m in vision.modules()]
+    frozen = getattr(vision, "frozen", False)
+    was_training = student.training
+    try:
+        vision.frozen = False  # its forward would switch autograd off
+        student.eval()
+        x = (frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()).requires_grad_(True)
+        with torch.enable_grad():
+            pred = student.decoder(student.head(student.frame_features(x), goal).ctx)
+            pred.flatten(1).norm(dim=1).sum().backward()
+    finally:
+        for hd in handles:
+            hd.remove()
+        vision.frozen = frozen
+        student.zero_grad(set_to_none=True)
+        student.train(was_training)
+    for name, act, kind in reversed(seen):  # the last layer the output depends on
+        grad = act.grad
+        if grad is None:
+            continue
+        if kind == "tokens":  # patch tokens only: after a ViT's last block only the CLS token counts
+            act = act[:, -h * w:].transpose(1, 2).reshape(B * T, C, h, w)
+            grad = grad[:, -h * w:].transpose(1, 2).reshape(B * T, C, h, w)
+        if not torch.any(grad.view(B, T, C, h, w)[:, -1] != 0):
+            continue
+        act = act.detach().view(B, T, C, h, w)[:, -1]
+        grad = grad.view(B, T, C, h, w)[:, -1]
+        weights = grad.mean(dim=(2, 3), keepdim=True)
+        cam = torch.relu((weights * act).sum(1))
+        return AttentionResult(_normalise(cam, tuple(frames.shape[-2:])), pred.detach().float().cpu().numpy(), name)
+    raise UserError(f"Grad-CAM found no layer of the {type(vision).__name__} encoder with a {shape} output that "
+                    f"the prediction depends on; use --method activation")
+
+
+def activation(student: Any, frames: "Any", goal: "Any | None") -> AttentionResult:
+    """Mean absolute activation over channels of ``feature_map`` on the current frame."""
+    import torch
+
+    with torch.no_grad():
+        fmap = student.vision.feature_map(frames[:, -1:])
+        pred = student.predict(frames, goal)
+    if fmap.dim() != 4:
+        raise UserError(f"{type(student.vision).__name__}.feature_map returned shape {tuple(fmap.shape)}; "
+                        f"expected (B, C, h, w)")
+    return AttentionResult(_normalise(fmap.abs().mean(1), tuple(frames.shape[-2:])),
+                           pred.float().cpu().numpy(), "feature_map")
+
+
+def attention_maps(student: Any, frames: "Any", goal: "Any | None", method: str = "gradcam") -> AttentionResult:
+    if method not in METHODS:
+        raise UserError(f"unknown attention method '{method}'; valid: {', '.join(METHODS)}")
+    device = next(student.parameters()).device
+    frames = frames.to(device)
+    goal = goal.to(device) if goal is not None else None
+    return (gradcam if method == "gradcam" else activation)(student, frames, goal)
+
+
+def method_caption(method: str) -> str:
+    if method == "gradcam":
+        return ("Grad-CAM of the L2 norm of the predicted waypoints with respect to the last layer of each "
+                "model's vision encoder, on the current frame")
+    return "Mean absolute activation over channels of the last layer of each model's vision encoder, on the current frame"
+
+
+# ----------------------------------------------------------------------------- choosing samples
+
+@dataclass(frozen=True)
+class Candidate:
+    index: int
+    traj: str
+    frame: int
+    scenario: str
+    score: float       # metres from the nearest visible person to the robot's path (inf: none)
+
+
+def windows_of(samples: Any) -> list[tuple[int, str, int, str]]:
+    """(sample index, traj, frame, scenario) of every sample of a split, without decoding frames."""
+    index = getattr(samples, "index", None)
+    if index is not None and hasattr(index, "windows") and hasattr(index, "trajectories"):
+        trajs = index.trajectories
+        return [(i, trajs[int(k)].name, int(t), trajs[int(k)].scenario) for i, (k, t) in enumerate(index.windows)]
+    light = samples.with_load_frames("none") if hasattr(samples, "with_load_frames") else samples
+    out = []
+    for i in range(len(light)):
+        s = light[i]
+        out.append((i, str(s["traj"]), int(s["frame"]), str(s.get("scenario", "unlabeled"))))
+    return out
+
+
+def future_offsets(samples: Any) -> np.ndarray:
+    """Frame offsets of the future steps from t (stride * 1..n)."""
+    context, stride = getattr(samples, "context", None), getattr(samples, "stride", None)
+    if context is not None and stride is not None:
+        return stride * np.arange(1, int(context) + 1)
+    s = samples[0]
+    return (s["future_frame_ids"] - s["past_frame_ids"][-1]).numpy()
+
+
+def person_path_distance(path: np.ndarray, people: np.ndarray, now: np.ndarray) -> float:
+    """Closest approach (metres) of a person in view at t to the robot's path; inf when none.
+
+    Robot frame at t: ``path`` (k, 2) the robot's positions, ``people`` (k', P, 2) the pedestrians'
+    positions over the same window (NaN: absent), ``now`` (P, 2) where they are at t. "In view":
+    at least 0.5 m ahead and within about 45 degrees of the heading.
+    """
+    now = np.asarray(now, dtype=np.float64).reshape(-1, 2)
+    with np.errstate(invalid="ignore"):
+        seen = np.isfinite(now).all(-1) & (now[:, 0] > 0.5) & (np.abs(now[:, 1]) < now[:, 0])
+    if not seen.any():
+        return math.inf
+    people = np.asarray(people, dtype=np.float64)[:, seen]
+    d = np.linalg.norm(people[:, None] - np.asarray(path, dtype=np.float64)[None, :, None], axis=-1)
+    return float(np.nanmin(d)) if np.isfinite(d).any() else math.inf
+
+
+def score_candidates(samples: Any, root: str | Path) -> list[Candidate]:
+    """How close a person in view at t comes to the robot's true path over t..t+n, per sample."""
+    from n2n.analysis.evaluate import SceneData, robot_frame
+
+    scene = SceneData(root)
+    offsets = future_offsets(samples)
+    out = []
+    for i, traj, t, scen in windows_of(samples):
+        score = math.inf
+        peds = scene.pedestrians(traj)
+        if peds is not None:
+            pos, yaw = scene.poses(traj)
+            steps = t + np.concatenate([[0], offsets])
+            steps = steps[steps < len(pos)]
+            to_robot = lambda q: robot_frame(q, pos[t], float(yaw[t]))
+            score = person_path_distance(to_robot(pos[steps]), to_robot(peds.positions[steps]),
+                                         to_robot(peds.positions[t]))
+        out.append(Candidate(i, traj, t, scen, score))
+    return out
+
+
+def prediction_candidates(data: Any) -> list[Candidate]:
+    """``score_candidates`` from a ``Predictions`` alone (its true paths and pedestrians)."""
+    out = []
+    for i in range(len(data)):
+        score = math.inf
+        if data.has_peds[i]:
+            path = np.concatenate([np.zeros((1, 2)), data.gt[i]])
+            people = np.concatenate([data.ped_now[i][None], data.ped_future[i]])
+            score = person_path_distance(path, people, data.ped_now[i])
+        out.append(Candidate(i, str(data.traj[i]), int(data.frame[i]), str(data.scenario[i]), score))
+    return out
+
+
+def choose_samples(candidates: Sequence[Candidate], count: int) -> list[Candidate]:
+    """``count`` interesting samples: the closest encounters, taken in turn from each scenario
+    (best scenario first), one per trajectory while others remain."""
+    if count < 1:
+        raise UserError(f"--samples must be >= 1, got {count}")
+    groups: dict[str, list[Candidate]] = {}
+    for c in sorted(candidates, key=lambda c: (c.score, c.traj, c.frame)):
+        groups.setdefault(c.scenario, []).append(c)
+    for scen, group in groups.items():
+        if all(math.isinf(c.score) for c in group):  # no people: spread over the split instead
+            step = max(1, len(group) // 8)
+            groups[scen] = group[::step] + [c for k, c in enumerate(group) if k % step]
+    order = sorted(groups, key=lambda s: (groups[s][0].score, SCENARIO_ORDER.index(s) if s in SCENARIO_ORDER else 99, s))
+    chosen: list[Candidate] = []
+    used: set[str] = set()
+    while len(chosen) < count and any(groups.values()):
+        for scen in order:
+            group = groups[scen]
+            if not group or len(chosen) >= count:
+                continue
+            pick = next((c for c in group if c.traj not in used), group[0])
+            group.remove(pick)
+            chosen.append(pick)
+            used.add(pick.traj)
+    return chosen
+
+
+def sample_key_lookup(samples: Any) -> dict[tuple[str, int], int]:
+    return {(traj, t): i for i, traj, t, _ in windows_of(samples)}
+
+
+def check_sample(samples: Any, traj: str, frame: int) -> int:
+    """The index of sample (traj, frame); a UserError saying what is valid otherwise."""
+    windows = windows_of(samples)
+    frames = sorted(t for _, name, t, _ in windows if name == traj)
+    if not frames:
+        names = sorted({name for _, name, _, _ in windows})
+        from n2n.errors import did_you_mean
+
+        shown = names if len(names) <= 12 else names[:12] + ["..."]
+        hint = did_you_mean(traj, names).split("valid:")[0]
+        raise UserError(f"--traj {traj}: not a trajectory of this split; {hint}valid: {', '.join(shown)}")
+    for i, name, t, _ in windows:
+        if name == traj and t == frame:
+            return i
+    raise UserError(f"--frame {frame}: not a sample of {traj} (frames with a full window: {frames[0]}..{frames[-1]})")
+
+
+# ----------------------------------------------------------------------------- the figure
+
+@dataclass
+class Panel:
+    title: str
+    image: np.ndarray | None            # uint8 (H, W, 3)
+    heat: np.ndarray | None             # float (H, W) in [0, 1]
+    pred: np.ndarray | None = None      # (n, 2) metres, robot frame
+    gt: np.ndarray | None = None
+    camera: Any = None                  # CameraModel, None: paths not drawn
+    note: str = ""
+
+
+@dataclass
+class AttentionFigure:
+    fig: Any
+    width_px: int
+    height_px: int
+    caption: str
+    panels: list[list[Panel]] = field(default_factory=list)
+
+    def save(self, path: str | Path) -> Path:
+        from n2n.analysis.plots import save_figure
+
+        return save_figure(self.fig, path, tight=False)
+
+
+def figure_size(rows: int, cols: int, image_hw: tuple[int, int], panel_px: int = 320,
+                title_px: int = 24, caption_px: int = 56) -> tuple[int, int, int]:
+    """(width, height, panel height) in pixels: the figure is laid out on an exact pixel grid."""
+    panel_h = int(round(panel_px * image_hw[0] / image_hw[1]))
+    return cols * panel_px, rows * (panel_h + title_px) + caption_px, panel_h
+
+
+def draw_attention_figure(panels: list[list[Panel]], caption: str, panel_px: int = 320, dpi: int = 100
+                          ) -> AttentionFigure:
+    """Rows of panels (a row per sample, a column per run) on an exact pixel grid."""
+    from n2n.analysis.plots import draw_projected_path, new_figure
+
+    rows, cols = len(panels), max(len(r) for r in panels)
+    shape = next((p.image.shape[:2] for r in panels for p in r if p.image is not None), (3, 4))
+    title_px, caption_px = 24, 56
+    W, H, panel_h = figure_size(rows, cols, shape, panel_px, title_px, caption_px)
+    fig = new_figure(W / dpi, H / dpi, dpi)
+    for r, row in enumerate(panels):
+        for c, p in enumerate(row):
+            top = H - r * (panel_h + title_px) - title_px
+            ax = fig.add_axes((c * panel_px / W, (top - panel_h) / H, panel_px / W, panel_h / H))
+            ax.set_axis_off()
+            ax.set_title(p.title, fontsize=8, pad=3)
+            if p.image is None:
+                ax.text(0.5, 0.5, p.note or "no sample", ha="center", va="center", fontsize=8, wrap=True,
+                        transform=ax.transAxes)
+                continue
+            h, w = p.image.shape[:2]
+            ax.imshow(p.image, interpolation="nearest", extent=(0, w, h, 0))
+            if p.heat is not None:
+                ax.imshow(p.heat, cmap="jet", vmin=0.0, vmax=1.0, alpha=0.45, interpolation="bilinear",
+                          extent=(0, w, h, 0))
+            if p.camera is not None:
+                if p.gt is not None:
+                    draw_projected_path(ax, p.gt, p.camera, (h, w), **GT_STYLE)
+                if p.pred is not None:
+                    draw_projected_path(ax, p.pred, p.camera, (h, w), PRED_COLOUR)
+            ax.set_xlim(0, w)
+            ax.set_ylim(h, 0)
+    fig.text(0.01, (caption_px - 6) / H, caption, fontsize=7, va="top", ha="left", wrap=True)
+    return AttentionFigure(fig, W, H, caption, panels)
+
+
+def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: str = "test",
+               device: str = "cpu") -> tuple[list[Panel], str]:
+    """One panel per (traj, frame) for a loaded run; the name of the layer used."""
+    import torch
+
+    from n2n.analysis.evaluate import metres_per_unit, resolve_device, split_samples
+    from n2n.analysis.plots import camera_from_meta
+    from n2n.data.gnm import read_meta
+
+    samples = split_samples(run.dataset, split)
+    unit = metres_per_unit(samples, run.dataset, run.cfg)
+    lookup = sample_key_lookup(samples)
+    meta = read_meta(run.dataset.root)
+    camera = camera_from_meta(meta)
+    student = run.student.to(resolve_device(device))
+    panels, layer = [], ""
+    for traj, frame in keys:
+        i = lookup.get((traj, int(frame)))
+        title = f"{run.label} · {traj} @ {frame}"
+        if i is None:
+            panels.append(Panel(title, None, None, note=f"({traj}, {frame}) is no sample of this run's\n"
+                                                          f"split '{split}' (context/stride differ?)"))
+            continue
+        s = samples[i]
+        res = attention_maps(student, s["past_frames"][None], s["goal"][None], method)
+        layer = res.layer
+        image = s["past_frames"][-1].permute(1, 2, 0).numpy()
+        panels.append(Panel(title, image, res.heat[0], pred=res.pred[0] * unit,
+                            gt=(s["future_waypoints"] * unit).numpy() if isinstance(s["future_waypoints"], torch.Tensor)
+                            else np.asarray(s["future_waypoints"]) * unit, camera=camera))
+    return panels, layer
+
+
+def attention_figure(runs: Sequence[Any], keys: Sequence[tuple[str, int]], method: str = "gradcam",
+                     split: str = "test", device: str = "cpu", panel_px: int = 320) -> AttentionFigure:
+    """The Figure-4 grid: a row per sample, a column per run, with a caption naming the method."""
+    if method not in METHODS:
+        raise UserError(f"unknown attention method '{method}'; valid: {', '.join(METHODS)}")
+    columns, layers, no_camera = [], [], []
+    for run in runs:
+        panels, layer = run_panels(run, keys, method, split, device)
+        columns.append(panels)
+        layers.append(f"{run.label}: {layer or '-'}")
+        if any(p.image is not None and p.camera is None for p in panels):
+            no_camera.append(run.label)
+    rows = [[col[r] for col in columns] for r in range(len(keys))]
+    caption = (f"{method_caption(method)}; Jet colormap, red = highest. White dashed: ground-truth waypoints; "
+               f"magenta: predicted waypoints (goal given), projected with the dataset's camera. "
+               f"Layers: {'; '.join(layers)}.")
+    if no_camera:
+        caption += f" No camera in dataset.yaml for {', '.join(no_camera)}: trajectories not drawn."
+    return draw_attention_figure(rows, caption, panel_px)

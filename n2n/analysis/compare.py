@@ -1,0 +1,376 @@
+"""``n2n compare``: results of runs and sweeps in the layout of the paper's Table 1.
+
+Inputs are sweep folders holding ``results.csv`` (``variant, seed, scenario, aoe, ade, fde,
+collision, n``; the runner writes it) and/or run folders holding ``run.json`` (``{"name",
+"variant", "seed", "stages": {stage: relative folder}}``; the ``eval`` stage folder holds
+``metrics.json``). A folder holding neither is searched two levels down for run folders.
+
+Cells are mean +- sample std (ddof=1) over seeds; with one seed only the mean is shown. Lower is
+better for every metric; the best mean of each column is marked (bold in markdown, ``*`` in the
+terminal).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from n2n.errors import UserError
+from n2n.io import atomic_write_text
+
+RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n")
+METRICS = ("aoe", "ade", "fde", "collision")
+TABLE1_METRICS = ("aoe", "ade", "fde")
+SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
+SCENARIO_TITLES = {"crowd": "Navigation in Crowds", "frontal_approach": "Frontal Approach",
+                   "human_following": "Human Following", "narrow_passageway": "Narrow Passageway",
+                   "intersection": "Intersection", "all": "All", "unlabeled": "Unlabeled"}
+
+
+# ----------------------------------------------------------------------------- inputs
+
+@dataclass
+class ResultRow:
+    variant: str
+    seed: str
+    scenario: str
+    metrics: dict[str, float | None]
+    n: int
+    source: str
+
+
+@dataclass
+class RunRecord:
+    """A run folder: its identity and the absolute folders of its stages."""
+
+    path: Path
+    name: str
+    variant: str
+    seed: str
+    stages: dict[str, Path]
+
+    @property
+    def eval_dir(self) -> Path | None:
+        return self.stages.get("eval")
+
+    def metrics_file(self) -> Path | None:
+        d = self.eval_dir
+        return d / "metrics.json" if d is not None and (d / "metrics.json").is_file() else None
+
+    def predictions_file(self) -> Path | None:
+        d = self.eval_dir
+        if d is None:
+            return None
+        for name in ("predictions.npz",):
+            if (d / name).is_file():
+                return d / name
+        found = sorted(d.glob("*.npz"))
+        return found[0] if found else None
+
+
+def read_run(path: Path) -> RunRecord:
+    record = path / "run.json"
+    try:
+        rec = json.loads(record.read_text())
+    except ValueError as exc:
+        raise UserError(f"{record}: not valid JSON ({exc})") from None
+    if not isinstance(rec, dict):
+        raise UserError(f"{record}: expected a JSON object with name, variant, seed, stages")
+    stages = {str(k): (path / str(v)).resolve() for k, v in (rec.get("stages") or {}).items() if v}
+    name = str(rec.get("name") or path.name)
+    return RunRecord(path.resolve(), name, str(rec.get("variant") or name), str(rec.get("seed", "0")), stages)
+
+
+def _to_float(value: Any, where: str) -> float | None:
+    if value in (None, "", "nan", "NaN", "None", "-"):
+        return None
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise UserError(f"{where}: '{value}' is not a number") from None
+    return None if math.isnan(x) else x
+
+
+def read_results_csv(path: Path) -> list[ResultRow]:
+    """Rows of a sweep's ``results.csv``; missing metric columns are read as missing values."""
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        cols = reader.fieldnames or []
+        missing = [c for c in ("variant", "scenario") if c not in cols]
+        if missing:
+            raise UserError(f"{path}: missing column(s) {', '.join(missing)}; expected {', '.join(RESULT_COLUMNS)}")
+        rows = []
+        for lineno, rec in enumerate(reader, 2):
+            where = f"{path}:{lineno}"
+            rows.append(ResultRow(variant=str(rec["variant"]), seed=str(rec.get("seed") or "0"),
+                                  scenario=str(rec["scenario"]),
+                                  metrics={m: _to_float(rec.get(m), where) for m in METRICS},
+                                  n=int(_to_float(rec.get("n"), where) or 0), source=str(path)))
+    return rows
+
+
+def rows_from_metrics(metrics: Mapping[str, Any], variant: str, seed: str | int, source: str = "") -> list[ResultRow]:
+    """Table rows of one metrics.json (``evaluate``'s result): a row per scenario and ``all``."""
+    return [ResultRow(variant, str(seed), scen, {m: row.get(m) for m in METRICS}, int(row.get("n", 0)), source)
+            for scen, row in metrics.items() if not scen.startswith("_") and isinstance(row, Mapping)]
+
+
+def results_csv_rows(metrics: Mapping[str, Any], variant: str, seed: str | int) -> list[dict[str, Any]]:
+    """Dicts with the ``results.csv`` columns for one run's metrics.json (for the runner)."""
+    return [{"variant": r.variant, "seed": r.seed, "scenario": r.scenario, **r.metrics, "n": r.n}
+            for r in rows_from_metrics(metrics, variant, seed)]
+
+
+def find_runs(folder: Path, depth: int = 2) -> list[RunRecord]:
+    """``folder`` itself when it is a run, else the run folders up to ``depth`` levels below."""
+    if (folder / "run.json").is_file():
+        return [read_run(folder)]
+    if depth == 0:
+        return []
+    out: list[RunRecord] = []
+    for child in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        out += find_runs(child, depth - 1)
+    return out
+
+
+@dataclass
+class Collected:
+    rows: list[ResultRow]
+    runs: list[RunRecord]
+    conventions: dict[str, set[str]] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+def collect(dirs: Sequence[str | Path]) -> Collected:
+    """Rows from every results.csv and every run's metrics.json (a run already in a results.csv is
+    not counted twice), and the runs found (for curves, plots and attention maps)."""
+    if not dirs:
+        raise UserError("give at least one sweep folder (with results.csv) or run folder (with run.json)")
+    out = Collected([], [])
+    have: set[tuple[str, str]] = set()
+    seen_runs: set[Path] = set()
+    for d in map(Path, dirs):
+        if not d.is_dir():
+            raise UserError(f"'{d}' is not a folder; give sweep folders (with results.csv) or run folders (with run.json)")
+        csv_path = d / "results.csv"
+        runs = find_runs(d)
+        if not csv_path.is_file() and not runs:
+            raise UserError(f"'{d}' holds no results.csv and no run folder with run.json")
+        if csv_path.is_file():
+            rows = read_results_csv(csv_path)
+            out.rows += rows
+            have |= {(r.variant, r.seed) for r in rows}
+        for run in runs:
+            if run.path in seen_runs:
+                continue
+            seen_runs.add(run.path)
+            out.runs.append(run)
+            mfile = run.metrics_file()
+            if mfile is None:
+                if (run.variant, run.seed) not in have:
+                    out.notes.append(f"run {run.name} ({run.path}) has no eval metrics.json yet; left out")
+                continue
+            try:
+                metrics = json.loads(mfile.read_text())
+            except ValueError as exc:
+                raise UserError(f"{mfile}: not valid JSON ({exc})") from None
+            for k, v in (metrics.get("_conventions") or {}).items():
+                out.conventions.setdefault(k, set()).add(str(v))
+            if (run.variant, run.seed) not in have:
+                out.rows += rows_from_metrics(metrics, run.variant, run.seed, str(mfile))
+                have.add((run.variant, run.seed))
+    if not out.rows:
+        raise UserError(f"no results found in {', '.join(map(str, dirs))} (no results.csv rows, no eval metrics.json)")
+    return out
+
+
+# ----------------------------------------------------------------------------- the table
+
+@dataclass
+class Cell:
+    mean: float | None
+    std: float | None       # None with a single seed
+    seeds: int
+    n: int                  # samples, summed over seeds
+
+    def text(self, digits: int = 3) -> str:
+        if self.mean is None:
+            return "-"
+        if self.std is None:
+            return f"{self.mean:.{digits}f}"
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+
+
+@dataclass
+class Table:
+    variants: list[str]
+    scenarios: list[str]
+    metrics: tuple[str, ...]
+    cells: dict[tuple[str, str, str], Cell]
+    best: set[tuple[str, str, str]]
+    seeds: dict[str, list[str]]
+
+    def cell(self, variant: str, scenario: str, metric: str) -> Cell:
+        return self.cells.get((variant, scenario, metric), Cell(None, None, 0, 0))
+
+    def is_best(self, variant: str, scenario: str, metric: str) -> bool:
+        return (variant, scenario, metric) in self.best
+
+
+def scenario_order(names: Iterable[str]) -> list[str]:
+    names = set(names)
+    known = [s for s in SCENARIO_ORDER if s in names]
+    rest = sorted(names - set(SCENARIO_ORDER) - {"all"})
+    return known + rest + (["all"] if "all" in names else [])
+
+
+def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS) -> Table:
+    """Mean and std over seeds per (variant, scenario, metric); the best (lowest) mean per column."""
+    variants: list[str] = []
+    seeds: dict[str, list[str]] = {}
+    groups: dict[tuple[str, str], dict[str, ResultRow]] = {}
+    for r in rows:
+        if r.variant not in variants:
+            variants.append(r.variant)
+        seeds.setdefault(r.variant, [])
+        if r.seed not in seeds[r.variant]:
+            seeds[r.variant].append(r.seed)
+        groups.setdefault((r.variant, r.scenario), {})[r.seed] = r  # a repeated seed: the last row wins
+    scenarios = scenario_order(s for _, s in groups)
+    cells: dict[tuple[str, str, str], Cell] = {}
+    for (variant, scen), by_seed in groups.items():
+        for m in metrics:
+            vals = np.array([r.metrics.get(m) for r in by_seed.values() if r.metrics.get(m) is not None], float)
+            n = sum(r.n for r in by_seed.values())
+            if len(vals) == 0:
+                cells[(variant, scen, m)] = Cell(None, None, 0, n)
+            else:
+                std = float(vals.std(ddof=1)) if len(vals) > 1 else None
+                cells[(variant, scen, m)] = Cell(float(vals.mean()), std, len(vals), n)
+    best: set[tuple[str, str, str]] = set()
+    for scen in scenarios:
+        for m in metrics:
+            means = {v: cells[(v, scen, m)].mean for v in variants
+                     if (v, scen, m) in cells and cells[(v, scen, m)].mean is not None}
+            if means:
+                lo = min(means.values())
+                best |= {(v, scen, m) for v, x in means.items() if x <= lo + 1e-12}
+    return Table(variants, scenarios, tuple(metrics), cells, best, seeds)
+
+
+def _label(metric: str) -> str:
+    return {"collision": "Coll."}.get(metric, metric.upper())
+
+
+def markdown_table(table: Table, metrics: Sequence[str] = TABLE1_METRICS, digits: int = 3) -> str:
+    """Variants x (scenario, metric) columns, best marked bold; scenario order as in Table 1."""
+    head = ["Method"] + [f"{SCENARIO_TITLES.get(s, s)} ↓{_label(m)}" for s in table.scenarios for m in metrics]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for v in table.variants:
+        cells = []
+        for s in table.scenarios:
+            for m in metrics:
+                text = table.cell(v, s, m).text(digits)
+                cells.append(f"**{text}**" if table.is_best(v, s, m) else text)
+        lines.append("| " + " | ".join([v, *cells]) + " |")
+    return "\n".join(lines)
+
+
+def terminal_tables(table: Table, metrics: Sequence[str] | None = None, digits: int = 3) -> str:
+    """One compact block per metric (variants x scenarios); ``*`` marks the best of a column."""
+    blocks = []
+    for m in metrics or table.metrics:
+        if not any(table.cell(v, s, m).mean is not None for v in table.variants for s in table.scenarios):
+            continue
+        header = [f"{_label(m)}", *table.scenarios]
+        body = [[v, *(table.cell(v, s, m).text(digits) + ("*" if table.is_best(v, s, m) else " ")
+                      for s in table.scenarios)] for v in table.variants]
+        widths = [max(len(x) for x in col) for col in zip(header, *body)]
+        fmt = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+        blocks.append("\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, body)]))
+    return "\n\n".join(blocks)
+
+
+def table_csv(table: Table) -> str:
+    """Aggregated results: a row per (variant, scenario), mean and std per metric."""
+    buf = io.StringIO()
+    cols = ["variant", "scenario", "seeds", "n"] + [f"{m}_{k}" for m in table.metrics for k in ("mean", "std")]
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for v in table.variants:
+        for s in table.scenarios:
+            cells = [table.cell(v, s, m) for m in table.metrics]
+            if all(c.seeds == 0 and c.n == 0 for c in cells):
+                continue
+            row: list[Any] = [v, s, max(c.seeds for c in cells), max(c.n for c in cells)]
+            for c in cells:
+                row += ["" if c.mean is None else f"{c.mean:.6g}", "" if c.std is None else f"{c.std:.6g}"]
+            w.writerow(row)
+    return buf.getvalue()
+
+
+def conventions_text(collected: Collected) -> list[str]:
+    """What the numbers mean; a warning where runs disagree on a convention."""
+    lines = ["ADE and FDE in metres; AOE in radians (CityWalker's arccos of the cosine similarity per "
+             "waypoint vector from the current pose). Mean ± sample std over seeds; lower is better."]
+    for key in ("aoe", "collision"):
+        values = sorted(collected.conventions.get(key, ()))
+        if len(values) == 1:
+            lines.append(f"{key.upper()}: {values[0]}.")
+        elif len(values) > 1:
+            lines.append(f"WARNING: the runs use different {key.upper()} conventions: {' | '.join(values)}.")
+    if not collected.conventions:
+        lines.append("AOE convention not recorded (rows from results.csv only); n2n's default is the mean over "
+                     "waypoints with no exclusion (min_gt_norm=0).")
+    return lines
+
+
+# ----------------------------------------------------------------------------- the command
+
+@dataclass
+class CompareResult:
+    table: Table
+    collected: Collected
+    out: Path
+    files: dict[str, Path]
+    notes: list[str]
+
+
+def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, device: str = "cpu",
+            attention_samples: int = 2, topdown_samples: int = 3) -> CompareResult:
+    """Collect, tabulate and write results.md, results.csv, the plots and report.html into ``out``."""
+    from n2n.analysis import report as rep
+
+    out = Path(out)
+    for d in map(Path, dirs):
+        if d.is_dir() and out.resolve() == d.resolve() and (d / "results.csv").is_file():
+            raise UserError(f"--out {out} is an input sweep folder: writing results.csv there would replace "
+                            f"the sweep's own; choose another folder (e.g. {d / 'report'})")
+    collected = collect(dirs)
+    table = build_table(collected.rows)
+    out.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path] = {}
+    notes = list(collected.notes)
+    conv = conventions_text(collected)
+
+    md = ["# Results", "", *conv, "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table)]
+    if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
+        md += ["", "## Collision rate (fraction of predictions within the radius of a pedestrian)", "",
+               markdown_table(table, ("collision",))]
+    md += ["", "Seeds per variant: " + "; ".join(f"{v}: {len(s)}" for v, s in table.seeds.items())]
+    files["results.md"] = atomic_write_text(out / "results.md", "\n".join(md) + "\n")
+    files["results.csv"] = atomic_write_text(out / "results.csv", table_csv(table))
+
+    images = rep.make_plots(table, collected, out, notes)
+    files.update(images)
+    if report:
+        files["report.html"] = rep.write_report(table, collected, out, images, notes, conv, device=device,
+                                                attention_samples=attention_samples,
+                                                topdown_samples=topdown_samples)
+    return CompareResult(table, collected, out, files, notes)

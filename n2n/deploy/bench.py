@@ -1,0 +1,284 @@
+"""Latency of the streaming policy: Navigator.step against recomputing the whole window.
+
+Per size, batch 1, inference:
+* ``stream_ms``    one ``Navigator.step`` (one encoder forward + the head on cached features);
+* ``recompute_ms`` the batch model on the n+1-frame window, every frame re-encoded, each step;
+* ``encoder_ms``   one encoder forward on one frame: the floor a streaming step cannot beat;
+* ``peak_mem_mb``  CPU: the process's peak RSS while building the Student and streaming, minus
+                   its RSS before (the peak is reset first through /proc/self/clear_refs);
+                   CUDA: max_memory_allocated during the same;
+* ``gflops``       one encoder forward, counted with ``torch.utils.flop_counter.FlopCounterMode``
+                   (a multiply-add is 2 FLOPs), and ``gflops_per_s`` = gflops / encoder median.
+"""
+from __future__ import annotations
+
+import gc
+import os
+import resource
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from n2n.deploy.navigator import Navigator, goal_tensor, prepare_image
+from n2n.errors import UserError
+from n2n.models.networks import Student, count_parameters
+
+SIZES = ("quickstart", "paper", "paper96")
+DEFAULT_SIZES = SIZES
+REPO = Path(__file__).resolve().parents[2]
+ROOF_GFLOPS = 83.0  # fp32 matmul roof with 2 threads on these machines (docs: REFERENCE.md)
+ROOF_NOTE = ("fp32 matmul roof with 2 threads here: about 83 GFLOP/s; ResNet50 reaches about 60% of it, "
+             "the small baselines 1-10% (per-call overhead dominates)")
+BASELINES_MS = {  # their own code, random weights, batch 1, these 2 cores (REFERENCE.md)
+    "gnm": {"input": "6 context + goal, 85x64", "median_ms": 27.0, "gflop": 0.18},
+    "vint": {"input": "6 context + goal, 85x64", "median_ms": 82.0, "gflop": 0.72},
+    "nomad_1_sample": {"input": "4 context + goal, 96x96", "median_ms": 166.0, "gflop": 0.89},
+    "nomad_8_samples": {"input": "4 context + goal, 96x96", "median_ms": 262.0, "gflop": None},
+}
+TARGETS = {"stream_over_encoder": 1.3, "paper_step_ms": 500.0}
+
+
+@dataclass(frozen=True)
+class Timing:
+    median: float
+    p95: float
+
+    @classmethod
+    def of(cls, samples_ms: Sequence[float]) -> Timing:
+        a = np.asarray(samples_ms, float)
+        return cls(float(np.median(a)), float(np.percentile(a, 95)))
+
+
+@dataclass
+class SizeReport:
+    name: str
+    image_size: list[int]
+    context: int
+    params_m: float
+    stream_ms: Timing
+    recompute_ms: Timing
+    encoder_ms: Timing
+    head_ms: Timing
+    peak_mem_mb: float
+    gflops: float
+    gflops_per_s: float
+    stream_over_encoder: float
+    speedup_vs_recompute: float
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _status_mb(key: str) -> float | None:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) / 1024.0   # kB
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Linux: writing 5 to clear_refs resets the peak RSS (VmHWM), so each size gets its own peak."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_mb(reset_ok: bool) -> float:
+    hwm = _status_mb("VmHWM") if reset_ok else None
+    return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _timed(fn: Callable[[], Any], steps: int, warmup: int, device: torch.device) -> list[float]:
+    out = []
+    for i in range(warmup + steps):
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        if i >= warmup:
+            out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def encoder_gflops(student: Student, image_size: Sequence[int], device: torch.device) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    x = torch.zeros(1, 1, 3, *image_size, dtype=torch.uint8, device=device)
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), counter:
+        student.frame_features(x)
+    return counter.get_total_flops() / 1e9
+
+
+def bench_student(name: str, build: Callable[[], tuple[Student, dict[str, Any]]], device: str = "cpu",
+                  steps: int = 20, warmup: int = 3) -> SizeReport:
+    """Time one Student (built by `build`, so its memory can be measured) on random frames."""
+    dev = torch.device(device)
+    gc.collect()
+    rss0 = _status_mb("VmRSS") or 0.0
+    reset_ok = _reset_peak_rss()
+    if dev.type == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(dev)
+        base_cuda = torch.cuda.memory_allocated(dev)
+    student, cfg = build()
+    nav = Navigator(student, cfg, device=dev)
+    size = nav.spec.image_size or (96, 96)
+    n1 = nav.context + 1
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (*size, 3), dtype=np.uint8) for _ in range(8)]
+    goal = (2.0, 0.5)
+    k = iter(range(10**9))
+
+    def stream() -> None:
+        nav.step(frames[next(k) % len(frames)], goal)
+
+    for f in frames[:n1]:   # a full window first: timing the steady state
+        nav.step(f, goal)
+    stream_ms = _timed(stream, steps, warmup, dev)
+    peak = (torch.cuda.max_memory_allocated(dev) - base_cuda) / 2**20 if dev.type == "cuda" \
+        else max(0.0, _peak_rss_mb(reset_ok) - rss0)
+
+    window: deque[torch.Tensor] = deque([prepare_image(f, size).to(dev) for f in frames[:n1]], maxlen=n1)
+    g = goal_tensor(goal, nav.spec.metres_per_unit, dev)
+
+    def recompute() -> None:   # what a policy without the cache does at every step
+        window.append(prepare_image(frames[next(k) % len(frames)], size).to(dev))
+        student.predict(torch.stack(list(window))[None], g)
+
+    recompute_ms = _timed(recompute, max(3, steps // 2), 1, dev)
+    one = prepare_image(frames[0], size).to(dev)[None, None]
+
+    def encoder() -> None:
+        with torch.inference_mode():
+            student.frame_features(one)
+
+    encoder_ms = _timed(encoder, steps, warmup, dev)
+    head_ms = _timed(lambda: nav.replan(goal), steps, warmup, dev)
+    gflops = encoder_gflops(student, size, dev)
+    enc, st = Timing.of(encoder_ms), Timing.of(stream_ms)
+    rec = Timing.of(recompute_ms)
+    report = SizeReport(
+        name=name, image_size=list(size), context=nav.context,
+        params_m=count_parameters(student)["total"] / 1e6, stream_ms=st, recompute_ms=rec, encoder_ms=enc,
+        head_ms=Timing.of(head_ms), peak_mem_mb=float(peak), gflops=gflops,
+        gflops_per_s=gflops / (enc.median / 1e3), stream_over_encoder=st.median / enc.median,
+        speedup_vs_recompute=rec.median / st.median)
+    del nav, student
+    gc.collect()
+    return report
+
+
+def _experiment(path: Path, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    from n2n.config import load_experiment
+
+    if not path.is_file():
+        raise UserError(f"{path} not found: the bench builds its random-init sizes from the repo's experiments/")
+    return load_experiment(str(path), list(overrides)).cfg
+
+
+def builders(run: str | Path | None) -> dict[str, Callable[[], tuple[Student, dict[str, Any]]]]:
+    """Size name -> a function building (Student in eval mode, cfg). `quickstart` is the run's own
+    Student; without a run, a random-init one from experiments/quickstart.yaml."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")   # random init: never ask a hub
+    from n2n.models.build import build_student
+
+    def quickstart():
+        if run is not None:
+            from n2n.runner.checkpoints import load_student
+
+            student, cfg, _ = load_student(run)
+            return student, cfg
+        cfg = _experiment(REPO / "experiments" / "quickstart.yaml")
+        return build_student(cfg).eval(), cfg
+
+    def paper(overrides: Sequence[str] = ()):
+        def make():
+            cfg = _experiment(REPO / "experiments" / "paper" / "narrate2nav.yaml", overrides)
+            return build_student(cfg).eval(), cfg
+        return make
+
+    return {"quickstart": quickstart, "paper": paper(),
+            "paper96": paper(["data.image_size=[96, 96]", "model.student_vision.image_size=96"])}
+
+
+def parse_sizes(text: str | Sequence[str] | None) -> list[str]:
+    if text is None:
+        return list(DEFAULT_SIZES)
+    names = [s.strip() for s in text.split(",")] if isinstance(text, str) else list(text)
+    bad = [s for s in names if s not in SIZES]
+    if bad or not names:
+        raise UserError(f"--sizes {','.join(bad) or '(empty)'}: valid: {', '.join(SIZES)} (comma-separated)")
+    return list(dict.fromkeys(names))
+
+
+def run_bench(run: str | Path | None = None, device: str = "cpu", sizes: Sequence[str] | str | None = None,
+              steps: int = 20, threads: int | None = 2) -> dict[str, Any]:
+    """The bench as one JSON-ready dict: a SizeReport per size, the roof note, the baselines."""
+    if device not in ("cpu", "cuda"):
+        raise UserError(f"--device {device!r}: valid: cpu, cuda")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA device is visible here; use --device cpu")
+    if steps < 1:
+        raise UserError(f"--steps must be >= 1, got {steps}")
+    names = parse_sizes(sizes)
+    if threads:
+        torch.set_num_threads(int(threads))
+    make = builders(run)
+    out: dict[str, Any] = {}
+    for name in names:
+        n = steps if name == "quickstart" else max(3, steps // 2)   # paper-size steps are slow on CPU
+        out[name] = bench_student(name, make[name], device, steps=n).to_json()
+    out["roof_gflops_per_s"] = ROOF_GFLOPS
+    out["roof_note"] = ROOF_NOTE
+    out["baselines_ms"] = BASELINES_MS
+    out["targets"] = {**TARGETS, "met": _targets_met(out)}
+    out["env"] = {"device": device, "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
+                  "cpu_count": os.cpu_count(),
+                  "gpu": torch.cuda.get_device_name() if device == "cuda" else None}
+    return out
+
+
+def _targets_met(out: dict[str, Any]) -> dict[str, bool]:
+    met = {}
+    for name in SIZES:
+        if name in out:
+            met[f"{name}_stream_over_encoder"] = out[name]["stream_over_encoder"] <= TARGETS["stream_over_encoder"]
+    if "paper" in out:
+        met["paper_step_ms"] = out["paper"]["stream_ms"]["median"] <= TARGETS["paper_step_ms"]
+    return met
+
+
+def format_report(out: dict[str, Any]) -> str:
+    lines = [f"{'size':<11} {'input':>9} {'params':>8} {'stream ms':>16} {'recompute ms':>16} {'encoder ms':>16} "
+             f"{'head ms':>8} {'stream/enc':>10} {'peak MB':>8} {'GFLOP':>7} {'GFLOP/s':>8}"]
+    for name in SIZES:
+        if name not in out:
+            continue
+        r = out[name]
+        t = lambda k: f"{r[k]['median']:7.1f} (p95 {r[k]['p95']:5.1f})"[:16]  # noqa: E731
+        lines.append(f"{name:<11} {'x'.join(map(str, r['image_size'])):>9} {r['params_m']:7.1f}M {t('stream_ms'):>16} "
+                     f"{t('recompute_ms'):>16} {t('encoder_ms'):>16} {r['head_ms']['median']:8.1f} "
+                     f"{r['stream_over_encoder']:10.2f} {r['peak_mem_mb']:8.0f} {r['gflops']:7.2f} "
+                     f"{r['gflops_per_s']:8.1f}")
+    env = out["env"]
+    lines.append(f"device {env['device']}, torch threads {env['torch_threads']}; roof: {out['roof_note']}")
+    lines.append("baselines (REFERENCE.md, same 2 cores): " + ", ".join(
+        f"{k} {v['median_ms']:g} ms ({v['input']})" for k, v in out["baselines_ms"].items()))
+    lines.append("targets: stream <= 1.3x encoder, paper-size step <= 500 ms: " + ", ".join(
+        f"{k} {'met' if v else 'NOT met'}" for k, v in out["targets"]["met"].items()))
+    return "\n".join(lines)

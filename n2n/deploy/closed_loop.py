@@ -1,0 +1,434 @@
+"""Closed-loop evaluation in the simulator: a policy drives the robot among simulated people.
+
+A trained Student runs through ``Navigator`` at the frame rate of its training data (2 Hz):
+every 0.5 s of simulated time the robot's camera renders the egocentric frame, the Navigator
+predicts n waypoints towards a goal in the robot frame, and Pure Pursuit tracks them at the
+simulator's rate (10 Hz), re-expressing them in the robot's current frame at every step. The
+simulator's expert goes through the same loop (it plans at 10 Hz itself) as the reference row.
+
+Episodes use seeds ``EVAL_SEED_OFFSET + 1000 * seed + episode``; see ``episode_seed``.
+
+Outcome of an episode (the paper's Table 2 definitions, as the simulator exposes them):
+
+* success: the robot came within the simulator's GOAL_TOLERANCE of the goal within the
+  scenario's time limit, without touching a wall (a real robot would have crashed; the episode
+  ends there);
+* collision: a person had to yield, i.e. the simulator's ``Episode.forced_yields`` (the robot's
+  social force on a person exceeded ``SocialForceParams.yield_force`` while the robot drove
+  towards them), or a contact: some centre distance <= ``radius`` + robot radius + person radius.
+  A collision does not end the episode (reaching the goal may still be possible).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+
+from n2n.data.sim import (DT, SCENARIOS, STEPS_PER_FRAME, CameraModel, Episode, expert_action,
+                          make_episode)
+from n2n.data.sim.geometry import point_on_polyline, to_robot_frame, to_world_frame
+from n2n.deploy.navigator import Navigator
+from n2n.deploy.pure_pursuit import PurePursuit, PurePursuitParams
+from n2n.errors import UserError, did_you_mean
+
+# Training data come from generator seeds below this (n2n.data.synth derives them from the dataset
+# seed and small episode indices); evaluation episodes start here so no layout is reused.
+EVAL_SEED_OFFSET = 10_000
+MAX_EPISODES = 1000
+PAPER_SCENARIOS = ("intersection", "frontal_approach", "human_following", "narrow_passageway")
+TITLES = {"crowd": "Crowd", "frontal_approach": "Frontal Approach", "human_following": "Human Following",
+          "narrow_passageway": "Narrow Passageway", "intersection": "Intersection", "all": "All"}
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The simulator seed of evaluation episode `episode` (0-based) under `seed`."""
+    if not 0 <= episode < MAX_EPISODES:
+        raise UserError(f"--episodes: at most {MAX_EPISODES} episodes per scenario")
+    return EVAL_SEED_OFFSET + MAX_EPISODES * int(seed) + int(episode)
+
+
+# ----------------------------------------------------------------------------- policies
+
+class Driver(Protocol):
+    name: str
+
+    def reset(self, ep: Episode) -> None: ...
+
+    def act(self, ep: Episode) -> tuple[float, float]: ...
+
+
+class ExpertDriver:
+    """The simulator's socially aware planner, every step."""
+
+    name = "expert"
+
+    def __init__(self) -> None:
+        self.step_ms: list[float] = []
+
+    def reset(self, ep: Episode) -> None:
+        self.step_ms = []
+
+    def act(self, ep: Episode) -> tuple[float, float]:
+        t0 = time.perf_counter()
+        out = expert_action(ep)
+        self.step_ms.append((time.perf_counter() - t0) * 1e3)
+        return out
+
+
+@dataclass(frozen=True)
+class LoopParams:
+    subgoal_m: float = 3.0          # goal fed to the model: this far ahead along the route
+    tracker: PurePursuitParams = field(default_factory=PurePursuitParams)
+
+
+class NavigatorDriver:
+    """A Navigator replanning every frame period; Pure Pursuit tracks at every simulator step.
+
+    The goal given to the model is a sub-goal `subgoal_m` ahead of the robot's progress along
+    the scenario's reference route (what a global planner provides), clipped at the final goal:
+    training goals lie at most n frames (2.5 s) ahead, so a goal 20 m away would be far outside
+    what the model has seen.
+    """
+
+    def __init__(self, navigator: Navigator, camera: CameraModel, name: str = "navigator",
+                 params: LoopParams | None = None):
+        self.nav, self.camera, self.name = navigator, camera, name
+        self.params = params or LoopParams()
+        self.tracker = PurePursuit(self.params.tracker)
+        period = navigator.spec.frame_period_s
+        self.replan_every = max(1, int(round(period / DT)))
+        self.waypoints: np.ndarray | None = None     # robot frame at the planning pose
+        self.frame: np.ndarray | None = None
+        self.goal: np.ndarray | None = None
+        self._pose0 = np.zeros(3)
+        self._t0 = 0.0
+        self.step_ms: list[float] = []
+
+    def reset(self, ep: Episode) -> None:
+        self.nav.reset()
+        self.waypoints, self.frame, self.goal, self.step_ms = None, None, None, []
+
+    def subgoal(self, ep: Episode) -> np.ndarray:
+        s = min(ep.route_progress + self.params.subgoal_m, ep.route_length)
+        target = point_on_polyline(ep.scene.route, ep.route_cum, s)
+        if np.linalg.norm(ep.goal - ep.robot.position) <= self.params.subgoal_m:
+            target = ep.goal
+        return to_robot_frame(target, ep.robot.pose)
+
+    def act(self, ep: Episode) -> tuple[float, float]:
+        pose = ep.robot.pose
+        if self.waypoints is None or ep.steps % self.replan_every == 0:
+            self.frame = ep.render(self.camera)
+            self.goal = self.subgoal(ep)
+            t0 = time.perf_counter()
+            self.waypoints = self.nav.step(self.frame, self.goal)
+            self.step_ms.append((time.perf_counter() - t0) * 1e3)
+            self._pose0, self._t0 = pose.copy(), ep.time
+        # the plan was made in the frame of pose0; the robot has moved since
+        current = to_robot_frame(to_world_frame(self.waypoints, self._pose0), pose)
+        origin = to_robot_frame(self._pose0[:2], pose)
+        return self.tracker(current, speed=ep.robot.v, elapsed=ep.time - self._t0, origin=origin)
+
+    def waypoints_now(self, ep: Episode) -> np.ndarray | None:
+        if self.waypoints is None:
+            return None
+        return to_robot_frame(to_world_frame(self.waypoints, self._pose0), ep.robot.pose)
+
+
+# ----------------------------------------------------------------------------- results
+
+@dataclass
+class EpisodeResult:
+    policy: str
+    scenario: str
+    seed: int
+    success: bool
+    collision: bool
+    contact: bool             # a centre distance <= radius + radii
+    forced_yields: int        # people who had to yield (simulator)
+    wall_contact: bool        # the episode ended against a wall
+    min_clearance: float      # m, smallest robot-person gap seen
+    time: float               # s simulated
+    time_limit: float
+    path_length: float        # m driven
+    policy_ms: float          # median wall-clock ms of one policy call (Navigator.step / expert)
+    trajectory: np.ndarray    # (steps+1, 3) robot poses x, y, yaw (world frame)
+    video: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("trajectory")
+        d["min_clearance"] = None if math.isinf(self.min_clearance) else self.min_clearance
+        return d
+
+
+@dataclass
+class ClosedLoopResults:
+    episodes: list[EpisodeResult]
+
+    def __add__(self, other: ClosedLoopResults) -> ClosedLoopResults:
+        return ClosedLoopResults(self.episodes + other.episodes)
+
+    @property
+    def policies(self) -> list[str]:
+        return list(dict.fromkeys(e.policy for e in self.episodes))
+
+    @property
+    def scenarios(self) -> list[str]:
+        """In the paper's column order, then the crowd scenario."""
+        seen = {e.scenario for e in self.episodes}
+        return [s for s in dict.fromkeys((*PAPER_SCENARIOS, *SCENARIOS)) if s in seen]
+
+    def counts(self, policy: str, scenario: str) -> dict[str, float]:
+        """collision / success / trials for one cell; scenario 'all' averages the scenarios per
+        trial count, as the paper's 'All' column does (3.25/10)."""
+        if scenario == "all":
+            cells = [self.counts(policy, s) for s in self.scenarios]
+            cells = [c for c in cells if c["trials"]]
+            if not cells:
+                return {"collision": 0.0, "success": 0.0, "trials": 0}
+            n = max(c["trials"] for c in cells)
+            return {"collision": float(np.mean([c["collision"] / c["trials"] for c in cells]) * n),
+                    "success": float(np.mean([c["success"] / c["trials"] for c in cells]) * n), "trials": n}
+        eps = [e for e in self.episodes if e.policy == policy and e.scenario == scenario]
+        return {"collision": float(sum(e.collision for e in eps)), "success": float(sum(e.success for e in eps)),
+                "trials": len(eps)}
+
+    def table(self) -> dict[str, dict[str, dict[str, float]]]:
+        return {p: {s: self.counts(p, s) for s in [*self.scenarios, "all"]} for p in self.policies}
+
+    def to_json(self) -> dict[str, Any]:
+        return {"table": self.table(), "episodes": [e.to_json() for e in self.episodes]}
+
+    def format_table(self) -> str:
+        """Markdown in the layout of the paper's Table 2: per scenario and All, collisions and
+        successes per N trials, one row per policy."""
+        cols = [*self.scenarios, "all"]
+        head = ["Method"] + [f"{TITLES.get(s, s)} {k}" for s in cols for k in ("↓Collision", "↑Success")]
+        rows = []
+        for p in self.policies:
+            cells = [p]
+            for s in cols:
+                c = self.counts(p, s)
+                cells += [_frac(c["collision"], c["trials"]), _frac(c["success"], c["trials"])]
+            rows.append(cells)
+        widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+        line = lambda r: "| " + " | ".join(v.ljust(w) for v, w in zip(r, widths)) + " |"  # noqa: E731
+        return "\n".join([line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)])
+
+
+def _frac(k: float, n: int) -> str:
+    return f"{k:g}/{n}" if float(k).is_integer() else f"{k:.2f}/{n}"
+
+
+# ----------------------------------------------------------------------------- the loop
+
+def camera_for(navigator: Navigator | None, cfg: dict[str, Any] | None = None) -> CameraModel:
+    """The camera of the training data: the dataset's recorded intrinsics when its dataset.yaml
+    can be found, else the simulator's default camera at the training image size."""
+    size = navigator.spec.image_size if navigator is not None else None
+    size = size or (72, 96)
+    meta = _dataset_meta(cfg) if cfg is not None else {}
+    cam = meta.get("camera") if isinstance(meta, dict) else None
+    if isinstance(cam, dict) and {"fx", "fy", "cx", "cy", "height_m", "pitch_rad"} <= set(cam):
+        stored = meta.get("image_size") or size
+        if tuple(stored) == tuple(size):
+            return CameraModel.from_dict(cam, tuple(size))
+    return CameraModel.default(tuple(size))
+
+
+def _dataset_meta(cfg: dict[str, Any]) -> dict[str, Any]:
+    """dataset.yaml of the run's training data, if it is on this machine ({} otherwise)."""
+    try:
+        from n2n import registry
+        from n2n.data import gnm
+
+        data = dict(cfg.get("data") or {})
+        name = data.pop("name")
+        ds = registry.build("dataset", name, **data)
+        root = ds.target() if hasattr(ds, "target") else Path(str(data.get("root") or ""))
+        return gnm.read_meta(root) if (Path(root) / gnm.META).is_file() else {}
+    except Exception:  # best effort: the default camera is what the generator uses
+        return {}
+
+
+def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0,
+                max_time: float | None = None, video: str | Path | None = None,
+                camera: CameraModel | None = None) -> EpisodeResult:
+    """One episode of `scenario` from simulator seed `seed`, driven by `driver`."""
+    ep = make_episode(scenario, seed, max_time=max_time)
+    driver.reset(ep)
+    poses = [ep.robot.pose]
+    contact, wall = False, False
+    min_gap = ep.min_clearance()
+    frames: list[np.ndarray] = []
+    cam = camera or getattr(driver, "camera", None) or CameraModel.default()
+    while not ep.done:
+        v, w = driver.act(ep)
+        if video is not None and ep.steps % STEPS_PER_FRAME == 0:
+            frames.append(_video_frame(ep, driver, cam, contact))
+        ep.step(v, w)
+        poses.append(ep.robot.pose)
+        gap = ep.min_clearance()
+        min_gap = min(min_gap, gap)
+        contact |= gap <= radius
+        if ep.wall_clearance() < 0.0:
+            wall = True
+            break
+    if video is not None:
+        frames.append(_video_frame(ep, driver, cam, contact))
+        _write_gif(video, frames)
+    traj = np.array(poses)
+    return EpisodeResult(
+        policy=driver.name, scenario=scenario, seed=int(seed),
+        success=bool(ep.reached_goal and not wall), collision=bool(contact or ep.forced_yields > 0),
+        contact=bool(contact), forced_yields=int(ep.forced_yields), wall_contact=wall,
+        min_clearance=float(min_gap), time=float(ep.time), time_limit=float(ep.scene.max_time),
+        path_length=float(np.linalg.norm(np.diff(traj[:, :2], axis=0), axis=1).sum()),
+        policy_ms=float(np.median(driver.step_ms)) if getattr(driver, "step_ms", None) else 0.0,
+        trajectory=traj, video=str(video) if video is not None else None)
+
+
+def check_scenarios(scenarios: Sequence[str] | str | None) -> list[str]:
+    if scenarios is None or scenarios == "all":
+        return list(SCENARIOS)
+    names = [s.strip() for s in scenarios.split(",")] if isinstance(scenarios, str) else list(scenarios)
+    for s in names:
+        if s not in SCENARIOS:
+            raise UserError(f"--scenario {s!r}: {did_you_mean(s, SCENARIOS)} (or 'all')")
+    return list(dict.fromkeys(names))
+
+
+def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, scenarios: Sequence[str] | str | None = None,
+                    episodes: int = 10, seed: int = 0, *, radius: float = 0.0, max_time: float | None = None,
+                    video_dir: str | Path | None = None, name: str | None = None,
+                    camera: CameraModel | None = None, params: LoopParams | None = None,
+                    progress: bool = False) -> ClosedLoopResults:
+    """Run `episodes` episodes per scenario. `policy`: a Navigator (wrapped with Pure Pursuit at
+    its training frame rate), a ready driver, or "expert"."""
+    names = check_scenarios(scenarios)
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise UserError(f"--episodes must be an int >= 1, got {episodes!r}")
+    if radius < 0:
+        raise UserError(f"--radius must be >= 0 m, got {radius}")
+    if isinstance(policy, str):
+        if policy != "expert":
+            raise UserError(f"policy {policy!r}: give a Navigator or 'expert'")
+        policy = ExpertDriver()
+    if isinstance(policy, Navigator):
+        policy = NavigatorDriver(policy, camera or camera_for(policy, policy.cfg), name or "navigator", params)
+    elif name is not None:
+        policy.name = name
+    out: list[EpisodeResult] = []
+    for scenario in names:
+        for i in range(episodes):
+            s = episode_seed(seed, i)
+            video = None
+            if video_dir is not None:
+                video = Path(video_dir) / f"{_slug(policy.name)}_{scenario}_{s}.gif"
+            res = run_episode(policy, scenario, s, radius=radius, max_time=max_time, video=video, camera=camera)
+            out.append(res)
+            if progress:
+                print(f"  {policy.name} {scenario} seed {s}: {'success' if res.success else 'fail'}"
+                      f"{', collision' if res.collision else ''} ({res.time:.1f} s)", flush=True)
+    return ClosedLoopResults(out)
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in text).strip("_.") or "policy"
+
+
+# ----------------------------------------------------------------------------- video
+
+SCALE = 4           # egocentric frame upscaling in the GIF
+INSET = 128         # px, top-down inset side
+INSET_M = 16.0      # m shown across the inset, robot at the centre, heading up
+
+
+def _video_frame(ep: Episode, driver: Driver, cam: CameraModel, contact: bool) -> np.ndarray:
+    frame = getattr(driver, "frame", None)
+    if frame is None or not isinstance(driver, NavigatorDriver) or ep.steps % driver.replan_every:
+        frame = ep.render(cam)
+    img = np.repeat(np.repeat(frame, SCALE, axis=0), SCALE, axis=1)
+    wps = driver.waypoints_now(ep) if isinstance(driver, NavigatorDriver) else None
+    if wps is not None:   # the plan on the ground, in the camera image
+        uv, front = cam.project(wps)
+        for (u, v), ok in zip(uv * (SCALE * frame.shape[1] / cam.width), front):
+            if ok:
+                _disc(img, u, v, 3.0, (40, 230, 60))
+    inset = _top_down(ep, wps, contact)
+    h, w = inset.shape[:2]
+    x0 = img.shape[1] - w - 4
+    if img.shape[0] >= h + 8 and x0 >= 0:
+        img[4:4 + h, x0:x0 + w] = inset
+    else:   # a small camera image: put the map beside it
+        pad = np.zeros((max(img.shape[0], h), img.shape[1] + w, 3), np.uint8)
+        pad[:img.shape[0], :img.shape[1]] = img
+        pad[:h, img.shape[1]:] = inset
+        img = pad
+    return img
+
+
+def _top_down(ep: Episode, wps: np.ndarray | None, contact: bool) -> np.ndarray:
+    img = np.full((INSET, INSET, 3), 245, np.uint8)
+    img[[0, -1], :] = img[:, [0, -1]] = 60
+    pose = ep.robot.pose
+    ppm = INSET / INSET_M
+
+    def px(points_world: np.ndarray) -> np.ndarray:
+        rel = to_robot_frame(points_world, pose)   # x forward -> up, y left -> left
+        return np.stack([INSET / 2 - rel[..., 1] * ppm, INSET / 2 - rel[..., 0] * ppm], axis=-1)
+
+    route = px(ep.scene.route)
+    for a, b in zip(route[:-1], route[1:]):
+        _line(img, a, b, (200, 200, 215))
+    for seg in ep.walls:
+        a, b = px(seg.reshape(2, 2))
+        _line(img, a, b, (40, 40, 40))
+    gx, gy = px(ep.goal)
+    _disc(img, gx, gy, 4, (230, 160, 0))
+    c = ep.crowd
+    for i in np.flatnonzero(c.active):
+        x, y = px(c.pos[i])
+        _disc(img, x, y, c.radius[i] * ppm, (220, 50, 50) if i in ep.forced_yield_ids else (90, 90, 200))
+    if wps is not None:
+        for x, y in np.stack([INSET / 2 - wps[:, 1] * ppm, INSET / 2 - wps[:, 0] * ppm], axis=1):
+            _disc(img, x, y, 1.5, (40, 180, 60))
+    _disc(img, INSET / 2, INSET / 2, ep.robot.radius * ppm, (230, 40, 40) if contact else (30, 30, 30))
+    _line(img, (INSET / 2, INSET / 2), (INSET / 2, INSET / 2 - 0.6 * ppm), (255, 255, 255))
+    return img
+
+
+def _disc(img: np.ndarray, x: float, y: float, r: float, color: tuple[int, int, int]) -> None:
+    r = max(float(r), 1.0)
+    y0, y1 = max(int(y - r), 0), min(int(y + r) + 1, img.shape[0])
+    x0, x1 = max(int(x - r), 0), min(int(x + r) + 1, img.shape[1])
+    if y0 >= y1 or x0 >= x1:
+        return
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    m = (yy + 0.5 - y) ** 2 + (xx + 0.5 - x) ** 2 <= r * r
+    img[y0:y1, x0:x1][m] = color
+
+
+def _line(img: np.ndarray, a: Sequence[float], b: Sequence[float], color: tuple[int, int, int]) -> None:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = int(np.ceil(np.abs(b - a).max())) + 1
+    if n > 20 * img.shape[0]:   # far outside: clip the sampling, not the geometry
+        n = 20 * img.shape[0]
+    p = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+    x, y = p[:, 0].astype(int), p[:, 1].astype(int)
+    ok = (x >= 0) & (x < img.shape[1]) & (y >= 0) & (y < img.shape[0])
+    img[y[ok], x[ok]] = color
+
+
+def _write_gif(path: str | Path, frames: list[np.ndarray]) -> None:
+    import imageio.v3 as iio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # 2 Hz frames shown at 4 fps: twice real time
+    iio.imwrite(path, np.stack(frames), duration=250, loop=0)

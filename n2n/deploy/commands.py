@@ -1,0 +1,122 @@
+"""``n2n export``, ``n2n sim`` and ``n2n bench``."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _export(args: argparse.Namespace) -> int:
+    from n2n.deploy.export import export_student, require_onnx
+    from n2n.runner.checkpoints import load_student
+
+    if args.format == "onnx":
+        require_onnx()   # before loading anything
+    student, cfg, art = load_student(args.run)
+    res = export_student(student, cfg, args.format, args.out, check=not args.no_check)
+    if args.json:
+        print(json.dumps({"format": res.format, "files": {k: str(v) for k, v in res.files.items()},
+                          "max_abs_diff": res.max_abs_diff, "spec": res.spec.to_json(),
+                          "checkpoint": str(art.path)}))
+        return 0
+    print(f"exported {art.path} as {res.format}:")
+    for k, v in res.files.items():
+        print(f"  {k:<8} {v}")
+    if res.max_abs_diff:
+        print("largest |exported - PyTorch| on random inputs: "
+              + ", ".join(f"{k} {v:.3g}" for k, v in res.max_abs_diff.items()))
+    return 0
+
+
+def _label(path: str) -> str:
+    """A row name for a run: the run folder's name (a model.pt names its stage's run)."""
+    p = Path(path.rstrip("/"))
+    if p.suffix == ".pt":
+        p = p.parent
+    if not (p / "run.json").is_file() and (p.parent / "run.json").is_file():
+        p = p.parent
+    return p.name or str(path)
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from n2n.deploy.closed_loop import (ClosedLoopResults, camera_for, check_scenarios, episode_seed,
+                                        run_closed_loop)
+    from n2n.deploy.navigator import Navigator
+    from n2n.errors import UserError
+
+    if not args.runs and not args.expert:
+        raise UserError("sim: give at least one RUN, or --expert for the simulator's expert alone")
+    scenarios = check_scenarios(args.scenario)
+    episode_seed(args.seed, args.episodes - 1)   # validates the range before any work
+    results = ClosedLoopResults([])
+    camera = None
+    labels: list[str] = []
+    for run in args.runs:
+        nav = Navigator.from_checkpoint(run, device=args.device)
+        label = _label(run)
+        while label in labels:   # two runs with the same folder name
+            label += "'"
+        labels.append(label)
+        camera = camera or camera_for(nav, nav.cfg)
+        results += run_closed_loop(nav, scenarios, args.episodes, args.seed, radius=args.radius,
+                                   max_time=args.max_time, video_dir=args.video, name=label,
+                                   progress=args.verbose)
+    if args.expert:
+        results += run_closed_loop("expert", scenarios, args.episodes, args.seed, radius=args.radius,
+                                   max_time=args.max_time, video_dir=args.video, camera=camera,
+                                   progress=args.verbose)
+    if args.json:
+        print(json.dumps(results.to_json()))
+        return 0
+    first, last = episode_seed(args.seed, 0), episode_seed(args.seed, args.episodes - 1)
+    print(f"closed loop: {args.episodes} episode(s) per scenario, simulator seeds {first}..{last}, "
+          f"contact radius +{args.radius:g} m")
+    print(results.format_table())
+    if args.video:
+        print(f"videos: {args.video}/")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from n2n.deploy.bench import format_report, run_bench
+
+    out = run_bench(args.run, device=args.device, sizes=args.sizes, steps=args.steps, threads=args.threads)
+    print(json.dumps(out) if args.json else format_report(out))
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    p = subparsers.add_parser("export", help="export a Student as encoder + head graphs (TorchScript or ONNX)")
+    p.add_argument("run", help="run folder, stage folder or model.pt")
+    p.add_argument("--format", choices=("torchscript", "onnx"), default="torchscript")
+    p.add_argument("--out", required=True, help="encoder graph file; the head graph is <stem>.head<suffix>, "
+                                                "metadata <stem>.json beside it")
+    p.add_argument("--no-check", action="store_true", help="skip the comparison against PyTorch")
+    p.add_argument("--json", action="store_true", help="print files and differences as JSON")
+    p.set_defaults(func=_export)
+
+    p = subparsers.add_parser("sim", help="closed-loop evaluation among simulated pedestrians (paper Table 2)")
+    p.add_argument("runs", nargs="*", metavar="RUN", help="run folders, stage folders or model.pt files")
+    p.add_argument("--scenario", default="all", help="comma-separated scenarios, or 'all' (default)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per scenario (default 10, as the paper)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed; episodes use simulator seeds "
+                                                       "10000 + 1000*seed + episode")
+    p.add_argument("--radius", type=float, default=0.0,
+                   help="extra contact distance in metres (collision: centre distance <= radius + radii)")
+    p.add_argument("--expert", action="store_true", help="add the simulator's expert as the reference row")
+    p.add_argument("--video", metavar="DIR", help="write an animated GIF per episode into DIR")
+    p.add_argument("--max-time", type=float, default=None, help="cap each episode (s); default: the scenario's limit")
+    p.add_argument("--device", default="cpu", help="torch device for the policies (default cpu)")
+    p.add_argument("--json", action="store_true", help="print the table and every episode as JSON")
+    p.add_argument("-v", "--verbose", action="store_true", help="a line per episode")
+    p.set_defaults(func=_sim)
+
+    p = subparsers.add_parser("bench", help="per-step latency: streaming Navigator vs recomputing the window")
+    p.add_argument("run", nargs="?", default=None,
+                   help="run whose Student is the 'quickstart' size (default: random init from experiments/quickstart.yaml)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--sizes", default="quickstart,paper,paper96", help="comma-separated: quickstart, paper, paper96")
+    p.add_argument("--steps", type=int, default=20, help="timed steps per size (paper sizes use half)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2, as the reference figures)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_bench)

@@ -1,0 +1,84 @@
+"""Export round trips: TorchScript always, ONNX when installed; the exported pair streams like
+the Navigator; a missing ONNX extra is a one-line user error."""
+import importlib.util
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from n2n.cli import main
+from n2n.deploy import Navigator
+from n2n.deploy.export import ONNX_HINT, export_student, load_exported, output_paths
+from n2n.errors import UserError
+from n2n.models.build import build_student
+from n2n.runner.checkpoints import save_artifact
+from test_navigator import H, N, W, _frames, _student, tiny_cfg
+
+HAS_ONNX = all(importlib.util.find_spec(m) for m in ("onnx", "onnxruntime", "onnxscript"))
+
+
+def _stream_exported(runners, frames, goals):
+    """A minimal deployment loop on the exported graphs: ring buffer of encoder outputs."""
+    buf, out = [], []
+    for frame, goal in zip(frames, goals):
+        img = torch.from_numpy(frame).permute(2, 0, 1)[None].contiguous()
+        feat = torch.from_numpy(runners["encoder"](img))
+        buf = [feat] * (N + 1) if not buf else buf[1:] + [feat]
+        g = torch.tensor([goal if goal is not None else (0.0, 0.0)], dtype=torch.float32)
+        flag = torch.tensor([0.0 if goal is None else 1.0])
+        out.append(runners["head"](torch.cat(buf)[None], g, flag)[0])
+    return out
+
+
+def _check_against_navigator(student, cfg, result):
+    runners = load_exported(result.files, result.format)
+    frames = _frames(N + 3, seed=3)
+    goals = [(2.0, 0.3 * t) if t % 2 else None for t in range(len(frames))]
+    nav = Navigator(student, cfg)
+    for got, frame, goal in zip(_stream_exported(runners, frames, goals), frames, goals):
+        np.testing.assert_allclose(got, nav.step(frame, goal), atol=1e-5)
+
+
+def test_torchscript_round_trip(tmp_path):
+    cfg = tiny_cfg()
+    student = _student(cfg)
+    res = export_student(student, cfg, "torchscript", tmp_path / "nav.pt")
+    assert set(res.max_abs_diff) == {"encoder", "head", "head_explore"} and res.worst < 1e-5
+    assert res.files["head"].name == "nav.head.pt" and res.files["meta"].name == "nav.json"
+    meta = json.loads(res.files["meta"].read_text())
+    assert meta["spec"]["context"] == N and meta["spec"]["image_size"] == [H, W]
+    _check_against_navigator(student, cfg, res)
+
+
+@pytest.mark.skipif(not HAS_ONNX, reason="the onnx extra is not installed")
+def test_onnx_round_trip(tmp_path):
+    cfg = tiny_cfg(normalize=True, metric_waypoint_spacing=0.5)   # scaling baked into the head graph
+    student = _student(cfg)
+    res = export_student(student, cfg, "onnx", tmp_path / "nav.onnx")
+    assert res.worst < 1e-4, res.max_abs_diff
+    assert output_paths(tmp_path / "nav.onnx", "onnx")["head"].is_file()
+    _check_against_navigator(student, cfg, res)
+
+
+def test_cli_export_reports_the_difference(tmp_path, capsys):
+    cfg = tiny_cfg()
+    run = tmp_path / "run"
+    save_artifact(run / "finetune" / "model.pt", stage="finetune", stage_hash="t", config=cfg,
+                  state_dict=build_student(cfg).state_dict())
+    (run / "run.json").write_text(json.dumps({"stages": {"finetune": "finetune"}}))
+    assert main(["export", str(run), "--format", "torchscript", "--out", str(tmp_path / "out" / "nav.pt"),
+                 "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert max(rep["max_abs_diff"].values()) < 1e-5
+    assert all((tmp_path / "out" / f).is_file() for f in ("nav.pt", "nav.head.pt", "nav.json"))
+    assert main(["export", str(tmp_path / "missing"), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_missing_onnx_extra_names_the_install(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)   # import now raises ImportError
+    cfg = tiny_cfg()
+    with pytest.raises(UserError, match=ONNX_HINT.replace("[", r"\[").replace("]", r"\]")):
+        export_student(build_student(cfg), cfg, "onnx", tmp_path / "nav.onnx")

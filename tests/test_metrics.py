@@ -1,0 +1,125 @@
+"""Metrics on hand cases: straight line, mirrors, a 90 degree turn, zero motion, collisions."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from n2n import registry
+from n2n.analysis.metrics import (MetricResult, aggregate, ade, aoe, build_metrics, collision, fde,
+                                  waypoint_angles)
+from n2n.errors import UserError
+
+K = np.arange(1, 6, dtype=float)                   # 5 waypoints, 1 m apart
+STRAIGHT = np.stack([K, np.zeros(5)], -1)[None]     # (1, 5, 2) straight ahead
+LEFT = np.stack([np.zeros(5), K], -1)[None]         # straight to the left
+
+
+def test_straight_line():
+    assert ade(STRAIGHT, STRAIGHT)[0] == 0 and fde(STRAIGHT, STRAIGHT)[0] == 0 and aoe(STRAIGHT, STRAIGHT)[0] == 0
+    longer = 2 * STRAIGHT  # right direction, twice as far: no orientation error
+    assert ade(longer, STRAIGHT)[0] == pytest.approx(3.0)
+    assert fde(longer, STRAIGHT)[0] == pytest.approx(5.0)
+    assert aoe(longer, STRAIGHT)[0] == pytest.approx(0.0, abs=1e-7)
+
+
+def test_mirror_through_the_origin_is_pi():
+    assert aoe(-STRAIGHT, STRAIGHT)[0] == pytest.approx(math.pi)
+    assert ade(-STRAIGHT, STRAIGHT)[0] == pytest.approx(6.0)  # mean of 2k
+    assert fde(-STRAIGHT, STRAIGHT)[0] == pytest.approx(10.0)
+
+
+def test_mirror_across_the_heading():
+    diag = np.stack([K, K], -1)[None]             # 45 degrees to the left
+    mirrored = diag * np.array([1.0, -1.0])        # 45 degrees to the right: 90 degrees apart
+    assert aoe(mirrored, diag)[0] == pytest.approx(math.pi / 2)
+    shallow = np.stack([K, 0.5 * K], -1)[None]
+    expected = 2 * math.atan(0.5)
+    assert aoe(shallow * np.array([1.0, -1.0]), shallow)[0] == pytest.approx(expected)
+
+
+def test_ninety_degree_turn():
+    assert aoe(LEFT, STRAIGHT)[0] == pytest.approx(math.pi / 2)
+    assert ade(LEFT, STRAIGHT)[0] == pytest.approx(math.sqrt(2) * 3.0)
+    # a turn half-way: waypoints 1-2 ahead, then to the left (an L-shaped path)
+    turn = np.array([[[1, 0], [2, 0], [2, 1], [2, 2], [2, 3]]], float)
+    angles = waypoint_angles(turn, STRAIGHT)[0]
+    np.testing.assert_allclose(angles, [0, 0, math.atan2(1, 2), math.atan2(2, 2), math.atan2(3, 2)], atol=1e-7)
+    assert aoe(turn, STRAIGHT)[0] == pytest.approx(angles.mean())
+    assert aoe(turn, STRAIGHT, reduce="max")[0] == pytest.approx(math.atan2(3, 2))
+
+
+def test_zero_motion_gives_no_nan():
+    zero = np.zeros((1, 5, 2))
+    for pred, gt, expected in ((zero, zero, 0.0), (STRAIGHT, zero, math.pi / 2), (zero, STRAIGHT, math.pi / 2)):
+        for fn, want in ((ade, None), (fde, None), (aoe, expected)):
+            value = fn(pred, gt)[0]
+            assert np.isfinite(value)
+            if want is not None:
+                assert value == pytest.approx(want)
+    assert ade(zero, zero)[0] == 0.0
+
+
+def test_min_gt_norm_excludes_short_ground_truth():
+    gt = np.concatenate([STRAIGHT, 0.01 * STRAIGHT])  # second sample barely moves
+    pred = np.concatenate([LEFT, LEFT])
+    values = aoe(pred, gt, min_gt_norm=1.0)
+    assert values[0] == pytest.approx(math.pi / 2) and np.isnan(values[1])
+    assert not np.isnan(aoe(pred, gt)).any()  # default 0: nothing excluded
+    row = aggregate({"aoe": MetricResult(values, {})}, np.array(["crowd", "crowd"]))
+    assert row["all"]["aoe"] == pytest.approx(math.pi / 2) and row["all"]["aoe_n"] == 1 and row["all"]["n"] == 2
+
+
+def test_torch_inputs_give_torch_results():
+    pred = torch.tensor(np.concatenate([LEFT, -STRAIGHT, np.zeros((1, 5, 2))]), dtype=torch.float32)
+    gt = torch.tensor(np.concatenate([STRAIGHT, STRAIGHT, np.zeros((1, 5, 2))]), dtype=torch.float32)
+    for fn in (ade, fde, aoe):
+        out = fn(pred, gt)
+        assert isinstance(out, torch.Tensor)
+        np.testing.assert_allclose(out.numpy(), fn(pred.numpy(), gt.numpy()), atol=1e-6)
+    assert not torch.isnan(aoe(pred, gt)).any()
+    ped = torch.full((3, 5, 1, 2), float("nan"))
+    ped[0, 2, 0] = pred[0, 2]
+    np.testing.assert_array_equal(collision(pred, ped).numpy(), [1.0, 0.0, 0.0])
+
+
+def test_collision_needs_the_same_step():
+    ped = np.full((1, 5, 2, 2), np.nan)
+    ped[0, 3, 0] = STRAIGHT[0, 3] + [0.0, 0.4]        # at waypoint 3 at step 3, 0.4 m to the side
+    assert collision(STRAIGHT, ped)[0] == 1.0
+    assert collision(STRAIGHT, ped, radius=0.3)[0] == 0.0
+    late = np.full((1, 5, 2, 2), np.nan)
+    late[0, 4, 1] = STRAIGHT[0, 1]                    # where the robot was two steps earlier
+    assert collision(STRAIGHT, late)[0] == 0.0
+    assert collision(STRAIGHT, np.full((1, 5, 0, 2), np.nan))[0] == 0.0  # nobody there
+
+
+def test_aggregation_per_scenario_and_all():
+    values = np.array([1.0, 2.0, 3.0, 10.0])
+    scen = np.array(["crowd", "crowd", "intersection", "unlabeled"])
+    out = aggregate({"ade": MetricResult(values, {})}, scen)
+    assert out["all"] == {"ade": 4.0, "n": 4}
+    assert out["crowd"] == {"ade": 1.5, "n": 2}
+    assert out["unlabeled"]["ade"] == 10.0
+
+
+def test_plugins_and_cards():
+    assert {"ade", "fde", "aoe", "collision"} <= set(registry.names("metric"))
+    for name in ("ade", "fde", "aoe", "collision"):
+        card = registry.entry("metric", name).card
+        assert card.description and card.source.endswith(f"{name}.yaml")
+    assert registry.defaults("metric", "aoe") == {"min_gt_norm": 0.0, "reduce": "mean"}
+    assert registry.defaults("metric", "collision") == {"radius": 0.5}
+    aoe_m, coll = build_metrics(["aoe", "collision"], {"aoe": {"min_gt_norm": 0.38}, "collision": {"radius": 0.4}})
+    assert aoe_m.convention() == "radians, mean over waypoints, min_gt_norm=0.38"
+    assert coll.radius == 0.4
+    with pytest.raises(UserError, match="min_gt_norm"):
+        build_metrics(["aoe"], {"aoe": {"min_gt_norm": -1}})
+    with pytest.raises(UserError, match="radius"):
+        build_metrics(["collision"], {"collision": {"radius": 0}})
+    with pytest.raises(UserError, match="unknown metric"):
+        build_metrics(["ade", "nope"])
+    with pytest.raises(UserError, match="not evaluated"):
+        build_metrics(["ade"], {"aoe": {"min_gt_norm": 1.0}})
+    with pytest.raises(ValueError, match=r"\(N, n, 2\)"):
+        ade(np.zeros((5, 2)), np.zeros((5, 2)))

@@ -1,0 +1,132 @@
+"""Streaming Navigator: equals the batch model at every step (filling included); loading; bench keys."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from n2n.deploy import Navigator
+from n2n.deploy.navigator import prepare_image
+from n2n.models.build import build_student
+from n2n.runner.checkpoints import save_artifact
+
+N, H, W = 5, 24, 32
+
+
+def tiny_cfg(**data):
+    return {
+        "data": {"name": "synthetic", "context": N, "image_size": [H, W], **data},
+        "model": {
+            "d_model": 32,
+            "vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
+                       "pretrained": None, "frozen": True},
+            "text": None,
+            "student_vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
+                               "pretrained": None, "frozen": False},
+            "fusion": {"name": "early", "hidden_mult": 2},
+            "positional": {"name": "learned", "max_len": 64},
+            "transformer": {"layers": 1, "heads": 4, "ff_mult": 2, "dropout": 0.0},
+            "decoder": {"name": "mlp", "hidden": [32], "dropout": 0.0},
+            "goal_mask_prob": 0.5,
+            "projector": [64, 64],
+        },
+    }
+
+
+def _student(cfg):
+    student = build_student(cfg).eval()
+    with torch.no_grad():   # non-trivial BatchNorm statistics, so eval-mode BN matters
+        for m in student.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 1.5)
+    return student
+
+
+def _frames(k, size=(H, W), seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (*size, 3), dtype=np.uint8) for _ in range(k)]
+
+
+def _batch_window(frames, t, size=(H, W)):
+    """I_{t-n} .. I_t with the first frame repeated before the start (the documented filling)."""
+    idx = [max(0, i) for i in range(t - N, t + 1)]
+    return torch.stack([prepare_image(frames[i], size) for i in idx])[None]
+
+
+@pytest.mark.parametrize("image_size", [(H, W), (48, 80)], ids=["native", "resized"])
+def test_streaming_equals_batch_at_every_step(image_size):
+    cfg = tiny_cfg()
+    student = _student(cfg)
+    nav = Navigator(student, cfg)
+    frames = _frames(3 * N, image_size)
+    goals = [None if t % 3 == 2 else (1.5 + 0.1 * t, -0.3 * t) for t in range(len(frames))]
+    for t, (frame, goal) in enumerate(zip(frames, goals)):
+        got = nav.step(frame, goal)
+        assert got.shape == (N, 2) and got.dtype == np.float32
+        assert nav.filling == (t < N)
+        g = None if goal is None else torch.tensor([goal], dtype=torch.float32)
+        ref = student.predict(_batch_window(frames, t), g)[0].numpy()
+        np.testing.assert_allclose(got, ref, atol=1e-5, rtol=0)
+        np.testing.assert_allclose(nav.recompute(goal), ref, atol=1e-5, rtol=0)
+        assert torch.equal(nav.window_frames(), _batch_window(frames, t)[0])
+
+
+def test_reset_restarts_filling_and_goal_modes_differ():
+    cfg = tiny_cfg()
+    nav = Navigator(_student(cfg), cfg)
+    frames = _frames(8)
+    first = nav.step(frames[0], (2.0, 0.0))
+    for f in frames[1:]:
+        nav.step(f, (2.0, 0.0))
+    nav.reset()
+    assert nav.frames_seen == 0 and nav.filling
+    np.testing.assert_allclose(nav.step(frames[0], (2.0, 0.0)), first, atol=1e-6)
+    assert not np.allclose(nav.replan(None), nav.replan((2.0, 0.0)))   # the mask embedding is used
+
+
+def test_normalised_runs_convert_to_metres():
+    cfg = tiny_cfg(normalize=True, metric_waypoint_spacing=0.4, stride=2)
+    student = _student(cfg)
+    nav = Navigator(student, cfg)
+    assert nav.spec.metres_per_unit == pytest.approx(0.8) and nav.spec.frame_period_s == pytest.approx(1.0)
+    frame = _frames(1)[0]
+    got = nav.step(frame, (1.6, 0.8))
+    ref = student.predict(_batch_window([frame], 0), torch.tensor([[2.0, 1.0]]))[0].numpy() * 0.8
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+
+
+def test_bad_inputs_are_clear():
+    cfg = tiny_cfg()
+    nav = Navigator(_student(cfg), cfg)
+    with pytest.raises(ValueError, match="RGB image"):
+        nav.step(np.zeros((H, W), np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        nav.step(np.zeros((H, W, 3), np.float32))
+    with pytest.raises(ValueError, match="goal"):
+        nav.step(np.zeros((H, W, 3), np.uint8), (1.0, float("nan")))
+
+
+def test_from_checkpoint_accepts_run_stage_and_file(tmp_path):
+    cfg = tiny_cfg()
+    student = _student(cfg)
+    run = tmp_path / "run"
+    save_artifact(run / "finetune" / "model.pt", stage="finetune", stage_hash="t", config=cfg,
+                  state_dict=student.state_dict())
+    (run / "run.json").write_text(json.dumps({"stages": {"finetune": "finetune"}}))
+    frame = _frames(1)[0]
+    ref = Navigator(student, cfg).step(frame, (1.0, 0.0))
+    for path in (run, run / "finetune", run / "finetune" / "model.pt"):
+        nav = Navigator.from_run(path)
+        np.testing.assert_allclose(nav.step(frame, (1.0, 0.0)), ref, atol=1e-6)
+    assert Navigator.from_checkpoint(run).spec.context == N
+
+
+def test_bench_reports_the_documented_keys():
+    from n2n.deploy.bench import bench_student
+
+    cfg = tiny_cfg()
+    rep = bench_student("tiny", lambda: (_student(cfg), cfg), steps=3, warmup=1).to_json()
+    for key in ("stream_ms", "recompute_ms", "encoder_ms"):
+        assert set(rep[key]) == {"median", "p95"} and rep[key]["median"] > 0
+    assert rep["gflops"] > 0 and rep["gflops_per_s"] > 0 and rep["peak_mem_mb"] >= 0

@@ -1,0 +1,177 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from fixtures import make_gnm, tiny_overrides
+from n2n.cli import main
+from n2n.config import load_experiment
+from n2n.runner.plan import plan_stages
+
+ROOT = Path(__file__).resolve().parent.parent
+QUICK = ROOT / "experiments" / "quickstart.yaml"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_gnm(tmp_path_factory.mktemp("gnm"))
+
+
+def stage_records(out: Path) -> dict[str, dict]:
+    return {p.name: json.loads((p / "stage.json").read_text()) for p in sorted((out / "stages").iterdir()) if p.is_dir()}
+
+
+def test_run_end_to_end_then_reuse(data, tmp_path, capsys):
+    args = ["run", str(QUICK), *tiny_overrides(data), "--out", str(tmp_path)]
+    assert main(args) == 0
+    records = stage_records(tmp_path)
+    assert sorted(r["stage"] for r in records.values()) == ["eval", "finetune", "pretrain", "teacher"]
+    assert all(r["status"] == "done" for r in records.values())
+    run = json.loads((tmp_path / "runs" / "quickstart-s0" / "run.json").read_text())
+    assert run["status"] == "done"
+    # the artifact alone is enough: config, stage hash and version, loadable with weights_only
+    finetune = tmp_path / "stages" / next(n for n in records if n.startswith("finetune"))
+    art = torch.load(finetune / "model.pt", weights_only=True)
+    assert art["stage"] == "finetune" and art["stage_hash"] in finetune.name and art["n2n_version"]
+    assert art["config"]["model"]["fusion"]["name"] == "early"
+    ckpt = torch.load(finetune / "checkpoints" / "last.ckpt", weights_only=True)
+    assert ckpt["n2n"]["stage_hash"] == art["stage_hash"] and ckpt["n2n"]["config"] == art["config"]
+    metrics = json.loads((tmp_path / "stages" / next(n for n in records if n.startswith("eval")) / "metrics.json").read_text())
+    assert metrics["all"]["n"] > 0 and metrics["all"]["ade"] > 0
+    capsys.readouterr()
+    mtimes = {p: (tmp_path / "stages" / p / "stage.json").stat().st_mtime for p in records}
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert out.count("reusing") == 4 and "training" not in out
+    assert mtimes == {p: (tmp_path / "stages" / p / "stage.json").stat().st_mtime for p in records}
+
+
+def test_stage_hashes_follow_their_dependencies(data):
+    base = load_experiment(QUICK, tiny_overrides(data)).cfg
+    plans = {p.stage: p.hash for p in plan_stages(base, "fp")}
+    student_only = {p.stage: p.hash for p in plan_stages(load_experiment(QUICK, [*tiny_overrides(data), "finetune.lr=0.01"]).cfg, "fp")}
+    assert student_only["teacher"] == plans["teacher"] and student_only["pretrain"] == plans["pretrain"]
+    assert student_only["finetune"] != plans["finetune"] and student_only["eval"] != plans["eval"]
+    no_text = {p.stage: p.hash for p in plan_stages(load_experiment(QUICK, [*tiny_overrides(data), "model.text=null"]).cfg, "fp")}
+    assert no_text["teacher"] != plans["teacher"] and no_text["finetune"] != plans["finetune"]
+    devices = {p.stage: p.hash for p in plan_stages(load_experiment(QUICK, [*tiny_overrides(data), "trainer.devices=2"]).cfg, "fp")}
+    assert devices == plans  # where it runs is not what it computes
+    assert {p.stage: p.hash for p in plan_stages(base, "other-data")}["teacher"] != plans["teacher"]
+
+
+def write_sweep(tmp_path: Path, data: Path, variants: dict, seeds=(0,), launcher=None) -> Path:
+    sweep = {"name": "t", "base": str(QUICK), "seeds": list(seeds), "overrides": tiny_overrides(data),
+             "variants": variants}
+    if launcher:
+        sweep["launcher"] = launcher
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(sweep))
+    return path
+
+
+def test_sweep_shares_the_teacher_and_writes_results(data, tmp_path, capsys):
+    sweep = write_sweep(tmp_path, data, {"full": [], "frozen": ["finetune.freeze_encoder=true"],
+                                         "scratch": ["stages=[finetune,eval]"]})
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep), "--out", str(out), "--dry-run"]) == 0
+    plan = capsys.readouterr().out
+    assert "3 runs" in plan and "8 distinct stages (10 stage uses)" in plan and "will train or evaluate: 8" in plan
+    assert main(["sweep", str(sweep), "--out", str(out)]) == 0
+    teachers = [p for p in (out / "stages").iterdir() if p.name.startswith("teacher-")]
+    assert len(teachers) == 1
+    rows = (out / "results.csv").read_text().splitlines()
+    assert rows[0].startswith("variant,seed,scenario,aoe,ade,fde")
+    assert {r.split(",")[0] for r in rows[1:]} == {"full", "frozen", "scratch"}
+    assert any(",all," in r for r in rows[1:])
+    capsys.readouterr()
+    assert main(["sweep", str(sweep), "--out", str(out), "--dry-run"]) == 0
+    assert "will train or evaluate: 0" in capsys.readouterr().out
+
+
+def test_failure_is_isolated_and_retried(data, tmp_path, capsys):
+    from n2n.registry import register
+
+    @register("loss", "test_nan_loss", card={"description": "always NaN", "params": {}})
+    class NanLoss(torch.nn.Module):
+        def forward(self, pred, target):
+            return (pred - target).pow(2).mean() * float("nan")
+
+    sweep = write_sweep(tmp_path, data, {"ok": ["stages=[finetune,eval]"],
+                                         "bad": ["stages=[finetune,eval]", "loss.name=test_nan_loss"]})
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "bad-s0 failed" in err and "loss became nan" in err
+    assert json.loads((out / "runs" / "ok-s0" / "run.json").read_text())["status"] == "done"
+    bad = json.loads((out / "runs" / "bad-s0" / "run.json").read_text())
+    assert bad["status"] == "failed" and "nan" in bad["error"]
+    failed = [r for r in stage_records(out).values() if r["status"] == "failed"]
+    assert len(failed) == 1 and failed[0]["stage"] == "finetune"
+    assert main(["sweep", str(sweep), "--out", str(out), "--dry-run"]) == 0
+    assert "1 retry after failure" in capsys.readouterr().out
+
+
+def test_resume_after_kill(data, tmp_path):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data), "teacher.epochs=150",
+           "--out", str(tmp_path), "--stages", "teacher"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    last = None
+    while time.time() < deadline and last is None and proc.poll() is None:
+        found = list((tmp_path / "stages").glob("teacher-*/checkpoints/last.ckpt"))
+        last = found[0] if found else None
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)  # as soon as the first checkpoint exists: mid-training
+    proc.wait()
+    assert last is not None, "no checkpoint appeared"
+    folder = last.parent.parent
+    assert json.loads((folder / "stage.json").read_text())["status"] == "running"  # not marked finished
+    torch.load(last, weights_only=True)  # the checkpoint on disk is whole
+    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert f"resuming {folder.name} from checkpoints/last.ckpt (epoch" in again.stdout
+    assert json.loads((folder / "stage.json").read_text())["status"] == "done"
+
+
+def test_submitit_local_executor(data, tmp_path):
+    sweep = write_sweep(tmp_path, data, {"scratch": ["stages=[finetune,eval]", "finetune.epochs=1"]},
+                        launcher={"name": "submitit", "cluster": "local", "timeout_min": 10})
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "n2n.cli", "sweep", str(sweep), "--out", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (out / "submitit").is_dir()
+    assert json.loads((out / "runs" / "scratch-s0" / "run.json").read_text())["status"] == "done"
+
+
+def test_wandb_offline_without_a_key(data, tmp_path, monkeypatch):
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    monkeypatch.setenv("NETRC", str(tmp_path / "no-netrc"))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    args = ["run", str(QUICK), *tiny_overrides(data), "finetune.epochs=1", "logger.wandb={}",
+            "--out", str(tmp_path / "o"), "--stages", "finetune"]
+    assert main(args) == 0
+    runs = list((tmp_path / "o" / "stages").glob("finetune-*/wandb/offline-run-*"))
+    assert runs, "no offline wandb run folder"
+
+
+def test_bad_sweep_files_exit_2(data, tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"base": str(QUICK), "variants": {"a": ["model.fusion.name=eraly"]}}))
+    assert main(["sweep", str(bad), "--dry-run"]) == 2
+    assert "did you mean 'early'" in capsys.readouterr().err
+    bad.write_text(yaml.safe_dump({"base": str(QUICK), "seedz": [0]}))
+    assert main(["sweep", str(bad), "--dry-run"]) == 2
+    assert "did you mean 'seeds'" in capsys.readouterr().err
+    bad.write_text(yaml.safe_dump({"base": "missing.yaml"}))
+    assert main(["sweep", str(bad)]) == 2
+    assert "not found" in capsys.readouterr().err
