@@ -89,11 +89,14 @@ def test_people_yield_to_a_robot_that_drives_at_them():
         robot = robot + np.array([1.0, 0.0]) * DT
         dev = max(dev, abs(met.pos[0, 1] - alone.pos[0, 1]))
     assert abs(alone.pos[0, 1]) < 1e-9 and dev > 0.3
-    # a blind robot driving straight through a frontal approach forces people to yield
-    ep = make_episode("frontal_approach", 2)
-    while not ep.done and ep.time < 25:
-        ep.step(1.4, 0.0)
-    assert ep.forced_yields >= 1
+    # a blind robot driving straight at oncoming people forces some of them to yield
+    forced = []
+    for seed in range(6):
+        ep = make_episode("frontal_approach", seed)
+        while not ep.done and ep.time < 25:
+            ep.step(1.5, 0.0)
+        forced.append(ep.forced_yields)
+    assert sum(f > 0 for f in forced) >= 2, forced
 
 
 # ------------------------------------------------------------------------ expert
@@ -101,6 +104,8 @@ def test_expert_succeeds_safely(runs):
     ok = [rec.reached_goal and rec.min_clearance >= 0.3 and ep.min_wall_clearance_seen >= 0.0
           for ep, rec in runs.values()]
     assert np.mean(ok) >= 0.9, {k: (r.reached_goal, round(r.min_clearance, 2)) for k, (_, r) in runs.items()}
+    # and a social one: people rarely have to step out of its way
+    assert np.mean([rec.forced_yields > 0 for _, rec in runs.values()]) <= 0.2
 
 
 def test_expert_respects_unicycle_limits(runs):

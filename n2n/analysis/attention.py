@@ -105,7 +105,12 @@ def gradcam(student: Any, frames: "Any", goal: "Any | None") -> AttentionResult:
         act = act.detach().view(B, T, C, h, w)[:, -1]
         grad = grad.view(B, T, C, h, w)[:, -1]
         weights = grad.mean(dim=(2, 3), keepdim=True)
-        cam = torch.relu((weights * act).sum(1))
+        raw = (weights * act).sum(1)
+        cam = torch.relu(raw)
+        flat = cam.flatten(1).amax(1) <= 0
+        if flat.any():  # nothing raises the output anywhere: show the magnitude rather than a blank map
+            cam = torch.where(flat[:, None, None], raw.abs(), cam)
+            name += " (|Grad-CAM| where no positive evidence)"
         return AttentionResult(_normalise(cam, tuple(frames.shape[-2:])), pred.detach().float().cpu().numpy(), name)
     raise UserError(f"Grad-CAM found no layer of the {type(vision).__name__} encoder with a {shape} output that "
                     f"the prediction depends on; use --method activation")

@@ -310,7 +310,7 @@ def table_csv(table: Table) -> str:
                 continue
             row: list[Any] = [v, s, max(c.seeds for c in cells), max(c.n for c in cells)]
             for c in cells:
-                row += ["" if c.mean is None else f"{c.mean:.6g}", "" if c.std is None else f"{c.std:.6g}"]
+                row += ["" if c.mean is None else f"{c.mean:.12g}", "" if c.std is None else f"{c.std:.12g}"]
             w.writerow(row)
     return buf.getvalue()
 

@@ -362,6 +362,13 @@ def format_metrics_table(metrics: Mapping[str, Any], columns: Sequence[str] = DE
     if conv:
         out.append("")
         out += [f"{k}: {v}" for k, v in conv.items() if k in cols]
+    total = metrics.get("all", {})
+    for name in cols:
+        if f"{name}_n" in total:
+            out.append(f"{name}: counted on {total[f'{name}_n']} of {total.get('n')} samples (the others excluded)")
+    if total.get("collision_no_ped_data"):
+        out.append(f"collision: {total['collision_no_ped_data']} of {total.get('n')} samples have no pedestrian data "
+                   f"(no pedestrians.npz) and count as no collision")
     return "\n".join(out)
 
 

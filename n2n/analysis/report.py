@@ -13,7 +13,6 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-import numpy as np
 
 from n2n.errors import UserError
 from n2n.io import atomic_write_text

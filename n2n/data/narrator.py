@@ -123,7 +123,8 @@ def _classify(u: _Unit, rec: EpisodeRecord, t: int) -> None:
         elif stopping:
             u.motion, u.prediction = "stopped", "will stay put for now"
         else:
-            u.motion, u.prediction = "standing", "will stay where they are" if n == 1 else "will stay where they are, talking"
+            u.motion = "standing"
+            u.prediction = "will stay where they are" + ("" if n == 1 else ", talking")
         return
     along, lateral = u.vel[0] / speed, u.vel[1] / speed
     if stopping and fut_speed is not None and fut_speed < 0.5 * speed:
@@ -264,8 +265,9 @@ def _scene_sentence(rec: EpisodeRecord, t: int, n_people: int, say: _Say) -> tup
     goal = say.pick([f" The goal is about {gd:.0f} m away, {gdir}.", f" The goal lies {gdir}, roughly {gd:.0f} m off.",
                      f" It is heading to a goal {gd:.0f} m away, {gdir}."])
     text = lead + extra + seen + goal
+    width = None if rec.corridor_width is None else round(rec.corridor_width, 2)
     part = {"scenario": rec.scenario, "place": where, "people_in_view": n_people, "walls": walls,
-            "corridor_width_m": rec.corridor_width, "goal_distance_m": round(gd, 1), "goal_side": gside,
+            "corridor_width_m": width, "goal_distance_m": round(gd, 1), "goal_side": gside,
             "text": text}
     return text, part
 
@@ -345,9 +347,12 @@ def _trajectory(rec: EpisodeRecord, t: int, units: list[_Unit], parts: list[dict
     if turn == "goes straight" and speed != "stops":
         text += say.pick([", straight on", ", keeping straight", ""])
     clauses = []
+    used: set[str] = set()
     for r in relations:
-        who = "the " + ("person" if parts[r["human"]]["count"] == 1 else
-                        "pair" if parts[r["human"]]["count"] == 2 else "group")
+        noun = ("person" if parts[r["human"]]["count"] == 1 else
+                "pair" if parts[r["human"]]["count"] == 2 else "group")
+        who = f"the other {noun}" if noun in used else f"the {noun}"
+        used.add(noun)
         if r["relation"] == "passes":
             robot_side = _MIRROR[r["person_side"]]
             clauses.append(say.pick([f"passes to the {robot_side} of {who}", f"goes by {who}, keeping them on its {r['person_side']}"]))

@@ -18,11 +18,14 @@ import time
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
 from n2n.errors import UserError
+
+if TYPE_CHECKING:
+    from n2n.data.sim.recording import EpisodeRecord
 
 GENERATOR_VERSION = "1.0"
 MIN_FRAMES = 11
@@ -69,10 +72,15 @@ def traj_name(scenario: str, index: int) -> str:
     return f"{scenario}_{index:04d}"
 
 
+TRAIN_SEED_MIN = 2**24   # generated episodes use seeds >= this; smaller ones are never in a dataset
+
+
 def episode_seed(seed: int, scenario: str, index: int) -> int:
-    """A stable per-episode seed from (dataset seed, scenario, index)."""
+    """A stable per-episode simulator seed from (dataset seed, scenario, index), always
+    >= TRAIN_SEED_MIN so that evaluation can use small seeds no dataset contains."""
     ss = np.random.SeedSequence([int(seed), _SCENARIO_ORDER.index(scenario), int(index)])
-    return int(ss.generate_state(1, np.uint32)[0])
+    h = int(ss.generate_state(1, np.uint32)[0])
+    return TRAIN_SEED_MIN + h % (2**32 - TRAIN_SEED_MIN)
 
 
 # ------------------------------------------------------------------ writing
@@ -163,7 +171,7 @@ def _generate(job: _Job) -> tuple[str, int]:
 
 
 # ------------------------------------------------------------------- reading
-def load_record(traj_dir: Path) -> Any:
+def load_record(traj_dir: Path) -> EpisodeRecord:
     """Rebuild the EpisodeRecord of a generated trajectory (e.g. to narrate it again)."""
     from n2n.data.sim.recording import EpisodeRecord
     traj_dir = Path(traj_dir)

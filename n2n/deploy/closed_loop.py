@@ -35,8 +35,9 @@ from n2n.deploy.navigator import Navigator
 from n2n.deploy.pure_pursuit import PurePursuit, PurePursuitParams
 from n2n.errors import UserError, did_you_mean
 
-# Training data come from generator seeds below this (n2n.data.synth derives them from the dataset
-# seed and small episode indices); evaluation episodes start here so no layout is reused.
+# The generator (n2n.data.synth.episode_seed) hashes (dataset seed, scenario, index) into simulator
+# seeds >= synth.TRAIN_SEED_MIN (2**24); evaluation uses small seeds from here on, so no training
+# layout is ever an evaluation episode.
 EVAL_SEED_OFFSET = 10_000
 MAX_EPISODES = 1000
 PAPER_SCENARIOS = ("intersection", "frontal_approach", "human_following", "narrow_passageway")
@@ -46,9 +47,16 @@ TITLES = {"crowd": "Crowd", "frontal_approach": "Frontal Approach", "human_follo
 
 def episode_seed(seed: int, episode: int) -> int:
     """The simulator seed of evaluation episode `episode` (0-based) under `seed`."""
+    from n2n.data.synth import TRAIN_SEED_MIN
+
     if not 0 <= episode < MAX_EPISODES:
         raise UserError(f"--episodes: at most {MAX_EPISODES} episodes per scenario")
-    return EVAL_SEED_OFFSET + MAX_EPISODES * int(seed) + int(episode)
+    s = EVAL_SEED_OFFSET + MAX_EPISODES * int(seed) + int(episode)
+    if int(seed) < 0 or s >= TRAIN_SEED_MIN:
+        limit = (TRAIN_SEED_MIN - EVAL_SEED_OFFSET) // MAX_EPISODES
+        raise UserError(f"--seed {seed}: must lie in [0, {limit}) so evaluation seeds stay below the "
+                        f"generator's training seeds ({TRAIN_SEED_MIN})")
+    return s
 
 
 # ----------------------------------------------------------------------------- policies
@@ -345,8 +353,8 @@ def _slug(text: str) -> str:
 # ----------------------------------------------------------------------------- video
 
 SCALE = 4           # egocentric frame upscaling in the GIF
-INSET = 128         # px, top-down inset side
-INSET_M = 16.0      # m shown across the inset, robot at the centre, heading up
+INSET = 160         # px, top-down inset side
+INSET_M = 12.0      # m shown across the inset, robot at the centre, heading up
 
 
 def _video_frame(ep: Episode, driver: Driver, cam: CameraModel, contact: bool) -> np.ndarray:
@@ -389,12 +397,14 @@ def _top_down(ep: Episode, wps: np.ndarray | None, contact: bool) -> np.ndarray:
     for seg in ep.walls:
         a, b = px(seg.reshape(2, 2))
         _line(img, a, b, (40, 40, 40))
-    gx, gy = px(ep.goal)
-    _disc(img, gx, gy, 4, (230, 160, 0))
+    g = px(ep.goal) - INSET / 2   # the goal, or its direction at the border when it is farther
+    g = INSET / 2 + g * min(1.0, (INSET / 2 - 5) / max(np.abs(g).max(), 1e-9))
+    _disc(img, g[0], g[1], 4, (230, 160, 0))
     c = ep.crowd
     for i in np.flatnonzero(c.active):
-        x, y = px(c.pos[i])
-        _disc(img, x, y, c.radius[i] * ppm, (220, 50, 50) if i in ep.forced_yield_ids else (90, 90, 200))
+        p0 = px(c.pos[i])
+        _line(img, p0, px(c.pos[i] + 0.8 * c.vel[i]), (150, 150, 190))   # where they head, 0.8 s on
+        _disc(img, p0[0], p0[1], c.radius[i] * ppm, (220, 50, 50) if i in ep.forced_yield_ids else (90, 90, 200))
     if wps is not None:
         for x, y in np.stack([INSET / 2 - wps[:, 1] * ppm, INSET / 2 - wps[:, 0] * ppm], axis=1):
             _disc(img, x, y, 1.5, (40, 180, 60))

@@ -35,7 +35,8 @@ class SocialForceParams:
     keep_right: float = 0.5     # m/s^2 sidestep to the right when the robot comes head-on
     speed_factor: float = 1.3   # max speed as a multiple of the preferred speed
     min_dodge_speed: float = 0.8  # standing people can still step aside this fast
-    yield_force: float = 1.0    # m/s^2 of robot push that counts as "had to yield"
+    yield_force: float = 2.2    # m/s^2 of robot push that counts as "had to yield" (calibrated:
+                                # the expert stays below 2.0, a blind straight driver peaks ~2.2)
 
 
 @dataclass
@@ -117,7 +118,7 @@ class Crowd:
         self.vel[walking] = d[walking] / dist[walking] * self.speed[walking, None]
         self.robot_push = np.zeros(n)   # |robot force| felt at the last step
         g, counts = np.unique(self.group[self.group >= 0], return_counts=True)
-        self._groups = [int(x) for x in g[counts >= 2]]
+        self.group_ids = [int(x) for x in g[counts >= 2]]   # groups of two or more
 
     # ------------------------------------------------------------------ views
     @property
@@ -198,7 +199,7 @@ class Crowd:
         force[:, 1] += (f * ny).sum(axis=1)
 
         # group cohesion: pulled back towards the group centre when drifting apart
-        for g in self._groups:
+        for g in self.group_ids:
             m = (self.group == g) & act
             if m.sum() < 2:
                 continue

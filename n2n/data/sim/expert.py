@@ -17,14 +17,14 @@ from n2n.data.sim.geometry import (point_on_polyline, point_segment_distance, po
                                    to_robot_frame)
 from n2n.data.sim.world import DT, V_MAX, W_MAX, Episode
 
-_V_SET = np.array([0.0, 0.15, 0.3, 0.5, 0.7, 0.9, 1.1, 1.3, 1.6])
-_W_SET = np.array([-1.5, -0.9, -0.5, -0.25, -0.1, -0.03, 0.0, 0.03, 0.1, 0.25, 0.5, 0.9, 1.5])
+_V_SET = np.array([0.0, 0.2, 0.45, 0.7, 0.95, 1.2, 1.6])
+_W_SET = np.array([-1.5, -0.8, -0.4, -0.18, -0.06, 0.0, 0.06, 0.18, 0.4, 0.8, 1.5])
 
 
 @dataclass(frozen=True)
 class ExpertParams:
     horizon: float = 3.0          # s of rollout
-    dt: float = 0.25              # s between rollout points
+    dt: float = 0.3               # s between rollout points
     accel: float = 1.0            # m/s^2 the expert allows itself (smooth waypoints)
     decel: float = 2.0
     w_accel: float = 3.0          # rad/s^2
@@ -117,7 +117,7 @@ def _standing_groups(ep: Episode, act: np.ndarray) -> tuple[np.ndarray, np.ndarr
     centres (G, 2) and radii (G,)."""
     c = ep.crowd
     centres, radii = [], []
-    for g in c._groups:
+    for g in c.group_ids:
         m = act[c.group[act] == g]
         if len(m) < 2 or (np.linalg.norm(c.vel[m], axis=1) > 0.3).any():
             continue
@@ -168,6 +168,7 @@ def _bottleneck_wait(ep: Episode, pos: np.ndarray, cruise: float) -> np.ndarray 
 
 
 def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDecision:
+    """The expert's command for the current state of `ep`, with its mode and leader."""
     p = params or ExpertParams()
     r = ep.robot
     pose = r.pose
@@ -241,7 +242,7 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
         speed = sp_all[act]
         vx, vy = pv[:, 0] / np.maximum(speed, 1e-9), pv[:, 1] / np.maximum(speed, 1e-9)
         cos_front = (dxp * vx + dyp * vy) / np.maximum(dist, 1e-9)
-        walking = p.front_margin * np.minimum(speed / 0.8, 1.0) * (act != lead)
+        walking = p.front_margin * np.minimum(speed / 0.8, 1.0) * (act != (-1 if lead is None else lead))
         g = gap - walking * np.minimum(np.maximum(cos_front, 0.0), 1.0)
         d_now = r.position - c.pos[act]
         n_now = np.hypot(d_now[:, 0], d_now[:, 1])

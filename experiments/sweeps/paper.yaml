@@ -1,0 +1,21 @@
+# Paper size, for GPUs: one run per visible GPU with the local launcher, or a SLURM array
+# with `--launcher submitit` (partition, time and GPUs per job below).
+name: paper
+base: ../paper/narrate2nav.yaml
+seeds: [0, 1, 2]
+variants:
+  narrate2nav: []
+  no_text: [model.text=null]
+  fusion_interleaved: [model.fusion.name=interleaved]
+  fusion_grouped: [model.fusion.name=grouped]
+  pos_sinusoidal: [model.positional.name=sinusoidal]
+  no_pretrain: ["stages=[finetune,eval]"]
+launcher:
+  name: local
+  # name: submitit
+  # partition: gpu
+  # timeout_min: 2880
+  # gpus_per_node: 8
+  # tasks_per_node: 8
+logger:
+  wandb: {project: n2n-paper}

@@ -1,0 +1,97 @@
+"""Closed loop: deterministic episodes, the expert succeeds, the Table 2 layout, `n2n sim`."""
+import json
+
+import numpy as np
+import pytest
+
+from n2n.cli import main
+from n2n.data.sim import SCENARIOS
+from n2n.deploy import Navigator
+from n2n.deploy.closed_loop import (EVAL_SEED_OFFSET, ClosedLoopResults, EpisodeResult, NavigatorDriver,
+                                    camera_for, episode_seed, run_closed_loop, run_episode)
+from n2n.errors import UserError
+from n2n.runner.checkpoints import save_artifact
+from test_navigator import _student, tiny_cfg
+
+
+def _nav():
+    cfg = tiny_cfg()
+    return Navigator(_student(cfg), cfg)
+
+
+def test_an_episode_is_deterministic_for_a_seed():
+    nav = _nav()
+    runs = [run_episode(NavigatorDriver(nav, camera_for(nav)), "frontal_approach", episode_seed(0, 0), max_time=4.0)
+            for _ in range(2)]
+    a, b = (r.trajectory for r in runs)
+    assert a.shape == (41, 3)
+    np.testing.assert_array_equal(a, b)
+    assert runs[0].to_json() == runs[1].to_json() | {"policy_ms": runs[0].policy_ms}
+
+
+def test_the_policy_gets_a_nearby_goal_in_the_robot_frame():
+    nav = _nav()
+    driver = NavigatorDriver(nav, camera_for(nav))
+    run_episode(driver, "intersection", episode_seed(0, 1), max_time=1.0)
+    assert driver.goal is not None and 2.5 < np.linalg.norm(driver.goal) < 3.2   # 3 m on along the route
+    assert nav.frames_seen == 2   # 2 Hz: at t = 0 and 0.5 s
+
+
+def test_the_expert_succeeds_through_the_same_loop():
+    res = run_closed_loop("expert", None, episodes=1, seed=0)
+    assert [e.scenario for e in res.episodes] == list(SCENARIOS)
+    assert sum(e.success for e in res.episodes) >= 4, [e.to_json() for e in res.episodes]
+    assert not any(e.wall_contact for e in res.episodes)
+
+
+def test_contact_radius_counts_collisions():
+    res = run_closed_loop("expert", "crowd", episodes=1, seed=0, radius=50.0, max_time=0.5)
+    assert res.episodes[0].contact and res.episodes[0].collision
+
+
+def test_evaluation_seeds_are_not_training_seeds():
+    from n2n.data.synth import TRAIN_SEED_MIN, episode_seed as train_seed
+
+    assert episode_seed(0, 0) == EVAL_SEED_OFFSET and episode_seed(2, 5) == EVAL_SEED_OFFSET + 2005
+    assert min(train_seed(s, sc, i) for s in range(3) for sc in SCENARIOS for i in range(20)) >= TRAIN_SEED_MIN
+    with pytest.raises(UserError, match="--seed"):
+        episode_seed(10**6, 0)
+
+
+def _result(policy, scenario, success, collision):
+    return EpisodeResult(policy, scenario, 0, success, collision, False, int(collision), False, 1.0, 10.0, 45.0,
+                         5.0, 1.0, np.zeros((1, 3)))
+
+
+def test_table_has_the_paper_layout():
+    eps = [_result("n2n", "frontal_approach", True, k == 0) for k in range(4)]
+    eps += [_result("n2n", "intersection", k < 2, False) for k in range(4)]
+    eps += [_result("expert", s, True, False) for s in ("intersection", "frontal_approach") for _ in range(4)]
+    res = ClosedLoopResults(eps)
+    text = res.format_table()
+    head, _, n2n, expert = text.splitlines()
+    assert head.index("Intersection") < head.index("Frontal Approach") < head.index("All")
+    cells = [c.strip() for c in n2n.strip("|").split("|")]
+    assert cells == ["n2n", "0/4", "2/4", "1/4", "4/4", "0.50/4", "3/4"]
+    assert res.table()["expert"]["all"] == {"collision": 0.0, "success": 4.0, "trials": 4}
+
+
+def test_cli_sim_runs_a_policy_and_the_expert_with_videos(tmp_path, capsys):
+    cfg = tiny_cfg()
+    run = tmp_path / "tiny-run"
+    save_artifact(run / "finetune" / "model.pt", stage="finetune", stage_hash="t", config=cfg,
+                  state_dict=_student(cfg).state_dict())
+    (run / "run.json").write_text(json.dumps({"stages": {"finetune": "finetune"}}))
+    args = ["sim", str(run), "--expert", "--scenario", "human_following", "--episodes", "1", "--max-time", "2",
+            "--video", str(tmp_path / "vid")]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "| tiny-run " in out and "| expert " in out and "Human Following ↓Collision" in out
+    gifs = sorted(p.name for p in (tmp_path / "vid").iterdir())
+    assert gifs == [f"expert_human_following_{EVAL_SEED_OFFSET}.gif", f"tiny-run_human_following_{EVAL_SEED_OFFSET}.gif"]
+    import imageio.v3 as iio
+
+    assert iio.imread(tmp_path / "vid" / gifs[1]).shape[0] == 5   # frames at 0, 0.5 .. 1.5 s and the end
+    assert main(["sim", "--expert", "--scenario", "crowds"]) == 2
+    assert "did you mean 'crowd'" in capsys.readouterr().err
+    assert main(["sim"]) == 2

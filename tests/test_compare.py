@@ -1,0 +1,144 @@
+"""`n2n compare`: mean +- std over seeds, the best of each column, the files and the HTML report."""
+import csv
+import json
+import re
+
+import numpy as np
+import pytest
+
+from n2n.analysis.compare import (build_table, collect, compare, markdown_table, read_results_csv,
+                                  results_csv_rows, terminal_tables)
+from n2n.analysis.evaluate import evaluate
+from n2n.cli import main
+from n2n.errors import UserError
+from n2n.models.build import build_student
+
+try:
+    from test_evaluate import dataset_of, make_dataset, save_run, tiny_cfg
+except ImportError:
+    from tests.test_evaluate import dataset_of, make_dataset, save_run, tiny_cfg
+
+# variant -> scenario -> metric -> per-seed values
+RESULTS = {
+    "n2n": {"crowd": {"aoe": [0.1, 0.2, 0.3], "ade": [0.2, 0.2, 0.2], "fde": [0.5, 0.6, 0.7]},
+            "all": {"aoe": [0.2, 0.2, 0.2], "ade": [0.3, 0.4, 0.5], "fde": [0.6, 0.6, 0.6]}},
+    "no_text": {"crowd": {"aoe": [0.3, 0.3, 0.3], "ade": [0.1, 0.1, 0.1], "fde": [0.9, 0.9, 0.9]},
+                "all": {"aoe": [0.1, 0.1, 0.1], "ade": [0.6, 0.6, 0.6], "fde": [0.4, 0.5, 0.6]}},
+}
+
+
+def write_results(folder):
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "results.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n"])
+        for variant, scens in RESULTS.items():
+            for scen, m in scens.items():
+                for seed in range(3):
+                    w.writerow([variant, seed, scen, m["aoe"][seed], m["ade"][seed], m["fde"][seed], 0.1 * seed,
+                                10 if scen == "crowd" else 30])
+    return folder
+
+
+def test_mean_std_and_best(tmp_path):
+    table = build_table(read_results_csv(write_results(tmp_path) / "results.csv"))
+    assert table.variants == ["n2n", "no_text"] and table.scenarios == ["crowd", "all"]
+    cell = table.cell("n2n", "crowd", "aoe")
+    assert cell.mean == pytest.approx(0.2) and cell.std == pytest.approx(0.1) and cell.seeds == 3 and cell.n == 30
+    assert table.cell("no_text", "all", "fde").std == pytest.approx(0.1)
+    assert table.best == {("n2n", "crowd", "aoe"), ("no_text", "crowd", "ade"), ("n2n", "crowd", "fde"),
+                          ("no_text", "all", "aoe"), ("n2n", "all", "ade"), ("no_text", "all", "fde"),
+                          *((v, s, "collision") for v in ("n2n", "no_text") for s in ("crowd", "all"))}  # ties: both
+    md = markdown_table(table).splitlines()
+    assert md[0].startswith("| Method | Navigation in Crowds ↓AOE | Navigation in Crowds ↓ADE")
+    n2n_row = next(line for line in md if line.startswith("| n2n "))
+    cells = [c.strip() for c in n2n_row.strip("|").split("|")]
+    assert cells[1] == "**0.200 ± 0.100**" and cells[2] == "0.200 ± 0.000" and cells[4] == "0.200 ± 0.000"
+    assert cells[5] == "**0.400 ± 0.100**"
+    term = terminal_tables(table, ["aoe"])
+    assert re.search(r"n2n\s+0\.200 ± 0\.100\*", term) and re.search(r"no_text\s+0\.300 ± 0\.000 ", term)
+
+
+def test_single_seed_shows_the_mean_only(tmp_path):
+    rows = read_results_csv(write_results(tmp_path) / "results.csv")
+    table = build_table([r for r in rows if r.seed == "0"])
+    assert table.cell("n2n", "crowd", "aoe").text() == "0.100"
+
+
+def _run_folder(root, name, variant, seed, metrics, logs=True):
+    run = root / name
+    (run / "eval").mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"name": name, "variant": variant, "seed": seed,
+                                              "stages": {"finetune": "finetune", "eval": "eval"}}))
+    (run / "eval" / "metrics.json").write_text(json.dumps(metrics))
+    if logs:
+        d = run / "finetune" / "logs" / "version_0"
+        d.mkdir(parents=True)
+        with open(d / "metrics.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["epoch", "step", "train/loss", "val/loss", "val/ade"])
+            for e in range(3):
+                w.writerow([e, e * 2, 1.0 / (e + 1), "", ""])
+                w.writerow([e, e * 2 + 1, 0.9 / (e + 1), 1.1 / (e + 1), 0.5 / (e + 1)])
+    return run
+
+
+def _metrics(ade):
+    return {"all": {"ade": ade, "fde": 2 * ade, "aoe": 0.1, "collision": 0.0, "n": 20},
+            "crowd": {"ade": ade, "fde": 2 * ade, "aoe": 0.2, "collision": 0.0, "n": 5},
+            "_conventions": {"aoe": "radians, mean over waypoints, min_gt_norm=0", "units": "metres"}}
+
+
+def test_run_folders_files_and_report(tmp_path, capsys):
+    sweep = tmp_path / "sweep"
+    for seed, ade in enumerate((0.3, 0.5)):
+        _run_folder(sweep, f"n2n_s{seed}", "n2n", seed, _metrics(ade))
+    _run_folder(sweep, "gnm_s0", "gnm", 0, _metrics(0.9), logs=False)
+    out = tmp_path / "report"
+    assert main(["compare", str(sweep), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "0.400 ± 0.141*" in printed and "min_gt_norm=0" in printed
+    for name in ("results.md", "results.csv", "ade_fde.png", "curves.png", "report.html"):
+        assert (out / name).is_file(), name
+    md = (out / "results.md").read_text()
+    assert "**0.400 ± 0.141**" in md and "radians" in md
+    agg = list(csv.DictReader(open(out / "results.csv")))
+    row = next(r for r in agg if r["variant"] == "n2n" and r["scenario"] == "all")
+    assert float(row["ade_mean"]) == pytest.approx(0.4) and float(row["ade_std"]) == pytest.approx(np.std([0.3, 0.5], ddof=1))
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 2
+    assert not re.search(r'src="(?!data:)', html)  # self-contained
+    assert "skipped" in html  # no checkpoints: no attention grid, and it says so
+
+
+def test_results_csv_and_runs_are_not_counted_twice(tmp_path):
+    sweep = write_results(tmp_path / "sweep")
+    _run_folder(sweep, "n2n_s0", "n2n", 0, _metrics(5.0), logs=False)   # already in results.csv
+    _run_folder(sweep, "extra_s0", "extra", 0, _metrics(0.1), logs=False)
+    got = collect([sweep])
+    assert sorted({r.variant for r in got.rows}) == ["extra", "n2n", "no_text"]
+    assert all(r.metrics["ade"] != 5.0 for r in got.rows)
+    with pytest.raises(UserError, match="replace"):
+        compare([sweep], sweep)
+    with pytest.raises(UserError, match="no results.csv"):
+        collect([tmp_path / "sweep" / "extra_s0" / "eval"])
+    assert main(["compare", str(tmp_path / "missing")]) == 2
+    rows = results_csv_rows(_metrics(0.2), "n2n", 3)
+    assert {r["scenario"] for r in rows} == {"all", "crowd"} and rows[0]["seed"] == "3"
+
+
+def test_report_with_checkpoints_embeds_trajectories_and_attention(tmp_path):
+    data = make_dataset(tmp_path / "data")
+    cfg = tiny_cfg(data)
+    sweep = tmp_path / "sweep"
+    for variant in ("n2n", "baseline"):
+        student = build_student(cfg)
+        run = save_run(sweep / variant, cfg, student, name=variant, variant=variant)
+        save_pred = run / "eval" / "predictions.npz" if variant == "n2n" else None
+        evaluate(student, cfg, dataset_of(cfg), metrics_path=run / "eval" / "metrics.json",
+                 save_predictions=save_pred)
+    res = compare([sweep], tmp_path / "out", attention_samples=1, topdown_samples=2, device="cpu")
+    html = res.files["report.html"].read_text()
+    assert "Trajectories (top-down)" in html and "Attention maps" in html
+    assert html.count("data:image/png;base64,") >= 3
+    assert not any("skipped" in n for n in res.notes), res.notes
