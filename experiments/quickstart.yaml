@@ -4,7 +4,7 @@ name: quickstart
 data:
   name: synthetic
   episodes_per_scenario: 8
-  image_size: [72, 96]
+  image_size: [36, 48]        # small frames keep CPU training in minutes
   context: 5
 model:
   d_model: 64

@@ -81,15 +81,18 @@ def test_attention_figure_size_and_default_sample(data_root, tmp_path, capsys):
     out = tmp_path / "fig.png"
     assert main(["attention", *map(str, runs), "--samples", "2", "--out", str(out), "--panel-px", "160",
                  "--device", "cpu"]) == 0
-    width, height, _ = figure_size(2, 2, (H, W), panel_px=160)
-    assert Image.open(out).size == (width, height) == (320, 2 * (120 + 24) + 56)
     text = capsys.readouterr().out
+    width, height = Image.open(out).size
+    assert f"({width}x{height} px)" in text
+    lines = (height - 2 * (120 + 24) - 10) / 11  # two rows of 160 x 120 panels with titles, then the caption
+    assert width == 2 * 160 and lines == int(lines) and 3 <= lines <= 12
+    assert (width, height) == figure_size(2, 2, (H, W), panel_px=160, caption_lines=int(lines))[:2]
     assert "Grad-CAM" in text and "red = highest" in text
     # one given sample, the activation method
     assert main(["attention", str(runs[0]), "--traj", "crowd_0001", "--frame", "6", "--method", "activation",
                  "--out", str(out), "--panel-px", "160"]) == 0
-    assert Image.open(out).size == figure_size(1, 1, (H, W), panel_px=160)[:2]
-    assert "Mean absolute activation" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert Image.open(out).size[0] == 160 and "Mean absolute activation" in text
 
 
 def test_attention_user_errors(data_root, tmp_path, capsys):

@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from n2n.cli import main
 from n2n.data.sim import SCENARIOS
@@ -12,6 +13,16 @@ from n2n.deploy.closed_loop import (EVAL_SEED_OFFSET, ClosedLoopResults, Episode
 from n2n.errors import UserError
 from n2n.runner.checkpoints import save_artifact
 from test_navigator import _student, tiny_cfg
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models: a second thread only adds barrier waits, and on a busy 2-core machine each
+    op can stall for ~100 ms waiting for it."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def _nav():

@@ -13,6 +13,16 @@ from n2n.runner.checkpoints import save_artifact
 N, H, W = 5, 24, 32
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models: a second thread only adds barrier waits, and on a busy 2-core machine each
+    op can stall for ~100 ms waiting for it."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def tiny_cfg(**data):
     return {
         "data": {"name": "synthetic", "context": N, "image_size": [H, W], **data},

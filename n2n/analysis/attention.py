@@ -20,10 +20,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from n2n.analysis.metrics import SCENARIO_ORDER
 from n2n.errors import UserError
 
 METHODS = ("gradcam", "activation")
-SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
 GT_STYLE = {"colour_": "#ffffff", "dashed": True}
 PRED_COLOUR = "#ff00ff"
 
@@ -306,11 +306,22 @@ class AttentionFigure:
         return save_figure(self.fig, path, tight=False)
 
 
-def figure_size(rows: int, cols: int, image_hw: tuple[int, int], panel_px: int = 320,
-                title_px: int = 24, caption_px: int = 56) -> tuple[int, int, int]:
+CAPTION_PT = 7
+CAPTION_CHAR_PX = 5.0   # average glyph width at 7 pt and 100 dpi, with margin
+CAPTION_LINE_PX = 11
+
+
+def wrap_caption(caption: str, width_px: int) -> list[str]:
+    import textwrap
+
+    return textwrap.wrap(caption, max(30, int((width_px - 12) / CAPTION_CHAR_PX))) or [""]
+
+
+def figure_size(rows: int, cols: int, image_hw: tuple[int, int], panel_px: int = 320, title_px: int = 24,
+                caption_lines: int = 3) -> tuple[int, int, int]:
     """(width, height, panel height) in pixels: the figure is laid out on an exact pixel grid."""
     panel_h = int(round(panel_px * image_hw[0] / image_hw[1]))
-    return cols * panel_px, rows * (panel_h + title_px) + caption_px, panel_h
+    return cols * panel_px, rows * (panel_h + title_px) + caption_lines * CAPTION_LINE_PX + 10, panel_h
 
 
 def draw_attention_figure(panels: list[list[Panel]], caption: str, panel_px: int = 320, dpi: int = 100
@@ -318,10 +329,13 @@ def draw_attention_figure(panels: list[list[Panel]], caption: str, panel_px: int
     """Rows of panels (a row per sample, a column per run) on an exact pixel grid."""
     from n2n.analysis.plots import draw_projected_path, new_figure
 
+    if panel_px < 64:
+        raise UserError(f"--panel-px must be at least 64, got {panel_px}")
     rows, cols = len(panels), max(len(r) for r in panels)
     shape = next((p.image.shape[:2] for r in panels for p in r if p.image is not None), (3, 4))
-    title_px, caption_px = 24, 56
-    W, H, panel_h = figure_size(rows, cols, shape, panel_px, title_px, caption_px)
+    title_px = 24
+    lines = wrap_caption(caption, cols * panel_px)
+    W, H, panel_h = figure_size(rows, cols, shape, panel_px, title_px, len(lines))
     fig = new_figure(W / dpi, H / dpi, dpi)
     for r, row in enumerate(panels):
         for c, p in enumerate(row):
@@ -330,7 +344,7 @@ def draw_attention_figure(panels: list[list[Panel]], caption: str, panel_px: int
             ax.set_axis_off()
             ax.set_title(p.title, fontsize=8, pad=3)
             if p.image is None:
-                ax.text(0.5, 0.5, p.note or "no sample", ha="center", va="center", fontsize=8, wrap=True,
+                ax.text(0.5, 0.5, p.note or "no sample", ha="center", va="center", fontsize=8,
                         transform=ax.transAxes)
                 continue
             h, w = p.image.shape[:2]
@@ -345,7 +359,8 @@ def draw_attention_figure(panels: list[list[Panel]], caption: str, panel_px: int
                     draw_projected_path(ax, p.pred, p.camera, (h, w), PRED_COLOUR)
             ax.set_xlim(0, w)
             ax.set_ylim(h, 0)
-    fig.text(0.01, (caption_px - 6) / H, caption, fontsize=7, va="top", ha="left", wrap=True)
+    fig.text(6 / W, 1 - (rows * (panel_h + title_px) + 4) / H, "\n".join(lines), fontsize=CAPTION_PT,
+             va="top", ha="left", linespacing=1.25)
     return AttentionFigure(fig, W, H, caption, panels)
 
 

@@ -17,17 +17,17 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from n2n.analysis.metrics import scenario_order
 from n2n.errors import UserError
 from n2n.io import atomic_write_text
 
 RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n")
 METRICS = ("aoe", "ade", "fde", "collision")
 TABLE1_METRICS = ("aoe", "ade", "fde")
-SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
 SCENARIO_TITLES = {"crowd": "Navigation in Crowds", "frontal_approach": "Frontal Approach",
                    "human_following": "Human Following", "narrow_passageway": "Narrow Passageway",
                    "intersection": "Intersection", "all": "All", "unlabeled": "Unlabeled"}
@@ -221,13 +221,6 @@ class Table:
 
     def is_best(self, variant: str, scenario: str, metric: str) -> bool:
         return (variant, scenario, metric) in self.best
-
-
-def scenario_order(names: Iterable[str]) -> list[str]:
-    names = set(names)
-    known = [s for s in SCENARIO_ORDER if s in names]
-    rest = sorted(names - set(SCENARIO_ORDER) - {"all"})
-    return known + rest + (["all"] if "all" in names else [])
 
 
 def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS) -> Table:

@@ -16,7 +16,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from n2n.analysis.metrics import DEFAULT_METRICS, aggregate, build_metrics, conventions
+from n2n.analysis.metrics import DEFAULT_METRICS, aggregate, build_metrics, conventions, scenario_order
 from n2n.errors import UserError
 from n2n.io import atomic_write, atomic_write_json
 
@@ -348,7 +348,7 @@ def evaluate(student: Any, cfg: Mapping[str, Any], dataset: Any, split: str = "t
 
 def format_metrics_table(metrics: Mapping[str, Any], columns: Sequence[str] = DEFAULT_METRICS) -> str:
     """A plain-text table: one row per scenario (``all`` last), the metric columns and n."""
-    rows = [k for k in metrics if not k.startswith("_") and k != "all"] + (["all"] if "all" in metrics else [])
+    rows = scenario_order([k for k in metrics if not k.startswith("_")])
     cols = [c for c in columns if any(c in metrics[r] for r in rows)]
     header = ["scenario", *cols, "n"]
     body = []

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -30,6 +30,8 @@ if TYPE_CHECKING:  # torch is optional for the numpy path
 # Below this length (metres) a waypoint vector has no direction.
 ZERO_NORM = 1e-6
 DEFAULT_METRICS = ("ade", "fde", "aoe", "collision")
+# the paper's column order (Table 1); other labels follow alphabetically, "all" last
+SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
 
 
 def _is_torch(x: Any) -> bool:
@@ -275,9 +277,16 @@ def aggregate(results: Mapping[str, MetricResult], scenarios: np.ndarray) -> dic
     """``{"all": row, "<scenario>": row, ...}``; ``all`` includes unlabeled samples."""
     scenarios = np.asarray(scenarios).astype(str)
     out = {"all": summarise(results, np.ones(len(scenarios), dtype=bool))}
-    for scen in sorted(set(scenarios.tolist())):
+    for scen in scenario_order(scenarios.tolist()):
         out[scen] = summarise(results, scenarios == scen)
     return out
+
+
+def scenario_order(names: Iterable[str]) -> list[str]:
+    """Distinct scenario names in the paper's order, others alphabetically, ``all`` last."""
+    names = set(names)
+    known = [s for s in SCENARIO_ORDER if s in names]
+    return known + sorted(names - set(SCENARIO_ORDER) - {"all"}) + (["all"] if "all" in names else [])
 
 
 def conventions(metrics: Sequence[Metric]) -> dict[str, str]:

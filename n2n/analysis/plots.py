@@ -192,12 +192,19 @@ def plot_topdown(ax, s: TopDownSample, legend: bool = True) -> None:
 
 
 def topdown_figure(samples: Sequence[TopDownSample], cols: int = 3, panel_in: float = 3.6):
+    """Panels side by side with one shared legend below them."""
     rows = max(1, -(-len(samples) // cols))
     cols = min(cols, max(1, len(samples)))
-    fig = new_figure(panel_in * cols, panel_in * rows)
+    fig = new_figure(panel_in * cols, panel_in * rows + 0.8)
+    handles: dict[str, Any] = {}
     for k, s in enumerate(samples):
-        plot_topdown(fig.add_subplot(rows, cols, k + 1), s, legend=k == 0)
-    fig.tight_layout()
+        ax = fig.add_subplot(rows, cols, k + 1)
+        plot_topdown(ax, s, legend=False)
+        for h, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, h)
+    fig.tight_layout(rect=(0, 0.8 / (panel_in * rows + 0.8), 1, 1))
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(6, len(handles)), fontsize=8,
+               frameon=False)
     return fig
 
 
@@ -259,29 +266,44 @@ def epoch_curve(cols: Mapping[str, list[float]], name: str) -> tuple[np.ndarray,
 CURVE_METRICS = ("train/loss", "val/loss", "val/ade")
 
 
+LINESTYLES = ("-", "--", ":", "-.")
+
+
 def training_curves_figure(logs: Mapping[str, Mapping[str, Mapping[str, list[float]]]],
-                           metrics: Sequence[str] = CURVE_METRICS):
-    """``logs[stage][run label] = columns``: a row per stage, a column per metric, a line per run."""
+                           metrics: Sequence[str] = CURVE_METRICS,
+                           styles: Mapping[str, tuple[str, str]] | None = None):
+    """``logs[stage][line label] = columns``: a row per stage, a column per metric, a line per label.
+
+    ``styles[label] = (colour, linestyle)``; by default a colour per label. One legend, at the right.
+    """
     stages = [s for s in logs if logs[s]]
     if not stages:
         return None
-    fig = new_figure(4.0 * len(metrics), 2.8 * len(stages))
+    labels = list(dict.fromkeys(label for s in stages for label in logs[s]))
+    styles = dict(styles or {})
+    for j, label in enumerate(labels):
+        styles.setdefault(label, (colour(j), LINESTYLES[(j // len(MODEL_COLOURS)) % len(LINESTYLES)]))
+    legend_in = 0.3 + 0.075 * max(len(x) for x in labels)
+    fig = new_figure(3.6 * len(metrics) + legend_in, 2.6 * len(stages))
+    handles: dict[str, Any] = {}
     for r, stage in enumerate(stages):
-        labels = list(logs[stage])
         for c, metric in enumerate(metrics):
             ax = fig.add_subplot(len(stages), len(metrics), r * len(metrics) + c + 1)
             drew = False
-            for j, label in enumerate(labels):
-                curve = epoch_curve(logs[stage][label], metric)
+            for label, cols in logs[stage].items():
+                curve = epoch_curve(cols, metric)
                 if curve is not None:
-                    ax.plot(*curve, color=colour(j), lw=1.4, label=label)
+                    col, ls = styles[label]
+                    (line,) = ax.plot(*curve, color=col, ls=ls, lw=1.4, label=label)
+                    handles.setdefault(label, line)
                     drew = True
             ax.set_title(f"{stage}: {metric}", fontsize=9)
             ax.set_xlabel("epoch")
             ax.grid(alpha=0.3)
             if not drew:
                 ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes, color="0.5")
-            elif c == 0:
-                ax.legend(fontsize=7)
-    fig.tight_layout()
+    right = 1 - legend_in / (3.6 * len(metrics) + legend_in)
+    fig.tight_layout(rect=(0, 0, right, 1))
+    fig.legend(list(handles.values()), list(handles), loc="center left", bbox_to_anchor=(right, 0.5), fontsize=7,
+               frameon=False)
     return fig

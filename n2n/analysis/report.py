@@ -54,6 +54,33 @@ def stage_logs(run: Any) -> dict[str, dict[str, list[float]]]:
     return out
 
 
+def curve_logs(runs: Sequence[Any]) -> tuple[dict[str, dict[str, Any]], dict[str, tuple[str, str]]]:
+    """Curves per stage and line label, and a style per label: a colour per variant, a line style
+    per seed. A stage folder shared by several runs (sweeps reuse stages) is drawn once."""
+    from n2n.analysis.plots import LINESTYLES, colour
+
+    variants = list(dict.fromkeys(r.variant for r in runs))
+    seeds = sorted({r.seed for r in runs}, key=_seed_key)
+    logs: dict[str, dict[str, Any]] = {}
+    styles: dict[str, tuple[str, str]] = {}
+    users: dict[Path, list[Any]] = {}
+    for run in runs:
+        for folder in run.stages.values():
+            users.setdefault(folder, []).append(run)
+    drawn: set[Path] = set()
+    for run in runs:
+        for stage, cols in stage_logs(run).items():
+            folder = run.stages[stage]
+            if folder in drawn:
+                continue
+            drawn.add(folder)
+            others = len(users[folder]) - 1
+            label = f"{run.variant} s{run.seed}" + (f" (+{others} sharing it)" if others else "")
+            logs.setdefault(stage, {})[label] = cols
+            styles[label] = (colour(variants.index(run.variant)), LINESTYLES[seeds.index(run.seed) % len(LINESTYLES)])
+    return logs, styles
+
+
 def make_plots(table: Any, collected: Any, out: Path, notes: list[str]) -> dict[str, Path]:
     """``ade_fde.png`` (per-scenario bars per variant) and ``curves.png`` (training curves)."""
     from n2n.analysis.plots import metric_bars, new_figure, save_figure, training_curves_figure
@@ -72,12 +99,9 @@ def make_plots(table: Any, collected: Any, out: Path, notes: list[str]) -> dict[
                 ax.legend(fontsize=8, ncol=min(4, len(table.variants)))
         fig.tight_layout()
         files["ade_fde.png"] = save_figure(fig, out / "ade_fde.png")
-    logs: dict[str, dict[str, Any]] = {}
-    for run in collected.runs:
-        for stage, cols in stage_logs(run).items():
-            logs.setdefault(stage, {})[f"{run.variant} s{run.seed}"] = cols
+    logs, styles = curve_logs(collected.runs)
     order = [s for s in ("teacher", "pretrain", "finetune") if s in logs] + sorted(set(logs) - {"teacher", "pretrain", "finetune"})
-    fig = training_curves_figure({s: logs[s] for s in order})
+    fig = training_curves_figure({s: logs[s] for s in order}, styles=styles)
     if fig is not None:
         files["curves.png"] = save_figure(fig, out / "curves.png")
     elif collected.runs:

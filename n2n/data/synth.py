@@ -27,7 +27,7 @@ from n2n.errors import UserError
 if TYPE_CHECKING:
     from n2n.data.sim.recording import EpisodeRecord
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"
 MIN_FRAMES = 11
 JPEG_QUALITY = 95
 _SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
@@ -311,9 +311,10 @@ def _run_jobs(todo: list[_Job], workers: int, progress: bool) -> None:
         return
     bar = None
     if progress:
+        from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
         bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                       TimeElapsedColumn(), transient=False)
+                       TimeElapsedColumn(), console=Console(stderr=True))
         bar.start()
         task = bar.add_task("synth", total=len(todo))
     try:

@@ -100,18 +100,31 @@ def _peak_rss_mb(reset_ok: bool) -> float:
     return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _timed(fn: Callable[[], Any], steps: int, warmup: int, device: torch.device) -> list[float]:
-    out = []
-    for i in range(warmup + steps):
+def _clock(fn: Callable[[], Any], device: torch.device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return (time.perf_counter() - t0) * 1e3
+
+
+def matmul_roof(device: torch.device, size: int = 2048, reps: int = 5) -> float:
+    """GFLOP/s of a large fp32 matmul right now (best of `reps`): the roof on this machine, which
+    need not be the one REFERENCE.md measured."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    best = float("inf")
+    for _ in range(reps + 1):
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         t0 = time.perf_counter()
-        fn()
+        a @ b
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        if i >= warmup:
-            out.append((time.perf_counter() - t0) * 1e3)
-    return out
+        best = min(best, time.perf_counter() - t0)
+    return 2 * size ** 3 / best / 1e9
 
 
 def encoder_gflops(student: Student, image_size: Sequence[int], device: torch.device) -> float:
@@ -147,9 +160,8 @@ def bench_student(name: str, build: Callable[[], tuple[Student, dict[str, Any]]]
     def stream() -> None:
         nav.step(frames[next(k) % len(frames)], goal)
 
-    for f in frames[:n1]:   # a full window first: timing the steady state
-        nav.step(f, goal)
-    stream_ms = _timed(stream, steps, warmup, dev)
+    for _ in range(n1 + warmup):   # a full window first: the steady state
+        stream()
     peak = (torch.cuda.max_memory_allocated(dev) - base_cuda) / 2**20 if dev.type == "cuda" \
         else max(0.0, _peak_rss_mb(reset_ok) - rss0)
 
@@ -160,15 +172,22 @@ def bench_student(name: str, build: Callable[[], tuple[Student, dict[str, Any]]]
         window.append(prepare_image(frames[next(k) % len(frames)], size).to(dev))
         student.predict(torch.stack(list(window))[None], g)
 
-    recompute_ms = _timed(recompute, max(3, steps // 2), 1, dev)
     one = prepare_image(frames[0], size).to(dev)[None, None]
 
     def encoder() -> None:
         with torch.inference_mode():
             student.frame_features(one)
 
-    encoder_ms = _timed(encoder, steps, warmup, dev)
-    head_ms = _timed(lambda: nav.replan(goal), steps, warmup, dev)
+    recompute()   # its larger batch has its own warm-up
+    # interleaved, so that load from other processes hits every measurement alike
+    times: dict[str, list[float]] = {"stream": [], "encoder": [], "head": [], "recompute": []}
+    for i in range(steps):
+        times["stream"].append(_clock(stream, dev))
+        times["encoder"].append(_clock(encoder, dev))
+        times["head"].append(_clock(lambda: nav.replan(goal), dev))
+        if i % 2 == 0:   # n+1 times the work: every other step
+            times["recompute"].append(_clock(recompute, dev))
+    stream_ms, encoder_ms, head_ms, recompute_ms = (times[key] for key in ("stream", "encoder", "head", "recompute"))
     gflops = encoder_gflops(student, size, dev)
     enc, st = Timing.of(encoder_ms), Timing.of(stream_ms)
     rec = Timing.of(recompute_ms)
@@ -241,10 +260,10 @@ def run_bench(run: str | Path | None = None, device: str = "cpu", sizes: Sequenc
     make = builders(run)
     out: dict[str, Any] = {}
     for name in names:
-        n = steps if name == "quickstart" else max(3, steps // 2)   # paper-size steps are slow on CPU
-        out[name] = bench_student(name, make[name], device, steps=n).to_json()
+        out[name] = bench_student(name, make[name], device, steps=steps).to_json()
     out["roof_gflops_per_s"] = ROOF_GFLOPS
     out["roof_note"] = ROOF_NOTE
+    out["roof_measured_gflops_per_s"] = matmul_roof(torch.device(device))
     out["baselines_ms"] = BASELINES_MS
     out["targets"] = {**TARGETS, "met": _targets_met(out)}
     out["env"] = {"device": device, "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
@@ -264,19 +283,20 @@ def _targets_met(out: dict[str, Any]) -> dict[str, bool]:
 
 
 def format_report(out: dict[str, Any]) -> str:
-    lines = [f"{'size':<11} {'input':>9} {'params':>8} {'stream ms':>16} {'recompute ms':>16} {'encoder ms':>16} "
+    lines = [f"{'size':<11} {'input':>9} {'params':>8} {'stream ms':>18} {'recompute ms':>18} {'encoder ms':>18} "
              f"{'head ms':>8} {'stream/enc':>10} {'peak MB':>8} {'GFLOP':>7} {'GFLOP/s':>8}"]
     for name in SIZES:
         if name not in out:
             continue
         r = out[name]
-        t = lambda k: f"{r[k]['median']:7.1f} (p95 {r[k]['p95']:5.1f})"[:16]  # noqa: E731
-        lines.append(f"{name:<11} {'x'.join(map(str, r['image_size'])):>9} {r['params_m']:7.1f}M {t('stream_ms'):>16} "
-                     f"{t('recompute_ms'):>16} {t('encoder_ms'):>16} {r['head_ms']['median']:8.1f} "
+        t = lambda k: f"{r[k]['median']:.1f} (p95 {r[k]['p95']:.1f})"  # noqa: E731
+        lines.append(f"{name:<11} {'x'.join(map(str, r['image_size'])):>9} {r['params_m']:7.1f}M {t('stream_ms'):>18} "
+                     f"{t('recompute_ms'):>18} {t('encoder_ms'):>18} {r['head_ms']['median']:8.1f} "
                      f"{r['stream_over_encoder']:10.2f} {r['peak_mem_mb']:8.0f} {r['gflops']:7.2f} "
                      f"{r['gflops_per_s']:8.1f}")
     env = out["env"]
-    lines.append(f"device {env['device']}, torch threads {env['torch_threads']}; roof: {out['roof_note']}")
+    lines.append(f"device {env['device']}, torch threads {env['torch_threads']}; fp32 matmul measured now: "
+                 f"{out['roof_measured_gflops_per_s']:.0f} GFLOP/s; REFERENCE.md: {out['roof_note']}")
     lines.append("baselines (REFERENCE.md, same 2 cores): " + ", ".join(
         f"{k} {v['median_ms']:g} ms ({v['input']})" for k, v in out["baselines_ms"].items()))
     lines.append("targets: stream <= 1.3x encoder, paper-size step <= 500 ms: " + ", ".join(

@@ -46,6 +46,12 @@ def _sim(args: argparse.Namespace) -> int:
 
     if not args.runs and not args.expert:
         raise UserError("sim: give at least one RUN, or --expert for the simulator's expert alone")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise UserError(f"--threads must be >= 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
     scenarios = check_scenarios(args.scenario)
     episode_seed(args.seed, args.episodes - 1)   # validates the range before any work
     results = ClosedLoopResults([])
@@ -107,6 +113,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--video", metavar="DIR", help="write an animated GIF per episode into DIR")
     p.add_argument("--max-time", type=float, default=None, help="cap each episode (s); default: the scenario's limit")
     p.add_argument("--device", default="cpu", help="torch device for the policies (default cpu)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (CPU-sized Students run best on 1 when the machine is busy)")
     p.add_argument("--json", action="store_true", help="print the table and every episode as JSON")
     p.add_argument("-v", "--verbose", action="store_true", help="a line per episode")
     p.set_defaults(func=_sim)
@@ -116,7 +124,7 @@ def add_commands(subparsers) -> None:
                    help="run whose Student is the 'quickstart' size (default: random init from experiments/quickstart.yaml)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--sizes", default="quickstart,paper,paper96", help="comma-separated: quickstart, paper, paper96")
-    p.add_argument("--steps", type=int, default=20, help="timed steps per size (paper sizes use half)")
+    p.add_argument("--steps", type=int, default=20, help="timed steps per size (recompute uses half)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2, as the reference figures)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_bench)

@@ -17,9 +17,8 @@ optional extra (``pip install 'n2n[onnx]'``).
 from __future__ import annotations
 
 import contextlib
-import json
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -69,7 +68,6 @@ class ExportResult:
     files: dict[str, Path]              # encoder, head, meta
     max_abs_diff: dict[str, float]      # exported vs PyTorch on random inputs, per graph
     spec: NavigatorSpec
-    warnings: list[str] = field(default_factory=list)
 
     @property
     def worst(self) -> float:

@@ -36,7 +36,7 @@ class SocialForceParams:
     speed_factor: float = 1.3   # max speed as a multiple of the preferred speed
     min_dodge_speed: float = 0.8  # standing people can still step aside this fast
     yield_force: float = 2.2    # m/s^2 of robot push that counts as "had to yield" (calibrated:
-                                # the expert stays below 2.0, a blind straight driver peaks ~2.2)
+                                # ~1 % of expert episodes register one, half of a blind driver's)
 
 
 @dataclass

@@ -127,6 +127,28 @@ def _standing_groups(ep: Episode, act: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.array(centres).reshape(-1, 2), np.array(radii)
 
 
+def _detour(pos: np.ndarray, carrot: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+            clearance: float) -> np.ndarray:
+    """If a standing group blocks the straight line to the carrot, aim beside it instead (on
+    the side the line already passes), so the planner does not stall in front of the group."""
+    d = carrot - pos
+    length = float(np.hypot(d[0], d[1]))
+    if length < 1e-6 or not len(centres):
+        return carrot
+    u = d / length
+    rel = centres - pos
+    along = rel @ u
+    lateral = rel[:, 0] * -u[1] + rel[:, 1] * u[0]          # > 0: group left of the line
+    need = radii + clearance
+    blocking = (along > 0) & (along < length + need) & (np.abs(lateral) < need)
+    if not blocking.any():
+        return carrot
+    k = int(np.flatnonzero(blocking)[np.argmin(along[blocking])])
+    side = -1.0 if lateral[k] >= 0 else 1.0                  # pass on the far side of its centre
+    normal = np.array([-u[1], u[0]])
+    return centres[k] + side * normal * (need[k] + 0.3)
+
+
 def _leader(ep: Episode, pose: np.ndarray) -> int | None:
     c = ep.crowd
     act = np.flatnonzero(c.active)
@@ -176,6 +198,8 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
     cruise = scene.cruise_speed
     dist_goal = ep.distance_to_goal()
     carrot = _clear_carrot(ep, r.position, ep.route_progress, p.lookahead)
+    groups = _standing_groups(ep, np.flatnonzero(ep.crowd.active))
+    carrot = _detour(r.position, carrot, *groups, r.radius + p.ped_hard + 0.3)
     v_cap = min(cruise, max(0.35, 0.9 * dist_goal))
     w_path = p.w_path
     mode, lead = "cruise", _leader(ep, pose)
@@ -225,7 +249,7 @@ def expert_decision(ep: Episode, params: ExpertParams | None = None) -> ExpertDe
     rx, ry = pts[..., 0], pts[..., 1]                                         # (C, N)
     if len(act):
         pv = c.vel[act]
-        centres, radii = _standing_groups(ep, act)
+        centres, radii = groups
         if len(centres):
             gx = rx[..., None] - centres[:, 0]
             gy = ry[..., None] - centres[:, 1]
