@@ -54,7 +54,7 @@ def test_gradcam_works_on_a_frozen_encoder(data_root):
     student = build_student(cfg).eval()
     res = gradcam(student, _frames("busy"), torch.tensor([[1.0, 0.5]]))
     assert res.layer.startswith("features") and res.heat.max() == pytest.approx(1.0)
-    assert student.vision.frozen and all(p.grad is None for p in student.parameters())
+    assert student.vision.frozen and all(p.grad is None for p in student.parameters())  # nothing accumulated
     np.testing.assert_allclose(res.pred, student.predict(_frames("busy"), torch.tensor([[1.0, 0.5]])).numpy(),
                                atol=1e-5)
     assert activation(student, _frames("busy"), None).layer == "feature_map"
@@ -130,3 +130,9 @@ def test_choose_samples_takes_scenarios_in_turn():
     picked = choose_samples(cands, 4)
     assert [p.index for p in picked] == [1, 3, 5, 2]  # best scenario first; one per trajectory while others remain
     assert len(choose_samples(cands, 50)) == len(cands)
+
+
+def test_gradcam_leaves_parameter_gradients_alone(data_root):
+    student = build_student(tiny_cfg(data_root)).eval()
+    gradcam(student, _frames("busy"), torch.tensor([[1.0, 0.0]]))
+    assert all(p.grad is None for p in student.parameters()) and not student.training

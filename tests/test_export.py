@@ -92,3 +92,13 @@ def test_missing_onnx_extra_names_the_install(monkeypatch, tmp_path):
     cfg = tiny_cfg()
     with pytest.raises(UserError, match=ONNX_HINT.replace("[", r"\[").replace("]", r"\]")):
         export_student(build_student(cfg), cfg, "onnx", tmp_path / "nav.onnx")
+
+
+def test_runs_without_a_recorded_image_size_need_one(tmp_path):
+    cfg = tiny_cfg()
+    cfg["data"]["image_size"] = None
+    student = _student(cfg)
+    with pytest.raises(UserError, match="--image-size"):
+        export_student(student, cfg, "torchscript", tmp_path / "nav.pt")
+    res = export_student(student, cfg, "torchscript", tmp_path / "nav.pt", image_size=(H, W))
+    assert res.spec.image_size == (H, W) and res.worst < 1e-5

@@ -8,8 +8,9 @@ Two methods, both on the encoder's last convolutional / patch layer and the curr
 
 The layer is found without knowing the encoder: every submodule whose output has the shape of
 ``feature_map`` (or, for a ViT, its patch tokens) is recorded during one forward pass, and the last
-one the prediction depends on (non-zero gradient) is used. Frozen encoders work too: the gradient
-is taken with respect to activations, with the image itself requiring grad.
+one the prediction depends on (non-zero gradient on the current frame) is used. Frozen encoders
+work too: the gradient is taken with respect to activations (``torch.autograd.grad``, so no
+parameter's ``.grad`` changes), with the image itself requiring grad.
 """
 from __future__ import annotations
 
@@ -74,7 +75,6 @@ def gradcam(student: Any, frames: "Any", goal: "Any | None") -> AttentionResult:
             kind = "tokens"  # a ViT: prefix tokens, then h*w patch tokens
         else:
             return
-        out.retain_grad()
         seen.append((names.get(id(mod), type(mod).__name__), out, kind))
 
     handles = [m.register_forward_hook(hook) for m in vision.modules()]
@@ -86,15 +86,17 @@ def gradcam(student: Any, frames: "Any", goal: "Any | None") -> AttentionResult:
         x = (frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()).requires_grad_(True)
         with torch.enable_grad():
             pred = student.decoder(student.head(student.frame_features(x), goal).ctx)
-            pred.flatten(1).norm(dim=1).sum().backward()
+            # in-place activations make several records one tensor: ask for each tensor once
+            unique = list({id(t): t for _, t, _ in seen}.values())
+            grads = torch.autograd.grad(pred.flatten(1).norm(dim=1).sum(), unique, allow_unused=True) if unique else []
     finally:
         for hd in handles:
             hd.remove()
         vision.frozen = frozen
-        student.zero_grad(set_to_none=True)
         student.train(was_training)
-    for name, act, kind in reversed(seen):  # the last layer the output depends on
-        grad = act.grad
+    grad_of = {id(t): g for t, g in zip(unique, grads)}
+    for name, act, kind in reversed(seen):  # the last layer the output depends on (parameters' .grad untouched)
+        grad = grad_of.get(id(act))
         if grad is None:
             continue
         if kind == "tokens":  # patch tokens only: after a ViT's last block only the CLS token counts
@@ -367,8 +369,6 @@ def draw_attention_figure(panels: list[list[Panel]], caption: str, panel_px: int
 def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: str = "test",
                device: str = "cpu") -> tuple[list[Panel], str]:
     """One panel per (traj, frame) for a loaded run; the name of the layer used."""
-    import torch
-
     from n2n.analysis.evaluate import metres_per_unit, resolve_device, split_samples
     from n2n.analysis.plots import camera_from_meta
     from n2n.data.gnm import read_meta
@@ -391,9 +391,8 @@ def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: st
         res = attention_maps(student, s["past_frames"][None], s["goal"][None], method)
         layer = res.layer
         image = s["past_frames"][-1].permute(1, 2, 0).numpy()
-        panels.append(Panel(title, image, res.heat[0], pred=res.pred[0] * unit,
-                            gt=(s["future_waypoints"] * unit).numpy() if isinstance(s["future_waypoints"], torch.Tensor)
-                            else np.asarray(s["future_waypoints"]) * unit, camera=camera))
+        gt = np.asarray(s["future_waypoints"], dtype=np.float32) * unit
+        panels.append(Panel(title, image, res.heat[0], pred=res.pred[0] * unit, gt=gt, camera=camera))
     return panels, layer
 
 

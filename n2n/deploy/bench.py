@@ -210,29 +210,38 @@ def _experiment(path: Path, overrides: Sequence[str] = ()) -> dict[str, Any]:
     return load_experiment(str(path), list(overrides)).cfg
 
 
-def builders(run: str | Path | None) -> dict[str, Callable[[], tuple[Student, dict[str, Any]]]]:
+def builders(run: str | Path | None, names: Sequence[str] = SIZES
+             ) -> dict[str, Callable[[], tuple[Student, dict[str, Any]]]]:
     """Size name -> a function building (Student in eval mode, cfg). `quickstart` is the run's own
-    Student; without a run, a random-init one from experiments/quickstart.yaml."""
+    Student; without a run, a random-init one from experiments/quickstart.yaml. Configs are read
+    and plugin modules imported here, so that a size's memory figure holds its model only."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")   # random init: never ask a hub
+    from n2n import registry
+    from n2n.models import encoders
     from n2n.models.build import build_student
+    from n2n.runner.checkpoints import load_student
 
-    def quickstart():
-        if run is not None:
-            from n2n.runner.checkpoints import load_student
+    registry.discover()
+    paper_cfg = REPO / "experiments" / "paper" / "narrate2nav.yaml"
+    cfgs: dict[str, dict[str, Any]] = {}
+    if "quickstart" in names and run is None:
+        cfgs["quickstart"] = _experiment(REPO / "experiments" / "quickstart.yaml")
+    if "paper" in names:
+        cfgs["paper"] = _experiment(paper_cfg)
+    if "paper96" in names:
+        cfgs["paper96"] = _experiment(paper_cfg, ["data.image_size=[96, 96]", "model.student_vision.image_size=96"])
+    if "paper" in cfgs or "paper96" in cfgs:
+        encoders._timm()   # timm's import is hundreds of MB of RSS: not the model's
 
-            student, cfg, _ = load_student(run)
-            return student, cfg
-        cfg = _experiment(REPO / "experiments" / "quickstart.yaml")
-        return build_student(cfg).eval(), cfg
+    def make(name: str) -> Callable[[], tuple[Student, dict[str, Any]]]:
+        def build() -> tuple[Student, dict[str, Any]]:
+            if name == "quickstart" and run is not None:
+                student, cfg, _ = load_student(run)
+                return student, cfg
+            return build_student(cfgs[name]).eval(), cfgs[name]
+        return build
 
-    def paper(overrides: Sequence[str] = ()):
-        def make():
-            cfg = _experiment(REPO / "experiments" / "paper" / "narrate2nav.yaml", overrides)
-            return build_student(cfg).eval(), cfg
-        return make
-
-    return {"quickstart": quickstart, "paper": paper(),
-            "paper96": paper(["data.image_size=[96, 96]", "model.student_vision.image_size=96"])}
+    return {name: make(name) for name in names}
 
 
 def parse_sizes(text: str | Sequence[str] | None) -> list[str]:
@@ -257,7 +266,7 @@ def run_bench(run: str | Path | None = None, device: str = "cpu", sizes: Sequenc
     names = parse_sizes(sizes)
     if threads:
         torch.set_num_threads(int(threads))
-    make = builders(run)
+    make = builders(run, names)
     out: dict[str, Any] = {}
     for name in names:
         out[name] = bench_student(name, make[name], device, steps=steps).to_json()
@@ -267,7 +276,7 @@ def run_bench(run: str | Path | None = None, device: str = "cpu", sizes: Sequenc
     out["baselines_ms"] = BASELINES_MS
     out["targets"] = {**TARGETS, "met": _targets_met(out)}
     out["env"] = {"device": device, "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-                  "cpu_count": os.cpu_count(),
+                  "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
                   "gpu": torch.cuda.get_device_name() if device == "cuda" else None}
     return out
 
@@ -295,7 +304,8 @@ def format_report(out: dict[str, Any]) -> str:
                      f"{r['stream_over_encoder']:10.2f} {r['peak_mem_mb']:8.0f} {r['gflops']:7.2f} "
                      f"{r['gflops_per_s']:8.1f}")
     env = out["env"]
-    lines.append(f"device {env['device']}, torch threads {env['torch_threads']}; fp32 matmul measured now: "
+    lines.append(f"device {env['device']}, torch threads {env['torch_threads']}, load average "
+                 f"{env['load_average'][0]:.1f} (other processes skew CPU timings); fp32 matmul measured now: "
                  f"{out['roof_measured_gflops_per_s']:.0f} GFLOP/s; REFERENCE.md: {out['roof_note']}")
     lines.append("baselines (REFERENCE.md, same 2 cores): " + ", ".join(
         f"{k} {v['median_ms']:g} ms ({v['input']})" for k, v in out["baselines_ms"].items()))

@@ -13,13 +13,13 @@ def _export(args: argparse.Namespace) -> int:
     if args.format == "onnx":
         require_onnx()   # before loading anything
     student, cfg, art = load_student(args.run)
-    res = export_student(student, cfg, args.format, args.out, check=not args.no_check)
+    res = export_student(student, cfg, args.format, args.out, check=not args.no_check, image_size=args.image_size)
     if args.json:
         print(json.dumps({"format": res.format, "files": {k: str(v) for k, v in res.files.items()},
                           "max_abs_diff": res.max_abs_diff, "spec": res.spec.to_json(),
-                          "checkpoint": str(art.path)}))
+                          "checkpoint": str(art.path.resolve())}))
         return 0
-    print(f"exported {art.path} as {res.format}:")
+    print(f"exported {art.path.resolve()} as {res.format}:")
     for k, v in res.files.items():
         print(f"  {k:<8} {v}")
     if res.max_abs_diff:
@@ -53,6 +53,8 @@ def _sim(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     scenarios = check_scenarios(args.scenario)
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     episode_seed(args.seed, args.episodes - 1)   # validates the range before any work
     results = ClosedLoopResults([])
     camera = None
@@ -97,6 +99,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--format", choices=("torchscript", "onnx"), default="torchscript")
     p.add_argument("--out", required=True, help="encoder graph file; the head graph is <stem>.head<suffix>, "
                                                 "metadata <stem>.json beside it")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None,
+                   help="encoder input size when the run's config has no data.image_size")
     p.add_argument("--no-check", action="store_true", help="skip the comparison against PyTorch")
     p.add_argument("--json", action="store_true", help="print files and differences as JSON")
     p.set_defaults(func=_export)

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import contextlib
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -37,29 +37,35 @@ ONNX_HINT = "pip install 'n2n[onnx]'"
 
 
 class EncoderGraph(nn.Module):
-    """image (1, 3, H, W), uint8 or float in [0, 255] -> feature (1, d)."""
+    """image (1, 3, H, W), uint8 or float in [0, 255] -> feature (1, d).
+
+    Holds only the Student's per-frame modules (a traced module saves every submodule it holds)
+    and runs ``Student.frame_features`` on them, so the maths stays the Student's own."""
 
     def __init__(self, student: Student):
         super().__init__()
-        self.student = student
+        self.vision, self.obs_proj = student.vision, student.obs_proj
 
     def forward(self, image: Tensor) -> Tensor:
         # the same float conversion the encoders apply to uint8 input
-        return self.student.frame_features((image.float() / 255.0)[:, None])[:, 0]
+        return Student.frame_features(self, (image.float() / 255.0)[:, None])[:, 0]  # type: ignore[arg-type]
 
 
 class HeadGraph(nn.Module):
-    """(features (1, n+1, d), goal (1, 2) metres, goal_present (1,)) -> waypoints (1, n, 2) metres."""
+    """(features (1, n+1, d), goal (1, 2) metres, goal_present (1,)) -> waypoints (1, n, 2) metres.
+
+    Holds only the modules ``Student.head`` and the decoder use."""
 
     def __init__(self, student: Student, metres_per_unit: float):
         super().__init__()
-        self.student = student
+        self.fusion, self.goal_enc, self.positional = student.fusion, student.goal_enc, student.positional
+        self.transformer, self.decoder = student.transformer, student.decoder
         self.scale = float(metres_per_unit)
 
     def forward(self, feats: Tensor, goal: Tensor, goal_present: Tensor) -> Tensor:
         mask = goal_present < 0.5          # True selects the learned mask embedding
-        ctx = self.student.head(feats, goal / self.scale, mask).ctx
-        return self.student.decoder(ctx) * self.scale
+        ctx = Student.head(self, feats, goal / self.scale, mask).ctx  # type: ignore[arg-type]
+        return self.decoder(ctx) * self.scale
 
 
 @dataclass
@@ -109,7 +115,7 @@ def _export_mode() -> Iterator[None]:
 def example_inputs(spec: NavigatorSpec, seed: int = 0) -> dict[str, tuple[Tensor, ...]]:
     if spec.image_size is None:
         raise UserError("the run's config has no data.image_size, so the encoder graph's input size is unknown; "
-                        "set data.image_size: [H, W]")
+                        "give it with --image-size H W (the size of the frames the run was trained on)")
     g = torch.Generator().manual_seed(seed)
     h, w = spec.image_size
     image = torch.randint(0, 256, (1, 3, h, w), generator=g, dtype=torch.uint8)
@@ -120,13 +126,19 @@ def example_inputs(spec: NavigatorSpec, seed: int = 0) -> dict[str, tuple[Tensor
 
 
 def export_student(student: Student, cfg: dict[str, Any], fmt: str, out: str | Path,
-                   check: bool = True) -> ExportResult:
+                   check: bool = True, image_size: Sequence[int] | None = None) -> ExportResult:
+    """Write the encoder and head graphs of `student` (moved to the CPU, in eval mode) and check
+    them. `image_size` (H, W) overrides the run's data.image_size."""
     if fmt not in FORMATS:
         raise UserError(f"--format {fmt!r}: valid: {', '.join(FORMATS)}")
     if fmt == "onnx":
         require_onnx()
     student = student.cpu().eval()
     spec = navigator_spec(student, cfg)
+    if image_size is not None:
+        if len(image_size) != 2 or min(int(v) for v in image_size) < 1:
+            raise UserError(f"--image-size: expected two positive ints H W, got {list(image_size)}")
+        spec = replace(spec, image_size=(int(image_size[0]), int(image_size[1])))
     graphs = {"encoder": EncoderGraph(student).eval(), "head": HeadGraph(student, spec.metres_per_unit).eval()}
     inputs = example_inputs(spec)
     paths = output_paths(out, fmt)
