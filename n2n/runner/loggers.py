@@ -87,6 +87,7 @@ class WandbLoggerPlugin:
     def create(self, ctx: LogContext):
         from lightning.pytorch.loggers import WandbLogger
 
+        os.environ.setdefault("WANDB_SILENT", "true")  # its banners would drown the runner's lines
         mode = self.resolved_mode()
         if mode == "online" and not wandb_key_configured():
             raise UserError("logger.wandb.mode=online needs an API key (wandb login, or WANDB_API_KEY); "
