@@ -9,7 +9,9 @@ os.environ.setdefault("N2N_CACHE", os.path.join(os.path.dirname(__file__), "..",
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-torch.set_num_threads(2)
+# Tiny models: a second thread only adds barrier waits, and on a busy 2-core machine each op can
+# stall for ~100 ms waiting for it (measured). Subprocess tests start with their own defaults.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True)

@@ -59,3 +59,21 @@ TINY_OVERRIDES = [
 
 def tiny_overrides(root: Path) -> list[str]:
     return ["data.name=gnm", f"data.root={root}", "data.image_size=null", *TINY_OVERRIDES]
+
+
+def tiny_model(text: bool = False, fusion: str = "early", positional: str = "learned") -> dict:
+    """The ``model`` section of a tiny, fully resolved config (no validation pass needed)."""
+    return {
+        "d_model": 32,
+        "vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
+                   "pretrained": None, "frozen": True},
+        "text": {"name": "tiny_text", "buckets": 128, "out_dim": 20, "pretrained": None, "frozen": False} if text else None,
+        "student_vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
+                           "pretrained": None, "frozen": False},
+        "fusion": {"name": fusion, **({"hidden_mult": 2} if fusion == "early" else {})},
+        "positional": {"name": positional, "max_len": 64},
+        "transformer": {"layers": 1, "heads": 4, "ff_mult": 2, "dropout": 0.0},
+        "decoder": {"name": "mlp", "hidden": [32], "dropout": 0.0},
+        "goal_mask_prob": 0.5,
+        "projector": [64, 64],
+    }

@@ -15,16 +15,6 @@ from n2n.runner.checkpoints import save_artifact
 from test_navigator import _student, tiny_cfg
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: a second thread only adds barrier waits, and on a busy 2-core machine each
-    op can stall for ~100 ms waiting for it."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _nav():
     cfg = tiny_cfg()
     return Navigator(_student(cfg), cfg)

@@ -14,6 +14,7 @@ from n2n.cli import main
 from n2n.data import gnm
 from n2n.models.build import build_student
 from n2n.runner.checkpoints import save_artifact
+from fixtures import tiny_model
 
 N, H, W = 5, 24, 32
 SPACING = 0.4
@@ -51,20 +52,7 @@ def tiny_cfg(root, normalize=False):
     return {
         "data": {"name": "gnm", "root": str(root), "context": N, "stride": 1, "normalize": normalize,
                  "cache_frames": False},
-        "model": {
-            "d_model": 32,
-            "vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
-                       "pretrained": None, "frozen": True},
-            "text": None,
-            "student_vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
-                               "pretrained": None, "frozen": False},
-            "fusion": {"name": "early", "hidden_mult": 2},
-            "positional": {"name": "learned", "max_len": 64},
-            "transformer": {"layers": 1, "heads": 4, "ff_mult": 2, "dropout": 0.0},
-            "decoder": {"name": "mlp", "hidden": [32], "dropout": 0.0},
-            "goal_mask_prob": 0.5,
-            "projector": [64, 64],
-        },
+        "model": tiny_model(),
         "eval": {"split": "test", "batch_size": 8, "metrics": ["ade", "fde", "aoe", "collision"]},
     }
 

@@ -19,16 +19,6 @@ from test_navigator import H, N, W, _frames, _student, tiny_cfg
 HAS_ONNX = all(importlib.util.find_spec(m) for m in ("onnx", "onnxruntime", "onnxscript"))
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: a second thread only adds barrier waits, and on a busy 2-core machine each
-    op can stall for ~100 ms waiting for it."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _stream_exported(runners, frames, goals):
     """A minimal deployment loop on the exported graphs: ring buffer of encoder outputs."""
     buf, out = [], []

@@ -7,6 +7,7 @@ from n2n import registry
 from n2n.models.build import build_projector, build_student, build_teacher
 from n2n.models.tokens import GoalEncoder
 from n2n.training import StudentFinetuneModule, StudentPretrainModule, TeacherModule
+from fixtures import tiny_model
 
 N, B, H, W = 5, 4, 24, 32
 
@@ -14,20 +15,7 @@ N, B, H, W = 5, 4, 24, 32
 def _tiny_cfg(fusion="early", positional="learned", text=True):
     return {
         "data": {"name": "synthetic", "context": N},
-        "model": {
-            "d_model": 32,
-            "vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
-                       "pretrained": None, "frozen": True},
-            "text": {"name": "tiny_text", "buckets": 128, "out_dim": 20, "pretrained": None, "frozen": False} if text else None,
-            "student_vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
-                               "pretrained": None, "frozen": False},
-            "fusion": {"name": fusion, **({"hidden_mult": 2} if fusion == "early" else {})},
-            "positional": {"name": positional, "max_len": 64},
-            "transformer": {"layers": 1, "heads": 4, "ff_mult": 2, "dropout": 0.0},
-            "decoder": {"name": "mlp", "hidden": [32], "dropout": 0.0},
-            "goal_mask_prob": 0.5,
-            "projector": [64, 64],
-        },
+        "model": tiny_model(text, fusion, positional),
         "loss": {"name": "mse"},
         **{s: {"epochs": 1, "batch_size": B, "lr": 1e-3, "weight_decay": 0.0, "scheduler": "none",
                "warmup_epochs": 0, "limit_batches": None, "val_every": 1} for s in ("teacher", "pretrain", "finetune")},

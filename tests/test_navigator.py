@@ -9,37 +9,15 @@ from n2n.deploy import Navigator
 from n2n.deploy.navigator import prepare_image
 from n2n.models.build import build_student
 from n2n.runner.checkpoints import save_artifact
+from fixtures import tiny_model
 
 N, H, W = 5, 24, 32
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: a second thread only adds barrier waits, and on a busy 2-core machine each
-    op can stall for ~100 ms waiting for it."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def tiny_cfg(**data):
     return {
         "data": {"name": "synthetic", "context": N, "image_size": [H, W], **data},
-        "model": {
-            "d_model": 32,
-            "vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
-                       "pretrained": None, "frozen": True},
-            "text": None,
-            "student_vision": {"name": "tiny_cnn", "channels": [8, 16], "out_dim": 24, "image_size": None,
-                               "pretrained": None, "frozen": False},
-            "fusion": {"name": "early", "hidden_mult": 2},
-            "positional": {"name": "learned", "max_len": 64},
-            "transformer": {"layers": 1, "heads": 4, "ff_mult": 2, "dropout": 0.0},
-            "decoder": {"name": "mlp", "hidden": [32], "dropout": 0.0},
-            "goal_mask_prob": 0.5,
-            "projector": [64, 64],
-        },
+        "model": tiny_model(),
     }
 
 

@@ -86,42 +86,15 @@ def _timm_create(arch: str, weights: WeightSource, **kwargs) -> nn.Module:
     return timm.create_model(arch, pretrained=weights.kind == "hub", **kwargs)
 
 
-@register("encoder", "dinov2")
-class DinoV2(VisionEncoder):
-    """DINOv2 ViT (timm ``vit_<variant>_patch14_dinov2``); the CLS token is the frame feature."""
+class TimmEncoder(VisionEncoder):
+    """A timm backbone with no head; its pooled features are the frame feature."""
 
-    def __init__(self, variant: str = "small", image_size: Sequence[int] | int = 224,
-                 pretrained: str | None = None, frozen: bool = True):
+    def __init__(self, arch: str, image_size: Sequence[int] | int | None, pretrained: str | None,
+                 frozen: bool, config: dict, **timm_kwargs):
         weights = resolve_weights(pretrained)
         super().__init__(image_size, frozen, weights)
-        self.config = {"variant": variant}
-        self.backbone = _timm_create(f"vit_{variant}_patch14_dinov2", weights, num_classes=0,
-                                     img_size=self.image_size, dynamic_img_size=True)
-        self.out_dim = self.backbone.num_features
-        if self.frozen:
-            freeze_(self.backbone)
-
-    def embed(self, x: Tensor) -> Tensor:
-        return self.backbone(x)
-
-    def feature_map(self, images: Tensor) -> Tensor:
-        x = self.prepare(images)
-        tokens = self.backbone.forward_features(x)[:, self.backbone.num_prefix_tokens:]
-        h, w = x.shape[-2] // 14, x.shape[-1] // 14
-        return tokens.transpose(1, 2).reshape(x.shape[0], -1, h, w)
-
-
-class TimmCNN(VisionEncoder):
-    """A timm CNN with global pooling; used for the ResNets."""
-
-    arch = ""
-
-    def __init__(self, image_size: Sequence[int] | int | None = None, pretrained: str | None = None,
-                 frozen: bool = False):
-        weights = resolve_weights(pretrained)
-        super().__init__(image_size, frozen, weights)
-        self.config = {"arch": self.arch}
-        self.backbone = _timm_create(self.arch, weights, num_classes=0)
+        self.config = config
+        self.backbone = _timm_create(arch, weights, num_classes=0, **timm_kwargs)
         self.out_dim = self.backbone.num_features
         if self.frozen:
             freeze_(self.backbone)
@@ -131,6 +104,33 @@ class TimmCNN(VisionEncoder):
 
     def feature_map(self, images: Tensor) -> Tensor:
         return self.backbone.forward_features(self.prepare(images))
+
+
+@register("encoder", "dinov2")
+class DinoV2(TimmEncoder):
+    """DINOv2 ViT (timm ``vit_<variant>_patch14_dinov2``); the CLS token is the frame feature."""
+
+    def __init__(self, variant: str = "small", image_size: Sequence[int] | int = 224,
+                 pretrained: str | None = None, frozen: bool = True):
+        size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        super().__init__(f"vit_{variant}_patch14_dinov2", size, pretrained, frozen, {"variant": variant},
+                         img_size=size, dynamic_img_size=True)
+
+    def feature_map(self, images: Tensor) -> Tensor:
+        x = self.prepare(images)
+        tokens = self.backbone.forward_features(x)[:, self.backbone.num_prefix_tokens:]
+        h, w = x.shape[-2] // 14, x.shape[-1] // 14
+        return tokens.transpose(1, 2).reshape(x.shape[0], -1, h, w)
+
+
+class TimmCNN(TimmEncoder):
+    """A timm CNN with global pooling; used for the ResNets."""
+
+    arch = ""
+
+    def __init__(self, image_size: Sequence[int] | int | None = None, pretrained: str | None = None,
+                 frozen: bool = False):
+        super().__init__(self.arch, image_size, pretrained, frozen, {"arch": self.arch})
 
 
 @register("encoder", "resnet50")

@@ -65,7 +65,28 @@ class StageModule(pl.LightningModule):
         self.log(f"{prefix}/fde", fde, batch_size=batch_size, sync_dist=True)
 
 
-class TeacherModule(StageModule):
+class WaypointModule(StageModule):
+    """A stage trained with the waypoint loss on the future waypoints (teacher, finetune)."""
+
+    def predict_waypoints(self, batch: dict[str, Any]) -> Tensor:
+        raise NotImplementedError
+
+    def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
+        pred = self.predict_waypoints(batch)
+        loss = self.check_finite(self.loss_fn(pred, batch["future_waypoints"]))
+        bs = pred.shape[0]
+        self.log("train/loss", loss, batch_size=bs, prog_bar=True, sync_dist=True)
+        self.log_errors("train", pred, batch["future_waypoints"], bs)
+        return loss
+
+    def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
+        pred = self.predict_waypoints(batch)  # eval mode: the Student's goal is never masked
+        bs = pred.shape[0]
+        self.log("val/loss", self.loss_fn(pred, batch["future_waypoints"]), batch_size=bs, sync_dist=True)
+        self.log_errors("val", pred, batch["future_waypoints"], bs)
+
+
+class TeacherModule(WaypointModule):
     """Stage 1: reproduce the future waypoints from future frames, waypoints and narration (MSE)."""
 
     stage = "teacher"
@@ -75,19 +96,8 @@ class TeacherModule(StageModule):
         self.teacher: Teacher = build_teacher(cfg)
         self.loss_fn = build_slot("loss", cfg["loss"], "loss")
 
-    def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
-        pred = self.teacher(batch)
-        loss = self.check_finite(self.loss_fn(pred, batch["future_waypoints"]))
-        bs = pred.shape[0]
-        self.log("train/loss", loss, batch_size=bs, prog_bar=True, sync_dist=True)
-        self.log_errors("train", pred, batch["future_waypoints"], bs)
-        return loss
-
-    def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
-        pred = self.teacher(batch)
-        bs = pred.shape[0]
-        self.log("val/loss", self.loss_fn(pred, batch["future_waypoints"]), batch_size=bs, sync_dist=True)
-        self.log_errors("val", pred, batch["future_waypoints"], bs)
+    def predict_waypoints(self, batch: dict[str, Any]) -> Tensor:
+        return self.teacher(batch)
 
 
 class StudentPretrainModule(StageModule):
@@ -139,7 +149,7 @@ class StudentPretrainModule(StageModule):
             self.log("val/loss", self._loss(batch), batch_size=len(batch["traj"]), sync_dist=True)
 
 
-class StudentFinetuneModule(StageModule):
+class StudentFinetuneModule(WaypointModule):
     """Stage 2b: the Student with its decoder, end to end with the waypoint loss."""
 
     stage = "finetune"
@@ -154,19 +164,7 @@ class StudentFinetuneModule(StageModule):
             self.student.vision.frozen = True
         self.loss_fn = build_slot("loss", cfg["loss"], "loss")
 
-    def forward(self, batch: dict[str, Any]) -> Tensor:
+    def predict_waypoints(self, batch: dict[str, Any]) -> Tensor:
         return self.student(batch)
 
-    def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
-        pred = self.student(batch)
-        loss = self.check_finite(self.loss_fn(pred, batch["future_waypoints"]))
-        bs = pred.shape[0]
-        self.log("train/loss", loss, batch_size=bs, prog_bar=True, sync_dist=True)
-        self.log_errors("train", pred, batch["future_waypoints"], bs)
-        return loss
-
-    def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
-        pred = self.student(batch)  # eval mode: the goal is never masked
-        bs = pred.shape[0]
-        self.log("val/loss", self.loss_fn(pred, batch["future_waypoints"]), batch_size=bs, sync_dist=True)
-        self.log_errors("val", pred, batch["future_waypoints"], bs)
+    forward = predict_waypoints
