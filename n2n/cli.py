@@ -114,7 +114,14 @@ def _add(module: str, subparsers) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    # Overrides may follow options (`n2n run exp.yaml --out d a.b=1`): argparse stops collecting
+    # positionals at the first option, so key=value leftovers join the overrides.
+    if extra:
+        stray = [t for t in extra if t.startswith("-") or "=" not in t or not hasattr(args, "overrides")]
+        if stray:
+            parser.error(f"unrecognized arguments: {' '.join(stray)}")
+        args.overrides = [*args.overrides, *extra]
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -145,3 +145,15 @@ def test_cli_usage_error_is_one_line(capsys):
         main(["run"])
     assert exc.value.code == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_overrides_may_follow_options(capsys):
+    import json
+
+    code, out = run_cli(["summary", str(QUICK), "--json", "model.d_model=32", "model.transformer.heads=4"], capsys)
+    small = json.loads(out.out)["student"]["total"]
+    code2, out2 = run_cli(["summary", str(QUICK), "--json"], capsys)
+    assert code == code2 == 0 and small < json.loads(out2.out)["student"]["total"]
+    with pytest.raises(SystemExit) as exc:
+        main(["summary", str(QUICK), "--json", "--bogus"])
+    assert exc.value.code == 2 and "unrecognized arguments: --bogus" in capsys.readouterr().err
