@@ -48,3 +48,17 @@ def atomic_torch_save(obj: Any, path: str | Path) -> Path:
     buffer = io.BytesIO()
     torch.save(obj, buffer)
     return atomic_write(path, lambda fh: fh.write(buffer.getvalue()))
+
+
+def read_json_file(path: str | Path, expect: type = dict, what: str = "a JSON object") -> Any:
+    """A JSON file a user may have edited: a bad one is a one-line UserError naming the file."""
+    from n2n.errors import UserError
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except ValueError as exc:
+        raise UserError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, expect):
+        raise UserError(f"{path}: expected {what}, got {type(data).__name__}")
+    return data

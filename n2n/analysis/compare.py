@@ -23,7 +23,7 @@ import numpy as np
 
 from n2n.analysis.metrics import scenario_order
 from n2n.errors import UserError
-from n2n.io import atomic_write_text
+from n2n.io import read_json_file, atomic_write_text
 
 RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n")
 METRICS = ("aoe", "ade", "fde", "collision")
@@ -75,13 +75,7 @@ class RunRecord:
 
 
 def read_run(path: Path) -> RunRecord:
-    record = path / "run.json"
-    try:
-        rec = json.loads(record.read_text())
-    except ValueError as exc:
-        raise UserError(f"{record}: not valid JSON ({exc})") from None
-    if not isinstance(rec, dict):
-        raise UserError(f"{record}: expected a JSON object with name, variant, seed, stages")
+    rec = read_json_file(path / "run.json", dict, "a JSON object with name, variant, seed, stages")
     stages = {str(k): (path / str(v)).resolve() for k, v in (rec.get("stages") or {}).items() if v}
     name = str(rec.get("name") or path.name)
     return RunRecord(path.resolve(), name, str(rec.get("variant") or name), str(rec.get("seed", "0")), stages)

@@ -28,6 +28,7 @@ from PIL import Image, ImageFile
 
 from n2n.data.safe_pickle import load_traj_data
 from n2n.errors import UserError
+from n2n.io import read_json_file
 
 TRAJ_DATA = "traj_data.pkl"
 SPLITS_DIR = "data_splits"
@@ -169,12 +170,7 @@ def read_scenarios(root: Path) -> dict[str, str]:
     path = Path(root) / SCENARIOS
     if not path.is_file():
         return {}
-    try:
-        data = json.loads(path.read_text())
-    except ValueError as exc:
-        raise UserError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"{path}: expected a mapping {{traj: scenario}}, got {type(data).__name__}")
+    data = read_json_file(path, dict, "a mapping {traj: scenario}")
     return {str(k): str(v) for k, v in data.items()}
 
 
