@@ -69,6 +69,7 @@ def test_hash_is_stable_under_key_order_and_location(tmp_path):
     (["stages=[teacher, pretrian]"], "unknown stage 'pretrian'; did you mean 'pretrain'?"),
     (["logger.wandbb={}"], "logger.wandbb: unknown logger; did you mean 'wandb'?"),
     (["nonsense"], "expected key.path=value"),
+    (["eval.metrics=[ade, fdee]"], "eval.metrics[1]: unknown metric 'fdee'; did you mean 'fde'?"),
 ])
 def test_config_errors_exit_2_with_one_line(overrides, message, capsys):
     code, out = run_cli(["config", "show", str(QUICK), *overrides], capsys)

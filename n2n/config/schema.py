@@ -279,6 +279,10 @@ def _plain(value: Any) -> Any:
 
 def validate(cfg: dict[str, Any], source: str) -> dict[str, Any]:
     out = Validator(source).mapping(SCHEMA, cfg, "")
+    metrics = registry.names("metric")
+    for i, metric in enumerate(out["eval"]["metrics"]):
+        if metric not in metrics:
+            raise UserError(f"{source}: eval.metrics[{i}]: unknown metric '{metric}'; {did_you_mean(metric, metrics)}")
     for i, stage in enumerate(out["stages"]):
         if stage not in STAGE_NAMES:
             raise UserError(f"{source}: stages[{i}]: unknown stage '{stage}'; {did_you_mean(stage, STAGE_NAMES)}")
