@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -88,7 +89,7 @@ def load_predictions(path: str | Path) -> Predictions:
             info = json.loads(str(npz["info"]))
     except FileNotFoundError:
         raise UserError(f"predictions file '{path}' not found") from None
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
         raise UserError(f"{path}: not a readable .npz ({exc})") from None
     return Predictions(**arrays, info=info)
 
@@ -120,7 +121,7 @@ def load_pedestrians(root: str | Path, traj: str) -> Pedestrians | None:
                 else np.full(pos.shape[1] if pos.ndim == 3 else 0, 0.3)
     except KeyError:
         raise UserError(f"{path}: no 'positions' array (expected positions (T, P, 2), velocities, radius (P,))") from None
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
         raise UserError(f"{path}: not a readable .npz ({exc})") from None
     if pos.ndim != 3 or pos.shape[-1] != 2 or radius.shape != (pos.shape[1],):
         raise UserError(f"{path}: positions must be (T, P, 2) and radius (P,); got {pos.shape} and {radius.shape}")

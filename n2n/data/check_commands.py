@@ -3,10 +3,14 @@ from __future__ import annotations
 
 import argparse
 
+from n2n.errors import UserError
+
 
 def _check(args: argparse.Namespace) -> int:
     from n2n.data.check import run_check  # imported on use: keeps `n2n --help` fast
 
+    if args.context < 1 or args.stride < 1:
+        raise UserError(f"--context and --stride must be at least 1, got {args.context} and {args.stride}")
     return run_check(args.dir, split_dir=args.split_dir, context=args.context, stride=args.stride)
 
 

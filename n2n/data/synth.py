@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
+from n2n.data.safe_pickle import load_traj_data
 from n2n.errors import UserError
 
 if TYPE_CHECKING:
@@ -176,8 +177,7 @@ def load_record(traj_dir: Path) -> EpisodeRecord:
     from n2n.data.sim.recording import EpisodeRecord
     traj_dir = Path(traj_dir)
     scene = json.loads((traj_dir / "scene.json").read_text())
-    with open(traj_dir / "traj_data.pkl", "rb") as f:
-        traj = pickle.load(f)
+    traj = load_traj_data(traj_dir / "traj_data.pkl")  # restricted unpickler: never plain pickle.load
     peds = np.load(traj_dir / "pedestrians.npz", allow_pickle=False)
     ex = scene["expert"]
     return EpisodeRecord(
@@ -251,10 +251,12 @@ def _check_existing(final: Path, job: _Job) -> None:
 
 
 def _validate(episodes_per_scenario: int, image_size: Iterable[int], workers: int, noise: float,
-              test_fraction: float) -> tuple[int, int]:
+              test_fraction: float, seed: int = 0) -> tuple[int, int]:
     size = tuple(int(x) for x in image_size)
     if len(size) != 2 or not all(8 <= s <= 2048 for s in size):
         raise UserError(f"bad image size {list(image_size)}: give H W, each between 8 and 2048")
+    if seed < 0:
+        raise UserError(f"--seed must be a non-negative integer, got {seed}")
     if episodes_per_scenario < 1:
         raise UserError(f"--episodes-per-scenario must be at least 1, got {episodes_per_scenario}")
     if workers < 1:
@@ -274,7 +276,7 @@ def synthesize(out: Path, episodes_per_scenario: int = 8, seed: int = 0,
     """Generate (or complete) the dataset in `out`. `max_seconds` caps each episode (tests);
     every trajectory still has at least MIN_FRAMES frames."""
     t0 = time.perf_counter()
-    size = _validate(episodes_per_scenario, image_size, workers, noise, test_fraction)
+    size = _validate(episodes_per_scenario, image_size, workers, noise, test_fraction, seed)
     scenarios = list(scenarios)
     bad = [s for s in scenarios if s not in _SCENARIO_ORDER]
     if bad:
@@ -344,8 +346,7 @@ def _write_top_level(out: Path, jobs: list[_Job], seed: int, size: tuple[int, in
     for job in jobs:
         d = out / job.name
         names[job.scenario].append(job.name)
-        with open(d / "traj_data.pkl", "rb") as f:
-            pos = np.asarray(pickle.load(f)["position"])
+        pos = np.asarray(load_traj_data(d / "traj_data.pkl")["position"])
         frames += len(pos)
         steps.append(np.linalg.norm(np.diff(pos, axis=0), axis=1))
         lines.append((d / "narrations.jsonl").read_text())

@@ -4,10 +4,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import pickle
 from pathlib import Path
 from typing import Any
 
+from n2n.data.safe_pickle import load_traj_data
+from n2n.io import atomic_write
 from n2n.errors import UserError, did_you_mean
 
 FUTURE_FRAMES = 5   # 2.5 s at 2 Hz, the overlay the paper prompts its VLM with
@@ -95,8 +96,7 @@ def show_frame(data_dir: Path, traj: str, frame: int, out: Path, *, scale: int |
                         if len(names) <= 20 else
                         f"no trajectory {traj!r} in {data_dir} ({len(names)} trajectories, e.g. "
                         f"{', '.join(names[:3])})")
-    with open(traj_dir / "traj_data.pkl", "rb") as f:
-        data = pickle.load(f)
+    data = load_traj_data(traj_dir / "traj_data.pkl")  # restricted unpickler: a dataset is untrusted
     pos = np.asarray(data["position"], float)
     yaw = np.asarray(data["yaw"], float)
     n = len(pos)
@@ -105,7 +105,10 @@ def show_frame(data_dir: Path, traj: str, frame: int, out: Path, *, scale: int |
     img_path = traj_dir / f"{frame}.jpg"
     if not img_path.is_file():
         raise UserError(f"missing image {img_path}")
-    img = Image.open(img_path).convert("RGB")
+    try:
+        img = Image.open(img_path).convert("RGB")
+    except OSError as exc:
+        raise UserError(f"{img_path}: unreadable image ({exc}); run `n2n data check {data_dir}`") from None
     w0, h0 = img.size
     k = scale if scale is not None else max(1, math.ceil(480 / w0))
     if k < 1:
@@ -130,8 +133,10 @@ def show_frame(data_dir: Path, traj: str, frame: int, out: Path, *, scale: int |
                 c = (255, int(220 * j / max(len(local) - 1, 1)), 40)
                 draw.ellipse([u * k - r, v * k - r, u * k + r, v * k + r], fill=c, outline=(0, 0, 0))
     draw.text((4, 4), f"{traj}  frame {frame}/{n - 1}", fill=(255, 255, 255))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    big.save(out)
+    try:
+        atomic_write(out, lambda fh: big.save(fh, format=(out.suffix.lstrip(".") or "png").upper().replace("JPG", "JPEG")))
+    except (OSError, ValueError, KeyError) as exc:
+        raise UserError(f"--out {out}: cannot write the image ({exc})") from None
     return _narration(data_dir, traj_dir, traj, frame)
 
 

@@ -56,6 +56,11 @@ def _sim(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     episode_seed(args.seed, args.episodes - 1)   # validates the range before any work
+    if str(args.device).startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UserError(f"--device {args.device}: no CUDA device is available here; use --device cpu")
     results = ClosedLoopResults([])
     camera = None
     labels: list[str] = []

@@ -71,7 +71,9 @@ def resolve_artifact(path: str | Path, stage: str = "finetune") -> Path:
         return path / ARTIFACT
     record = path / "run.json"
     if record.is_file():
-        stages = json.loads(record.read_text()).get("stages", {})
+        from n2n.io import read_json_file
+
+        stages = read_json_file(record, dict, "a run record with 'stages'").get("stages", {})
         folder = stages.get(stage)
         if folder and (path / folder / ARTIFACT).is_file():  # stored relative to the run folder
             return path / folder / ARTIFACT
