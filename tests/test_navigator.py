@@ -118,3 +118,19 @@ def test_bench_reports_the_documented_keys():
     for key in ("stream_ms", "recompute_ms", "encoder_ms"):
         assert set(rep[key]) == {"median", "p95"} and rep[key]["median"] > 0
     assert rep["gflops"] > 0 and rep["gflops_per_s"] > 0 and rep["peak_mem_mb"] >= 0
+
+
+def test_normalized_run_deploys_from_the_checkpoint_alone(tmp_path):
+    """A run trained on normalised waypoints records its spacing: the file alone converts to metres."""
+    cfg = tiny_cfg(normalize=True)
+    student = _student(cfg)
+    path = save_artifact(tmp_path / "model.pt", stage="finetune", stage_hash="x", config=cfg,
+                         state_dict=student.state_dict(),
+                         extra={"data_info": {"metric_waypoint_spacing": 0.4, "sample_fps": 2.0}})
+    nav = Navigator.from_checkpoint(path)
+    assert nav.spec.metres_per_unit == pytest.approx(0.4)
+    assert nav.spec.frame_period_s == pytest.approx(0.5)
+    frames = _frames(1)
+    out = nav.step(frames[0])
+    raw = student.predict(_batch_window(frames, 0), None)
+    np.testing.assert_allclose(out, raw[0].numpy() * 0.4, atol=1e-5)

@@ -41,6 +41,7 @@ def test_run_end_to_end_then_reuse(data, tmp_path, capsys):
     art = torch.load(finetune / "model.pt", weights_only=True)
     assert art["stage"] == "finetune" and art["stage_hash"] in finetune.name and art["n2n_version"]
     assert art["config"]["model"]["fusion"]["name"] == "early"
+    assert art["data_info"]["metric_waypoint_spacing"] == 0.5 and art["data_info"]["fps"] == 2.0
     ckpt = torch.load(finetune / "checkpoints" / "last.ckpt", weights_only=True)
     assert ckpt["n2n"]["stage_hash"] == art["stage_hash"] and ckpt["n2n"]["config"] == art["config"]
     metrics = json.loads((tmp_path / "stages" / next(n for n in records if n.startswith("eval")) / "metrics.json").read_text())

@@ -240,7 +240,9 @@ def camera_for(navigator: Navigator | None, cfg: dict[str, Any] | None = None) -
     can be found, else the simulator's default camera at the training image size."""
     size = navigator.spec.image_size if navigator is not None else None
     size = size or (72, 96)
-    meta = _dataset_meta(cfg) if cfg is not None else {}
+    meta = dict(navigator.data_info) if navigator is not None and navigator.data_info.get("camera") else {}
+    if not meta and cfg is not None:  # older checkpoints: look for the dataset on this machine
+        meta = _dataset_meta(cfg)
     cam = meta.get("camera") if isinstance(meta, dict) else None
     if isinstance(cam, dict) and {"fx", "fy", "cx", "cy", "height_m", "pitch_rad"} <= set(cam):
         stored = meta.get("image_size") or size

@@ -13,7 +13,8 @@ def _export(args: argparse.Namespace) -> int:
     if args.format == "onnx":
         require_onnx()   # before loading anything
     student, cfg, art = load_student(args.run)
-    res = export_student(student, cfg, args.format, args.out, check=not args.no_check, image_size=args.image_size)
+    res = export_student(student, cfg, args.format, args.out, check=not args.no_check, image_size=args.image_size,
+                         data_info=art.data_info)
     if args.json:
         print(json.dumps({"format": res.format, "files": {k: str(v) for k, v in res.files.items()},
                           "max_abs_diff": res.max_abs_diff, "spec": res.spec.to_json(),

@@ -126,7 +126,8 @@ def example_inputs(spec: NavigatorSpec, seed: int = 0) -> dict[str, tuple[Tensor
 
 
 def export_student(student: Student, cfg: dict[str, Any], fmt: str, out: str | Path,
-                   check: bool = True, image_size: Sequence[int] | None = None) -> ExportResult:
+                   check: bool = True, image_size: Sequence[int] | None = None,
+                   data_info: dict[str, Any] | None = None) -> ExportResult:
     """Write the encoder and head graphs of `student` (moved to the CPU, in eval mode) and check
     them. `image_size` (H, W) overrides the run's data.image_size."""
     if fmt not in FORMATS:
@@ -134,7 +135,7 @@ def export_student(student: Student, cfg: dict[str, Any], fmt: str, out: str | P
     if fmt == "onnx":
         require_onnx()
     student = student.cpu().eval()
-    spec = navigator_spec(student, cfg)
+    spec = navigator_spec(student, cfg, data_info=data_info)
     if image_size is not None:
         if len(image_size) != 2 or min(int(v) for v in image_size) < 1:
             raise UserError(f"--image-size: expected two positive ints H W, got {list(image_size)}")

@@ -42,8 +42,12 @@ class NavigatorSpec:
                 "frame_period_s": self.frame_period_s}
 
 
-def navigator_spec(student: Student, cfg: dict[str, Any], metres_per_unit: float | None = None) -> NavigatorSpec:
-    data = cfg.get("data", {}) or {}
+def navigator_spec(student: Student, cfg: dict[str, Any], metres_per_unit: float | None = None,
+                   data_info: dict[str, Any] | None = None) -> NavigatorSpec:
+    data = {**(cfg.get("data", {}) or {})}
+    info = data_info or {}
+    if not data.get("metric_waypoint_spacing") and info.get("metric_waypoint_spacing"):
+        data["metric_waypoint_spacing"] = info["metric_waypoint_spacing"]  # recorded at training time
     size = data.get("image_size")
     stride = int(data.get("stride", 1) or 1)
     units = 1.0 if metres_per_unit is None else float(metres_per_unit)
@@ -56,7 +60,8 @@ def navigator_spec(student: Student, cfg: dict[str, Any], metres_per_unit: float
         units = float(spacing) * stride
     return NavigatorSpec(context=context_length(cfg), image_size=(int(size[0]), int(size[1])) if size else None,
                          feature_dim=int(student.obs_proj.out_features), metres_per_unit=units,
-                         frame_period_s=0.5 * stride)  # n2n datasets are recorded at 2 Hz
+                         # the training data's sample rate when recorded, else n2n's 2 Hz
+                         frame_period_s=1.0 / info["sample_fps"] if info.get("sample_fps") else 0.5 * stride)
 
 
 def prepare_image(image: np.ndarray | Tensor, size: tuple[int, int] | None) -> Tensor:
@@ -92,12 +97,13 @@ class Navigator:
     """
 
     def __init__(self, student: Student, cfg: dict[str, Any], device: str | torch.device | None = None,
-                 metres_per_unit: float | None = None):
+                 metres_per_unit: float | None = None, data_info: dict[str, Any] | None = None):
         if device is not None:
             student = student.to(device)
         self.student = student.eval()
         self.cfg = cfg
-        self.spec = spec = navigator_spec(student, cfg, metres_per_unit)
+        self.data_info = dict(data_info or {})  # fps, spacing, camera recorded with the checkpoint
+        self.spec = spec = navigator_spec(student, cfg, metres_per_unit, self.data_info)
         self.device = next(student.parameters()).device
         n1 = spec.context + 1
         self._feats = torch.zeros(n1, spec.feature_dim, device=self.device)
@@ -112,8 +118,8 @@ class Navigator:
         """From a run folder, a stage folder or a model.pt file."""
         from n2n.runner.checkpoints import load_student
 
-        student, cfg, _ = load_student(path)
-        return cls(student, cfg, device)
+        student, cfg, art = load_student(path)
+        return cls(student, cfg, device, data_info=art.data_info)
 
     from_run = from_checkpoint
 

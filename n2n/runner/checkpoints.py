@@ -7,7 +7,7 @@ file, a stage folder, or a run folder.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,11 @@ class Artifact:
     state_dict: dict[str, torch.Tensor]
     n2n_version: str
     path: Path
+    extra: dict[str, Any] = field(default_factory=dict)  # e.g. data_info: fps, spacing, camera
+
+    @property
+    def data_info(self) -> dict[str, Any]:
+        return dict(self.extra.get("data_info") or {})
 
 
 def save_artifact(path: str | Path, *, stage: str, stage_hash: str, config: dict[str, Any],
@@ -89,8 +94,10 @@ def load_artifact(path: str | Path, stage: str = "finetune") -> Artifact:
     data = safe_torch_load(file)
     if not isinstance(data, dict) or "state_dict" not in data or "config" not in data:
         raise UserError(f"{file}: not an n2n checkpoint (no config/state_dict)")
+    core = ("stage", "stage_hash", "config", "state_dict", "n2n_version")
     return Artifact(stage=data.get("stage", "?"), stage_hash=data.get("stage_hash", "?"), config=data["config"],
-                    state_dict=data["state_dict"], n2n_version=data.get("n2n_version", "?"), path=file)
+                    state_dict=data["state_dict"], n2n_version=data.get("n2n_version", "?"), path=file,
+                    extra={k: v for k, v in data.items() if k not in core})
 
 
 def load_student(path: str | Path):

@@ -134,7 +134,7 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, upstream: Path | 
     metrics.update(epochs=trainer.current_epoch, steps=trainer.global_step, seconds=round(time.time() - started, 2))
     if trainer.global_rank == 0:
         save_artifact(folder / ARTIFACT, stage=plan.stage, stage_hash=plan.hash, config=cfg,
-                      state_dict=trained_state(plan.stage, module))
+                      state_dict=trained_state(plan.stage, module), extra={"data_info": data_info(dataset)})
     trainer.strategy.barrier("n2n-artifact")  # other ranks move on only once the artifact exists
     return metrics
 
@@ -192,6 +192,15 @@ class RunRecord:
     stages: dict[str, str]
     error: str | None = None
     folder: Path | None = None
+
+
+def data_info(dataset: Any) -> dict[str, Any]:
+    """What deployment needs from the data, kept in the artifact so the file alone suffices."""
+    info = dataset.info
+    meta = info.meta or {}
+    return {"fps": info.fps, "sample_fps": info.sample_fps, "stride": info.stride,
+            "metric_waypoint_spacing": info.metric_waypoint_spacing, "camera": meta.get("camera"),
+            "image_size": meta.get("image_size")}
 
 
 def data_fingerprint(dataset: Any) -> str:
