@@ -20,6 +20,8 @@ Outcome of an episode (the paper's Table 2 definitions, as the simulator exposes
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -106,8 +108,9 @@ class NavigatorDriver:
                  params: LoopParams | None = None):
         self.nav, self.camera, self.name = navigator, camera, name
         self.params = params or LoopParams()
-        self.tracker = PurePursuit(self.params.tracker)
         period = navigator.spec.frame_period_s
+        # the waypoints are one training frame period apart (2 Hz unless the data's stride says otherwise)
+        self.tracker = PurePursuit(dataclasses.replace(self.params.tracker, waypoint_dt=period))
         self.replan_every = max(1, int(round(period / DT)))
         self.waypoints: np.ndarray | None = None     # robot frame at the planning pose
         self.frame: np.ndarray | None = None
