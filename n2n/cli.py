@@ -52,8 +52,15 @@ def _summary(args: argparse.Namespace) -> int:
     from n2n.models.build import build_student, build_teacher
     from n2n.models.networks import count_parameters
 
+    from n2n.runner.plan import stages_to_run
+
     exp = load_experiment(args.experiment, args.overrides)
-    counts = {"teacher": count_parameters(build_teacher(exp.cfg)), "student": count_parameters(build_student(exp.cfg))}
+    stages = stages_to_run(exp.cfg)
+    counts = {}
+    if "teacher" in stages:  # a from-scratch Student builds no Teacher
+        counts["teacher"] = count_parameters(build_teacher(exp.cfg))
+    if {"pretrain", "finetune"} & set(stages):
+        counts["student"] = count_parameters(build_student(exp.cfg))
     if args.json:
         print(json.dumps(counts))
         return 0

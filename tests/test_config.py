@@ -158,3 +158,17 @@ def test_overrides_may_follow_options(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["summary", str(QUICK), "--json", "--bogus"])
     assert exc.value.code == 2 and "unrecognized arguments: --bogus" in capsys.readouterr().err
+
+
+def test_float_forms_and_override_order(tmp_path):
+    exp = load_experiment(QUICK, ["teacher.lr=1e-3", "data.root=/x", "data.name=gnm"])
+    assert exp.cfg["teacher"]["lr"] == 1e-3 and exp.cfg["data"]["root"] == "/x"
+    child = write(tmp_path / "no_text_child.yaml", {"extends": str(QUICK), "model": {"text": None}})
+    assert load_experiment(child).name == "no_text_child"  # not the parent's name
+
+
+def test_ranges_and_runner_owned_trainer_keys(capsys):
+    for override, message in [("model.goal_mask_prob=2", "must be at most 1"), ("teacher.epochs=0", "must be at least 1"),
+                              ("model.projector=[]", "non-empty list"), ("trainer.log_every_n_steps=5", "set by the runner")]:
+        code, out = run_cli(["config", "show", str(QUICK), override], capsys)
+        assert code == 2 and message in out.err, override

@@ -51,6 +51,9 @@ def test_run_end_to_end_then_reuse(data, tmp_path, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert out.count("reusing") == 4 and "training" not in out
+    assert main([*args, "--stages", "eval"]) == 0  # evaluates this pipeline's own Student: nothing new
+    out = capsys.readouterr().out
+    assert out.count("reusing") == 4 and "training" not in out
     assert mtimes == {p: (tmp_path / "stages" / p / "stage.json").stat().st_mtime for p in records}
 
 
@@ -159,7 +162,7 @@ def test_wandb_offline_without_a_key(data, tmp_path, monkeypatch):
     monkeypatch.setenv("NETRC", str(tmp_path / "no-netrc"))
     monkeypatch.setenv("HOME", str(tmp_path))
     args = ["run", str(QUICK), *tiny_overrides(data), "finetune.epochs=1", "logger.wandb={}",
-            "--out", str(tmp_path / "o"), "--stages", "finetune"]
+            "stages=[finetune]", "--out", str(tmp_path / "o")]
     assert main(args) == 0
     runs = list((tmp_path / "o" / "stages").glob("finetune-*/wandb/offline-run-*"))
     assert runs, "no offline wandb run folder"
@@ -176,3 +179,10 @@ def test_bad_sweep_files_exit_2(data, tmp_path, capsys):
     bad.write_text(yaml.safe_dump({"base": "missing.yaml"}))
     assert main(["sweep", str(bad)]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_a_stage_that_trains_zero_steps_fails(data, tmp_path, capsys):
+    args = ["run", str(QUICK), *tiny_overrides(data), "pretrain.batch_size=500", "--stages", "pretrain",
+            "--out", str(tmp_path)]
+    assert main(args) == 1
+    assert "trained 0 steps" in capsys.readouterr().err

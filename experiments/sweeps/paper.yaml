@@ -3,6 +3,8 @@
 name: paper
 base: ../paper/narrate2nav.yaml
 seeds: [0, 1, 2]
+# The local launcher gives each run one GPU; with submitit, set trainer.devices to gpus_per_node.
+overrides: [trainer.devices=1, trainer.strategy=auto]
 variants:
   narrate2nav: []
   no_text: [model.text=null]

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -14,14 +15,30 @@ from n2n.errors import UserError
 DEFAULTS = Path(__file__).with_name("defaults.yaml")
 
 
+class DataLoader(yaml.SafeLoader):
+    """safe_load, plus YAML 1.2 floats: PyYAML reads `1e-3` (no dot) as a string otherwise."""
+
+
+DataLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"""),
+    list("-+0123456789"))
+
+
+def load_yaml_text(text: str) -> Any:
+    return yaml.load(text, Loader=DataLoader)  # noqa: S506 - a SafeLoader subclass
+
+
 def read_yaml(path: Path, referrer: str = "") -> dict[str, Any]:
     """YAML is data: safe_load only, and the top level must be a mapping."""
     where = f"{referrer}: " if referrer else ""
     if not path.is_file():
         raise UserError(f"{where}file '{path}' not found")
     try:
-        with open(path) as fh:
-            data = yaml.safe_load(fh)
+        with open(path, encoding="utf-8") as fh:
+            data = load_yaml_text(fh.read())
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a YAML text file (it is not UTF-8 text)") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
@@ -78,7 +95,7 @@ def parse_overrides(overrides: Sequence[str]) -> list[tuple[list[str], Any]]:
         if not key or any(not part for part in key.split(".")):
             raise UserError(f"override '{item}': bad key path '{key}'")
         try:
-            value = yaml.safe_load(raw) if raw != "" else ""
+            value = load_yaml_text(raw) if raw != "" else ""
         except yaml.YAMLError:
             raise UserError(f"override '{item}': cannot parse value '{raw}'") from None
         parsed.append((key.split("."), value))
@@ -86,7 +103,9 @@ def parse_overrides(overrides: Sequence[str]) -> list[tuple[list[str], Any]]:
 
 
 def apply_overrides(cfg: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
-    for keys, value in parse_overrides(overrides):
+    # A slot's `name` goes first: changing it resets the slot, which must not drop params set beside it.
+    parsed = sorted(parse_overrides(overrides), key=lambda kv: kv[0][-1] != "name")
+    for keys, value in parsed:
         patch: Any = value
         for key in reversed(keys):
             patch = {key: patch}
@@ -141,7 +160,7 @@ def load_experiment(path: str | Path | None, overrides: Sequence[str] = (),
             raise UserError(f"experiment file '{path}' not found")
         cfg = deep_merge(cfg, load_yaml_tree(path))
         source = str(path)
-        if cfg.get("name") in (None, "experiment"):
+        if "name" not in read_yaml(path):  # not inherited: a child file is its own experiment
             cfg["name"] = path.stem
     cfg = apply_overrides(cfg, overrides)
     cfg = resolve_interpolations(cfg, source)

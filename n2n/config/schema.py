@@ -21,6 +21,8 @@ class Field:
     types: tuple[type, ...]
     nullable: bool = False
     choices: tuple[Any, ...] | None = None
+    minimum: float | None = None   # inclusive bounds for numbers
+    maximum: float | None = None
 
 
 @dataclass(frozen=True)
@@ -48,13 +50,18 @@ class LoggerTable:
 
 INT, FLOAT, BOOL, STR = Field((int,)), Field((float, int)), Field((bool,)), Field((str,))
 LIST = Field((list,))
+POSITIVE_INT = Field((int,), minimum=1)
+NON_NEGATIVE_INT = Field((int,), minimum=0)
+NON_NEGATIVE = Field((float, int), minimum=0)
+PROBABILITY = Field((float, int), minimum=0, maximum=1)
 STAGE_NAMES = ("teacher", "pretrain", "finetune", "eval")
 
 
 def _stage(**extra: Any) -> dict[str, Any]:
-    return {"epochs": INT, "batch_size": INT, "lr": FLOAT, "weight_decay": FLOAT,
-            "scheduler": Field((str,), choices=("cosine", "none")), "warmup_epochs": INT,
-            "limit_batches": Field((int, float), nullable=True), "val_every": INT, **extra}
+    return {"epochs": POSITIVE_INT, "batch_size": POSITIVE_INT, "lr": Field((float, int), minimum=1e-12),
+            "weight_decay": NON_NEGATIVE, "scheduler": Field((str,), choices=("cosine", "none")),
+            "warmup_epochs": NON_NEGATIVE_INT, "limit_batches": Field((int, float), nullable=True, minimum=1e-9),
+            "val_every": POSITIVE_INT, **extra}
 
 
 SCHEMA: dict[str, Any] = {
@@ -64,24 +71,27 @@ SCHEMA: dict[str, Any] = {
     "stages": LIST,
     "data": Slot("dataset"),
     "model": {
-        "d_model": INT,
+        "d_model": POSITIVE_INT,
         "vision": Slot("encoder", modality="vision"),
         "text": Slot("encoder", nullable=True, modality="text"),
         "student_vision": Slot("encoder", modality="vision"),
         "fusion": Slot("fusion", injected=("d_model", "has_actions")),
         "positional": Slot("positional", injected=("d_model",)),
-        "transformer": {"layers": INT, "heads": INT, "ff_mult": INT, "dropout": FLOAT},
+        "transformer": {"layers": POSITIVE_INT, "heads": POSITIVE_INT, "ff_mult": POSITIVE_INT, "dropout": PROBABILITY},
         "decoder": Slot("decoder", injected=("d_model", "horizon")),
-        "goal_mask_prob": FLOAT,
+        "goal_mask_prob": PROBABILITY,
         "projector": LIST,
     },
     "loss": Slot("loss"),
     "teacher": _stage(feature_cache=BOOL),
     "pretrain": _stage(loss=Slot("loss")),
     "finetune": _stage(freeze_encoder=BOOL),
-    "eval": {"split": STR, "batch_size": INT, "metrics": LIST},
+    "eval": {"split": STR, "batch_size": POSITIVE_INT, "metrics": LIST},
     "trainer": Passthrough("lightning.pytorch:Trainer",
-                           forbidden=("max_epochs", "logger", "callbacks", "default_root_dir")),
+                           forbidden=("max_epochs", "logger", "callbacks", "default_root_dir", "plugins",
+                                      "enable_checkpointing", "enable_progress_bar", "enable_model_summary",
+                                      "num_sanity_val_steps", "check_val_every_n_epoch", "log_every_n_steps",
+                                      "limit_train_batches", "limit_val_batches")),
     "logger": LoggerTable(),
 }
 
@@ -171,6 +181,10 @@ class Validator:
             if not _field_ok(value, spec):
                 expected = " or ".join(describe(t) for t in spec.types if not (t is int and float in spec.types))
                 raise self.fail(path, f"expected {expected}, got {type(value).__name__} {value!r}")
+            if spec.minimum is not None and value < spec.minimum:
+                raise self.fail(path, f"must be at least {spec.minimum:g}, got {value!r}")
+            if spec.maximum is not None and value > spec.maximum:
+                raise self.fail(path, f"must be at most {spec.maximum:g}, got {value!r}")
             if spec.choices and value not in spec.choices:
                 raise self.fail(path, f"invalid value {value!r}; {did_you_mean(value, spec.choices)}")
             return value
@@ -242,7 +256,8 @@ class Validator:
         accepted = [k for k in inspect.signature(target.__init__).parameters if k not in ("self", *spec.forbidden)]
         for key in value:
             if key in spec.forbidden:
-                raise self.fail(_join(path, key), "is set by the runner (use the stage's epochs, and the logger section)")
+                raise self.fail(_join(path, key), "is set by the runner; use the stage's epochs, limit_batches and "
+                                                  "val_every keys and the logger section")
             if key not in accepted:
                 hint = nearest(key, accepted)
                 raise self.fail(_join(path, key), "unknown Trainer argument" + (f"; did you mean '{_join(path, hint)}'?" if hint else ""))
@@ -279,6 +294,11 @@ def _plain(value: Any) -> Any:
 
 def validate(cfg: dict[str, Any], source: str) -> dict[str, Any]:
     out = Validator(source).mapping(SCHEMA, cfg, "")
+    projector = out["model"]["projector"]
+    if not projector or not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in projector):
+        raise UserError(f"{source}: model.projector: expected a non-empty list of positive ints (layer widths), got {projector!r}")
+    if "pretrain" in out["stages"] and out["pretrain"]["batch_size"] < 2:
+        raise UserError(f"{source}: pretrain.batch_size: Barlow Twins needs at least 2 samples a batch, got {out['pretrain']['batch_size']}")
     metrics = registry.names("metric")
     for i, metric in enumerate(out["eval"]["metrics"]):
         if metric not in metrics:

@@ -11,18 +11,28 @@ def _run(args: argparse.Namespace) -> int:
     from n2n.config import load_experiment
     from n2n.runner.pipeline import RunOptions, run_experiment
 
-    overrides = list(args.overrides)
-    if args.stages:
-        overrides.append(f"stages=[{args.stages}]")
-    exp = load_experiment(args.experiment, overrides)
+    exp = load_experiment(args.experiment, args.overrides)
     name = args.name or f"{exp.name}-s{exp.cfg['seed']}"
+    check_run_name(name)
+    only = [s.strip() for s in args.stages.split(",") if s.strip()] if args.stages else None
     started = time.time()
-    record = run_experiment(exp.cfg, RunOptions(out=Path(args.out), run_name=name, variant=exp.name, force=args.force))
+    record = run_experiment(exp.cfg, RunOptions(out=Path(args.out), run_name=name, variant=exp.name, force=args.force),
+                            only=only)
     if record.status != "done":
         sys.stderr.write(f"n2n: run {name} failed: {record.error}\n")
         return 1
     print(f"run {name} done in {time.time() - started:.1f}s: {Path(args.out) / 'runs' / name}")
     return 0
+
+
+def check_run_name(name: str) -> None:
+    """Run names become folder names under --out: no separators, no '..'."""
+    import re
+
+    from n2n.errors import UserError
+
+    if not re.fullmatch(r"[A-Za-z0-9_.,=\[\]+-]+", name) or name in (".", "..") or ".." in name:
+        raise UserError(f"run name '{name}': use letters, digits and _ . , = + - [ ] only (it becomes a folder name)")
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -48,7 +58,7 @@ def add_commands(sub) -> None:
     p.add_argument("overrides", nargs="*", help="dotlist overrides, e.g. model.text=null")
     p.add_argument("--out", default="runs", help="stage store and run records (default: runs)")
     p.add_argument("--force", action="store_true", help="retrain this run's stages even if finished")
-    p.add_argument("--stages", help="comma-separated subset, e.g. teacher or finetune,eval")
+    p.add_argument("--stages", help="run up to these stages (e.g. teacher); upstream stages are reused or trained")
     p.add_argument("--name", help="run name (default: <experiment>-s<seed>)")
     p.set_defaults(func=_run)
 

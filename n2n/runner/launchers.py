@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -57,12 +58,15 @@ class LocalLauncher:
                     i, job = pending.pop(0)
                     spec = dump(job, tmp / f"job{i}.json")
                     env = {**os.environ, "CUDA_VISIBLE_DEVICES": gpu}
-                    proc = subprocess.Popen([sys.executable, "-m", "n2n.runner.jobs", str(spec)], env=env,
-                                            stdout=subprocess.PIPE, text=True)
-                    running[gpu] = (i, proc, spec)
-            for gpu, (i, proc, _) in list(running.items()):
+                    log = Path(job.out) / "runs" / f"{job.run_name}.log"  # a file, not a pipe: it never fills up
+                    log.parent.mkdir(parents=True, exist_ok=True)
+                    with open(log, "w") as fh:
+                        proc = subprocess.Popen([sys.executable, "-m", "n2n.runner.jobs", str(spec)], env=env,
+                                                stdout=fh, stderr=subprocess.STDOUT, text=True)
+                    running[gpu] = (i, proc, log)
+            for gpu, (i, proc, log) in list(running.items()):
                 if proc.poll() is not None:
-                    out = (proc.stdout.read() if proc.stdout else "").strip().splitlines()
+                    out = log.read_text(errors="replace").strip().splitlines()
                     try:
                         results[i] = json.loads(out[-1])
                     except (IndexError, ValueError):
@@ -73,6 +77,7 @@ class LocalLauncher:
                 import time
 
                 time.sleep(0.5)
+        shutil.rmtree(tmp, ignore_errors=True)
         return [results[i] for i in range(len(jobs))]
 
 

@@ -30,7 +30,7 @@ class LogContext:
 
 @register("logger", "csv")
 class CSVLoggerPlugin:
-    """Lightning's CSVLogger: <stage folder>/logs/metrics.csv (always on; compare reads it)."""
+    """Lightning's CSVLogger: <stage folder>/logs/attempt<k>/metrics.csv (always on; compare reads it)."""
 
     def __init__(self, flush_logs_every_n_steps: int = 50):
         self.flush = flush_logs_every_n_steps
@@ -38,7 +38,10 @@ class CSVLoggerPlugin:
     def create(self, ctx: LogContext):
         from lightning.pytorch.loggers import CSVLogger
 
-        return CSVLogger(save_dir=str(ctx.save_dir), name="logs", version="", flush_logs_every_n_steps=self.flush)
+        # one folder per attempt: a resumed stage must not delete the curves logged before the kill
+        attempts = sorted((ctx.save_dir / "logs").glob("attempt*")) if (ctx.save_dir / "logs").is_dir() else []
+        return CSVLogger(save_dir=str(ctx.save_dir), name="logs", version=f"attempt{len(attempts)}",
+                         flush_logs_every_n_steps=self.flush)
 
 
 @register("logger", "tensorboard")

@@ -40,6 +40,8 @@ def global_rank() -> int:
     for var in ("RANK", "LOCAL_RANK"):
         if var in os.environ:
             return int(os.environ[var])
+    if int(os.environ.get("SLURM_NTASKS", "1") or 1) > 1:  # srun starts every task; Lightning reads these
+        return int(os.environ.get("SLURM_PROCID", "0") or 0)
     return 0
 
 
@@ -130,6 +132,9 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, upstream: Path | 
         finish_loggers()
     if trainer.interrupted:
         raise KeyboardInterrupt
+    if trainer.global_step == 0:
+        raise StageFailed(f"{plan.folder_name} trained 0 steps: the training split has fewer samples than one "
+                          f"batch per device ({plan.stage}.batch_size={cfg[plan.stage]['batch_size']}); lower it")
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics.update(epochs=trainer.current_epoch, steps=trainer.global_step, seconds=round(time.time() - started, 2))
     if trainer.global_rank == 0:
@@ -207,12 +212,33 @@ def data_fingerprint(dataset: Any) -> str:
     return dataset.fingerprint()
 
 
-def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = None) -> RunRecord:
-    """Run (or reuse) every stage of one experiment; never raises for a failed stage."""
+def select_stages(plans: list[StagePlan], only: list[str] | None) -> list[StagePlan]:
+    """``--stages``: run up to the last named stage; what it needs upstream is reused or trained.
+
+    The experiment's pipeline (and so every hash) stays as configured: ``--stages eval`` on a
+    finished pipeline evaluates its own fine-tuned Student, never a new one.
+    """
+    if not only:
+        return plans
+    from n2n.errors import did_you_mean
+    from n2n.runner.plan import ORDER
+
+    have = [p.stage for p in plans]
+    for stage in only:
+        if stage not in have:
+            raise UserError(f"--stages: '{stage}' is not a stage of this experiment; "
+                            f"{did_you_mean(stage, have) if stage not in ORDER else 'its stages: ' + ', '.join(have)}")
+    last = max(ORDER.index(s) for s in only)
+    return [p for p in plans if ORDER.index(p.stage) <= last]
+
+
+def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = None,
+                   only: list[str] | None = None) -> RunRecord:
+    """Run (or reuse) the stages of one experiment; never raises for a failed stage."""
     from n2n.runner.stages import build_dataset
 
     dataset = dataset if dataset is not None else build_dataset(cfg)
-    plans = plan_stages(cfg, data_fingerprint(dataset))
+    plans = select_stages(plan_stages(cfg, data_fingerprint(dataset)), only)
     store = opts.out / "stages"
     run_dir = opts.out / "runs" / opts.run_name
     stages = {p.stage: os.path.relpath(store / p.folder_name, run_dir) for p in plans}

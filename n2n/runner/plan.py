@@ -11,8 +11,8 @@ from n2n.errors import UserError
 ORDER = ("teacher", "pretrain", "finetune", "eval")
 TEACHER_MODEL = ("d_model", "vision", "text", "fusion", "positional", "transformer", "decoder")
 STUDENT_MODEL = ("d_model", "student_vision", "fusion", "positional", "transformer", "decoder", "goal_mask_prob")
-# Trainer settings that change results; devices/strategy/nodes only change where it runs.
-TRAINER_SEMANTIC = ("precision", "gradient_clip_val", "gradient_clip_algorithm", "accumulate_grad_batches")
+# Trainer settings that only change where a stage runs; every other Trainer key is hashed.
+TRAINER_PLACEMENT = ("accelerator", "devices", "strategy", "num_nodes")
 
 
 @dataclass
@@ -47,7 +47,7 @@ def _subset(section: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
 
 def plan_stages(cfg: dict[str, Any], data_fingerprint: str) -> list[StagePlan]:
     stages = stages_to_run(cfg)
-    trainer = _subset(cfg["trainer"], TRAINER_SEMANTIC)
+    trainer = {k: v for k, v in cfg["trainer"].items() if k not in TRAINER_PLACEMENT}
     common = {"seed": cfg["seed"], "data": cfg["data"], "data_fingerprint": data_fingerprint, "trainer": trainer}
     plans: dict[str, StagePlan] = {}
 

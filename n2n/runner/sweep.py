@@ -33,6 +33,14 @@ class Sweep:
     source: Path
 
 
+def _override_list(raw: Any, where: str) -> list[str]:
+    if raw is None:
+        return []
+    if not isinstance(raw, list) or not all(isinstance(s, str) for s in raw):
+        raise UserError(f"{where}: expected a list of key.path=value strings, e.g. [model.text=null]")
+    return list(raw)
+
+
 def _variant_entries(raw: Any, path: Path) -> dict[str, tuple[str | None, list[str]]]:
     """name -> (experiment file or None, overrides)."""
     if raw is None:
@@ -45,7 +53,7 @@ def _variant_entries(raw: Any, path: Path) -> dict[str, tuple[str | None, list[s
         if spec is None:
             spec = []
         if isinstance(spec, list):
-            out[str(name)] = (None, [str(s) for s in spec])
+            out[str(name)] = (None, _override_list(spec, where))
             continue
         if not isinstance(spec, dict):
             raise UserError(f"{where}: expected a list of overrides or {{experiment: FILE, overrides: [...]}}")
@@ -56,7 +64,7 @@ def _variant_entries(raw: Any, path: Path) -> dict[str, tuple[str | None, list[s
         exp_path = str((path.parent / exp).resolve()) if exp else None
         if exp_path and not Path(exp_path).is_file():
             raise UserError(f"{where}.experiment: file '{exp}' not found (relative to {path.parent})")
-        out[str(name)] = (exp_path, [str(s) for s in spec.get("overrides") or []])
+        out[str(name)] = (exp_path, _override_list(spec.get("overrides"), f"{where}.overrides"))
     return out
 
 
@@ -97,20 +105,31 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     seeds = raw.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
         raise UserError(f"{path}: seeds: expected a non-empty list of int, got {seeds!r}")
-    common = [str(s) for s in raw.get("overrides") or []]
+    common = _override_list(raw.get("overrides"), f"{path}: overrides")
+    if raw.get("logger") is not None and not isinstance(raw["logger"], dict):
+        raise UserError(f"{path}: logger: expected a mapping of logger name to parameters, e.g. {{wandb: {{project: x}}}}")
     if raw.get("logger") is not None:  # sweep-level logger settings, e.g. the wandb project
         common += [f"logger.{name}={_dotlist_value(params)}" for name, params in raw["logger"].items()]
     variants = _variant_entries(raw.get("variants"), path) or {"base": (None, [])}
     grid = _grid_entries(raw.get("grid"), path)
     name = str(raw.get("name") or path.stem)
     jobs = []
+    from n2n.runner.commands import check_run_name
+
+    for vname in variants:
+        check_run_name(vname)
     for (vname, (exp, v_over)), (glabel, g_over) in itertools.product(variants.items(), grid):
         label = vname if not glabel else (glabel if vname == "base" and len(variants) == 1 else f"{vname}[{glabel}]")
         for seed in seeds:
             jobs.append(RunJob(run_name=f"{label}-s{seed}", variant=label, seed=seed,
                                experiment=exp or str(base), overrides=[*common, *v_over, *g_over, *overrides],
                                out=str(Path(out).resolve()), group=name, tags=[name, f"seed{seed}"], force=force))
-    launch = dict(raw.get("launcher") or {"name": "local"})
+    launch = raw.get("launcher") or {"name": "local"}
+    if isinstance(launch, str):  # shorthand: `launcher: submitit`
+        launch = {"name": launch}
+    if not isinstance(launch, dict):
+        raise UserError(f"{path}: launcher: expected a name or a mapping with 'name', got {type(launch).__name__}")
+    launch = dict(launch)
     if launcher:
         launch = {"name": launcher} if launch.get("name") != launcher else launch
     lname = launch.get("name", "local")

@@ -59,8 +59,11 @@ class EpochPrinter(Callback):
             return
         shown = {k: float(v) for k, v in trainer.callback_metrics.items() if k in ("train/loss", "val/loss", "val/ade")}
         parts = " ".join(f"{k} {v:.4f}" for k, v in shown.items())
-        print(f"  {self.label} epoch {trainer.current_epoch + 1}/{trainer.max_epochs} {parts} "
-              f"({time.time() - self.t0:.1f}s)", flush=True)
+        try:
+            print(f"  {self.label} epoch {trainer.current_epoch + 1}/{trainer.max_epochs} {parts} "
+                  f"({time.time() - self.t0:.1f}s)", flush=True)
+        except BrokenPipeError:  # `n2n run ... | head`: the reader left; training goes on
+            pass
 
 
 def quiet_lightning() -> None:
