@@ -79,3 +79,10 @@ def test_replanned_frame_uses_origin_and_elapsed_time():
     c = pp.command(shifted, speed=1.0, elapsed=1.1, origin=np.array([-0.6, 0.0]))
     assert c.v == pytest.approx(1.6)   # 2 m/s, clipped
     assert math.isclose(c.w, 0.0, abs_tol=1e-12)
+
+
+@pytest.mark.parametrize("radius", [2.0, 4.0])
+def test_arc_from_a_standstill_follows_the_heading(radius):
+    """At v = 0 the lookahead is its 0.2 m floor; the path must leave along the robot's heading."""
+    c = PurePursuit().command(arc(radius, 0.8), speed=0.0)
+    assert c.curvature == pytest.approx(1 / radius, rel=0.15)

@@ -58,7 +58,7 @@ class PurePursuit:
         end when the whole path lies inside the circle. The sparse waypoints (0.5 s apart) are
         joined by a Catmull-Rom spline first: on straight chords the target of a curved path would
         sit off the curve and bias the curvature."""
-        pts = _smooth(_path(waypoints, origin))
+        pts = _smooth(_path(waypoints, origin), start_along_x=origin is None)
         seg0 = _closest_segment(pts)
         for i in range(seg0, len(pts) - 1):
             a, b = pts[i], pts[i + 1]
@@ -109,12 +109,19 @@ def _path(waypoints: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray
     return np.concatenate([start, wps], axis=0)
 
 
-def _smooth(pts: np.ndarray, k: int = 8) -> np.ndarray:
-    """A uniform Catmull-Rom spline through the points, k samples per segment (the end segments'
-    outer neighbours are reflections, so the first and last segments stay straight)."""
+def _smooth(pts: np.ndarray, k: int = 8, start_along_x: bool = False) -> np.ndarray:
+    """A uniform Catmull-Rom spline through the points, k samples per segment (the last segment's
+    outer neighbour is a reflection, so it stays straight). With ``start_along_x`` the path starts
+    at the robot and leaves along its heading (+x), as a unicycle must: otherwise the first
+    segment would follow the chord to the first waypoint and over-steer from a standstill."""
     if len(pts) < 3:
         return pts
-    ext = np.concatenate([2 * pts[:1] - pts[1:2], pts, 2 * pts[-1:] - pts[-2:-1]])
+    if start_along_x:
+        step = np.linalg.norm(pts[1] - pts[0])
+        before = pts[1] - np.array([2.0 * step, 0.0])  # tangent at the start = step * (1, 0)
+    else:
+        before = 2 * pts[0] - pts[1]
+    ext = np.concatenate([before[None], pts, 2 * pts[-1:] - pts[-2:-1]])
     t = np.linspace(0.0, 1.0, k, endpoint=False)[:, None]
     basis = 0.5 * np.concatenate([-t ** 3 + 2 * t ** 2 - t, 3 * t ** 3 - 5 * t ** 2 + 2,
                                   -3 * t ** 3 + 4 * t ** 2 + t, t ** 3 - t ** 2], axis=1)   # (k, 4)
