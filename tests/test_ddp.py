@@ -17,6 +17,7 @@ def test_ddp_two_cpu_processes(tmp_path):
     data = make_gnm(tmp_path / "gnm")
     cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data),
            "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp",
+           "pretrain.batch_size=4", "teacher.batch_size=4", "finetune.batch_size=4",  # each rank sees half the data
            "--out", str(tmp_path / "out"), "--stages", "teacher,pretrain,finetune,eval"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]

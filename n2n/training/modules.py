@@ -112,6 +112,8 @@ class StudentPretrainModule(StageModule):
     def __init__(self, cfg: dict[str, Any], teacher_state: dict[str, Tensor] | None = None):
         super().__init__(cfg)
         self.student: Student = build_student(cfg)
+        # the decoder learns only in fine-tuning; frozen here, so DDP sees no unused trainable parameters
+        self.student.decoder.requires_grad_(False)
         self.teacher: Teacher = build_teacher(cfg)
         if teacher_state is not None:
             self.teacher.load_state_dict(teacher_state)
