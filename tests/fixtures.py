@@ -77,3 +77,13 @@ def tiny_model(text: bool = False, fusion: str = "early", positional: str = "lea
         "goal_mask_prob": 0.5,
         "projector": [64, 64],
     }
+
+
+def fake_run(folder: Path, cfg: dict, state_dict: dict) -> Path:
+    """A run folder as the runner writes it, holding one finished finetune artifact."""
+    from n2n.runner.checkpoints import save_artifact
+
+    save_artifact(folder / "finetune" / "model.pt", stage="finetune", stage_hash="t", config=cfg,
+                  state_dict=state_dict)
+    (folder / "run.json").write_text(json.dumps({"stages": {"finetune": "finetune"}}))
+    return folder

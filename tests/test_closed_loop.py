@@ -11,7 +11,7 @@ from n2n.deploy import Navigator
 from n2n.deploy.closed_loop import (EVAL_SEED_OFFSET, ClosedLoopResults, EpisodeResult, NavigatorDriver,
                                     camera_for, episode_seed, run_closed_loop, run_episode)
 from n2n.errors import UserError
-from n2n.runner.checkpoints import save_artifact
+from fixtures import fake_run
 from test_navigator import _student, tiny_cfg
 
 
@@ -80,9 +80,7 @@ def test_table_has_the_paper_layout():
 def test_cli_sim_runs_a_policy_and_the_expert_with_videos(tmp_path, capsys):
     cfg = tiny_cfg()
     run = tmp_path / "tiny-run"
-    save_artifact(run / "finetune" / "model.pt", stage="finetune", stage_hash="t", config=cfg,
-                  state_dict=_student(cfg).state_dict())
-    (run / "run.json").write_text(json.dumps({"stages": {"finetune": "finetune"}}))
+    fake_run(run, cfg, _student(cfg).state_dict())
     args = ["sim", str(run), "--expert", "--scenario", "human_following", "--episodes", "1", "--max-time", "2",
             "--video", str(tmp_path / "vid")]
     assert main(args) == 0

@@ -13,7 +13,7 @@ from n2n.deploy import Navigator
 from n2n.deploy.export import ONNX_HINT, export_student, load_exported, output_paths
 from n2n.errors import UserError
 from n2n.models.build import build_student
-from n2n.runner.checkpoints import save_artifact
+from fixtures import fake_run
 from test_navigator import H, N, W, _frames, _student, tiny_cfg
 
 HAS_ONNX = all(importlib.util.find_spec(m) for m in ("onnx", "onnxruntime", "onnxscript"))
@@ -65,9 +65,7 @@ def test_onnx_round_trip(tmp_path):
 def test_cli_export_reports_the_difference(tmp_path, capsys):
     cfg = tiny_cfg()
     run = tmp_path / "run"
-    save_artifact(run / "finetune" / "model.pt", stage="finetune", stage_hash="t", config=cfg,
-                  state_dict=build_student(cfg).state_dict())
-    (run / "run.json").write_text(json.dumps({"stages": {"finetune": "finetune"}}))
+    fake_run(run, cfg, build_student(cfg).state_dict())
     assert main(["export", str(run), "--format", "torchscript", "--out", str(tmp_path / "out" / "nav.pt"),
                  "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)

@@ -9,7 +9,7 @@ from n2n.deploy import Navigator
 from n2n.deploy.navigator import prepare_image
 from n2n.models.build import build_student
 from n2n.runner.checkpoints import save_artifact
-from fixtures import tiny_model
+from fixtures import tiny_model, fake_run
 
 N, H, W = 5, 24, 32
 
@@ -99,9 +99,7 @@ def test_from_checkpoint_accepts_run_stage_and_file(tmp_path):
     cfg = tiny_cfg()
     student = _student(cfg)
     run = tmp_path / "run"
-    save_artifact(run / "finetune" / "model.pt", stage="finetune", stage_hash="t", config=cfg,
-                  state_dict=student.state_dict())
-    (run / "run.json").write_text(json.dumps({"stages": {"finetune": "finetune"}}))
+    fake_run(run, cfg, student.state_dict())
     frame = _frames(1)[0]
     ref = Navigator(student, cfg).step(frame, (1.0, 0.0))
     for path in (run, run / "finetune", run / "finetune" / "model.pt"):

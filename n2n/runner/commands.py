@@ -9,7 +9,7 @@ from pathlib import Path
 
 def _run(args: argparse.Namespace) -> int:
     from n2n.config import load_experiment
-    from n2n.runner.pipeline import RunOptions, run_experiment
+    from n2n.runner.pipeline import RunOptions, check_run_name, run_experiment
 
     exp = load_experiment(args.experiment, args.overrides)
     name = args.name or f"{exp.name}-s{exp.cfg['seed']}"
@@ -23,16 +23,6 @@ def _run(args: argparse.Namespace) -> int:
         return 1
     print(f"run {name} done in {time.time() - started:.1f}s: {Path(args.out) / 'runs' / name}")
     return 0
-
-
-def check_run_name(name: str) -> None:
-    """Run names become folder names under --out: no separators, no '..'."""
-    import re
-
-    from n2n.errors import UserError
-
-    if not re.fullmatch(r"[A-Za-z0-9_.,=\[\]+-]+", name) or name in (".", "..") or ".." in name:
-        raise UserError(f"run name '{name}': use letters, digits and _ . , = + - [ ] only (it becomes a folder name)")
 
 
 def _sweep(args: argparse.Namespace) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import re
 import shutil
 import time
 import traceback
@@ -210,6 +211,12 @@ def data_info(dataset: Any) -> dict[str, Any]:
 
 def data_fingerprint(dataset: Any) -> str:
     return dataset.fingerprint()
+
+
+def check_run_name(name: str) -> None:
+    """Run names become folder names under --out: no separators, no '..'."""
+    if not re.fullmatch(r"[A-Za-z0-9_.,=\[\]+-]+", name) or name in (".", "..") or ".." in name:
+        raise UserError(f"run name '{name}': use letters, digits and _ . , = + - [ ] only (it becomes a folder name)")
 
 
 def select_stages(plans: list[StagePlan], only: list[str] | None) -> list[StagePlan]:

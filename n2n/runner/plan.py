@@ -36,8 +36,6 @@ def stages_to_run(cfg: dict[str, Any]) -> list[str]:
         wanted.add("finetune")
     if "pretrain" in wanted:
         wanted.add("teacher")
-    if "pretrain" in wanted and cfg["model"]["text"] is None and cfg["model"]["vision"] is None:
-        raise UserError("model.vision: the teacher needs a vision encoder")
     return [s for s in ORDER if s in wanted]
 
 

@@ -1,9 +1,8 @@
 """What each stage does: build its module and data, train (or evaluate), return its artifact."""
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -15,12 +14,6 @@ from n2n.runner.checkpoints import ARTIFACT, load_artifact
 from n2n.io import atomic_write
 
 TEACHER_CTX = "teacher_ctx_{split}.npy"
-
-
-@dataclass
-class StageResult:
-    state_dict: dict[str, torch.Tensor] | None
-    metrics: dict[str, Any]
 
 
 def build_dataset(cfg: dict[str, Any]) -> Any:
@@ -141,5 +134,3 @@ def evaluate_stage(cfg: dict[str, Any], dataset: Any, upstream: Path, folder: Pa
                     batch_size=cfg["eval"]["batch_size"], device=device,
                     save_predictions=folder / "predictions.npz")
 
-
-StageFn = Callable[..., StageResult]

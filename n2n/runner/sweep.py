@@ -18,7 +18,7 @@ from n2n.config.schema import Validator
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
-from n2n.runner.pipeline import read_json, stage_status
+from n2n.runner.pipeline import check_run_name, read_json, stage_status
 from n2n.runner.plan import plan_stages
 
 SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger")
@@ -114,8 +114,6 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     grid = _grid_entries(raw.get("grid"), path)
     name = str(raw.get("name") or path.stem)
     jobs = []
-    from n2n.runner.commands import check_run_name
-
     for vname in variants:
         check_run_name(vname)
     for (vname, (exp, v_over)), (glabel, g_over) in itertools.product(variants.items(), grid):
