@@ -49,23 +49,19 @@ def _config_show(args: argparse.Namespace) -> int:
 
 def _summary(args: argparse.Namespace) -> int:
     from n2n.config import load_experiment
-    from n2n.models.build import build_student, build_teacher
     from n2n.models.networks import count_parameters
-
+    from n2n.policies import policy_for
     from n2n.runner.plan import stages_to_run
 
     exp = load_experiment(args.experiment, args.overrides)
-    stages = stages_to_run(exp.cfg)
-    counts = {}
-    if "teacher" in stages:  # a from-scratch Student builds no Teacher
-        counts["teacher"] = count_parameters(build_teacher(exp.cfg))
-    if {"pretrain", "finetune"} & set(stages):
-        counts["student"] = count_parameters(build_student(exp.cfg))
+    policy = policy_for(exp.cfg)
+    nets = policy.networks(exp.cfg, tuple(stages_to_run(exp.cfg, policy)))
+    counts = {name: count_parameters(net) for name, net in nets.items()}
     if args.json:
         print(json.dumps(counts))
         return 0
     for model, c in counts.items():
-        print(f"{model:<8} total {c['total'] / 1e6:8.2f}M   trainable {c['trainable'] / 1e6:8.2f}M")
+        print(f"{model:<10} total {c['total'] / 1e6:8.2f}M   trainable {c['trainable'] / 1e6:8.2f}M")
     return 0
 
 
@@ -96,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("summary", help="parameter counts of the models an experiment builds")
     experiment_args(p)
-    p.add_argument("--json", action="store_true", help='print {"teacher": {"total", "trainable"}, "student": {...}}')
+    p.add_argument("--json", action="store_true", help='print {"<model>": {"total": N, "trainable": M}, ...}')
     p.set_defaults(func=_summary)
 
     data = sub.add_parser("data", help="generate, inspect and check datasets")

@@ -62,3 +62,14 @@ def read_json_file(path: str | Path, expect: type = dict, what: str = "a JSON ob
     if not isinstance(data, expect):
         raise UserError(f"{path}: expected {what}, got {type(data).__name__}")
     return data
+
+
+def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file's contents (hex), read in chunks."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()

@@ -81,7 +81,7 @@ def tiny_model(text: bool = False, fusion: str = "early", positional: str = "lea
 
 def fake_run(folder: Path, cfg: dict, state_dict: dict) -> Path:
     """A run folder as the runner writes it, holding one finished finetune artifact."""
-    from n2n.runner.checkpoints import save_artifact
+    from n2n.artifacts import save_artifact
 
     save_artifact(folder / "finetune" / "model.pt", stage="finetune", stage_hash="t", config=cfg,
                   state_dict=state_dict)

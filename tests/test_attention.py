@@ -4,6 +4,8 @@ import math
 import numpy as np
 import pytest
 import torch
+
+from n2n.models.navnet import Observation
 from PIL import Image
 
 from n2n.analysis.attention import (Candidate, activation, attention_maps, check_sample, choose_samples,
@@ -39,8 +41,8 @@ def _frames(kind):
 def test_heat_map_responds_to_the_image(data_root, method):
     student = build_student(tiny_cfg(data_root)).eval()
     goal = torch.tensor([[2.0, 0.0]])
-    blank = attention_maps(student, _frames("blank"), goal, method)
-    busy = attention_maps(student, _frames("busy"), goal, method)
+    blank = attention_maps(student, Observation(frames=_frames("blank"), goal=goal), method)
+    busy = attention_maps(student, Observation(frames=_frames("busy"), goal=goal), method)
     for res in (blank, busy):
         assert res.heat.shape == (1, H, W) and res.pred.shape == (1, N, 2)
         assert res.heat.min() >= 0 and res.heat.max() <= 1
@@ -52,12 +54,12 @@ def test_gradcam_works_on_a_frozen_encoder(data_root):
     cfg = tiny_cfg(data_root)
     cfg["model"]["student_vision"]["frozen"] = True
     student = build_student(cfg).eval()
-    res = gradcam(student, _frames("busy"), torch.tensor([[1.0, 0.5]]))
+    res = gradcam(student, Observation(frames=_frames("busy"), goal=torch.tensor([[1.0, 0.5]])))
     assert res.layer.startswith("features") and res.heat.max() == pytest.approx(1.0)
     assert student.vision.frozen and all(p.grad is None for p in student.parameters())  # nothing accumulated
-    np.testing.assert_allclose(res.pred, student.predict(_frames("busy"), torch.tensor([[1.0, 0.5]])).numpy(),
+    np.testing.assert_allclose(res.pred, student.predict(Observation(frames=_frames("busy"), goal=torch.tensor([[1.0, 0.5]]))).detach().numpy(),
                                atol=1e-5)
-    assert activation(student, _frames("busy"), None).layer == "feature_map"
+    assert activation(student, Observation(frames=_frames("busy"), goal=None)).layer == "feature_map"
 
 
 def test_projection_lands_on_the_right_pixel():
@@ -134,5 +136,5 @@ def test_choose_samples_takes_scenarios_in_turn():
 
 def test_gradcam_leaves_parameter_gradients_alone(data_root):
     student = build_student(tiny_cfg(data_root)).eval()
-    gradcam(student, _frames("busy"), torch.tensor([[1.0, 0.0]]))
+    gradcam(student, Observation(frames=_frames("busy"), goal=torch.tensor([[1.0, 0.0]])))
     assert all(p.grad is None for p in student.parameters()) and not student.training

@@ -66,7 +66,7 @@ def test_hash_is_stable_under_key_order_and_location(tmp_path):
     (["loss=null"], "loss: missing required value"),
     (["data.name=null"], "data.name: missing required value"),
     (["trainer.devicess=2"], "trainer.devicess: unknown Trainer argument; did you mean 'trainer.devices'?"),
-    (["stages=[teacher, pretrian]"], "unknown stage 'pretrian'; did you mean 'pretrain'?"),
+    (["stages=[teacher, pretrian]"], "unknown stage 'pretrian' of policy 'narrate2nav'; did you mean 'pretrain'?"),
     (["logger.wandbb={}"], "logger.wandbb: unknown logger; did you mean 'wandb'?"),
     (["nonsense"], "expected key.path=value"),
     (["eval.metrics=[ade, fdee]"], "eval.metrics[1]: unknown metric 'fdee'; did you mean 'fde'?"),

@@ -13,7 +13,7 @@ from n2n.analysis.evaluate import (evaluate, format_metrics_table, load_predicti
 from n2n.cli import main
 from n2n.data import gnm
 from n2n.models.build import build_student
-from n2n.runner.checkpoints import save_artifact
+from n2n.artifacts import save_artifact
 from fixtures import tiny_model
 
 N, H, W = 5, 24, 32

@@ -10,7 +10,7 @@ import torch
 
 from n2n.cli import main
 from n2n.deploy import Navigator
-from n2n.deploy.export import ONNX_HINT, export_student, load_exported, output_paths
+from n2n.deploy.export import ONNX_HINT, export_policy, load_exported, output_paths
 from n2n.errors import UserError
 from n2n.models.build import build_student
 from fixtures import fake_run
@@ -44,7 +44,7 @@ def _check_against_navigator(student, cfg, result):
 def test_torchscript_round_trip(tmp_path):
     cfg = tiny_cfg()
     student = _student(cfg)
-    res = export_student(student, cfg, "torchscript", tmp_path / "nav.pt")
+    res = export_policy(student, cfg, "torchscript", tmp_path / "nav.pt")
     assert set(res.max_abs_diff) == {"encoder", "head", "head_explore"} and res.worst < 1e-5
     assert res.files["head"].name == "nav.head.pt" and res.files["meta"].name == "nav.json"
     meta = json.loads(res.files["meta"].read_text())
@@ -56,7 +56,7 @@ def test_torchscript_round_trip(tmp_path):
 def test_onnx_round_trip(tmp_path):
     cfg = tiny_cfg(normalize=True, metric_waypoint_spacing=0.5)   # scaling baked into the head graph
     student = _student(cfg)
-    res = export_student(student, cfg, "onnx", tmp_path / "nav.onnx")
+    res = export_policy(student, cfg, "onnx", tmp_path / "nav.onnx")
     assert res.worst < 1e-4, res.max_abs_diff
     assert output_paths(tmp_path / "nav.onnx", "onnx")["head"].is_file()
     _check_against_navigator(student, cfg, res)
@@ -79,7 +79,7 @@ def test_missing_onnx_extra_names_the_install(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "onnxruntime", None)   # import now raises ImportError
     cfg = tiny_cfg()
     with pytest.raises(UserError, match=ONNX_HINT.replace("[", r"\[").replace("]", r"\]")):
-        export_student(build_student(cfg), cfg, "onnx", tmp_path / "nav.onnx")
+        export_policy(build_student(cfg), cfg, "onnx", tmp_path / "nav.onnx")
 
 
 def test_runs_without_a_recorded_image_size_need_one(tmp_path):
@@ -87,6 +87,6 @@ def test_runs_without_a_recorded_image_size_need_one(tmp_path):
     cfg["data"]["image_size"] = None
     student = _student(cfg)
     with pytest.raises(UserError, match="--image-size"):
-        export_student(student, cfg, "torchscript", tmp_path / "nav.pt")
-    res = export_student(student, cfg, "torchscript", tmp_path / "nav.pt", image_size=(H, W))
+        export_policy(student, cfg, "torchscript", tmp_path / "nav.pt")
+    res = export_policy(student, cfg, "torchscript", tmp_path / "nav.pt", image_size=(H, W))
     assert res.spec.image_size == (H, W) and res.worst < 1e-5

@@ -3,6 +3,8 @@ import itertools
 import pytest
 import torch
 
+from n2n.models.navnet import Observation
+
 from n2n import registry
 from n2n.models.build import build_projector, build_student, build_teacher
 from n2n.models.tokens import GoalEncoder
@@ -53,7 +55,7 @@ def test_teacher_and_student_shapes(fusion, positional):
     s_out = student.encode(batch)
     assert s_out.tokens.shape == (B, 1 + (N + 1) + 1 + 1, 32)
     assert student(batch).shape == (B, N, 2)
-    assert student.predict(batch["past_frames"], None).shape == (B, N, 2)
+    assert student.predict(Observation(frames=batch["past_frames"], goal=None)).shape == (B, N, 2)
 
 
 def test_text_ablation_removes_the_text_token():

@@ -5,10 +5,12 @@ import numpy as np
 import pytest
 import torch
 
+from n2n.models.navnet import Observation
+
 from n2n.deploy import Navigator
 from n2n.deploy.navigator import prepare_image
 from n2n.models.build import build_student
-from n2n.runner.checkpoints import save_artifact
+from n2n.artifacts import save_artifact
 from fixtures import tiny_model, fake_run
 
 N, H, W = 5, 24, 32
@@ -54,7 +56,7 @@ def test_streaming_equals_batch_at_every_step(image_size):
         assert got.shape == (N, 2) and got.dtype == np.float32
         assert nav.filling == (t < N)
         g = None if goal is None else torch.tensor([goal], dtype=torch.float32)
-        ref = student.predict(_batch_window(frames, t), g)[0].numpy()
+        ref = student.predict(Observation(frames=_batch_window(frames, t), goal=g))[0].detach().numpy()
         np.testing.assert_allclose(got, ref, atol=1e-5, rtol=0)
         np.testing.assert_allclose(nav.recompute(goal), ref, atol=1e-5, rtol=0)
         assert torch.equal(nav.window_frames(), _batch_window(frames, t)[0])
@@ -80,7 +82,7 @@ def test_normalised_runs_convert_to_metres():
     assert nav.spec.metres_per_unit == pytest.approx(0.8) and nav.spec.frame_period_s == pytest.approx(1.0)
     frame = _frames(1)[0]
     got = nav.step(frame, (1.6, 0.8))
-    ref = student.predict(_batch_window([frame], 0), torch.tensor([[2.0, 1.0]]))[0].numpy() * 0.8
+    ref = student.predict(Observation(frames=_batch_window([frame], 0), goal=torch.tensor([[2.0, 1.0]])))[0].detach().numpy() * 0.8
     np.testing.assert_allclose(got, ref, atol=1e-5)
 
 
@@ -130,5 +132,5 @@ def test_normalized_run_deploys_from_the_checkpoint_alone(tmp_path):
     assert nav.spec.frame_period_s == pytest.approx(0.5)
     frames = _frames(1)
     out = nav.step(frames[0])
-    raw = student.predict(_batch_window(frames, 0), None)
-    np.testing.assert_allclose(out, raw[0].numpy() * 0.4, atol=1e-5)
+    raw = student.predict(Observation(frames=_batch_window(frames, 0), goal=None))
+    np.testing.assert_allclose(out, raw[0].detach().numpy() * 0.4, atol=1e-5)

@@ -1,4 +1,4 @@
-"""Attention maps of a Student's vision encoder (the paper's Figure 4) and the samples to show.
+"""Attention maps of a policy's vision encoder (the paper's Figure 4) and the samples to show.
 
 Two methods, both on the encoder's last convolutional / patch layer and the current frame I_t:
 
@@ -54,20 +54,52 @@ def _module_names(module: Any) -> dict[int, str]:
     return {id(m): name or type(m).__name__ for name, m in module.named_modules()}
 
 
-def gradcam(student: Any, frames: "Any", goal: "Any | None") -> AttentionResult:
-    """Grad-CAM of ||predicted waypoints|| on the current (last) frame; frames (B, T, 3, H, W)."""
+def _layer_output_shape(net: Any, layer: Any, obs: Any) -> tuple[tuple[int, ...], int]:
+    """(C, h, w) of the attention layer's map, and the batch size it runs at (B, or B*T when it
+    encodes each frame on its own)."""
     import torch
 
-    vision = student.vision
-    B, T = frames.shape[:2]
-    with torch.no_grad():
-        shape = tuple(vision.feature_map(frames[:, -1:]).shape[1:])  # (C, h, w)
+    if hasattr(layer, "feature_map"):  # n2n's vision encoders say it themselves
+        with torch.no_grad():
+            fmap = layer.feature_map(obs.frames[:, -1:])
+        return tuple(fmap.shape[1:]), obs.batch_size * min(obs.frames.shape[1], net.context + 1)
+    seen: list[Any] = []
+    handle = layer.register_forward_hook(lambda _m, _i, out: seen.append(out))
+    try:
+        with torch.no_grad():
+            net.predict(obs)
+    finally:
+        handle.remove()
+    out = seen[-1] if seen else None
+    if not isinstance(out, torch.Tensor) or out.dim() != 4:
+        raise UserError(f"{type(layer).__name__} (the policy's attention layer) gives no (B, C, h, w) map")
+    return tuple(out.shape[1:]), int(out.shape[0])
+
+
+def _unfreeze(module: Any) -> list[Any]:
+    """Frozen encoders switch autograd off in forward; Grad-CAM needs it on for the activations."""
+    frozen = [m for m in module.modules() if getattr(m, "frozen", False)]
+    for m in frozen:
+        m.frozen = False
+    return frozen
+
+
+def gradcam(net: Any, obs: Any) -> AttentionResult:
+    """Grad-CAM of ||predicted waypoints|| on the current (last) frame, at the policy's attention
+    layer (``net.gradcam_layer()``)."""
+    import torch
+    from dataclasses import replace
+
+    vision = net.gradcam_layer()
+    B = obs.batch_size
+    shape, batch_rows = _layer_output_shape(net, vision, obs)
+    T = batch_rows // B  # frames encoded one by one (1: frames stacked into one input)
     C, h, w = shape
     names = _module_names(vision)
     seen: list[tuple[str, torch.Tensor, str]] = []
 
     def hook(mod, _inp, out):
-        if not isinstance(out, torch.Tensor) or not out.requires_grad or out.shape[0] != B * T:
+        if not isinstance(out, torch.Tensor) or not out.requires_grad or out.shape[0] != batch_rows:
             return
         if out.dim() == 4 and tuple(out.shape[1:]) == shape:
             kind = "map"
@@ -78,30 +110,30 @@ def gradcam(student: Any, frames: "Any", goal: "Any | None") -> AttentionResult:
         seen.append((names.get(id(mod), type(mod).__name__), out, kind))
 
     handles = [m.register_forward_hook(hook) for m in vision.modules()]
-    frozen = getattr(vision, "frozen", False)
-    was_training = student.training
+    was_training = net.training
+    frozen = _unfreeze(net)
     try:
-        vision.frozen = False  # its forward would switch autograd off
-        student.eval()
-        x = (frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()).requires_grad_(True)
+        net.eval()
+        x = (obs.frames.float() / 255.0 if obs.frames.dtype == torch.uint8 else obs.frames.float()).requires_grad_(True)
         with torch.enable_grad():
-            pred = student.decoder(student.head(student.frame_features(x), goal).ctx)
+            pred = net.predict(replace(obs, frames=x))
             # in-place activations make several records one tensor: ask for each tensor once
             unique = list({id(t): t for _, t, _ in seen}.values())
             grads = torch.autograd.grad(pred.flatten(1).norm(dim=1).sum(), unique, allow_unused=True) if unique else []
     finally:
         for hd in handles:
             hd.remove()
-        vision.frozen = frozen
-        student.train(was_training)
+        for m in frozen:
+            m.frozen = True
+        net.train(was_training)
     grad_of = {id(t): g for t, g in zip(unique, grads)}
     for name, act, kind in reversed(seen):  # the last layer the output depends on (parameters' .grad untouched)
         grad = grad_of.get(id(act))
         if grad is None:
             continue
         if kind == "tokens":  # patch tokens only: after a ViT's last block only the CLS token counts
-            act = act[:, -h * w:].transpose(1, 2).reshape(B * T, C, h, w)
-            grad = grad[:, -h * w:].transpose(1, 2).reshape(B * T, C, h, w)
+            act = act[:, -h * w:].transpose(1, 2).reshape(batch_rows, C, h, w)
+            grad = grad[:, -h * w:].transpose(1, 2).reshape(batch_rows, C, h, w)
         if not torch.any(grad.view(B, T, C, h, w)[:, -1] != 0):
             continue
         act = act.detach().view(B, T, C, h, w)[:, -1]
@@ -113,32 +145,38 @@ def gradcam(student: Any, frames: "Any", goal: "Any | None") -> AttentionResult:
         if flat.any():  # nothing raises the output anywhere: show the magnitude rather than a blank map
             cam = torch.where(flat[:, None, None], raw.abs(), cam)
             name += " (|Grad-CAM| where no positive evidence)"
-        return AttentionResult(_normalise(cam, tuple(frames.shape[-2:])), pred.detach().float().cpu().numpy(), name)
+        return AttentionResult(_normalise(cam, tuple(obs.frames.shape[-2:])), pred.detach().float().cpu().numpy(), name)
     raise UserError(f"Grad-CAM found no layer of the {type(vision).__name__} encoder with a {shape} output that "
                     f"the prediction depends on; use --method activation")
 
 
-def activation(student: Any, frames: "Any", goal: "Any | None") -> AttentionResult:
-    """Mean absolute activation over channels of ``feature_map`` on the current frame."""
+def activation(net: Any, obs: Any) -> AttentionResult:
+    """Mean absolute activation over channels of the attention layer's map on the current frame."""
     import torch
 
+    layer = net.gradcam_layer()
+    if not hasattr(layer, "feature_map"):
+        raise UserError(f"{type(layer).__name__} has no feature_map; use --method gradcam")
     with torch.no_grad():
-        fmap = student.vision.feature_map(frames[:, -1:])
-        pred = student.predict(frames, goal)
+        fmap = layer.feature_map(obs.frames[:, -1:])
+        pred = net.predict(obs)
     if fmap.dim() != 4:
-        raise UserError(f"{type(student.vision).__name__}.feature_map returned shape {tuple(fmap.shape)}; "
+        raise UserError(f"{type(layer).__name__}.feature_map returned shape {tuple(fmap.shape)}; "
                         f"expected (B, C, h, w)")
-    return AttentionResult(_normalise(fmap.abs().mean(1), tuple(frames.shape[-2:])),
+    return AttentionResult(_normalise(fmap.abs().mean(1), tuple(obs.frames.shape[-2:])),
                            pred.float().cpu().numpy(), "feature_map")
 
 
-def attention_maps(student: Any, frames: "Any", goal: "Any | None", method: str = "gradcam") -> AttentionResult:
+def attention_maps(net: Any, obs: Any, method: str = "gradcam") -> AttentionResult:
+    """Attention maps of a policy's network (a NavigationNet) for an Observation."""
+    from dataclasses import fields
+
     if method not in METHODS:
         raise UserError(f"unknown attention method '{method}'; valid: {', '.join(METHODS)}")
-    device = next(student.parameters()).device
-    frames = frames.to(device)
-    goal = goal.to(device) if goal is not None else None
-    return (gradcam if method == "gradcam" else activation)(student, frames, goal)
+    device = next(net.parameters()).device
+    moved = {f.name: getattr(obs, f.name) for f in fields(obs)}
+    obs = type(obs)(**{k: v.to(device) if hasattr(v, "to") else v for k, v in moved.items()})
+    return (gradcam if method == "gradcam" else activation)(net, obs)
 
 
 def method_caption(method: str) -> str:
@@ -369,7 +407,8 @@ def draw_attention_figure(panels: list[list[Panel]], caption: str, panel_px: int
 def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: str = "test",
                device: str = "cpu") -> tuple[list[Panel], str]:
     """One panel per (traj, frame) for a loaded run; the name of the layer used."""
-    from n2n.analysis.evaluate import metres_per_unit, resolve_device, split_samples
+    from n2n.analysis.evaluate import metres_per_unit, split_samples
+    from n2n.devices import resolve_device
     from n2n.analysis.plots import camera_from_meta
     from n2n.data.gnm import read_meta
 
@@ -378,7 +417,10 @@ def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: st
     lookup = sample_key_lookup(samples)
     meta = read_meta(run.dataset.root)
     camera = camera_from_meta(meta)
-    student = run.student.to(resolve_device(device))
+    from n2n.data.datamodule import collate_samples
+    from n2n.models.navnet import Observation
+
+    net = run.net.to(resolve_device(device))
     panels, layer = [], ""
     for traj, frame in keys:
         i = lookup.get((traj, int(frame)))
@@ -388,7 +430,7 @@ def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: st
                                                           f"split '{split}' (context/stride differ?)"))
             continue
         s = samples[i]
-        res = attention_maps(student, s["past_frames"][None], s["goal"][None], method)
+        res = attention_maps(net, Observation.from_batch(collate_samples([s])), method)
         layer = res.layer
         image = s["past_frames"][-1].permute(1, 2, 0).numpy()
         gt = np.asarray(s["future_waypoints"], dtype=np.float32) * unit

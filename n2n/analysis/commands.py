@@ -59,7 +59,7 @@ def _eval(args: argparse.Namespace) -> int:
     if args.radius is not None and "collision" in names:
         params["collision"] = {"radius": args.radius}
     out = Path(args.out)
-    result = evaluate(run.student, run.cfg, run.dataset, split=split, metrics=names,
+    result = evaluate(run.net, run.cfg, run.dataset, split=split, metrics=names,
                       batch_size=args.batch_size or int(eval_cfg.get("batch_size") or 64), device=args.device,
                       save_predictions=args.save_predictions, metric_params=params,
                       info={"checkpoint": str(run.artifact.path)})

@@ -18,6 +18,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from n2n.analysis.metrics import DEFAULT_METRICS, aggregate, build_metrics, conventions, scenario_order
+from n2n.devices import resolve_device
 from n2n.errors import UserError
 from n2n.io import atomic_write, atomic_write_json
 
@@ -216,16 +217,6 @@ def write_metrics(metrics: Mapping[str, Any], path: str | Path) -> Path:
 
 # ----------------------------------------------------------------------------- evaluation
 
-def resolve_device(device: str | None) -> str:
-    import torch
-
-    if device in (None, "", "auto"):
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if str(device).startswith("cuda") and not torch.cuda.is_available():
-        raise UserError(f"device '{device}' asked for, but no CUDA device is available; use --device cpu")
-    return str(device)
-
-
 def split_samples(dataset: Any, split: str, load_frames: str = "past") -> Any:
     """``dataset.split(split)`` decoding only the frames needed (when the plugin supports it)."""
     has = getattr(dataset, "has_split", None)
@@ -255,43 +246,44 @@ def metres_per_unit(samples: Any, dataset: Any, cfg: Mapping[str, Any]) -> float
     return float(spacing) * int(data_cfg.get("stride", getattr(info, "stride", 1)) or 1)
 
 
-def predict_split(student: Any, samples: Any, batch_size: int = 64, device: str = "cpu",
+def predict_split(net: Any, samples: Any, batch_size: int = 64, device: str = "cpu",
                   num_workers: int = 0, indices: Sequence[int] | None = None
                   ) -> Iterable[tuple[dict[str, Any], np.ndarray]]:
-    """Yield (collated batch, predictions (B, n, 2) in the split's units), goal-directed."""
+    """Yield (collated batch, predictions (B, n, 2) in the split's units), goal-directed: every
+    policy gets the same observation (frames, goal position, goal image, past waypoints)."""
     import torch
     from torch.utils.data import DataLoader, Subset
 
     from n2n.data.datamodule import collate_samples
+    from n2n.models.navnet import Observation
 
     ds = Subset(samples, list(indices)) if indices is not None else samples
     loader = DataLoader(ds, batch_size=batch_size, shuffle=False, num_workers=num_workers,
                         collate_fn=collate_samples)
     for batch in loader:
-        frames = batch["past_frames"].to(device, non_blocking=True)
-        goal = batch["goal"].to(device)
+        obs = Observation.from_batch(batch, device)
         with torch.inference_mode():
-            pred = student.predict(frames, goal)
+            pred = net.predict(obs)
         yield batch, pred.float().cpu().numpy()
 
 
-def collect_predictions(student: Any, dataset: Any, cfg: Mapping[str, Any], split: str = "test",
+def collect_predictions(net: Any, dataset: Any, cfg: Mapping[str, Any], split: str = "test",
                         batch_size: int = 64, device: str = "cpu", num_workers: int = 0,
                         indices: Sequence[int] | None = None) -> Predictions:
-    """Run the Student over a split (or some of its samples) and gather a ``Predictions``."""
+    """Run a policy's network over a split (or some of its samples) and gather a ``Predictions``."""
     import torch
 
     device = resolve_device(device)
     samples = split_samples(dataset, split)
     unit = metres_per_unit(samples, dataset, cfg)
     scene = SceneData(dataset.root)
-    first = next(iter(student.parameters()), None)
+    first = next(iter(net.parameters()), None)
     old_device = first.device if first is not None else torch.device("cpu")
-    was_training = student.training
-    student.to(device).eval()
+    was_training = net.training
+    net.to(device).eval()
     cols: dict[str, list] = {k: [] for k in ("pred", "gt", "past", "goal", "scenario", "traj", "frame", "people")}
     try:
-        for batch, pred in predict_split(student, samples, batch_size, device, num_workers, indices):
+        for batch, pred in predict_split(net, samples, batch_size, device, num_workers, indices):
             cols["pred"].append(pred * unit)
             cols["gt"].append(batch["future_waypoints"].numpy() * unit)
             cols["past"].append(batch["past_waypoints"].numpy() * unit)
@@ -304,7 +296,7 @@ def collect_predictions(student: Any, dataset: Any, cfg: Mapping[str, Any], spli
             for traj, t, st in zip(batch["traj"], frames, steps):
                 cols["people"].append(scene.people_around(traj, int(t), int(t) + st))
     finally:
-        student.to(old_device).train(was_training)
+        net.to(old_device).train(was_training)
     if not cols["pred"]:
         raise UserError(f"split '{split}' of {dataset.root} has no samples to evaluate")
     n = cols["pred"][0].shape[1]
@@ -319,22 +311,22 @@ def collect_predictions(student: Any, dataset: Any, cfg: Mapping[str, Any], spli
                        info={"split": split, "dataset": str(dataset.root), "metres_per_unit": unit})
 
 
-def evaluate(student: Any, cfg: Mapping[str, Any], dataset: Any, split: str = "test",
+def evaluate(net: Any, cfg: Mapping[str, Any], dataset: Any, split: str = "test",
              metrics: Sequence[str] = DEFAULT_METRICS, batch_size: int = 64, device: str = "cpu",
              save_predictions: str | Path | None = None, *,
              metric_params: Mapping[str, Mapping[str, Any]] | None = None,
              metrics_path: str | Path | None = None, num_workers: int = 0,
              info: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Evaluate ``student`` on ``dataset.split(split)``; returns the metrics.json dict.
+    """Evaluate a policy's ``net`` (a NavigationNet) on ``dataset.split(split)``; returns the metrics.json dict.
 
     ``metric_params``: per-metric overrides, e.g. ``{"aoe": {"min_gt_norm": 0.38}, "collision":
     {"radius": 0.4}}``. ``metrics_path`` writes metrics.json there (atomically);
     ``save_predictions`` writes the predictions .npz; ``info`` adds entries to the ``_info`` record
-    (e.g. the checkpoint). The Student is returned to its device and mode afterwards.
+    (e.g. the checkpoint). The network is returned to its device and mode afterwards.
     """
     names = list(metrics)
     build_metrics(names, metric_params)  # bad names or params fail before the model runs
-    data = collect_predictions(student, dataset, cfg, split, batch_size, device, num_workers)
+    data = collect_predictions(net, dataset, cfg, split, batch_size, device, num_workers)
     data.info.update(dict(info or {}))
     data.info.update({"metrics": names, "metric_params": {k: dict(v) for k, v in (metric_params or {}).items()}})
     result = compute_metrics(data)
@@ -377,11 +369,11 @@ def format_metrics_table(metrics: Mapping[str, Any], columns: Sequence[str] = DE
 
 @dataclass
 class LoadedRun:
-    """A Student checkpoint with its config and the dataset plugin to evaluate it on."""
+    """A policy's deployable network with its config and the dataset plugin to evaluate it on."""
 
     label: str
     path: Path
-    student: Any
+    net: Any
     cfg: dict[str, Any]
     artifact: Any
     dataset: Any
@@ -422,8 +414,9 @@ def dataset_for_run(cfg: Mapping[str, Any], data_dir: str | Path | None = None) 
 
 
 def load_run(path: str | Path, data_dir: str | Path | None = None, label: str | None = None) -> LoadedRun:
-    """Load a run folder, stage folder or model.pt (``load_student``) and its dataset plugin."""
-    from n2n.runner.checkpoints import load_student
+    """Load a run folder, stage folder or checkpoint (``load_policy``) and its dataset plugin."""
+    from n2n.policies import load_policy
 
-    student, cfg, art = load_student(path)
-    return LoadedRun(label or run_label(path), Path(path), student, cfg, art, dataset_for_run(cfg, data_dir))
+    loaded = load_policy(path)
+    return LoadedRun(label or run_label(path), Path(path), loaded.net, loaded.cfg, loaded.artifact,
+                     dataset_for_run(loaded.cfg, data_dir))

@@ -135,12 +135,13 @@ def dataset_ready(cfg: Mapping[str, Any]) -> tuple[Any | None, str]:
 def loadable_runs(reps: Sequence[Any], notes: list[str], purpose: str) -> list[Any]:
     """``LoadedRun``s of the representatives whose checkpoint and dataset are available."""
     from n2n.analysis.evaluate import LoadedRun
-    from n2n.runner.checkpoints import load_student
+    from n2n.policies import load_policy
 
     loaded = []
     for rep in reps[:MAX_RUNS_SHOWN]:
         try:
-            student, cfg, art = load_student(rep.path)
+            policy = load_policy(rep.path)
+            net, cfg, art = policy.net, policy.cfg, policy.artifact
         except UserError as exc:
             notes.append(f"{purpose}: {rep.variant} skipped ({exc})")
             continue
@@ -148,7 +149,7 @@ def loadable_runs(reps: Sequence[Any], notes: list[str], purpose: str) -> list[A
         if plugin is None:
             notes.append(f"{purpose}: {rep.variant} skipped ({why})")
             continue
-        loaded.append(LoadedRun(rep.variant, rep.path, student, cfg, art, plugin))
+        loaded.append(LoadedRun(rep.variant, rep.path, net, cfg, art, plugin))
     return loaded
 
 
@@ -184,7 +185,7 @@ def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str =
             lookup = sample_key_lookup(samples)
             idx = [lookup[k] for k in keys if k in lookup]
             if idx:
-                datas[run.label] = collect_predictions(run.student, run.dataset, run.cfg, "test", device=device,
+                datas[run.label] = collect_predictions(run.net, run.dataset, run.cfg, "test", device=device,
                                                        indices=idx)
         if not datas:
             return None

@@ -147,21 +147,32 @@ class Experiment:
 
 def load_experiment(path: str | Path | None, overrides: Sequence[str] = (),
                     base: dict[str, Any] | None = None) -> Experiment:
-    """Resolve and validate an experiment file (or only defaults + overrides when ``path`` is None)."""
+    """Resolve and validate an experiment file (or only defaults + overrides when ``path`` is None).
+
+    Layers, lowest first: n2n's defaults, the chosen policy's defaults, ``base``, the file with its
+    ``extends`` chain, the overrides."""
     from n2n.config.schema import validate
 
-    cfg = read_yaml(DEFAULTS)
+    user: dict[str, Any] = copy.deepcopy(base) if base is not None else {}
     source = "(defaults)"
-    if base is not None:
-        cfg = deep_merge(cfg, base)
     if path is not None:
         path = Path(path)
         if not path.is_file():
             raise UserError(f"experiment file '{path}' not found")
-        cfg = deep_merge(cfg, load_yaml_tree(path))
+        user = deep_merge(user, load_yaml_tree(path))
         source = str(path)
         if "name" not in read_yaml(path):  # not inherited: a child file is its own experiment
-            cfg["name"] = path.stem
-    cfg = apply_overrides(cfg, overrides)
-    cfg = resolve_interpolations(cfg, source)
+            user["name"] = path.stem
+    user = apply_overrides(user, overrides)
+    cfg = policy_defaults(read_yaml(DEFAULTS), user, source)
+    cfg = resolve_interpolations(deep_merge(cfg, user), source)
     return Experiment(validate(cfg, source), Path(path).resolve() if path else None, list(overrides))
+
+
+def policy_defaults(common: dict[str, Any], user: dict[str, Any], source: str) -> dict[str, Any]:
+    """n2n's defaults with those of the policy ``user`` (or, without one, the defaults) selects."""
+    from n2n.config.schema import EVAL_STAGE, policy_for_config
+
+    chosen = deep_merge(common, {k: user[k] for k in ("policy",) if k in user})
+    policy = policy_for_config(chosen, source)
+    return deep_merge(common, {"stages": [*(s.name for s in policy.stages), EVAL_STAGE], **policy.defaults()})

@@ -54,38 +54,22 @@ POSITIVE_INT = Field((int,), minimum=1)
 NON_NEGATIVE_INT = Field((int,), minimum=0)
 NON_NEGATIVE = Field((float, int), minimum=0)
 PROBABILITY = Field((float, int), minimum=0, maximum=1)
-STAGE_NAMES = ("teacher", "pretrain", "finetune", "eval")
-
-
-def _stage(**extra: Any) -> dict[str, Any]:
+def stage_section(**extra: Any) -> dict[str, Any]:
+    """The options every training stage has, plus a stage's own."""
     return {"epochs": POSITIVE_INT, "batch_size": POSITIVE_INT, "lr": Field((float, int), minimum=1e-12),
             "weight_decay": NON_NEGATIVE, "scheduler": Field((str,), choices=("cosine", "none")),
             "warmup_epochs": NON_NEGATIVE_INT, "limit_batches": Field((int, float), nullable=True, minimum=1e-9),
             "val_every": POSITIVE_INT, **extra}
 
 
-SCHEMA: dict[str, Any] = {
+# The sections every experiment has; the chosen policy adds its own (``model`` and one per stage).
+COMMON_SCHEMA: dict[str, Any] = {
     "name": STR,
     "description": STR,
     "seed": INT,
     "stages": LIST,
+    "policy": {"name": STR},
     "data": Slot("dataset"),
-    "model": {
-        "d_model": POSITIVE_INT,
-        "vision": Slot("encoder", modality="vision"),
-        "text": Slot("encoder", nullable=True, modality="text"),
-        "student_vision": Slot("encoder", modality="vision"),
-        "fusion": Slot("fusion", injected=("d_model", "has_actions")),
-        "positional": Slot("positional", injected=("d_model",)),
-        "transformer": {"layers": POSITIVE_INT, "heads": POSITIVE_INT, "ff_mult": POSITIVE_INT, "dropout": PROBABILITY},
-        "decoder": Slot("decoder", injected=("d_model", "horizon")),
-        "goal_mask_prob": PROBABILITY,
-        "projector": LIST,
-    },
-    "loss": Slot("loss"),
-    "teacher": _stage(feature_cache=BOOL),
-    "pretrain": _stage(loss=Slot("loss")),
-    "finetune": _stage(freeze_encoder=BOOL),
     "eval": {"split": STR, "batch_size": POSITIVE_INT, "metrics": LIST},
     "trainer": Passthrough("lightning.pytorch:Trainer",
                            forbidden=("max_epochs", "logger", "callbacks", "default_root_dir", "plugins",
@@ -94,6 +78,7 @@ SCHEMA: dict[str, Any] = {
                                       "limit_train_batches", "limit_val_batches")),
     "logger": LoggerTable(),
 }
+EVAL_STAGE = "eval"  # the runner's own last stage: it evaluates the policy's deployable network
 
 
 # ----------------------------------------------------------------------------- types
@@ -292,18 +277,33 @@ def _plain(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
 
 
+def schema_for(policy: Any) -> dict[str, Any]:
+    """The full schema of an experiment using ``policy``: its sections after the common ones."""
+    return {**COMMON_SCHEMA, **policy.schema()}
+
+
 def validate(cfg: dict[str, Any], source: str) -> dict[str, Any]:
-    out = Validator(source).mapping(SCHEMA, cfg, "")
-    projector = out["model"]["projector"]
-    if not projector or not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in projector):
-        raise UserError(f"{source}: model.projector: expected a non-empty list of positive ints (layer widths), got {projector!r}")
-    if "pretrain" in out["stages"] and out["pretrain"]["batch_size"] < 2:
-        raise UserError(f"{source}: pretrain.batch_size: Barlow Twins needs at least 2 samples a batch, got {out['pretrain']['batch_size']}")
+    policy = policy_for_config(cfg, source)
+    out = Validator(source).mapping(schema_for(policy), cfg, "")
     metrics = registry.names("metric")
     for i, metric in enumerate(out["eval"]["metrics"]):
         if metric not in metrics:
             raise UserError(f"{source}: eval.metrics[{i}]: unknown metric '{metric}'; {did_you_mean(metric, metrics)}")
+    valid = [s.name for s in policy.stages] + [EVAL_STAGE]
     for i, stage in enumerate(out["stages"]):
-        if stage not in STAGE_NAMES:
-            raise UserError(f"{source}: stages[{i}]: unknown stage '{stage}'; {did_you_mean(stage, STAGE_NAMES)}")
+        if stage not in valid:
+            raise UserError(f"{source}: stages[{i}]: unknown stage '{stage}' of policy '{out['policy']['name']}'; "
+                            f"{did_you_mean(stage, valid)}")
+    policy.check(out, source)
     return out
+
+
+def policy_for_config(cfg: dict[str, Any], source: str) -> Any:
+    """The policy plugin ``policy.name`` names; an unknown one is a one-line error on that key."""
+    from n2n.policies import get_policy, policy_name
+
+    name = policy_name(cfg)
+    valid = registry.names("policy")
+    if name not in valid:
+        raise UserError(f"{source}: policy.name: unknown policy '{name}'; {did_you_mean(name, valid)}")
+    return get_policy(name)

@@ -3,7 +3,7 @@ from n2n.deploy.navigator import Navigator, NavigatorSpec
 from n2n.deploy.pure_pursuit import PurePursuit, PurePursuitParams
 
 __all__ = ["Navigator", "NavigatorSpec", "PurePursuit", "PurePursuitParams", "run_closed_loop",
-           "export_student"]
+           "export_policy"]
 
 
 def __getattr__(name: str):
@@ -11,7 +11,7 @@ def __getattr__(name: str):
     if name == "run_closed_loop":
         from n2n.deploy.closed_loop import run_closed_loop
         return run_closed_loop
-    if name == "export_student":
-        from n2n.deploy.export import export_student
-        return export_student
+    if name == "export_policy":
+        from n2n.deploy.export import export_policy
+        return export_policy
     raise AttributeError(f"module 'n2n.deploy' has no attribute {name!r}")

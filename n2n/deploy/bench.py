@@ -26,6 +26,7 @@ import torch
 
 from n2n.deploy.navigator import Navigator, goal_tensor, prepare_image
 from n2n.errors import UserError
+from n2n.models.navnet import Observation
 from n2n.models.networks import Student, count_parameters
 
 SIZES = ("quickstart", "paper", "paper96")
@@ -170,7 +171,7 @@ def bench_student(name: str, build: Callable[[], tuple[Student, dict[str, Any]]]
 
     def recompute() -> None:   # what a policy without the cache does at every step
         window.append(prepare_image(frames[next(k) % len(frames)], size).to(dev))
-        student.predict(torch.stack(list(window))[None], g)
+        student.predict(Observation(frames=torch.stack(list(window))[None], goal=g))
 
     one = prepare_image(frames[0], size).to(dev)[None, None]
 
@@ -219,7 +220,7 @@ def builders(run: str | Path | None, names: Sequence[str] = SIZES
     from n2n import registry
     from n2n.models import encoders
     from n2n.models.build import build_student
-    from n2n.runner.checkpoints import load_student
+    from n2n.policies import load_policy
 
     registry.discover()
     paper_cfg = REPO / "experiments" / "paper" / "narrate2nav.yaml"
@@ -236,8 +237,8 @@ def builders(run: str | Path | None, names: Sequence[str] = SIZES
     def make(name: str) -> Callable[[], tuple[Student, dict[str, Any]]]:
         def build() -> tuple[Student, dict[str, Any]]:
             if name == "quickstart" and run is not None:
-                student, cfg, _ = load_student(run)
-                return student, cfg
+                loaded = load_policy(run)
+                return loaded.net, loaded.cfg
             return build_student(cfgs[name]).eval(), cfgs[name]
         return build
 

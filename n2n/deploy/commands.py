@@ -7,13 +7,14 @@ from pathlib import Path
 
 
 def _export(args: argparse.Namespace) -> int:
-    from n2n.deploy.export import export_student, require_onnx
-    from n2n.runner.checkpoints import load_student
+    from n2n.deploy.export import export_policy, require_onnx
+    from n2n.policies import load_policy
 
     if args.format == "onnx":
         require_onnx()   # before loading anything
-    student, cfg, art = load_student(args.run)
-    res = export_student(student, cfg, args.format, args.out, check=not args.no_check, image_size=args.image_size,
+    loaded = load_policy(args.run)
+    cfg, art = loaded.cfg, loaded.artifact
+    res = export_policy(loaded.net, cfg, args.format, args.out, check=not args.no_check, image_size=args.image_size,
                          data_info=art.data_info)
     if args.json:
         print(json.dumps({"format": res.format, "files": {k: str(v) for k, v in res.files.items()},
@@ -100,7 +101,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def add_commands(subparsers) -> None:
-    p = subparsers.add_parser("export", help="export a Student as encoder + head graphs (TorchScript or ONNX)")
+    p = subparsers.add_parser("export", help="export a policy's network as graphs (TorchScript or ONNX): encoder + head where it streams")
     p.add_argument("run", help="run folder, stage folder or model.pt")
     p.add_argument("--format", choices=("torchscript", "onnx"), default="torchscript")
     p.add_argument("--out", required=True, help="encoder graph file; the head graph is <stem>.head<suffix>, "

@@ -1,9 +1,10 @@
-"""Streaming inference: one vision-encoder forward per new frame, the head on cached features.
+"""Streaming inference for any policy: one vision-encoder forward per new frame where it can.
 
-The Student's vision encoder and ``obs_proj`` act on each frame separately, so the features of
-the last n+1 frames can be kept in a ring buffer; a step encodes only the newest frame and runs
-the transformer and decoder (``Student.head`` / ``Student.decoder``) over the cached window. The
-output equals ``Student.predict`` on the same window of frames.
+A policy whose network encodes each frame on its own (``NavigationNet.streaming``: Narrate2Nav's
+Student, ViNT, NoMaD) keeps the features of its last n+1 frames in a ring buffer; a step encodes
+only the newest frame and runs ``decode`` over the cached window, which equals ``predict`` on the
+same window. A policy that stacks frames into one input (GNM) runs ``predict`` on the window of
+frames at every step.
 
 While the buffer fills (the first n steps after ``reset``), the missing past frames are copies
 of the first frame, as if the robot had stood still before it started: step k (0-based, k < n)
@@ -22,17 +23,16 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from n2n.errors import UserError
-from n2n.models.build import context_length
-from n2n.models.networks import Student
+from n2n.models.navnet import NavigationNet, Observation
 
 
 @dataclass(frozen=True)
 class NavigatorSpec:
-    """What a deployment needs to know about a trained Student."""
+    """What a deployment needs to know about a trained policy."""
 
-    context: int                          # n: the model sees n+1 frames and predicts n waypoints
+    context: int                          # n: the model sees n+1 frames
     image_size: tuple[int, int] | None    # (H, W) of the training frames; None = used as given
-    feature_dim: int                      # d, the width of a cached per-frame feature
+    feature_dim: int                      # d, the width of a cached per-frame feature (0: not streaming)
     metres_per_unit: float                # 1.0 unless the run trained on normalised waypoints
     frame_period_s: float                 # seconds between the frames of the model's window
 
@@ -42,7 +42,7 @@ class NavigatorSpec:
                 "frame_period_s": self.frame_period_s}
 
 
-def navigator_spec(student: Student, cfg: dict[str, Any], metres_per_unit: float | None = None,
+def navigator_spec(net: NavigationNet, cfg: dict[str, Any], metres_per_unit: float | None = None,
                    data_info: dict[str, Any] | None = None) -> NavigatorSpec:
     data = {**(cfg.get("data", {}) or {})}
     info = data_info or {}
@@ -58,8 +58,8 @@ def navigator_spec(student: Student, cfg: dict[str, Any], metres_per_unit: float
             raise UserError("data.normalize is true but the run's config has no data.metric_waypoint_spacing, "
                             "so waypoints cannot be converted to metres; pass metres_per_unit= to Navigator")
         units = float(spacing) * stride
-    return NavigatorSpec(context=context_length(cfg), image_size=(int(size[0]), int(size[1])) if size else None,
-                         feature_dim=int(student.obs_proj.out_features), metres_per_unit=units,
+    return NavigatorSpec(context=int(net.context), image_size=(int(size[0]), int(size[1])) if size else None,
+                         feature_dim=int(net.feature_dim) if net.streaming else 0, metres_per_unit=units,
                          # the training data's sample rate when recorded, else n2n's 2 Hz
                          frame_period_s=1.0 / info["sample_fps"] if info.get("sample_fps") else 0.5 * stride)
 
@@ -90,38 +90,44 @@ def goal_tensor(goal: Sequence[float] | np.ndarray | None, scale: float, device:
 
 
 class Navigator:
-    """A trained Student as a streaming policy: ``step(image, goal) -> waypoints (n, 2)``.
+    """A trained policy as a streaming controller: ``step(image, goal) -> waypoints (n, 2)``.
 
     Waypoints and goal are metres in the robot frame at the newest frame (x forward, y left).
-    ``goal=None`` is the exploration mode (the learned mask embedding replaces the goal).
+    ``goal=None`` is the exploration mode. ``goal_image`` (RGB uint8) is the view at the goal, for
+    policies that read one (``"goal_image" in net.needs``).
     """
 
-    def __init__(self, student: Student, cfg: dict[str, Any], device: str | torch.device | None = None,
+    def __init__(self, net: NavigationNet, cfg: dict[str, Any], device: str | torch.device | None = None,
                  metres_per_unit: float | None = None, data_info: dict[str, Any] | None = None):
         if device is not None:
-            student = student.to(device)
-        self.student = student.eval()
+            net = net.to(device)
+        self.net = net.eval()
         self.cfg = cfg
         self.data_info = dict(data_info or {})  # fps, spacing, camera recorded with the checkpoint
-        self.spec = spec = navigator_spec(student, cfg, metres_per_unit, self.data_info)
-        self.device = next(student.parameters()).device
+        self.spec = spec = navigator_spec(net, cfg, metres_per_unit, self.data_info)
+        self.device = next(net.parameters()).device
         n1 = spec.context + 1
-        self._feats = torch.zeros(n1, spec.feature_dim, device=self.device)
-        self._frames: deque[Tensor] = deque(maxlen=n1)   # for recompute() and checks: n+1 small frames
+        self._feats = torch.zeros(n1, max(1, spec.feature_dim), device=self.device)
+        self._frames: deque[Tensor] = deque(maxlen=n1)   # the window's frames (n+1 small frames)
         self._head = 0          # ring slot of the oldest feature (the next one to overwrite)
+        self._goal_image: Tensor | None = None
         self.frames_seen = 0
         self.last_waypoints: np.ndarray | None = None
 
     # ------------------------------------------------------------ construction
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device | None = None) -> Navigator:
-        """From a run folder, a stage folder or a model.pt file."""
-        from n2n.runner.checkpoints import load_student
+        """From a run folder, a stage folder or a checkpoint file (model.pt or last.ckpt)."""
+        from n2n.policies import load_policy
 
-        student, cfg, art = load_student(path)
-        return cls(student, cfg, device, data_info=art.data_info)
+        loaded = load_policy(path)
+        return cls(loaded.net, loaded.cfg, device, data_info=loaded.artifact.data_info)
 
     from_run = from_checkpoint
+
+    @property
+    def streaming(self) -> bool:
+        return bool(self.net.streaming)
 
     # ------------------------------------------------------------------ state
     @property
@@ -137,6 +143,7 @@ class Navigator:
         self._feats.zero_()
         self._frames.clear()
         self._head = 0
+        self._goal_image = None
         self.frames_seen = 0
         self.last_waypoints = None
 
@@ -155,28 +162,33 @@ class Navigator:
     # ------------------------------------------------------------------ steps
     @torch.inference_mode()
     def encode(self, image: np.ndarray | Tensor) -> Tensor:
-        """One frame -> its feature (d,): the single vision-encoder forward of a step."""
+        """One frame -> its feature (d,): the single vision-encoder forward of a streaming step."""
         x = prepare_image(image, self.spec.image_size).to(self.device)
-        return self.student.frame_features(x[None, None])[0, 0]
+        return self.net.frame_features(x[None, None])[0, 0]
 
-    def _push(self, frame: Tensor, feat: Tensor) -> None:
+    def _push(self, frame: Tensor, feat: Tensor | None) -> None:
         n1 = self.spec.context + 1
         if self.frames_seen == 0:   # fill the window with the first frame
-            self._feats[:] = feat
+            if feat is not None:
+                self._feats[:] = feat
             self._frames.extend([frame] * n1)
             self._head = 0
         else:
-            self._feats[self._head] = feat
+            if feat is not None:
+                self._feats[self._head] = feat
             self._head = (self._head + 1) % n1
             self._frames.append(frame)
         self.frames_seen += 1
 
     @torch.inference_mode()
-    def step(self, image: np.ndarray | Tensor, goal: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
-        """Add the newest RGB uint8 (H, W, 3) frame and predict the next n waypoints (n, 2) metres."""
+    def step(self, image: np.ndarray | Tensor, goal: Sequence[float] | np.ndarray | None = None,
+             goal_image: np.ndarray | Tensor | None = None) -> np.ndarray:
+        """Add the newest RGB uint8 (H, W, 3) frame and predict the next waypoints (n, 2) metres."""
         frame = prepare_image(image, self.spec.image_size).to(self.device)
-        feat = self.student.frame_features(frame[None, None])[0, 0]
+        feat = self.net.frame_features(frame[None, None])[0, 0] if self.streaming else None
         self._push(frame, feat)
+        if goal_image is not None:
+            self._goal_image = prepare_image(goal_image, self.spec.image_size).to(self.device)
         return self._decode(goal)
 
     @torch.inference_mode()
@@ -186,18 +198,26 @@ class Navigator:
             raise RuntimeError("no frame yet: call step() first")
         return self._decode(goal)
 
+    def observation(self, goal: Sequence[float] | np.ndarray | None, frames: Tensor | None = None) -> Observation:
+        g = goal_tensor(goal, self.spec.metres_per_unit, self.device)
+        if g is not None and "goal_image" in self.net.needs and self._goal_image is None:
+            raise UserError("this policy reads a goal image: pass goal_image= to Navigator.step")
+        frames = self.window_frames()[None] if frames is None else frames
+        return Observation(frames=frames, goal=g,
+                           goal_image=self._goal_image[None] if self._goal_image is not None and g is not None else None)
+
     @torch.inference_mode()
     def recompute(self, goal: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
-        """The batch model (``Student.predict``) on the current window: every frame re-encoded.
-        The reference that ``step`` must match, and the baseline the bench compares it with."""
-        frames = self.window_frames()[None]
-        g = goal_tensor(goal, self.spec.metres_per_unit, self.device)
-        out = self.student.predict(frames, g)[0]
+        """The batch model (``net.predict``) on the current window: every frame re-encoded.
+        The reference that a streaming ``step`` must match, and the baseline the bench compares it with."""
+        out = self.net.predict(self.observation(goal))[0]
         return (out * self.spec.metres_per_unit).float().cpu().numpy()
 
     def _decode(self, goal: Sequence[float] | np.ndarray | None) -> np.ndarray:
-        g = goal_tensor(goal, self.spec.metres_per_unit, self.device)
-        ctx = self.student.head(self.window_features()[None], g).ctx
-        out = self.student.decoder(ctx)[0] * self.spec.metres_per_unit
-        self.last_waypoints = out.float().cpu().numpy()
+        if self.streaming:
+            newest = self._frames[-1][None, None]
+            out = self.net.decode(self.window_features()[None], self.observation(goal, frames=newest))[0]
+        else:
+            out = self.net.predict(self.observation(goal))[0]
+        self.last_waypoints = (out * self.spec.metres_per_unit).float().cpu().numpy()
         return self.last_waypoints

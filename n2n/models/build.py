@@ -50,17 +50,20 @@ def build_teacher(cfg: dict[str, Any]) -> Teacher:
     fusion = build_slot("fusion", m["fusion"], "model.fusion", d_model=d, has_actions=True)
     transformer, positional = _transformer_and_positional(cfg, fusion.num_tokens(n), text is not None, "teacher")
     decoder = build_slot("decoder", m["decoder"], "model.decoder", d_model=d, horizon=n)
-    return Teacher(vision, text, fusion, positional, transformer, decoder, d)
+    return Teacher(vision, text, fusion, positional, transformer, decoder, d,
+                   waypoint_dropout=cfg["teacher"].get("waypoint_dropout", 0.0))
 
 
 def build_student(cfg: dict[str, Any]) -> Student:
     m, n = cfg["model"], context_length(cfg)
     d = m["d_model"]
     vision = build_slot("encoder", m["student_vision"], "model.student_vision")
-    fusion = build_slot("fusion", m["fusion"], "model.fusion", d_model=d, has_actions=False)
+    # The Student's own observation path; configs from before it existed used model.fusion.
+    slot, path = (m["student_fusion"], "model.student_fusion") if m.get("student_fusion") else (m["fusion"], "model.fusion")
+    fusion = build_slot("fusion", slot, path, d_model=d, has_actions=False)
     transformer, positional = _transformer_and_positional(cfg, fusion.num_tokens(n + 1), True, "student")
     decoder = build_slot("decoder", m["decoder"], "model.decoder", d_model=d, horizon=n)
-    return Student(vision, fusion, positional, transformer, decoder, d, m["goal_mask_prob"])
+    return Student(vision, fusion, positional, transformer, decoder, d, m["goal_mask_prob"], context=n, horizon=n)
 
 
 def build_projector(d_in: int, dims: list[int]) -> nn.Module:

@@ -166,7 +166,7 @@ class TinyCNN(VisionEncoder):
         self.head = nn.Linear(c_in, out_dim)
         self.out_dim = out_dim
         if weights.kind == "file":
-            from n2n.runner.checkpoints import load_state_dict_file
+            from n2n.artifacts import load_state_dict_file
 
             self.load_state_dict(load_state_dict_file(weights.value))
         if self.frozen:
@@ -235,7 +235,7 @@ class HashedBagOfWords(TextEncoder):
         self.bag = nn.EmbeddingBag(buckets + 1, out_dim, mode="mean", padding_idx=buckets)
         self.out_dim = out_dim
         if self.weights.kind == "file":
-            from n2n.runner.checkpoints import load_state_dict_file
+            from n2n.artifacts import load_state_dict_file
 
             self.load_state_dict(load_state_dict_file(self.weights.value))
         if self.frozen:

@@ -26,10 +26,11 @@ import yaml
 from n2n import __version__
 from n2n.errors import UserError
 from n2n.io import atomic_write_json, atomic_write_text
-from n2n.runner.checkpoints import ARTIFACT, save_artifact
+from n2n.artifacts import ARTIFACT, save_artifact
 from n2n.runner.plan import StagePlan, plan_stages
 
 STAGE_RECORD = "stage.json"
+ARTIFACT_FILES = (ARTIFACT, "metrics.json", "predictions.npz")  # checksummed in stage.json
 
 
 class StageFailed(RuntimeError):
@@ -93,6 +94,7 @@ class RunOptions:
     force: bool = False
     forced: set[str] = field(default_factory=set)  # stages already retrained in this invocation
     quiet: bool = False
+    random_frozen: set[str] = field(default_factory=set)  # frozen encoders found with random weights
 
     def say(self, message: str) -> None:
         if not self.quiet and global_rank() == 0:
@@ -106,20 +108,30 @@ def _resume_point(last: Path) -> tuple[int, int]:
     return int(ckpt.get("epoch", 0)), int(ckpt.get("global_step", 0))
 
 
-def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, upstream: Path | None, opts: RunOptions,
+def _upstream_artifacts(plan: StagePlan, folders: dict[str, Path]) -> dict[str, Any]:
+    from n2n.artifacts import load_artifact
+
+    return {u: load_artifact(folders[u] / ARTIFACT) for u in plan.upstream}
+
+
+def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str, Path], opts: RunOptions,
            dataset: Any) -> dict[str, Any]:
     import lightning.pytorch as pl
 
+    from n2n.policies import policy_for
     from n2n.runner.loggers import LogContext, create_loggers, finish_loggers
-    from n2n.runner.stages import build_module, datamodule_for, trained_state
     from n2n.runner.trainer import make_trainer
 
+    policy = policy_for(cfg)
+    spec = policy.stage(plan.stage)
     pl.seed_everything(cfg["seed"], workers=True, verbose=False)
-    module = build_module(plan.stage, cfg, upstream)
-    dm = datamodule_for(plan.stage, cfg, module, dataset, upstream)
+    module = policy.module(plan.stage, cfg, _upstream_artifacts(plan, folders))
+    report_random_frozen(policy, module, opts)
+    dm = policy.datamodule(plan.stage, cfg, module, dataset, {u: folders[u] for u in plan.upstream})
     ctx = LogContext(save_dir=folder, run_name=opts.run_name, stage=plan.stage, group=opts.group,
                      tags=[t for t in (opts.variant, *opts.tags) if t], config=cfg)
-    trainer = make_trainer(cfg, plan.stage, plan.hash, folder, create_loggers(cfg["logger"], ctx))
+    trainer = make_trainer(cfg, plan.stage, plan.hash, folder, create_loggers(cfg["logger"], ctx),
+                           stamp={"holds": spec.holds, "data_info": data_info(dataset)})
     last = folder / "checkpoints" / "last.ckpt"
     ckpt_path = None
     if last.is_file():
@@ -140,43 +152,90 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, upstream: Path | 
     metrics.update(epochs=trainer.current_epoch, steps=trainer.global_step, seconds=round(time.time() - started, 2))
     if trainer.global_rank == 0:
         save_artifact(folder / ARTIFACT, stage=plan.stage, stage_hash=plan.hash, config=cfg,
-                      state_dict=trained_state(plan.stage, module), extra={"data_info": data_info(dataset)})
+                      state_dict=getattr(module, spec.holds).state_dict(), extra={"data_info": data_info(dataset)})
     trainer.strategy.barrier("n2n-artifact")  # other ranks move on only once the artifact exists
     return metrics
 
 
-def execute_stage(plan: StagePlan, cfg: dict[str, Any], folder: Path, upstream: Path | None,
-                  opts: RunOptions, dataset: Any) -> None:
+def report_random_frozen(policy: Any, module: Any, opts: RunOptions) -> list[str]:
+    """One line when a *frozen* encoder has random weights: its features mean nothing learned."""
+    from n2n.models.weights import random_frozen_encoders
+
+    names = random_frozen_encoders(policy.frozen_encoders(module))
+    if names:
+        opts.random_frozen.update(names)
+        opts.say(f"warning: frozen encoder(s) with random weights: {', '.join(names)} "
+                 f"(set pretrained: true or a local weights file for the published ones)")
+    return names
+
+
+def artifact_record(folder: Path) -> dict[str, Any]:
+    """Size and SHA-256 of each artifact file, so reuse can tell a damaged one."""
+    from n2n.io import file_digest
+
+    return {p.name: {"size": p.stat().st_size, "sha256": file_digest(p)}
+            for p in sorted(folder.glob("*")) if p.is_file() and p.name in ARTIFACT_FILES}
+
+
+def damaged_artifacts(folder: Path, record: dict[str, Any]) -> list[str]:
+    """Files whose size or checksum no longer matches the stage record (empty: all intact)."""
+    from n2n.io import file_digest
+
+    bad = []
+    for name, want in (record.get("artifacts") or {}).items():
+        path = folder / name
+        if not path.is_file():
+            bad.append(f"{name} missing")
+        elif path.stat().st_size != want.get("size"):
+            bad.append(f"{name} has {path.stat().st_size} bytes, recorded {want.get('size')}")
+        elif file_digest(path) != want.get("sha256"):
+            bad.append(f"{name} checksum differs")
+    return bad
+
+
+def _reusable(folder: Path, plan: StagePlan, opts: RunOptions, how: str, explain: bool = True) -> bool:
+    """A finished stage is reused unless forced or damaged (then it is retrained, with a line why)."""
+    if stage_status(folder) != "done" or (opts.force and plan.folder_name not in opts.forced):
+        return False
+    bad = damaged_artifacts(folder, read_json(folder / STAGE_RECORD) or {})
+    if bad:
+        if explain:
+            opts.say(f"retraining {plan.folder_name}: its artifact was damaged after it finished ({'; '.join(bad)})")
+        return False
+    opts.say(f"reusing {plan.folder_name} ({how})")
+    return True
+
+
+def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path], opts: RunOptions,
+                  dataset: Any) -> None:
+    folder = folders[plan.stage]
     rank0 = global_rank() == 0
-    if stage_status(folder) == "done" and not (opts.force and plan.folder_name not in opts.forced):
-        opts.say(f"reusing {plan.folder_name} (finished)")
+    if rank0 and _reusable(folder, plan, opts, "finished", explain=False):
         return
     if not rank0:  # DDP children follow rank 0 through training; rank 0 alone writes records
-        if plan.stage != "eval":
-            _train(plan, cfg, folder, upstream, opts, dataset)
+        if plan.trains and stage_status(folder) != "done":
+            _train(plan, cfg, folder, folders, opts, dataset)
         return
     with stage_lock(folder, opts.say):
-        forcing = opts.force and plan.folder_name not in opts.forced
-        if stage_status(folder) == "done" and not forcing:
-            opts.say(f"reusing {plan.folder_name} (finished by another run)")
+        if _reusable(folder, plan, opts, "finished by another run"):
             return
-        if forcing and folder.exists():
-            shutil.rmtree(folder)
+        if folder.exists() and (stage_status(folder) == "done" or (opts.force and plan.folder_name not in opts.forced)):
+            shutil.rmtree(folder)  # forced, or damaged: start clean
         opts.forced.add(plan.folder_name)
         folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(folder / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
-        base = {"stage": plan.stage, "hash": plan.hash, "upstream": upstream.name if upstream else None,
+        base = {"stage": plan.stage, "hash": plan.hash, "upstream": [folders[u].name for u in plan.upstream],
                 "n2n_version": __version__, "spec": plan.spec}
         atomic_write_json(folder / STAGE_RECORD, {**base, "status": "running", "pid": os.getpid(),
                                                   "started": time.time()})
-        opts.say(f"{'evaluating' if plan.stage == 'eval' else 'training'} {plan.folder_name}")
+        opts.say(f"{'training' if plan.trains else 'evaluating'} {plan.folder_name}")
         try:
-            if plan.stage == "eval":
+            if plan.trains:
+                metrics = _train(plan, cfg, folder, folders, opts, dataset)
+            else:
                 from n2n.runner.stages import evaluate_stage
 
-                metrics = evaluate_stage(cfg, dataset, upstream, folder)
-            else:
-                metrics = _train(plan, cfg, folder, upstream, opts, dataset)
+                metrics = evaluate_stage(cfg, dataset, folders[plan.upstream[0]], folder, opts)
         except KeyboardInterrupt:
             atomic_write_json(folder / STAGE_RECORD, {**base, "status": "interrupted"})
             raise
@@ -188,7 +247,8 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folder: Path, upstream: 
                 raise
             raise StageFailed(f"{plan.folder_name} failed: {message}") from exc
         atomic_write_json(folder / "metrics.json", metrics)
-        atomic_write_json(folder / STAGE_RECORD, {**base, "status": "done", "finished": time.time()})
+        atomic_write_json(folder / STAGE_RECORD, {**base, "status": "done", "finished": time.time(),
+                                                  "artifacts": artifact_record(folder)})
 
 
 @dataclass
@@ -223,25 +283,24 @@ def select_stages(plans: list[StagePlan], only: list[str] | None) -> list[StageP
     """``--stages``: run up to the last named stage; what it needs upstream is reused or trained.
 
     The experiment's pipeline (and so every hash) stays as configured: ``--stages eval`` on a
-    finished pipeline evaluates its own fine-tuned Student, never a new one.
+    finished pipeline evaluates its own final network, never a new one.
     """
     if not only:
         return plans
     from n2n.errors import did_you_mean
-    from n2n.runner.plan import ORDER
 
     have = [p.stage for p in plans]
     for stage in only:
         if stage not in have:
-            raise UserError(f"--stages: '{stage}' is not a stage of this experiment; "
-                            f"{did_you_mean(stage, have) if stage not in ORDER else 'its stages: ' + ', '.join(have)}")
-    last = max(ORDER.index(s) for s in only)
-    return [p for p in plans if ORDER.index(p.stage) <= last]
+            raise UserError(f"--stages: '{stage}' is not a stage of this experiment; {did_you_mean(stage, have)}")
+    last = max(have.index(s) for s in only)
+    return plans[:last + 1]
 
 
 def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = None,
                    only: list[str] | None = None) -> RunRecord:
     """Run (or reuse) the stages of one experiment; never raises for a failed stage."""
+    from n2n.policies import policy_for
     from n2n.runner.stages import build_dataset
 
     dataset = dataset if dataset is not None else build_dataset(cfg)
@@ -250,24 +309,28 @@ def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = 
     run_dir = opts.out / "runs" / opts.run_name
     stages = {p.stage: os.path.relpath(store / p.folder_name, run_dir) for p in plans}
     record = {"name": opts.run_name, "variant": opts.variant, "seed": cfg["seed"], "group": opts.group,
+              "policy": cfg["policy"]["name"], "final": policy_for(cfg).final_stage,
               "stages": stages, "n2n_version": __version__}
     rank0 = global_rank() == 0
     if rank0:
         atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
         atomic_write_json(run_dir / "run.json", {**record, "status": "running"})
     folders = {p.stage: store / p.folder_name for p in plans}
+
+    def finish(status: str, error: str | None = None) -> None:
+        if rank0:
+            extra = {"error": error} if error else {}
+            atomic_write_json(run_dir / "run.json", {**record, "status": status, **extra,
+                                                     "random_frozen": sorted(opts.random_frozen)})
+
     try:
         for plan in plans:
-            upstream = folders[plan.upstream] if plan.upstream else None
-            execute_stage(plan, cfg, folders[plan.stage], upstream, opts, dataset)
+            execute_stage(plan, cfg, folders, opts, dataset)
     except UserError as exc:  # a config or data mistake: the caller reports it (exit 2)
-        if rank0:
-            atomic_write_json(run_dir / "run.json", {**record, "status": "failed", "error": str(exc)})
+        finish("failed", str(exc))
         raise
     except StageFailed as exc:
-        if rank0:
-            atomic_write_json(run_dir / "run.json", {**record, "status": "failed", "error": str(exc)})
+        finish("failed", str(exc))
         return RunRecord(opts.run_name, "failed", stages, str(exc), run_dir)
-    if rank0:
-        atomic_write_json(run_dir / "run.json", {**record, "status": "done"})
+    finish("done")
     return RunRecord(opts.run_name, "done", stages, None, run_dir)

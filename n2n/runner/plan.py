@@ -1,16 +1,18 @@
 """Which stages an experiment runs, and each stage's hash: its own config, its data, and the hashes
-of the stages upstream. Equal hashes mean equal work, so a finished stage is reused."""
+of the stages upstream. Equal hashes mean equal work, so a finished stage is reused.
+
+The stage graph is the policy's (``Policy.stages``) followed by the runner's ``eval``; nothing here
+knows a stage by name."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Any
 
 from n2n.config.hashing import config_hash
+from n2n.config.schema import EVAL_STAGE
 from n2n.errors import UserError
+from n2n.policies import Policy, policy_for
 
-ORDER = ("teacher", "pretrain", "finetune", "eval")
-TEACHER_MODEL = ("d_model", "vision", "text", "fusion", "positional", "transformer", "decoder")
-STUDENT_MODEL = ("d_model", "student_vision", "fusion", "positional", "transformer", "decoder", "goal_mask_prob")
 # Trainer settings that only change where a stage runs; every other Trainer key is hashed.
 TRAINER_PLACEMENT = ("accelerator", "devices", "strategy", "num_nodes")
 
@@ -19,7 +21,8 @@ TRAINER_PLACEMENT = ("accelerator", "devices", "strategy", "num_nodes")
 class StagePlan:
     stage: str
     hash: str
-    upstream: str | None            # the stage whose artifact this one consumes
+    upstream: tuple[str, ...]       # the stages whose artifacts this one consumes
+    trains: bool = True             # False: the eval stage
     spec: dict[str, Any] = field(repr=False, default_factory=dict)
 
     @property
@@ -27,41 +30,43 @@ class StagePlan:
         return f"{self.stage}-{self.hash}"
 
 
-def stages_to_run(cfg: dict[str, Any]) -> list[str]:
-    """The named stages plus what they need: eval needs finetune, pretrain needs teacher."""
+def stage_order(policy: Policy) -> list[str]:
+    return [*(s.name for s in policy.stages), EVAL_STAGE]
+
+
+def stages_to_run(cfg: dict[str, Any], policy: Policy | None = None) -> list[str]:
+    """The named stages plus what they need: eval needs the policy's final stage, and each stage
+    what its ``needs`` lists."""
+    policy = policy or policy_for(cfg)
     wanted = set(cfg["stages"])
     if not wanted:
-        raise UserError("stages: empty; name some of teacher, pretrain, finetune, eval")
-    if "eval" in wanted:
-        wanted.add("finetune")
-    if "pretrain" in wanted:
-        wanted.add("teacher")
-    return [s for s in ORDER if s in wanted]
-
-
-def _subset(section: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
-    return {k: section.get(k) for k in keys}
+        raise UserError(f"stages: empty; name some of {', '.join(stage_order(policy))}")
+    if EVAL_STAGE in wanted:
+        wanted.add(policy.final_stage)
+    for spec in reversed(policy.stages):  # needs point upstream: one pass from the end closes the set
+        if spec.name in wanted:
+            wanted.update(spec.needs)
+    return [s for s in stage_order(policy) if s in wanted]
 
 
 def plan_stages(cfg: dict[str, Any], data_fingerprint: str) -> list[StagePlan]:
-    stages = stages_to_run(cfg)
+    policy = policy_for(cfg)
+    stages = stages_to_run(cfg, policy)
     trainer = {k: v for k, v in cfg["trainer"].items() if k not in TRAINER_PLACEMENT}
-    common = {"seed": cfg["seed"], "data": cfg["data"], "data_fingerprint": data_fingerprint, "trainer": trainer}
+    common = {"seed": cfg["seed"], "policy": cfg["policy"], "data": cfg["data"], "data_fingerprint": data_fingerprint,
+              "trainer": trainer}
     plans: dict[str, StagePlan] = {}
 
-    def add(stage: str, upstream: str | None, spec: dict[str, Any]) -> None:
-        spec = {"stage": stage, **common, "upstream": plans[upstream].hash if upstream else None, **spec}
-        plans[stage] = StagePlan(stage, config_hash(spec, exclude=()), upstream, spec)
+    def add(stage: str, upstream: tuple[str, ...], trains: bool, spec: dict[str, Any]) -> None:
+        spec = {"stage": stage, **common, "upstream": {u: plans[u].hash for u in upstream}, **spec}
+        plans[stage] = StagePlan(stage, config_hash(spec, exclude=()), upstream, trains, spec)
 
-    m = cfg["model"]
-    if "teacher" in stages:
-        add("teacher", None, {"model": _subset(m, TEACHER_MODEL), "loss": cfg["loss"], "teacher": cfg["teacher"]})
-    if "pretrain" in stages:
-        add("pretrain", "teacher", {"model": {**_subset(m, STUDENT_MODEL), "projector": m["projector"]},
-                                    "pretrain": cfg["pretrain"]})
-    if "finetune" in stages:
-        add("finetune", "pretrain" if "pretrain" in stages else None,
-            {"model": _subset(m, STUDENT_MODEL), "loss": cfg["loss"], "finetune": cfg["finetune"]})
-    if "eval" in stages:
-        add("eval", "finetune", {"eval": cfg["eval"]})
+    for s in policy.stages:
+        if s.name not in stages:
+            continue
+        model = cfg["model"] if s.model_keys is None else {k: cfg["model"].get(k) for k in s.model_keys}
+        upstream = tuple(u for u in (*s.needs, *s.uses) if u in stages)
+        add(s.name, upstream, True, {"model": model, **{k: cfg[k] for k in (*s.hashed, s.name)}})
+    if EVAL_STAGE in stages:
+        add(EVAL_STAGE, (policy.final_stage,), False, {EVAL_STAGE: cfg[EVAL_STAGE]})
     return [plans[s] for s in stages]

@@ -27,8 +27,9 @@ class AtomicCheckpointIO(TorchCheckpointIO):
 class StampCheckpoint(Callback):
     """Every checkpoint carries its resolved config, stage, stage hash and n2n version."""
 
-    def __init__(self, stage: str, stage_hash: str, config: dict[str, Any]):
-        self.meta = {"version": __version__, "stage": stage, "stage_hash": stage_hash, "config": config}
+    def __init__(self, stage: str, stage_hash: str, config: dict[str, Any], extra: dict[str, Any] | None = None):
+        self.meta = {"version": __version__, "stage": stage, "stage_hash": stage_hash, "config": config,
+                     **(extra or {})}
 
     def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict[str, Any]) -> None:
         checkpoint["n2n"] = self.meta
@@ -80,12 +81,15 @@ def quiet_lightning() -> None:
         warnings.filterwarnings("ignore", message=pattern)
 
 
-def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list) -> pl.Trainer:
+def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list,
+                 stamp: dict[str, Any] | None = None) -> pl.Trainer:
+    """``stamp``: more of the stage's record for its checkpoints (which module attribute holds the
+    network, the data's fps and camera), so a ``last.ckpt`` loads like a ``model.pt``."""
     stage_cfg = cfg[stage]
     limit = stage_cfg.get("limit_batches")
     callbacks: list[Callback] = [
         LastCheckpoint(folder / "checkpoints" / LAST),
-        StampCheckpoint(stage, stage_hash, cfg),
+        StampCheckpoint(stage, stage_hash, cfg, stamp),
     ]
     interactive = sys.stdout.isatty()
     if interactive:

@@ -1,8 +1,10 @@
 """Stage artifacts: a checkpoint file alone is enough to evaluate, export or deploy a model.
 
+This module sits below models, training and the runner: every layer may read and write artifacts.
+
 ``model.pt`` holds ``{"n2n_version", "stage", "stage_hash", "config", "state_dict"}``, all plain
 data, so it loads with ``torch.load(weights_only=True)``. Every public loader accepts a checkpoint
-file, a stage folder, or a run folder.
+file (``model.pt`` or a Lightning ``last.ckpt`` n2n wrote), a stage folder, or a run folder.
 """
 from __future__ import annotations
 
@@ -67,8 +69,11 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     return data
 
 
-def resolve_artifact(path: str | Path, stage: str = "finetune") -> Path:
-    """A checkpoint file, a stage folder, or a run folder (run.json) -> the model.pt to load."""
+def resolve_artifact(path: str | Path, stage: str | None = None) -> Path:
+    """A checkpoint file, a stage folder, or a run folder (run.json) -> the file to load.
+
+    In a run folder, ``stage`` picks the stage (default: the run's deployable one, recorded in
+    run.json as ``final``)."""
     path = Path(path)
     if path.is_file():
         return path
@@ -78,7 +83,9 @@ def resolve_artifact(path: str | Path, stage: str = "finetune") -> Path:
     if record.is_file():
         from n2n.io import read_json_file
 
-        stages = read_json_file(record, dict, "a run record with 'stages'").get("stages", {})
+        rec = read_json_file(record, dict, "a run record with 'stages'")
+        stages = rec.get("stages", {})
+        stage = stage or rec.get("final") or "finetune"
         folder = stages.get(stage)
         if folder and (path / folder / ARTIFACT).is_file():  # stored relative to the run folder
             return path / folder / ARTIFACT
@@ -89,35 +96,33 @@ def resolve_artifact(path: str | Path, stage: str = "finetune") -> Path:
     raise UserError(f"'{path}' is neither a checkpoint file, a stage folder (with {ARTIFACT}) nor a run folder (with run.json)")
 
 
-def load_artifact(path: str | Path, stage: str = "finetune") -> Artifact:
+def load_artifact(path: str | Path, stage: str | None = None) -> Artifact:
+    """An n2n ``model.pt``, or a Lightning checkpoint n2n wrote (``checkpoints/last.ckpt``)."""
     file = resolve_artifact(path, stage)
     data = safe_torch_load(file)
+    if isinstance(data, dict) and isinstance(data.get("n2n"), dict) and "state_dict" in data:
+        return _from_lightning(file, data)
     if not isinstance(data, dict) or "state_dict" not in data or "config" not in data:
-        raise UserError(f"{file}: not an n2n checkpoint (no config/state_dict)")
+        raise UserError(f"{file}: not an n2n checkpoint (neither a model.pt nor a Lightning checkpoint n2n wrote)")
     core = ("stage", "stage_hash", "config", "state_dict", "n2n_version")
     return Artifact(stage=data.get("stage", "?"), stage_hash=data.get("stage_hash", "?"), config=data["config"],
                     state_dict=data["state_dict"], n2n_version=data.get("n2n_version", "?"), path=file,
                     extra={k: v for k, v in data.items() if k not in core})
 
 
-def load_student(path: str | Path):
-    """(Student in eval mode, its resolved config, the artifact) from a run, stage folder or file."""
-    from n2n.models.build import build_student
-
-    art = load_artifact(path, "finetune")
-    if art.stage not in ("finetune", "pretrain"):
-        raise UserError(f"{art.path}: a '{art.stage}' checkpoint holds no Student; give a finetune stage or run")
-    student = build_student(art.config)
-    student.load_state_dict(art.state_dict)
-    return student.eval(), art.config, art
-
-
-def load_teacher(path: str | Path):
-    from n2n.models.build import build_teacher
-
-    art = load_artifact(path, "teacher")
-    if art.stage != "teacher":
-        raise UserError(f"{art.path}: a '{art.stage}' checkpoint holds no Teacher")
-    teacher = build_teacher(art.config)
-    teacher.load_state_dict(art.state_dict)
-    return teacher.eval(), art.config, art
+def _from_lightning(file: Path, data: dict[str, Any]) -> Artifact:
+    """A mid-training Lightning checkpoint: the LightningModule's state under the attribute that
+    holds the stage's network (recorded by the runner as ``n2n.holds``), prefix stripped."""
+    meta = data["n2n"]
+    holds = meta.get("holds")
+    state = data["state_dict"]
+    if holds:
+        prefix = f"{holds}."
+        state = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+    if not state or "config" not in meta:
+        raise UserError(f"{file}: a Lightning checkpoint without n2n's stage record; give a model.pt or a "
+                        f"checkpoint written by `n2n run`")
+    return Artifact(stage=meta.get("stage", "?"), stage_hash=meta.get("stage_hash", "?"), config=meta["config"],
+                    state_dict=state, n2n_version=meta.get("version", "?"), path=file,
+                    extra={"data_info": meta.get("data_info") or {}, "epoch": data.get("epoch"),
+                           "global_step": data.get("global_step")})

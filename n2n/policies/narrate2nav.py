@@ -1,0 +1,170 @@
+"""Narrate2Nav: Teacher (future frames, waypoints, narration) -> Student pretraining (Barlow Twins
+on the ctx token) -> Student fine-tuning (waypoint loss). The Student is the deployable network."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+from torch import nn
+
+from n2n.artifacts import Artifact
+from n2n.config.schema import BOOL, LIST, POSITIVE_INT, PROBABILITY, Slot, stage_section
+from n2n.errors import UserError
+from n2n.models.navnet import NavigationNet
+from n2n.policies.base import Policy, StageSpec
+from n2n.registry import register
+
+TEACHER_CTX = "teacher_ctx_{split}.npy"
+TEACHER_MODEL = ("d_model", "vision", "text", "fusion", "positional", "transformer", "decoder")
+STUDENT_MODEL = ("d_model", "student_vision", "student_fusion", "positional", "transformer", "decoder",
+                 "goal_mask_prob")
+
+
+def _stage_defaults(epochs: int, **extra: Any) -> dict[str, Any]:
+    return {"epochs": epochs, "batch_size": 64, "lr": 2.0e-4, "weight_decay": 0.01, "scheduler": "cosine",
+            "warmup_epochs": 0, "limit_batches": None, "val_every": 1, **extra}
+
+
+@register("policy", "narrate2nav")
+class Narrate2Nav(Policy):
+    """The paper's policy. Fusion variants (``model.fusion``) change the Teacher only; the Student
+    keeps ``model.student_fusion`` (early fusion of its observation tokens) unless set."""
+
+    stages = (
+        StageSpec("teacher", holds="teacher", hashed=("loss",), model_keys=TEACHER_MODEL, deployable=False),
+        StageSpec("pretrain", holds="student", needs=("teacher",), model_keys=(*STUDENT_MODEL, "projector")),
+        StageSpec("finetune", holds="student", uses=("pretrain",), hashed=("loss",), model_keys=STUDENT_MODEL),
+    )
+
+    def schema(self) -> dict[str, Any]:
+        return {
+            "model": {
+                "d_model": POSITIVE_INT,
+                "vision": Slot("encoder", modality="vision"),
+                "text": Slot("encoder", nullable=True, modality="text"),
+                "student_vision": Slot("encoder", modality="vision"),
+                "fusion": Slot("fusion", injected=("d_model", "has_actions")),
+                "student_fusion": Slot("fusion", injected=("d_model", "has_actions")),
+                "positional": Slot("positional", injected=("d_model",)),
+                "transformer": {"layers": POSITIVE_INT, "heads": POSITIVE_INT, "ff_mult": POSITIVE_INT,
+                                "dropout": PROBABILITY},
+                "decoder": Slot("decoder", injected=("d_model", "horizon")),
+                "goal_mask_prob": PROBABILITY,
+                "projector": LIST,
+            },
+            "loss": Slot("loss"),
+            "teacher": stage_section(feature_cache=BOOL, waypoint_dropout=PROBABILITY),
+            "pretrain": stage_section(loss=Slot("loss")),
+            "finetune": stage_section(freeze_encoder=BOOL),
+        }
+
+    def defaults(self) -> dict[str, Any]:
+        return {
+            "model": {
+                "d_model": 256,
+                "vision": {"name": "dinov2"},          # the Teacher's encoder of future frames (frozen)
+                "text": {"name": "clip"},              # the Teacher's narration encoder; null: the text ablation
+                "student_vision": {"name": "resnet50"},
+                "fusion": {"name": "early"},           # the Teacher's fusion (the ablated one)
+                "student_fusion": {"name": "early"},   # the Student's observation path, fixed across fusion ablations
+                "positional": {"name": "learned"},
+                "transformer": {"layers": 6, "heads": 8, "ff_mult": 4, "dropout": 0.1},
+                "decoder": {"name": "mlp"},
+                "goal_mask_prob": 0.5,
+                "projector": [1024, 1024, 1024],       # Barlow Twins projector widths (Linear-BN-ReLU x2, Linear)
+            },
+            "loss": {"name": "mse"},                   # the waypoint loss of the teacher and finetune stages
+            "teacher": _stage_defaults(267, feature_cache=True, waypoint_dropout=0.0),
+            "pretrain": _stage_defaults(300, loss={"name": "barlow_twins"}),
+            "finetune": _stage_defaults(447, freeze_encoder=False),
+        }
+
+    def check(self, cfg: dict[str, Any], source: str) -> None:
+        projector = cfg["model"]["projector"]
+        if not projector or not all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in projector):
+            raise UserError(f"{source}: model.projector: expected a non-empty list of positive ints (layer widths), "
+                            f"got {projector!r}")
+        if "pretrain" in cfg["stages"] and cfg["pretrain"]["batch_size"] < 2:
+            raise UserError(f"{source}: pretrain.batch_size: Barlow Twins needs at least 2 samples a batch, "
+                            f"got {cfg['pretrain']['batch_size']}")
+
+    # ------------------------------------------------------------------ networks
+    def build_net(self, cfg: dict[str, Any]) -> NavigationNet:
+        from n2n.models.build import build_student
+
+        return build_student(cfg)
+
+    def networks(self, cfg: dict[str, Any], stages: tuple[str, ...]) -> dict[str, nn.Module]:
+        from n2n.models.build import build_teacher
+
+        out: dict[str, nn.Module] = {}
+        if "teacher" in stages:  # a from-scratch Student builds no Teacher
+            out["teacher"] = build_teacher(cfg)
+        out["student"] = self.build_net(cfg)
+        return out
+
+    # ------------------------------------------------------------------ training
+    def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:
+        from n2n.training import StudentFinetuneModule, StudentPretrainModule, TeacherModule
+
+        if stage == "teacher":
+            return TeacherModule(cfg)
+        if stage == "pretrain":
+            return StudentPretrainModule(cfg, teacher_state=upstream["teacher"].state_dict)
+        pre = upstream.get("pretrain")
+        return StudentFinetuneModule(cfg, student_state=pre.state_dict if pre is not None else None)
+
+    def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any,
+                   upstream: Mapping[str, Path]) -> Any:
+        from n2n.data.datamodule import N2NDataModule
+        from n2n.data.tables import TableDataModule
+
+        stage_cfg = cfg[stage]
+        common = {"batch_size": stage_cfg["batch_size"], "seed": cfg["seed"], "eval_batch_size": cfg["eval"]["batch_size"],
+                  "drop_last": stage == "pretrain"}  # Barlow Twins needs >1 sample per batch
+        if stage == "teacher":
+            features, load_frames = teacher_feature_sources(module.teacher, dataset, stage_cfg["feature_cache"])
+            return N2NDataModule(dataset, features=features, load_frames=load_frames, **common)
+        if stage == "pretrain":
+            val_split = N2NDataModule(dataset).val_split
+            tables = {s: teacher_ctx_table(upstream["teacher"], module.teacher, cfg, dataset, s)
+                      for s in ("train", val_split)}
+            return TableDataModule(dataset, "teacher_ctx", tables, load_frames="past", **common)
+        return N2NDataModule(dataset, load_frames="past", **common)
+
+    def frozen_encoders(self, module: Any) -> dict[str, nn.Module]:
+        out: dict[str, nn.Module] = {}
+        teacher = getattr(module, "teacher", None)
+        if teacher is not None:
+            out["model.vision"] = teacher.vision
+            if teacher.text is not None:
+                out["model.text"] = teacher.text
+        student = getattr(module, "student", None)
+        if student is not None:
+            out["model.student_vision"] = student.vision
+        return {k: m for k, m in out.items() if getattr(m, "frozen", False)}
+
+
+def teacher_feature_sources(teacher: nn.Module, dataset: Any, enabled: bool) -> tuple[dict[str, Any], str]:
+    """Frozen-feature tables for the Teacher's encoders, and which frames still need decoding."""
+    from n2n.data.cache import feature_provider
+
+    features: dict[str, Any] = {}
+    if enabled and teacher.vision.frozen:
+        features["vision"] = feature_provider(teacher.vision, dataset, "vision")
+    if enabled and teacher.text is not None and teacher.text.frozen:
+        features["text"] = feature_provider(teacher.text, dataset, "text")
+    return features, ("none" if "vision" in features else "future")
+
+
+def teacher_ctx_table(teacher_folder: Path, teacher: nn.Module, cfg: dict[str, Any], dataset: Any, split: str):
+    """The frozen Teacher's ctx for every sample of a split, computed once per Teacher and kept in
+    its stage folder, so every Student variant sharing the Teacher reuses it."""
+    from n2n.data.datamodule import N2NDataModule
+    from n2n.data.tables import sample_table
+
+    teacher.eval()
+    features, load_frames = teacher_feature_sources(teacher, dataset, cfg["teacher"]["feature_cache"])
+    dm = N2NDataModule(dataset, batch_size=cfg["eval"]["batch_size"], features=features, load_frames=load_frames,
+                       num_workers=0)
+    return sample_table(teacher_folder / TEACHER_CTX.format(split=split), lambda b: teacher.encode(b).ctx, dm, split)
