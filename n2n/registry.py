@@ -19,7 +19,7 @@ import yaml
 
 from n2n.errors import UserError, did_you_mean
 
-KINDS = ("encoder", "fusion", "positional", "loss", "decoder", "dataset", "metric", "logger", "launcher")
+KINDS = ("encoder", "fusion", "positional", "loss", "decoder", "dataset", "metric", "logger", "launcher", "narrator")
 ENTRY_POINT_GROUP = "n2n.plugins"
 CARDS_DIR = Path(__file__).resolve().parent.parent / "registry"
 # Built-in modules whose import registers n2n's own plugins.
@@ -33,6 +33,7 @@ BUILTIN_MODULES = (
     "n2n.analysis.metrics",
     "n2n.runner.loggers",
     "n2n.runner.launchers",
+    "n2n.data.narrators",
 )
 
 T = TypeVar("T")

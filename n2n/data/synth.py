@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import io
 import json
-import multiprocessing as mp
 import os
 import pickle
 import shutil
@@ -309,31 +308,9 @@ def synthesize(out: Path, episodes_per_scenario: int = 8, seed: int = 0,
 
 
 def _run_jobs(todo: list[_Job], workers: int, progress: bool) -> None:
-    if not todo:
-        return
-    bar = None
-    if progress:
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
-        bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                       TimeElapsedColumn(), console=Console(stderr=True))
-        bar.start()
-        task = bar.add_task("synth", total=len(todo))
-    try:
-        if workers == 1 or len(todo) == 1:
-            for job in todo:
-                _generate(job)
-                if bar:
-                    bar.advance(task)
-        else:
-            ctx = mp.get_context("spawn")      # safe with threads (torch) in the parent
-            with ctx.Pool(min(workers, len(todo))) as pool:
-                for _ in pool.imap_unordered(_generate, todo):
-                    if bar:
-                        bar.advance(task)
-    finally:
-        if bar:
-            bar.stop()
+    from n2n.data.parallel import run_jobs
+    for _ in run_jobs(_generate, todo, workers, progress, "synth"):
+        pass
 
 
 def _write_top_level(out: Path, jobs: list[_Job], seed: int, size: tuple[int, int], noise: float,

@@ -3,16 +3,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 from n2n.data.safe_pickle import load_traj_data
 from n2n.io import atomic_write
 from n2n.errors import UserError, did_you_mean
-
-FUTURE_FRAMES = 5   # 2.5 s at 2 Hz, the overlay the paper prompts its VLM with
-
 
 def add_commands(data_subparsers: Any) -> None:
     """Add `synth` and `show` to the `n2n data` sub-parser group."""
@@ -34,7 +30,7 @@ def add_commands(data_subparsers: Any) -> None:
     p.set_defaults(func=run_synth)
 
     s = data_subparsers.add_parser(
-        "show", help="draw a frame with the next 2.5 s of waypoints and print its narration")
+        "show", help="draw a frame with the next 2.5 s of waypoints, its narration beside it")
     s.add_argument("dir", type=Path, help="dataset directory")
     s.add_argument("--traj", required=True, help="trajectory name, e.g. crowd_0000")
     s.add_argument("--frame", type=int, required=True, metavar="K")
@@ -62,30 +58,15 @@ def run_show(args: argparse.Namespace) -> int:
     return 0
 
 
-def _camera(data_dir: Path, traj_dir: Path, image_size: tuple[int, int]) -> Any:
-    import yaml
-
-    from n2n.data.sim import CameraModel
-    meta_path = data_dir / "dataset.yaml"
-    if meta_path.is_file():
-        meta = yaml.safe_load(meta_path.read_text()) or {}
-        if "camera" in meta:
-            return CameraModel.from_dict(meta["camera"], image_size)
-    scene_path = traj_dir / "scene.json"
-    if scene_path.is_file():
-        scene = json.loads(scene_path.read_text())
-        if "camera" in scene:
-            return CameraModel.from_dict(scene["camera"], image_size)
-    return CameraModel.default(image_size)
-
-
 def show_frame(data_dir: Path, traj: str, frame: int, out: Path, *, scale: int | None = None) -> str:
     """Draw frame `frame` of `traj`, upscaled, with the next 2.5 s of waypoints projected onto
-    it; save a PNG at `out` and return the frame's narration (empty string if none)."""
+    it and, beside it, its narration; save the image at `out` and return the narration (empty
+    string if none)."""
     import numpy as np
-    from PIL import Image, ImageDraw
+    from PIL import Image
 
-    from n2n.data.sim.geometry import to_robot_frame
+    from n2n.data import gnm
+    from n2n.data.overlay import dataset_camera, draw_overlay, future_waypoints, horizon_frames, scale_for
     data_dir, out = Path(data_dir), Path(out)
     if not data_dir.is_dir():
         raise UserError(f"dataset directory {data_dir} does not exist")
@@ -110,38 +91,41 @@ def show_frame(data_dir: Path, traj: str, frame: int, out: Path, *, scale: int |
     except OSError as exc:
         raise UserError(f"{img_path}: unreadable image ({exc}); run `n2n data check {data_dir}`") from None
     w0, h0 = img.size
-    k = scale if scale is not None else max(1, math.ceil(480 / w0))
+    k = scale if scale is not None else scale_for(w0, 480)
     if k < 1:
         raise UserError(f"--scale must be a positive integer, got {k}")
-    cam = _camera(data_dir, traj_dir, (h0, w0))
-    pose = np.array([pos[frame, 0], pos[frame, 1], yaw[frame]])
-    future = pos[frame + 1: frame + 1 + FUTURE_FRAMES]
-    big = img.resize((w0 * k, h0 * k), Image.NEAREST)
-    draw = ImageDraw.Draw(big)
-    if len(future):
-        local = to_robot_frame(future, pose)
-        # start the path a little ahead of the robot (its own footprint is below the image)
-        path = np.concatenate([[[0.35, 0.0]], local])
-        uv, ok = cam.project(path)
-        ok &= (path[:, 0] > 0.05)
-        pts = [(float(u * k), float(v * k)) for (u, v), good in zip(uv, ok) if good]
-        if len(pts) >= 2:
-            draw.line(pts, fill=(255, 40, 40), width=max(2, k // 2))
-        r = max(3, k)
-        for j, ((u, v), good) in enumerate(zip(uv[1:], ok[1:])):
-            if good:
-                c = (255, int(220 * j / max(len(local) - 1, 1)), 40)
-                draw.ellipse([u * k - r, v * k - r, u * k + r, v * k + r], fill=c, outline=(0, 0, 0))
-    draw.text((4, 4), f"{traj}  frame {frame}/{n - 1}", fill=(255, 255, 255))
+    cam = dataset_camera(data_dir, traj_dir, (h0, w0))
+    local = future_waypoints(pos, yaw, frame, horizon_frames(gnm.read_meta(data_dir).get("fps")))
+    big = draw_overlay(img, local, cam, k, label=f"{traj}  frame {frame}/{n - 1}")
+    text = _narration(data_dir, traj_dir, traj, frame)
+    if text:
+        big = _beside(big, text)
     try:
         atomic_write(out, lambda fh: big.save(fh, format=(out.suffix.lstrip(".") or "png").upper().replace("JPG", "JPEG")))
     except (OSError, ValueError, KeyError) as exc:
         raise UserError(f"--out {out}: cannot write the image ({exc})") from None
-    return _narration(data_dir, traj_dir, traj, frame)
+    return text
+
+
+def _beside(img, text: str):
+    """``img`` with a panel on its right holding ``text``, wrapped to the panel's width."""
+    import textwrap
+
+    from PIL import Image, ImageDraw
+    w, h = img.size
+    panel_w = max(320, w // 2)
+    lines = [ln for para in text.splitlines() for ln in (textwrap.wrap(para, width=panel_w // 7) or [""])]
+    line_h = 14
+    canvas = Image.new("RGB", (w + panel_w, max(h, 8 + line_h * len(lines))), (24, 24, 28))
+    canvas.paste(img, (0, 0))
+    draw = ImageDraw.Draw(canvas)
+    for i, line in enumerate(lines):
+        draw.text((w + 8, 4 + i * line_h), line, fill=(235, 235, 235))
+    return canvas
 
 
 def _narration(data_dir: Path, traj_dir: Path, traj: str, frame: int) -> str:
-    for path in (traj_dir / "narrations.jsonl", data_dir / "narrations.jsonl"):
+    for path in (data_dir / "narrations.jsonl", traj_dir / "narrations.jsonl"):  # as the reader does
         if not path.is_file():
             continue
         with open(path) as f:
