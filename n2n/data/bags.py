@@ -90,10 +90,10 @@ class ConvertOptions:
 
     def settings(self) -> dict[str, Any]:
         """What must match for a converted bag to be reused."""
-        return {"converter_version": CONVERTER_VERSION, "image_topics": list(self.image_topics),
+        return json.loads(json.dumps({"converter_version": CONVERTER_VERSION, "image_topics": list(self.image_topics),
                 "odom_topics": list(self.odom_topics), "rate": self.rate,
                 "image_size": list(self.image_size), "min_frames": self.min_frames,
-                "max_gap": self.max_gap, "camera": asdict(self.camera)}
+                "max_gap": self.max_gap, "camera": asdict(self.camera)}))   # as a record reads back
 
 
 @dataclass(frozen=True)
