@@ -214,3 +214,20 @@ def test_show_puts_the_narration_beside_the_overlay(tmp_path):
     text = show_frame(root, "a", 1, tmp_path / "side.png")
     assert text == REPLY
     assert Image.open(tmp_path / "side.png").size[0] > Image.open(tmp_path / "plain.png").size[0]
+
+
+def test_template_narrations_fit_clips_77_tokens():
+    open_clip = pytest.importorskip("open_clip")
+    from n2n.data.narrator import TEXT_TOKENS, narrate, token_estimate
+    from n2n.data.sim import CameraModel, make_episode
+    from n2n.data.sim.recording import record_episode
+    tok = open_clip.get_tokenizer("ViT-B-32")
+    longest = 0
+    for sc in ("crowd", "intersection"):
+        rec, _ = record_episode(make_episode(sc, 2**24 + 7), CameraModel.default((24, 32)), max_time=8.0, min_frames=11)
+        for t in range(rec.num_frames):
+            text = narrate(rec, t)["text"]
+            n = int((tok([text])[0] != 0).sum())          # start and end markers included
+            assert n <= token_estimate(text) <= TEXT_TOKENS, text
+            longest = max(longest, len(narrate(rec, t, max_tokens=None)["text"]))
+    assert longest > 0

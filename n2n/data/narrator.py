@@ -10,6 +10,7 @@ clean one, apart from the injected errors (listed in `errors`).
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -466,9 +467,37 @@ def _action(rec: EpisodeRecord, t: int, traj: dict[str, Any], say: _Say) -> tupl
                   "text": text}
 
 
-def narrate(rec: EpisodeRecord, t: int, *, noise: float = 0.0, seed: int = 0) -> dict[str, Any]:
+# CLIP's text encoder reads 77 tokens (start and end markers included): the default text fits.
+TEXT_TOKENS = 77
+# Sentences left out first when the text is too long; the action is always kept.
+_DROP_ORDER = ("human3", "human2", "human1", "scene", "trajectory", "human0", "reasoning")
+_TOKEN = re.compile(r"[a-z]+|[0-9]|[^\sa-z0-9]", re.IGNORECASE)
+
+
+def token_estimate(text: str) -> int:
+    """An upper estimate of CLIP's BPE token count (markers included): one per word, digit and
+    punctuation mark, one more per 8 letters of a long word (rare words split), plus 10%."""
+    pieces = sum(1 + (len(w) - 1) // 8 for w in _TOKEN.findall(text))
+    return 2 + pieces + (pieces + 9) // 10     # 10% margin, measured against open_clip's tokenizer
+
+
+def _fit(sentences: list[tuple[str, str]], max_tokens: int | None) -> list[tuple[str, str]]:
+    if max_tokens is None:
+        return sentences
+    kept = list(sentences)
+    for name in _DROP_ORDER:
+        if token_estimate(" ".join(s for _, s in kept)) <= max_tokens:
+            break
+        kept = [(n, s) for n, s in kept if n != name]
+    return kept
+
+
+def narrate(rec: EpisodeRecord, t: int, *, noise: float = 0.0, seed: int = 0,
+            max_tokens: int | None = TEXT_TOKENS) -> dict[str, Any]:
     """The narration of frame t: {"text", "scene", "humans", "trajectory", "reasoning",
-    "action", "errors"}. Deterministic in (rec.seed, t, seed)."""
+    "action", "errors"}. Deterministic in (rec.seed, t, seed). The text keeps within
+    ``max_tokens`` CLIP tokens by leaving out the less important sentences (further people
+    first, then the scene); the structured parts are all kept. None keeps every sentence."""
     if not 0.0 <= noise <= 1.0:
         raise ValueError(f"noise must be in [0, 1], got {noise}")
     say = _Say(words=np.random.default_rng([int(rec.seed) % (2**63), t, int(seed), 0]),
@@ -486,7 +515,7 @@ def narrate(rec: EpisodeRecord, t: int, *, noise: float = 0.0, seed: int = 0) ->
     sentences = [("scene", scene_t)] + [(f"human{k}", s) for k, s in enumerate(human_t)] + \
         [("trajectory", traj_t), ("reasoning", reason_t), ("action", action_t)]
     kept = []
-    for name, s in sentences:
+    for name, s in _fit(sentences, max_tokens):
         if say.flip():
             say.errors.append(f"drop:{name}")
             continue

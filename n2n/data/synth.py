@@ -27,7 +27,7 @@ from n2n.errors import UserError
 if TYPE_CHECKING:
     from n2n.data.sim.recording import EpisodeRecord
 
-GENERATOR_VERSION = "1.1"
+GENERATOR_VERSION = "1.2"   # 1.2: narrations fit CLIP's 77 tokens
 MIN_FRAMES = 11
 JPEG_QUALITY = 95
 _SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
