@@ -1,0 +1,202 @@
+"""What the four baselines share: image input, timm backbones, action scaling, their loss terms, EMA.
+
+visualnav-transformer's nets (GNM, ViNT, NoMaD) and CityWalker all feed ImageNet-normalised RGB,
+predict waypoint *deltas* that are summed into positions, and reduce per-sample action losses with
+a mask; the pieces live here once.
+"""
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Iterator, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from n2n.errors import UserError
+from n2n.models.encoders import IMAGENET_MEAN, IMAGENET_STD, _timm
+from n2n.models.navnet import NavigationNet, Observation, as_float_images
+
+
+def size_hw(image_size: Sequence[int], policy: str) -> tuple[int, int]:
+    """``[H, W]`` from a config list (the baselines' own configs say [W, H]; ours say [H, W])."""
+    if len(image_size) != 2 or any(int(s) < 8 for s in image_size):
+        raise UserError(f"{policy}: image_size must be [H, W] with both >= 8, got {list(image_size)!r}")
+    return int(image_size[0]), int(image_size[1])
+
+
+class ImageInput(nn.Module):
+    """uint8 or [0, 1] images (..., 3, H, W) -> resized, ImageNet-normalised float images."""
+
+    def __init__(self, size: tuple[int, int]):
+        super().__init__()
+        self.size = size
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(3, 1, 1), persistent=False)
+
+    def forward(self, images: Tensor) -> Tensor:
+        lead = images.shape[:-3]
+        x = as_float_images(images).reshape(-1, *images.shape[-3:])
+        if tuple(x.shape[-2:]) != self.size:
+            x = F.interpolate(x, size=self.size, mode="bilinear", align_corners=False, antialias=True)
+        x = (x - self.mean) / self.std
+        return x.reshape(*lead, 3, *self.size)
+
+
+def timm_backbone(name: str, in_chans: int = 3, **kwargs) -> nn.Module:
+    """A randomly initialised timm model with no classifier: ``forward`` returns pooled features."""
+    timm = _timm()
+    try:
+        return timm.create_model(name, pretrained=False, in_chans=in_chans, num_classes=0, **kwargs)
+    except RuntimeError as exc:  # timm's "Unknown model"
+        raise UserError(f"backbone {name!r} is not a timm model ({exc})") from None
+
+
+def group_norm_(model: nn.Module, channels_per_group: int = 16) -> nn.Module:
+    """Every BatchNorm -> GroupNorm(C // 16, C), as NoMaD does to its EfficientNets.
+
+    timm's BatchNormAct2d carries its activation (and drop); the GroupNormAct that replaces it
+    keeps both, so the SiLU after each norm survives the swap.
+    """
+    from timm.layers import BatchNormAct2d, GroupNormAct
+
+    for name, module in list(model.named_modules()):
+        if not isinstance(module, (BatchNormAct2d, nn.BatchNorm2d)):
+            continue
+        c = module.num_features
+        new: nn.Module = nn.GroupNorm(max(1, c // channels_per_group), c)
+        if isinstance(module, BatchNormAct2d):
+            new = GroupNormAct(c, num_groups=max(1, c // channels_per_group), apply_act=False)
+            new.act, new.drop = module.act, module.drop
+        parent = model.get_submodule(name.rpartition(".")[0]) if "." in name else model
+        setattr(parent, name.rpartition(".")[2], new)
+    return model
+
+
+def mlp(sizes: Sequence[int], final_relu: bool) -> nn.Sequential:
+    """Linear layers with ReLU between them (and after the last when ``final_relu``)."""
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if final_relu or i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class ScaledActionsNet(NavigationNet):
+    """A baseline that works in its own normalised action units.
+
+    ``action_scale`` is data units per normalised unit (visualnav-transformer divides by
+    ``metric_waypoint_spacing x waypoint_spacing``; CityWalker by the mean step length). The lead
+    sets it from the dataset before training; it is saved with the weights.
+    """
+
+    def __init__(self, horizon: int, native_horizon: int, policy: str):
+        super().__init__()
+        if not 1 <= horizon <= native_horizon:
+            raise UserError(f"{policy}: horizon must be in 1..len_traj_pred ({native_horizon}), got {horizon}")
+        self.horizon = int(horizon)
+        self.policy = policy
+        self.register_buffer("action_scale", torch.tensor(1.0))
+
+    def to_units(self, normalised: Tensor) -> Tensor:
+        return normalised * self.action_scale
+
+    def from_units(self, actions: Tensor) -> Tensor:
+        return actions / self.action_scale
+
+    def require(self, obs: Observation, field: str) -> Tensor:
+        value = getattr(obs, field)
+        if value is None:
+            raise ValueError(f"{self.policy} needs obs.{field}")
+        return value
+
+    def future_labels(self, batch: dict, steps: int) -> Tensor:
+        """(B, steps, 2) future positions t+1.. in normalised units."""
+        actions = batch["future_actions"]
+        if actions.shape[1] < steps:
+            raise ValueError(f"{self.policy} predicts {steps} waypoints; batch future_actions has {actions.shape[1]}")
+        return self.from_units(actions[:, :steps].float())
+
+
+def goal_action_mask(goal_offset: Tensor, low: int, high: int) -> Tensor:
+    """visualnav-transformer's action mask: the goal is neither too close nor too far (low < d < high)."""
+    d = goal_offset.float()
+    return ((d > low) & (d < high)).float()
+
+
+def masked_mean(per_elem: Tensor, mask: Tensor) -> Tensor:
+    """Mean over non-batch dims, then the masked batch mean as visualnav-transformer reduces it
+    (``mean(l * m) / (mean(m) + 1e-2)``, so an all-masked batch gives 0, not NaN)."""
+    while per_elem.dim() > 1:
+        per_elem = per_elem.mean(dim=-1)
+    return (per_elem * mask).mean() / (mask.mean() + 1e-2)
+
+
+def waypoint_cosines(pred: Tensor, label: Tensor, mask: Tensor, prefix: str = "") -> dict[str, Tensor]:
+    """The cosine similarities visualnav-transformer logs: per waypoint, and of the whole flattened path."""
+    per = masked_mean(F.cosine_similarity(pred, label, dim=-1), mask)
+    whole = masked_mean(F.cosine_similarity(pred.flatten(1), label.flatten(1), dim=-1), mask)
+    return {f"{prefix}waypts_cos_sim": per.detach(), f"multi_{prefix}waypts_cos_sim": whole.detach()}
+
+
+def deltas(positions: Tensor) -> Tensor:
+    """(B, L, 2) positions from the origin -> (B, L, 2) steps (the first from (0, 0))."""
+    return torch.diff(positions, dim=1, prepend=torch.zeros_like(positions[:, :1]))
+
+
+def path_headings(positions: Tensor, eps: float = 1e-6) -> Tensor:
+    """(B, L, 2) positions -> (B, L, 2) (cos, sin) of the travel direction of each step.
+
+    Stands in for visualnav-transformer's odometry yaw label, which our batches don't carry: the
+    heading of a step with no motion is the previous step's (forward, 0 rad, before the first move).
+    """
+    d = deltas(positions)
+    moving = d.norm(dim=-1) > eps
+    yaw = torch.atan2(d[..., 1], d[..., 0])
+    out = torch.zeros_like(yaw)
+    prev = torch.zeros_like(yaw[:, 0])
+    for k in range(yaw.shape[1]):
+        prev = torch.where(moving[:, k], yaw[:, k], prev)
+        out[:, k] = prev
+    return torch.stack([out.cos(), out.sin()], dim=-1)
+
+
+def count_parameters(module: nn.Module) -> dict[str, int]:
+    """{"total": N, "trainable": M}, the shape ``n2n summary`` prints."""
+    total = sum(p.numel() for p in module.parameters())
+    return {"total": total, "trainable": sum(p.numel() for p in module.parameters() if p.requires_grad)}
+
+
+class WeightEMA:
+    """An exponential moving average of a net's weights (diffusers' EMAModel), as NoMaD trains with.
+
+    Call ``step(net)`` after each optimiser step and evaluate or save inside ``with ema.weights(net):``.
+    Warm-up decay ``1 - (1 + step)^-power`` capped at 0.9999 is what NoMaD's diffusers version did
+    with ``EMAModel(model, power=0.75)``.
+    """
+
+    def __init__(self, net: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
+        from diffusers.training_utils import EMAModel
+
+        self.ema = EMAModel(list(net.parameters()), decay=max_decay, use_ema_warmup=True, power=power)
+
+    def step(self, net: nn.Module) -> None:
+        self.ema.step(list(net.parameters()))
+
+    @contextmanager
+    def weights(self, net: nn.Module) -> Iterator[nn.Module]:
+        """The net with the averaged weights inside the block, its own weights again after."""
+        params = list(net.parameters())
+        self.ema.store(params)
+        self.ema.copy_to(params)
+        try:
+            yield net
+        finally:
+            self.ema.restore(params)
+
+    def state_dict(self) -> dict:
+        return self.ema.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.ema.load_state_dict(state)
