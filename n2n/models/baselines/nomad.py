@@ -228,9 +228,9 @@ class NoMaDNet(ScaledActionsNet):
         cond = cond.repeat_interleave(num_samples, dim=0)
         x = torch.randn((b * num_samples, self.len_traj_pred, 2), generator=generator, device=cond.device,
                         dtype=cond.dtype)
-        self.scheduler.set_timesteps(self.diffusion_steps, device=cond.device)
-        for t in self.scheduler.timesteps:
-            eps = self.noise_net(x, t.to(cond.device).reshape(1), cond)
+        self.scheduler.set_timesteps(self.diffusion_steps)
+        for t in self.scheduler.timesteps.tolist():  # python ints index the scheduler's tables on any device
+            eps = self.noise_net(x, torch.full((1,), t, device=cond.device), cond)
             x = self.scheduler.step(eps, t, x, generator=generator).prev_sample
         return x.view(b, num_samples, self.len_traj_pred, 2)
 

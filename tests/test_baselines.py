@@ -1,0 +1,226 @@
+"""The four baselines: shapes, their losses learn, streaming, NoMaD's masking / scheduler / EMA,
+and parameter counts at the published sizes against docs/baselines.md."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from n2n.errors import UserError
+from n2n.models.baselines import NETS, TINY, CityWalkerNet, GNMNet, NoMaDNet
+from n2n.models.baselines.common import count_parameters, group_norm_, path_headings, timm_backbone
+from n2n.models.baselines.nomad import choose_sample, make_scheduler
+from n2n.models.navnet import Observation
+
+B, H, W = 3, 36, 48
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "baselines.md"
+
+
+def tiny(name: str, **overrides) -> torch.nn.Module:
+    return NETS[name](**{**TINY[name], **overrides})
+
+
+def make_batch(seed: int = 0) -> dict:
+    """A dataset batch by hand: 6 past frames, 5 future ones, goal 5..7 steps ahead, 8 future positions."""
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.randint(0, 256, (B, 11, 3, H, W), generator=g, dtype=torch.uint8)
+    steps = torch.rand(B, 8, 2, generator=g) * torch.tensor([1.0, 0.4]) + torch.tensor([0.5, -0.2])
+    future = steps.cumsum(dim=1)
+    past = -torch.arange(5, 0, -1).float()[None, :, None] * torch.tensor([0.8, 0.0])
+    return {"past_frames": frames[:, :6], "future_frames": frames[:, 6:], "goal_image": frames[:, 10],
+            "goal": future[:, 4].clone(), "past_waypoints": past.expand(B, 5, 2).clone(),
+            "goal_offset": torch.tensor([5, 6, 7]), "future_actions": future,
+            "future_waypoints": future[:, :5].clone()}
+
+
+def seeded_loss(net, batch) -> float:
+    torch.manual_seed(123)  # NoMaD's masks, noise and steps, CityWalker's input noise: the same each time
+    with torch.no_grad():
+        return net.training_loss(batch)[0].item()
+
+
+@pytest.mark.parametrize("name", sorted(NETS))
+def test_shapes_and_a_few_steps_lower_the_loss(name):
+    net, batch = tiny(name), make_batch()
+    assert count_parameters(net)["total"] < 5_000_000
+    net.eval()
+    with torch.no_grad():
+        assert net.predict(Observation.from_batch(batch)).shape == (B, 5, 2)
+    net.train()
+    loss, terms = net.training_loss(batch)
+    assert loss.dim() == 0 and torch.isfinite(loss) and terms and all(t.dim() == 0 for t in terms.values())
+    before = seeded_loss(net, batch)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-3)
+    for step in range(8):
+        torch.manual_seed(123)
+        opt.zero_grad()
+        net.training_loss(batch)[0].backward()
+        opt.step()
+    assert seeded_loss(net, batch) < before
+
+
+@pytest.mark.parametrize("name", ["vint", "nomad", "citywalker"])
+def test_streaming_equals_predict(name):
+    net = tiny(name, sample_seed=7) if name == "nomad" else tiny(name)
+    net.eval()
+    obs = Observation.from_batch(make_batch())
+    assert net.streaming
+    with torch.no_grad():
+        frames = obs.frames[:, -(net.context + 1):]
+        feats = net.frame_features(frames)
+        assert feats.shape == (B, net.context + 1, net.feature_dim)
+        torch.testing.assert_close(net.decode(feats, obs), net.predict(obs))
+
+
+def test_gnm_stacks_frames_and_does_not_stream():
+    net = tiny("gnm").eval()
+    assert not net.streaming and net.context == 5
+    with pytest.raises(NotImplementedError):
+        net.frame_features(make_batch()["past_frames"])
+
+
+def test_predictions_scale_with_action_scale():
+    net, obs = tiny("vint").eval(), Observation.from_batch(make_batch())
+    with torch.no_grad():
+        base = net.predict(obs)
+        net.action_scale.fill_(2.5)
+        torch.testing.assert_close(net.predict(obs), 2.5 * base)
+    assert "action_scale" in net.state_dict()
+
+
+def test_nomad_goal_mask_selects_the_exploration_path():
+    net = tiny("nomad").eval()
+    batch = make_batch()
+    other = batch["goal_image"].flip(0)
+    with torch.no_grad():
+        feats = net.frame_features(batch["past_frames"][:, -4:])
+        obs = Observation.from_batch(batch)
+        swapped = Observation.from_batch({**batch, "goal_image": other})
+        masked = torch.ones(B, dtype=torch.bool)
+        torch.testing.assert_close(net.condition(feats, obs, masked), net.condition(feats, swapped, masked))
+        assert not torch.allclose(net.condition(feats, obs, ~masked), net.condition(feats, swapped, ~masked))
+        # through predict: explore everywhere ignores the goal; no goal image at all means exploring
+        net.sample_seed = 3
+        explore = Observation(frames=obs.frames, goal_image=batch["goal_image"], explore=masked)
+        none = Observation(frames=obs.frames)
+        torch.testing.assert_close(net.predict(explore), net.predict(none))
+        assert not torch.allclose(net.predict(obs), net.predict(swapped))
+
+
+def test_nomad_scheduler_round_trips_a_known_noise():
+    sched = make_scheduler(10)
+    sched.set_timesteps(10)
+    x0 = torch.rand(4, 8, 2) * 1.8 - 0.9  # inside [-1, 1]: clip_sample leaves it alone
+    noise = torch.randn(4, 8, 2)
+    for t in sched.timesteps:
+        noisy = sched.add_noise(x0, noise, t.repeat(4))
+        out = sched.step(noise, t, noisy)
+        torch.testing.assert_close(out.pred_original_sample, x0, atol=1e-4, rtol=1e-4)
+
+
+def test_nomad_sampling_is_reproducible_with_a_seed_and_chooses_as_documented():
+    net = tiny("nomad", sample_seed=11).eval()
+    obs = Observation.from_batch(make_batch())
+    with torch.no_grad():
+        torch.testing.assert_close(net.predict(obs), net.predict(obs))
+        g = torch.Generator().manual_seed(5)
+        assert not torch.allclose(net.predict(obs, generator=g), net.predict(obs))
+    samples = torch.tensor([[[[0.0, 0.0]], [[1.0, 0.0]], [[1.1, 0.0]], [[1.2, 0.0]], [[5.0, 0.0]]]])  # (1, 5, 1, 2)
+    torch.testing.assert_close(choose_sample(samples, "first"), samples[:, 0])
+    torch.testing.assert_close(choose_sample(samples, "mean"), torch.tensor([[[1.66, 0.0]]]))
+    torch.testing.assert_close(choose_sample(samples, "medoid"), samples[:, 2])
+
+
+def test_nomad_ema_averages_and_restores():
+    net = tiny("nomad")
+    ema = net.make_ema()
+    name = next(iter(dict(net.named_parameters())))
+    ema.step(net)  # the first update copies (decay 0 in the warm-up)
+    own = net.state_dict()[name].clone()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(1.0)
+    ema.step(net)
+    moved = net.state_dict()[name].clone()
+    with ema.weights(net):
+        # decay at the second update is 1 - 2^-0.75 ~ 0.41: the average lies between old and new
+        torch.testing.assert_close(net.state_dict()[name], own + (1 - 0.4054), atol=1e-3, rtol=0)
+    torch.testing.assert_close(net.state_dict()[name], moved)
+    assert "shadow_params" in ema.state_dict()
+
+
+def test_nomad_group_norm_keeps_the_activation():
+    from timm.layers import BatchNormAct2d, GroupNormAct
+
+    model = group_norm_(timm_backbone("test_efficientnet", 3))
+    assert not any(isinstance(m, (BatchNormAct2d, torch.nn.BatchNorm2d)) for m in model.modules())
+    assert isinstance(model.bn2, GroupNormAct) and isinstance(model.bn2.act, torch.nn.SiLU)
+
+
+def test_path_headings_follow_the_travel_direction():
+    path = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [1.0, 1.0]]])  # forward, stop, then left
+    cos_sin = path_headings(path)
+    torch.testing.assert_close(cos_sin, torch.tensor([[[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]]), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["gnm", "vint", "nomad"])
+def test_gradcam_layer_gives_a_4d_map(name):
+    net = tiny(name, sample_seed=0) if name == "nomad" else tiny(name)
+    net.eval()
+    seen = []
+    handle = net.gradcam_layer().register_forward_hook(lambda m, i, o: seen.append(o.shape))
+    with torch.no_grad():
+        net.predict(Observation.from_batch(make_batch()))
+    handle.remove()
+    assert seen and len(seen[0]) == 4
+
+
+def test_citywalker_has_a_frozen_encoder_and_no_attention_layer():
+    net = tiny("citywalker").train()
+    assert not any(p.requires_grad for p in net.encoder.parameters()) and not net.encoder.training
+    with pytest.raises(NotImplementedError, match="frozen ViT"):
+        net.gradcam_layer()
+    batch = make_batch()
+    with pytest.raises(ValueError, match="future frames"):
+        net.training_loss({**batch, "future_frames": batch["future_frames"][:, :2]})
+
+
+@pytest.mark.parametrize("bad", [
+    lambda: GNMNet(**TINY["gnm"], horizon=6),
+    lambda: GNMNet(**{**TINY["gnm"], "image_size": [36]}),
+    lambda: NoMaDNet(**TINY["nomad"], sample_choice="best"),
+    lambda: NoMaDNet(**TINY["nomad"], len_traj_pred=6),
+    lambda: NoMaDNet(**{**TINY["nomad"], "mha_num_attention_heads": 5}),
+    lambda: CityWalkerNet(**TINY["citywalker"], context_size=0),
+    lambda: GNMNet(backbone="no_such_backbone"),
+])
+def test_bad_model_options_are_user_errors(bad):
+    with pytest.raises(UserError):
+        bad()
+
+
+#: Parameters the published code registers but never uses: efficientnet_pytorch's ImageNet
+#: classifier (Linear 1280 -> 1000) in each EfficientNet, the template layer nn.TransformerEncoder
+#: deep-copies (registered beside its copies), and DINOv2's mask token.
+def unused_published(name: str, net) -> int:
+    if name == "gnm":
+        return 0  # GNM keeps MobileNetV2's features only
+    fc = 1280 * 1000 + 1000
+    template = count_parameters(net.transformer.layers[0])["total"]
+    return template + (net.feature_dim if name == "citywalker" else 2 * fc)
+
+
+#: Millions, counted from the published code (REFERENCE.md; CityWalker: docs/baselines.md).
+PUBLISHED_M = {"gnm": 8.66, "vint": 29.66, "nomad": 19.05, "citywalker": 208.42}
+
+
+@pytest.mark.parametrize("name", sorted(NETS))
+def test_parameter_counts_at_published_defaults_match_the_docs(name):
+    with torch.device("meta"):  # count only: no memory, no init time
+        net = NETS[name]()
+    ours = count_parameters(net)
+    docs = DOCS.read_text()
+    published = ours["total"] + unused_published(name, net)
+    assert round(published / 1e6, 2) == PUBLISHED_M[name]
+    assert f"| {name} | {ours['total']:,} | {ours['trainable']:,} | {published:,} | {PUBLISHED_M[name]:.2f}M |" in docs
