@@ -1,11 +1,7 @@
 # Narrate2Nav at CPU size: the paper's architecture with tiny encoders and small images.
 # Trains on the embedded synthetic dataset in minutes on 2 cores.
+extends: cpu.yaml
 name: quickstart
-data:
-  name: synthetic
-  episodes_per_scenario: 8
-  image_size: [36, 48]        # small frames keep CPU training in minutes
-  context: 5
 model:
   d_model: 64
   vision: {name: tiny_cnn, channels: [16, 32, 32, 64], out_dim: 64, frozen: true}   # frozen random features: cached once
@@ -17,5 +13,3 @@ model:
 teacher: {epochs: 8, batch_size: 64, lr: 1.0e-3}
 pretrain: {epochs: 6, batch_size: 64, lr: 1.0e-3}
 finetune: {epochs: 8, batch_size: 64, lr: 1.0e-3}
-trainer:
-  accelerator: cpu

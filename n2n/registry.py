@@ -36,6 +36,7 @@ BUILTIN_MODULES = (
     "n2n.runner.launchers",
     "n2n.data.narrators",
     "n2n.policies.narrate2nav",
+    "n2n.policies.baselines",
 )
 
 T = TypeVar("T")

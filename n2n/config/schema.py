@@ -36,6 +36,16 @@ class Slot:
 
 
 @dataclass(frozen=True)
+class Signature:
+    """The keyword arguments of a class or function, checked against its signature and type hints
+    (a policy's ``model`` section is its network's constructor); ``injected`` come from the builder."""
+
+    target: Any
+    label: str
+    injected: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class Passthrough:
     """Keyword arguments forwarded to a callable (e.g. Lightning's Trainer), checked by name."""
 
@@ -177,6 +187,8 @@ class Validator:
             return self.slot(spec, value, path)
         if isinstance(spec, Passthrough):
             return self.passthrough(spec, value, path)
+        if isinstance(spec, Signature):
+            return self.call_params(spec.target, spec.label, value if value is not None else {}, path, spec.injected)
         if isinstance(spec, LoggerTable):
             return self.loggers(value, path)
         raise TypeError(f"bad schema at {path}")
@@ -204,25 +216,33 @@ class Validator:
 
     def plugin_params(self, kind: str, name: str, params: dict[str, Any], path: str,
                       injected: tuple[str, ...] = ()) -> dict[str, Any]:
-        signature = registry.signature_params(kind, name)
+        merged = {**registry.defaults(kind, name), **params}
+        return self.call_params(registry.get(kind, name), f"{kind} '{name}'", merged, path, injected)
+
+    def call_params(self, obj: Any, label: str, merged: dict[str, Any], path: str,
+                    injected: tuple[str, ...] = ()) -> dict[str, Any]:
+        """``merged`` checked against ``obj``'s keyword parameters; missing ones get their defaults."""
+        target = obj.__init__ if inspect.isclass(obj) else obj
+        signature = {k: p for k, p in inspect.signature(target).parameters.items()
+                     if k != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
         accepted = [k for k in signature if k not in injected]
-        obj = registry.get(kind, name)
         try:
             hints = typing.get_type_hints(obj.__init__ if inspect.isclass(obj) else obj)
         except Exception:
             hints = {}
-        merged = {**registry.defaults(kind, name), **params}
+        if not isinstance(merged, dict):
+            raise self.fail(path, f"expected a mapping of {label}'s parameters, got {type(merged).__name__}")
         for key in merged:
             if key not in accepted:
                 hint = nearest(key, accepted)
-                raise self.fail(_join(path, key), f"unknown parameter of {kind} '{name}'"
+                raise self.fail(_join(path, key), f"unknown parameter of {label}"
                                 + (f"; did you mean '{_join(path, hint)}'?" if hint else
                                    f"; valid: {', '.join(accepted) or '(none)'}"))
         for key in accepted:
             param = signature[key]
             if key not in merged:
                 if param.default is inspect.Parameter.empty:
-                    raise self.fail(_join(path, key), f"missing required value for {kind} '{name}'")
+                    raise self.fail(_join(path, key), f"missing required value for {label}")
                 merged[key] = _plain(param.default)
             tp = hints.get(key, inspect.Parameter.empty)
             if merged[key] == "???":

@@ -43,7 +43,10 @@ class StageModule(pl.LightningModule):
 
     def configure_optimizers(self):
         params = [p for p in self.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=self.stage_cfg["lr"], weight_decay=self.stage_cfg["weight_decay"])
+        kind = self.stage_cfg.get("optimizer", "adamw")
+        betas = tuple(self.stage_cfg.get("betas") or (0.9, 0.999))
+        opt_class = torch.optim.Adam if kind == "adam" else torch.optim.AdamW
+        opt = opt_class(params, lr=self.stage_cfg["lr"], weight_decay=self.stage_cfg["weight_decay"], betas=betas)
         if self.stage_cfg["scheduler"] == "none":
             return opt
         total = max(1, int(self.trainer.estimated_stepping_batches))
@@ -170,3 +173,63 @@ class StudentFinetuneModule(WaypointModule):
         return self.student(batch)
 
     forward = predict_waypoints
+
+
+class NetModule(StageModule):
+    """One training stage of a whole network with its own loss (``net.training_loss``), as the
+    baselines train; validation also scores goal-directed waypoints (``net.predict``) in data units.
+
+    A network with ``make_ema`` (NoMaD) trains an EMA of its weights; validation runs on the EMA
+    weights and the stage's artifact is the EMA (what the published code evaluates and deploys).
+    """
+
+    def __init__(self, cfg: dict[str, Any], stage: str, net: Any):
+        self.stage = stage
+        super().__init__(cfg)
+        self.net = net
+        self.ema = net.make_ema() if hasattr(net, "make_ema") else None
+
+    def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
+        loss, terms = self.net.training_loss(batch)
+        loss = self.check_finite(loss)
+        bs = len(batch["traj"])
+        self.log("train/loss", loss, batch_size=bs, prog_bar=True, sync_dist=True)
+        for name, value in terms.items():
+            self.log(f"train/{name}", value, batch_size=bs, sync_dist=True)
+        return loss
+
+    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        if self.ema is not None:
+            self.ema.step(self.net)
+
+    def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
+        from n2n.models.navnet import Observation
+
+        bs = len(batch["traj"])
+        with self._averaged():
+            loss, _ = self.net.training_loss(batch)
+            pred = self.net.predict(Observation.from_batch(batch))
+        gt = batch["future_waypoints"][:, : pred.shape[1]]
+        self.log("val/loss", loss, batch_size=bs, sync_dist=True)
+        self.log_errors("val", pred, gt, bs)
+
+    def _averaged(self):
+        import contextlib
+
+        return self.ema.weights(self.net) if self.ema is not None else contextlib.nullcontext()
+
+    def on_train_end(self) -> None:
+        # the artifact is the averaged network, as the published code evaluates it
+        if self.ema is not None:
+            with torch.no_grad():
+                with self.ema.weights(self.net):
+                    averaged = {k: v.clone() for k, v in self.net.state_dict().items()}
+            self.net.load_state_dict(averaged)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        if self.ema is not None:
+            checkpoint["ema"] = self.ema.state_dict()
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        if self.ema is not None and "ema" in checkpoint:
+            self.ema.load_state_dict(checkpoint["ema"])
