@@ -87,7 +87,7 @@ def test_evaluate_writes_metrics_and_round_trips(data_root, tmp_path):
     assert result["all"]["n"] == windows
     assert set(result) >= {"all", "crowd", "frontal_approach", "unlabeled", "_conventions"}
     assert result["crowd"]["n"] == 2 * (16 - 2 * N)
-    assert result["_conventions"]["aoe"] == "radians, mean over waypoints, min_gt_norm=0"
+    assert result["_conventions"]["aoe"].startswith("radians, mean over waypoints, min_gt_norm=1 ")
     assert result["_conventions"]["units"] == "metres"
     for key in ("ade", "fde", "aoe", "collision"):
         assert isinstance(result["all"][key], float) and math.isfinite(result["all"][key])
@@ -111,7 +111,7 @@ def test_other_parameters_give_other_conventions(data_root, tmp_path):
     base = evaluate(build_student(cfg), cfg, dataset_of(cfg), save_predictions=npz)
     strict = metrics_from_predictions(npz, metric_params={"aoe": {"min_gt_norm": 100.0}, "collision": {"radius": 50.0}})
     assert strict["all"]["aoe"] is None and strict["all"]["aoe_n"] == 0  # every sample excluded, no NaN in JSON
-    assert strict["_conventions"]["aoe"].endswith("min_gt_norm=100")
+    assert "min_gt_norm=100 " in strict["_conventions"]["aoe"]
     assert strict["all"]["collision"] >= base["all"]["collision"]
     assert strict["all"]["ade"] == base["all"]["ade"]
 
@@ -156,7 +156,7 @@ def test_eval_command_accepts_run_stage_and_file(data_root, tmp_path, capsys):
     assert main(["eval", str(run), "--data", str(data_root), "--out", str(out), "--min-gt-norm", "step",
                  "--radius", "0.7", "--save-predictions", str(tmp_path / "p.npz")]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["_conventions"]["aoe"] == f"radians, mean over waypoints, min_gt_norm={SPACING:g}"
+    assert metrics["_conventions"]["aoe"].startswith(f"radians, mean over waypoints, min_gt_norm={SPACING:g} ")
     assert metrics_from_predictions(tmp_path / "p.npz") == metrics
 
 

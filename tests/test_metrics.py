@@ -52,7 +52,7 @@ def test_ninety_degree_turn():
 def test_zero_motion_gives_no_nan():
     zero = np.zeros((1, 5, 2))
     for pred, gt, expected in ((zero, zero, 0.0), (STRAIGHT, zero, math.pi / 2), (zero, STRAIGHT, math.pi / 2)):
-        for fn, want in ((ade, None), (fde, None), (aoe, expected)):
+        for fn, want in ((ade, None), (fde, None), (lambda p, g: aoe(p, g, min_gt_norm=0), expected)):
             value = fn(pred, gt)[0]
             assert np.isfinite(value)
             if want is not None:
@@ -65,9 +65,30 @@ def test_min_gt_norm_excludes_short_ground_truth():
     pred = np.concatenate([LEFT, LEFT])
     values = aoe(pred, gt, min_gt_norm=1.0)
     assert values[0] == pytest.approx(math.pi / 2) and np.isnan(values[1])
-    assert not np.isnan(aoe(pred, gt)).any()  # default 0: nothing excluded
+    assert not np.isnan(aoe(pred, gt, min_gt_norm=0)).any()  # 0: nothing excluded
     row = aggregate({"aoe": MetricResult(values, {})}, np.array(["crowd", "crowd"]))
     assert row["all"]["aoe"] == pytest.approx(math.pi / 2) and row["all"]["aoe_n"] == 1 and row["all"]["n"] == 2
+
+
+def test_default_aoe_matches_citywalker_by_hand():
+    """Three samples, final true waypoint at 0.5 m, exactly 1 m, and 2 m: CityWalker keeps only
+    ``> 1`` m, so only the third counts; its angles by hand are 0, 45 and 90 degrees."""
+    short = np.array([[[0.1, 0.0], [0.2, 0.0], [0.5, 0.0]]])
+    edge = np.array([[[0.5, 0.0], [0.8, 0.0], [1.0, 0.0]]])
+    far = np.array([[[1.0, 0.0], [1.5, 0.0], [2.0, 0.0]]])
+    gt = np.concatenate([short, edge, far])
+    pred = np.concatenate([short, edge, np.array([[[1.0, 0.0], [1.0, 1.0], [0.0, 2.0]]])])
+    values = aoe(pred, gt)
+    assert np.isnan(values[0]) and np.isnan(values[1])
+    assert values[2] == pytest.approx((0 + math.pi / 4 + math.pi / 2) / 3)
+    assert aoe(pred, gt, reduce="max")[2] == pytest.approx(math.pi / 2)
+    row = aggregate({"aoe": MetricResult(values, {})}, np.array(["crowd"] * 3))["all"]
+    assert row["aoe"] == pytest.approx(math.pi / 4) and row["aoe_n"] == 1 and row["n"] == 3
+    kept = aoe(pred, gt, min_gt_norm=0)
+    np.testing.assert_allclose(kept, [0.0, 0.0, math.pi / 4], atol=1e-7)
+    # a near-stationary truth with min_gt_norm 0 scores pi/2 (the artefact the default removes)
+    assert aoe(STRAIGHT, 0.001 * STRAIGHT, min_gt_norm=0)[0] == pytest.approx(0.0, abs=1e-6)
+    assert aoe(LEFT, 0.001 * STRAIGHT, min_gt_norm=0)[0] == pytest.approx(math.pi / 2)
 
 
 def test_torch_inputs_give_torch_results():
@@ -77,7 +98,7 @@ def test_torch_inputs_give_torch_results():
         out = fn(pred, gt)
         assert isinstance(out, torch.Tensor)
         np.testing.assert_allclose(out.numpy(), fn(pred.numpy(), gt.numpy()), atol=1e-6)
-    assert not torch.isnan(aoe(pred, gt)).any()
+    assert not torch.isnan(aoe(pred, gt, min_gt_norm=0)).any()
     ped = torch.full((3, 5, 1, 2), float("nan"))
     ped[0, 2, 0] = pred[0, 2]
     np.testing.assert_array_equal(collision(pred, ped).numpy(), [1.0, 0.0, 0.0])
@@ -108,10 +129,12 @@ def test_plugins_and_cards():
     for name in ("ade", "fde", "aoe", "collision"):
         card = registry.entry("metric", name).card
         assert card.description and card.source.endswith(f"{name}.yaml")
-    assert registry.defaults("metric", "aoe") == {"min_gt_norm": 0.0, "reduce": "mean"}
+    assert registry.defaults("metric", "aoe") == {"min_gt_norm": 1.0, "reduce": "mean"}
     assert registry.defaults("metric", "collision") == {"radius": 0.5}
     aoe_m, coll = build_metrics(["aoe", "collision"], {"aoe": {"min_gt_norm": 0.38}, "collision": {"radius": 0.4}})
-    assert aoe_m.convention() == "radians, mean over waypoints, min_gt_norm=0.38"
+    assert aoe_m.convention() == ("radians, mean over waypoints, min_gt_norm=0.38 "
+                                  "(samples with final true waypoint <= 0.38 m excluded (CityWalker))")
+    assert build_metrics(["aoe"], {"aoe": {"min_gt_norm": 0}})[0].convention().endswith("(no exclusion)")
     assert coll.radius == 0.4
     with pytest.raises(UserError, match="min_gt_norm"):
         build_metrics(["aoe"], {"aoe": {"min_gt_norm": -1}})

@@ -314,7 +314,7 @@ def conventions_text(collected: Collected) -> list[str]:
             lines.append(f"WARNING: the runs use different {key.upper()} conventions: {' | '.join(values)}.")
     if not collected.conventions:
         lines.append("AOE convention not recorded (rows from results.csv only); n2n's default is the mean over "
-                     "waypoints with no exclusion (min_gt_norm=0).")
+                     "waypoints, excluding samples whose final true waypoint is <= 1 m (min_gt_norm=1, CityWalker).")
     return lines
 
 

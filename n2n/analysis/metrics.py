@@ -8,8 +8,12 @@ many samples counted.
 AOE follows CityWalker (Liu et al.): per waypoint k the angle ``arccos(cos_sim(pred_k, gt_k))``
 between the predicted and true waypoint vectors, both measured from the current pose. n2n
 reports it in radians and averages it over the n waypoints (the convention of the Narrate2Nav
-table, whose values lie in [0, pi]). CityWalker also drops samples whose final true waypoint is
-shorter than one step; here that is ``min_gt_norm`` (metres, 0 = keep every sample).
+table, whose values lie in [0, pi]). As CityWalker's released test code does (UrbanNav: its
+waypoints are rescaled to metres, then only samples with ``||gt_final|| > 1`` count), a sample
+whose final true waypoint is at most ``min_gt_norm`` metres from the current pose (default
+``AOE_MIN_GT_NORM`` = 1 m) has no reliable heading and is excluded from AOE (NaN);
+``min_gt_norm: 0`` keeps every sample (a near-stationary truth then scores pi/2). CityWalker
+reports degrees and takes the max over waypoints; n2n reports radians and the mean by default.
 """
 from __future__ import annotations
 
@@ -29,6 +33,8 @@ if TYPE_CHECKING:  # torch is optional for the numpy path
 
 # Below this length (metres) a waypoint vector has no direction.
 ZERO_NORM = 1e-6
+# CityWalker's exclusion threshold (metres): samples whose final true waypoint is not farther are dropped
+AOE_MIN_GT_NORM = 1.0
 DEFAULT_METRICS = ("ade", "fde", "aoe", "collision")
 # the paper's column order (Table 1); other labels follow alphabetically, "all" last
 SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
@@ -90,11 +96,11 @@ def waypoint_angles(pred: Any, gt: Any) -> Any:
     return np.where((npn < ZERO_NORM) & (ngn < ZERO_NORM), 0.0, np.arccos(cos))
 
 
-def aoe(pred: Any, gt: Any, min_gt_norm: float = 0.0, reduce: str = "mean") -> Any:
+def aoe(pred: Any, gt: Any, min_gt_norm: float = AOE_MIN_GT_NORM, reduce: str = "mean") -> Any:
     """Average orientation error per sample, radians, ``(N,)``; NaN for excluded samples.
 
-    ``min_gt_norm`` (metres): samples whose final true waypoint is shorter are excluded (CityWalker
-    uses one step); 0 keeps all. ``reduce``: ``mean`` over waypoints (n2n's default) or ``max``
+    ``min_gt_norm`` (metres): samples whose final true waypoint is not longer (``<=``, as
+    CityWalker keeps ``> 1``) are excluded; 0 keeps all. ``reduce``: ``mean`` over waypoints (n2n's default) or ``max``
     (what CityWalker's UrbanNav test code takes).
     """
     if reduce not in ("mean", "max"):
@@ -102,7 +108,7 @@ def aoe(pred: Any, gt: Any, min_gt_norm: float = 0.0, reduce: str = "mean") -> A
     angles = waypoint_angles(pred, gt)
     per = angles.mean(-1) if reduce == "mean" else (angles.amax(-1) if _is_torch(angles) else angles.max(-1))
     if min_gt_norm and min_gt_norm > 0:
-        short = _norm(_as_float(gt)[..., -1, :]) < float(min_gt_norm)
+        short = _norm(_as_float(gt)[..., -1, :]) <= float(min_gt_norm)
         if _is_torch(per):
             import torch
 
@@ -192,7 +198,7 @@ class AOE(Metric):
 
     name, unit = "aoe", "radians"
 
-    def __init__(self, min_gt_norm: float = 0.0, reduce: str = "mean"):
+    def __init__(self, min_gt_norm: float = AOE_MIN_GT_NORM, reduce: str = "mean"):
         if isinstance(min_gt_norm, bool) or not isinstance(min_gt_norm, (int, float)) or min_gt_norm < 0:
             raise UserError(f"metric aoe: min_gt_norm must be a number >= 0 (metres), got {min_gt_norm!r}")
         if reduce not in ("mean", "max"):
@@ -204,7 +210,9 @@ class AOE(Metric):
         return MetricResult(values, {})
 
     def convention(self) -> str:
-        return f"radians, {self.reduce} over waypoints, min_gt_norm={self.min_gt_norm:g}"
+        excl = (f"samples with final true waypoint <= {self.min_gt_norm:g} m excluded (CityWalker)"
+                if self.min_gt_norm > 0 else "no exclusion")
+        return f"radians, {self.reduce} over waypoints, min_gt_norm={self.min_gt_norm:g} ({excl})"
 
     def params(self) -> dict[str, Any]:
         return {"min_gt_norm": self.min_gt_norm, "reduce": self.reduce}
