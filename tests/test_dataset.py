@@ -82,7 +82,7 @@ def small(tmp_path: Path, n_train: int = 3, n_test: int = 2, T: int = 14, **kw) 
 @pytest.mark.parametrize("heading", [0.0, np.pi / 3, -2.5])
 def test_straight_line_along_a_yawed_heading(tmp_path, heading):
     root = make(tmp_path / "ds", {"a": line(13, heading)}, {"train": ["a"]})
-    ds = GNMDataset(root=str(root), context=3).split("train")
+    ds = GNMDataset(root=str(root), context=3, goal="horizon").split("train")
     assert len(ds) == 13 - 2 * 3
     s = ds[2]
     assert s["frame"] == 5 and s["traj"] == "a" and s["index"] == 2
@@ -105,7 +105,7 @@ def test_heading_north_means_forward_is_x(tmp_path):
 def test_a_turn(tmp_path):
     R, w = 4.0, 0.2
     root = make(tmp_path / "ds", {"a": arc(20, R, w)}, {"train": ["a"]})
-    ds = GNMDataset(root=str(root), context=5).split("train")
+    ds = GNMDataset(root=str(root), context=5, goal="horizon").split("train")
     for i in (0, 4, 9):
         s = ds[i]
         k = np.arange(1, 6) * w
@@ -117,7 +117,7 @@ def test_a_turn(tmp_path):
 
 def test_frames_and_frame_ids(tmp_path):
     root = make(tmp_path / "ds", {"a": line(12, 0.0), "b": line(13, 1.0)}, {"train": ["a", "b"]})
-    ds = GNMDataset(root=str(root), context=2).split("train")
+    ds = GNMDataset(root=str(root), context=2, goal="horizon").split("train")
     assert ds.num_frames == 25 and len(ds) == (12 - 4) + (13 - 4)
     s = ds[len(ds) - 1]  # last window of b: t = 10
     assert s["traj"] == "b" and s["frame"] == 10
@@ -140,8 +140,8 @@ def test_stride_turns_4hz_into_2hz(tmp_path):
     gnm.write_trajectory(dst, "a", pos[::2], yaw[::2],
                          [np.full((SIZE, SIZE, 3), code(0, i), np.uint8) for i in range(0, 41, 2)])
     gnm.write_splits(dst, {"train": ["a"]})
-    four = GNMDataset(root=str(src), context=5, stride=2).split("train")
-    two = GNMDataset(root=str(dst), context=5, stride=1).split("train")
+    four = GNMDataset(root=str(src), context=5, stride=2, goal="horizon").split("train")
+    two = GNMDataset(root=str(dst), context=5, stride=1, goal="horizon").split("train")
     assert len(four) == 41 - 2 * 10 and len(two) == 21 - 10
     for j in range(len(two)):
         a, b = four[2 * j], two[j]
@@ -156,9 +156,10 @@ def test_stride_turns_4hz_into_2hz(tmp_path):
 
 def test_normalize_divides_by_spacing_times_stride(tmp_path):
     root = make(tmp_path / "ds", {"a": line(30, 0.4, speed=0.25)}, {"train": ["a"]}, meta={"metric_waypoint_spacing": 0.25})
-    s = GNMDataset(root=str(root), context=2, stride=2, normalize=True).split("train")[0]
+    s = GNMDataset(root=str(root), context=2, stride=2, normalize=True, goal="horizon").split("train")[0]
     np.testing.assert_allclose(s["future_waypoints"], [[1, 0], [2, 0]], atol=1e-5)
     np.testing.assert_allclose(s["goal"], [2, 0], atol=1e-5)
+    np.testing.assert_allclose(s["future_actions"], s["future_waypoints"], atol=1e-6)  # normalised alike
     # an explicit option wins over dataset.yaml
     s = GNMDataset(root=str(root), context=2, normalize=True, metric_waypoint_spacing=0.5).split("train")[0]
     np.testing.assert_allclose(s["future_waypoints"], [[0.5, 0], [1.0, 0]], atol=1e-5)
@@ -189,6 +190,77 @@ def test_random_goal_is_a_future_pose_seeded_per_epoch_and_sample(tmp_path):
     assert not torch.equal(e0, torch.stack([other[(i, 0)]["goal"] for i in range(len(ds))]))
 
 
+def test_default_goal_lies_beyond_the_horizon(tmp_path):
+    """The default goal is never the last ground-truth waypoint: k in n+1..4n steps ahead, clamped
+    to the trajectory, seeded per (seed, epoch, sample); windows without a step past the horizon
+    are dropped."""
+    T, n = 30, 3
+    root = make(tmp_path / "ds", {"a": line(T, 0.3)}, {"train": ["a"]}, meta={"fps": 2})
+    ds = GNMDataset(root=str(root), context=n).split("train")
+    assert ds.goal == "beyond" and len(ds) == T - n - (n + 1)  # t in n .. T-1-(n+1)
+    offsets = set()
+    for i in range(len(ds)):
+        s = ds[(i, 0)]
+        k = int(s["goal_offset"])
+        assert s["goal_offset"].dtype == torch.int64
+        assert n + 1 <= k <= min(4 * n, T - 1 - s["frame"])
+        np.testing.assert_allclose(s["goal"], [0.5 * k, 0.0], atol=1e-5)  # the pose k steps ahead
+        assert not torch.allclose(s["goal"], s["future_waypoints"][-1])
+        assert int(s["goal_frame_id"]) == s["frame"] + k
+        assert frame_code(s["goal_image"]) == code(0, s["frame"] + k) and s["goal_image"].shape == (3, SIZE, SIZE)
+        assert s["goal_image"].dtype == torch.uint8
+        offsets.add(k)
+    assert offsets == set(range(n + 1, 4 * n + 1))  # the whole range is drawn
+    e0 = torch.stack([ds[(i, 0)]["goal"] for i in range(len(ds))])
+    assert torch.equal(e0, torch.stack([ds[i]["goal"] for i in range(len(ds))]))  # evaluation: epoch 0, reproducible
+    assert not torch.equal(e0, torch.stack([ds[(i, 1)]["goal"] for i in range(len(ds))]))  # fresh goals per epoch
+    last = ds[len(ds) - 1]  # one step past the horizon is all that is left
+    assert int(last["goal_offset"]) == n + 1
+    wide = GNMDataset(root=str(root), context=n, goal_max_offset=5).split("train")
+    assert {int(wide[i]["goal_offset"]) for i in range(len(wide))} == {4, 5}
+    horizon = GNMDataset(root=str(root), context=n, goal="horizon").split("train")[0]
+    assert torch.allclose(horizon["goal"], horizon["future_waypoints"][-1]) and int(horizon["goal_offset"]) == n
+    with pytest.raises(UserError, match="goal_max_offset must be > context"):
+        GNMDataset(root=str(root), context=n, goal_max_offset=n)
+    with pytest.raises(UserError, match="goal must be one of beyond, horizon, random"):
+        GNMDataset(root=str(root), goal="final")
+
+
+def test_future_actions_are_edge_padded(tmp_path):
+    T, n = 12, 2
+    root = make(tmp_path / "ds", {"a": line(T, 0.0)}, {"train": ["a"]}, meta={"fps": 2})
+    ds = GNMDataset(root=str(root), context=n, action_horizon=6).split("train")
+    s = ds[len(ds) - 1]  # t = T-1-(n+1) = 8: poses 9, 10, 11 exist, then the last is repeated
+    assert s["frame"] == 8 and s["future_actions"].shape == (6, 2) and s["future_actions"].dtype == torch.float32
+    np.testing.assert_allclose(s["future_actions"][:, 0], 0.5 * np.array([1, 2, 3, 3, 3, 3]), atol=1e-5)
+    np.testing.assert_allclose(s["future_actions"][:n], s["future_waypoints"], atol=1e-6)
+    default = GNMDataset(root=str(root), context=n).split("train")[0]
+    assert default["future_actions"].shape == (n, 2)
+    with pytest.raises(UserError, match="action_horizon"):
+        GNMDataset(root=str(root), action_horizon=0)
+
+
+@pytest.mark.parametrize("fps, stride", [(4, 2), (2, 1), (8.0, 4)])
+def test_stride_follows_the_frame_rate(tmp_path, fps, stride):
+    root = make(tmp_path / "ds", {"a": line(40, 0.0)}, {"train": ["a"]}, meta={"fps": fps})
+    plugin = GNMDataset(root=str(root), context=2, goal="horizon")
+    assert plugin.stride == stride and plugin.info.sample_fps == 2.0
+    s = plugin.split("train")[0]
+    assert (np.diff(s["future_frame_ids"].numpy()) == stride).all()
+    assert GNMDataset(root=str(root), context=2, stride=1).stride == 1  # an explicit stride wins
+
+
+def test_a_rate_that_cannot_give_2hz_is_refused(tmp_path):
+    root = make(tmp_path / "ds", {"a": line(40, 0.0)}, {"train": ["a"]}, meta={"fps": 3})
+    with pytest.raises(UserError, match="fps 3 cannot give the 2 Hz step rate"):
+        GNMDataset(root=str(root), context=2).split("train")
+    assert len(GNMDataset(root=str(root), context=2, stride=1).split("train"))  # explicit: the user's choice
+    (root / "dataset.yaml").unlink()
+    plugin = GNMDataset(root=str(root), context=2)
+    with pytest.warns(DataWarning, match="no fps; assuming 2 Hz"):
+        assert plugin.stride == 1
+
+
 def test_texts_scenarios_and_unlabeled(tmp_path):
     root = make(tmp_path / "ds", {"a": line(8, 0.0), "b": line(8, 0.0)}, {"train": ["a", "b"]},
                 narrations={("a", 3): "a person ahead", ("b", 4): "clear"}, scenarios={"a": "crowd"})
@@ -209,6 +281,10 @@ def test_load_frames_modes(tmp_path):
     assert "past_frames" in keys["past"] and "future_frames" not in keys["past"]
     assert "future_frames" in keys["future"] and "past_frames" not in keys["future"]
     assert not keys["none"] & {"past_frames", "future_frames"} and "future_waypoints" in keys["none"]
+    # the goal image goes with the observation (past frames); every mode has its frame id
+    assert "goal_image" in keys["both"] and "goal_image" in keys["past"]
+    assert not (keys["future"] | keys["none"]) & {"goal_image"}
+    assert all({"goal_frame_id", "goal_offset", "future_actions"} <= k for k in keys.values())
     with pytest.raises(UserError, match="load_frames"):
         plugin.split("train", load_frames="all")
 
@@ -223,6 +299,8 @@ def test_image_size_resizes_on_load(tmp_path):
 def test_too_short_and_empty_splits(tmp_path):
     root = make(tmp_path / "ds", {"a": line(6, 0.0)}, {"train": ["a"], "test": []})
     with pytest.raises(UserError, match="no window of 11 frames"):
+        GNMDataset(root=str(root), context=5, goal="horizon").split("train")
+    with pytest.raises(UserError, match="no window of 12 frames"):  # beyond needs a step past the horizon
         GNMDataset(root=str(root), context=5).split("train")
     with pytest.raises(UserError, match="lists no trajectories"):
         GNMDataset(root=str(root), context=1).split("test")

@@ -1,13 +1,10 @@
-"""Windowed samples over GNM-format trajectories, and the ``gnm`` / ``synthetic`` dataset plugins.
+"""The ``gnm`` and ``synthetic`` dataset plugins: a folder in the GNM layout, scanned per split.
 
-A sample at source frame ``t`` (context ``n``, stride ``s``) holds the frames ``t-n*s .. t`` and
-``t+s .. t+n*s``, the matching waypoints in the robot frame at ``t`` (``R(-yaw_t) (p_k - p_t)``),
-a goal, the narration of ``(traj, t)`` and the global frame ids the caches are indexed by. See
-docs/CONTRACTS.md for the sample dict and docs/data_format.md for the math.
-
+Frame stores live in ``n2n.data.frames``, the windows and the sample dict in ``n2n.data.windows``.
 Plugins read nothing in ``__init__`` (configs are validated before any data is read); a split is
 scanned on first use, and the scan (which trajectories are usable) is cached under
-``cache_dir()/index`` so later runs skip the image check.
+``cache_dir()/index`` so later runs skip the image check. The stride follows dataset.yaml's fps
+(the paper's 2 Hz step) unless given.
 """
 from __future__ import annotations
 
@@ -17,247 +14,35 @@ import os
 import sys
 import warnings
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
 import numpy as np
-import torch
-from torch.utils.data import Dataset
 
 from n2n.config.hashing import canonical_json
 from n2n.data import gnm
+from n2n.data.frames import FRAMES_VERSION, DecodedFrames, MemmapFrames, build_frame_cache, decode_workers
 from n2n.data.gnm import Problem, Trajectory
-from n2n.data.paths import atomic_file, cache_dir, cache_subdir, file_lock, read_json, write_json_atomic
+from n2n.data.paths import cache_dir, cache_subdir, file_lock, read_json, write_json_atomic
+from n2n.data.windows import (GOALS, LOAD_FRAMES, DatasetInfo, Sampling, SplitIndex, WindowDataset, check_goal,
+                              stride_for_fps, window_starts)
 from n2n.errors import UserError
 from n2n.registry import register
 
+__all__ = ["DataWarning", "DatasetInfo", "GNMDataset", "GOALS", "LOAD_FRAMES", "SplitIndex", "SyntheticDataset",
+           "WindowDataset"]
+
 log = logging.getLogger("n2n.data")
 
-LOAD_FRAMES = ("both", "past", "future", "none")
-GOALS = ("horizon", "random")
 INDEX_VERSION = 1
-FRAMES_VERSION = 1  # bump when decoding/resizing changes, so old frame caches are not reused
 
 
 class DataWarning(UserWarning):
-    """Data problems that were worked around (skipped trajectories)."""
+    """Data problems that were worked around (skipped trajectories, an assumed frame rate)."""
 
 
 def _digest(obj: Any, length: int = 16) -> str:
     return hashlib.sha256(canonical_json(obj).encode()).hexdigest()[:length]
-
-
-# ----------------------------------------------------------------------------- shapes
-
-@dataclass(frozen=True)
-class DatasetInfo:
-    fps: float | None                       # source frame rate (dataset.yaml)
-    sample_fps: float | None                # after the stride
-    metric_waypoint_spacing: float | None   # metres per source frame
-    scenarios: tuple[str, ...]
-    splits: tuple[str, ...]
-    context: int
-    stride: int
-    meta: dict = field(default_factory=dict)  # dataset.yaml as read (camera, image_size, ...)
-
-    @property
-    def horizon(self) -> int:
-        return self.context
-
-
-@dataclass
-class SplitIndex:
-    """The usable trajectories of one split and the windows over them."""
-
-    split: str
-    trajectories: list[Trajectory]
-    offsets: np.ndarray        # int64 (K+1,): frame id of each trajectory's frame 0, then the total
-    windows: np.ndarray        # int64 (S, 2): (trajectory index, t)
-    problems: list[Problem]
-    listed: int                # trajectories named in the split file
-    frame_size: tuple[int, int]  # (H, W) as loaded
-    frames_key: str            # identity of the frames table (poses, frames, loaded size)
-    texts_key: str             # frames_key plus the narrations
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.offsets[-1])
-
-
-# ----------------------------------------------------------------------------- frame stores
-
-class DecodedFrames:
-    """Frames decoded from the JPEGs on every access."""
-
-    def __init__(self, paths: list[Path], size: tuple[int, int] | None):
-        self.paths = paths
-        self.size = size
-
-    def get(self, ids: np.ndarray) -> np.ndarray:
-        return np.stack([gnm.decode_image(self.paths[i], self.size) for i in ids])
-
-
-class MemmapFrames:
-    """Frames from the decoded-frame cache: a uint8 (N, 3, H, W) memmap, opened per process."""
-
-    def __init__(self, path: Path, shape: tuple[int, ...]):
-        self.path = Path(path)
-        self.shape = tuple(shape)
-        self._mm: np.memmap | None = None
-
-    def __getstate__(self) -> dict:  # a memmap would pickle as a full copy: reopen in the worker
-        return {**self.__dict__, "_mm": None}
-
-    def get(self, ids: np.ndarray) -> np.ndarray:
-        if self._mm is None:
-            self._mm = np.memmap(self.path, dtype=np.uint8, mode="r", shape=self.shape)
-        return np.asarray(self._mm[ids])
-
-
-def _decode_workers() -> int:
-    return max(1, min(8, os.cpu_count() or 1))
-
-
-def build_frame_cache(paths: list[Path], size: tuple[int, int], key: str) -> MemmapFrames:
-    """The decoded-frame cache of ``paths`` at ``size``: built once (atomically), then reused."""
-    folder = cache_subdir("frames")
-    data, meta = folder / f"{key}.u8", folder / f"{key}.json"
-    shape = (len(paths), 3, int(size[0]), int(size[1]))
-
-    def ready() -> bool:
-        info = read_json(meta)
-        return bool(info) and tuple(info.get("shape", ())) == shape and data.is_file() \
-            and data.stat().st_size == int(np.prod(shape))
-
-    if not ready():
-        with file_lock(folder / f"{key}.lock"):
-            if not ready():  # another process may have built it while we waited
-                log.info("building decoded-frame cache (%d frames at %dx%d) in %s", len(paths), size[0], size[1], data)
-                chunk = 256
-                with atomic_file(data) as tmp, open(tmp, "wb") as fh, \
-                        ThreadPoolExecutor(_decode_workers()) as pool:  # PIL decodes without the GIL
-                    for start in range(0, len(paths), chunk):
-                        for arr in pool.map(lambda p: gnm.decode_image(p, size), paths[start:start + chunk]):
-                            if arr.shape != shape[1:]:
-                                raise UserError(f"frame decoded to {arr.shape}, expected {shape[1:]}")
-                            fh.write(arr.tobytes())
-                write_json_atomic(meta, {"shape": list(shape), "key": key, "version": FRAMES_VERSION,
-                                         "first": str(paths[0]) if paths else None})
-    return MemmapFrames(data, shape)
-
-
-# ----------------------------------------------------------------------------- samples
-
-class WindowDataset(Dataset):
-    """Samples of one split; ``dataset[i]`` or ``dataset[(i, epoch)]`` is the sample dict.
-
-    The epoch only matters for ``goal: random`` (a fresh goal each epoch, the same one for a given
-    (seed, epoch, index)); ``EpochSampler`` in ``n2n.data.datamodule`` passes it.
-    """
-
-    def __init__(self, index: SplitIndex, frames: DecodedFrames | MemmapFrames, *, context: int, stride: int,
-                 scale: float, goal: str, goal_max_offset: int, seed: int, load_frames: str = "both"):
-        if load_frames not in LOAD_FRAMES:
-            raise ValueError(f"load_frames must be one of {LOAD_FRAMES}, got {load_frames!r}")
-        self.index = index
-        self.frame_store = frames
-        self.context, self.stride, self.scale = context, stride, scale
-        self.goal, self.goal_max_offset, self.seed = goal, goal_max_offset, seed
-        self.load_frames = load_frames
-        n, s = context, stride
-        self._past = s * np.arange(-n, 1, dtype=np.int64)
-        self._future = s * np.arange(1, n + 1, dtype=np.int64)
-
-    # --- split-level views, for the caches
-    @property
-    def split(self) -> str:
-        return self.index.split
-
-    @property
-    def num_frames(self) -> int:
-        return self.index.num_frames
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        return self.index.frame_size
-
-    @property
-    def trajectories(self) -> list[Trajectory]:
-        return self.index.trajectories
-
-    def frames(self, ids: Sequence[int] | np.ndarray) -> torch.Tensor:
-        """uint8 (k, 3, H, W) frames by global frame id."""
-        return torch.from_numpy(self.frame_store.get(np.asarray(ids, dtype=np.int64)))
-
-    def frame_texts(self) -> list[str | None]:
-        """The narration of every frame, in frame-id order (None where there is none)."""
-        return [traj.texts.get(f) for traj in self.index.trajectories for f in range(len(traj))]
-
-    def locate(self, frame_id: int) -> tuple[str, int]:
-        """(trajectory name, frame index) of a global frame id."""
-        k = int(np.searchsorted(self.index.offsets, frame_id, side="right") - 1)
-        return self.index.trajectories[k].name, int(frame_id - self.index.offsets[k])
-
-    def with_load_frames(self, load_frames: str) -> "WindowDataset":
-        """The same samples, decoding only the frames ``load_frames`` names."""
-        return WindowDataset(self.index, self.frame_store, context=self.context, stride=self.stride,
-                             scale=self.scale, goal=self.goal, goal_max_offset=self.goal_max_offset,
-                             seed=self.seed, load_frames=load_frames)
-
-    # --- samples
-    def __len__(self) -> int:
-        return len(self.index.windows)
-
-    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
-        if isinstance(key, (tuple, list)):
-            return self.sample(int(key[0]), int(key[1]))
-        return self.sample(int(key))
-
-    def sample(self, i: int, epoch: int = 0) -> dict[str, Any]:
-        if not 0 <= i < len(self):
-            raise IndexError(f"sample {i} out of range for split '{self.split}' ({len(self)} samples)")
-        k, t = (int(v) for v in self.index.windows[i])
-        traj = self.index.trajectories[k]
-        offset = int(self.index.offsets[k])
-        past, future = t + self._past, t + self._future
-        p = traj.positions
-        c, s = np.cos(traj.yaw[t]), np.sin(traj.yaw[t])
-        rot = np.array([[c, s], [-s, c]])  # R(-yaw_t): world -> robot frame at t
-
-        def local(q: np.ndarray) -> np.ndarray:
-            return ((q - p[t]) @ rot.T * self.scale).astype(np.float32)
-
-        fut_wp = local(p[future])
-        if self.goal == "horizon":
-            goal = fut_wp[-1].copy()
-        else:
-            reach = min(self.goal_max_offset, (len(traj) - 1 - t) // self.stride)
-            steps = int(np.random.default_rng((self.seed, epoch, i)).integers(1, reach + 1))
-            goal = local(p[t + steps * self.stride][None])[0]
-        out: dict[str, Any] = {}
-        want_past = self.load_frames in ("both", "past")
-        want_future = self.load_frames in ("both", "future")
-        if want_past or want_future:
-            ids = np.concatenate([past if want_past else past[:0], future if want_future else future[:0]])
-            frames = self.frames(offset + ids)
-            if want_past:
-                out["past_frames"] = frames[:len(past)]
-            if want_future:
-                out["future_frames"] = frames[len(frames) - len(future):]
-        out.update({
-            "past_frame_ids": torch.from_numpy(offset + past),
-            "future_frame_ids": torch.from_numpy(offset + future),
-            "future_waypoints": torch.from_numpy(fut_wp),
-            "past_waypoints": torch.from_numpy(local(p[past[:-1]])),
-            "goal": torch.from_numpy(goal),
-            "text": traj.texts.get(t),
-            "scenario": traj.scenario,
-            "traj": traj.name,
-            "frame": t,
-            "index": i,
-        })
-        return out
 
 
 # ----------------------------------------------------------------------------- plugins
@@ -282,26 +67,27 @@ class GNMDataset:
 
     kind = "gnm"
 
-    def __init__(self, root: str, context: int = 5, stride: int = 1, normalize: bool = False,
-                 goal: Literal["horizon", "random"] = "horizon", goal_max_offset: int | None = None,
+    def __init__(self, root: str, context: int = 5, stride: int | None = None, normalize: bool = False,
+                 goal: Literal["beyond", "horizon", "random"] = "beyond", goal_max_offset: int | None = None,
+                 action_horizon: int | None = None,
                  image_size: Sequence[int] | None = None, strict: bool = False,
                  metric_waypoint_spacing: float | None = None, split_dir: str | None = None,
                  cache_frames: bool = True, seed: int = 0):
         if root in (None, "", "???") and self.kind == "gnm":
             raise UserError("dataset gnm: root is required (the folder holding <traj>/traj_data.pkl and data_splits/)")
-        for name, value in (("context", context), ("stride", stride)):
+        for name, value in (("context", context), ("stride", stride), ("action_horizon", action_horizon)):
+            if name != "context" and value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise UserError(f"dataset {self.kind}: {name} must be an int >= 1, got {value!r}")
-        if goal not in GOALS:
-            raise UserError(f"dataset {self.kind}: goal must be one of {', '.join(GOALS)}, got {goal!r}")
-        if goal_max_offset is not None and (isinstance(goal_max_offset, bool) or not isinstance(goal_max_offset, int)
-                                            or goal_max_offset < 1):
-            raise UserError(f"dataset {self.kind}: goal_max_offset must be an int >= 1 or null, got {goal_max_offset!r}")
+                raise UserError(f"dataset {self.kind}: {name} must be an int >= 1{'' if name == 'context' else ' or null'}, "
+                                f"got {value!r}")
+        check_goal(goal, context, goal_max_offset, self.kind)
         if metric_waypoint_spacing is not None:
             _check_positive("metric_waypoint_spacing", metric_waypoint_spacing, self.kind)
         self._root = Path(os.path.expanduser(str(root))) if root not in (None, "", "???") else None
-        self.context, self.stride, self.normalize = context, stride, bool(normalize)
-        self.goal, self.goal_max_offset = goal, goal_max_offset
+        self.context, self.normalize = context, bool(normalize)
+        self._stride = stride  # None: from dataset.yaml's fps, on first use (reading data waits for it)
+        self.goal, self.goal_max_offset, self.action_horizon = goal, goal_max_offset, action_horizon
         self.image_size = _image_size(image_size, self.kind)
         self.strict, self.cache_frames, self.seed = bool(strict), bool(cache_frames), seed
         self.metric_waypoint_spacing = metric_waypoint_spacing
@@ -311,7 +97,18 @@ class GNMDataset:
         self._fingerprint: str | None = None
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(root={str(self._root)!r}, context={self.context}, stride={self.stride})"
+        return f"{type(self).__name__}(root={str(self._root)!r}, context={self.context}, stride={self._stride})"
+
+    @property
+    def stride(self) -> int:
+        """Source frames per sample step: as given, or what turns dataset.yaml's fps into 2 Hz."""
+        if self._stride is None:
+            fps = gnm.read_meta(self.root).get("fps")
+            stride, note = stride_for_fps(float(fps) if fps else None, f"dataset {self.kind} {self.root}")
+            if note:
+                warnings.warn(note, DataWarning, stacklevel=2)
+            self._stride = stride
+        return self._stride
 
     # --- identity
     @property
@@ -322,7 +119,7 @@ class GNMDataset:
     def load_params(self) -> dict[str, Any]:
         """The parameters that shape samples (part of the fingerprint)."""
         return {"context": self.context, "stride": self.stride, "normalize": self.normalize, "goal": self.goal,
-                "goal_max_offset": self.goal_max_offset,
+                "goal_max_offset": self.goal_max_offset, "action_horizon": self.action_horizon,
                 "image_size": list(self.image_size) if self.image_size else None,
                 "metric_waypoint_spacing": self.metric_waypoint_spacing, "seed": self.seed,
                 "split_dir": str(self.split_dir) if self.split_dir is not None else None}
@@ -398,8 +195,11 @@ class GNMDataset:
             store: DecodedFrames | MemmapFrames = build_frame_cache(paths, size, index.frames_key)
         else:
             store = DecodedFrames(paths, self.image_size)
-        return WindowDataset(index, store, context=self.context, stride=self.stride, scale=scale, goal=self.goal,
-                             goal_max_offset=self.goal_max_offset or self.context, seed=self.seed)
+        return WindowDataset(index, store, self.sampling(scale))
+
+    def sampling(self, scale: float = 1.0) -> Sampling:
+        return Sampling(context=self.context, stride=self.stride, scale=scale, goal=self.goal,
+                        goal_max_offset=self.goal_max_offset, action_horizon=self.action_horizon, seed=self.seed)
 
     def index(self, split: str) -> SplitIndex:
         """Scan ``split`` (cached on disk by content), skipping or refusing trajectories with problems."""
@@ -437,14 +237,14 @@ class GNMDataset:
             frame_size = (int(distinct[0][0]), int(distinct[0][1]))
         lengths = np.array([len(t) for t in usable], dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-        reach = self.context * self.stride
-        windows = [(k, t) for k, T in enumerate(lengths) for t in range(reach, int(T) - reach)]
-        if not windows:
-            raise UserError(f"{root}: split '{split}' has no window of {2 * reach + 1} frames "
-                            f"(context {self.context}, stride {self.stride}); longest trajectory has {lengths.max()}")
+        windows = window_starts(lengths, self.context, self.stride, self.goal)
+        if not len(windows):
+            need = (2 * self.context + (self.goal == "beyond")) * self.stride + 1
+            raise UserError(f"{root}: split '{split}' has no window of {need} frames (context {self.context}, "
+                            f"stride {self.stride}, goal {self.goal}); longest trajectory has {lengths.max()}")
         frames_key = _digest({"frames": digest, "size": list(frame_size), "version": FRAMES_VERSION}, 20)
         texts_key = _digest({"frames": frames_key, "narrations": gnm.extras_digest(root, (gnm.NARRATIONS,))}, 20)
-        return SplitIndex(split, usable, offsets, np.array(windows, dtype=np.int64).reshape(-1, 2), problems,
+        return SplitIndex(split, usable, offsets, windows, problems,
                           len(names), frame_size, frames_key, texts_key)
 
     def _refuse_leaks(self, split: str, names: list[str]) -> None:
@@ -481,7 +281,7 @@ class GNMDataset:
 
     def _full_scan(self, split: str, names: list[str]) -> dict[str, Any]:
         log.info("checking %d trajectories of split '%s' in %s", len(names), split, self.root)
-        with ThreadPoolExecutor(_decode_workers()) as pool:
+        with ThreadPoolExecutor(decode_workers()) as pool:
             results = list(pool.map(lambda n: gnm.scan_trajectory(self.root, n, decode=True), names))
         usable = [t.name for t, _ in results if t is not None]
         sizes = {t.name: list(t.frame_size or ()) for t, _ in results if t is not None}
@@ -497,9 +297,9 @@ class SyntheticDataset(GNMDataset):
     kind = "synthetic"
 
     def __init__(self, episodes_per_scenario: int = 8, seed: int = 0, image_size: Sequence[int] = (72, 96),
-                 noise: float = 0.0, root: str | None = None, context: int = 5, stride: int = 1,
-                 normalize: bool = False, goal: Literal["horizon", "random"] = "horizon",
-                 goal_max_offset: int | None = None, strict: bool = False,
+                 noise: float = 0.0, root: str | None = None, context: int = 5, stride: int | None = None,
+                 normalize: bool = False, goal: Literal["beyond", "horizon", "random"] = "beyond",
+                 goal_max_offset: int | None = None, action_horizon: int | None = None, strict: bool = False,
                  metric_waypoint_spacing: float | None = None, split_dir: str | None = None,
                  cache_frames: bool = True, workers: int = 0):
         size = _image_size(image_size, "synthetic")
@@ -512,7 +312,7 @@ class SyntheticDataset(GNMDataset):
             raise UserError(f"dataset synthetic: noise must be a number >= 0, got {noise!r}")
         # frames are rendered at image_size, so loading needs no resize
         super().__init__(root=root, context=context, stride=stride, normalize=normalize, goal=goal,
-                         goal_max_offset=goal_max_offset, image_size=None, strict=strict,
+                         goal_max_offset=goal_max_offset, action_horizon=action_horizon, image_size=None, strict=strict,
                          metric_waypoint_spacing=metric_waypoint_spacing, split_dir=split_dir,
                          cache_frames=cache_frames, seed=seed)
         self.generator = {"episodes_per_scenario": episodes_per_scenario, "seed": seed,
@@ -569,4 +369,4 @@ class SyntheticDataset(GNMDataset):
         return {**super().load_params(), "generator": self.generator}
 
     def __repr__(self) -> str:
-        return f"SyntheticDataset({self.generator}, context={self.context}, stride={self.stride})"
+        return f"SyntheticDataset({self.generator}, context={self.context}, stride={self._stride})"

@@ -2,13 +2,14 @@ description: A dataset folder in the GNM/ViNT/NoMaD layout (<traj>/N.jpg + traj_
 params:
   root: ???                     # required: the dataset folder
   context: 5                    # n: past frames I_{t-n}..I_t, future frames and waypoints I_{t+1}..I_{t+n}
-  stride: 1                     # source frames between consecutive samples (2 turns 4 Hz data into 2 Hz)
+  stride: null                  # source frames per 0.5 s step; null: from dataset.yaml's fps (4 Hz -> 2, 2 Hz -> 1; no fps: 1, with a warning)
   normalize: false              # divide waypoints by metric_waypoint_spacing * stride, as GNM does
-  goal: horizon                 # horizon: the last future waypoint; random: a future pose within goal_max_offset steps
-  goal_max_offset: null         # null: context
+  goal: beyond                  # beyond: the pose k steps ahead, k uniform in n+1..goal_max_offset; horizon: the last future waypoint; random: k in 1..goal_max_offset
+  goal_max_offset: null         # steps from t; null: 4*context for beyond (20 at n=5, as GNM), context for random
+  action_horizon: null          # A: future_actions holds t+1..t+A (edge-padded); null: context
   image_size: null              # [H, W] to resize frames on load; null keeps them as stored
   strict: false                 # true: trajectories with problems are an error instead of skipped
   metric_waypoint_spacing: null # metres per source frame; overrides dataset.yaml's
   split_dir: null               # folder holding <split>/traj_names.txt; null: DIR/data_splits[/<name>]
   cache_frames: true            # decode every frame once into a uint8 memmap under $N2N_CACHE/frames
-  seed: 0                       # seed of random goals
+  seed: 0                       # seed of drawn goals (beyond, random)

@@ -6,10 +6,11 @@ params:
   noise: 0.0                    # pose noise of the generator
   root: null                    # null: $N2N_CACHE/datasets/synthetic-<hash of the generator params>
   context: 5
-  stride: 1
+  stride: null                  # null: from the generated fps (2 Hz -> 1)
   normalize: false
-  goal: horizon
+  goal: beyond
   goal_max_offset: null
+  action_horizon: null
   strict: false
   metric_waypoint_spacing: null
   split_dir: null
