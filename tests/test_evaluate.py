@@ -83,17 +83,17 @@ def test_evaluate_writes_metrics_and_round_trips(data_root, tmp_path):
     npz = tmp_path / "pred.npz"
     result = evaluate(student, cfg, dataset_of(cfg), "test", batch_size=4, save_predictions=npz,
                       metrics_path=tmp_path / "metrics.json")
-    windows = 5 * (16 - 2 * N)
+    windows = 5 * (16 - 2 * N - 1)
     assert result["all"]["n"] == windows
     assert set(result) >= {"all", "crowd", "frontal_approach", "unlabeled", "_conventions"}
-    assert result["crowd"]["n"] == 2 * (16 - 2 * N)
+    assert result["crowd"]["n"] == 2 * (16 - 2 * N - 1)
     assert result["_conventions"]["aoe"].startswith("radians, mean over waypoints, min_gt_norm=1 ")
     assert result["_conventions"]["units"] == "metres"
     for key in ("ade", "fde", "aoe", "collision"):
         assert isinstance(result["all"][key], float) and math.isfinite(result["all"][key])
     assert 0 <= result["all"]["aoe"] <= math.pi
     # the trajectory without pedestrians.npz counts as no collision, and is counted
-    assert result["all"]["collision_no_ped_data"] == 16 - 2 * N
+    assert result["all"]["collision_no_ped_data"] == 16 - 2 * N - 1
     assert result["unlabeled"]["collision"] == 0.0
     # the file alone reproduces every figure, and so does metrics.json
     assert metrics_from_predictions(npz) == result
@@ -149,7 +149,7 @@ def test_eval_command_accepts_run_stage_and_file(data_root, tmp_path, capsys):
         out = tmp_path / f"out_{target.name}"
         assert main(["eval", str(target), "--out", str(out), "--device", "cpu"]) == 0
         metrics = json.loads((out / "metrics.json").read_text())
-        assert metrics["all"]["n"] == 5 * (16 - 2 * N)
+        assert metrics["all"]["n"] == 5 * (16 - 2 * N - 1)
     assert "ade" in capsys.readouterr().out
     # --data: the gnm plugin on another folder (here the same data), with CityWalker's exclusion
     out = tmp_path / "out_data"
