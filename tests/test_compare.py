@@ -53,10 +53,61 @@ def test_mean_std_and_best(tmp_path):
     assert md[0].startswith("| Method | Navigation in Crowds ↓AOE | Navigation in Crowds ↓ADE")
     n2n_row = next(line for line in md if line.startswith("| n2n "))
     cells = [c.strip() for c in n2n_row.strip("|").split("|")]
-    assert cells[1] == "**0.200 ± 0.100**" and cells[2] == "0.200 ± 0.000" and cells[4] == "0.200 ± 0.000"
-    assert cells[5] == "**0.400 ± 0.100**"
+    # 95% t-interval with 3 seeds: 0.2 +- t(0.975, 2) * 0.1 / sqrt(3) = 0.2 +- 4.3027 * 0.05774
+    assert cell.ci_low == pytest.approx(0.2 - 0.248414, abs=1e-5) and cell.ci_high == pytest.approx(0.448414, abs=1e-5)
+    assert cells[1] == "**0.200 ± 0.100 [-0.048, 0.448]**" and cells[2] == "0.200 ± 0.000 [0.200, 0.200]"
+    assert cells[5] == "**0.400 ± 0.100 [0.152, 0.648]**"
     term = terminal_tables(table, ["aoe"])
-    assert re.search(r"n2n\s+0\.200 ± 0\.100\*", term) and re.search(r"no_text\s+0\.300 ± 0\.000 ", term)
+    assert re.search(r"n2n\s+0\.200 ± 0\.100 \[-0\.048, 0\.448\]\*", term)
+    assert re.search(r"no_text\s+0\.300 ± 0\.000 \[0\.300, 0\.300\] ", term)
+
+
+def test_paired_differences_against_a_reference_by_hand(tmp_path):
+    """Hand-made table: per seed, b - a = (0.1, 0.3, 0.2) -> mean 0.2, std 0.1, 95% CI
+    0.2 +- 4.302653 * 0.1 / sqrt(3) = [-0.0484, 0.4484] (includes zero); c - a = (-0.10, -0.12,
+    -0.11) -> mean -0.11, std 0.01, CI [-0.1348, -0.0852] (excludes zero). Seeds are matched by
+    name: c's extra seed 9 has no partner and is left out."""
+    from n2n.analysis.table import ResultRow
+
+    a = {"0": 1.0, "1": 2.0, "2": 3.0}
+    b = {"0": 1.1, "1": 2.3, "2": 3.2}
+    c = {"0": 0.9, "1": 1.88, "2": 2.89, "9": 100.0}
+    rows = [ResultRow(v, seed, "all", {"ade": x}, 10, "") for v, vals in (("b", b), ("a", a), ("c", c))
+            for seed, x in vals.items()]
+    table = build_table(rows, ("ade",), reference="a")
+    half = 4.302653 * 0.1 / np.sqrt(3)
+    pb, pc = table.pair("b", "all", "ade"), table.pair("c", "all", "ade")
+    assert pb.seeds == ["0", "1", "2"] and pc.seeds == ["0", "1", "2"]
+    assert pb.summary.mean == pytest.approx(0.2) and pb.summary.std == pytest.approx(0.1)
+    assert (pb.summary.ci_low, pb.summary.ci_high) == (pytest.approx(0.2 - half, abs=1e-6), pytest.approx(0.2 + half, abs=1e-6))
+    assert pb.excludes_zero is False
+    assert pc.summary.mean == pytest.approx(-0.11) and pc.summary.std == pytest.approx(0.01)
+    assert pc.summary.ci_high == pytest.approx(-0.11 + half / 10, abs=1e-6) and pc.excludes_zero is True
+    assert ("a", "all", "ade") not in table.paired
+    assert pc.text() == "-0.110 [-0.135, -0.085] *" and pb.text() == "+0.200 [-0.048, 0.448]"
+    # the same figures in every report
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    with open(folder / "results.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n"])
+        for r in rows:
+            w.writerow([r.variant, r.seed, r.scenario, 0.1, r.metrics["ade"], 0.2, 0.0, 10])
+    res = compare([folder], tmp_path / "out", reference="a", report=True)
+    md = (tmp_path / "out" / "results.md").read_text()
+    assert "Paired differences against a" in md and "-0.110 [-0.135, -0.085] *" in md
+    paired_rows = list(csv.DictReader(open(tmp_path / "out" / "paired.csv")))
+    row = next(r for r in paired_rows if r["variant"] == "c" and r["metric"] == "ade")
+    assert float(row["diff_mean"]) == pytest.approx(-0.11) and row["excludes_zero"] == "true" and row["seeds"] == "3"
+    assert float(row["ci95_low"]) == pytest.approx(-0.11 - half / 10, abs=1e-6)
+    html = (tmp_path / "out" / "report.html").read_text()
+    assert "-0.110 [-0.135, -0.085] *" in html and "Paired differences against a" in html
+    agg = next(r for r in csv.DictReader(open(tmp_path / "out" / "results.csv"))
+               if r["variant"] == "b" and r["scenario"] == "all")
+    assert float(agg["ade_ci95_low"]) == pytest.approx(res.table.cell("b", "all", "ade").ci_low)
+    with pytest.raises(UserError, match="--reference nope: no such variant"):
+        compare([folder], tmp_path / "out2", reference="nope")
+    assert main(["compare", str(folder), "--out", str(tmp_path / "out3"), "--no-report", "--reference", "zzz"]) == 2
 
 
 def test_single_seed_shows_the_mean_only(tmp_path):
@@ -65,11 +116,13 @@ def test_single_seed_shows_the_mean_only(tmp_path):
     assert table.cell("n2n", "crowd", "aoe").text() == "0.100"
 
 
-def _run_folder(root, name, variant, seed, metrics, logs=True):
+def _run_folder(root, name, variant, seed, metrics, logs=True, random_frozen=None):
     run = root / name
     (run / "eval").mkdir(parents=True)
-    (run / "run.json").write_text(json.dumps({"name": name, "variant": variant, "seed": seed,
-                                              "stages": {"finetune": "finetune", "eval": "eval"}}))
+    rec = {"name": name, "variant": variant, "seed": seed, "stages": {"finetune": "finetune", "eval": "eval"}}
+    if random_frozen is not None:
+        rec["random_frozen"] = random_frozen
+    (run / "run.json").write_text(json.dumps(rec))
     (run / "eval" / "metrics.json").write_text(json.dumps(metrics))
     if logs:
         d = run / "finetune" / "logs" / "version_0"
@@ -97,11 +150,11 @@ def test_run_folders_files_and_report(tmp_path, capsys):
     out = tmp_path / "report"
     assert main(["compare", str(sweep), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "0.400 ± 0.141*" in printed and "min_gt_norm=0" in printed
+    assert "0.400 ± 0.141 [-0.871, 1.671]*" in printed and "min_gt_norm=0" in printed
     for name in ("results.md", "results.csv", "ade_fde.png", "curves.png", "report.html"):
         assert (out / name).is_file(), name
     md = (out / "results.md").read_text()
-    assert "**0.400 ± 0.141**" in md and "radians" in md
+    assert "**0.400 ± 0.141 [-0.871, 1.671]**" in md and "radians" in md and "Student t" in md
     agg = list(csv.DictReader(open(out / "results.csv")))
     row = next(r for r in agg if r["variant"] == "n2n" and r["scenario"] == "all")
     assert float(row["ade_mean"]) == pytest.approx(0.4) and float(row["ade_std"]) == pytest.approx(np.std([0.3, 0.5], ddof=1))
@@ -109,6 +162,21 @@ def test_run_folders_files_and_report(tmp_path, capsys):
     assert html.count("data:image/png;base64,") >= 2
     assert not re.search(r'src="(?!data:)', html)  # self-contained
     assert "skipped" in html  # no checkpoints: no attention grid, and it says so
+
+
+def test_rows_of_runs_with_random_frozen_encoders_are_marked(tmp_path, capsys):
+    sweep = tmp_path / "sweep"
+    _run_folder(sweep, "paper_s0", "paper", 0, _metrics(0.3), logs=False, random_frozen=["teacher.vision", "teacher.text"])
+    _run_folder(sweep, "ok_s0", "ok", 0, _metrics(0.4), logs=False, random_frozen=[])
+    out = tmp_path / "report"
+    assert main(["compare", str(sweep), "--out", str(out), "--no-report"]) == 0
+    printed = capsys.readouterr().out
+    assert "paper †" in printed and "ok †" not in printed
+    assert "† paper: frozen encoder(s) with random weights" in printed and "teacher.vision, teacher.text" in printed
+    md = (out / "results.md").read_text()
+    assert "| paper † |" in md and "| ok |" in md
+    agg = {r["variant"]: r for r in csv.DictReader(open(out / "results.csv"))}
+    assert agg["paper"]["random_frozen"] == "paper_s0: teacher.vision, teacher.text" and agg["ok"]["random_frozen"] == ""
 
 
 def test_results_csv_and_runs_are_not_counted_twice(tmp_path):

@@ -102,13 +102,20 @@ def _attention(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- compare
 
 def _compare(args: argparse.Namespace) -> int:
-    from n2n.analysis.compare import compare, conventions_text, terminal_tables
+    from n2n.analysis.compare import compare, conventions_text, random_frozen_text, terminal_tables
 
     res = compare(args.dirs, args.out, report=not args.no_report, device=args.device,
-                  attention_samples=args.attention_samples, topdown_samples=args.topdown_samples)
+                  attention_samples=args.attention_samples, topdown_samples=args.topdown_samples,
+                  reference=args.reference)
     print(terminal_tables(res.table))
+    if args.reference:
+        from n2n.analysis.compare import paired_markdown
+        from n2n.analysis.table import PAIRED_NOTE
+
+        print(f"\nPaired differences against {args.reference}: {PAIRED_NOTE}")
+        print(paired_markdown(res.table))
     print()
-    for line in conventions_text(res.collected):
+    for line in conventions_text(res.collected) + random_frozen_text(res.table):
         print(line)
     print("* best of its column (lowest mean)")
     print(f"\nwrote {', '.join(str(p) for p in res.files.values())}")
@@ -153,7 +160,7 @@ def add_commands(subparsers: Any) -> None:
     p.set_defaults(func=_attention)
 
     p = subparsers.add_parser("compare", help="Table 1 for any runs or sweeps, with plots and an HTML report",
-                              description="Mean ± std over seeds per variant and scenario from sweep folders "
+                              description="Mean ± std and 95%% CI over seeds per variant and scenario from sweep folders "
                                           "(results.csv) and/or run folders (run.json).")
     p.add_argument("dirs", nargs="+", metavar="DIR", help="sweep folders or run folders")
     p.add_argument("--out", default="compare", metavar="REPORT_DIR", help="output folder (default: ./compare)")
@@ -161,4 +168,6 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--attention-samples", type=int, default=2, help="rows of the report's attention grid")
     p.add_argument("--topdown-samples", type=int, default=3, help="top-down trajectory plots in the report")
     p.add_argument("--device", default="auto", help="device for the report's attention maps")
+    p.add_argument("--reference", metavar="VARIANT", default=None,
+                   help="add each other variant's paired difference against VARIANT (per seed, 95%% CI)")
     p.set_defaults(func=_compare)

@@ -5,9 +5,11 @@ collision, n``; the runner writes it) and/or run folders holding ``run.json`` (`
 "variant", "seed", "stages": {stage: relative folder}}``; the ``eval`` stage folder holds
 ``metrics.json``). A folder holding neither is searched two levels down for run folders.
 
-Cells are mean +- sample std (ddof=1) over seeds; with one seed only the mean is shown. Lower is
-better for every metric; the best mean of each column is marked (bold in markdown, ``*`` in the
-terminal).
+Cells are mean +- sample std (ddof=1) over seeds and the 95% Student-t interval of the mean; with
+one seed only the mean is shown. Lower is better for every metric; the best mean of each column is
+marked (bold in markdown, ``*`` in the terminal). ``reference``: every other variant's paired
+difference against it, per seed (``n2n.analysis.table``). A variant with a run whose run.json lists
+``random_frozen`` encoders is marked with a dagger.
 """
 from __future__ import annotations
 
@@ -19,31 +21,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-import numpy as np
-
-from n2n.analysis.metrics import scenario_order
+from n2n.analysis import report as rep
+from n2n.analysis.stats import CONFIDENCE
+from n2n.analysis.table import (METRICS, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES, TABLE1_METRICS, Cell, ResultRow, Table,
+                                build_table)
 from n2n.errors import UserError
-from n2n.io import read_json_file, atomic_write_text
+from n2n.io import atomic_write_text, read_json_file
+
+__all__ = ["Cell", "METRICS", "ResultRow", "SCENARIO_TITLES", "TABLE1_METRICS", "Table", "build_table", "collect",
+           "compare", "markdown_table", "paired_markdown", "read_results_csv", "results_csv_rows", "table_csv",
+           "terminal_tables"]
 
 RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n")
-METRICS = ("aoe", "ade", "fde", "collision")
-TABLE1_METRICS = ("aoe", "ade", "fde")
-SCENARIO_TITLES = {"crowd": "Navigation in Crowds", "frontal_approach": "Frontal Approach",
-                   "human_following": "Human Following", "narrow_passageway": "Narrow Passageway",
-                   "intersection": "Intersection", "all": "All", "unlabeled": "Unlabeled"}
 
 
 # ----------------------------------------------------------------------------- inputs
-
-@dataclass
-class ResultRow:
-    variant: str
-    seed: str
-    scenario: str
-    metrics: dict[str, float | None]
-    n: int
-    source: str
-
 
 @dataclass
 class RunRecord:
@@ -54,6 +46,7 @@ class RunRecord:
     variant: str
     seed: str
     stages: dict[str, Path]
+    random_frozen: list[str] = field(default_factory=list)  # frozen encoders built with random weights
 
     @property
     def eval_dir(self) -> Path | None:
@@ -78,7 +71,9 @@ def read_run(path: Path) -> RunRecord:
     rec = read_json_file(path / "run.json", dict, "a JSON object with name, variant, seed, stages")
     stages = {str(k): (path / str(v)).resolve() for k, v in (rec.get("stages") or {}).items() if v}
     name = str(rec.get("name") or path.name)
-    return RunRecord(path.resolve(), name, str(rec.get("variant") or name), str(rec.get("seed", "0")), stages)
+    frozen = rec.get("random_frozen") or []
+    return RunRecord(path.resolve(), name, str(rec.get("variant") or name), str(rec.get("seed", "0")), stages,
+                     [str(x) for x in frozen] if isinstance(frozen, list) else [str(frozen)])
 
 
 def _to_float(value: Any, where: str) -> float | None:
@@ -186,71 +181,6 @@ def collect(dirs: Sequence[str | Path]) -> Collected:
 
 # ----------------------------------------------------------------------------- the table
 
-@dataclass
-class Cell:
-    mean: float | None
-    std: float | None       # None with a single seed
-    seeds: int
-    n: int                  # samples, summed over seeds
-
-    def text(self, digits: int = 3) -> str:
-        if self.mean is None:
-            return "-"
-        if self.std is None:
-            return f"{self.mean:.{digits}f}"
-        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
-
-
-@dataclass
-class Table:
-    variants: list[str]
-    scenarios: list[str]
-    metrics: tuple[str, ...]
-    cells: dict[tuple[str, str, str], Cell]
-    best: set[tuple[str, str, str]]
-    seeds: dict[str, list[str]]
-
-    def cell(self, variant: str, scenario: str, metric: str) -> Cell:
-        return self.cells.get((variant, scenario, metric), Cell(None, None, 0, 0))
-
-    def is_best(self, variant: str, scenario: str, metric: str) -> bool:
-        return (variant, scenario, metric) in self.best
-
-
-def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS) -> Table:
-    """Mean and std over seeds per (variant, scenario, metric); the best (lowest) mean per column."""
-    variants: list[str] = []
-    seeds: dict[str, list[str]] = {}
-    groups: dict[tuple[str, str], dict[str, ResultRow]] = {}
-    for r in rows:
-        if r.variant not in variants:
-            variants.append(r.variant)
-        seeds.setdefault(r.variant, [])
-        if r.seed not in seeds[r.variant]:
-            seeds[r.variant].append(r.seed)
-        groups.setdefault((r.variant, r.scenario), {})[r.seed] = r  # a repeated seed: the last row wins
-    scenarios = scenario_order(s for _, s in groups)
-    cells: dict[tuple[str, str, str], Cell] = {}
-    for (variant, scen), by_seed in groups.items():
-        for m in metrics:
-            vals = np.array([r.metrics.get(m) for r in by_seed.values() if r.metrics.get(m) is not None], float)
-            n = sum(r.n for r in by_seed.values())
-            if len(vals) == 0:
-                cells[(variant, scen, m)] = Cell(None, None, 0, n)
-            else:
-                std = float(vals.std(ddof=1)) if len(vals) > 1 else None
-                cells[(variant, scen, m)] = Cell(float(vals.mean()), std, len(vals), n)
-    best: set[tuple[str, str, str]] = set()
-    for scen in scenarios:
-        for m in metrics:
-            means = {v: cells[(v, scen, m)].mean for v in variants
-                     if (v, scen, m) in cells and cells[(v, scen, m)].mean is not None}
-            if means:
-                lo = min(means.values())
-                best |= {(v, scen, m) for v, x in means.items() if x <= lo + 1e-12}
-    return Table(variants, scenarios, tuple(metrics), cells, best, seeds)
-
-
 def _label(metric: str) -> str:
     return {"collision": "Coll."}.get(metric, metric.upper())
 
@@ -265,8 +195,36 @@ def markdown_table(table: Table, metrics: Sequence[str] = TABLE1_METRICS, digits
             for m in metrics:
                 text = table.cell(v, s, m).text(digits)
                 cells.append(f"**{text}**" if table.is_best(v, s, m) else text)
-        lines.append("| " + " | ".join([v, *cells]) + " |")
+        lines.append("| " + " | ".join([table.label(v), *cells]) + " |")
     return "\n".join(lines)
+
+
+def paired_markdown(table: Table, metrics: Sequence[str] = TABLE1_METRICS, digits: int = 3) -> str:
+    """Each variant minus the reference, per seed: mean [95% CI], ``*`` where the CI excludes zero."""
+    head = ["Method"] + [f"{SCENARIO_TITLES.get(s, s)} Δ{_label(m)}" for s in table.scenarios for m in metrics]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for v in table.variants:
+        if v == table.reference:
+            continue
+        cells = [table.pair(v, s, m).text(digits) for s in table.scenarios for m in metrics]
+        lines.append("| " + " | ".join([table.label(v), *cells]) + " |")
+    return "\n".join(lines)
+
+
+def paired_csv(table: Table) -> str:
+    """A row per (variant, scenario, metric): the paired difference against the reference."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["variant", "reference", "scenario", "metric", "seeds", "diff_mean", "diff_std", "ci95_low",
+                "ci95_high", "excludes_zero"])
+    fmt = lambda x: "" if x is None else f"{x:.12g}"
+    for (v, scen, m), pc in table.paired.items():
+        s = pc.summary
+        if s is None:
+            continue
+        w.writerow([v, table.reference, scen, m, s.k, fmt(s.mean), fmt(s.std), fmt(s.ci_low), fmt(s.ci_high),
+                    "" if s.excludes_zero is None else str(s.excludes_zero).lower()])
+    return buf.getvalue()
 
 
 def terminal_tables(table: Table, metrics: Sequence[str] | None = None, digits: int = 3) -> str:
@@ -276,7 +234,7 @@ def terminal_tables(table: Table, metrics: Sequence[str] | None = None, digits: 
         if not any(table.cell(v, s, m).mean is not None for v in table.variants for s in table.scenarios):
             continue
         header = [f"{_label(m)}", *table.scenarios]
-        body = [[v, *(table.cell(v, s, m).text(digits) + ("*" if table.is_best(v, s, m) else " ")
+        body = [[table.label(v), *(table.cell(v, s, m).text(digits) + ("*" if table.is_best(v, s, m) else " ")
                       for s in table.scenarios)] for v in table.variants]
         widths = [max(len(x) for x in col) for col in zip(header, *body)]
         fmt = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
@@ -287,7 +245,8 @@ def terminal_tables(table: Table, metrics: Sequence[str] | None = None, digits: 
 def table_csv(table: Table) -> str:
     """Aggregated results: a row per (variant, scenario), mean and std per metric."""
     buf = io.StringIO()
-    cols = ["variant", "scenario", "seeds", "n"] + [f"{m}_{k}" for m in table.metrics for k in ("mean", "std")]
+    keys = ("mean", "std", "ci95_low", "ci95_high")
+    cols = ["variant", "scenario", "seeds", "n"] + [f"{m}_{k}" for m in table.metrics for k in keys] + ["random_frozen"]
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
     for v in table.variants:
@@ -297,15 +256,17 @@ def table_csv(table: Table) -> str:
                 continue
             row: list[Any] = [v, s, max(c.seeds for c in cells), max(c.n for c in cells)]
             for c in cells:
-                row += ["" if c.mean is None else f"{c.mean:.12g}", "" if c.std is None else f"{c.std:.12g}"]
-            w.writerow(row)
+                row += ["" if x is None else f"{x:.12g}" for x in (c.mean, c.std, c.ci_low, c.ci_high)]
+            w.writerow(row + [";".join(table.random_frozen.get(v, []))])
     return buf.getvalue()
 
 
 def conventions_text(collected: Collected) -> list[str]:
     """What the numbers mean; a warning where runs disagree on a convention."""
     lines = ["ADE and FDE in metres; AOE in radians (CityWalker's arccos of the cosine similarity per "
-             "waypoint vector from the current pose). Mean ± sample std over seeds; lower is better."]
+             "waypoint vector from the current pose). Cells: mean ± sample std over seeds "
+             f"[{CONFIDENCE:.0%} confidence interval of the mean, Student t with seeds-1 degrees of freedom]; "
+             "lower is better."]
     for key in ("aoe", "collision"):
         values = sorted(collected.conventions.get(key, ()))
         if len(values) == 1:
@@ -320,6 +281,7 @@ def conventions_text(collected: Collected) -> list[str]:
 
 # ----------------------------------------------------------------------------- the command
 
+
 @dataclass
 class CompareResult:
     table: Table
@@ -329,30 +291,50 @@ class CompareResult:
     notes: list[str]
 
 
-def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, device: str = "cpu",
-            attention_samples: int = 2, topdown_samples: int = 3) -> CompareResult:
-    """Collect, tabulate and write results.md, results.csv, the plots and report.html into ``out``."""
-    from n2n.analysis import report as rep
+def mark_random_frozen(table: Table, collected: Collected) -> None:
+    """Mark variants whose runs froze randomly initialised encoders (their figures are not the paper's)."""
+    for run in collected.runs:
+        if run.random_frozen:
+            table.random_frozen.setdefault(run.variant, []).append(f"{run.name}: {', '.join(run.random_frozen)}")
 
+
+def random_frozen_text(table: Table) -> list[str]:
+    return [f"{RANDOM_MARK} {v}: frozen encoder(s) with random weights, not published ones ({'; '.join(lines)})"
+            for v, lines in table.random_frozen.items()]
+
+
+def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, device: str = "cpu",
+            attention_samples: int = 2, topdown_samples: int = 3, reference: str | None = None) -> CompareResult:
+    """Collect, tabulate and write results.md, results.csv (and paired.csv with ``reference``), the
+    plots and report.html into ``out``."""
     out = Path(out)
     for d in map(Path, dirs):
         if d.is_dir() and out.resolve() == d.resolve() and (d / "results.csv").is_file():
             raise UserError(f"--out {out} is an input sweep folder: writing results.csv there would replace "
                             f"the sweep's own; choose another folder (e.g. {d / 'report'})")
     collected = collect(dirs)
-    table = build_table(collected.rows)
+    variants = list(dict.fromkeys(r.variant for r in collected.rows))
+    if reference is not None and reference not in variants:
+        raise UserError(f"--reference {reference}: no such variant; the variants are {', '.join(variants)}")
+    table = build_table(collected.rows, reference=reference)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
     notes = list(collected.notes)
-    conv = conventions_text(collected)
+    mark_random_frozen(table, collected)
+    conv = conventions_text(collected) + random_frozen_text(table)
 
     md = ["# Results", "", *conv, "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table)]
     if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
         md += ["", "## Collision rate (fraction of predictions within the radius of a pedestrian)", "",
                markdown_table(table, ("collision",))]
+    if reference is not None:
+        md += ["", f"## Paired differences against {reference} (variant − {reference}, per seed)", "",
+               PAIRED_NOTE, "", paired_markdown(table)]
     md += ["", "Seeds per variant: " + "; ".join(f"{v}: {len(s)}" for v, s in table.seeds.items())]
     files["results.md"] = atomic_write_text(out / "results.md", "\n".join(md) + "\n")
     files["results.csv"] = atomic_write_text(out / "results.csv", table_csv(table))
+    if reference is not None:
+        files["paired.csv"] = atomic_write_text(out / "paired.csv", paired_csv(table))
 
     images = rep.make_plots(table, collected, out, notes)
     files.update(images)

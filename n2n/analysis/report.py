@@ -13,7 +13,7 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-
+from n2n.analysis.table import PAIRED_NOTE, SCENARIO_TITLES, Table
 from n2n.errors import UserError
 from n2n.io import atomic_write_text
 
@@ -238,18 +238,25 @@ def _img(data: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(data).decode()}">'
 
 
-def html_table(table: Any, metrics: Sequence[str]) -> str:
-    from n2n.analysis.compare import SCENARIO_TITLES
-
+def html_table(table: Table, metrics: Sequence[str], paired: bool = False) -> str:
+    """Table 1 cells (mean ± std [95% CI]); ``paired``: each variant minus the reference instead."""
     head1 = "<tr><th rowspan=2>Method</th>" + "".join(
         f"<th colspan={len(metrics)}>{html.escape(SCENARIO_TITLES.get(s, s))}</th>" for s in table.scenarios) + "</tr>"
-    head2 = "<tr>" + "".join(f"<th>↓{html.escape(m.upper())}</th>" for _ in table.scenarios for m in metrics) + "</tr>"
+    sign = "Δ" if paired else "↓"
+    head2 = "<tr>" + "".join(f"<th>{sign}{html.escape(m.upper())}</th>" for _ in table.scenarios for m in metrics) + "</tr>"
     body = []
     for v in table.variants:
-        cells = "".join(
-            f"<td class=\"{'best' if table.is_best(v, s, m) else ''}\">{html.escape(table.cell(v, s, m).text())}</td>"
-            for s in table.scenarios for m in metrics)
-        body.append(f"<tr><td>{html.escape(v)}</td>{cells}</tr>")
+        if paired and v == table.reference:
+            continue
+        if paired:
+            cells = "".join(
+                f"<td class=\"{'best' if table.pair(v, s, m).excludes_zero else ''}\">"
+                f"{html.escape(table.pair(v, s, m).text())}</td>" for s in table.scenarios for m in metrics)
+        else:
+            cells = "".join(
+                f"<td class=\"{'best' if table.is_best(v, s, m) else ''}\">{html.escape(table.cell(v, s, m).text())}</td>"
+                for s in table.scenarios for m in metrics)
+        body.append(f"<tr><td>{html.escape(table.label(v))}</td>{cells}</tr>")
     return f"<table>{head1}{head2}{''.join(body)}</table>"
 
 
@@ -284,6 +291,9 @@ def write_report(table: Any, collected: Any, out: Path, images: Mapping[str, Pat
              "<h2>AOE / ADE / FDE (Table 1 layout)</h2>", html_table(table, ("aoe", "ade", "fde"))]
     if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
         parts += ["<h2>Collision rate</h2>", html_table(table, ("collision",))]
+    if table.reference is not None:
+        parts += [f"<h2>Paired differences against {html.escape(table.reference)}</h2>",
+                  f"<p class=small>{html.escape(PAIRED_NOTE)}</p>", html_table(table, ("aoe", "ade", "fde"), paired=True)]
     parts.append("<p class=small>Seeds: " + html.escape("; ".join(f"{v}: {', '.join(s)}" for v, s in table.seeds.items()))
                  + "</p>")
     for name, title in (("ade_fde.png", "ADE and FDE per scenario"), ("curves.png", "Training curves")):

@@ -1,0 +1,145 @@
+"""The Table 1 data model shared by ``n2n compare`` and its report: rows, cells with their seed
+statistics, and paired differences against a reference variant.
+
+Cells are mean ± sample std (ddof=1) over seeds with a 95% Student-t interval of the mean
+(``n2n.analysis.stats``). Paired differences are per seed (matched by seed name), variant minus
+reference, so a negative difference means the variant is better (lower) than the reference.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+
+from n2n.analysis.metrics import scenario_order
+from n2n.analysis.stats import CONFIDENCE, Summary, paired, summarize
+
+METRICS = ("aoe", "ade", "fde", "collision")
+TABLE1_METRICS = ("aoe", "ade", "fde")
+SCENARIO_TITLES = {"crowd": "Navigation in Crowds", "frontal_approach": "Frontal Approach",
+                   "human_following": "Human Following", "narrow_passageway": "Narrow Passageway",
+                   "intersection": "Intersection", "all": "All", "unlabeled": "Unlabeled"}
+RANDOM_MARK = "†"
+PAIRED_NOTE = (f"Mean of the per-seed differences (seeds matched by name) [{CONFIDENCE:.0%} Student-t interval]; "
+               "negative: lower (better) than the reference; * the interval excludes zero.")
+
+
+@dataclass
+class ResultRow:
+    variant: str
+    seed: str
+    scenario: str
+    metrics: dict[str, float | None]
+    n: int
+    source: str
+
+
+def _ci_text(low: float | None, high: float | None, digits: int) -> str:
+    return "" if low is None or high is None else f" [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+@dataclass
+class Cell:
+    mean: float | None
+    std: float | None       # None with a single seed
+    seeds: int
+    n: int                  # samples, summed over seeds
+    ci_low: float | None = None   # 95% t-interval of the mean; None with a single seed
+    ci_high: float | None = None
+
+    def text(self, digits: int = 3) -> str:
+        if self.mean is None:
+            return "-"
+        if self.std is None:
+            return f"{self.mean:.{digits}f}"
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}{_ci_text(self.ci_low, self.ci_high, digits)}"
+
+
+@dataclass
+class PairedCell:
+    """``variant - reference`` over the seeds both have."""
+
+    summary: Summary | None
+    seeds: list[str]
+
+    @property
+    def excludes_zero(self) -> bool | None:
+        return None if self.summary is None else self.summary.excludes_zero
+
+    def text(self, digits: int = 3) -> str:
+        s = self.summary
+        if s is None:
+            return "-"
+        if s.ci_low is None:
+            return f"{s.mean:+.{digits}f} (1 seed)"
+        return f"{s.mean:+.{digits}f}{_ci_text(s.ci_low, s.ci_high, digits)}{' *' if s.excludes_zero else ''}"
+
+
+@dataclass
+class Table:
+    variants: list[str]
+    scenarios: list[str]
+    metrics: tuple[str, ...]
+    cells: dict[tuple[str, str, str], Cell]
+    best: set[tuple[str, str, str]]
+    seeds: dict[str, list[str]]
+    reference: str | None = None
+    paired: dict[tuple[str, str, str], PairedCell] = field(default_factory=dict)
+    random_frozen: dict[str, list[str]] = field(default_factory=dict)  # variant -> "run: encoder" lines
+
+    def cell(self, variant: str, scenario: str, metric: str) -> Cell:
+        return self.cells.get((variant, scenario, metric), Cell(None, None, 0, 0))
+
+    def is_best(self, variant: str, scenario: str, metric: str) -> bool:
+        return (variant, scenario, metric) in self.best
+
+    def pair(self, variant: str, scenario: str, metric: str) -> PairedCell:
+        return self.paired.get((variant, scenario, metric), PairedCell(None, []))
+
+    def label(self, variant: str) -> str:
+        """The variant's name, marked when one of its runs has a frozen encoder with random weights."""
+        return f"{variant} {RANDOM_MARK}" if self.random_frozen.get(variant) else variant
+
+
+def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS, reference: str | None = None) -> Table:
+    """Mean, std and 95% CI over seeds per (variant, scenario, metric); the best (lowest) mean per
+    column; with ``reference``, every other variant's paired difference against it."""
+    variants: list[str] = []
+    seeds: dict[str, list[str]] = {}
+    groups: dict[tuple[str, str], dict[str, ResultRow]] = {}
+    for r in rows:
+        if r.variant not in variants:
+            variants.append(r.variant)
+        seeds.setdefault(r.variant, [])
+        if r.seed not in seeds[r.variant]:
+            seeds[r.variant].append(r.seed)
+        groups.setdefault((r.variant, r.scenario), {})[r.seed] = r  # a repeated seed: the last row wins
+    scenarios = scenario_order(s for _, s in groups)
+    cells: dict[tuple[str, str, str], Cell] = {}
+    for (variant, scen), by_seed in groups.items():
+        for m in metrics:
+            n = sum(r.n for r in by_seed.values())
+            s = summarize([r.metrics.get(m) for r in by_seed.values()])
+            cells[(variant, scen, m)] = Cell(None, None, 0, n) if s is None else \
+                Cell(s.mean, s.std, s.k, n, s.ci_low, s.ci_high)
+    best: set[tuple[str, str, str]] = set()
+    for scen in scenarios:
+        for m in metrics:
+            means = {v: cells[(v, scen, m)].mean for v in variants
+                     if (v, scen, m) in cells and cells[(v, scen, m)].mean is not None}
+            if means:
+                lo = min(means.values())
+                best |= {(v, scen, m) for v, x in means.items() if x <= lo + 1e-12}
+    pairs: dict[tuple[str, str, str], PairedCell] = {}
+    if reference is not None:
+        for v in variants:
+            if v == reference:
+                continue
+            for scen in scenarios:
+                ref = groups.get((reference, scen), {})
+                mine = groups.get((v, scen), {})
+                for m in metrics:
+                    summary, common = paired({s: r.metrics.get(m) for s, r in mine.items()},
+                                             {s: r.metrics.get(m) for s, r in ref.items()})
+                    pairs[(v, scen, m)] = PairedCell(summary, common)
+    return Table(variants, scenarios, tuple(metrics), cells, best, seeds, reference, pairs)
