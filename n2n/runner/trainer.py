@@ -95,6 +95,10 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
     else:
         callbacks.append(EpochPrinter(f"{stage}-{stage_hash}"))
     trainer_args = dict(cfg["trainer"])
+    # Batch statistics over the global batch under DDP (the projector's BatchNorm beside Barlow
+    # Twins' global cross-correlation). Lightning applies it only with a multi-process strategy,
+    # so a single-process run is unchanged; a config may still turn it off.
+    trainer_args.setdefault("sync_batchnorm", True)
     quiet_lightning()
     if limit is not None:
         trainer_args.update(limit_train_batches=limit, limit_val_batches=limit)
