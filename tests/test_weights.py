@@ -63,3 +63,47 @@ def test_model_builder_prefixes_the_key_path():
     exp = load_experiment("experiments/quickstart.yaml", ["model.student_vision.pretrained=/nope/w.pth"])
     with pytest.raises(UserError, match=r"^model\.student_vision\.pretrained: weights file"):
         build_student(exp.cfg)
+
+
+def test_a_hub_tag_with_a_slash_is_a_hub_tag(monkeypatch):
+    from n2n.models.weights import looks_like_path, resolve_weights
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    with pytest.raises(UserError, match="'timm/vit_large_patch14_dinov2.lvd142m' need the model hub"):
+        resolve_weights("timm/vit_large_patch14_dinov2.lvd142m")
+    assert not looks_like_path("laion/CLIP-ViT-B-32") and not looks_like_path("a1_in1k")
+    for path in ("./w", "/abs/w", "~/w", "dir/w.pt", "a/b/c"):
+        assert looks_like_path(path), path
+
+
+def test_encoders_record_their_weights_and_random_frozen_ones_are_listed(tmp_path):
+    from n2n.models.encoders import random_frozen_encoders
+
+    vision = registry.build("encoder", "tiny_cnn", frozen=True)
+    path = tmp_path / "text.pt"
+    torch.save(registry.build("encoder", "tiny_text").state_dict(), path)
+    text = registry.build("encoder", "tiny_text", pretrained=str(path), frozen=True)
+    trainable = registry.build("encoder", "tiny_cnn", frozen=False)
+    assert vision.weights_source is None and text.weights_source == f"file:{path.resolve()}"
+    teacher = torch.nn.ModuleDict({"vision": vision, "text": text})
+    assert random_frozen_encoders({"teacher": teacher, "student": torch.nn.ModuleDict({"vision": trainable})}) \
+        == ["teacher.vision"]
+    assert random_frozen_encoders({"enc": vision}) == ["enc"]
+
+
+def test_paper_experiments_ask_for_published_weights_and_fail_fast_offline(monkeypatch):
+    from pathlib import Path
+
+    from n2n.config import load_experiment
+    from n2n.models.build import build_teacher
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    root = Path(__file__).resolve().parent.parent
+    for path in sorted((root / "experiments" / "paper").glob("*.yaml")):
+        cfg = load_experiment(str(path)).cfg
+        for slot in ("vision", "text", "student_vision"):
+            assert cfg["model"][slot].get("pretrained") not in (None, False, "", "none", "random"), (path, slot)
+        start = time.time()
+        with pytest.raises(UserError, match=r"^model\.vision\.pretrained: .*need the model hub"):
+            build_teacher(cfg)
+        assert time.time() - start < 10, path

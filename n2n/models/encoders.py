@@ -6,16 +6,21 @@ convolutional / patch layer as ``(B*T, C, h, w)`` for attention maps.
 """
 from __future__ import annotations
 
+import logging
 import os
 import zlib
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from n2n.errors import UserError
+from n2n.models.text import LONG_TEXT, split_sentences, token_count
 from n2n.models.weights import WeightSource, resolve_weights
 from n2n.registry import register
+
+log = logging.getLogger("n2n.models")
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -25,6 +30,22 @@ def freeze_(module: nn.Module) -> None:
     for p in module.parameters():
         p.requires_grad_(False)
     module.eval()
+
+
+def weights_source(weights: WeightSource) -> str | None:
+    """Where an encoder's weights came from: ``file:<path>``, ``hub:<tag>``, or None (random init)."""
+    return None if weights.kind == "random" else f"{weights.kind}:{weights.value}"
+
+
+def random_frozen_encoders(modules: Mapping[str, nn.Module]) -> list[str]:
+    """Dotted names of the frozen encoders inside ``modules`` whose weights are random: features a
+    run presents as "frozen DINOv2" or "frozen CLIP" would be noise."""
+    out = []
+    for prefix, root in modules.items():
+        for name, m in root.named_modules():
+            if isinstance(m, (VisionEncoder, TextEncoder)) and m.frozen and m.weights_source is None:
+                out.append(f"{prefix}.{name}" if name else prefix)
+    return out
 
 
 class VisionEncoder(nn.Module):
@@ -42,6 +63,10 @@ class VisionEncoder(nn.Module):
         self.weights = weights
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def weights_source(self) -> str | None:
+        return weights_source(self.weights)
 
     def cache_identity(self) -> dict:
         """What the features depend on, for the frozen-feature cache key."""
@@ -83,6 +108,10 @@ def _timm_create(arch: str, weights: WeightSource, **kwargs) -> nn.Module:
     timm = _timm()
     if weights.kind == "file":
         return timm.create_model(arch, pretrained=True, pretrained_cfg_overlay=dict(file=weights.value), **kwargs)
+    if weights.kind == "hub" and weights.value not in (None, "default"):
+        # a tag: "timm/<arch>.<tag>", "<arch>.<tag>" or just "<tag>" of this encoder's architecture
+        name = str(weights.value).removeprefix("timm/")
+        return timm.create_model(name if name.split(".")[0] == arch else f"{arch}.{name}", pretrained=True, **kwargs)
     return timm.create_model(arch, pretrained=weights.kind == "hub", **kwargs)
 
 
@@ -180,11 +209,42 @@ class TinyCNN(VisionEncoder):
 
 
 class TextEncoder(nn.Module):
+    """``list[str | None]`` -> ``(B, D)``. ``long_text``: ``sentences`` (default) encodes each
+    sentence and averages their embeddings, so nothing is lost to the context; ``truncate``
+    encodes the whole text (CLIP cuts it at its context, with a warning counting the cut ones)."""
+
     out_dim: int
     modality = "text"
+    long_text = "sentences"
+
+    def _set_long_text(self, long_text: str) -> None:
+        if long_text not in LONG_TEXT:
+            raise UserError(f"encoder {type(self).__name__}: long_text must be one of {', '.join(LONG_TEXT)}, "
+                            f"got {long_text!r}")
+        self.long_text = long_text
+
+    @property
+    def weights_source(self) -> str | None:
+        return weights_source(self.weights)
 
     def cache_identity(self) -> dict:
-        return {"class": type(self).__name__, "config": self.config, "weights": self.weights.digest()}
+        return {"class": type(self).__name__, "config": self.config, "weights": self.weights.digest(),
+                "long_text": self.long_text}
+
+    def encode(self, texts: list[str]) -> Tensor:
+        raise NotImplementedError
+
+    def forward(self, texts: list[str | None]) -> Tensor:
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+            if self.long_text == "truncate":
+                return self.encode([t or "" for t in texts])
+            parts = [split_sentences(t) for t in texts]
+            flat = self.encode([p for ps in parts for p in ps])
+            owner = torch.repeat_interleave(torch.arange(len(parts)), torch.tensor([len(p) for p in parts]))
+            owner = owner.to(flat.device)
+            summed = torch.zeros(len(parts), flat.shape[1], device=flat.device, dtype=flat.dtype)
+            summed.index_add_(0, owner, flat)
+            return summed / torch.bincount(owner, minlength=len(parts)).unsqueeze(1).to(flat.dtype)
 
     def train(self, mode: bool = True):
         super().train(mode and not self.frozen)
@@ -198,15 +258,21 @@ class ClipText(TextEncoder):
     A missing narration (None) is encoded as the empty string.
     """
 
-    def __init__(self, model: str = "ViT-B-32", pretrained: str | None = None, frozen: bool = True):
+    def __init__(self, model: str = "ViT-B-32", pretrained: str | None = None, frozen: bool = True,
+                 long_text: str = "sentences"):
         super().__init__()
+        self._set_long_text(long_text)
+        self._warned = False
         os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
         import open_clip
 
         self.weights = resolve_weights(pretrained)
         self.frozen = bool(frozen)
         self.config = {"model": model}
+        self.context_length = int(getattr(self.tokenizer_for(model), "context_length", 77))
         source = self.weights.value if self.weights.kind != "random" else None
+        if source == "default":  # pretrained: true means OpenAI's CLIP, the paper's text encoder
+            source = "openai"
         clip = open_clip.create_model(model, pretrained=source)
         clip.visual = None  # no text-only factory in open_clip: build, then drop the visual tower
         self.clip = clip
@@ -215,19 +281,34 @@ class ClipText(TextEncoder):
         if self.frozen:
             freeze_(self)
 
-    def forward(self, texts: list[str | None]) -> Tensor:
-        tokens = self.tokenizer([t or "" for t in texts]).to(next(self.parameters()).device)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
-            return self.clip.encode_text(tokens).float()
+    @staticmethod
+    def tokenizer_for(model: str):
+        from n2n.models.text import clip_tokenizer
+
+        return clip_tokenizer(model)
+
+    def encode(self, texts: list[str]) -> Tensor:
+        cut = sum(token_count(self.tokenizer, t) > self.context_length for t in texts)
+        if cut and not self._warned:  # once per encoder: a frozen-feature pass would repeat it per batch
+            self._warned = True
+            log.warning("CLIP text encoder: %d of %d %s exceed the %d-token context and are cut at it "
+                        "(long_text: %s)", cut, len(texts), "sentences" if self.long_text == "sentences" else "texts",
+                        self.context_length, self.long_text)
+        tokens = self.tokenizer(texts).to(next(self.parameters()).device)
+        return self.clip.encode_text(tokens).float()
 
 
 @register("encoder", "tiny_text")
 class HashedBagOfWords(TextEncoder):
-    """Hashed bag of words and bigrams (EmbeddingBag): CPU-sized, no weights, no tokenizer files."""
+    """Hashed bag of words and bigrams (EmbeddingBag): CPU-sized, no weights, no tokenizer files.
+
+    It has no context limit, so ``long_text: truncate`` cuts nothing; ``sentences`` averages
+    per-sentence bags (no bigram across a sentence end)."""
 
     def __init__(self, buckets: int = 4096, out_dim: int = 64, pretrained: str | None = None,
-                 frozen: bool = False):
+                 frozen: bool = False, long_text: str = "sentences"):
         super().__init__()
+        self._set_long_text(long_text)
         self.weights = resolve_weights(pretrained)
         self.frozen = bool(frozen)
         self.config = {"buckets": buckets, "out_dim": out_dim}
@@ -247,10 +328,9 @@ class HashedBagOfWords(TextEncoder):
         # crc32 is stable across processes (str hash is salted), so features are reproducible
         return [zlib.crc32(g.encode()) % self.buckets for g in grams] or [self.buckets]
 
-    def forward(self, texts: list[str | None]) -> Tensor:
+    def encode(self, texts: list[str]) -> Tensor:
         ids = [self.token_ids(t) for t in texts]
         offsets = torch.tensor([0] + [len(i) for i in ids[:-1]]).cumsum(0)
         flat = torch.tensor([j for i in ids for j in i], dtype=torch.long)
         device = self.bag.weight.device
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
-            return self.bag(flat.to(device), offsets.to(device))
+        return self.bag(flat.to(device), offsets.to(device))

@@ -47,6 +47,14 @@ def hub_reachable(timeout: float = 2.0) -> bool:
         return False
 
 
+def looks_like_path(spec: str) -> bool:
+    """A weights spec that names a file. A hub tag may hold one slash (``timm/vit_large_patch14_dinov2.lvd142m``,
+    ``org/model``), so a slash alone does not make a path: an absolute or explicitly relative
+    path, a home path, more than one slash, or a weights-file suffix does."""
+    return (spec.startswith(("/", "./", "../", "~")) or spec.endswith(WEIGHT_SUFFIXES)
+            or spec.count("/") > 1 or (os.sep != "/" and os.sep in spec))
+
+
 def resolve_weights(pretrained: str | bool | None, option: str = "pretrained") -> WeightSource:
     """Decide where weights come from. ``option`` names the key; builders prefix it with the slot path."""
     if pretrained in (None, False, "", "none", "random"):
@@ -57,7 +65,7 @@ def resolve_weights(pretrained: str | bool | None, option: str = "pretrained") -
     path = Path(os.path.expanduser(spec))
     if path.is_file():
         return WeightSource("file", str(path.resolve()))
-    if os.sep in spec or spec.endswith(WEIGHT_SUFFIXES):
+    if looks_like_path(spec):
         raise UserError(f"{option}: weights file '{spec}' does not exist; "
                         f"give an existing local file, or null for random init")
     if not hub_reachable():

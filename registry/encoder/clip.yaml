@@ -3,3 +3,4 @@ params:
   model: ViT-B-32
   pretrained: null      # null = random init; a local state_dict file; or an open_clip tag
   frozen: true
+  long_text: sentences  # sentences: mean of per-sentence embeddings (nothing lost to the 77-token context); truncate: cut at 77 tokens, warning once with the count

@@ -4,3 +4,4 @@ params:
   out_dim: 64
   pretrained: null
   frozen: false
+  long_text: sentences  # sentences: mean of per-sentence bags; truncate: the whole text as one bag (no context limit, nothing is cut)
