@@ -153,3 +153,26 @@ def test_n2n_main_exits_2(tmp_path, capsys):
     captured = capsys.readouterr()
     assert str(root / "crowd_0000" / "0.jpg") in captured.out
     assert captured.err.startswith("n2n: error:") and captured.err.count("\n") == 1
+
+
+def test_narrations_over_clips_context_are_counted_exactly(tmp_path):
+    """CLIP's context is 77 tokens including start and end: 75 one-token words fit, 76 do not."""
+    from n2n.models.text import clip_tokenizer, over_context, split_sentences, token_count
+
+    tok = clip_tokenizer()
+    assert tok.context_length == 77 and token_count(tok, "person") == 3
+    fits, over = " ".join(["person"] * 75), " ".join(["person"] * 76)
+    assert token_count(tok, fits) == 77 and token_count(tok, over) == 78
+    assert over_context([fits, over, None, "a person ahead.", over + " " + over]) == (2, 4, 2 * 76 + 2)
+    assert split_sentences("A person ahead. They walk left!  Keep right") == ["A person ahead.", "They walk left!",
+                                                                              "Keep right"]
+    assert split_sentences(None) == [""]
+    root = build(tmp_path / "ds")
+    with open(root / "narrations.jsonl", "a") as fh:
+        for f, text in ((7, fits), (8, over), (9, over)):
+            fh.write(json.dumps({"traj": "crowd_0000", "frame": f, "text": text}) + "\n")
+    rc, lines, _ = run(root)
+    line = next(x for x in lines if "CLIP's 77-token context" in x)
+    assert "2 of 10 (longest 78 tokens)" in line and "long_text: sentences" in line
+    report = check_dataset(build(tmp_path / "plain", narrate=False))
+    assert report.long_narrations is None

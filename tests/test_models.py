@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from n2n import registry
+from n2n.errors import UserError
 from n2n.models.build import build_projector, build_student, build_teacher
 from n2n.models.tokens import GoalEncoder
 from n2n.training import StudentFinetuneModule, StudentPretrainModule, TeacherModule
@@ -171,3 +172,32 @@ def test_barlow_twins_rejects_bad_shapes():
 def test_mse_loss():
     mse = registry.build("loss", "mse")
     assert mse(torch.zeros(2, 5, 2), torch.ones(2, 5, 2)).item() == pytest.approx(1.0)
+
+
+def test_text_encoders_never_cut_silently(caplog):
+    """sentences: the mean of per-sentence embeddings; truncate: CLIP warns once with the count."""
+    import logging
+
+    text = registry.build("encoder", "tiny_text", long_text="sentences").eval()
+    whole = registry.build("encoder", "tiny_text", long_text="truncate").eval()
+    whole.load_state_dict(text.state_dict())
+    two = "A person ahead. They walk left."
+    with torch.no_grad():
+        got = text([two, None, "One sentence"])
+        parts = whole(["A person ahead.", "They walk left."])
+        torch.testing.assert_close(got[0], parts.mean(0))
+        torch.testing.assert_close(got[2], whole(["One sentence"])[0])  # one sentence: the plain embedding
+    with pytest.raises(UserError, match="long_text must be one of"):
+        registry.build("encoder", "tiny_text", long_text="cut")
+    clip = registry.build("encoder", "clip", long_text="truncate").eval()
+    long = " ".join(["person"] * 80)
+    with caplog.at_level(logging.WARNING, logger="n2n.models"), torch.no_grad():
+        clip([long, "short", long])
+        clip([long])
+    warned = [r.getMessage() for r in caplog.records if "exceed the 77-token context" in r.getMessage()]
+    assert warned == ["CLIP text encoder: 2 of 3 texts exceed the 77-token context and are cut at it "
+                      "(long_text: truncate)"]
+    sentences = registry.build("encoder", "clip").eval()
+    assert sentences.long_text == "sentences"
+    with torch.no_grad():
+        assert sentences([two, None]).shape == (2, sentences.out_dim)

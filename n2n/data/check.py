@@ -37,6 +37,8 @@ class CheckReport:
     fps: float | None = None
     spacing: float | None = None
     unlisted: list[str] = field(default_factory=list)  # trajectory folders in no split
+    # narrations longer than CLIP's context: (over, counted, longest in tokens, context), or a note
+    long_narrations: tuple[int, int, int, int] | str | None = None
 
     @property
     def ok(self) -> bool:
@@ -59,7 +61,30 @@ class CheckReport:
             lines.append(f"  total: {tot[0]} trajectories, {tot[1]} frames, {tot[2]} samples")
         if self.unlisted:
             lines.append(f"  {len(self.unlisted)} trajectory folder(s) in no split, e.g. {self.unlisted[0]}")
+        if isinstance(self.long_narrations, tuple):
+            over, counted, longest, ctx = self.long_narrations
+            hint = ("; the clip encoder encodes them sentence by sentence (long_text: sentences) or cuts them "
+                    "(truncate)") if over else ""
+            lines.append(f"  narrations over CLIP's {ctx}-token context: {over} of {counted} "
+                         f"(longest {longest} tokens){hint}")
+        elif self.long_narrations:
+            lines.append(f"  narration lengths not checked: {self.long_narrations}")
         return lines
+
+
+def narration_lengths(narrations: dict[str, dict[int, str]]) -> tuple[int, int, int, int] | str | None:
+    """How many narrations exceed CLIP's context (open_clip's ViT-B-32 tokenizer, offline)."""
+    texts = [t for frames in narrations.values() for t in frames.values()]
+    if not texts:
+        return None
+    try:
+        from n2n.models.text import clip_tokenizer, over_context
+
+        tokenizer = clip_tokenizer()
+    except Exception as exc:  # noqa: BLE001 - a summary line must not cost the check
+        return f"open_clip's tokenizer is unavailable ({type(exc).__name__}: {exc})"
+    over, counted, longest = over_context(texts, tokenizer)
+    return over, counted, longest, int(tokenizer.context_length)
 
 
 def _looks_like_traj(path: Path) -> bool:
@@ -143,7 +168,8 @@ def check_dataset(root: Path | str, split_dir: str | Path | None = None, context
         splits[s] = summary
     unlisted = sorted(d.name for d in root.iterdir() if d.name not in owner and _looks_like_traj(d))
     fps, spacing = meta.get("fps"), meta.get("metric_waypoint_spacing")
-    return CheckReport(root, problems, splits, context, stride, fps, spacing, unlisted)
+    return CheckReport(root, problems, splits, context, stride, fps, spacing, unlisted,
+                       narration_lengths(narrations) if not problems else None)
 
 
 def _split_message(message: str, root: Path) -> tuple[str, str]:
