@@ -134,8 +134,8 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--out", default=".", metavar="DIR", help="where metrics.json goes (default: .)")
     p.add_argument("--save-predictions", metavar="FILE", help="also write predictions, truth and pedestrians (.npz)")
     p.add_argument("--min-gt-norm", type=_min_gt_norm, default=None, metavar="M",
-                   help="AOE: skip samples whose final true waypoint is shorter than M metres ('step': one "
-                        "step, CityWalker's rule); default 0, no exclusion")
+                   help="AOE: skip samples whose final true waypoint is at most M metres ('step': one "
+                        "step); default 1 (CityWalker's rule); 0: no exclusion")
     p.add_argument("--radius", type=_positive, default=None, metavar="R", help="collision radius in metres (default 0.5)")
     p.add_argument("--metrics", default=None, help="comma-separated metric plugins (default: the run's eval.metrics)")
     p.add_argument("--batch-size", type=int, default=None)

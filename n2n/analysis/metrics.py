@@ -29,7 +29,7 @@ from n2n.registry import register
 if TYPE_CHECKING:  # torch is optional for the numpy path
     import torch
 
-    from n2n.analysis.evaluate import Predictions
+    from n2n.analysis.predictions import Predictions
 
 # Below this length (metres) a waypoint vector has no direction.
 ZERO_NORM = 1e-6
