@@ -1,27 +1,34 @@
 """The plugin registry: one decorator, `names`, and `build` (after timm's register/list/create).
 
-Each plugin has a card in the repo's ``registry/<kind>/<name>.yaml``: a one-line description and
-its default parameters. ``build(kind, name, **params)`` merges the card's defaults with the given
-params. Third-party packages join through the ``n2n.plugins`` entry-point group: each entry point
+A plugin's constructor signature is the one home of its defaults (and its type hints, ``Literal``
+for choices, of what values are valid). Its card, ``registry/<kind>/<name>.yaml`` in the
+repository and the package ``n2n.cards`` once installed, describes it: a one-line description
+and a one-line doc per parameter, never a value. ``build(kind, name, **params)`` calls the
+constructor with the given params. Third-party packages join through the ``n2n.plugins`` entry-point group: each entry point
 names a module that is imported at discovery, and its decorators register its plugins.
 """
 from __future__ import annotations
 
+import copy
 import importlib
+import importlib.resources
 import importlib.util
 import inspect
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
 import yaml
 
 from n2n.errors import UserError, did_you_mean
 
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable
+
 KINDS = ("encoder", "fusion", "positional", "loss", "decoder", "dataset", "metric", "logger", "launcher")
 ENTRY_POINT_GROUP = "n2n.plugins"
-CARDS_DIR = Path(__file__).resolve().parent.parent / "registry"
+CARDS_PACKAGE = "n2n.cards"  # pyproject maps the repository's registry/ folder to this package
 # Built-in modules whose import registers n2n's own plugins.
 BUILTIN_MODULES = (
     "n2n.models.encoders",
@@ -40,10 +47,10 @@ T = TypeVar("T")
 
 @dataclass
 class Card:
-    """A plugin's description and default parameters."""
+    """A plugin's description and a one-line doc per constructor parameter."""
 
     description: str = ""
-    params: dict[str, Any] = field(default_factory=dict)
+    params: dict[str, str] = field(default_factory=dict)
     source: str = "(no card)"
 
 
@@ -67,18 +74,36 @@ def _qualname(obj: Any) -> str:
     return f"{getattr(obj, '__module__', '?')}.{getattr(obj, '__qualname__', repr(obj))}"
 
 
+def cards_dir() -> Traversable:
+    """The folder of built-in cards: the checkout's ``registry/`` when n2n runs from a source
+    tree, else the installed package ``n2n.cards``.
+
+    The checkout comes first so that a developer's edits are what runs even when another
+    checkout of n2n is installed in the same environment.
+    """
+    source_root = importlib.resources.files("n2n").parent
+    if source_root.joinpath("pyproject.toml").is_file() and source_root.joinpath("registry").is_dir():
+        return source_root.joinpath("registry")
+    return importlib.resources.files(CARDS_PACKAGE)
+
+
 def load_card(kind: str, name: str, card: dict | str | Path | None = None) -> Card:
-    """The card for a plugin: given inline (dict or path) or found in ``registry/<kind>/``."""
+    """The card for a plugin: given inline (dict or path) or found in the built-in cards."""
     if isinstance(card, dict):
-        return Card(description=str(card.get("description", "")), params=dict(card.get("params") or {}),
-                    source="(inline)")
-    path = Path(card) if card is not None else CARDS_DIR / kind / f"{name}.yaml"
-    if not path.is_file():
+        return _card(card, "(inline)")
+    resource: Traversable = Path(card) if card is not None else cards_dir().joinpath(kind).joinpath(f"{name}.yaml")
+    if not resource.is_file():
         return Card()
-    with open(path) as fh:
-        data = yaml.safe_load(fh) or {}
-    return Card(description=str(data.get("description", "")), params=dict(data.get("params") or {}),
-                source=str(path))
+    return _card(yaml.safe_load(resource.read_text(encoding="utf-8")) or {}, str(resource))
+
+
+def _card(data: dict, source: str) -> Card:
+    params = data.get("params") or {}
+    if not isinstance(params, dict) or not all(isinstance(v, str) and v.strip() for v in params.values()):
+        # a plugin author's mistake, caught at import: values belong in the signature
+        raise ValueError(f"card {source}: 'params' maps each parameter to a one-line doc string; "
+                         f"defaults live in the constructor's signature")
+    return Card(description=str(data.get("description", "")), params=dict(params), source=source)
 
 
 def register(kind: str, name: str | None = None, *, card: dict | str | Path | None = None
@@ -162,10 +187,9 @@ def get(kind: str, name: str) -> Callable[..., Any]:
 
 
 def defaults(kind: str, name: str) -> dict[str, Any]:
-    """The card's default parameters, a fresh copy."""
-    import copy
-
-    return copy.deepcopy(entry(kind, name).card.params)
+    """The constructor's default parameters (tuples as lists, as YAML writes them), a fresh copy."""
+    return {k: list(p.default) if isinstance(p.default, tuple) else copy.deepcopy(p.default)
+            for k, p in signature_params(kind, name).items() if p.default is not inspect.Parameter.empty}
 
 
 def signature_params(kind: str, name: str) -> dict[str, inspect.Parameter]:
@@ -178,9 +202,8 @@ def signature_params(kind: str, name: str) -> dict[str, inspect.Parameter]:
 
 
 def build(kind: str, name: str, **params: Any) -> Any:
-    """Build a plugin: card defaults, overridden by ``params``."""
-    merged = {**defaults(kind, name), **params}
-    return get(kind, name)(**merged)
+    """Build a plugin: its signature's defaults, overridden by ``params``."""
+    return get(kind, name)(**params)
 
 
 def _check_kind(kind: str) -> None:

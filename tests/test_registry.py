@@ -20,15 +20,41 @@ def test_core_kinds_have_plugins():
 
 
 @pytest.mark.parametrize("kind", registry.KINDS)
-def test_every_plugin_has_a_card_matching_its_signature(kind):
+def test_every_card_documents_exactly_its_signature_and_restates_no_value(kind):
+    import yaml
+
     for name in registry.names(kind):
         card = registry.entry(kind, name).card
         assert card.description, f"{kind}/{name} has no card description"
-        accepted = set(registry.signature_params(kind, name))
-        assert set(card.params) <= accepted, f"{kind}/{name}: card params {set(card.params) - accepted} not accepted"
+        assert card.source.endswith(f"{kind}/{name}.yaml"), f"{kind}/{name}: card not found ({card.source})"
+        signature = registry.signature_params(kind, name)
+        assert list(card.params) == list(signature), f"{kind}/{name}: card params differ from the signature's"
+        with open(card.source) as fh:
+            assert set(yaml.safe_load(fh)) == {"description", "params"}, f"{kind}/{name}: unexpected card keys"
+        for param, doc in card.params.items():
+            default = signature[param].default
+            assert isinstance(doc, str) and len(doc.split()) >= 2, f"{kind}/{name}.{param}: doc is not a sentence"
+            try:
+                as_value = yaml.safe_load(doc)
+            except yaml.YAMLError:  # prose with a colon: not a value
+                continue
+            # prose reads as a string (or, with "x: y", a mapping); a number, list or null is a value
+            assert isinstance(as_value, (str, dict)), f"{kind}/{name}.{param}: the card gives a value ({doc!r})"
+            if default is not inspect.Parameter.empty:
+                assert as_value != default, f"{kind}/{name}.{param}: the card restates the default"
 
 
-def test_build_uses_card_defaults_and_overrides():
+def test_card_with_a_value_is_refused():
+    with pytest.raises(ValueError, match="defaults live in the constructor's signature"):
+        registry.load_card("loss", "x", {"description": "d", "params": {"lambd": 0.1}})
+
+
+def test_defaults_come_from_the_signature():
+    assert registry.defaults("decoder", "mlp") == {"horizon": 5, "hidden": [256, 128], "dropout": 0.0}
+    assert registry.defaults("dataset", "gnm").get("root", "absent") == "absent"  # required: no default
+
+
+def test_build_uses_signature_defaults_and_overrides():
     loss = registry.build("loss", "barlow_twins")
     assert loss.lambd == pytest.approx(0.0051)
     assert registry.build("loss", "barlow_twins", lambd=0.1).lambd == 0.1

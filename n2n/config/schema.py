@@ -226,7 +226,7 @@ class Validator:
             hints = typing.get_type_hints(obj.__init__ if inspect.isclass(obj) else obj)
         except Exception:
             hints = {}
-        merged = {**registry.defaults(kind, name), **params}
+        merged = dict(params)  # the signature's defaults fill the rest below
         for key in merged:
             if key not in accepted:
                 hint = nearest(key, accepted)

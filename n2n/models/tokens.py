@@ -23,9 +23,7 @@ class GoalEncoder(nn.Module):
     """
 
     def __init__(self, d_model: int, mask_prob: float = 0.5):
-        super().__init__()
-        if not 0.0 <= mask_prob <= 1.0:
-            raise ValueError(f"goal mask_prob must lie in [0, 1], got {mask_prob}")
+        super().__init__()  # mask_prob's range is checked by the schema (model.goal_mask_prob)
         self.mask_prob = mask_prob
         self.proj = nn.Linear(2, d_model)
         self.mask_embedding = nn.Parameter(torch.randn(d_model) * 0.02)

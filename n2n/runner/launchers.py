@@ -13,7 +13,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 from n2n.errors import UserError
 from n2n.registry import register
@@ -87,7 +87,7 @@ class SubmititLauncher:
 
     def __init__(self, folder: str = "submitit", partition: str | None = None, timeout_min: int = 240,
                  gpus_per_node: int = 1, tasks_per_node: int = 1, cpus_per_task: int = 8, mem_gb: int | None = None,
-                 array_parallelism: int = 64, cluster: str | None = None, additional: dict | None = None):
+                 array_parallelism: int = 64, cluster: Literal["slurm", "local", "debug"] | None = None, additional: dict | None = None):
         self.folder, self.cluster = folder, cluster
         self.params = {"timeout_min": timeout_min, "gpus_per_node": gpus_per_node, "tasks_per_node": tasks_per_node,
                        "cpus_per_task": cpus_per_task, "slurm_array_parallelism": array_parallelism}

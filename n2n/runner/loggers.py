@@ -10,7 +10,7 @@ import netrc
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 from n2n.errors import UserError
 from n2n.registry import register
@@ -74,12 +74,8 @@ def wandb_key_configured() -> bool:
 class WandbLoggerPlugin:
     """Weights & Biases. ``mode``: auto (online only with an API key), offline, online, disabled."""
 
-    MODES = ("auto", "offline", "online", "disabled")
-
-    def __init__(self, mode: str = "auto", project: str = "n2n", entity: str | None = None,
-                 group: str | None = None, tags: Sequence[str] = ()):
-        if mode not in self.MODES:
-            raise UserError(f"logger.wandb.mode: invalid value '{mode}'; valid: {', '.join(self.MODES)}")
+    def __init__(self, mode: Literal["auto", "offline", "online", "disabled"] = "auto", project: str = "n2n",
+                 entity: str | None = None, group: str | None = None, tags: Sequence[str] = ()):
         self.mode, self.project, self.entity, self.group, self.tags = mode, project, entity, group, list(tags)
 
     def resolved_mode(self) -> str:

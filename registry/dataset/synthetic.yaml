@@ -1,17 +1,17 @@
 description: The procedural social-navigation dataset (5 scenarios), generated on first use into $N2N_CACHE/datasets/synthetic-<hash>.
 params:
-  episodes_per_scenario: 8
-  seed: 0                       # generator seed (and the seed of random goals)
-  image_size: [72, 96]          # [H, W] the frames are rendered at
-  noise: 0.0                    # pose noise of the generator
-  root: null                    # null: $N2N_CACHE/datasets/synthetic-<hash of the generator params>
-  context: 5
-  stride: 1
-  normalize: false
-  goal: horizon
-  goal_max_offset: null
-  strict: false
-  metric_waypoint_spacing: null
-  split_dir: null
-  cache_frames: true
-  workers: 0                    # generator processes; 0: up to 4
+  episodes_per_scenario: episodes the generator records per scenario
+  seed: generator seed (and the seed of random goals)
+  image_size: '[H, W] the frames are rendered at'
+  noise: pose noise of the generator
+  root: 'where the dataset is generated; null: $N2N_CACHE/datasets/synthetic-<hash of the generator params>'
+  context: 'n: past frames I_{t-n}..I_t, future frames and waypoints I_{t+1}..I_{t+n}'
+  stride: source frames between consecutive samples
+  normalize: divide waypoints by metric_waypoint_spacing * stride, as GNM does
+  goal: 'horizon: the last future waypoint; random: a future pose within goal_max_offset steps'
+  goal_max_offset: 'furthest random goal in steps; null: context'
+  strict: 'true: trajectories with problems are an error instead of skipped'
+  metric_waypoint_spacing: metres per source frame; overrides dataset.yaml's
+  split_dir: 'folder holding <split>/traj_names.txt; null: DIR/data_splits'
+  cache_frames: decode every frame once into a uint8 memmap under $N2N_CACHE/frames
+  workers: 'generator processes; 0: up to 4'

@@ -1,6 +1,6 @@
 description: CPU-sized hashed bag of words and bigrams text encoder, no tokenizer files or weights.
 params:
-  buckets: 4096
-  out_dim: 64
-  pretrained: null
-  frozen: false
+  buckets: hash buckets of the bag of words and bigrams
+  out_dim: feature width per narration
+  pretrained: 'null: random init; a local state_dict file'
+  frozen: 'true: the weights are not trained'

@@ -1,3 +1,3 @@
 description: Sequential in this process on CPU, or one run per visible GPU in parallel.
 params:
-  parallel: null      # cap on parallel runs (GPUs); null = one per visible GPU
+  parallel: 'cap on parallel runs (GPUs); null: one per visible GPU'

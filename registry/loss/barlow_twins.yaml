@@ -1,5 +1,5 @@
 description: Barlow Twins redundancy reduction between two batch-standardised embeddings (no parameters).
 params:
-  lambd: 0.0051
-  eps: 1.0e-5
-  scale: 1.0
+  lambd: weight of the off-diagonal (redundancy) terms
+  eps: added to the batch standard deviation before dividing
+  scale: factor on the whole loss

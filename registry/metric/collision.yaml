@@ -1,3 +1,3 @@
 description: Fraction of predictions with a waypoint within radius of a pedestrian's true position at the same step (needs pedestrians.npz).
 params:
-  radius: 0.5        # metres between the predicted waypoint and the pedestrian's centre
+  radius: metres between the predicted waypoint and the pedestrian's centre

@@ -1,3 +1,4 @@
 description: Fixed sine/cosine positional encodings.
 params:
-  max_len: 64
+  d_model: token width, set by the model (model.d_model)
+  max_len: longest token sequence
