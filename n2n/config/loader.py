@@ -15,18 +15,18 @@ from n2n.errors import UserError
 DEFAULTS = Path(__file__).with_name("defaults.yaml")
 
 
-class DataLoader(yaml.SafeLoader):
+class YamlLoader(yaml.SafeLoader):
     """safe_load, plus YAML 1.2 floats: PyYAML reads `1e-3` (no dot) as a string otherwise."""
 
 
-DataLoader.add_implicit_resolver(
+YamlLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"""^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"""),
     list("-+0123456789"))
 
 
 def load_yaml_text(text: str) -> Any:
-    return yaml.load(text, Loader=DataLoader)  # noqa: S506 - a SafeLoader subclass
+    return yaml.load(text, Loader=YamlLoader)  # noqa: S506 - a SafeLoader subclass
 
 
 def read_yaml(path: Path, referrer: str = "") -> dict[str, Any]:

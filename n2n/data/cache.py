@@ -18,8 +18,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from n2n.config.hashing import canonical_json
-from n2n.data.paths import atomic_file, cache_subdir, file_lock, read_json, write_json_atomic
+from n2n.data.paths import cache_subdir
+from n2n.device import resolve_device
+from n2n.hashing import content_hash
+from n2n.io import atomic_file, atomic_write_json, file_lock, read_json_or_none
 
 log = logging.getLogger("n2n.data")
 
@@ -135,7 +137,7 @@ def frozen_features(encoder: nn.Module, dataset_plugin: Any, split: str, modalit
         raise ValueError(f"{type(encoder).__name__} is not frozen (frozen=False or parameters that require grad); "
                          f"caching its features would go stale as it trains")
     ident = feature_key(encoder, dataset_plugin, split, modality, dtype)
-    key = hashlib.sha256(canonical_json(ident).encode()).hexdigest()[:24]
+    key = content_hash(ident, 24)
     folder = cache_subdir("features")
     npy, sidecar = folder / f"{key}.npy", folder / f"{key}.json"
     table = _load(npy, sidecar, key, split, modality)
@@ -149,7 +151,7 @@ def frozen_features(encoder: nn.Module, dataset_plugin: Any, split: str, modalit
 
 
 def _load(npy: Path, sidecar: Path, key: str, split: str, modality: str) -> FeatureTable | None:
-    meta = read_json(sidecar)
+    meta = read_json_or_none(sidecar)
     if not meta or meta.get("key") != key or not npy.is_file():
         return None
     try:
@@ -167,7 +169,7 @@ def _compute(encoder: nn.Module, plugin: Any, split: str, modality: str, batch_s
     ds = plugin.split(split, load_frames="none")
     home = _device(encoder)
     if device is None:
-        device = "cuda" if torch.cuda.is_available() else home
+        device = resolve_device("auto")
     device = torch.device(device)
     log.info("computing %s features of split '%s' (%d frames) with %s", modality, split, ds.num_frames,
              type(encoder).__name__)
@@ -192,7 +194,7 @@ def _compute(encoder: nn.Module, plugin: Any, split: str, modality: str, batch_s
     finally:
         encoder.to(home).train(was_training)
     meta = {"key": key, "shape": shape, "dtype": dtype, "identity": ident, "split": split, "modality": modality}
-    write_json_atomic(sidecar, meta)  # written last: a sidecar means the table is complete
+    atomic_write_json(sidecar, meta)  # written last: a sidecar means the table is complete
     return FeatureTable(npy, key, split, modality, meta)
 
 

@@ -28,6 +28,7 @@ from PIL import Image, ImageFile
 
 from n2n.data.safe_pickle import load_traj_data
 from n2n.errors import UserError
+from n2n.hashing import update_with_file
 from n2n.io import read_json_file
 
 TRAJ_DATA = "traj_data.pkl"
@@ -306,21 +307,11 @@ def load_trajectory(root: Path, name: str, scenario: str = UNLABELED,
 
 # ----------------------------------------------------------------------------- identity
 
-def _hash_file(h: "hashlib._Hash", path: Path) -> None:
-    h.update(path.name.encode())
-    try:
-        with open(path, "rb") as fh:
-            while block := fh.read(1 << 20):
-                h.update(block)
-    except FileNotFoundError:
-        h.update(b"<missing>")
-
-
 def frames_digest(root: Path, split_path: Path, names: Sequence[str]) -> str:
     """Identity of a split's poses and frames: the split file, each traj_data.pkl's bytes, and the
     name, size and mtime of every other file in the trajectory folders."""
     h = hashlib.sha256()
-    _hash_file(h, split_path)
+    update_with_file(h, split_path)
     for name in names:
         tdir = Path(root) / name
         h.update(b"\0traj\0" + name.encode())
@@ -331,7 +322,7 @@ def frames_digest(root: Path, split_path: Path, names: Sequence[str]) -> str:
             continue
         for e in entries:
             if e.name == TRAJ_DATA:
-                _hash_file(h, Path(e.path))
+                update_with_file(h, Path(e.path))
             else:
                 st = e.stat()
                 h.update(f"{e.name}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
@@ -342,7 +333,7 @@ def extras_digest(root: Path, files: Sequence[str] = (NARRATIONS, SCENARIOS, MET
     """Identity of the dataset-level extra files (their bytes)."""
     h = hashlib.sha256()
     for name in files:
-        _hash_file(h, Path(root) / name)
+        update_with_file(h, Path(root) / name)
     return h.hexdigest()[:20]
 
 

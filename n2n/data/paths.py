@@ -7,18 +7,13 @@ Everything lives under ``cache_dir()``: ``$N2N_CACHE`` if set, else ``~/.cache/n
     frames/<key>.u8 + .json      decoded-frame caches (uint8 (N, 3, H, W))
     features/<key>.npy + .json   frozen-encoder feature caches
 
-Writers go through ``atomic_file`` (temp file + ``os.replace``) so a crash or a concurrent reader
-never sees half a file, and ``file_lock`` so two processes don't build the same cache twice.
+Writers go through n2n.io's atomic writes, so a crash or a concurrent reader never sees half a
+file, and its ``file_lock``, so two processes don't build the same cache twice.
 """
 from __future__ import annotations
 
-import contextlib
-import fcntl
-import json
 import os
-import tempfile
 from pathlib import Path
-from typing import Any, Iterator
 
 CACHE_ENV = "N2N_CACHE"
 
@@ -36,43 +31,7 @@ def cache_subdir(name: str) -> Path:
     return path
 
 
-@contextlib.contextmanager
-def atomic_file(path: Path, suffix: str = "") -> Iterator[Path]:
-    """Yield a temp path next to ``path``; on success it replaces ``path`` in one step."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{suffix}")
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    with atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))
-
-
-def read_json(path: Path) -> Any | None:
-    """The JSON at ``path``, or None when it is missing or unreadable (a cache miss)."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-
-
-@contextlib.contextmanager
-def file_lock(path: Path) -> Iterator[None]:
-    """An exclusive advisory lock on ``path`` (created if missing), held for the block."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as fh:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+# Old names, kept until n2n/data/dataset.py imports them from n2n.io (remove then).
+from n2n.io import atomic_file, file_lock  # noqa: E402,F401  # TODO remove after dataset.py switches
+from n2n.io import atomic_write_json as write_json_atomic  # noqa: E402,F401  # TODO remove after dataset.py switches
+from n2n.io import read_json_or_none as read_json  # noqa: E402,F401  # TODO remove after dataset.py switches

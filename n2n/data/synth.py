@@ -24,6 +24,7 @@ import numpy as np
 
 from n2n.data.safe_pickle import load_traj_data
 from n2n.errors import UserError
+from n2n.io import atomic_write_bytes
 
 if TYPE_CHECKING:
     from n2n.data.sim.recording import EpisodeRecord
@@ -85,12 +86,6 @@ def episode_seed(seed: int, scenario: str, index: int) -> int:
 
 
 # ------------------------------------------------------------------ writing
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     """np.savez, but byte-reproducible (fixed zip timestamps)."""
     buf = io.BytesIO()
@@ -355,9 +350,9 @@ def _write_top_level(out: Path, jobs: list[_Job], seed: int, size: tuple[int, in
     for split, ns in (("train", train), ("test", test)):
         d = out / "data_splits" / split
         d.mkdir(parents=True, exist_ok=True)
-        _atomic_write(d / "traj_names.txt", "".join(f"{n}\n" for n in ns).encode())
-    _atomic_write(out / "narrations.jsonl", "".join(lines).encode())
-    _atomic_write(out / "scenarios.json",
+        atomic_write_bytes(d / "traj_names.txt", "".join(f"{n}\n" for n in ns).encode())
+    atomic_write_bytes(out / "narrations.jsonl", "".join(lines).encode())
+    atomic_write_bytes(out / "scenarios.json",
                   json.dumps({j.name: j.scenario for j in jobs}, indent=1).encode())
     cam = CameraModel.default(size)
     meta = {"fps": 2, "metric_waypoint_spacing": round(spacing, 6),
@@ -365,7 +360,7 @@ def _write_top_level(out: Path, jobs: list[_Job], seed: int, size: tuple[int, in
             "camera": cam.to_dict(), "scenarios": scenarios, "episodes_per_scenario": episodes,
             "noise": noise, "test_fraction": test_fraction, "num_trajectories": len(jobs),
             "num_frames": frames}
-    _atomic_write(out / "dataset.yaml", yaml.safe_dump(meta, sort_keys=False).encode())
+    atomic_write_bytes(out / "dataset.yaml", yaml.safe_dump(meta, sort_keys=False).encode())
     return {"frames": frames, "spacing": spacing, "train": len(train), "test": len(test)}
 
 

@@ -5,6 +5,8 @@ import argparse
 import json
 from pathlib import Path
 
+from n2n.device import resolve_device
+
 
 def _export(args: argparse.Namespace) -> int:
     from n2n.deploy.export import export_student, require_onnx
@@ -57,11 +59,7 @@ def _sim(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     episode_seed(args.seed, args.episodes - 1)   # validates the range before any work
-    if str(args.device).startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise UserError(f"--device {args.device}: no CUDA device is available here; use --device cpu")
+    resolve_device(args.device, "--device")  # before any work: a missing GPU is one line
     results = ClosedLoopResults([])
     camera = None
     labels: list[str] = []
