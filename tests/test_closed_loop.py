@@ -1,5 +1,6 @@
 """Closed loop: deterministic episodes, the expert succeeds, the Table 2 layout, `n2n sim`."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -94,3 +95,23 @@ def test_cli_sim_runs_a_policy_and_the_expert_with_videos(tmp_path, capsys):
     assert main(["sim", "--expert", "--scenario", "crowds"]) == 2
     assert "did you mean 'crowd'" in capsys.readouterr().err
     assert main(["sim"]) == 2
+
+
+def test_gif_writer_is_atomic(tmp_path, monkeypatch):
+    import imageio.v3 as iio
+
+    from n2n.deploy.gif import write_gif
+
+    frames = [np.full((8, 8, 3), v, np.uint8) for v in (0, 255)]
+    path = write_gif(tmp_path / "ep.gif", frames)
+    assert iio.imread(path).shape[0] == 2
+
+    def crash(target, *args, **kwargs):  # a kill half-way through the encoder
+        Path(target).write_bytes(b"GIF89a")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(iio, "imwrite", crash)
+    with pytest.raises(KeyboardInterrupt):
+        write_gif(tmp_path / "ep.gif", frames)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.gif"]  # the old GIF, whole; no temp file
+    assert iio.imread(path).shape[0] == 2

@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from n2n.deploy.navigator import NavigatorSpec, navigator_spec
 from n2n.errors import UserError
-from n2n.io import atomic_write_json
+from n2n.io import atomic_file, atomic_write_json
 from n2n.models.networks import Student
 
 FORMATS = ("torchscript", "onnx")
@@ -164,7 +164,8 @@ def _export_torchscript(graphs: dict[str, nn.Module], inputs: dict[str, tuple[Te
     for name in ("encoder", "head"):
         with torch.no_grad():
             traced = torch.jit.trace(graphs[name], inputs[name], check_trace=False)
-        traced.save(str(paths[name]))
+        with atomic_file(paths[name], suffix=paths[name].suffix) as tmp:
+            traced.save(str(tmp))
 
 
 def _export_onnx(graphs: dict[str, nn.Module], inputs: dict[str, tuple[Tensor, ...]],
@@ -178,8 +179,9 @@ def _export_onnx(graphs: dict[str, nn.Module], inputs: dict[str, tuple[Tensor, .
         for dynamo in (False, True):
             try:
                 kwargs = {"external_data": False} if dynamo else {"opset_version": 17}
-                torch.onnx.export(graphs[name], inputs[name], str(paths[name]), input_names=ins,
-                                  output_names=outs, dynamo=dynamo, verbose=False, **kwargs)
+                with atomic_file(paths[name], suffix=".onnx") as tmp:
+                    torch.onnx.export(graphs[name], inputs[name], str(tmp), input_names=ins,
+                                      output_names=outs, dynamo=dynamo, verbose=False, **kwargs)
                 break
             except Exception as exc:   # the exporters' own errors are long; keep the first line
                 text = str(exc).strip()

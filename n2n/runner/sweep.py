@@ -18,7 +18,8 @@ from n2n.config.schema import Validator
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
-from n2n.runner.pipeline import check_run_name, read_json, stage_status
+from n2n.io import read_json_or_none
+from n2n.runner.pipeline import check_run_name, stage_status
 from n2n.runner.plan import plan_stages
 
 SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger")
@@ -180,9 +181,9 @@ def collect_results(sweep: Sweep) -> list[dict[str, Any]]:
     rows = []
     for job in sweep.jobs:
         run_dir = Path(job.out) / "runs" / job.run_name
-        record = read_json(run_dir / "run.json") or {}
+        record = read_json_or_none(run_dir / "run.json") or {}
         folder = record.get("stages", {}).get("eval")
-        metrics = read_json(run_dir / folder / "metrics.json") if folder and record.get("status") == "done" else None
+        metrics = read_json_or_none(run_dir / folder / "metrics.json") if folder and record.get("status") == "done" else None
         if not metrics:
             continue
         for scenario, values in metrics.items():
