@@ -145,6 +145,33 @@ def test_resume_after_kill(data, tmp_path):
     assert json.loads((folder / "stage.json").read_text())["status"] == "done"
 
 
+def test_sigterm_marks_interrupted_saves_a_checkpoint_and_resumes(data, tmp_path):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data), "teacher.epochs=40",
+           "--out", str(tmp_path), "--stages", "teacher"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    first = None
+    while time.time() < deadline and first is None and proc.poll() is None:
+        found = list((tmp_path / "stages").glob("teacher-*/checkpoints/last.ckpt"))
+        first = found[0] if found else None
+        time.sleep(0.05)
+    assert first is not None, "no checkpoint appeared"
+    step_before = torch.load(first, weights_only=True)["global_step"]
+    proc.send_signal(signal.SIGTERM)  # as SLURM does before a kill: mid-training
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]  # stopped as Ctrl+C stops it, not crashed
+    assert "SIGTERM" in err and "Traceback" not in err, err[-2000:]
+    folder = first.parent.parent
+    assert json.loads((folder / "stage.json").read_text())["status"] == "interrupted"
+    saved = torch.load(first, weights_only=True)
+    assert saved["global_step"] >= step_before and "n2n" in saved  # the checkpoint written at the signal
+    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert f"resuming {folder.name} from checkpoints/last.ckpt (epoch" in again.stdout
+    assert json.loads((folder / "stage.json").read_text())["status"] == "done"
+
+
 def test_submitit_local_executor(data, tmp_path):
     sweep = write_sweep(tmp_path, data, {"scratch": ["stages=[finetune,eval]", "finetune.epochs=1"]},
                         launcher={"name": "submitit", "cluster": "local", "timeout_min": 10})

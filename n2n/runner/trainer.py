@@ -9,6 +9,7 @@ from typing import Any
 import lightning.pytorch as pl
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from n2n import __version__
 from n2n.io import atomic_torch_save
@@ -47,6 +48,34 @@ class LastCheckpoint(Callback):
         trainer.save_checkpoint(self.path)
 
 
+class CheckpointOnSigterm(Callback):
+    """SIGTERM (what SLURM sends before it kills a job at its time limit or on preemption):
+    save ``last.ckpt`` where training stopped, so a rerun resumes from there.
+
+    Lightning turns SIGTERM into a ``SIGTERMException`` after the current batch (on every DDP
+    rank); this saves at that consistent point, before the trainer tears down.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
+        if isinstance(exception, SIGTERMException) and trainer.state.fn == "fit":
+            trainer.save_checkpoint(self.path)
+
+
+class Trainer(pl.Trainer):
+    """Lightning's Trainer, but a SIGTERM ends ``fit`` the way Ctrl+C does for the pipeline:
+    ``fit`` returns with ``interrupted`` set (the stage is recorded as interrupted and resumes on
+    the next run) instead of exiting the process."""
+
+    def fit(self, *args: Any, **kwargs: Any) -> None:
+        try:
+            super().fit(*args, **kwargs)
+        except SIGTERMException:
+            print("  SIGTERM: training stopped and checkpoint saved; a rerun resumes it", file=sys.stderr, flush=True)
+
+
 class EpochPrinter(Callback):
     """One line per epoch when there is no terminal for a live progress bar (logs, CI, SLURM)."""
 
@@ -80,11 +109,12 @@ def quiet_lightning() -> None:
         warnings.filterwarnings("ignore", message=pattern)
 
 
-def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list) -> pl.Trainer:
+def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list) -> Trainer:
     stage_cfg = cfg[stage]
     limit = stage_cfg.get("limit_batches")
     callbacks: list[Callback] = [
         LastCheckpoint(folder / "checkpoints" / LAST),
+        CheckpointOnSigterm(folder / "checkpoints" / LAST),
         StampCheckpoint(stage, stage_hash, cfg),
     ]
     interactive = sys.stdout.isatty()
@@ -98,7 +128,7 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
     quiet_lightning()
     if limit is not None:
         trainer_args.update(limit_train_batches=limit, limit_val_batches=limit)
-    return pl.Trainer(
+    return Trainer(
         max_epochs=stage_cfg["epochs"],
         default_root_dir=str(folder),
         logger=loggers or False,
