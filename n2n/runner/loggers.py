@@ -26,6 +26,11 @@ class LogContext:
     group: str | None = None
     tags: list[str] = field(default_factory=list)
     config: dict[str, Any] = field(default_factory=dict)
+    variant: str | None = None  # the sweep variant's name; dashboards compare variants by it
+
+    def dashboard_tags(self) -> dict[str, str]:
+        """The names a dashboard groups and compares eval results by."""
+        return {"run": self.run_name, "variant": self.variant or self.run_name, "group": self.group or ""}
 
 
 @register("logger", "csv")
@@ -43,6 +48,12 @@ class CSVLoggerPlugin:
         return CSVLogger(save_dir=str(ctx.save_dir), name="logs", version=f"attempt{len(attempts)}",
                          flush_logs_every_n_steps=self.flush)
 
+    def log_eval(self, ctx: LogContext, metrics: dict[str, float]) -> None:
+        logger = self.create(ctx)  # hparams.yaml holds the tags, metrics.csv the metrics
+        logger.log_hyperparams(ctx.dashboard_tags())
+        logger.log_metrics(metrics, step=0)
+        logger.finalize("success")
+
 
 @register("logger", "tensorboard")
 class TensorBoardLoggerPlugin:
@@ -59,6 +70,11 @@ class TensorBoardLoggerPlugin:
         except ModuleNotFoundError:
             raise UserError("logger.tensorboard: the tensorboard package is not installed; "
                             "pip install 'n2n[tensorboard]' or set logger.tensorboard=null") from None
+
+    def log_eval(self, ctx: LogContext, metrics: dict[str, float]) -> None:
+        logger = self.create(ctx)  # the HParams tab: one row per run, its tags against its metrics
+        logger.log_hyperparams(ctx.dashboard_tags(), metrics=metrics)
+        logger.finalize("success")
 
 
 def wandb_key_configured() -> bool:
@@ -96,6 +112,12 @@ class WandbLoggerPlugin:
                            save_dir=str(ctx.save_dir), dir=str(ctx.save_dir), mode=mode,
                            config=ctx.config, reinit="finish_previous")
 
+    def log_eval(self, ctx: LogContext, metrics: dict[str, float]) -> None:
+        run = self.create(ctx).experiment  # the summary feeds wandb's runs table and parallel coordinates
+        run.config.update(ctx.dashboard_tags(), allow_val_change=True)
+        run.summary.update(metrics)
+        finish_loggers()
+
 
 def create_loggers(logger_cfg: dict[str, Any], ctx: LogContext) -> list:
     """Lightning loggers for a stage; CSV comes first, so checkpoints stay in the stage folder."""
@@ -110,6 +132,26 @@ def create_loggers(logger_cfg: dict[str, Any], ctx: LogContext) -> list:
             continue
         loggers.append(registry.build("logger", name, **params).create(ctx))
     return loggers
+
+
+def eval_scalars(metrics: dict[str, Any]) -> dict[str, float]:
+    """``eval/<scenario>/<metric>`` for each numeric entry of an eval stage's metrics.json."""
+    return {f"eval/{scenario}/{name}": float(value)
+            for scenario, row in metrics.items() if not scenario.startswith("_") and isinstance(row, dict)
+            for name, value in row.items() if isinstance(value, (int, float)) and not isinstance(value, bool)}
+
+
+def log_eval_metrics(logger_cfg: dict[str, Any], ctx: LogContext, metrics: dict[str, Any]) -> None:
+    """Log an eval stage's per-scenario metrics to the run's loggers, tagged with the run, its
+    variant and its sweep group, so dashboards compare variants without n2n's own report."""
+    from n2n import registry
+
+    scalars = eval_scalars(metrics)
+    table = dict(logger_cfg or {})
+    table.setdefault("csv", {})
+    for name, params in table.items():
+        if params is not None:
+            registry.build("logger", name, **params).log_eval(ctx, scalars)
 
 
 def finish_loggers() -> None:
