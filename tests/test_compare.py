@@ -142,3 +142,23 @@ def test_report_with_checkpoints_embeds_trajectories_and_attention(tmp_path):
     assert "Trajectories (top-down)" in html and "Attention maps" in html
     assert html.count("data:image/png;base64,") >= 3
     assert not any("skipped" in n for n in res.notes), res.notes
+
+
+def test_compare_wandb_logs_table1_and_the_report_offline(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.setenv("NETRC", str(tmp_path / "no-netrc"))
+    sweep = tmp_path / "sweep"
+    for seed, ade in enumerate((0.3, 0.5)):
+        _run_folder(sweep, f"n2n_s{seed}", "n2n", seed, _metrics(ade), logs=False)
+    out = tmp_path / "report"
+    assert main(["compare", str(sweep), "--out", str(out), "--no-report", "--wandb"]) == 0
+    assert "logged Table 1 and the report to wandb" in capsys.readouterr().out
+    (run,) = (out / "wandb").glob("offline-run-*")
+    (table,) = run.glob("files/media/table/table1_*.table.json")
+    logged = json.loads(table.read_text())
+    assert logged["columns"][:2] == ["variant", "scenario"]
+    row = next(r for r in logged["data"] if r[:2] == ["n2n", "all"])
+    assert row[logged["columns"].index("ade_mean")] == pytest.approx(0.4)
+    data = next(run.glob("run-*.wandb")).read_bytes()  # the artifact's record, for `wandb sync`
+    assert b"compare-report" in data and b"results.md" in data

@@ -114,6 +114,10 @@ def _compare(args: argparse.Namespace) -> int:
     print(f"\nwrote {', '.join(str(p) for p in res.files.values())}")
     for note in res.notes:
         print(f"note: {note}")
+    if args.wandb:
+        from n2n.analysis.dashboards import log_compare
+
+        print(f"logged Table 1 and the report to wandb: {log_compare(res)}")
     return 0
 
 
@@ -161,4 +165,6 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--attention-samples", type=int, default=2, help="rows of the report's attention grid")
     p.add_argument("--topdown-samples", type=int, default=3, help="top-down trajectory plots in the report")
     p.add_argument("--device", default="auto", help="device for the report's attention maps")
+    p.add_argument("--wandb", action="store_true", help="also log Table 1 as a wandb Table and the report as an "
+                                                         "artifact (offline unless an API key is configured)")
     p.set_defaults(func=_compare)
