@@ -1,4 +1,4 @@
 description: the embedded simulator's template narrations, from its ground truth (synthetic data only)
 params:
-  noise: 0.0
-  seed: 0
+  noise: probability of a perturbed fact in a narration (0 keeps them true)
+  seed: seed of that noise
