@@ -15,3 +15,8 @@ def resolve_device(device: str | None = "auto", what: str = "device") -> str:
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"{what} {device}: no CUDA device is available here; use cpu")
     return device
+
+
+def device_for_accelerator(accelerator: str | None) -> str:
+    """The device evaluation uses for a run trained with Lightning's ``trainer.accelerator``."""
+    return resolve_device("auto") if accelerator in (None, "auto", "gpu", "cuda") else "cpu"

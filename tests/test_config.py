@@ -6,6 +6,7 @@ import pytest
 import yaml
 
 from n2n.cli import main
+from n2n.config.loader import load_yaml_tree
 from n2n.config import load_experiment
 from n2n.errors import UserError
 
@@ -46,7 +47,7 @@ def test_relative_extends(tmp_path):
 
 
 def test_hash_is_stable_under_key_order_and_location(tmp_path):
-    data = yaml.safe_load(QUICK.read_text())
+    data = load_yaml_tree(QUICK)  # its extends chain merged in, so the copies stand alone
     reordered = dict(reversed(list(data.items())))
     reordered["model"] = dict(reversed(list(data["model"].items())))
     (tmp_path / "elsewhere").mkdir()

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from n2n import registry
+from n2n.config import load_experiment
 from n2n.data import gnm
 from n2n.data.datamodule import EpochSampler, N2NDataModule, collate_samples
 from n2n.data.dataset import DataWarning, GNMDataset
@@ -469,8 +470,8 @@ def test_constructor_reads_no_data(tmp_path):
     plugin = registry.build("dataset", "gnm", root=str(tmp_path / "does-not-exist"))
     with pytest.raises(UserError, match="no splits found"):
         plugin.split("train")
-    with pytest.raises(UserError, match="root is required"):
-        registry.build("dataset", "gnm")
+    with pytest.raises(UserError, match="data.root: missing required value for dataset 'gnm'"):
+        load_experiment(None, ["data.name=gnm"])  # the schema checks it, before any plugin is built
     with pytest.raises(UserError, match="context"):
         GNMDataset(root="x", context=0)
     with pytest.raises(UserError, match="image_size"):

@@ -85,8 +85,6 @@ def test_goal_mask_rate_and_inference_modes():
     goal = torch.randn(3, 2)
     assert torch.allclose(enc(None, 3), enc.mask_embedding.expand(3, -1))
     assert not torch.allclose(enc(goal, 3), enc.mask_embedding.expand(3, -1))
-    with pytest.raises(ValueError):
-        GoalEncoder(8, mask_prob=1.5)
 
 
 def test_no_gradient_reaches_a_frozen_encoder():

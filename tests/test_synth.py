@@ -173,7 +173,7 @@ def test_noise_swaps_left_right_at_the_given_rate(long_records):
         sides = swapped = drops = sentences = 0
         for rec in long_records:
             for t in range(rec.num_frames):
-                n = narrate(rec, t, noise=p)
+                n = narrate(rec, t, noise=p, max_tokens=None)  # every sentence is a candidate to drop
                 for h in n["humans"]:
                     if h["side_true"] in ("left", "right"):
                         sides += 1
@@ -197,7 +197,7 @@ def test_wording_varies(long_records):
     openings = {narrate(r, t)["text"].split(" ")[:2].__str__() for r in long_records
                 for t in range(0, r.num_frames, 3)}
     assert len(openings) >= 4
-    all_texts = [narrate(r, t)["text"] for r in long_records for t in range(r.num_frames)]
+    all_texts = [narrate(r, t, max_tokens=None)["text"] for r in long_records for t in range(r.num_frames)]
     assert len(set(all_texts)) == len(all_texts)
 
 

@@ -408,7 +408,7 @@ def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: st
                device: str = "cpu") -> tuple[list[Panel], str]:
     """One panel per (traj, frame) for a loaded run; the name of the layer used."""
     from n2n.analysis.evaluate import metres_per_unit, split_samples
-    from n2n.devices import resolve_device
+    from n2n.device import resolve_device
     from n2n.analysis.plots import camera_from_meta
     from n2n.data.gnm import read_meta
 

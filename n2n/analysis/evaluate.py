@@ -18,7 +18,7 @@ import numpy as np
 
 from n2n.analysis.metrics import DEFAULT_METRICS, aggregate, build_metrics, conventions, scenario_order
 from n2n.analysis.predictions import Predictions, load_predictions, save_predictions_npz  # noqa: F401
-from n2n.devices import resolve_device
+from n2n.device import resolve_device
 from n2n.errors import UserError
 from n2n.io import atomic_write_json
 

@@ -216,7 +216,7 @@ class Validator:
 
     def plugin_params(self, kind: str, name: str, params: dict[str, Any], path: str,
                       injected: tuple[str, ...] = ()) -> dict[str, Any]:
-        merged = {**registry.defaults(kind, name), **params}
+        merged = dict(params)  # the signature's defaults fill the rest
         return self.call_params(registry.get(kind, name), f"{kind} '{name}'", merged, path, injected)
 
     def call_params(self, obj: Any, label: str, merged: dict[str, Any], path: str,

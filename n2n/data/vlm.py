@@ -22,7 +22,7 @@ import numpy as np
 from n2n.data.narrators import NarrationFailed
 from n2n.data.overlay import HORIZON_S, Frame, overlay_jpeg
 from n2n.errors import UserError
-from n2n.registry import CARDS_DIR, register
+from n2n.registry import cards_dir, register
 
 FATAL_STATUS = (401, 403, 404)     # the key or the model is wrong: every sample would fail
 PLACEHOLDERS = ("seconds", "waypoints", "final")
@@ -33,10 +33,10 @@ def prompt_path(name: str | Path) -> Path:
     p = Path(os.path.expanduser(str(name)))
     if p.is_file():
         return p
-    in_registry = CARDS_DIR / "narrator" / str(name)
+    in_registry = cards_dir() / "narrator" / str(name)
     if in_registry.is_file():
         return in_registry
-    shipped = sorted(f.name for f in (CARDS_DIR / "narrator").glob("*.txt"))
+    shipped = sorted(f.name for f in (cards_dir() / "narrator").glob("*.txt"))
     raise UserError(f"prompt file {name} not found (give a path, or one of: {', '.join(shipped) or 'none'})")
 
 
@@ -75,7 +75,8 @@ def prompt_text(tpl: string.Template, frame: Frame) -> str:
 class OpenAINarrator:
     """Narrations from a VLM speaking the OpenAI chat-completions API."""
 
-    def __init__(self, base_url: str, model: str, api_key_env: str = "OPENAI_API_KEY",
+    def __init__(self, base_url: str = "http://127.0.0.1:8000/v1", model: str = "Qwen/Qwen2-VL-72B-Instruct",
+                 api_key_env: str = "OPENAI_API_KEY",
                  prompt: str = "social_llava.prompt.txt", timeout: float = 60.0, retries: int = 4,
                  backoff: float = 1.0, max_backoff: float = 30.0, max_tokens: int = 120,
                  temperature: float = 0.2, image_width: int = 480):

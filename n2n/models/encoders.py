@@ -42,8 +42,11 @@ def random_frozen_encoders(modules: Mapping[str, nn.Module]) -> list[str]:
     run presents as "frozen DINOv2" or "frozen CLIP" would be noise."""
     out = []
     for prefix, root in modules.items():
-        for name, m in root.named_modules():
-            if isinstance(m, (VisionEncoder, TextEncoder)) and m.frozen and m.weights_source is None:
+        # an encoder module, or any object saying `frozen` and `weights_source` (a baseline's own encoder)
+        parts = root.named_modules() if isinstance(root, nn.Module) else [("", root)]
+        for name, m in parts:
+            is_encoder = isinstance(m, (VisionEncoder, TextEncoder)) or not isinstance(m, nn.Module)
+            if is_encoder and getattr(m, "frozen", False) and getattr(m, "weights_source", "") is None:
                 out.append(f"{prefix}.{name}" if name else prefix)
     return out
 

@@ -10,7 +10,6 @@ import os
 import socket
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
 
 from n2n.errors import UserError
 
@@ -74,13 +73,3 @@ def resolve_weights(pretrained: str | bool | None, option: str = "pretrained") -
                         f"(offline or HF_HUB_OFFLINE=1); set {option} to a local weights file, or null for random init")
     return WeightSource("hub", spec)
 
-
-def random_frozen_encoders(modules: "Mapping[str, Any]") -> list[str]:
-    """The config paths of frozen encoders whose weights are random init (their features carry
-    nothing learned, so a run must say so)."""
-    out = []
-    for path, module in modules.items():
-        source = getattr(module, "weights", None)
-        if getattr(module, "frozen", False) and isinstance(source, WeightSource) and source.kind == "random":
-            out.append(path)
-    return sorted(out)

@@ -10,22 +10,20 @@ atomically, after the artifact and metrics.
 """
 from __future__ import annotations
 
-import fcntl
 import os
 import re
 import shutil
 import time
 import traceback
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import yaml
 
 from n2n import __version__
 from n2n.errors import UserError
-from n2n.io import atomic_write_json, atomic_write_text
+from n2n.io import atomic_write_json, atomic_write_text, file_lock, read_json_or_none
 from n2n.artifacts import ARTIFACT, save_artifact
 from n2n.runner.plan import StagePlan, plan_stages
 
@@ -47,18 +45,9 @@ def global_rank() -> int:
     return 0
 
 
-def read_json(path: Path) -> dict[str, Any] | None:
-    import json
-
-    try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, ValueError):
-        return None
-
-
 def stage_status(folder: Path) -> str:
     """new | running | partial (has a checkpoint) | failed | done."""
-    record = read_json(folder / STAGE_RECORD)
+    record = read_json_or_none(folder / STAGE_RECORD)
     if record and record.get("status") == "done":
         return "done"
     if record and record.get("status") == "failed":
@@ -68,20 +57,10 @@ def stage_status(folder: Path) -> str:
     return "running" if record else "new"
 
 
-@contextmanager
-def stage_lock(folder: Path, say) -> Iterator[None]:
+def stage_lock(folder: Path, say) -> Any:
     """One process trains a stage; concurrent runs needing it wait, then reuse it."""
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    with open(folder.parent / f".{folder.name}.lock", "w") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            say(f"waiting for {folder.name}: another run is training it")
-            fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    return file_lock(folder.parent / f".{folder.name}.lock",
+                     on_wait=lambda: say(f"waiting for {folder.name}: another run is training it"))
 
 
 @dataclass
@@ -119,7 +98,7 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
     import lightning.pytorch as pl
 
     from n2n.policies import policy_for
-    from n2n.runner.loggers import LogContext, create_loggers, finish_loggers
+    from n2n.runner.loggers import create_loggers, finish_loggers
     from n2n.runner.trainer import make_trainer
 
     policy = policy_for(cfg)
@@ -128,8 +107,7 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
     module = policy.module(plan.stage, cfg, _upstream_artifacts(plan, folders))
     report_random_frozen(policy, module, opts)
     dm = policy.datamodule(plan.stage, cfg, module, dataset, {u: folders[u] for u in plan.upstream})
-    ctx = LogContext(save_dir=folder, run_name=opts.run_name, stage=plan.stage, group=opts.group,
-                     tags=[t for t in (opts.variant, *opts.tags) if t], config=cfg)
+    ctx = log_context(plan, cfg, folder, opts)
     trainer = make_trainer(cfg, plan.stage, plan.hash, folder, create_loggers(cfg["logger"], ctx),
                            stamp={"holds": spec.holds, "data_info": data_info(dataset)})
     last = folder / "checkpoints" / "last.ckpt"
@@ -157,9 +135,27 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
     return metrics
 
 
+def log_context(plan: StagePlan, cfg: dict[str, Any], folder: Path, opts: RunOptions) -> Any:
+    from n2n.runner.loggers import LogContext
+
+    return LogContext(save_dir=folder, run_name=opts.run_name, stage=plan.stage, group=opts.group,
+                      tags=[t for t in (opts.variant, *opts.tags) if t], config=cfg, variant=opts.variant)
+
+
+def _evaluate(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path], opts: RunOptions,
+              dataset: Any) -> dict[str, Any]:
+    from n2n.runner.loggers import log_eval_metrics
+    from n2n.runner.stages import evaluate_stage
+
+    folder = folders[plan.stage]
+    metrics = evaluate_stage(cfg, dataset, folders[plan.upstream[0]], folder)
+    log_eval_metrics(cfg["logger"], log_context(plan, cfg, folder, opts), metrics)
+    return metrics
+
+
 def report_random_frozen(policy: Any, module: Any, opts: RunOptions) -> list[str]:
     """One line when a *frozen* encoder has random weights: its features mean nothing learned."""
-    from n2n.models.weights import random_frozen_encoders
+    from n2n.models.encoders import random_frozen_encoders
 
     names = random_frozen_encoders(policy.frozen_encoders(module))
     if names:
@@ -171,15 +167,15 @@ def report_random_frozen(policy: Any, module: Any, opts: RunOptions) -> list[str
 
 def artifact_record(folder: Path) -> dict[str, Any]:
     """Size and SHA-256 of each artifact file, so reuse can tell a damaged one."""
-    from n2n.io import file_digest
+    from n2n.hashing import file_digest
 
-    return {p.name: {"size": p.stat().st_size, "sha256": file_digest(p)}
+    return {p.name: {"size": p.stat().st_size, "sha256": file_digest(p, 64)}
             for p in sorted(folder.glob("*")) if p.is_file() and p.name in ARTIFACT_FILES}
 
 
 def damaged_artifacts(folder: Path, record: dict[str, Any]) -> list[str]:
     """Files whose size or checksum no longer matches the stage record (empty: all intact)."""
-    from n2n.io import file_digest
+    from n2n.hashing import file_digest
 
     bad = []
     for name, want in (record.get("artifacts") or {}).items():
@@ -188,7 +184,7 @@ def damaged_artifacts(folder: Path, record: dict[str, Any]) -> list[str]:
             bad.append(f"{name} missing")
         elif path.stat().st_size != want.get("size"):
             bad.append(f"{name} has {path.stat().st_size} bytes, recorded {want.get('size')}")
-        elif file_digest(path) != want.get("sha256"):
+        elif file_digest(path, 64) != want.get("sha256"):
             bad.append(f"{name} checksum differs")
     return bad
 
@@ -197,7 +193,7 @@ def _reusable(folder: Path, plan: StagePlan, opts: RunOptions, how: str, explain
     """A finished stage is reused unless forced or damaged (then it is retrained, with a line why)."""
     if stage_status(folder) != "done" or (opts.force and plan.folder_name not in opts.forced):
         return False
-    bad = damaged_artifacts(folder, read_json(folder / STAGE_RECORD) or {})
+    bad = damaged_artifacts(folder, read_json_or_none(folder / STAGE_RECORD) or {})
     if bad:
         if explain:
             opts.say(f"retraining {plan.folder_name}: its artifact was damaged after it finished ({'; '.join(bad)})")
@@ -230,12 +226,8 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path]
                                                   "started": time.time()})
         opts.say(f"{'training' if plan.trains else 'evaluating'} {plan.folder_name}")
         try:
-            if plan.trains:
-                metrics = _train(plan, cfg, folder, folders, opts, dataset)
-            else:
-                from n2n.runner.stages import evaluate_stage
-
-                metrics = evaluate_stage(cfg, dataset, folders[plan.upstream[0]], folder, opts)
+            metrics = _train(plan, cfg, folder, folders, opts, dataset) if plan.trains else \
+                _evaluate(plan, cfg, folders, opts, dataset)
         except KeyboardInterrupt:
             atomic_write_json(folder / STAGE_RECORD, {**base, "status": "interrupted"})
             raise

@@ -12,9 +12,9 @@ def build_dataset(cfg: dict[str, Any]) -> Any:
     return registry.build("dataset", cfg["data"]["name"], **params)
 
 
-def evaluate_stage(cfg: dict[str, Any], dataset: Any, upstream: Path, folder: Path, opts: Any = None) -> dict[str, Any]:
+def evaluate_stage(cfg: dict[str, Any], dataset: Any, upstream: Path, folder: Path) -> dict[str, Any]:
     from n2n.analysis.evaluate import evaluate
-    from n2n.devices import device_for_accelerator
+    from n2n.device import device_for_accelerator
     from n2n.policies import load_policy
 
     loaded = load_policy(upstream)

@@ -5,8 +5,8 @@ params:
   stride: 'source frames per 0.5 s step (2 Hz); null: from dataset.yaml''s fps (4 Hz -> 2, 2 Hz -> 1)'
   normalize: divide waypoints by metric_waypoint_spacing * stride, as GNM does
   goal: 'beyond: the pose k steps ahead, k uniform in n+1..goal_max_offset; horizon: the last future waypoint; random: k in 1..goal_max_offset'
-  action_horizon: 'A: future_actions holds t+1..t+A, edge-padded past the trajectory end; null: context'
   goal_max_offset: 'steps from t; null: 4*context for beyond (20 at n=5, as GNM), context for random'
+  action_horizon: 'A: future_actions holds t+1..t+A, edge-padded past the trajectory end; null: context'
   image_size: '[H, W] to resize frames on load; null keeps them as stored'
   strict: 'true: trajectories with problems are an error instead of skipped'
   metric_waypoint_spacing: metres per source frame; overrides dataset.yaml's
