@@ -1,0 +1,167 @@
+"""The stages hand each other what they should: Teacher -> pretrain -> finetune -> eval, and the
+Student they produce has learnt something. Faults these tests exist for (each was once green):
+pretraining ignores the Teacher's artifact, the ctx table hands every sample row 0, fine-tuning
+ignores the pretrained Student, training that does not learn, ``--force`` that reuses.
+
+Most checks read only what a run writes (``model.pt``, ``predictions.npz``, ``stage.json``). The
+few internals they need sit in the helpers right below, so a redesign of the runner's seams
+repoints them in one place.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from fixtures import make_gnm, tiny_overrides
+from n2n.cli import main
+
+QUICK = Path(__file__).resolve().parent.parent / "experiments" / "quickstart.yaml"
+
+
+# ----------------------------------------------------------------------------- internals, in one place
+
+def build_net(art: dict[str, Any]) -> torch.nn.Module:
+    """The network a ``model.pt`` payload holds (Teacher or Student), weights loaded, eval mode."""
+    from n2n.models.build import build_student, build_teacher
+
+    net = (build_teacher if art["stage"] == "teacher" else build_student)(art["config"])
+    net.load_state_dict(art["state_dict"])
+    return net.eval()
+
+
+def teacher_encoding(teacher: torch.nn.Module, sample: dict[str, Any]) -> np.ndarray:
+    """The Teacher's ctx token for one dataset sample (what pretraining distils)."""
+    from n2n.data.datamodule import collate_samples
+
+    with torch.no_grad():
+        return teacher.encode(collate_samples([sample])).ctx[0].float().numpy()
+
+
+def pretrain_inputs(cfg: dict[str, Any], dataset: Any, teacher_folder: Path) -> tuple[torch.nn.Module, Any]:
+    """(the module the pretrain stage trains, the training split its loader reads)."""
+    from n2n.runner.stages import build_module, datamodule_for
+
+    module = build_module("pretrain", cfg, teacher_folder)
+    dm = datamodule_for("pretrain", cfg, module, dataset, teacher_folder)
+    return module, dm.split_dataset("train")
+
+
+ENCODER_PREFIX = "vision."  # the Student's image encoder in its state_dict
+
+
+# ----------------------------------------------------------------------------- runs
+
+def stage_folder(out: Path, stage: str, run: str = "quickstart-s0") -> Path:
+    record = json.loads((out / "runs" / run / "run.json").read_text())
+    return (out / "runs" / run / record["stages"][stage]).resolve()
+
+
+def artifact(folder: Path) -> dict[str, Any]:
+    return torch.load(folder / "model.pt", weights_only=True)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_gnm(tmp_path_factory.mktemp("gnm"))
+
+
+@pytest.fixture(scope="module")
+def pipeline(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out")
+    assert main(["run", str(QUICK), *tiny_overrides(data), "--out", str(out)]) == 0
+    return out
+
+
+def same_state(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_pretraining_starts_from_the_teachers_artifact_and_sample_i_gets_ctx_row_i(pipeline, data):
+    from n2n.config import load_experiment
+    from n2n.runner.stages import build_dataset
+
+    teacher_folder = stage_folder(pipeline, "teacher")
+    teacher_art = artifact(teacher_folder)
+    cfg = load_experiment(QUICK, tiny_overrides(data)).cfg
+    dataset = build_dataset(cfg)
+    module, samples = pretrain_inputs(cfg, dataset, teacher_folder)
+    assert same_state(module.teacher.state_dict(), teacher_art["state_dict"])
+    teacher = build_net(teacher_art)
+    raw = dataset.split("train")
+    assert len(samples) == len(raw) > 2
+    mine = np.stack([samples[i]["teacher_ctx"].numpy() for i in range(len(raw))])
+    truth = np.stack([teacher_encoding(teacher, raw[i]) for i in range(len(raw))])
+    spread = np.abs(truth - truth.mean(0)).mean()
+    err = np.abs(mine - truth).max()
+    assert spread > 0.01 and err < 0.05 * spread, (err, spread)  # vision features are cached as fp16
+
+
+def test_finetuning_starts_from_the_pretrained_student(pipeline, data):
+    # a frozen encoder keeps its pretrained weights exactly: the fine-tuned artifact must hold them
+    assert main(["run", str(QUICK), *tiny_overrides(data), "finetune.freeze_encoder=true", "--name", "frozen",
+                 "--stages", "finetune", "--out", str(pipeline)]) == 0
+    pre = artifact(stage_folder(pipeline, "pretrain", "frozen"))["state_dict"]
+    fine = artifact(stage_folder(pipeline, "finetune", "frozen"))["state_dict"]
+    # its weights, that is: a frozen encoder's BatchNorm statistics still move in training mode
+    enc = lambda state: {k: v for k, v in state.items() if k.startswith(ENCODER_PREFIX) and "running_" not in k
+                         and "num_batches" not in k}
+    assert enc(pre) and same_state(enc(fine), enc(pre))
+    assert not same_state(fine, pre)  # the rest did train
+
+
+def test_eval_scores_the_finetuned_student(pipeline, data):
+    """The eval stage's predictions are the fine-tuned Student's, in metres."""
+    from n2n.analysis.evaluate import load_predictions
+
+    student = build_net(artifact(stage_folder(pipeline, "finetune")))
+    pred = load_predictions(stage_folder(pipeline, "eval") / "predictions.npz")
+    from n2n.config import load_experiment
+    from n2n.runner.stages import build_dataset
+
+    test = build_dataset(load_experiment(QUICK, tiny_overrides(data)).cfg).split("test")
+    sample = test[0]
+    i = pred.find(sample["traj"], int(sample["frame"]))
+    with torch.no_grad():
+        mine = student.predict(sample["past_frames"][None], sample["goal"][None])[0].numpy()
+    np.testing.assert_allclose(pred.pred[i], mine, atol=1e-4)  # this data is in metres (no normalize)
+
+
+def constant_velocity(past: np.ndarray, horizon: int) -> np.ndarray:
+    """Keep the last step's displacement: the robot is at the origin of the frame at t."""
+    step = -past[:, -1]
+    return step[:, None, :] * np.arange(1, horizon + 1)[None, :, None]
+
+
+def test_the_finetuned_student_beats_constant_velocity(tmp_path):
+    from n2n.analysis.evaluate import load_predictions
+    from n2n.analysis.metrics import ade
+
+    data = make_gnm(tmp_path / "gnm", n_train=8, n_test=3, seed=1)
+    out = tmp_path / "out"
+    assert main(["run", str(QUICK), *tiny_overrides(data), "stages=[finetune,eval]", "finetune.epochs=20",
+                 "finetune.lr=3e-3", "finetune.batch_size=8", "finetune.scheduler=none", "eval.split=train", "--out", str(out)]) == 0
+    pred = load_predictions(stage_folder(out, "eval") / "predictions.npz")
+    cv = ade(constant_velocity(pred.past, pred.gt.shape[1]), pred.gt).mean()
+    learnt = ade(pred.pred, pred.gt).mean()
+    assert learnt < 0.75 * cv, (learnt, cv)  # measured: 0.12-0.2 against 0.40 (untrained: 1.5)
+
+
+def test_force_retrains_and_without_it_reuses(data, tmp_path, capsys):
+    args = ["run", str(QUICK), *tiny_overrides(data), "stages=[finetune]", "finetune.epochs=1", "--out", str(tmp_path)]
+    assert main(args) == 0
+    folder = stage_folder(tmp_path, "finetune")
+    first = json.loads((folder / "stage.json").read_text())["finished"]
+    capsys.readouterr()
+    assert main([*args, "--force"]) == 0
+    out = capsys.readouterr().out
+    assert f"training {folder.name}" in out and "reusing" not in out
+    record = json.loads((folder / "stage.json").read_text())
+    assert record["status"] == "done" and record["finished"] > first
+    assert main(args) == 0
+    assert f"reusing {folder.name}" in capsys.readouterr().out
+    assert json.loads((folder / "stage.json").read_text())["finished"] == record["finished"]
