@@ -122,9 +122,18 @@ def test_failure_is_isolated_and_retried(data, tmp_path, capsys):
     assert "1 retry after failure" in capsys.readouterr().out
 
 
+def train_rows(csv_path: Path) -> list[tuple[int, int]]:
+    """(epoch, step) of every training row a stage's CSV logger wrote."""
+    import csv
+
+    with open(csv_path) as fh:
+        return [(int(r["epoch"]), int(r["step"])) for r in csv.DictReader(fh) if r.get("train/loss")]
+
+
 def test_resume_after_kill(data, tmp_path):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data), "teacher.epochs=150",
+    epochs = 40  # the kill comes after the first: the second attempt trains the rest
+    cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data), f"teacher.epochs={epochs}",
            "--out", str(tmp_path), "--stages", "teacher"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
@@ -138,10 +147,40 @@ def test_resume_after_kill(data, tmp_path):
     assert last is not None, "no checkpoint appeared"
     folder = last.parent.parent
     assert json.loads((folder / "stage.json").read_text())["status"] == "running"  # not marked finished
-    torch.load(last, weights_only=True)  # the checkpoint on disk is whole
+    ckpt = torch.load(last, weights_only=True)  # the checkpoint on disk is whole
     again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     assert again.returncode == 0, again.stderr[-2000:]
     assert f"resuming {folder.name} from checkpoints/last.ckpt (epoch" in again.stdout
+    assert json.loads((folder / "stage.json").read_text())["status"] == "done"
+    # it went on from the checkpoint: the second attempt's curves start at its step and next epoch
+    before, after = (train_rows(folder / "logs" / f"attempt{k}" / "metrics.csv") for k in (0, 1))
+    assert ckpt["global_step"] > 0 and after[0] == (ckpt["epoch"] + 1, ckpt["global_step"])
+    # and it ends where an uninterrupted run ends: every epoch trained once
+    per_epoch = sum(1 for epoch, _ in before if epoch == 0)
+    done = json.loads((folder / "metrics.json").read_text())
+    assert done["steps"] == epochs * per_epoch and after[-1] == (epochs - 1, epochs * per_epoch - 1)
+
+
+def test_concurrent_runs_on_one_store_wait_then_reuse(data, tmp_path, capsys):
+    args = ["run", str(QUICK), *tiny_overrides(data), "teacher.epochs=40", "--stages", "teacher", "--out", str(tmp_path)]
+    # warm this process up (imports, Lightning) elsewhere first: then run b reaches the stage at once
+    assert main([*args[:-2], "teacher.epochs=1", "--out", str(tmp_path / "warm")]) == 0
+    capsys.readouterr()
+    first = subprocess.Popen([sys.executable, "-m", "n2n.cli", *args, "--name", "a"], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    deadline = time.time() + 120
+    while time.time() < deadline and first.poll() is None and not list((tmp_path / "stages").glob("teacher-*/stage.json")):
+        time.sleep(0.05)
+    assert first.poll() is None, first.communicate()[1][-2000:]  # run a holds the stage now
+    assert main([*args, "--name", "b"]) == 0
+    out_b = capsys.readouterr().out
+    out_a, err_a = first.communicate(timeout=300)
+    assert first.returncode == 0, err_a[-2000:]
+    (folder,) = (tmp_path / "stages").glob("teacher-*")
+    assert f"training {folder.name}" in out_a
+    assert f"waiting for {folder.name}" in out_b and f"reusing {folder.name} (finished by another run)" in out_b
+    assert "training" not in out_b
+    assert json.loads((tmp_path / "runs" / "b" / "run.json").read_text())["status"] == "done"
     assert json.loads((folder / "stage.json").read_text())["status"] == "done"
 
 
