@@ -135,8 +135,10 @@ def test_every_subcommand_has_help():
 
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
-    for name, p in sub.choices.items():
-        assert p.format_help(), name
+    described = {a.dest: a.help for a in sub._choices_actions}  # what `n2n --help` lists beside each
+    assert set(described) == set(sub.choices) and all(h and h.strip() for h in described.values()), described
+    top = parser.format_help()
+    assert all(name in top for name in sub.choices)
     out = subprocess.run([sys.executable, "-m", "n2n.cli", "run", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "--force" in out.stdout
 

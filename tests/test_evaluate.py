@@ -1,6 +1,7 @@
 """Evaluation: predictions -> metrics.json, the .npz round trip, units, pedestrians, `n2n eval`."""
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from n2n.analysis.evaluate import (evaluate, format_metrics_table, load_predicti
 from n2n.cli import main
 from n2n.data import gnm
 from n2n.models.build import build_student
+from n2n.models.navnet import NavigationNet, Observation
 from n2n.runner.checkpoints import save_artifact
 from fixtures import tiny_model
 
@@ -169,3 +171,53 @@ def test_eval_command_user_errors(data_root, tmp_path, capsys):
     assert main(["eval", str(run), "--metrics", "ade,nope", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("n2n: error:") == 4 and "Traceback" not in err
+
+
+# ----------------------------------------------------------------------------- units, with a known answer
+
+def evaluate_net(net, cfg, split="test"):
+    """Evaluation of any NavigationNet on the config's dataset (one place to repoint)."""
+    return evaluate(net, cfg, dataset_of(cfg), split, metrics=["ade", "fde"], batch_size=4)
+
+
+class Oracle(NavigationNet):
+    """Answers each window with its true future waypoints (in the dataset's units) plus ``offset``:
+    it scores exactly |offset| in metres when evaluation converts units right."""
+
+    def __init__(self, samples, offset):
+        super().__init__()
+        self.truth = {s["past_frames"].numpy().tobytes(): s["future_waypoints"] for s in samples}
+        assert len(self.truth) == len(samples)  # every window's frames are its own
+        self.offset = torch.as_tensor(offset, dtype=torch.float32)
+
+    def predict(self, obs, goal=None):
+        frames = obs.frames if isinstance(obs, Observation) else obs
+        return torch.stack([self.truth[f.cpu().numpy().tobytes()] for f in frames]) + self.offset
+
+
+@pytest.mark.parametrize("normalize", [False, True])
+def test_a_perfect_prediction_scores_zero_and_an_offset_scores_its_length_in_metres(data_root, normalize):
+    cfg = tiny_cfg(data_root, normalize=normalize)
+    samples = dataset_of(cfg).split("test", load_frames="past")
+    units = SPACING if normalize else 1.0  # metres per dataset unit
+    assert evaluate_net(Oracle(samples, [0.0, 0.0]), cfg)["all"]["ade"] == pytest.approx(0.0, abs=1e-6)
+    off = evaluate_net(Oracle(samples, [0.3 / units, 0.4 / units]), cfg)["all"]  # 0.5 m
+    assert off["ade"] == pytest.approx(0.5, abs=1e-5) and off["fde"] == pytest.approx(0.5, abs=1e-5)
+
+
+class Payload:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_eval_refuses_a_malicious_checkpoint_and_runs_none_of_it(data_root, tmp_path, capsys):
+    marker = tmp_path / "PWNED"
+    evil = tmp_path / "model.pt"
+    torch.save({"stage": "finetune", "config": tiny_cfg(data_root), "state_dict": {}, "x": Payload(marker)}, evil)
+    assert main(["eval", str(evil), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "not a loadable checkpoint" in err
+    assert not marker.exists()

@@ -70,6 +70,21 @@ def test_min_gt_norm_excludes_short_ground_truth():
     assert row["all"]["aoe"] == pytest.approx(math.pi / 2) and row["all"]["aoe_n"] == 1 and row["all"]["n"] == 2
 
 
+@pytest.mark.parametrize("as_tensor", [False, True])
+def test_min_gt_norm_is_measured_on_the_final_true_waypoint(as_tensor):
+    """CityWalker drops a sample by its last ground-truth waypoint, whatever the ones before do."""
+    out_and_back = np.stack([np.array([3.0, 2.0, 1.0, 0.5, 0.1]), np.zeros(5)], -1)[None]  # ends near the robot
+    late_start = np.stack([np.array([0.1, 0.5, 1.0, 2.0, 3.0]), np.zeros(5)], -1)[None]    # starts near it
+    gt = np.concatenate([out_and_back, late_start])
+    pred = np.concatenate([LEFT, LEFT])
+    if as_tensor:
+        gt, pred = torch.tensor(gt), torch.tensor(pred)
+    values = np.asarray(aoe(pred, gt, min_gt_norm=0.3))
+    assert np.isnan(values[0]) and values[1] == pytest.approx(math.pi / 2)
+    metric = build_metrics(["aoe"], {"aoe": {"min_gt_norm": 0.3}})[0]
+    assert metric.params()["min_gt_norm"] == 0.3
+
+
 def test_torch_inputs_give_torch_results():
     pred = torch.tensor(np.concatenate([LEFT, -STRAIGHT, np.zeros((1, 5, 2))]), dtype=torch.float32)
     gt = torch.tensor(np.concatenate([STRAIGHT, STRAIGHT, np.zeros((1, 5, 2))]), dtype=torch.float32)

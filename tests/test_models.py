@@ -72,6 +72,40 @@ def test_cached_features_replace_the_frozen_encoders():
     torch.testing.assert_close(teacher(batch), teacher(cached))
 
 
+def student_training_forward(student, batch):
+    """The Student's forward as fine-tuning runs it (training mode: the goal may be masked)."""
+    return student.train()(batch)
+
+
+@pytest.mark.parametrize("prob", [0.0, 1.0])
+def test_goal_masking_inside_the_students_training_forward(prob):
+    cfg = tiny_cfg()
+    cfg["model"]["goal_mask_prob"] = prob
+    student = build_student(cfg)
+    batch = fake_batch()
+    other = {**batch, "goal": batch["goal"] + 3.0}
+    a, b = student_training_forward(student, batch), student_training_forward(student, other)
+    if prob == 1.0:  # always masked in training: the goal cannot matter
+        torch.testing.assert_close(a, b)
+    else:  # never masked: every sample's output follows its goal
+        assert ((a - b).abs().flatten(1).amax(1) > 1e-4).all()
+    with torch.no_grad():  # evaluation never masks
+        assert not torch.allclose(student.eval()(batch), student.eval()(other))
+
+
+def test_goal_encoder_masks_every_goal_in_training_with_probability_one():
+    enc = GoalEncoder(8, mask_prob=1.0)
+    goal = torch.randn(5, 2)
+    torch.testing.assert_close(enc.train()(goal, 5), enc.mask_embedding.expand(5, -1))
+    torch.testing.assert_close(enc.eval()(goal, 5), enc.proj(goal))
+    never = GoalEncoder(8, mask_prob=0.0).train()
+    torch.testing.assert_close(never(goal, 5), never.proj(goal))
+    explicit = torch.tensor([True, False, True, False, False])
+    mixed = enc.eval()(goal, 5, explicit)
+    torch.testing.assert_close(mixed[explicit], enc.mask_embedding.expand(2, -1))
+    torch.testing.assert_close(mixed[~explicit], enc.proj(goal[~explicit]))
+
+
 def test_goal_mask_rate_and_inference_modes():
     enc = GoalEncoder(8, mask_prob=0.5).train()
     torch.manual_seed(1)

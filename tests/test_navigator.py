@@ -112,10 +112,17 @@ def test_bench_reports_the_documented_keys():
     from n2n.deploy.bench import bench_student
 
     cfg = tiny_cfg()
-    rep = bench_student("tiny", lambda: (_student(cfg), cfg), steps=3, warmup=1).to_json()
+
+    def heavy():  # a Student holding 64 MiB more: the measured peak must see it
+        student = _student(cfg)
+        student.register_buffer("ballast", torch.ones(16 * 2**20))
+        return student, cfg
+
+    rep = bench_student("tiny", heavy, steps=3, warmup=1).to_json()
     for key in ("stream_ms", "recompute_ms", "encoder_ms"):
         assert set(rep[key]) == {"median", "p95"} and rep[key]["median"] > 0
-    assert rep["gflops"] > 0 and rep["gflops_per_s"] > 0 and rep["peak_mem_mb"] >= 0
+    assert rep["gflops"] > 0 and rep["gflops_per_s"] > 0
+    assert 60 <= rep["peak_mem_mb"] < 1024, rep["peak_mem_mb"]
 
 
 def test_normalized_run_deploys_from_the_checkpoint_alone(tmp_path):

@@ -62,7 +62,11 @@ def test_gnm_layout(tiny):
         peds = np.load(t / "pedestrians.npz", allow_pickle=False)
         P = len(peds["radius"])
         assert peds["positions"].shape == (T, P, 2) and peds["velocities"].shape == (T, P, 2)
-        assert np.isnan(peds["positions"]).any() or P == 0 or np.isfinite(peds["positions"]).all()
+        pos, vel = peds["positions"], peds["velocities"]
+        absent = np.isnan(pos[..., 0])
+        assert (np.isnan(pos[..., 1]) == absent).all() and (np.isnan(vel).any(-1) == absent).all()  # NaN: absent
+        assert np.isfinite(pos[~absent]).all() and np.isfinite(peds["radius"]).all() and (peds["radius"] > 0).all()
+        assert P > 0 and (~absent).any(), name  # every scenario has people in view
         scene = json.loads((t / "scene.json").read_text())
         assert scene["scenario"] == name.rsplit("_", 1)[0] and len(scene["goal"]) == 2
         assert all(len(w) == 4 for w in scene["walls"]) and isinstance(scene["seed"], int)
