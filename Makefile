@@ -6,7 +6,7 @@ STAMP   = $(VENV)/.n2n-installed
 export HF_HUB_OFFLINE ?= 1
 export WANDB_MODE ?= offline
 
-.PHONY: install test test-slow demo bench clean
+.PHONY: install test test-slow mutation demo bench clean
 
 install: $(STAMP)
 
@@ -22,6 +22,14 @@ test: install
 
 test-slow: install
 	$(PY) -m pytest -q -m slow -p no:cacheprovider || [ $$? -eq 5 ]  # 5: none collected
+
+# Mutation testing over the core modules (pyproject [tool.mutmut]); CPU heavy, not part of `make test`.
+# MUTATE picks modules by mutant-name glob, e.g. make mutation MUTATE='n2n.models.losses*'
+MUTATE ?= n2n.models.losses* n2n.models.tokens* n2n.analysis.metrics* n2n.runner.checkpoints* n2n.runner.stages*
+mutation: install
+	$(PY) -m pip install -q -e '.[mutation]'
+	OMP_NUM_THREADS=1 $(VENV)/bin/mutmut run --max-children 1 $(foreach m,$(MUTATE),'$(m)')
+	$(VENV)/bin/mutmut results
 
 demo: install
 	$(VENV)/bin/n2n sweep experiments/sweeps/quickstart.yaml --out runs/demo

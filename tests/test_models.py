@@ -205,3 +205,14 @@ def test_barlow_twins_rejects_bad_shapes():
 def test_mse_loss():
     mse = registry.build("loss", "mse")
     assert mse(torch.zeros(2, 5, 2), torch.ones(2, 5, 2)).item() == pytest.approx(1.0)
+
+
+def test_barlow_twins_off_diagonal_term_and_bad_inputs():
+    """Mutation survivors: the off-diagonal term at lambd 1 (0.0051 hides it), the input checks."""
+    z1, z2 = torch.randn(16, 6), torch.randn(16, 6)
+    loss = registry.build("loss", "barlow_twins", lambd=1.0, eps=1e-10)
+    torch.testing.assert_close(loss(z1, z2), reference_barlow_twins(z1, z2, 1.0), rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="one shape"):
+        loss(z1, z2[:, :5])
+    with pytest.raises(ValueError, match="at least 2"):
+        loss(z1[:1], z2[:1])
