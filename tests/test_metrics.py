@@ -89,6 +89,19 @@ def test_default_aoe_matches_citywalker_by_hand():
     # a near-stationary truth with min_gt_norm 0 scores pi/2 (the artefact the default removes)
     assert aoe(STRAIGHT, 0.001 * STRAIGHT, min_gt_norm=0)[0] == pytest.approx(0.0, abs=1e-6)
     assert aoe(LEFT, 0.001 * STRAIGHT, min_gt_norm=0)[0] == pytest.approx(math.pi / 2)
+@pytest.mark.parametrize("as_tensor", [False, True])
+def test_min_gt_norm_is_measured_on_the_final_true_waypoint(as_tensor):
+    """CityWalker drops a sample by its last ground-truth waypoint, whatever the ones before do."""
+    out_and_back = np.stack([np.array([3.0, 2.0, 1.0, 0.5, 0.1]), np.zeros(5)], -1)[None]  # ends near the robot
+    late_start = np.stack([np.array([0.1, 0.5, 1.0, 2.0, 3.0]), np.zeros(5)], -1)[None]    # starts near it
+    gt = np.concatenate([out_and_back, late_start])
+    pred = np.concatenate([LEFT, LEFT])
+    if as_tensor:
+        gt, pred = torch.tensor(gt), torch.tensor(pred)
+    values = np.asarray(aoe(pred, gt, min_gt_norm=0.3))
+    assert np.isnan(values[0]) and values[1] == pytest.approx(math.pi / 2)
+    metric = build_metrics(["aoe"], {"aoe": {"min_gt_norm": 0.3}})[0]
+    assert metric.params()["min_gt_norm"] == 0.3
 
 
 def test_torch_inputs_give_torch_results():
