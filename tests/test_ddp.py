@@ -52,7 +52,7 @@ def test_ddp_two_cpu_processes(tmp_path):
     env = {**__import__("os").environ, "PYTHONPATH": f"{probe}:{ROOT}", "N2N_PROBE_LOG": str(log),
            "N2N_PROBE_OUT": str(out), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data),
-           "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp",
+           "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp", "data.goal=horizon",
            "pretrain.batch_size=4", "teacher.batch_size=4", "finetune.batch_size=4",  # each rank sees half the data
            "--out", str(out), "--stages", "finetune"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)

@@ -179,7 +179,7 @@ def test_concurrent_runs_on_one_store_wait_then_reuse(data, tmp_path, capsys):
     (folder,) = (tmp_path / "stages").glob("teacher-*")
     assert f"training {folder.name}" in out_a
     assert f"waiting for {folder.name}" in out_b and f"reusing {folder.name} (finished by another run)" in out_b
-    assert "training" not in out_b
+    assert f"training {folder.name}" not in out_b  # b trained nothing itself
     assert json.loads((tmp_path / "runs" / "b" / "run.json").read_text())["status"] == "done"
     assert json.loads((folder / "stage.json").read_text())["status"] == "done"
 

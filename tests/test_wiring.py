@@ -19,6 +19,7 @@ import torch
 
 from fixtures import make_gnm, tiny_overrides
 from n2n.cli import main
+from n2n.models.navnet import Observation
 
 QUICK = Path(__file__).resolve().parent.parent / "experiments" / "quickstart.yaml"
 
@@ -131,7 +132,7 @@ def test_eval_scores_the_finetuned_student(pipeline, data):
     sample = test[0]
     i = pred.find(sample["traj"], int(sample["frame"]))
     with torch.no_grad():
-        mine = student.predict(sample["past_frames"][None], sample["goal"][None])[0].numpy()
+        mine = student.predict(Observation(frames=sample["past_frames"][None], goal=sample["goal"][None]))[0].numpy()
     np.testing.assert_allclose(pred.pred[i], mine, atol=1e-4)  # this data is in metres (no normalize)
 
 

@@ -132,7 +132,10 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
     # Batch statistics over the global batch under DDP (the projector's BatchNorm beside Barlow
     # Twins' global cross-correlation). Lightning applies it only with a multi-process strategy,
     # so a single-process run is unchanged; a config may still turn it off.
-    trainer_args.setdefault("sync_batchnorm", True)
+    # torch's SyncBatchNorm runs on GPUs only: CPU (gloo) processes keep per-process statistics.
+    from n2n.device import device_for_accelerator
+
+    trainer_args.setdefault("sync_batchnorm", device_for_accelerator(trainer_args.get("accelerator")) == "cuda")
     quiet_lightning()
     if limit is not None:
         trainer_args.update(limit_train_batches=limit, limit_val_batches=limit)
