@@ -76,6 +76,14 @@ def _layer_output_shape(net: Any, layer: Any, obs: Any) -> tuple[tuple[int, ...]
     return tuple(out.shape[1:]), int(out.shape[0])
 
 
+def attention_layer(net: Any) -> Any:
+    """The policy's attention layer, or a one-line error naming why it has none."""
+    try:
+        return net.gradcam_layer()
+    except NotImplementedError as exc:
+        raise UserError(f"no attention map for {type(net).__name__}: {exc}") from None
+
+
 def _unfreeze(module: Any) -> list[Any]:
     """Frozen encoders switch autograd off in forward; Grad-CAM needs it on for the activations."""
     frozen = [m for m in module.modules() if getattr(m, "frozen", False)]
@@ -90,7 +98,7 @@ def gradcam(net: Any, obs: Any) -> AttentionResult:
     import torch
     from dataclasses import replace
 
-    vision = net.gradcam_layer()
+    vision = attention_layer(net)
     B = obs.batch_size
     shape, batch_rows = _layer_output_shape(net, vision, obs)
     T = batch_rows // B  # frames encoded one by one (1: frames stacked into one input)
@@ -154,7 +162,7 @@ def activation(net: Any, obs: Any) -> AttentionResult:
     """Mean absolute activation over channels of the attention layer's map on the current frame."""
     import torch
 
-    layer = net.gradcam_layer()
+    layer = attention_layer(net)
     if not hasattr(layer, "feature_map"):
         raise UserError(f"{type(layer).__name__} has no feature_map; use --method gradcam")
     with torch.no_grad():

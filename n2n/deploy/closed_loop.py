@@ -21,6 +21,7 @@ Outcome of an episode (the paper's Table 2 definitions, as the simulator exposes
 from __future__ import annotations
 
 import dataclasses
+from collections import deque
 
 import math
 import time
@@ -92,23 +93,29 @@ class ExpertDriver:
 
 @dataclass(frozen=True)
 class LoopParams:
-    subgoal_m: float = 3.0          # goal fed to the model: this far ahead along the route
+    subgoal_m: float | None = None  # goal fed to the model: this far ahead along the route; None: as in training
+    subgoal_steps: float | None = None  # (set from the run) training's mean goal offset in steps
     tracker: PurePursuitParams = field(default_factory=PurePursuitParams)
 
 
 class NavigatorDriver:
     """A Navigator replanning every frame period; Pure Pursuit tracks at every simulator step.
 
-    The goal given to the model is a sub-goal `subgoal_m` ahead of the robot's progress along
-    the scenario's reference route (what a global planner provides), clipped at the final goal:
-    training goals lie at most n frames (2.5 s) ahead, so a goal 20 m away would be far outside
-    what the model has seen.
+    The goal given to the model is a sub-goal ahead of the robot's progress along the scenario's
+    reference route (what a global planner provides), clipped at the final goal. By default it
+    lies as far ahead as training's goals did on average (``goal_distance``): the mean goal offset
+    of the run's ``data.goal`` protocol times the training data's metres per step, so the closed
+    loop asks the question the policy was trained on. A policy that reads a goal image gets the
+    view rendered at the sub-goal, facing along the route.
     """
 
     def __init__(self, navigator: Navigator, camera: CameraModel, name: str = "navigator",
                  params: LoopParams | None = None):
         self.nav, self.camera, self.name = navigator, camera, name
         self.params = params or LoopParams()
+        self.subgoal_m = self.params.subgoal_m or goal_distance(navigator.cfg, navigator.data_info)
+        self.wants_goal_image = "goal_image" in navigator.net.needs
+        self.poses: deque[np.ndarray] = deque(maxlen=navigator.context + 1)  # the robot at the window's frames
         period = navigator.spec.frame_period_s
         # the waypoints are one training frame period apart (2 Hz unless the data's stride says otherwise)
         self.tracker = PurePursuit(dataclasses.replace(self.params.tracker, waypoint_dt=period))
@@ -122,22 +129,32 @@ class NavigatorDriver:
 
     def reset(self, ep: Episode) -> None:
         self.nav.reset()
+        self.poses.clear()
         self.waypoints, self.frame, self.goal, self.step_ms = None, None, None, []
 
-    def subgoal(self, ep: Episode) -> np.ndarray:
-        s = min(ep.route_progress + self.params.subgoal_m, ep.route_length)
+    def subgoal_pose(self, ep: Episode) -> np.ndarray:
+        """(x, y, yaw) of the sub-goal in the world: on the route, facing along it."""
+        s = min(ep.route_progress + self.subgoal_m, ep.route_length)
         target = point_on_polyline(ep.scene.route, ep.route_cum, s)
-        if np.linalg.norm(ep.goal - ep.robot.position) <= self.params.subgoal_m:
+        ahead = point_on_polyline(ep.scene.route, ep.route_cum, s + 0.5) - point_on_polyline(
+            ep.scene.route, ep.route_cum, s - 0.5)
+        if np.linalg.norm(ep.goal - ep.robot.position) <= self.subgoal_m:
             target = ep.goal
-        return to_robot_frame(target, ep.robot.pose)
+        return np.array([target[0], target[1], float(np.arctan2(ahead[1], ahead[0]))])
+
+    def subgoal(self, ep: Episode) -> np.ndarray:
+        return to_robot_frame(self.subgoal_pose(ep)[:2], ep.robot.pose)
 
     def act(self, ep: Episode) -> tuple[float, float]:
         pose = ep.robot.pose
         if self.waypoints is None or ep.steps % self.replan_every == 0:
             self.frame = ep.render(self.camera)
-            self.goal = self.subgoal(ep)
+            pose = self.subgoal_pose(ep)
+            self.goal = to_robot_frame(pose[:2], ep.robot.pose)
+            goal_image = ep.render(self.camera, pose) if self.wants_goal_image else None
+            past = self.past_positions(ep)
             t0 = time.perf_counter()
-            self.waypoints = self.nav.step(self.frame, self.goal)
+            self.waypoints = self.nav.step(self.frame, self.goal, goal_image=goal_image, past_waypoints=past)
             self.step_ms.append((time.perf_counter() - t0) * 1e3)
             self._pose0, self._t0 = pose.copy(), ep.time
         # the plan was made in the frame of pose0; the robot has moved since
@@ -145,10 +162,39 @@ class NavigatorDriver:
         origin = to_robot_frame(self._pose0[:2], pose)
         return self.tracker(current, speed=ep.robot.v, elapsed=ep.time - self._t0, origin=origin)
 
+    def past_positions(self, ep: Episode) -> np.ndarray:
+        """The robot's positions at the window's n past frames, oldest first, in its frame now
+        (odometry); before the window fills, the first pose repeats, as the first frame does."""
+        if not self.poses:
+            self.poses.extend([ep.robot.pose.copy()] * self.poses.maxlen)
+        else:
+            self.poses.append(ep.robot.pose.copy())
+        past = np.array([p[:2] for p in list(self.poses)[:-1]])
+        return to_robot_frame(past, ep.robot.pose)
+
     def waypoints_now(self, ep: Episode) -> np.ndarray | None:
         if self.waypoints is None:
             return None
         return to_robot_frame(to_world_frame(self.waypoints, self._pose0), ep.robot.pose)
+
+
+def goal_distance(cfg: dict[str, Any], data_info: dict[str, Any] | None = None) -> float:
+    """Metres ahead that training's goals lay on average: the mean goal offset of the run's
+    ``data.goal`` protocol (beyond: n+1 .. goal_max_offset; horizon: n; random: 1 .. max) times
+    the training data's metres per step (spacing x stride; 0.5 m, a 1 m/s walk at 2 Hz, when
+    unrecorded)."""
+    from n2n.data.windows import default_goal_max_offset
+
+    data = cfg.get("data") or {}
+    info = data_info or {}
+    n = int(data.get("context", 5))
+    mode = data.get("goal", "beyond")
+    top = data.get("goal_max_offset") or default_goal_max_offset(mode, n)
+    steps = {"horizon": n, "random": (1 + top) / 2}.get(mode, (n + 1 + top) / 2)
+    spacing = info.get("metric_waypoint_spacing") or data.get("metric_waypoint_spacing")
+    stride = int(info.get("stride") or data.get("stride") or 1)
+    per_step = float(spacing) * stride if spacing else 0.5
+    return float(steps * per_step)
 
 
 # ----------------------------------------------------------------------------- results

@@ -111,6 +111,7 @@ class Navigator:
         self._frames: deque[Tensor] = deque(maxlen=n1)   # the window's frames (n+1 small frames)
         self._head = 0          # ring slot of the oldest feature (the next one to overwrite)
         self._goal_image: Tensor | None = None
+        self._past: Tensor | None = None
         self.frames_seen = 0
         self.last_waypoints: np.ndarray | None = None
 
@@ -144,6 +145,7 @@ class Navigator:
         self._frames.clear()
         self._head = 0
         self._goal_image = None
+        self._past = None
         self.frames_seen = 0
         self.last_waypoints = None
 
@@ -182,13 +184,20 @@ class Navigator:
 
     @torch.inference_mode()
     def step(self, image: np.ndarray | Tensor, goal: Sequence[float] | np.ndarray | None = None,
-             goal_image: np.ndarray | Tensor | None = None) -> np.ndarray:
-        """Add the newest RGB uint8 (H, W, 3) frame and predict the next waypoints (n, 2) metres."""
+             goal_image: np.ndarray | Tensor | None = None,
+             past_waypoints: Sequence[Sequence[float]] | np.ndarray | None = None) -> np.ndarray:
+        """Add the newest RGB uint8 (H, W, 3) frame and predict the next waypoints (n, 2) metres.
+
+        ``past_waypoints`` (n, 2), metres: the robot's positions at the window's past frames,
+        oldest first, in the frame of the newest (odometry), for policies that read them."""
         frame = prepare_image(image, self.spec.image_size).to(self.device)
         feat = self.net.frame_features(frame[None, None])[0, 0] if self.streaming else None
         self._push(frame, feat)
         if goal_image is not None:
             self._goal_image = prepare_image(goal_image, self.spec.image_size).to(self.device)
+        if past_waypoints is not None:
+            past = np.asarray(past_waypoints, dtype=np.float32).reshape(-1, 2) / self.spec.metres_per_unit
+            self._past = torch.from_numpy(past).to(self.device)[None]
         return self._decode(goal)
 
     @torch.inference_mode()
@@ -202,8 +211,10 @@ class Navigator:
         g = goal_tensor(goal, self.spec.metres_per_unit, self.device)
         if g is not None and "goal_image" in self.net.needs and self._goal_image is None:
             raise UserError("this policy reads a goal image: pass goal_image= to Navigator.step")
+        if "past_waypoints" in self.net.needs and self._past is None:
+            raise UserError("this policy reads the robot's past positions: pass past_waypoints= to Navigator.step")
         frames = self.window_frames()[None] if frames is None else frames
-        return Observation(frames=frames, goal=g,
+        return Observation(frames=frames, goal=g, past_waypoints=self._past,
                            goal_image=self._goal_image[None] if self._goal_image is not None and g is not None else None)
 
     @torch.inference_mode()

@@ -205,8 +205,9 @@ class Episode:
                 self.forced_yield_ids.add(int(i))
 
     # ----------------------------------------------------------------- camera
-    def render(self, camera: CameraModel) -> np.ndarray:
-        """The robot's egocentric RGB view, uint8 (H, W, 3)."""
+    def render(self, camera: CameraModel, pose: np.ndarray | None = None) -> np.ndarray:
+        """The egocentric RGB view, uint8 (H, W, 3), from the robot (or from ``pose`` (x, y, yaw):
+        the view at a goal, for image-goal policies)."""
         from n2n.data.sim.camera import render_view
-        return render_view(camera, self.robot.pose, self.walls, self.crowd.pos,
+        return render_view(camera, self.robot.pose if pose is None else pose, self.walls, self.crowd.pos,
                            self.crowd.radius, self.crowd.active, self.appearance, self.scene.style)
