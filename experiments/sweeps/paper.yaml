@@ -12,6 +12,11 @@ variants:
   fusion_grouped: [model.fusion.name=grouped]
   pos_sinusoidal: [model.positional.name=sinusoidal]
   no_pretrain: ["stages=[finetune,eval]"]
+  waypoint_dropout: [teacher.waypoint_dropout=0.5]
+  gnm: {experiment: ../baselines/gnm.yaml}
+  vint: {experiment: ../baselines/vint.yaml}
+  nomad: {experiment: ../baselines/nomad.yaml}
+  citywalker: {experiment: ../baselines/citywalker.yaml}
 launcher:
   name: local
   # name: submitit

@@ -1,4 +1,6 @@
-# The main job (make demo): Narrate2Nav, its ablations and the from-scratch Student, 2 seeds, on CPU.
+# The main job (make demo): Narrate2Nav, its ablations, the from-scratch Student and the field's
+# baselines (CPU-sized GNM, ViNT, NoMaD), 2 seeds, on CPU. The baselines train 3 epochs here to
+# keep the demo within 15 minutes; experiments/sweeps/science.yaml trains every row alike.
 name: quickstart
 base: ../narrate2nav.yaml
 seeds: [0, 1]
@@ -9,6 +11,9 @@ variants:
   fusion_grouped: {experiment: ../ablations/fusion_grouped.yaml}
   pos_sinusoidal: {experiment: ../ablations/pos_sinusoidal.yaml}
   no_pretrain: {experiment: ../ablations/no_pretrain.yaml}
+  gnm: {experiment: ../baselines/cpu/gnm.yaml, overrides: [train.epochs=3]}
+  vint: {experiment: ../baselines/cpu/vint.yaml, overrides: [train.epochs=3]}
+  nomad: {experiment: ../baselines/cpu/nomad.yaml, overrides: [train.epochs=3]}
 launcher: {name: local}
 logger:
   wandb: {project: n2n-quickstart}
