@@ -51,7 +51,11 @@ def safe_torch_load(path: str | Path) -> Any:
     except FileNotFoundError:
         raise UserError(f"checkpoint '{path}' not found") from None
     except Exception as exc:
-        raise UserError(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+        text = str(exc)
+        why = ("it holds objects other than tensors and plain data, which n2n never unpickles"
+               if "weights_only" in text or "Weights only load failed" in text else
+               "the file is truncated or corrupt, or not a torch checkpoint")
+        raise UserError(f"{path}: not a loadable checkpoint: {why}") from None
 
 
 def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:

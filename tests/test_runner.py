@@ -252,3 +252,63 @@ def test_a_stage_that_trains_zero_steps_fails(data, tmp_path, capsys):
             "--out", str(tmp_path)]
     assert main(args) == 1
     assert "trained 0 steps" in capsys.readouterr().err
+
+
+def test_dry_run_prints_the_plan_and_trains_nothing(data, tmp_path, capsys):
+    args = ["run", str(QUICK), *tiny_overrides(data), "--out", str(tmp_path)]
+    assert main([*args, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    plans = plan_stages(load_experiment(QUICK, tiny_overrides(data)).cfg, _fingerprint(data))
+    for p in plans:
+        assert p.folder_name in out
+    assert out.count(" train") == 3 and "evaluate <- finetune" in out
+    assert not (tmp_path / "stages").exists() and not (tmp_path / "runs").exists()
+    assert main(["run", str(QUICK), *tiny_overrides(data), "stages=[finetune,eval]", "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    assert main(["run", str(QUICK), *tiny_overrides(data), "stages=[finetune,eval]", "--out", str(tmp_path),
+                 "--dry-run"]) == 0
+    assert capsys.readouterr().out.count("reuse (finished)") == 2
+
+
+def _fingerprint(root: Path) -> str:
+    from n2n.runner.stages import build_dataset
+
+    return build_dataset(load_experiment(QUICK, tiny_overrides(root)).cfg).fingerprint()
+
+
+def test_a_damaged_artifact_is_found_by_verify_and_retrained(data, tmp_path, capsys):
+    args = ["run", str(QUICK), *tiny_overrides(data), "stages=[finetune,eval]", "--out", str(tmp_path)]
+    assert main(args) == 0
+    assert main(["runs", "verify", str(tmp_path)]) == 0
+    finetune = next((tmp_path / "stages").glob("finetune-*"))
+    record = json.loads((finetune / "stage.json").read_text())
+    assert record["artifacts"]["model.pt"]["size"] == (finetune / "model.pt").stat().st_size
+    blob = (finetune / "model.pt").read_bytes()
+    (finetune / "model.pt").write_bytes(blob[: len(blob) // 2])  # a truncated copy on a shared file system
+    capsys.readouterr()
+    assert main(["runs", "verify", str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert f"damaged  {finetune.name}: model.pt has {len(blob) // 2} bytes" in out
+    assert main(["eval", str(finetune)]) == 2  # a corrupt checkpoint: one short line
+    err = capsys.readouterr().err
+    assert "not a loadable checkpoint: the file is truncated or corrupt" in err and "Traceback" not in err
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert f"retraining {finetune.name}: its artifact was damaged after it finished (model.pt has" in out
+    assert main(["runs", "verify", str(tmp_path)]) == 0
+    assert main(["runs", "verify", str(tmp_path / "nowhere")]) == 2
+
+
+def test_lightning_checkpoints_load_like_model_files(data, tmp_path, capsys):
+    from n2n.policies import load_policy
+
+    assert main(["run", str(QUICK), *tiny_overrides(data), "stages=[finetune,eval]", "--out", str(tmp_path)]) == 0
+    finetune = next((tmp_path / "stages").glob("finetune-*"))
+    from_ckpt = load_policy(finetune / "checkpoints" / "last.ckpt")
+    from_pt = load_policy(finetune / "model.pt")
+    assert from_ckpt.artifact.stage == "finetune" and from_ckpt.artifact.data_info == from_pt.artifact.data_info
+    for k, v in from_pt.net.state_dict().items():
+        torch.testing.assert_close(from_ckpt.net.state_dict()[k], v)  # the last epoch's weights are the artifact's
+    capsys.readouterr()
+    assert main(["eval", str(finetune / "checkpoints" / "last.ckpt")]) == 0
+    assert "ade" in capsys.readouterr().out

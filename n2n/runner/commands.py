@@ -15,6 +15,9 @@ def _run(args: argparse.Namespace) -> int:
     name = args.name or f"{exp.name}-s{exp.cfg['seed']}"
     check_run_name(name)
     only = [s.strip() for s in args.stages.split(",") if s.strip()] if args.stages else None
+    if args.dry_run:
+        print(format_run_plan(exp, name, Path(args.out), only))
+        return 0
     started = time.time()
     record = run_experiment(exp.cfg, RunOptions(out=Path(args.out), run_name=name, variant=exp.name, force=args.force),
                             only=only)
@@ -23,6 +26,24 @@ def _run(args: argparse.Namespace) -> int:
         return 1
     print(f"run {name} done in {time.time() - started:.1f}s: {Path(args.out) / 'runs' / name}")
     return 0
+
+
+def format_run_plan(exp, name: str, out: Path, only: list[str] | None) -> str:
+    """The stages `n2n run` would run, with their hashes and whether each is reused or trained."""
+    from n2n.runner.pipeline import data_fingerprint, select_stages, stage_status
+    from n2n.runner.plan import plan_stages
+    from n2n.runner.stages import build_dataset
+
+    plans = select_stages(plan_stages(exp.cfg, data_fingerprint(build_dataset(exp.cfg))), only)
+    verdict = {"done": "reuse (finished)", "partial": "resume from its checkpoint", "failed": "retry (failed before)",
+               "running": "train (another run may hold it)", "new": "train"}
+    lines = [f"run {name}: policy {exp.cfg['policy']['name']}, {len(plans)} stages, store {out}"]
+    for p in plans:
+        what = verdict[stage_status(out / "stages" / p.folder_name)]
+        what = what if p.trains else what.replace("train", "evaluate")
+        needs = f" <- {', '.join(p.upstream)}" if p.upstream else ""
+        lines.append(f"  {p.folder_name:<22} {what}{needs}")
+    return "\n".join(lines)
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -42,14 +63,48 @@ def _sweep(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _verify(args: argparse.Namespace) -> int:
+    from n2n.errors import UserError
+    from n2n.runner.pipeline import STAGE_RECORD, damaged_artifacts
+    from n2n.io import read_json_or_none
+
+    store = Path(args.dir) / "stages"
+    if not store.is_dir():
+        raise UserError(f"runs verify: {args.dir} has no stages/ folder; give the --out folder of n2n run or n2n sweep")
+    checked, bad = 0, 0
+    for folder in sorted(p for p in store.iterdir() if p.is_dir()):
+        record = read_json_or_none(folder / STAGE_RECORD) or {}
+        if record.get("status") != "done":
+            continue
+        checked += 1
+        problems = damaged_artifacts(folder, record)
+        if problems:
+            bad += 1
+            print(f"damaged  {folder.name}: {'; '.join(problems)}")
+        elif args.verbose:
+            print(f"ok       {folder.name}")
+    print(f"{checked} finished stages checked, {bad} damaged" + ("; a rerun retrains them" if bad else ""))
+    return 1 if bad else 0
+
+
 def add_commands(sub) -> None:
-    p = sub.add_parser("run", help="run an experiment's stages (teacher, pretrain, finetune, eval)")
+    runs = sub.add_parser("runs", help="inspect a run store")
+    runs_sub = runs.add_subparsers(dest="action", metavar="ACTION", required=True)
+    p = runs_sub.add_parser("verify", help="check every finished stage's artifacts against their recorded size and "
+                                           "checksum (exit 1 if any is damaged)")
+    p.add_argument("dir", help="the store: the --out folder of n2n run or n2n sweep")
+    p.add_argument("-v", "--verbose", action="store_true", help="also list the intact stages")
+    p.set_defaults(func=_verify)
+
+    p = sub.add_parser("run", help="run an experiment's stages (its policy's, then eval)")
     p.add_argument("experiment", help="experiment YAML file")
     p.add_argument("overrides", nargs="*", help="dotlist overrides, e.g. model.text=null")
     p.add_argument("--out", default="runs", help="stage store and run records (default: runs)")
     p.add_argument("--force", action="store_true", help="retrain this run's stages even if finished")
     p.add_argument("--stages", help="run up to these stages (e.g. teacher); upstream stages are reused or trained")
     p.add_argument("--name", help="run name (default: <experiment>-s<seed>)")
+    p.add_argument("--dry-run", action="store_true", help="print the stage plan (hashes, reuse, what would train); "
+                                                          "train nothing")
     p.set_defaults(func=_run)
 
     p = sub.add_parser("sweep", help="run a grid of variants, sharing the stages they have in common")
