@@ -42,6 +42,7 @@ BUILTIN_MODULES = (
     "n2n.runner.loggers",
     "n2n.runner.launchers",
     "n2n.data.narrators",
+    "n2n.data.vlm",
     "n2n.policies.narrate2nav",
     "n2n.policies.baselines",
 )

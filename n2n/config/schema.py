@@ -320,10 +320,8 @@ def validate(cfg: dict[str, Any], source: str) -> dict[str, Any]:
 
 def policy_for_config(cfg: dict[str, Any], source: str) -> Any:
     """The policy plugin ``policy.name`` names; an unknown one is a one-line error on that key."""
-    from n2n.policies import get_policy, policy_name
-
-    name = policy_name(cfg)
+    name = str((cfg.get("policy") or {}).get("name") or "narrate2nav")
     valid = registry.names("policy")
     if name not in valid:
         raise UserError(f"{source}: policy.name: unknown policy '{name}'; {did_you_mean(name, valid)}")
-    return get_policy(name)
+    return registry.get("policy", name)()

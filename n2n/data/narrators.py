@@ -58,6 +58,3 @@ class TemplateNarrator:
     def narrate(self, frame: Frame) -> dict[str, Any]:
         from n2n.data.narrator import narrate
         return narrate(self._record(frame.image_path.parent), frame.index, noise=self.noise, seed=self.seed)
-
-
-from n2n.data import vlm as _vlm  # noqa: E402,F401  registers the openai narrator

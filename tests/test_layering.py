@@ -1,0 +1,79 @@
+"""The package layout is a stack: imports point down it, never up, and no module imports itself
+back through another (docs/architecture.md). Read from the source, so a lazy import counts too."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parent.parent / "n2n"
+# lowest first; a module may import from its own layer or any below it
+LAYERS = [
+    ("n2n.errors", "n2n.io", "n2n.hashing", "n2n.device", "n2n.registry", "n2n.artifacts", "n2n.cards"),
+    ("n2n.config",),
+    ("n2n.data", "n2n.models"),
+    ("n2n.training",),
+    ("n2n.policies",),
+    ("n2n.runner", "n2n.analysis", "n2n.deploy"),
+    ("n2n.cli", "n2n.__main__"),
+]
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for path in PACKAGE.rglob("*.py"):
+        name = ".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__")
+        out[name] = path
+    return out
+
+
+def imports(path: Path, known: dict[str, Path]) -> set[str]:
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        names = []
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("n2n"):
+            names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names if a.name.startswith("n2n")]
+        for name in names:
+            while name and name not in known:
+                name = name.rpartition(".")[0]
+            if name:
+                found.add(name)
+    return found
+
+
+def layer_of(module: str) -> int:
+    for i, group in enumerate(LAYERS):
+        if any(module == g or module.startswith(g + ".") for g in group):
+            return i
+    return -1  # the package root: n2n/__init__.py
+
+
+def test_imports_point_down_the_stack():
+    known = modules()
+    upward = []
+    for module, path in known.items():
+        for target in imports(path, known):
+            if layer_of(target) > layer_of(module) and not target.startswith(module + "."):
+                upward.append(f"{module} -> {target}")
+    assert not upward, "imports pointing up the stack:\n" + "\n".join(sorted(upward))
+
+
+def test_no_import_cycles():
+    known = modules()
+    graph = {m: {t for t in imports(p, known) if t != m and not m.startswith(t + ".")} for m, p in known.items()}
+    seen: dict[str, int] = {}  # 1: on the current path, 2: done
+
+    def visit(node: str, path: list[str]) -> list[str] | None:
+        seen[node] = 1
+        for nxt in sorted(graph.get(node, ())):
+            if seen.get(nxt) == 1:
+                return path[path.index(nxt):] + [nxt] if nxt in path else [node, nxt]
+            if nxt not in seen and (cycle := visit(nxt, path + [nxt])):
+                return cycle
+        seen[node] = 2
+        return None
+
+    for module in sorted(graph):
+        if module not in seen and (cycle := visit(module, [module])):
+            raise AssertionError("import cycle: " + " -> ".join(cycle))
