@@ -10,16 +10,16 @@ name: science
 base: ../narrate2nav.yaml
 seeds: [0, 1, 2]
 overrides: [data.episodes_per_scenario=10]
-variants:
+variants:   # the headline rows first, so a cut-short study still compares them
   narrate2nav: {experiment: ../narrate2nav.yaml, overrides: &n2n [teacher.epochs=6, pretrain.epochs=4, finetune.epochs=6]}
-  no_text: {experiment: ../ablations/no_text.yaml, overrides: *n2n}
-  no_pretrain: {experiment: ../ablations/no_pretrain.yaml, overrides: *n2n}
-  fusion_interleaved: {experiment: ../ablations/fusion_interleaved.yaml, overrides: *n2n}
-  fusion_grouped: {experiment: ../ablations/fusion_grouped.yaml, overrides: *n2n}
-  pos_sinusoidal: {experiment: ../ablations/pos_sinusoidal.yaml, overrides: *n2n}
-  waypoint_dropout: {experiment: ../ablations/waypoint_dropout.yaml, overrides: *n2n}
   gnm: {experiment: ../baselines/cpu/gnm.yaml, overrides: &base [train.epochs=6]}
   vint: {experiment: ../baselines/cpu/vint.yaml, overrides: *base}
   nomad: {experiment: ../baselines/cpu/nomad.yaml, overrides: *base}
   citywalker: {experiment: ../baselines/cpu/citywalker.yaml, overrides: *base}
+  no_text: {experiment: ../ablations/no_text.yaml, overrides: *n2n}
+  no_pretrain: {experiment: ../ablations/no_pretrain.yaml, overrides: *n2n}
+  waypoint_dropout: {experiment: ../ablations/waypoint_dropout.yaml, overrides: *n2n}
+  fusion_interleaved: {experiment: ../ablations/fusion_interleaved.yaml, overrides: *n2n}
+  fusion_grouped: {experiment: ../ablations/fusion_grouped.yaml, overrides: *n2n}
+  pos_sinusoidal: {experiment: ../ablations/pos_sinusoidal.yaml, overrides: *n2n}
 launcher: {name: local}
