@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from n2n.hashing import canonical_json, content_hash  # noqa: F401  # canonical_json: TODO remove after dataset.py imports it from n2n.hashing
+from n2n.hashing import content_hash
 
 NON_SEMANTIC = ("name", "description", "logger")
 

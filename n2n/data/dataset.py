@@ -8,7 +8,6 @@ scanned on first use, and the scan (which trajectories are usable) is cached und
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import sys
@@ -19,11 +18,12 @@ from typing import Any, Literal, Sequence
 
 import numpy as np
 
-from n2n.config.hashing import canonical_json
+from n2n.hashing import content_hash
 from n2n.data import gnm
 from n2n.data.frames import FRAMES_VERSION, DecodedFrames, MemmapFrames, build_frame_cache, decode_workers
 from n2n.data.gnm import Problem, Trajectory
-from n2n.data.paths import cache_dir, cache_subdir, file_lock, read_json, write_json_atomic
+from n2n.data.paths import cache_dir, cache_subdir
+from n2n.io import atomic_write_json, file_lock, read_json_or_none
 from n2n.data.windows import (GOALS, LOAD_FRAMES, DatasetInfo, Sampling, SplitIndex, WindowDataset, check_goal,
                               stride_for_fps, window_starts)
 from n2n.errors import UserError
@@ -40,9 +40,6 @@ INDEX_VERSION = 1
 class DataWarning(UserWarning):
     """Data problems that were worked around (skipped trajectories, an assumed frame rate)."""
 
-
-def _digest(obj: Any, length: int = 16) -> str:
-    return hashlib.sha256(canonical_json(obj).encode()).hexdigest()[:length]
 
 
 # ----------------------------------------------------------------------------- plugins
@@ -132,7 +129,7 @@ class GNMDataset:
             content = {s: gnm.frames_digest(root, gnm.split_file(root, s, self.split_dir),
                                             gnm.read_split(root, s, self.split_dir))
                        for s in self.splits()}
-            self._fingerprint = _digest({"kind": self.kind, "content": content, "extras": gnm.extras_digest(root),
+            self._fingerprint = content_hash({"kind": self.kind, "content": content, "extras": gnm.extras_digest(root),
                                          "params": self.load_params()})
         return self._fingerprint
 
@@ -242,8 +239,8 @@ class GNMDataset:
             need = (2 * self.context + (self.goal == "beyond")) * self.stride + 1
             raise UserError(f"{root}: split '{split}' has no window of {need} frames (context {self.context}, "
                             f"stride {self.stride}, goal {self.goal}); longest trajectory has {lengths.max()}")
-        frames_key = _digest({"frames": digest, "size": list(frame_size), "version": FRAMES_VERSION}, 20)
-        texts_key = _digest({"frames": frames_key, "narrations": gnm.extras_digest(root, (gnm.NARRATIONS,))}, 20)
+        frames_key = content_hash({"frames": digest, "size": list(frame_size), "version": FRAMES_VERSION}, 20)
+        texts_key = content_hash({"frames": frames_key, "narrations": gnm.extras_digest(root, (gnm.NARRATIONS,))}, 20)
         return SplitIndex(split, usable, offsets, windows, problems,
                           len(names), frame_size, frames_key, texts_key)
 
@@ -261,16 +258,16 @@ class GNMDataset:
     def _scan(self, split: str, names: list[str], digest: str, scenarios: dict[str, str],
               texts: dict[str, dict[int, str]]) -> tuple[list[Trajectory], list[Problem], dict[str, list[int]]]:
         """Usable trajectories, problems and frame sizes; the full (decoding) check runs once per content."""
-        key = _digest({"frames": digest, "root": str(self.root.resolve()), "version": INDEX_VERSION}, 20)
+        key = content_hash({"frames": digest, "root": str(self.root.resolve()), "version": INDEX_VERSION}, 20)
         path = cache_subdir("index") / f"{key}.json"
-        cached = read_json(path)
+        cached = read_json_or_none(path)
         if not cached or cached.get("version") != INDEX_VERSION:
             with file_lock(path.with_suffix(".lock")):
-                cached = read_json(path)
+                cached = read_json_or_none(path)
                 if not cached or cached.get("version") != INDEX_VERSION:
                     cached = self._full_scan(split, names)
                     cached["version"] = INDEX_VERSION
-                    write_json_atomic(path, cached)
+                    atomic_write_json(path, cached)
         problems = [Problem.from_json(p) for p in cached["problems"]]
         usable = []
         for name in cached["usable"]:
@@ -325,7 +322,7 @@ class SyntheticDataset(GNMDataset):
         """Short hash of what the generated data depends on (params and generator version)."""
         from n2n.data import synth
 
-        return _digest({**self.generator, "version": getattr(synth, "GENERATOR_VERSION", None)}, 10)
+        return content_hash({**self.generator, "version": getattr(synth, "GENERATOR_VERSION", None)}, 10)
 
     def target(self) -> Path:
         """Where the data lives (generated or not yet)."""

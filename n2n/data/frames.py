@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from n2n.data import gnm
-from n2n.data.paths import atomic_file, cache_subdir, file_lock, read_json, write_json_atomic
+from n2n.data.paths import cache_subdir
+from n2n.io import atomic_file, atomic_write_json, file_lock, read_json_or_none
 from n2n.errors import UserError
 
 log = logging.getLogger("n2n.data")
@@ -63,7 +64,7 @@ def build_frame_cache(paths: list[Path], size: tuple[int, int], key: str) -> Mem
     shape = (len(paths), 3, int(size[0]), int(size[1]))
 
     def ready() -> bool:
-        info = read_json(meta)
+        info = read_json_or_none(meta)
         return bool(info) and tuple(info.get("shape", ())) == shape and data.is_file() \
             and data.stat().st_size == int(np.prod(shape))
 
@@ -79,6 +80,6 @@ def build_frame_cache(paths: list[Path], size: tuple[int, int], key: str) -> Mem
                             if arr.shape != shape[1:]:
                                 raise UserError(f"frame decoded to {arr.shape}, expected {shape[1:]}")
                             fh.write(arr.tobytes())
-                write_json_atomic(meta, {"shape": list(shape), "key": key, "version": FRAMES_VERSION,
+                atomic_write_json(meta, {"shape": list(shape), "key": key, "version": FRAMES_VERSION,
                                          "first": str(paths[0]) if paths else None})
     return MemmapFrames(data, shape)

@@ -30,8 +30,3 @@ def cache_subdir(name: str) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     return path
 
-
-# Old names, kept until n2n/data/dataset.py imports them from n2n.io (remove then).
-from n2n.io import atomic_file, file_lock  # noqa: E402,F401  # TODO remove after dataset.py switches
-from n2n.io import atomic_write_json as write_json_atomic  # noqa: E402,F401  # TODO remove after dataset.py switches
-from n2n.io import read_json_or_none as read_json  # noqa: E402,F401  # TODO remove after dataset.py switches

@@ -5,13 +5,13 @@ the config option that would fix it.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import socket
 from dataclasses import dataclass
 from pathlib import Path
 
 from n2n.errors import UserError
+from n2n.hashing import file_digest
 
 WEIGHT_SUFFIXES = (".pt", ".pth", ".bin", ".safetensors", ".ckpt", ".npz")
 HUB_HOST = ("huggingface.co", 443)
@@ -27,14 +27,6 @@ class WeightSource:
         if self.kind == "file":
             return file_digest(Path(self.value))
         return f"{self.kind}:{self.value}"
-
-
-def file_digest(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()[:16]
 
 
 def hub_reachable(timeout: float = 2.0) -> bool:
