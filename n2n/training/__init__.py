@@ -1,4 +1,4 @@
-"""LightningModules: the training loops for the Teacher and the Student's two modes."""
+"""LightningModules: the training loops of the Teacher, the Student's two modes, and a network with its own loss."""
 from n2n.training.modules import NetModule, NonFiniteLossError, StudentFinetuneModule, StudentPretrainModule, TeacherModule
 
-__all__ = ["TeacherModule", "StudentPretrainModule", "StudentFinetuneModule", "NonFiniteLossError"]
+__all__ = ["NetModule", "NonFiniteLossError", "StudentFinetuneModule", "StudentPretrainModule", "TeacherModule"]
