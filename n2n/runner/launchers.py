@@ -34,37 +34,44 @@ def visible_gpus() -> list[str]:
 
 @register("launcher", "local")
 class LocalLauncher:
-    """Sequential in-process on CPU; with GPUs, one worker process per GPU (``parallel`` caps it)."""
+    """With GPUs, one worker process per GPU (``parallel`` caps it). On CPU, sequential in-process,
+    or ``parallel`` worker processes sharing the cores (each gets cores/parallel threads: small
+    models use one core poorly, so two runs at a time finish a sweep sooner)."""
 
     def __init__(self, parallel: int | None = None):
         self.parallel = parallel
 
     def launch(self, jobs: Sequence[RunJob]) -> list[dict[str, Any]]:
         gpus = visible_gpus()
-        slots = min(len(gpus), self.parallel or len(gpus)) if gpus else 1
-        if slots <= 1:
-            forced: set[str] = set()
-            return [execute_job(job, forced) for job in jobs]
-        return self._parallel(list(jobs), gpus[:slots])
+        if gpus:
+            slots = min(len(gpus), self.parallel or len(gpus))
+            if slots > 1:
+                return self._parallel(list(jobs), [{"CUDA_VISIBLE_DEVICES": g} for g in gpus[:slots]])
+        elif (self.parallel or 1) > 1:
+            threads = str(max(1, (os.cpu_count() or 1) // self.parallel))
+            return self._parallel(list(jobs), [{"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+                                               for _ in range(self.parallel)])
+        forced: set[str] = set()
+        return [execute_job(job, forced) for job in jobs]
 
-    def _parallel(self, jobs: list[RunJob], gpus: list[str]) -> list[dict[str, Any]]:
+    def _parallel(self, jobs: list[RunJob], slots: list[dict[str, str]]) -> list[dict[str, Any]]:
         results: dict[int, dict[str, Any]] = {}
         pending = list(enumerate(jobs))
-        running: dict[str, tuple[int, subprocess.Popen, Path]] = {}
+        running: dict[int, tuple[int, subprocess.Popen, Path]] = {}
         tmp = Path(tempfile.mkdtemp(prefix="n2n-jobs-"))
         while pending or running:
-            for gpu in gpus:
-                if gpu not in running and pending:
+            for slot, slot_env in enumerate(slots):
+                if slot not in running and pending:
                     i, job = pending.pop(0)
                     spec = dump(job, tmp / f"job{i}.json")
-                    env = {**os.environ, "CUDA_VISIBLE_DEVICES": gpu}
+                    env = {**os.environ, **slot_env}
                     log = Path(job.out) / "runs" / f"{job.run_name}.log"  # a file, not a pipe: it never fills up
                     log.parent.mkdir(parents=True, exist_ok=True)
                     with open(log, "w") as fh:
                         proc = subprocess.Popen([sys.executable, "-m", "n2n.runner.jobs", str(spec)], env=env,
                                                 stdout=fh, stderr=subprocess.STDOUT, text=True)
-                    running[gpu] = (i, proc, log)
-            for gpu, (i, proc, log) in list(running.items()):
+                    running[slot] = (i, proc, log)
+            for slot, (i, proc, log) in list(running.items()):
                 if proc.poll() is not None:
                     out = log.read_text(errors="replace").strip().splitlines()
                     try:
@@ -72,7 +79,7 @@ class LocalLauncher:
                     except (IndexError, ValueError):
                         results[i] = {"run": jobs[i].run_name, "status": "failed",
                                       "error": f"worker exited with code {proc.returncode}"}
-                    del running[gpu]
+                    del running[slot]
             if running:
                 import time
 
