@@ -115,7 +115,10 @@ class NavigatorDriver:
         self.params = params or LoopParams()
         self.subgoal_m = self.params.subgoal_m or goal_distance(navigator.cfg, navigator.data_info)
         self.wants_goal_image = "goal_image" in navigator.net.needs
-        self.poses: deque[np.ndarray] = deque(maxlen=navigator.context + 1)  # the robot at the window's frames
+        # the robot at the window's frames: as many past positions as training's samples carried
+        # (data.context), which may exceed the frames the network reads (a constant-velocity policy reads none)
+        past = max(int(navigator.context), int((navigator.cfg.get("data") or {}).get("context", 5)))
+        self.poses: deque[np.ndarray] = deque(maxlen=past + 1)
         period = navigator.spec.frame_period_s
         # the waypoints are one training frame period apart (2 Hz unless the data's stride says otherwise)
         self.tracker = PurePursuit(dataclasses.replace(self.params.tracker, waypoint_dt=period))
@@ -149,9 +152,9 @@ class NavigatorDriver:
         pose = ep.robot.pose
         if self.waypoints is None or ep.steps % self.replan_every == 0:
             self.frame = ep.render(self.camera)
-            pose = self.subgoal_pose(ep)
-            self.goal = to_robot_frame(pose[:2], ep.robot.pose)
-            goal_image = ep.render(self.camera, pose) if self.wants_goal_image else None
+            sub = self.subgoal_pose(ep)
+            self.goal = to_robot_frame(sub[:2], ep.robot.pose)
+            goal_image = ep.render(self.camera, sub) if self.wants_goal_image else None
             past = self.past_positions(ep)
             t0 = time.perf_counter()
             self.waypoints = self.nav.step(self.frame, self.goal, goal_image=goal_image, past_waypoints=past)

@@ -105,4 +105,5 @@ class NavigationNet(nn.Module):
     @property
     def feature_dim(self) -> int:
         """d of ``frame_features`` (streaming networks)."""
-        raise NotImplementedError
+        # AttributeError, so ``hasattr`` (which torch.jit.trace asks of every attribute) says no
+        raise AttributeError(f"{type(self).__name__} has no per-frame encoder, so no feature_dim")
