@@ -87,3 +87,11 @@ def fake_run(folder: Path, cfg: dict, state_dict: dict) -> Path:
                   state_dict=state_dict)
     (folder / "run.json").write_text(json.dumps({"stages": {"finetune": "finetune"}}))
     return folder
+
+
+def baseline_overrides(root: Path, name: str, epochs: int = 2, batch_size: int = 16) -> list[str]:
+    """A baseline's CPU card on a tiny GNM folder: its own data slot (so NoMaD's 8 actions are
+    set again), its ``train`` stage short."""
+    actions = ["data.action_horizon=8"] if name == "nomad" else []
+    return ["data.name=gnm", f"data.root={root}", "data.image_size=null", *actions,
+            f"train.epochs={epochs}", f"train.batch_size={batch_size}", "eval.batch_size=32"]

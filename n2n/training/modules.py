@@ -189,7 +189,20 @@ class NetModule(StageModule):
         self.net = net
         self.ema = net.make_ema() if hasattr(net, "make_ema") else None
 
+    def require_fields(self, batch: dict[str, Any]) -> None:
+        """A dataset whose samples lack what the network reads (a goal image, future frames) is the
+        user's mismatch of data and policy: one line naming both, not a KeyError mid-training."""
+        wanted = (*getattr(self.net, "needs", ()), *getattr(self.net, "batch_needs", ()))
+        missing = [f for f in wanted if batch.get(f) is None]
+        if missing:
+            from n2n.errors import UserError
+
+            raise UserError(f"data.name={self.cfg['data'].get('name')}: its samples carry no {', '.join(missing)}, "
+                            f"which policy '{self.cfg['policy']['name']}' reads; use a dataset that yields "
+                            f"{', '.join(missing)} (gnm and synthetic do) or another policy")
+
     def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
+        self.require_fields(batch)
         loss, terms = self.net.training_loss(batch)
         loss = self.check_finite(loss)
         bs = len(batch["traj"])
@@ -205,6 +218,7 @@ class NetModule(StageModule):
     def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
         from n2n.models.navnet import Observation
 
+        self.require_fields(batch)
         bs = len(batch["traj"])
         with self._averaged():
             loss, _ = self.net.training_loss(batch)
