@@ -192,7 +192,7 @@ def test_training_beats_the_untrained_net(name, tmp_path):
     learnt = float(ade(pred.pred, pred.gt).mean())
     before = untrained_ade(config(name, data, *extra), "train")
     print(f"{name}: ADE {learnt:.3f} trained, {before:.3f} untrained")
-    assert learnt < 0.7 * before, (learnt, before)
+    assert learnt < 0.7 * before, (learnt, before)  # measured (2 shared cores): gnm 0.22 vs 1.58, vint 0.47 vs 1.47
 
 
 # ----------------------------------------------------------------------------- consumers: attention, export
@@ -218,10 +218,11 @@ def test_export_writes_torchscript_graphs(name, graphs, runs, tmp_path, capsys):
         assert isinstance(torch.jit.load(res["files"][graph]), torch.jit.ScriptModule)
 
 
-def test_export_refuses_nomad_saying_why(runs, tmp_path, capsys):
-    assert main(["export", str(run_folder(runs, "nomad")), "--out", str(tmp_path / "nomad"),
+@pytest.mark.parametrize("name, why", [("nomad", "DDPM sampling loop"), ("citywalker", "past positions")])
+def test_export_refuses_nomad_and_citywalker_saying_why(name, why, runs, tmp_path, capsys):
+    assert main(["export", str(run_folder(runs, name)), "--out", str(tmp_path / name),
                  "--image-size", "24", "32"]) == 2
-    assert "DDPM sampling loop" in error_line(capsys) and not list(tmp_path.iterdir())
+    assert why in error_line(capsys) and not list(tmp_path.iterdir())
 
 
 # ----------------------------------------------------------------------------- published sizes
