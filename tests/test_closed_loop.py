@@ -10,7 +10,7 @@ from n2n.cli import main
 from n2n.data.sim import SCENARIOS
 from n2n.deploy import Navigator
 from n2n.deploy.closed_loop import (EVAL_SEED_OFFSET, ClosedLoopResults, EpisodeResult, NavigatorDriver,
-                                    camera_for, episode_seed, run_closed_loop, run_episode)
+                                    camera_for, episode_seed, goal_distance, run_closed_loop, run_episode)
 from n2n.errors import UserError
 from fixtures import fake_run
 from test_navigator import _student, tiny_cfg
@@ -31,12 +31,27 @@ def test_an_episode_is_deterministic_for_a_seed():
     assert runs[0].to_json() == runs[1].to_json() | {"policy_ms": runs[0].policy_ms}
 
 
-def test_the_policy_gets_a_nearby_goal_in_the_robot_frame():
+def test_the_policy_gets_a_goal_as_far_ahead_as_training_did():
     nav = _nav()
     driver = NavigatorDriver(nav, camera_for(nav))
+    expected = goal_distance(nav.cfg, nav.data_info)
+    n = nav.cfg["data"]["context"]
+    assert expected == pytest.approx((n + 1 + 4 * n) / 2 * 0.5)   # beyond: mean of n+1..4n steps, 0.5 m each
     run_episode(driver, "intersection", episode_seed(0, 1), max_time=1.0)
-    assert driver.goal is not None and 2.5 < np.linalg.norm(driver.goal) < 3.2   # 3 m on along the route
+    assert driver.goal is not None and 0.85 * expected < np.linalg.norm(driver.goal) < 1.05 * expected
     assert nav.frames_seen == 2   # 2 Hz: at t = 0 and 0.5 s
+    horizon = dict(nav.cfg, data={**nav.cfg["data"], "goal": "horizon"})
+    assert goal_distance(horizon, {"metric_waypoint_spacing": 0.4, "stride": 2}) == pytest.approx(n * 0.8)
+
+
+def test_plans_are_tracked_from_the_pose_they_were_made_at():
+    """The waypoints a plan returns are in the robot frame at planning time, not the sub-goal's."""
+    nav = _nav()
+    driver = NavigatorDriver(nav, camera_for(nav))
+    ep = run_episode(driver, "crowd", episode_seed(0, 2), max_time=0.3)  # one plan, a few tracker steps
+    assert nav.frames_seen == 1
+    start = ep.trajectory[0]
+    np.testing.assert_allclose(driver._pose0, start, atol=1e-9)
 
 
 def test_the_expert_succeeds_through_the_same_loop():
