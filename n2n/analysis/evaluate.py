@@ -212,6 +212,11 @@ def collect_predictions(net: Any, dataset: Any, cfg: Mapping[str, Any], split: s
     old_device = first.device if first is not None else torch.device("cpu")
     was_training = net.training
     net.to(device).eval()
+    if len(samples):
+        from n2n.models.navnet import require_fields
+
+        require_fields(net, samples[0], str(getattr(dataset, "kind", type(dataset).__name__)),
+                       str((cfg.get("policy") or {}).get("name", type(net).__name__)))
     cols: dict[str, list] = {k: [] for k in ("pred", "gt", "past", "goal", "scenario", "traj", "frame", "people")}
     try:
         for batch, pred in predict_split(net, samples, batch_size, device, num_workers, indices):

@@ -62,6 +62,18 @@ class Observation:
         return self.explore
 
 
+def require_fields(net: "NavigationNet", batch: Mapping[str, Any], data: str, policy: str) -> None:
+    """A dataset whose samples lack what a network reads (a goal image, future frames) is the
+    user's mismatch of data and policy: one line naming both, not a KeyError deep in a model."""
+    wanted = (*getattr(net, "needs", ()), *getattr(net, "batch_needs", ()))  # Observation fields are sample keys
+    missing = [f for f in wanted if batch.get(f) is None]
+    if missing:
+        from n2n.errors import UserError
+
+        raise UserError(f"data.name={data}: its samples carry no {', '.join(missing)}, which policy '{policy}' "
+                        f"reads; use a dataset that yields {', '.join(missing)} (gnm and synthetic do) or another policy")
+
+
 def as_float_images(x: Tensor) -> Tensor:
     """uint8 [0, 255] or float [0, 1] images -> float [0, 1]."""
     return x.float() / 255.0 if x.dtype == torch.uint8 else x.float()

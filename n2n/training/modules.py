@@ -190,16 +190,9 @@ class NetModule(StageModule):
         self.ema = net.make_ema() if hasattr(net, "make_ema") else None
 
     def require_fields(self, batch: dict[str, Any]) -> None:
-        """A dataset whose samples lack what the network reads (a goal image, future frames) is the
-        user's mismatch of data and policy: one line naming both, not a KeyError mid-training."""
-        wanted = (*getattr(self.net, "needs", ()), *getattr(self.net, "batch_needs", ()))
-        missing = [f for f in wanted if batch.get(f) is None]
-        if missing:
-            from n2n.errors import UserError
+        from n2n.models.navnet import require_fields
 
-            raise UserError(f"data.name={self.cfg['data'].get('name')}: its samples carry no {', '.join(missing)}, "
-                            f"which policy '{self.cfg['policy']['name']}' reads; use a dataset that yields "
-                            f"{', '.join(missing)} (gnm and synthetic do) or another policy")
+        require_fields(self.net, batch, str(self.cfg["data"].get("name")), str(self.cfg["policy"]["name"]))
 
     def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
         self.require_fields(batch)
