@@ -162,6 +162,19 @@ def path_headings(positions: Tensor, eps: float = 1e-6) -> Tensor:
     return torch.stack([out.cos(), out.sin()], dim=-1)
 
 
+class FrameTokens:
+    """ViNT's observation path, shared by NoMaD: each frame through the image encoder, pooled and
+    compressed to a d-wide token (``self.images``, ``self.obs_encoder``, ``self.compress_obs``, ``self.d``)."""
+
+    @property
+    def feature_dim(self) -> int:
+        return self.d
+
+    def frame_features(self, frames: Tensor) -> Tensor:
+        b, t = frames.shape[:2]
+        return self.compress_obs(self.obs_encoder(self.images(frames).flatten(0, 1))).view(b, t, self.d)
+
+
 def count_parameters(module: nn.Module) -> dict[str, int]:
     """{"total": N, "trainable": M}, the shape ``n2n summary`` prints."""
     total = sum(p.numel() for p in module.parameters())

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from n2n.errors import UserError
-from n2n.models.baselines.common import (ImageInput, ScaledActionsNet, WeightEMA, deltas, goal_action_mask,
+from n2n.models.baselines.common import (FrameTokens, ImageInput, ScaledActionsNet, WeightEMA, deltas, goal_action_mask,
                                          group_norm_, masked_mean, mlp, size_hw)
 from n2n.models.baselines.vint import efficientnet, encoder_layers
 from n2n.models.navnet import Observation
@@ -135,7 +135,7 @@ def choose_sample(samples: Tensor, how: str) -> Tensor:
     return samples[torch.arange(samples.shape[0], device=samples.device), cost.argmin(dim=1)]
 
 
-class NoMaDNet(ScaledActionsNet):
+class NoMaDNet(FrameTokens, ScaledActionsNet):
     """Defaults are train/config/nomad.yaml's; action statistics are data_config.yaml's ``action_stats``
     (min [-2.5, -4], max [5, 4] in normalised units: per-step deltas, then mapped to [-1, 1])."""
 
@@ -187,15 +187,7 @@ class NoMaDNet(ScaledActionsNet):
         self.scheduler = make_scheduler(int(num_diffusion_iters))
         self.diffusion_steps = int(num_diffusion_iters)
 
-    @property
-    def feature_dim(self) -> int:
-        return self.d
-
     # -- the vision encoder -------------------------------------------------------------------
-    def frame_features(self, frames: Tensor) -> Tensor:
-        b, t = frames.shape[:2]
-        return self.compress_obs(self.obs_encoder(self.images(frames).flatten(0, 1))).view(b, t, self.d)
-
     def explore_of(self, obs: Observation) -> Tensor:
         """(B,) bool: where the goal is withheld (no goal image at all: everywhere)."""
         b, device = obs.batch_size, obs.frames.device

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from n2n.models.baselines.common import ImageInput, ScaledActionsNet, mlp, size_hw, timm_backbone
+from n2n.models.baselines.common import FrameTokens, ImageInput, ScaledActionsNet, mlp, size_hw, timm_backbone
 from n2n.models.baselines.gnm import actions_from, vnt_loss
 from n2n.models.navnet import Observation
 from n2n.models.positional import SinusoidalPositional
@@ -31,7 +31,7 @@ def encoder_layers(d: int, heads: int, layers: int, ff_factor: int, policy: str)
     return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
 
 
-class ViNTNet(ScaledActionsNet):
+class ViNTNet(FrameTokens, ScaledActionsNet):
     """Defaults are train/config/vint.yaml's (image_size there is [W, H] = [85, 64])."""
 
     streaming = True
@@ -64,14 +64,6 @@ class ViNTNet(ScaledActionsNet):
         self.head = mlp([tokens * d, d, *output_layers], final_relu=True)
         self.dist_head = nn.Linear(output_layers[-1], 1)
         self.action_head = nn.Linear(output_layers[-1], self.len_traj_pred * (4 if self.learn_angle else 2))
-
-    @property
-    def feature_dim(self) -> int:
-        return self.d
-
-    def frame_features(self, frames: Tensor) -> Tensor:
-        b, t = frames.shape[:2]
-        return self.compress_obs(self.obs_encoder(self.images(frames).flatten(0, 1))).view(b, t, self.d)
 
     def goal_token(self, obs: Observation) -> Tensor:
         pair = torch.cat([self.images(obs.frames[:, -1]), self.images(self.require(obs, "goal_image"))], dim=1)
