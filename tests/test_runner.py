@@ -312,3 +312,26 @@ def test_lightning_checkpoints_load_like_model_files(data, tmp_path, capsys):
     capsys.readouterr()
     assert main(["eval", str(finetune / "checkpoints" / "last.ckpt")]) == 0
     assert "ade" in capsys.readouterr().out
+
+
+def test_parallel_cpu_workers_share_stages_and_split_the_cores(data, tmp_path, monkeypatch):
+    """launcher.parallel on CPU: worker processes, each with cores/parallel threads, one lock per stage."""
+    monkeypatch.setattr("n2n.runner.launchers.visible_gpus", lambda: [])
+    monkeypatch.setattr("os.cpu_count", lambda: 4)
+    sweep = write_sweep(tmp_path, data, {"a": ["stages=[finetune,eval]"], "b": ["stages=[finetune,eval]",
+                                                                             "finetune.lr=0.002"]},
+                        launcher={"name": "local", "parallel": 2})
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep), "--out", str(out)]) == 0
+    logs = sorted((out / "runs").glob("*.log"))
+    assert [p.name for p in logs] == ["a-s0.log", "b-s0.log"]  # each ran in its own worker process
+    for name in ("a-s0", "b-s0"):
+        assert json.loads((out / "runs" / name / "run.json").read_text())["status"] == "done"
+    assert len(list((out / "stages").glob("finetune-*"))) == 2
+    from n2n.runner.launchers import LocalLauncher
+    from n2n.runner.jobs import RunJob
+
+    seen = []
+    monkeypatch.setattr(LocalLauncher, "_parallel", lambda self, jobs, slots: seen.append(slots) or [])
+    LocalLauncher(parallel=2).launch([RunJob("x", "x", 0, None, [], str(out))])
+    assert seen == [[{"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}] * 2]

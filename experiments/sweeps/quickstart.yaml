@@ -14,6 +14,6 @@ variants:
   gnm: {experiment: ../baselines/cpu/gnm.yaml, overrides: [train.epochs=3]}
   vint: {experiment: ../baselines/cpu/vint.yaml, overrides: [train.epochs=3]}
   nomad: {experiment: ../baselines/cpu/nomad.yaml, overrides: [train.epochs=3]}
-launcher: {name: local}
+launcher: {name: local, parallel: 2}   # two runs at a time share the 2 cores
 logger:
   wandb: {project: n2n-quickstart}
