@@ -175,3 +175,15 @@ def test_ranges_and_runner_owned_trainer_keys(capsys):
                               ("model.projector=[]", "non-empty list"), ("trainer.log_every_n_steps=5", "set by the runner")]:
         code, out = run_cli(["config", "show", str(QUICK), override], capsys)
         assert code == 2 and message in out.err, override
+
+
+@pytest.mark.parametrize("sweep", sorted((ROOT / "experiments" / "sweeps").glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_shipped_sweep_and_its_variants_validate(sweep):
+    """Every variant of every shipped sweep (Narrate2Nav's and the baselines') is a valid experiment."""
+    from n2n.runner.sweep import load_sweep
+
+    loaded = load_sweep(sweep)
+    policies = {job.load().cfg["policy"]["name"] for job in loaded.jobs}
+    assert "narrate2nav" in policies
+    if sweep.stem in ("quickstart", "paper", "science", "science_gpu"):
+        assert {"gnm", "vint", "nomad"} <= policies
