@@ -6,7 +6,9 @@ A streaming network (per-frame encoder) becomes two graphs; ``export_policy(...,
 * ``<stem>.head<suffix>``  head: features (1, n+1, d) oldest first, goal (1, 2) metres in the
                            robot frame, goal_present (1,) float (1 = goal, 0 = exploration)
                            [, the newest frame and the goal image, uint8 (1, 3, H, W), for
-                           policies that read a goal image] -> waypoints (1, n, 2) metres
+                           policies that read a goal image][, past_waypoints (1, n, 2) metres,
+                           for policies that read the robot's past positions (CityWalker)]
+                           -> waypoints (1, n, 2) metres
 * ``<stem>.json``          the NavigatorSpec (n, d, image size, frame period), inputs and file names
 
 A deployment keeps the last n+1 encoder outputs in a ring buffer (as ``n2n.deploy.Navigator``
@@ -52,36 +54,45 @@ class EncoderGraph(nn.Module):
 
 
 def _observation(net: NavigationNet, frames: Tensor, goal: Tensor, goal_present: Tensor, scale: float,
-                 goal_image: Tensor | None) -> Observation:
+                 goal_image: Tensor | None, past_waypoints: Tensor | None = None) -> Observation:
     return Observation(frames=frames, goal=goal / scale, explore=goal_present < 0.5,
-                       goal_image=goal_image.float() / 255.0 if goal_image is not None else None)
+                       goal_image=goal_image.float() / 255.0 if goal_image is not None else None,
+                       past_waypoints=past_waypoints / scale if past_waypoints is not None else None)
 
 
 class HeadGraph(nn.Module):
-    """(features (1, n+1, d), goal (1, 2) metres, goal_present (1,)[, frame, goal image])
-    -> waypoints (1, n, 2) metres: ``net.decode`` on cached features."""
+    """(features (1, n+1, d), goal (1, 2) metres, goal_present (1,)[, frame, goal image]
+    [, past_waypoints (1, n, 2) metres]) -> waypoints (1, n, 2) metres: ``net.decode`` on cached
+    features. Inputs are positional, in the order ``graph_inputs`` names them."""
 
     def __init__(self, net: NavigationNet, metres_per_unit: float):
         super().__init__()
         self.net, self.scale = net, float(metres_per_unit)
+        self.names = graph_inputs(True, "goal_image" in net.needs, "past_waypoints" in net.needs)["head"]
 
-    def forward(self, feats: Tensor, goal: Tensor, goal_present: Tensor, frame: Tensor | None = None,
-                goal_image: Tensor | None = None) -> Tensor:
+    def forward(self, *args: Tensor) -> Tensor:
+        x = dict(zip(self.names, args))
+        feats = x["feats"]
+        frame = x.get("frame")
         frames = (frame.float() / 255.0)[:, None] if frame is not None else feats.new_zeros(feats.shape[0], 1, 3, 1, 1)
-        obs = _observation(self.net, frames, goal, goal_present, self.scale, goal_image)
+        obs = _observation(self.net, frames, x["goal"], x["goal_present"], self.scale, x.get("goal_image"),
+                           x.get("past_waypoints"))
         return self.net.decode(feats, obs) * self.scale
 
 
 class PolicyGraph(nn.Module):
-    """(frames uint8 (1, n+1, 3, H, W), goal (1, 2) metres, goal_present (1,)[, goal image])
-    -> waypoints (1, n, 2) metres: ``net.predict`` on the window."""
+    """(frames uint8 (1, n+1, 3, H, W), goal (1, 2) metres, goal_present (1,)[, goal image]
+    [, past_waypoints]) -> waypoints (1, n, 2) metres: ``net.predict`` on the window."""
 
     def __init__(self, net: NavigationNet, metres_per_unit: float):
         super().__init__()
         self.net, self.scale = net, float(metres_per_unit)
+        self.names = graph_inputs(False, "goal_image" in net.needs, "past_waypoints" in net.needs)["policy"]
 
-    def forward(self, frames: Tensor, goal: Tensor, goal_present: Tensor, goal_image: Tensor | None = None) -> Tensor:
-        obs = _observation(self.net, frames.float() / 255.0, goal, goal_present, self.scale, goal_image)
+    def forward(self, *args: Tensor) -> Tensor:
+        x = dict(zip(self.names, args))
+        obs = _observation(self.net, x["frames"].float() / 255.0, x["goal"], x["goal_present"], self.scale,
+                           x.get("goal_image"), x.get("past_waypoints"))
         return self.net.predict(obs) * self.scale
 
 
@@ -130,7 +141,8 @@ def _export_mode() -> Iterator[None]:
         torch.backends.mha.set_fastpath_enabled(fast)
 
 
-def example_inputs(spec: NavigatorSpec, streaming: bool, goal_image: bool, seed: int = 0) -> dict[str, tuple[Tensor, ...]]:
+def example_inputs(spec: NavigatorSpec, streaming: bool, goal_image: bool, seed: int = 0,
+                   past_waypoints: bool = False) -> dict[str, tuple[Tensor, ...]]:
     """Random inputs for each graph (``*_explore``: the same without a goal)."""
     if spec.image_size is None:
         raise UserError("the run's config has no data.image_size, so the encoder graph's input size is unknown; "
@@ -140,25 +152,31 @@ def example_inputs(spec: NavigatorSpec, streaming: bool, goal_image: bool, seed:
     image = lambda *lead: torch.randint(0, 256, (*lead, 3, h, w), generator=g, dtype=torch.uint8)  # noqa: E731
     goal = torch.randn(1, 2, generator=g) * 2.0
     extra = (image(1), image(1)) if goal_image else ()
+    past = (torch.randn(1, spec.context, 2, generator=g),) if past_waypoints else ()
     if not streaming:
         frames = image(1, spec.context + 1)
-        return {"policy": (frames, goal, torch.ones(1), *extra[1:]),
-                "policy_explore": (frames, goal, torch.zeros(1), *extra[1:])}
+        return {"policy": (frames, goal, torch.ones(1), *extra[1:], *past),
+                "policy_explore": (frames, goal, torch.zeros(1), *extra[1:], *past)}
     feats = torch.randn(1, spec.context + 1, spec.feature_dim, generator=g)
-    return {"encoder": (image(1),), "head": (feats, goal, torch.ones(1), *extra),
-            "head_explore": (feats, goal, torch.zeros(1), *extra)}
+    return {"encoder": (image(1),), "head": (feats, goal, torch.ones(1), *extra, *past),
+            "head_explore": (feats, goal, torch.zeros(1), *extra, *past)}
 
 
 INPUT_DOCS = {"image": "image uint8 (1, 3, H, W)", "frames": "frames uint8 (1, n+1, 3, H, W), oldest first",
               "feats": "feats float32 (1, n+1, d), oldest first", "goal": "goal float32 (1, 2) metres",
               "goal_present": "goal_present float32 (1,), 1 = goal, 0 = exploration",
-              "frame": "frame uint8 (1, 3, H, W), the newest", "goal_image": "goal_image uint8 (1, 3, H, W)"}
+              "frame": "frame uint8 (1, 3, H, W), the newest", "goal_image": "goal_image uint8 (1, 3, H, W)",
+              "past_waypoints": "past_waypoints float32 (1, n, 2) metres, the robot's positions at the window's "
+                                "past frames, oldest first, in the frame of the newest"}
 
 
-def graph_inputs(streaming: bool, goal_image: bool) -> dict[str, list[str]]:
+def graph_inputs(streaming: bool, goal_image: bool, past_waypoints: bool = False) -> dict[str, list[str]]:
+    """Each graph's input names, in their positional order."""
+    past = ["past_waypoints"] if past_waypoints else []
     if not streaming:
-        return {"policy": ["frames", "goal", "goal_present", *(["goal_image"] if goal_image else [])]}
-    return {"encoder": ["image"], "head": ["feats", "goal", "goal_present", *(["frame", "goal_image"] if goal_image else [])]}
+        return {"policy": ["frames", "goal", "goal_present", *(["goal_image"] if goal_image else []), *past]}
+    return {"encoder": ["image"],
+            "head": ["feats", "goal", "goal_present", *(["frame", "goal_image"] if goal_image else []), *past]}
 
 
 def export_policy(net: NavigationNet, cfg: dict[str, Any], fmt: str, out: str | Path,
@@ -179,13 +197,13 @@ def export_policy(net: NavigationNet, cfg: dict[str, Any], fmt: str, out: str | 
         if len(image_size) != 2 or min(int(v) for v in image_size) < 1:
             raise UserError(f"--image-size: expected two positive ints H W, got {list(image_size)}")
         spec = replace(spec, image_size=(int(image_size[0]), int(image_size[1])))
-    streaming, wants_image = bool(net.streaming), "goal_image" in net.needs
+    streaming, wants_image, wants_past = bool(net.streaming), "goal_image" in net.needs, "past_waypoints" in net.needs
     if streaming:
         graphs = {"encoder": EncoderGraph(net).eval(), "head": HeadGraph(net, spec.metres_per_unit).eval()}
     else:
         graphs = {"policy": PolicyGraph(net, spec.metres_per_unit).eval()}
-    inputs = example_inputs(spec, streaming, wants_image)
-    names = graph_inputs(streaming, wants_image)
+    inputs = example_inputs(spec, streaming, wants_image, past_waypoints=wants_past)
+    names = graph_inputs(streaming, wants_image, wants_past)
     paths = output_paths(out, fmt, list(graphs))
     paths[next(iter(graphs))].parent.mkdir(parents=True, exist_ok=True)
     with _export_mode():
@@ -198,7 +216,7 @@ def export_policy(net: NavigationNet, cfg: dict[str, Any], fmt: str, out: str | 
             "outputs": {name: ("feature float32 (1, d)" if name == "encoder" else "waypoints float32 (1, n, 2) metres")
                         for name in graphs}}
     atomic_write_json(paths["meta"], meta)
-    diffs = check_export(graphs, spec, paths, fmt, streaming, wants_image) if check else {}
+    diffs = check_export(graphs, spec, paths, fmt, streaming, wants_image, wants_past) if check else {}
     return ExportResult(fmt, paths, diffs, spec)
 
 
@@ -235,13 +253,25 @@ def _export_onnx(name: str, graph: nn.Module, inputs: tuple[Tensor, ...], ins: l
         os.replace(staged, path)
 
 
-def load_exported(paths: dict[str, Path], fmt: str) -> dict[str, Any]:
-    """Callables name -> f(*tensors) -> numpy, for each exported graph."""
-    names = [k for k in paths if k != "meta"]
+def _ort_session(path: Path):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    opts.intra_op_num_threads = torch.get_num_threads()   # as many threads as PyTorch is given: a fair comparison
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def load_exported(paths: dict[str, Path], fmt: str, names: dict[str, list[str]] | None = None) -> dict[str, Any]:
+    """Callables name -> f(*tensors) -> numpy, for each exported graph. With ``names`` (each graph's
+    input names in order, ``graph_inputs``) ONNX inputs are fed by name, so an input the exporter
+    pruned as unused is skipped; without, positionally."""
+    graphs = [k for k in paths if k != "meta"]
     if fmt == "torchscript":
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)   # torch.jit's deprecation notice
-            mods = {k: torch.jit.load(str(paths[k])).eval() for k in names}
+            mods = {k: torch.jit.load(str(paths[k])).eval() for k in graphs}
 
         def ts(mod):
             def run(*args: Tensor) -> np.ndarray:
@@ -249,27 +279,107 @@ def load_exported(paths: dict[str, Path], fmt: str) -> dict[str, Any]:
                     return mod(*args).numpy()
             return run
         return {k: ts(m) for k, m in mods.items()}
-    import onnxruntime as ort
+    sessions = {k: _ort_session(paths[k]) for k in graphs}
 
-    opts = ort.SessionOptions()
-    opts.log_severity_level = 3
-    sessions = {k: ort.InferenceSession(str(paths[k]), opts, providers=["CPUExecutionProvider"]) for k in names}
-
-    def onnx_run(sess):
-        feeds = [i.name for i in sess.get_inputs()]
+    def onnx_run(key: str, sess):
+        have = [i.name for i in sess.get_inputs()]
+        order = (names or {}).get(key) or have
 
         def run(*args: Tensor) -> np.ndarray:
-            return sess.run(None, {n: a.numpy() for n, a in zip(feeds, args)})[0]
+            return sess.run(None, {n: a.numpy() for n, a in zip(order, args) if n in have})[0]
         return run
-    return {k: onnx_run(s) for k, s in sessions.items()}
+    return {k: onnx_run(k, s) for k, s in sessions.items()}
+
+
+def quantize_onnx(path: Path) -> None:
+    """ONNX Runtime's dynamic int8 quantisation of a graph's weights, in place."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    import logging
+
+    staged = path.with_name(path.stem + ".int8" + path.suffix)
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)   # its advice to pre-process graphs is logged once per graph
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            quantize_dynamic(str(path), str(staged), weight_type=QuantType.QInt8)
+    finally:
+        root.setLevel(level)
+    staged.replace(path)
+
+
+#: The Navigator's backends. ``eager``: PyTorch as trained; ``torchscript`` / ``onnx``: the export's
+#: graphs (TorchScript, ONNX Runtime); ``int8``: PyTorch with its Linear layers dynamically quantised;
+#: ``onnx-int8``: the ONNX graphs dynamically quantised by ONNX Runtime; ``channels_last``: PyTorch with
+#: NHWC convolutions. The last three trade accuracy or nothing for speed: benchmarks/bench_quant.py.
+BACKENDS = ("eager", "torchscript", "onnx", "onnx-int8", "int8", "channels_last")
+GRAPH_BACKENDS = {"torchscript": "torchscript", "onnx": "onnx", "onnx-int8": "onnx"}
+
+
+def check_backend(name: str) -> str:
+    if name not in BACKENDS:
+        raise UserError(f"backend {name!r}: valid: {', '.join(BACKENDS)}")
+    return name
+
+
+def prepare_eager(net: NavigationNet, backend: str) -> NavigationNet:
+    """The PyTorch network for an eager backend (``eager``, ``int8``, ``channels_last``)."""
+    if backend == "int8":
+        from torch.ao.quantization import quantize_dynamic
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # torch.ao's deprecation notice
+            qnet = quantize_dynamic(net.cpu().eval(), {nn.Linear}, dtype=torch.qint8)
+        for layer in qnet.modules():
+            # the fused transformer fast path reads float weights, which quantised Linears lack; a
+            # module with a hook takes the plain path (this network only, not the process)
+            if isinstance(layer, nn.TransformerEncoderLayer):
+                layer.register_forward_pre_hook(lambda module, args: None)
+        return qnet
+    if backend == "channels_last":
+        return net.to(memory_format=torch.channels_last)
+    return net
+
+
+class GraphBackend:
+    """A policy's exported graphs in place of its PyTorch network, for the Navigator: written to
+    a temporary folder that lives as long as this object."""
+
+    def __init__(self, net: NavigationNet, cfg: dict[str, Any], backend: str, spec: NavigatorSpec,
+                 data_info: dict[str, Any] | None = None):
+        import tempfile
+
+        fmt = GRAPH_BACKENDS[backend]
+        self._tmp = tempfile.TemporaryDirectory(prefix="n2n-backend-")
+        res = export_policy(net, cfg, fmt, Path(self._tmp.name) / f"policy{SUFFIX[fmt]}", check=False,
+                            image_size=spec.image_size, data_info=data_info)
+        if backend == "onnx-int8":
+            for key, path in res.files.items():
+                if key != "meta":
+                    quantize_onnx(path)
+        self.streaming = bool(net.streaming)
+        self.names = graph_inputs(self.streaming, "goal_image" in net.needs, "past_waypoints" in net.needs)
+        self.run = load_exported(res.files, fmt, self.names)
+
+    def encode(self, frame: Tensor) -> Tensor:
+        """uint8 (3, H, W) -> feature (d,)."""
+        return torch.from_numpy(self.run["encoder"](frame[None]))[0]
+
+    def waypoints(self, inputs: dict[str, Tensor]) -> np.ndarray:
+        """Named inputs (``graph_inputs``' names, batch 1) -> waypoints (n, 2) metres."""
+        key = "head" if self.streaming else "policy"
+        return self.run[key](*(inputs[n] for n in self.names[key]))[0]
 
 
 def check_export(graphs: dict[str, nn.Module], spec: NavigatorSpec, paths: dict[str, Path],
-                 fmt: str, streaming: bool = True, goal_image: bool = False) -> dict[str, float]:
+                 fmt: str, streaming: bool = True, goal_image: bool = False,
+                 past_waypoints: bool = False) -> dict[str, float]:
     """Largest absolute difference between the exported graphs and PyTorch on random inputs
     (fresh ones, not those the graphs were traced with), with and without a goal."""
-    runners = load_exported(paths, fmt)
-    fresh = example_inputs(spec, streaming, goal_image, seed=1)
+    runners = load_exported(paths, fmt, graph_inputs(streaming, goal_image, past_waypoints))
+    fresh = example_inputs(spec, streaming, goal_image, seed=1, past_waypoints=past_waypoints)
     diffs: dict[str, float] = {}
     with torch.no_grad():
         for key, args in fresh.items():

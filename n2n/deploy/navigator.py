@@ -94,17 +94,29 @@ class Navigator:
 
     Waypoints and goal are metres in the robot frame at the newest frame (x forward, y left).
     ``goal=None`` is the exploration mode. ``goal_image`` (RGB uint8) is the view at the goal, for
-    policies that read one (``"goal_image" in net.needs``).
+    policies that read one (``"goal_image" in net.needs``). ``backend`` (n2n.deploy.export.BACKENDS)
+    runs the network as PyTorch (``eager``), as its exported TorchScript or ONNX Runtime graphs,
+    or with int8 / channels_last; ``recompute`` always runs the PyTorch network.
     """
 
     def __init__(self, net: NavigationNet, cfg: dict[str, Any], device: str | torch.device | None = None,
-                 metres_per_unit: float | None = None, data_info: dict[str, Any] | None = None):
+                 metres_per_unit: float | None = None, data_info: dict[str, Any] | None = None,
+                 backend: str = "eager"):
+        from n2n.deploy.export import GRAPH_BACKENDS, GraphBackend, check_backend, prepare_eager
+
+        self.backend = check_backend(backend)
+        if backend not in ("eager", "channels_last") and device is not None and torch.device(device).type != "cpu":
+            raise UserError(f"backend {backend!r} runs on the CPU; use backend 'eager' on {device}")
         if device is not None:
             net = net.to(device)
         self.net = net.eval()
         self.cfg = cfg
         self.data_info = dict(data_info or {})  # fps, spacing, camera recorded with the checkpoint
         self.spec = spec = navigator_spec(net, cfg, metres_per_unit, self.data_info)
+        # graphs run where a backend compiles the network; the PyTorch one stays for recompute()
+        self._graphs = GraphBackend(net, cfg, backend, spec, self.data_info) if backend in GRAPH_BACKENDS else None
+        if self._graphs is None:
+            self.net = prepare_eager(self.net, backend)
         self.device = next(net.parameters()).device
         n1 = spec.context + 1
         self._feats = torch.zeros(n1, max(1, spec.feature_dim), device=self.device)
@@ -191,7 +203,9 @@ class Navigator:
         ``past_waypoints`` (n, 2), metres: the robot's positions at the window's past frames,
         oldest first, in the frame of the newest (odometry), for policies that read them."""
         frame = prepare_image(image, self.spec.image_size).to(self.device)
-        feat = self.net.frame_features(frame[None, None])[0, 0] if self.streaming else None
+        feat = None
+        if self.streaming:
+            feat = self._graphs.encode(frame) if self._graphs is not None else self.net.frame_features(frame[None, None])[0, 0]
         self._push(frame, feat)
         if goal_image is not None:
             self._goal_image = prepare_image(goal_image, self.spec.image_size).to(self.device)
@@ -224,7 +238,23 @@ class Navigator:
         out = self.net.predict(self.observation(goal))[0]
         return (out * self.spec.metres_per_unit).float().cpu().numpy()
 
+    def graph_inputs(self, goal: Sequence[float] | np.ndarray | None) -> dict[str, Tensor]:
+        """The current window as the exported graphs' named inputs (n2n.deploy.export), metres."""
+        g = goal_tensor(goal, 1.0, self.device)
+        newest = self._frames[-1][None]
+        inputs = {"feats": self.window_features()[None], "frames": self.window_frames()[None],
+                  "goal": g if g is not None else torch.zeros(1, 2),
+                  "goal_present": torch.ones(1) if g is not None else torch.zeros(1), "frame": newest,
+                  "goal_image": self._goal_image[None] if self._goal_image is not None else torch.zeros_like(newest)}
+        if self._past is not None:
+            inputs["past_waypoints"] = self._past * self.spec.metres_per_unit
+        return inputs
+
     def _decode(self, goal: Sequence[float] | np.ndarray | None) -> np.ndarray:
+        if self._graphs is not None:
+            self.observation(goal)   # the same checks of what the policy reads
+            self.last_waypoints = np.asarray(self._graphs.waypoints(self.graph_inputs(goal)), dtype=np.float32)
+            return self.last_waypoints
         if self.streaming:
             newest = self._frames[-1][None, None]
             out = self.net.decode(self.window_features()[None], self.observation(goal, frames=newest))[0]

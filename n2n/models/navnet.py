@@ -104,5 +104,6 @@ class NavigationNet(nn.Module):
 
     @property
     def feature_dim(self) -> int:
-        """d of ``frame_features`` (streaming networks)."""
-        raise NotImplementedError
+        """d of ``frame_features`` (streaming networks). An AttributeError where there is none, so
+        ``hasattr`` (the TorchScript tracer's probe of every submodule) answers False."""
+        raise AttributeError(f"{type(self).__name__} has no per-frame encoder, so no feature_dim")

@@ -34,7 +34,10 @@ class PolarFourier(nn.Module):
 
     def forward(self, xy: Tensor) -> Tensor:
         r = xy.norm(dim=-1, keepdim=True)
-        theta = torch.atan2(xy[..., 1:], xy[..., :1])
+        x, y = xy[..., :1], xy[..., 1:]
+        # atan2(0, 0) is 0 in torch; ONNX has no atan2 and its atan(y / x) form gives NaN there
+        # (the current position is the origin), so 0 / 0 becomes 0 / 1: the same value
+        theta = torch.atan2(y, torch.where((x == 0) & (y == 0), torch.ones_like(x), x))
         parts = [r, theta] if self.include_input else []
         parts += [torch.sin(theta * self.freqs), torch.cos(theta * self.freqs),
                   torch.sin(r * self.freqs), torch.cos(r * self.freqs)]
