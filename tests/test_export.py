@@ -90,3 +90,40 @@ def test_runs_without_a_recorded_image_size_need_one(tmp_path):
         export_policy(student, cfg, "torchscript", tmp_path / "nav.pt")
     res = export_policy(student, cfg, "torchscript", tmp_path / "nav.pt", image_size=(H, W))
     assert res.spec.image_size == (H, W) and res.worst < 1e-5
+
+
+def _backend_case(name):
+    from n2n import registry
+    from n2n.models.baselines import NETS, TINY
+
+    if name == "narrate2nav":
+        cfg = tiny_cfg()
+        return _student(cfg), cfg
+    registry.discover()
+    net = NETS[name](**TINY[name], horizon=N).eval()
+    return net, {"data": {"name": "synthetic", "context": N, "image_size": [36, 48]}, "policy": {"name": name}}
+
+
+@pytest.mark.skipif(not HAS_ONNX, reason="the ONNX extra is not installed")
+@pytest.mark.parametrize("name", ["narrate2nav", "gnm", "citywalker"], ids=["streaming", "stacked", "past-positions"])
+def test_backends_step_like_eager(name):
+    """TorchScript and ONNX Runtime Navigators equal eager PyTorch within 1e-4 at every step
+    (filling, exploration and goal modes; a stacked policy; one that reads past positions)."""
+    net, cfg = _backend_case(name)
+    navs = {b: Navigator(net, cfg, backend=b) for b in ("eager", "torchscript", "onnx")}
+    rng = np.random.default_rng(1)
+    for t in range(N + 3):
+        frame = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+        kw = {"goal_image": rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)} if "goal_image" in net.needs else {}
+        if "past_waypoints" in net.needs:
+            kw["past_waypoints"] = rng.normal(size=(net.context, 2))
+        goal = None if name == "narrate2nav" and t % 3 == 2 else (1.0 + 0.2 * t, -0.4)
+        ref = navs["eager"].step(frame, goal, **kw)
+        for b in ("torchscript", "onnx"):
+            np.testing.assert_allclose(navs[b].step(frame, goal, **kw), ref, atol=1e-4, rtol=0, err_msg=f"{b} t={t}")
+
+
+def test_unknown_backend_is_a_user_error():
+    cfg = tiny_cfg()
+    with pytest.raises(UserError, match="backend 'tensorrt': valid: eager, torchscript, onnx"):
+        Navigator(build_student(cfg), cfg, backend="tensorrt")

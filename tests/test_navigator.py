@@ -141,3 +141,15 @@ def test_normalized_run_deploys_from_the_checkpoint_alone(tmp_path):
     out = nav.step(frames[0])
     raw = student.predict(Observation(frames=_batch_window(frames, 0), goal=None))
     np.testing.assert_allclose(out, raw[0].detach().numpy() * 0.4, atol=1e-5)
+
+
+def test_int8_and_channels_last_backends_stay_close_to_eager():
+    """The speed options change the numbers little (int8) or not at all (channels_last)."""
+    cfg = tiny_cfg()
+    student = _student(cfg)
+    navs = {b: Navigator(student, cfg, backend=b) for b in ("eager", "int8", "channels_last")}
+    for frame in _frames(N + 2, seed=4):
+        ref = navs["eager"].step(frame, (2.0, 0.5))
+        np.testing.assert_allclose(navs["channels_last"].step(frame, (2.0, 0.5)), ref, atol=1e-5)
+        got = navs["int8"].step(frame, (2.0, 0.5))
+        assert np.abs(got - ref).max() < 0.1 * (np.abs(ref).max() + 1e-3) and not np.array_equal(got, ref)

@@ -1,6 +1,11 @@
-"""Latency of the streaming policy: Navigator.step against recomputing the whole window.
+"""Deployment latency, measured in one process so every figure is a ratio taken side by side.
 
-Per size, batch 1, inference:
+``run_policies`` (``n2n bench --policies``): every policy at its published size (or one input
+size), random weights, batch 1, one ``Navigator.step`` (streaming where the network streams,
+the whole window where it stacks frames), on one or more backends, interleaved round-robin so
+that load from other processes hits all alike; GFLOPs per step and a matmul roof from the same run.
+
+``run_bench`` (``n2n bench --sizes``): the Narrate2Nav Student per size, batch 1, inference:
 * ``stream_ms``    one ``Navigator.step`` (one encoder forward + the head on cached features);
 * ``recompute_ms`` the batch model on the n+1-frame window, every frame re-encoded, each step;
 * ``encoder_ms``   one encoder forward on one frame: the floor a streaming step cannot beat;
@@ -32,15 +37,6 @@ from n2n.models.networks import Student, count_parameters
 SIZES = ("quickstart", "paper", "paper96")
 DEFAULT_SIZES = SIZES
 REPO = Path(__file__).resolve().parents[2]
-ROOF_GFLOPS = 83.0  # fp32 matmul roof with 2 threads on these machines (docs: REFERENCE.md)
-ROOF_NOTE = ("fp32 matmul roof with 2 threads here: about 83 GFLOP/s; ResNet50 reaches about 60% of it, "
-             "the small baselines 1-10% (per-call overhead dominates)")
-BASELINES_MS = {  # their own code, random weights, batch 1, these 2 cores (REFERENCE.md)
-    "gnm": {"input": "6 context + goal, 85x64", "median_ms": 27.0, "gflop": 0.18},
-    "vint": {"input": "6 context + goal, 85x64", "median_ms": 82.0, "gflop": 0.72},
-    "nomad_1_sample": {"input": "4 context + goal, 96x96", "median_ms": 166.0, "gflop": 0.89},
-    "nomad_8_samples": {"input": "4 context + goal, 96x96", "median_ms": 262.0, "gflop": None},
-}
 TARGETS = {"stream_over_encoder": 1.3, "paper_step_ms": 500.0}
 
 
@@ -271,10 +267,7 @@ def run_bench(run: str | Path | None = None, device: str = "cpu", sizes: Sequenc
     out: dict[str, Any] = {}
     for name in names:
         out[name] = bench_student(name, make[name], device, steps=steps).to_json()
-    out["roof_gflops_per_s"] = ROOF_GFLOPS
-    out["roof_note"] = ROOF_NOTE
-    out["roof_measured_gflops_per_s"] = matmul_roof(torch.device(device))
-    out["baselines_ms"] = BASELINES_MS
+    out["roof_gflops_per_s"] = matmul_roof(torch.device(device))
     out["targets"] = {**TARGETS, "met": _targets_met(out)}
     out["env"] = {"device": device, "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
                   "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
@@ -306,10 +299,217 @@ def format_report(out: dict[str, Any]) -> str:
                      f"{r['gflops_per_s']:8.1f}")
     env = out["env"]
     lines.append(f"device {env['device']}, torch threads {env['torch_threads']}, load average "
-                 f"{env['load_average'][0]:.1f} (other processes skew CPU timings); fp32 matmul measured now: "
-                 f"{out['roof_measured_gflops_per_s']:.0f} GFLOP/s; REFERENCE.md: {out['roof_note']}")
-    lines.append("baselines (REFERENCE.md, same 2 cores): " + ", ".join(
-        f"{k} {v['median_ms']:g} ms ({v['input']})" for k, v in out["baselines_ms"].items()))
+                 f"{env['load_average'][0]:.1f} (other processes skew CPU timings); fp32 matmul measured in this run: "
+                 f"{out['roof_gflops_per_s']:.0f} GFLOP/s; the baselines side by side: n2n bench --policies")
     lines.append("targets: stream <= 1.3x encoder, paper-size step <= 500 ms: " + ", ".join(
         f"{k} {'met' if v else 'NOT met'}" for k, v in out["targets"]["met"].items()))
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ every policy side by side
+
+POLICIES = ("narrate2nav", "gnm", "vint", "nomad", "nomad-1sample", "citywalker")
+DEFAULT_POLICIES = ("narrate2nav", "gnm", "vint", "nomad")
+#: what each key times (NoMaD twice: its published deployment setting, and one sample)
+POLICY_NOTES = {"narrate2nav": "paper-size Student (ResNet50, 6x256x8 transformer)",
+                "gnm": "published defaults", "vint": "published defaults",
+                "nomad": "published deployment: 10 denoising steps, 8 samples",
+                "nomad-1sample": "10 denoising steps, 1 sample",
+                "citywalker": "published defaults (DINOv2 ViT-B/14, frozen)"}
+
+
+@dataclass
+class PolicyCase:
+    """One policy built for the bench: its Navigator per backend and the inputs of a step."""
+
+    name: str
+    net: Any
+    cfg: dict[str, Any]
+    image_size: tuple[int, int]
+    navs: dict[str, Navigator]
+    errors: dict[str, str]
+
+
+def parse_policies(text: str | Sequence[str] | None) -> list[str]:
+    """Comma-separated policy keys; ``nomad`` brings ``nomad-1sample`` along."""
+    if text is None:
+        names = list(DEFAULT_POLICIES)
+    else:
+        names = [s.strip() for s in text.split(",")] if isinstance(text, str) else list(text)
+    bad = [s for s in names if s not in POLICIES]
+    if bad or not names:
+        raise UserError(f"--policies {','.join(bad) or '(empty)'}: valid: {', '.join(POLICIES)} (comma-separated)")
+    if "nomad" in names and "nomad-1sample" not in names:
+        names.insert(names.index("nomad") + 1, "nomad-1sample")
+    return list(dict.fromkeys(names))
+
+
+def parse_backends(text: str | Sequence[str] | None) -> list[str]:
+    from n2n.deploy.export import check_backend
+
+    names = ["eager"] if text is None else ([s.strip() for s in text.split(",")] if isinstance(text, str) else list(text))
+    if not names:
+        raise UserError("--backend: give at least one backend")
+    return list(dict.fromkeys(check_backend(n) for n in names))
+
+
+def parse_image_size(values: Sequence[Any] | None) -> tuple[int, int] | None:
+    if values is None:
+        return None
+    try:
+        size = tuple(int(v) for v in values)
+    except (TypeError, ValueError):
+        size = ()
+    if len(size) != 2 or min(size) < 8:
+        raise UserError(f"--image-size: expected two ints H W, each >= 8, got {' '.join(map(str, values))}")
+    return size  # type: ignore[return-value]
+
+
+def build_policy(name: str, image_size: tuple[int, int] | None = None) -> tuple[Any, dict[str, Any], tuple[int, int]]:
+    """(network in eval mode, config, input size) at the published size, random init."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")   # random init: never ask a hub
+    from n2n import registry
+    from n2n.models.baselines import NETS
+
+    registry.discover()
+    if name == "narrate2nav":
+        from n2n.models.build import build_student
+
+        over = ["model.student_vision.pretrained=null"]
+        if image_size is not None:
+            over += [f"data.image_size=[{image_size[0]}, {image_size[1]}]",
+                     f"model.student_vision.image_size=[{image_size[0]}, {image_size[1]}]"]
+        cfg = _experiment(REPO / "experiments" / "paper" / "narrate2nav.yaml", over)
+        size = tuple(int(v) for v in cfg["data"]["image_size"])
+        return build_student(cfg).eval(), cfg, size  # type: ignore[return-value]
+    base = name.removesuffix("-1sample")
+    kwargs: dict[str, Any] = {"num_samples": 1} if name == "nomad-1sample" else {}
+    key = "encoder_image_size" if base == "citywalker" else "image_size"
+    if image_size is not None:
+        # a ViT (CityWalker) reads whole patches: its input is rounded up to a multiple of 14
+        kwargs[key] = [-(-v // 14) * 14 for v in image_size] if base == "citywalker" else list(image_size)
+    net = NETS[base](horizon=5, **kwargs).eval()
+    size = tuple(int(v) for v in (kwargs.get(key) or net.images.size))
+    cfg = {"data": {"name": "synthetic", "context": 5, "image_size": list(size)}, "policy": {"name": base}}
+    return net, cfg, size  # type: ignore[return-value]
+
+
+def _step_inputs(case: PolicyCase, k: int) -> tuple[np.ndarray, dict[str, Any]]:
+    rng = np.random.default_rng(k % 8)
+    frame = rng.integers(0, 256, (*case.image_size, 3), dtype=np.uint8)
+    kw: dict[str, Any] = {}
+    if "goal_image" in case.net.needs:
+        kw["goal_image"] = frame
+    if "past_waypoints" in case.net.needs:
+        kw["past_waypoints"] = -np.outer(np.arange(case.net.context, 0, -1), [0.4, 0.0])
+    return frame, kw
+
+
+def step_gflops(nav: Navigator, case: PolicyCase) -> float:
+    """GFLOPs of one steady-state step (a multiply-add is 2), counted on the PyTorch network."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    frame, kw = _step_inputs(case, 0)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        nav.step(frame, (2.0, 0.5), **kw)
+    return counter.get_total_flops() / 1e9
+
+
+def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[Any] | None = None,
+                 backends: Sequence[str] | str | None = None, steps: int = 20, warmup: int = 3,
+                 threads: int | None = 2) -> dict[str, Any]:
+    """``{"policies": {NAME: {"step_ms": {median, p95}, "params", "gflops", "gflops_per_s",
+    "streaming", ...}}, "roof_gflops_per_s"}``; with several backends each policy also has
+    ``backends: {B: {"step_ms", "vs_eager"}}`` and its ``step_ms`` is the first backend's."""
+    names, backend_names = parse_policies(names), parse_backends(backends)
+    size = parse_image_size(image_size)
+    if steps < 1:
+        raise UserError(f"--steps must be >= 1, got {steps}")
+    if threads:
+        torch.set_num_threads(int(threads))
+    from n2n.models.networks import count_parameters as count
+
+    cases: list[PolicyCase] = []
+    for name in names:
+        net, cfg, hw = build_policy(name, size)
+        case = PolicyCase(name, net, cfg, hw, {}, {})
+        for backend in backend_names:
+            try:
+                case.navs[backend] = Navigator(net, cfg, backend=backend)
+            except UserError as exc:   # e.g. NoMaD's sampling loop has no graph
+                case.errors[backend] = str(exc)
+        cases.append(case)
+    runs = [(c, b) for c in cases for b in c.navs]
+    counters = {id(c): iter(range(10**9)) for c in cases}
+
+    def step(case: PolicyCase, backend: str) -> None:
+        frame, kw = _step_inputs(case, next(counters[id(case)]))
+        case.navs[backend].step(frame, (2.0, 0.5), **kw)
+
+    for case, backend in runs:   # a full window first: the steady state
+        for _ in range(case.navs[backend].context + 1 + warmup):
+            step(case, backend)
+    times: dict[tuple[str, str], list[float]] = {(c.name, b): [] for c, b in runs}
+    cpu = torch.device("cpu")
+    for i in range(steps):   # round-robin, starting one further each round
+        for case, backend in runs[i % len(runs):] + runs[: i % len(runs)]:
+            times[(case.name, backend)].append(_clock(lambda: step(case, backend), cpu))
+    roof = matmul_roof(cpu)
+    out: dict[str, Any] = {}
+    for case in cases:
+        eager = case.navs.get("eager") or Navigator(case.net, case.cfg)
+        gflops = step_gflops(eager, case)
+        per = {b: Timing.of(times[(case.name, b)]) for b in case.navs}
+        first = per[next(iter(per))] if per else Timing(float("nan"), float("nan"))
+        entry: dict[str, Any] = {
+            "step_ms": asdict(first), "params": int(count(case.net)["total"]), "gflops": gflops,
+            "gflops_per_s": gflops / (first.median / 1e3), "streaming": bool(case.net.streaming),
+            "image_size": list(case.image_size), "frames": int(case.net.context) + 1, "note": POLICY_NOTES[case.name]}
+        if len(backend_names) > 1 or backend_names != ["eager"]:
+            ref = per.get("eager")
+            entry["backends"] = {b: {"step_ms": asdict(t), **({"vs_eager": t.median / ref.median} if ref else {})}
+                                 for b, t in per.items()}
+            entry["backend_errors"] = case.errors
+        out[case.name] = entry
+    return {"policies": out, "roof_gflops_per_s": roof, "backends": backend_names,
+            "env": {"torch_threads": torch.get_num_threads(), "torch": torch.__version__, "cpu_count": os.cpu_count(),
+                    "cpu": cpu_model(), "load_average": list(os.getloadavg())}}
+
+
+def cpu_model() -> str | None:
+    """/proc/cpuinfo's model name (what `lscpu` shows), for the figures' hardware line."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
+
+
+def format_policies(out: dict[str, Any]) -> str:
+    pol = out["policies"]
+    backends = out.get("backends", ["eager"])
+    head = f"{'policy':<14} {'input':>8} {'frames':>6} {'stream':>6} {'params':>8} {'GFLOP':>7} {'GFLOP/s':>8}"
+    head += "".join(f" {b + ' ms':>22}" for b in backends)
+    lines = [head]
+    for name, r in pol.items():
+        row = (f"{name:<14} {'x'.join(map(str, r['image_size'])):>8} {r['frames']:>6} {'yes' if r['streaming'] else 'no':>6} "
+               f"{r['params'] / 1e6:7.1f}M {r['gflops']:7.2f} {r['gflops_per_s']:8.1f}")
+        for b in backends:
+            t = r.get("backends", {b: {"step_ms": r["step_ms"]}}).get(b)
+            cell = "n/a" if t is None else f"{t['step_ms']['median']:.1f} (p95 {t['step_ms']['p95']:.1f})"
+            if t is not None and "vs_eager" in t and b != "eager":
+                cell += f" {t['vs_eager']:.2f}x"
+            row += f" {cell:>22}"
+        lines.append(row)
+    for name, r in pol.items():
+        lines.append(f"  {name}: {r['note']}" + "".join(f"; {b}: not available ({e})"
+                                                      for b, e in r.get("backend_errors", {}).items()))
+    env = out["env"]
+    lines.append(f"batch 1, random weights, measured interleaved in one process on {env['cpu']} "
+                 f"({env['cpu_count']} cores, torch threads {env['torch_threads']}, load average "
+                 f"{env['load_average'][0]:.1f}); fp32 matmul roof in this run: {out['roof_gflops_per_s']:.0f} GFLOP/s")
     return "\n".join(lines)

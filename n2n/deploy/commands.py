@@ -91,8 +91,13 @@ def _sim(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from n2n.deploy.bench import format_report, run_bench
+    from n2n.deploy.bench import format_policies, format_report, run_bench, run_policies
 
+    if args.policies is not None or args.backend is not None or args.image_size is not None:
+        out = run_policies(args.policies or "narrate2nav", image_size=args.image_size, backends=args.backend,
+                           steps=args.steps, threads=args.threads)
+        print(json.dumps(out) if args.json else format_policies(out))
+        return 0
     out = run_bench(args.run, device=args.device, sizes=args.sizes, steps=args.steps, threads=args.threads)
     print(json.dumps(out) if args.json else format_report(out))
     return 0
@@ -133,6 +138,14 @@ def add_commands(subparsers) -> None:
                    help="run whose Student is the 'quickstart' size (default: random init from experiments/quickstart.yaml)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--sizes", default="quickstart,paper,paper96", help="comma-separated: quickstart, paper, paper96")
+    p.add_argument("--policies", default=None,
+                   help="compare policies side by side instead: narrate2nav,gnm,vint,nomad[,citywalker] "
+                        "(nomad adds nomad-1sample), each at its published size, random weights")
+    p.add_argument("--image-size", nargs=2, metavar=("H", "W"), default=None,
+                   help="with --policies: every policy at this input size instead of its published one")
+    p.add_argument("--backend", default=None,
+                   help="with --policies: comma-separated backends measured side by side "
+                        "(eager, torchscript, onnx, onnx-int8, int8, channels_last)")
     p.add_argument("--steps", type=int, default=20, help="timed steps per size (recompute uses half)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2, as the reference figures)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

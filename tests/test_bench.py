@@ -1,0 +1,40 @@
+"""`n2n bench --policies`: the documented JSON shape at a tiny input size; bad inputs are one line, exit 2."""
+import json
+
+import pytest
+
+from n2n.cli import main
+from n2n.deploy.bench import parse_policies
+
+
+def test_policies_json_has_the_documented_shape(capsys):
+    assert main(["bench", "--policies", "narrate2nav,gnm", "--image-size", "32", "32", "--steps", "2",
+                 "--threads", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["policies"]) == {"narrate2nav", "gnm"}
+    assert out["roof_gflops_per_s"] > 0
+    for name, rep in out["policies"].items():
+        assert set(rep["step_ms"]) == {"median", "p95"} and 0 < rep["step_ms"]["median"] <= rep["step_ms"]["p95"]
+        assert rep["params"] > 10**6 and rep["gflops"] > 0
+        assert rep["gflops_per_s"] == pytest.approx(rep["gflops"] / rep["step_ms"]["median"] * 1e3)
+        assert rep["image_size"] == [32, 32]
+    assert out["policies"]["narrate2nav"]["streaming"] is True and out["policies"]["gnm"]["streaming"] is False
+    # the stacked GNM re-encodes its window each step, the Student one frame: more work per step
+    assert out["policies"]["gnm"]["frames"] == 6
+
+
+def test_nomad_is_timed_as_published_and_with_one_sample():
+    assert parse_policies("nomad,gnm") == ["nomad", "nomad-1sample", "gnm"]
+    assert parse_policies("nomad-1sample") == ["nomad-1sample"]
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--policies", "narrate2nav,rt2"], "--policies rt2: valid:"),
+    (["--policies", "narrate2nav", "--backend", "eager,tensorrt"], "backend 'tensorrt': valid:"),
+    (["--policies", "gnm", "--image-size", "0", "64"], "--image-size: expected two ints"),
+    (["--policies", "gnm", "--image-size", "big", "64"], "--image-size: expected two ints"),
+])
+def test_bad_inputs_are_one_line_and_exit_2(capsys, argv, says):
+    assert main(["bench", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert says in err and len(err.splitlines()) == 1, err
