@@ -117,13 +117,17 @@ def time_stage(module: Any, batches: Iterator[dict], steps: int, device: str = "
 
     one()   # warm-up: allocations, compilation
     sync()
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
     start, load_s, samples = time.perf_counter(), 0.0, 0
     for _ in range(steps):
         loaded, n = one()
         load_s, samples = load_s + loaded, samples + n
     sync()
     total = time.perf_counter() - start
-    return {"samples_per_s": samples / total, "step_s": total / steps, "loader_share": load_s / total}
+    peak = torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None
+    return {"samples_per_s": samples / total, "step_s": total / steps, "loader_share": load_s / total,
+            "peak_mem_mb": peak}
 
 
 def cases(sizes: list[str], stages: list[str], batch_paper: int) -> Iterator[tuple[str, str, str, bool]]:
