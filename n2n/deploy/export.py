@@ -304,7 +304,9 @@ def quantize_onnx(path: Path) -> None:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            quantize_dynamic(str(path), str(staged), weight_type=QuantType.QInt8)
+            # matrix products only: ORT's integer Conv needs constant weights the exporter may not fold,
+            # and is slower than its float Conv on most CPUs
+            quantize_dynamic(str(path), str(staged), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
     finally:
         root.setLevel(level)
     staged.replace(path)
@@ -338,8 +340,10 @@ def prepare_eager(net: NavigationNet, backend: str) -> NavigationNet:
             if isinstance(layer, nn.TransformerEncoderLayer):
                 layer.register_forward_pre_hook(lambda module, args: None)
         return qnet
-    if backend == "channels_last":
-        return net.to(memory_format=torch.channels_last)
+    if backend == "channels_last":   # a copy: Module.to converts in place, and the eager one stays NCHW
+        import copy
+
+        return copy.deepcopy(net).to(memory_format=torch.channels_last)
     return net
 
 

@@ -129,12 +129,14 @@ class Navigator:
 
     # ------------------------------------------------------------ construction
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device | None = None) -> Navigator:
-        """From a run folder, a stage folder or a checkpoint file (model.pt or last.ckpt)."""
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device | None = None,
+                        backend: str = "eager") -> Navigator:
+        """From a run folder, a stage folder or a checkpoint file (model.pt or last.ckpt);
+        ``backend="onnx"`` is the fastest on a CPU (docs/benchmarks.md)."""
         from n2n.policies import load_policy
 
         loaded = load_policy(path)
-        return cls(loaded.net, loaded.cfg, device, data_info=loaded.artifact.data_info)
+        return cls(loaded.net, loaded.cfg, device, data_info=loaded.artifact.data_info, backend=backend)
 
     from_run = from_checkpoint
 
