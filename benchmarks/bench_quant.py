@@ -27,7 +27,8 @@ BACKENDS = ("eager", "torchscript", "onnx", "onnx-int8", "int8", "channels_last"
 def train_quick(out: Path, epochs: int) -> Path:
     from n2n.cli import main
 
-    rc = main(["run", str(REPO / "experiments" / "quickstart.yaml"), f"finetune.epochs={epochs}", "--stages", "finetune",
+    # the Student alone (no Teacher, no pretraining): trained weights in about a minute
+    rc = main(["run", str(REPO / "experiments" / "quickstart.yaml"), "stages=[finetune]", f"finetune.epochs={epochs}",
                "--out", str(out), "--name", "quant"])
     if rc:
         raise SystemExit(f"bench_quant: training failed (exit {rc})")
