@@ -32,7 +32,7 @@ def train_quick(out: Path, epochs: int) -> Path:
                "--out", str(out), "--name", "quant"])
     if rc:
         raise SystemExit(f"bench_quant: training failed (exit {rc})")
-    return out / "quant"
+    return out / "runs" / "quant"   # the run record the runner writes under --out
 
 
 def main(argv: list[str] | None = None) -> int:

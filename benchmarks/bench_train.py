@@ -148,6 +148,11 @@ def run(sizes: list[str], stages: list[str], steps: int, batch_paper: int, devic
     rows: list[dict[str, Any]] = []
     datasets: dict[str, Any] = {}
     for size, policy, stage, cache in cases(sizes, stages, batch_paper):
+        if device == "cpu" and size == "paper" and stage == "teacher" and cache:
+            # building the cache runs the frozen ViT-L over every frame of the dataset: hours on 2 cores
+            print("paper      narrate2nav teacher   cache on   skipped on the CPU (the cache build is a ViT-L pass "
+                  "over the dataset)", file=sys.stderr, flush=True)
+            continue
         cfg = experiment(size, policy, None if size == "quickstart" else batch_paper)
         key = json.dumps(cfg["data"], sort_keys=True, default=str)
         dataset = datasets.setdefault(key, build_dataset(cfg))
