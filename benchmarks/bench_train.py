@@ -130,7 +130,7 @@ def time_stage(module: Any, batches: Iterator[dict], steps: int, device: str = "
             "peak_mem_mb": peak}
 
 
-def cases(sizes: list[str], stages: list[str], batch_paper: int) -> Iterator[tuple[str, str, str, bool]]:
+def cases(sizes: list[str], stages: list[str]) -> Iterator[tuple[str, str, str, bool]]:
     """(size, policy, stage, cache) in measuring order; cache on/off only where a stage has one."""
     for size in sizes:
         for stage in stages:
@@ -147,7 +147,7 @@ def run(sizes: list[str], stages: list[str], steps: int, batch_paper: int, devic
     registry.discover()
     rows: list[dict[str, Any]] = []
     datasets: dict[str, Any] = {}
-    for size, policy, stage, cache in cases(sizes, stages, batch_paper):
+    for size, policy, stage, cache in cases(sizes, stages):
         if device == "cpu" and size == "paper" and stage == "teacher" and cache:
             # building the cache runs the frozen ViT-L over every frame of the dataset: hours on 2 cores
             print("paper      narrate2nav teacher   cache on   skipped on the CPU (the cache build is a ViT-L pass "

@@ -428,8 +428,6 @@ def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[
         raise UserError(f"--steps must be >= 1, got {steps}")
     if threads:
         torch.set_num_threads(int(threads))
-    from n2n.models.networks import count_parameters as count
-
     cases: list[PolicyCase] = []
     for name in names:
         net, cfg, hw = build_policy(name, size)
@@ -463,7 +461,7 @@ def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[
         per = {b: Timing.of(times[(case.name, b)]) for b in case.navs}
         first = per[next(iter(per))] if per else Timing(float("nan"), float("nan"))
         entry: dict[str, Any] = {
-            "step_ms": asdict(first), "params": int(count(case.net)["total"]), "gflops": gflops,
+            "step_ms": asdict(first), "params": int(count_parameters(case.net)["total"]), "gflops": gflops,
             "gflops_per_s": gflops / (first.median / 1e3), "streaming": bool(case.net.streaming),
             "image_size": list(case.image_size), "frames": int(case.net.context) + 1, "note": POLICY_NOTES[case.name]}
         if len(backend_names) > 1 or backend_names != ["eager"]:
