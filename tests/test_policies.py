@@ -206,9 +206,11 @@ def test_attention_draws_vint_and_refuses_citywalker_in_one_line(runs, tmp_path,
     assert "frozen ViT" in error_line(capsys) and not (tmp_path / "cw.png").exists()
 
 
-@pytest.mark.parametrize("name, graphs", [("gnm", {"policy"}), ("vint", {"encoder", "head"})])
+@pytest.mark.parametrize("name, graphs", [("gnm", {"policy"}), ("vint", {"encoder", "head"}),
+                                          ("citywalker", {"encoder", "head"})])
 def test_export_writes_torchscript_graphs(name, graphs, runs, tmp_path, capsys):
-    """GNM stacks frames: one graph; ViNT streams: a per-frame encoder and a head."""
+    """GNM stacks frames: one graph; ViNT and CityWalker stream: a per-frame encoder and a head
+    (CityWalker's head also takes the past positions)."""
     assert main(["export", str(run_folder(runs, name)), "--out", str(tmp_path / name), "--image-size", "24", "32",
                  "--json"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -218,8 +220,8 @@ def test_export_writes_torchscript_graphs(name, graphs, runs, tmp_path, capsys):
         assert isinstance(torch.jit.load(res["files"][graph]), torch.jit.ScriptModule)
 
 
-@pytest.mark.parametrize("name, why", [("nomad", "DDPM sampling loop"), ("citywalker", "past positions")])
-def test_export_refuses_nomad_and_citywalker_saying_why(name, why, runs, tmp_path, capsys):
+@pytest.mark.parametrize("name, why", [("nomad", "DDPM sampling loop")])
+def test_export_refuses_nomad_saying_why(name, why, runs, tmp_path, capsys):
     assert main(["export", str(run_folder(runs, name)), "--out", str(tmp_path / name),
                  "--image-size", "24", "32"]) == 2
     assert why in error_line(capsys) and not list(tmp_path.iterdir())
