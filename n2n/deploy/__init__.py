@@ -1,5 +1,6 @@
 """Deployment: the streaming Navigator, Pure Pursuit, export, closed-loop simulation, bench."""
-from n2n.deploy.navigator import Navigator, NavigatorSpec
+from n2n.deploy.navigator import Navigator
+from n2n.deploy.spec import NavigatorSpec
 from n2n.deploy.pure_pursuit import PurePursuit, PurePursuitParams
 
 __all__ = ["Navigator", "NavigatorSpec", "PurePursuit", "PurePursuitParams", "run_closed_loop",

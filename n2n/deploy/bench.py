@@ -146,6 +146,7 @@ def bench_student(name: str, build: Callable[[], tuple[Student, dict[str, Any]]]
         torch.cuda.reset_peak_memory_stats(dev)
         base_cuda = torch.cuda.memory_allocated(dev)
     student, cfg = build()
+    built = (_status_mb("VmRSS") or 0.0) - rss0   # a floor: resident now, whatever the peak counter says
     nav = Navigator(student, cfg, device=dev)
     size = nav.spec.image_size or (96, 96)
     n1 = nav.context + 1
@@ -160,7 +161,7 @@ def bench_student(name: str, build: Callable[[], tuple[Student, dict[str, Any]]]
     for _ in range(n1 + warmup):   # a full window first: the steady state
         stream()
     peak = (torch.cuda.max_memory_allocated(dev) - base_cuda) / 2**20 if dev.type == "cuda" \
-        else max(0.0, _peak_rss_mb(reset_ok) - rss0)
+        else max(built, _peak_rss_mb(reset_ok) - rss0)
 
     window: deque[torch.Tensor] = deque([prepare_image(f, size).to(dev) for f in frames[:n1]], maxlen=n1)
     g = goal_tensor(goal, nav.spec.metres_per_unit, dev)

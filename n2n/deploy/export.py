@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from n2n.deploy.navigator import NavigatorSpec, navigator_spec
+from n2n.deploy.spec import NavigatorSpec, navigator_spec
 from n2n.errors import UserError
 from n2n.io import atomic_write_json
 from n2n.models.navnet import NavigationNet, Observation

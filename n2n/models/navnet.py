@@ -62,10 +62,12 @@ class Observation:
         return self.explore
 
 
-def require_fields(net: "NavigationNet", batch: Mapping[str, Any], data: str, policy: str) -> None:
+def require_fields(net: "NavigationNet", batch: Mapping[str, Any], data: str, policy: str,
+                   training: bool = False) -> None:
     """A dataset whose samples lack what a network reads (a goal image, future frames) is the
     user's mismatch of data and policy: one line naming both, not a KeyError deep in a model."""
-    wanted = (*getattr(net, "needs", ()), *getattr(net, "batch_needs", ()))  # Observation fields are sample keys
+    # Observation fields are sample keys; ``batch_needs``: what only its training loss reads
+    wanted = (*getattr(net, "needs", ()), *(getattr(net, "batch_needs", ()) if training else ()))
     missing = [f for f in wanted if batch.get(f) is None]
     if missing:
         from n2n.errors import UserError

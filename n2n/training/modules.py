@@ -192,7 +192,8 @@ class NetModule(StageModule):
     def require_fields(self, batch: dict[str, Any]) -> None:
         from n2n.models.navnet import require_fields
 
-        require_fields(self.net, batch, str(self.cfg["data"].get("name")), str(self.cfg["policy"]["name"]))
+        require_fields(self.net, batch, str(self.cfg["data"].get("name")), str(self.cfg["policy"]["name"]),
+                       training=True)
 
     def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
         self.require_fields(batch)
