@@ -9,8 +9,8 @@ import torch
 import yaml
 
 from n2n import registry
-from n2n.analysis.evaluate import (evaluate, format_metrics_table, load_predictions, metrics_from_predictions,
-                                   robot_frame)
+from n2n.analysis.evaluate import (evaluate, format_metrics_table, metrics_from_predictions, robot_frame)
+from n2n.analysis.predictions import load_predictions
 from n2n.cli import main
 from n2n.data import gnm
 from n2n.models.build import build_student

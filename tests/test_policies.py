@@ -121,7 +121,7 @@ def runs(data, tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("name", BASELINES)
 def test_eval_scores_the_trained_artifact_in_data_units(name, runs, data):
-    from n2n.analysis.evaluate import load_predictions
+    from n2n.analysis.predictions import load_predictions
     from n2n.data.datamodule import collate_samples
     from n2n.policies import policy_for
     from n2n.runner.stages import build_dataset
@@ -182,7 +182,7 @@ def untrained_ade(cfg: dict[str, Any], split: str) -> float:
 
 @pytest.mark.parametrize("name", ["gnm", "vint"])
 def test_training_beats_the_untrained_net(name, tmp_path):
-    from n2n.analysis.evaluate import load_predictions
+    from n2n.analysis.predictions import load_predictions
     from n2n.analysis.metrics import ade
 
     data = make_gnm(tmp_path / "gnm", n_train=6, n_test=2, seed=1)

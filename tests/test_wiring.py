@@ -121,7 +121,7 @@ def test_finetuning_starts_from_the_pretrained_student(pipeline, data):
 
 def test_eval_scores_the_finetuned_student(pipeline, data):
     """The eval stage's predictions are the fine-tuned Student's, in metres."""
-    from n2n.analysis.evaluate import load_predictions
+    from n2n.analysis.predictions import load_predictions
 
     student = build_net(artifact(stage_folder(pipeline, "finetune")))
     pred = load_predictions(stage_folder(pipeline, "eval") / "predictions.npz")
@@ -143,7 +143,7 @@ def constant_velocity(past: np.ndarray, horizon: int) -> np.ndarray:
 
 
 def test_the_finetuned_student_beats_constant_velocity(tmp_path):
-    from n2n.analysis.evaluate import load_predictions
+    from n2n.analysis.predictions import load_predictions
     from n2n.analysis.metrics import ade
 
     data = make_gnm(tmp_path / "gnm", n_train=8, n_test=3, seed=1)

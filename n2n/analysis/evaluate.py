@@ -17,7 +17,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from n2n.analysis.metrics import DEFAULT_METRICS, aggregate, build_metrics, conventions, scenario_order
-from n2n.analysis.predictions import Predictions, load_predictions, save_predictions_npz  # noqa: F401
+from n2n.analysis.predictions import Predictions, load_predictions, save_predictions_npz
 from n2n.device import resolve_device
 from n2n.errors import UserError
 from n2n.io import atomic_write_json

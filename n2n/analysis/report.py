@@ -156,7 +156,8 @@ def loadable_runs(reps: Sequence[Any], notes: list[str], purpose: str) -> list[A
 def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str = "cpu") -> bytes | None:
     """Top-down plots of ``count`` close encounters with every variant's prediction."""
     from n2n.analysis.attention import choose_samples, prediction_candidates, sample_key_lookup, score_candidates
-    from n2n.analysis.evaluate import collect_predictions, load_predictions, split_samples
+    from n2n.analysis.evaluate import collect_predictions, split_samples
+    from n2n.analysis.predictions import load_predictions
     from n2n.analysis.plots import figure_png, topdown_figure, topdown_sample
 
     datas: dict[str, Any] = {}

@@ -94,15 +94,11 @@ class BaselinePolicy(Policy):
 
         from n2n.models.weights import WeightSource
 
-        model = self.cfg_of(module)["model"]
+        model = module.cfg["model"]
         if not model.get("freeze_encoder"):
             return {}
         source = WeightSource("file" if model.get("pretrained") else "random", model.get("pretrained"))
         return {"model.encoder": SimpleNamespace(frozen=True, weights=source)}
-
-    @staticmethod
-    def cfg_of(module: Any) -> dict[str, Any]:
-        return module.cfg
 
 
 def set_action_scale(net: nn.Module, dataset: Any, cfg: Mapping[str, Any]) -> None:
