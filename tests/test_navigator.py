@@ -1,5 +1,8 @@
 """Streaming Navigator: equals the batch model at every step (filling included); loading; bench keys."""
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,11 +114,11 @@ def test_from_checkpoint_accepts_run_stage_and_file(tmp_path):
 
 
 def test_bench_reports_the_documented_keys():
-    from n2n.deploy.bench import bench_student
+    from n2n.deploy.bench import bench_student, tensor_mb
 
     cfg = tiny_cfg()
 
-    def heavy():  # a Student holding 64 MiB more: the measured peak must see it
+    def heavy():  # a Student holding 64 MiB more: the reported peak must see it
         student = _student(cfg)
         student.register_buffer("ballast", torch.ones(16 * 2**20))
         return student, cfg
@@ -124,7 +127,25 @@ def test_bench_reports_the_documented_keys():
     for key in ("stream_ms", "recompute_ms", "encoder_ms"):
         assert set(rep[key]) == {"median", "p95"} and rep[key]["median"] > 0
     assert rep["gflops"] > 0 and rep["gflops_per_s"] > 0
-    assert 60 <= rep["peak_mem_mb"] < 1024, rep["peak_mem_mb"]
+    assert 64 <= rep["peak_mem_mb"] < 1024, rep["peak_mem_mb"]
+    assert 64 <= tensor_mb(heavy()[0]) < 65
+
+
+@pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="Linux peak-RSS reset")
+def test_peak_rss_resets_and_sees_a_new_allocation():
+    # A fresh interpreter: a long test session may hold freed heap that an allocation reuses.
+    code = """
+import torch
+from n2n.deploy.bench import _peak_rss_mb, _reset_peak_rss, _status_mb
+big = torch.ones(32 * 2**20); del big          # a high-water mark from before the reset
+rss0 = _status_mb("VmRSS"); assert _reset_peak_rss()
+before = _peak_rss_mb(True) - rss0
+x = torch.ones(16 * 2**20); del x              # 64 MiB touched and freed
+print(before, _peak_rss_mb(True) - rss0)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    before, after = map(float, out.stdout.split())
+    assert before < 32 and 60 <= after < 120, (before, after)
 
 
 def test_normalized_run_deploys_from_the_checkpoint_alone(tmp_path):

@@ -10,7 +10,9 @@ that load from other processes hits all alike; GFLOPs per step and a matmul roof
 * ``recompute_ms`` the batch model on the n+1-frame window, every frame re-encoded, each step;
 * ``encoder_ms``   one encoder forward on one frame: the floor a streaming step cannot beat;
 * ``peak_mem_mb``  CPU: the process's peak RSS while building the Student and streaming, minus
-                   its RSS before (the peak is reset first through /proc/self/clear_refs);
+                   its RSS before (the peak is reset first through /proc/self/clear_refs), and
+                   never less than the bytes of the Student's own tensors: a long-lived process
+                   can serve the model from heap it already holds, so RSS alone may not grow;
                    CUDA: max_memory_allocated during the same;
 * ``gflops``       one encoder forward, counted with ``torch.utils.flop_counter.FlopCounterMode``
                    (a multiply-add is 2 FLOPs), and ``gflops_per_s`` = gflops / encoder median.
@@ -97,6 +99,15 @@ def _peak_rss_mb(reset_ok: bool) -> float:
     return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def tensor_mb(module: torch.nn.Module) -> float:
+    """MiB held by a module's parameters and buffers (shared storage counted once)."""
+    seen: dict[int, int] = {}
+    for t in (*module.parameters(), *module.buffers()):
+        storage = t.untyped_storage()
+        seen[storage.data_ptr()] = storage.nbytes()
+    return sum(seen.values()) / 2**20
+
+
 def _clock(fn: Callable[[], Any], device: torch.device) -> float:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -146,7 +157,7 @@ def bench_student(name: str, build: Callable[[], tuple[Student, dict[str, Any]]]
         torch.cuda.reset_peak_memory_stats(dev)
         base_cuda = torch.cuda.memory_allocated(dev)
     student, cfg = build()
-    built = (_status_mb("VmRSS") or 0.0) - rss0   # a floor: resident now, whatever the peak counter says
+    built = max((_status_mb("VmRSS") or 0.0) - rss0, tensor_mb(student))   # floors, whatever the peak counter says
     nav = Navigator(student, cfg, device=dev)
     size = nav.spec.image_size or (96, 96)
     n1 = nav.context + 1
