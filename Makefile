@@ -25,7 +25,7 @@ test-slow: install
 
 # Mutation testing over the core modules (pyproject [tool.mutmut]); CPU heavy, not part of `make test`.
 # MUTATE picks modules by mutant-name glob, e.g. make mutation MUTATE='n2n.models.losses*'
-MUTATE ?= n2n.models.losses* n2n.models.tokens* n2n.analysis.metrics* n2n.runner.checkpoints* n2n.runner.stages*
+MUTATE ?= n2n.models.losses* n2n.models.tokens* n2n.analysis.metrics* n2n.artifacts* n2n.runner.plan* n2n.policies.narrate2nav* n2n.data.tables*
 mutation: install
 	$(PY) -m pip install -q -e '.[mutation]'
 	OMP_NUM_THREADS=1 $(VENV)/bin/mutmut run --max-children 1 $(foreach m,$(MUTATE),'$(m)')
