@@ -159,3 +159,106 @@ def test_plugins_and_cards():
         build_metrics(["ade"], {"aoe": {"min_gt_norm": 1.0}})
     with pytest.raises(ValueError, match=r"\(N, n, 2\)"):
         ade(np.zeros((5, 2)), np.zeros((5, 2)))
+
+
+# ---- cases that mutation testing showed were unguarded (docs/testing.md)
+
+@pytest.mark.parametrize("as_tensor", [False, True])
+def test_parallel_vectors_whose_cosine_rounds_past_one_give_no_nan(as_tensor):
+    v = np.random.default_rng(0).normal(size=(64, 1, 2))   # many of these round to |cos| > 1
+    for sign, expected in ((1.0, 0.0), (-1.0, math.pi)):
+        pred, gt = v, sign * 3.0 * v
+        if as_tensor:
+            pred, gt = torch.tensor(pred), torch.tensor(gt)
+        angles = np.asarray(waypoint_angles(pred, gt))
+        assert np.isfinite(angles).all()
+        np.testing.assert_allclose(angles, expected, atol=1e-6)
+
+
+@pytest.mark.parametrize("as_tensor", [False, True])
+def test_the_angle_of_short_vectors_is_their_angle(as_tensor):
+    """A waypoint 0.1 mm out still has a direction: the cosine's floor only guards zero norms."""
+    turn = np.array([[[1, 0], [2, 0], [2, 1], [2, 2], [2, 3]]], float)
+    expected = [0, 0, math.atan2(1, 2), math.atan2(2, 2), math.atan2(3, 2)]
+    for scale in (1.0, 1e-4):
+        pred, gt = scale * turn, scale * STRAIGHT
+        if as_tensor:
+            pred, gt = torch.tensor(pred), torch.tensor(gt)
+        np.testing.assert_allclose(np.asarray(waypoint_angles(pred, gt))[0], expected, atol=1e-6)
+
+
+def test_torch_zero_motion_matches_numpy():
+    zero = np.zeros((1, 5, 2))
+    for pred, gt, expected in ((zero, zero, 0.0), (STRAIGHT, zero, math.pi / 2), (zero, STRAIGHT, math.pi / 2)):
+        out = waypoint_angles(torch.tensor(pred), torch.tensor(gt))
+        np.testing.assert_allclose(out.numpy(), expected, atol=1e-7)
+        np.testing.assert_allclose(waypoint_angles(pred, gt), expected, atol=1e-7)
+
+
+def test_aoe_max_on_tensors_and_a_bad_reduce():
+    turn = torch.tensor([[[1, 0], [2, 0], [2, 1], [2, 2], [2, 3]]], dtype=torch.float64)
+    two = torch.cat([turn, torch.tensor(STRAIGHT)])
+    out = aoe(two, torch.tensor(np.concatenate([STRAIGHT, STRAIGHT])), reduce="max")
+    assert isinstance(out, torch.Tensor) and out.shape == (2,)
+    np.testing.assert_allclose(out.numpy(), [math.atan2(3, 2), 0.0], atol=1e-7)
+    with pytest.raises(UserError, match="reduce must be 'mean' or 'max', got 'median'"):
+        aoe(turn, turn, reduce="median")
+
+
+def test_metrics_compute_in_float64_whatever_the_input():
+    pred, gt = STRAIGHT.astype(np.float32) * 1.1, STRAIGHT.astype(np.float32)
+    for fn in (ade, fde, aoe, waypoint_angles):
+        assert np.asarray(fn(pred, gt)).dtype == np.float64
+    assert collision(pred, np.full((1, 5, 1, 2), np.nan, np.float32)).dtype == np.float64
+
+
+def test_collision_is_strictly_inside_the_radius_and_checks_shapes():
+    ped = np.full((1, 5, 1, 2), np.nan)
+    ped[0, 2, 0] = STRAIGHT[0, 2] + [0.0, 0.5]           # exactly 0.5 m away: not inside
+    assert collision(STRAIGHT, ped, radius=0.5)[0] == 0.0
+    assert collision(torch.tensor(STRAIGHT), torch.tensor(ped), radius=0.5)[0] == 0.0
+    assert collision(STRAIGHT, ped, radius=0.51)[0] == 1.0
+    for bad in (np.zeros((1, 4, 1, 2)), np.zeros((1, 5, 1, 3)), np.zeros((1, 5, 2))):
+        with pytest.raises(ValueError, match=r"ped_future must be \(N, n, P, 2\) matching pred \(1, 5, 2\); got"):
+            collision(STRAIGHT, bad)
+    with pytest.raises(ValueError, match="ped_future must be"):
+        collision(STRAIGHT[0], np.zeros((5, 1, 1, 2)))
+
+
+def test_metric_plugins_compute_with_their_parameters():
+    from types import SimpleNamespace
+
+    gt = np.concatenate([STRAIGHT, 0.1 * STRAIGHT])       # the second truth ends 0.5 m out
+    turn = np.array([[[1, 0], [2, 0], [2, 1], [2, 2], [2, 3]]], float)
+    pred = np.concatenate([turn, turn])
+    ped = np.full((2, 5, 1, 2), np.nan)
+    ped[1, 0, 0] = turn[0, 0]
+    data = SimpleNamespace(pred=pred, gt=gt, ped_future=ped, has_peds=np.array([True, False]))
+    aoe_max, aoe_mean_all, coll = build_metrics(["aoe"], {"aoe": {"reduce": "max"}}) + \
+        build_metrics(["aoe"], {"aoe": {"min_gt_norm": 0}}) + build_metrics(["collision"])
+    values = aoe_max.compute(data).values
+    assert values[0] == pytest.approx(math.atan2(3, 2)) and np.isnan(values[1])
+    assert aoe_max.params() == {"min_gt_norm": 1.0, "reduce": "max"}
+    assert not np.isnan(aoe_mean_all.compute(data).values).any()
+    res = coll.compute(data)   # the hit is in a sample without pedestrian data: not counted, and said so
+    np.testing.assert_array_equal(res.values, [0.0, 0.0])
+    np.testing.assert_array_equal(res.counts["no_ped_data"], [False, True])
+    row = aggregate({"collision": res}, np.array(["crowd", "crowd"]))["all"]
+    assert row["collision_no_ped_data"] == 1
+    for bad in ({"aoe": {"min_gt_norm": True}}, {"collision": {"radius": True}}):
+        with pytest.raises(UserError, match="must be"):
+            build_metrics(list(bad), bad)
+
+
+def test_a_scenario_with_nothing_counted_reports_none_and_all_comes_last():
+    from n2n.analysis.metrics import conventions, scenario_order
+
+    values = np.array([np.nan, 1.0])
+    row = aggregate({"aoe": MetricResult(values, {})}, np.array(["crowd", "intersection"]))
+    assert row["crowd"]["aoe"] is None and row["crowd"]["aoe_n"] == 0 and row["intersection"]["aoe"] == 1.0
+    assert scenario_order(["all", "zeta", "intersection", "alpha", "crowd"]) == \
+        ["crowd", "intersection", "alpha", "zeta", "all"]
+    assert scenario_order(["zeta"]) == ["zeta"]
+    conv = conventions(build_metrics(["ade", "fde"]))
+    assert conv == {"ade": "metres, mean over waypoints", "fde": "metres, last waypoint", "units": "metres",
+                    "frame": "robot frame at the current pose (x forward, y left)"}

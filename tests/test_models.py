@@ -109,6 +109,18 @@ def test_goal_encoder_masks_every_goal_in_training_with_probability_one():
     torch.testing.assert_close(mixed[~explicit], enc.proj(goal[~explicit]))
 
 
+def test_goal_mask_follows_the_goals_device():
+    """The mask is drawn where the goal lives (on a GPU in training); meta tensors stand in for one."""
+    meta = torch.device("meta")
+    for prob, mode in ((0.5, "train"), (0.0, "train"), (0.5, "eval")):
+        enc = GoalEncoder(8, mask_prob=prob)
+        getattr(enc, mode)()
+        assert enc.sample_mask(4, meta).device == meta
+        enc.to(meta)
+        out = enc(torch.zeros(4, 2, device=meta), 4)
+        assert out.device == meta and out.shape == (4, 8)
+
+
 def test_goal_mask_rate_and_inference_modes():
     enc = GoalEncoder(8, mask_prob=0.5).train()
     torch.manual_seed(1)
