@@ -180,7 +180,7 @@ def untrained_ade(cfg: dict[str, Any], split: str) -> float:
     return float(ade(pred.numpy(), batch["future_waypoints"].numpy()).mean())
 
 
-@pytest.mark.parametrize("name", ["gnm", "vint"])
+@pytest.mark.parametrize("name", ["gnm", "vint", "citywalker"])
 def test_training_beats_the_untrained_net(name, tmp_path):
     from n2n.analysis.predictions import load_predictions
     from n2n.analysis.metrics import ade
@@ -192,7 +192,22 @@ def test_training_beats_the_untrained_net(name, tmp_path):
     learnt = float(ade(pred.pred, pred.gt).mean())
     before = untrained_ade(config(name, data, *extra), "train")
     print(f"{name}: ADE {learnt:.3f} trained, {before:.3f} untrained")
-    assert learnt < 0.7 * before, (learnt, before)  # measured (2 shared cores): gnm 0.22 vs 1.58, vint 0.47 vs 1.47
+    # measured (2 shared cores): gnm 0.22 vs 1.58, vint 0.47 vs 1.47, citywalker 0.17 vs 1.43
+    assert learnt < 0.7 * before, (learnt, before)
+
+
+@pytest.mark.slow
+def test_nomad_training_learns_its_denoising_objective(tmp_path):
+    """NoMaD at this budget: its validation noise-prediction error falls several-fold, but sampled
+    paths need far more steps than a test has to beat standing still (docs/baselines.md)."""
+    import csv
+
+    data = make_gnm(tmp_path / "gnm", n_train=6, n_test=2, seed=1)
+    extra = ["train.epochs=20", "train.lr=3e-3", "train.batch_size=8"]
+    assert main(["run", str(card("nomad")), *baseline_overrides(data, "nomad"), *extra, "--out", str(tmp_path)]) == 0
+    (metrics,) = (stage_folder(tmp_path, "nomad", "train") / "logs").glob("attempt*/metrics.csv")
+    val = [float(r["val/loss"]) for r in csv.DictReader(metrics.open()) if r.get("val/loss")]
+    assert len(val) == 20 and val[-1] < 0.5 * val[0], val   # measured: 1.15 -> 0.35
 
 
 # ----------------------------------------------------------------------------- consumers: attention, export

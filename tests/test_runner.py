@@ -314,20 +314,30 @@ def test_lightning_checkpoints_load_like_model_files(data, tmp_path, capsys):
     assert "ade" in capsys.readouterr().out
 
 
-def test_parallel_cpu_workers_share_stages_and_split_the_cores(data, tmp_path, monkeypatch):
-    """launcher.parallel on CPU: worker processes, each with cores/parallel threads, one lock per stage."""
+def test_parallel_cpu_workers_share_stages_and_split_the_cores(data, tmp_path, monkeypatch, capsys):
+    """launcher.parallel on CPU: one persistent worker per slot, each with cores/parallel threads,
+    serving runs in turn (imports paid once a slot); one lock per stage; progress on the console."""
+    from n2n.runner.launchers import LocalLauncher
+    from n2n.runner.sweep import load_sweep
+
     monkeypatch.setattr("n2n.runner.launchers.visible_gpus", lambda: [])
     monkeypatch.setattr("os.cpu_count", lambda: 4)
-    sweep = write_sweep(tmp_path, data, {"a": ["stages=[finetune,eval]"], "b": ["stages=[finetune,eval]",
-                                                                             "finetune.lr=0.002"]},
-                        launcher={"name": "local", "parallel": 2})
+    variants = {name: ["stages=[finetune,eval]", f"finetune.lr={lr}"]
+                for name, lr in (("a", 0.001), ("b", 0.002), ("c", 0.003))}
+    sweep = write_sweep(tmp_path, data, variants, launcher={"name": "local", "parallel": 2})
     out = tmp_path / "out"
-    assert main(["sweep", str(sweep), "--out", str(out)]) == 0
+    results = LocalLauncher(parallel=2).launch(load_sweep(sweep, out=out).jobs)
+    assert [r["run"] for r in results] == ["a-s0", "b-s0", "c-s0"] and {r["status"] for r in results} == {"done"}
+    assert len({r["worker"] for r in results}) == 2   # three runs, two worker processes
+    console = capsys.readouterr().out
+    assert "started c-s0 (log: " in console and "[3/3] " in console
     logs = sorted((out / "runs").glob("*.log"))
-    assert [p.name for p in logs] == ["a-s0.log", "b-s0.log"]  # each ran in its own worker process
-    for name in ("a-s0", "b-s0"):
+    assert [p.name for p in logs] == ["a-s0.log", "b-s0.log", "c-s0.log"]  # each run's output in its own file
+    for log in logs:
+        assert "training finetune-" in log.read_text() and '"status"' not in log.read_text()
+    for name in ("a-s0", "b-s0", "c-s0"):
         assert json.loads((out / "runs" / name / "run.json").read_text())["status"] == "done"
-    assert len(list((out / "stages").glob("finetune-*"))) == 2
+    assert len(list((out / "stages").glob("finetune-*"))) == 3
     from n2n.runner.launchers import LocalLauncher
     from n2n.runner.jobs import RunJob
 
@@ -335,3 +345,20 @@ def test_parallel_cpu_workers_share_stages_and_split_the_cores(data, tmp_path, m
     monkeypatch.setattr(LocalLauncher, "_parallel", lambda self, jobs, slots: seen.append(slots) or [])
     LocalLauncher(parallel=2).launch([RunJob("x", "x", 0, None, [], str(out))])
     assert seen == [[{"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}] * 2]
+
+
+def test_a_crashed_worker_fails_its_run_and_a_fresh_one_serves_the_next(tmp_path, monkeypatch, capsys):
+    from n2n.runner.jobs import RunJob
+    from n2n.runner.launchers import LocalLauncher
+
+    fake = tmp_path / "python"   # a worker that takes its first job and dies
+    fake.write_text("#!/bin/sh\nread line\necho started >> \"$0.count\"\nexit 3\n")
+    fake.chmod(0o755)
+    monkeypatch.setattr("n2n.runner.launchers.sys.executable", str(fake))
+    monkeypatch.setattr("n2n.runner.launchers.visible_gpus", lambda: [])
+    jobs = [RunJob(f"r{i}", "r", 0, None, [], str(tmp_path / "out")) for i in range(3)]
+    results = LocalLauncher(parallel=2).launch(jobs)
+    assert [r["status"] for r in results] == ["failed"] * 3
+    assert all(r["error"].startswith("worker exited with code 3 (see ") for r in results)
+    assert (tmp_path / "python.count").read_text().count("started") == 3   # a new worker per crash
+    assert "[3/3] " in capsys.readouterr().out

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
+import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,8 +42,42 @@ def execute_job(job: RunJob, forced: set[str] | None = None) -> dict[str, Any]:
         return {"run": job.run_name, "status": "failed", "error": str(exc)}
 
 
+def serve() -> int:
+    """``python -m n2n.runner.jobs --serve``: a worker of the local launcher that runs many jobs.
+
+    Each stdin line is ``{"job": JOB.json, "log": LOG}``; the job's output goes to LOG and one JSON
+    result line comes back on stdout. One interpreter serves every job of its slot, so torch,
+    Lightning and the plugins are imported once, not once per run."""
+    results = os.fdopen(os.dup(1), "w")
+    saved_err = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)  # between jobs nothing may write into the result channel
+    forced: set[str] = set()
+    for line in sys.stdin:
+        request = json.loads(line)
+        job = RunJob(**json.loads(Path(request["job"]).read_text()))
+        with open(request["log"], "w") as log:
+            os.dup2(log.fileno(), 1)
+            os.dup2(log.fileno(), 2)
+            try:
+                result = execute_job(job, forced)
+            except Exception as exc:  # a bug in one run must not take the slot's other runs with it
+                traceback.print_exc()
+                result = {"run": job.run_name, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os.dup2(devnull, 1)
+                os.dup2(saved_err, 2)
+        results.write(json.dumps({**result, "worker": os.getpid()}) + "\n")
+        results.flush()
+    return 0
+
+
 def main(argv: list[str]) -> int:
-    """``python -m n2n.runner.jobs JOB.json``: the per-GPU worker of the local launcher."""
+    """``python -m n2n.runner.jobs JOB.json`` runs one job; ``--serve`` runs jobs from stdin."""
+    if argv == ["--serve"]:
+        return serve()
     job = RunJob(**json.loads(Path(argv[0]).read_text()))
     result = execute_job(job)
     print(json.dumps(result), flush=True)

@@ -55,35 +55,57 @@ class LocalLauncher:
         return [execute_job(job, forced) for job in jobs]
 
     def _parallel(self, jobs: list[RunJob], slots: list[dict[str, str]]) -> list[dict[str, Any]]:
+        """One persistent worker process per slot (``n2n.runner.jobs --serve``), each taking the next
+        pending run; every run's output goes to ``runs/<run>.log`` and progress lines come here."""
+        import threading
+        import time
+
         results: dict[int, dict[str, Any]] = {}
         pending = list(enumerate(jobs))
-        running: dict[int, tuple[int, subprocess.Popen, Path]] = {}
+        lock = threading.Lock()
         tmp = Path(tempfile.mkdtemp(prefix="n2n-jobs-"))
-        while pending or running:
-            for slot, slot_env in enumerate(slots):
-                if slot not in running and pending:
-                    i, job = pending.pop(0)
-                    spec = dump(job, tmp / f"job{i}.json")
-                    env = {**os.environ, **slot_env}
-                    log = Path(job.out) / "runs" / f"{job.run_name}.log"  # a file, not a pipe: it never fills up
-                    log.parent.mkdir(parents=True, exist_ok=True)
-                    with open(log, "w") as fh:
-                        proc = subprocess.Popen([sys.executable, "-m", "n2n.runner.jobs", str(spec)], env=env,
-                                                stdout=fh, stderr=subprocess.STDOUT, text=True)
-                    running[slot] = (i, proc, log)
-            for slot, (i, proc, log) in list(running.items()):
-                if proc.poll() is not None:
-                    out = log.read_text(errors="replace").strip().splitlines()
-                    try:
-                        results[i] = json.loads(out[-1])
-                    except (IndexError, ValueError):
-                        results[i] = {"run": jobs[i].run_name, "status": "failed",
-                                      "error": f"worker exited with code {proc.returncode}"}
-                    del running[slot]
-            if running:
-                import time
+        t0 = time.monotonic()
 
-                time.sleep(0.5)
+        def work(slot_env: dict[str, str]) -> None:
+            proc: subprocess.Popen | None = None
+            while True:
+                with lock:
+                    if not pending:
+                        break
+                    i, job = pending.pop(0)
+                if proc is None or proc.poll() is not None:   # first run of the slot, or its worker died
+                    proc = subprocess.Popen([sys.executable, "-m", "n2n.runner.jobs", "--serve"],
+                                            env={**os.environ, **slot_env}, stdin=subprocess.PIPE,
+                                            stdout=subprocess.PIPE, text=True)
+                log = Path(job.out) / "runs" / f"{job.run_name}.log"  # a file, not a pipe: it never fills up
+                log.parent.mkdir(parents=True, exist_ok=True)
+                print(f"started {job.run_name} (log: {log})", flush=True)
+                started = time.monotonic()
+                try:
+                    proc.stdin.write(json.dumps({"job": str(dump(job, tmp / f"job{i}.json")), "log": str(log)}) + "\n")
+                    proc.stdin.flush()
+                    line = proc.stdout.readline()
+                except OSError:
+                    line = ""
+                try:
+                    result = json.loads(line)
+                except ValueError:
+                    result = {"run": job.run_name, "status": "failed",
+                              "error": f"worker exited with code {proc.wait()} (see {log})"}
+                with lock:
+                    results[i] = result
+                    print(f"[{len(results)}/{len(jobs)}] {job.run_name} {result['status']} in "
+                          f"{time.monotonic() - started:.0f} s ({time.monotonic() - t0:.0f} s elapsed)", flush=True)
+            if proc is not None and proc.poll() is None:
+                proc.stdin.close()
+                proc.wait()
+
+        threads = [threading.Thread(target=work, args=(env,), daemon=True) for env in slots]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            while thread.is_alive():  # join with a timeout, so Ctrl-C reaches this thread
+                thread.join(0.5)
         shutil.rmtree(tmp, ignore_errors=True)
         return [results[i] for i in range(len(jobs))]
 
