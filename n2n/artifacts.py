@@ -9,6 +9,7 @@ file (``model.pt`` or a Lightning ``last.ckpt`` n2n wrote), a stage folder, or a
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,10 +52,10 @@ def safe_torch_load(path: str | Path) -> Any:
     except FileNotFoundError:
         raise UserError(f"checkpoint '{path}' not found") from None
     except Exception as exc:
-        text = str(exc)
-        why = ("it holds objects other than tensors and plain data, which n2n never unpickles"
-               if "weights_only" in text or "Weights only load failed" in text else
-               "the file is truncated or corrupt, or not a torch checkpoint")
+        # torch words every weights_only refusal alike; only an unsupported global is a foreign object
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+        why = (f"it holds objects other than tensors and plain data ({found.group(1)}), which n2n never unpickles"
+               if found else "the file is truncated or corrupt, or not a torch checkpoint")
         raise UserError(f"{path}: not a loadable checkpoint: {why}") from None
 
 

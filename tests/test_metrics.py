@@ -262,3 +262,19 @@ def test_a_scenario_with_nothing_counted_reports_none_and_all_comes_last():
     conv = conventions(build_metrics(["ade", "fde"]))
     assert conv == {"ade": "metres, mean over waypoints", "fde": "metres, last waypoint", "units": "metres",
                     "frame": "robot frame at the current pose (x forward, y left)"}
+
+
+def test_the_collision_plugin_uses_its_radius_and_counts_hits_with_pedestrian_data():
+    from types import SimpleNamespace
+
+    ped = np.full((2, 5, 1, 2), np.nan)
+    ped[:, 2, 0] = STRAIGHT[0, 2] + [0.0, 0.4]          # 0.4 m from waypoint 2 at step 2, in both samples
+    data = SimpleNamespace(pred=np.concatenate([STRAIGHT, STRAIGHT]), gt=np.concatenate([STRAIGHT, STRAIGHT]),
+                           ped_future=ped, has_peds=np.array([True, False]))
+    wide, narrow = build_metrics(["collision"], {"collision": {"radius": 0.5}})[0], \
+        build_metrics(["collision"], {"collision": {"radius": 0.3}})[0]
+    np.testing.assert_array_equal(wide.compute(data).values, [1.0, 0.0])   # no pedestrian data: no collision
+    np.testing.assert_array_equal(narrow.compute(data).values, [0.0, 0.0])
+    assert narrow.params() == {"radius": 0.3} and "within 0.3 m" in narrow.convention()
+    with pytest.raises(UserError, match="metric aoe: reduce must be 'mean' or 'max', got 'median'"):
+        build_metrics(["aoe"], {"aoe": {"reduce": "median"}})

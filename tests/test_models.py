@@ -201,6 +201,18 @@ def test_barlow_twins_matches_reference():
     torch.testing.assert_close(loss(z1, z2), reference_barlow_twins(z1, z2, 0.0051), rtol=1e-4, atol=1e-4)
 
 
+def test_barlow_twins_standardises_each_feature_over_the_batch():
+    """Embeddings with per-feature offsets and scales score as their standardised selves."""
+    loss = registry.build("loss", "barlow_twins", eps=1e-10)
+    z1, z2 = torch.randn(64, 16), torch.randn(64, 16)
+    offset, scale = 3.0 * torch.arange(16.0) - 20.0, torch.linspace(0.5, 4.0, 16)
+    torch.testing.assert_close(loss(z1 * scale + offset, z2 * 2.0 - 5.0), reference_barlow_twins(z1, z2, 0.0051),
+                               rtol=1e-4, atol=1e-3)
+    assert torch.isfinite(loss(torch.randn(2, 4), torch.randn(2, 4)))   # two samples are enough
+    with pytest.raises(ValueError, match="^Barlow Twins needs a batch of at least 2 samples$"):
+        loss(torch.randn(1, 4), torch.randn(1, 4))
+
+
 def test_barlow_twins_falls_as_views_align():
     loss = registry.build("loss", "barlow_twins")
     z = torch.randn(128, 32)

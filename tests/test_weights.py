@@ -107,3 +107,84 @@ def test_paper_experiments_ask_for_published_weights_and_fail_fast_offline(monke
         with pytest.raises(UserError, match=r"^model\.vision\.pretrained: .*need the model hub"):
             build_teacher(cfg)
         assert time.time() - start < 10, path
+
+
+# ---- checkpoint I/O (n2n/artifacts.py): what mutation testing found unguarded in this file's reach
+
+class _Exploit:
+    """Unpickling this would write a file: what a hostile checkpoint does."""
+
+    def __init__(self, target):
+        self.target = target
+
+    def __reduce__(self):
+        return (open, (str(self.target), "w"))
+
+
+def test_checkpoints_load_weights_only_and_every_failure_is_one_line(tmp_path):
+    from n2n.artifacts import safe_torch_load
+
+    target = tmp_path / "pwned"
+    hostile = tmp_path / "hostile.pt"
+    torch.save({"state_dict": {}, "x": _Exploit(target)}, hostile)
+    with pytest.raises(UserError, match=r"hostile.pt: not a loadable checkpoint: it holds objects other than "
+                                        r"tensors and plain data \(\S*open\), which n2n never unpickles$"):
+        safe_torch_load(hostile)
+    assert not target.exists()
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"\x80\x02 not a checkpoint")   # a pickle stream that breaks off
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(hostile.read_bytes()[:200])
+    with pytest.raises(UserError, match=r"truncated.pt: not a loadable checkpoint: the file is truncated"):
+        safe_torch_load(truncated)
+    with pytest.raises(UserError, match=r"corrupt.pt: not a loadable checkpoint: the file is truncated or corrupt, "
+                                        r"or not a torch checkpoint$"):
+        safe_torch_load(corrupt)
+    with pytest.raises(UserError, match=r"^checkpoint '.*missing.pt' not found$"):
+        safe_torch_load(tmp_path / "missing.pt")
+    plain = tmp_path / "plain.pt"
+    torch.save({"w": torch.ones(2, device="cpu")}, plain)
+    assert safe_torch_load(plain)["w"].device.type == "cpu"
+
+
+def test_state_dict_files_in_each_accepted_form(tmp_path):
+    from safetensors.torch import save_file
+
+    from n2n.artifacts import load_state_dict_file
+
+    weights = {"a": torch.arange(3.0), "b.c": torch.ones(2, 2)}
+    save_file(weights, str(tmp_path / "w.safetensors"))
+    torch.save({"state_dict": weights, "epoch": 3}, tmp_path / "wrapped.pt")
+    torch.save(weights, tmp_path / "bare.pt")
+    for name in ("w.safetensors", "wrapped.pt", "bare.pt"):
+        loaded = load_state_dict_file(tmp_path / name)
+        assert set(loaded) == {"a", "b.c"} and torch.equal(loaded["a"], weights["a"]), name
+    torch.save([torch.ones(1)], tmp_path / "list.pt")
+    with pytest.raises(UserError, match=r"list.pt: expected a state_dict$"):
+        load_state_dict_file(tmp_path / "list.pt")
+
+
+def test_an_artifact_round_trips_and_a_run_folder_resolves_to_its_stages(tmp_path):
+    import json
+
+    from n2n import __version__
+    from n2n.artifacts import load_artifact, resolve_artifact, save_artifact
+
+    stage = tmp_path / "stages" / "train-1"
+    save_artifact(stage / "model.pt", stage="train", stage_hash="1", config={"seed": 0},
+                  state_dict={"w": torch.ones(2, requires_grad=True)}, extra={"data_info": {"fps": 4}})
+    art = load_artifact(stage)
+    assert (art.stage, art.stage_hash, art.config, art.n2n_version) == ("train", "1", {"seed": 0}, __version__)
+    assert art.data_info == {"fps": 4} and not art.state_dict["w"].requires_grad
+    run = tmp_path / "runs" / "r"
+    run.mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"final": "train", "stages": {"train": "../../stages/train-1",
+                                                                          "eval": "../../stages/eval-1"}}))
+    assert resolve_artifact(run) == run / "../../stages/train-1/model.pt"    # the run's final stage
+    with pytest.raises(UserError, match=r"the run has no finished 'eval' stage; finished: train$"):
+        resolve_artifact(run, "eval")
+    (run / "run.json").write_text(json.dumps({"status": "running"}))
+    with pytest.raises(UserError, match=r"no finished 'finetune' stage; finished: none$"):
+        resolve_artifact(run)
+    with pytest.raises(UserError, match="does not exist; give a run folder, a stage folder or a model.pt file"):
+        resolve_artifact(tmp_path / "nowhere")

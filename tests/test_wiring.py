@@ -170,3 +170,35 @@ def test_force_retrains_and_without_it_reuses(data, tmp_path, capsys):
     assert main(args) == 0
     assert f"reusing {folder.name}" in capsys.readouterr().out
     assert json.loads((folder / "stage.json").read_text())["finished"] == record["finished"]
+
+
+def test_a_table_datamodule_keeps_the_loader_options_and_frame_choice():
+    """Row i of the table goes to split sample i; batch size and which frames load pass through."""
+    from torch.utils.data import Dataset
+
+    from n2n.data.tables import TableDataModule, WithSampleRows
+
+    class Samples(Dataset):
+        def __init__(self, load_frames):
+            self.load_frames, self.scenario = load_frames, "crowd"
+
+        def __len__(self):
+            return 5
+
+        def __getitem__(self, i):
+            return {"index": torch.tensor(4 - i), "x": torch.zeros(2)}   # stored in reverse order
+
+    class Data:
+        def split(self, name, load_frames="both"):
+            return Samples(load_frames)
+
+    table = np.arange(10, dtype=np.float64).reshape(5, 2)
+    dm = TableDataModule(Data(), "ctx", {"train": table}, batch_size=2, load_frames="none", num_workers=0)
+    split = dm.split_dataset("train")
+    assert split.load_frames == "none" and split.scenario == "crowd"   # the base's attributes show through
+    assert split[0]["ctx"].dtype == torch.float32 and split[0]["ctx"].tolist() == [8.0, 9.0]
+    assert dm.batch_size == 2
+    with pytest.raises(ValueError, match="ctx table has 4 rows for 5 samples"):
+        WithSampleRows(Samples("none"), "ctx", table[:4])
+    with pytest.raises(AttributeError):
+        WithSampleRows.__new__(WithSampleRows).table   # no recursion before __init__ ran
