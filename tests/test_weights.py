@@ -181,8 +181,11 @@ def test_an_artifact_round_trips_and_a_run_folder_resolves_to_its_stages(tmp_pat
     (run / "run.json").write_text(json.dumps({"final": "train", "stages": {"train": "../../stages/train-1",
                                                                           "eval": "../../stages/eval-1"}}))
     assert resolve_artifact(run) == run / "../../stages/train-1/model.pt"    # the run's final stage
-    with pytest.raises(UserError, match=r"the run has no finished 'eval' stage; finished: train$"):
-        resolve_artifact(run, "eval")
+    save_artifact(tmp_path / "stages" / "eval-1" / "model.pt", stage="eval", stage_hash="2", config={"seed": 1},
+                  state_dict={})
+    assert load_artifact(run, "eval").stage_hash == "2" and load_artifact(run).stage_hash == "1"
+    with pytest.raises(UserError, match=r"the run has no finished 'teacher' stage; finished: train, eval$"):
+        resolve_artifact(run, "teacher")
     (run / "run.json").write_text(json.dumps({"status": "running"}))
     with pytest.raises(UserError, match=r"no finished 'finetune' stage; finished: none$"):
         resolve_artifact(run)
