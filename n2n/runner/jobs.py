@@ -75,13 +75,11 @@ def serve() -> int:
 
 
 def main(argv: list[str]) -> int:
-    """``python -m n2n.runner.jobs JOB.json`` runs one job; ``--serve`` runs jobs from stdin."""
-    if argv == ["--serve"]:
-        return serve()
-    job = RunJob(**json.loads(Path(argv[0]).read_text()))
-    result = execute_job(job)
-    print(json.dumps(result), flush=True)
-    return 0 if result["status"] == "done" else 1
+    """``python -m n2n.runner.jobs --serve``: the local launcher's worker (see ``serve``)."""
+    if argv != ["--serve"]:
+        print("usage: python -m n2n.runner.jobs --serve", file=sys.stderr)
+        return 2
+    return serve()
 
 
 def dump(job: RunJob, path: Path) -> Path:
