@@ -84,7 +84,10 @@ def test_paired_differences_against_a_reference_by_hand(tmp_path):
     assert pc.summary.mean == pytest.approx(-0.11) and pc.summary.std == pytest.approx(0.01)
     assert pc.summary.ci_high == pytest.approx(-0.11 + half / 10, abs=1e-6) and pc.excludes_zero is True
     assert ("a", "all", "ade") not in table.paired
-    assert pc.text() == "-0.110 [-0.135, -0.085] *" and pb.text() == "+0.200 [-0.048, 0.448]"
+    # power: the least k with sqrt(k) * 0.2 / 0.1 >= t(.975, k-1) + t(.8, k-1): k = 4 gives 4 < 3.182 + 0.978,
+    # k = 5 gives 4.472 >= 2.776 + 0.941; a resolved difference needs no such note
+    assert pb.seeds_needed == 5 and pc.seeds_needed == 2
+    assert pc.text() == "-0.110 [-0.135, -0.085] *" and pb.text() == "+0.200 [-0.048, 0.448] n≈5"
     # the same figures in every report
     folder = tmp_path / "sweep"
     folder.mkdir()
@@ -150,11 +153,13 @@ def test_run_folders_files_and_report(tmp_path, capsys):
     out = tmp_path / "report"
     assert main(["compare", str(sweep), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "0.400 ± 0.141 [-0.871, 1.671]*" in printed and "min_gt_norm=0" in printed
+    # two seeds and no per-sample predictions: the bootstrap over seeds spans the seeds' own values,
+    # where a Student-t interval would reach below zero ([-0.871, 1.671])
+    assert "0.400 ± 0.141 [0.300, 0.500]*" in printed and "min_gt_norm=0" in printed
     for name in ("results.md", "results.csv", "ade_fde.png", "curves.png", "report.html"):
         assert (out / name).is_file(), name
     md = (out / "results.md").read_text()
-    assert "**0.400 ± 0.141 [-0.871, 1.671]**" in md and "radians" in md and "Student t" in md
+    assert "**0.400 ± 0.141 [0.300, 0.500]**" in md and "radians" in md and "two-level bootstrap" in md
     agg = list(csv.DictReader(open(out / "results.csv")))
     row = next(r for r in agg if r["variant"] == "n2n" and r["scenario"] == "all")
     assert float(row["ade_mean"]) == pytest.approx(0.4) and float(row["ade_std"]) == pytest.approx(np.std([0.3, 0.5], ddof=1))

@@ -83,7 +83,7 @@ def small(tmp_path: Path, n_train: int = 3, n_test: int = 2, T: int = 14, **kw) 
 @pytest.mark.parametrize("heading", [0.0, np.pi / 3, -2.5])
 def test_straight_line_along_a_yawed_heading(tmp_path, heading):
     root = make(tmp_path / "ds", {"a": line(13, heading)}, {"train": ["a"]})
-    ds = GNMDataset(root=str(root), context=3, goal="horizon").split("train")
+    ds = GNMDataset(val_fraction=0, root=str(root), context=3, goal="horizon").split("train")
     assert len(ds) == 13 - 2 * 3
     s = ds[2]
     assert s["frame"] == 5 and s["traj"] == "a" and s["index"] == 2
@@ -99,14 +99,14 @@ def test_heading_north_means_forward_is_x(tmp_path):
     pos = np.stack([np.zeros(7), np.arange(7.0)], 1)
     pos[6] = [-1.0, 5.0]
     root = make(tmp_path / "ds", {"a": (pos, np.full(7, np.pi / 2))}, {"train": ["a"]})
-    s = GNMDataset(root=str(root), context=3, goal="horizon").split("train")[0]
+    s = GNMDataset(val_fraction=0, root=str(root), context=3, goal="horizon").split("train")[0]
     np.testing.assert_allclose(s["future_waypoints"], [[1, 0], [2, 0], [2, 1]], atol=1e-5)
 
 
 def test_a_turn(tmp_path):
     R, w = 4.0, 0.2
     root = make(tmp_path / "ds", {"a": arc(20, R, w)}, {"train": ["a"]})
-    ds = GNMDataset(root=str(root), context=5, goal="horizon").split("train")
+    ds = GNMDataset(val_fraction=0, root=str(root), context=5, goal="horizon").split("train")
     for i in (0, 4, 9):
         s = ds[i]
         k = np.arange(1, 6) * w
@@ -118,7 +118,7 @@ def test_a_turn(tmp_path):
 
 def test_frames_and_frame_ids(tmp_path):
     root = make(tmp_path / "ds", {"a": line(12, 0.0), "b": line(13, 1.0)}, {"train": ["a", "b"]})
-    ds = GNMDataset(root=str(root), context=2, goal="horizon").split("train")
+    ds = GNMDataset(val_fraction=0, root=str(root), context=2, goal="horizon").split("train")
     assert ds.num_frames == 25 and len(ds) == (12 - 4) + (13 - 4)
     s = ds[len(ds) - 1]  # last window of b: t = 10
     assert s["traj"] == "b" and s["frame"] == 10
@@ -141,8 +141,8 @@ def test_stride_turns_4hz_into_2hz(tmp_path):
     gnm.write_trajectory(dst, "a", pos[::2], yaw[::2],
                          [np.full((SIZE, SIZE, 3), code(0, i), np.uint8) for i in range(0, 41, 2)])
     gnm.write_splits(dst, {"train": ["a"]})
-    four = GNMDataset(root=str(src), context=5, stride=2, goal="horizon").split("train")
-    two = GNMDataset(root=str(dst), context=5, stride=1, goal="horizon").split("train")
+    four = GNMDataset(val_fraction=0, root=str(src), context=5, stride=2, goal="horizon").split("train")
+    two = GNMDataset(val_fraction=0, root=str(dst), context=5, stride=1, goal="horizon").split("train")
     assert len(four) == 41 - 2 * 10 and len(two) == 21 - 10
     for j in range(len(two)):
         a, b = four[2 * j], two[j]
@@ -157,22 +157,22 @@ def test_stride_turns_4hz_into_2hz(tmp_path):
 
 def test_normalize_divides_by_spacing_times_stride(tmp_path):
     root = make(tmp_path / "ds", {"a": line(30, 0.4, speed=0.25)}, {"train": ["a"]}, meta={"metric_waypoint_spacing": 0.25})
-    s = GNMDataset(root=str(root), context=2, stride=2, normalize=True, goal="horizon").split("train")[0]
+    s = GNMDataset(val_fraction=0, root=str(root), context=2, stride=2, normalize=True, goal="horizon").split("train")[0]
     np.testing.assert_allclose(s["future_waypoints"], [[1, 0], [2, 0]], atol=1e-5)
     np.testing.assert_allclose(s["goal"], [2, 0], atol=1e-5)
     np.testing.assert_allclose(s["future_actions"], s["future_waypoints"], atol=1e-6)  # normalised alike
     # an explicit option wins over dataset.yaml
-    s = GNMDataset(root=str(root), context=2, normalize=True, metric_waypoint_spacing=0.5).split("train")[0]
+    s = GNMDataset(val_fraction=0, root=str(root), context=2, normalize=True, metric_waypoint_spacing=0.5).split("train")[0]
     np.testing.assert_allclose(s["future_waypoints"], [[0.5, 0], [1.0, 0]], atol=1e-5)
     (root / "dataset.yaml").unlink()
     with pytest.raises(UserError, match="metric_waypoint_spacing"):
-        GNMDataset(root=str(root), normalize=True).split("train")
+        GNMDataset(val_fraction=0, root=str(root), normalize=True).split("train")
 
 
 def test_random_goal_is_a_future_pose_seeded_per_epoch_and_sample(tmp_path):
     pos, yaw = line(40, 0.3)
     root = make(tmp_path / "ds", {"a": (pos, yaw)}, {"train": ["a"]})
-    ds = GNMDataset(root=str(root), context=3, goal="random", goal_max_offset=8).split("train")
+    ds = GNMDataset(val_fraction=0, root=str(root), context=3, goal="random", goal_max_offset=8).split("train")
     offsets = set()
     for i in range(len(ds)):
         s = ds[(i, 0)]
@@ -187,7 +187,7 @@ def test_random_goal_is_a_future_pose_seeded_per_epoch_and_sample(tmp_path):
     e1 = torch.stack([ds[(i, 1)]["goal"] for i in range(len(ds))])
     assert not torch.equal(e0, e1)  # a new goal each epoch
     assert torch.equal(e0, torch.stack([ds[i]["goal"] for i in range(len(ds))]))  # plain index = epoch 0
-    other = GNMDataset(root=str(root), context=3, goal="random", goal_max_offset=8, seed=1).split("train")
+    other = GNMDataset(val_fraction=0, root=str(root), context=3, goal="random", goal_max_offset=8, seed=1).split("train")
     assert not torch.equal(e0, torch.stack([other[(i, 0)]["goal"] for i in range(len(ds))]))
 
 
@@ -197,7 +197,7 @@ def test_default_goal_lies_beyond_the_horizon(tmp_path):
     are dropped."""
     T, n = 30, 3
     root = make(tmp_path / "ds", {"a": line(T, 0.3)}, {"train": ["a"]}, meta={"fps": 2})
-    ds = GNMDataset(root=str(root), context=n).split("train")
+    ds = GNMDataset(val_fraction=0, root=str(root), context=n).split("train")
     assert ds.goal == "beyond" and len(ds) == T - n - (n + 1)  # t in n .. T-1-(n+1)
     offsets = set()
     for i in range(len(ds)):
@@ -217,47 +217,47 @@ def test_default_goal_lies_beyond_the_horizon(tmp_path):
     assert not torch.equal(e0, torch.stack([ds[(i, 1)]["goal"] for i in range(len(ds))]))  # fresh goals per epoch
     last = ds[len(ds) - 1]  # one step past the horizon is all that is left
     assert int(last["goal_offset"]) == n + 1
-    wide = GNMDataset(root=str(root), context=n, goal_max_offset=5).split("train")
+    wide = GNMDataset(val_fraction=0, root=str(root), context=n, goal_max_offset=5).split("train")
     assert {int(wide[i]["goal_offset"]) for i in range(len(wide))} == {4, 5}
-    horizon = GNMDataset(root=str(root), context=n, goal="horizon").split("train")[0]
+    horizon = GNMDataset(val_fraction=0, root=str(root), context=n, goal="horizon").split("train")[0]
     assert torch.allclose(horizon["goal"], horizon["future_waypoints"][-1]) and int(horizon["goal_offset"]) == n
     with pytest.raises(UserError, match="goal_max_offset must be > context"):
-        GNMDataset(root=str(root), context=n, goal_max_offset=n)
+        GNMDataset(val_fraction=0, root=str(root), context=n, goal_max_offset=n)
     with pytest.raises(UserError, match="goal must be one of beyond, horizon, random"):
-        GNMDataset(root=str(root), goal="final")
+        GNMDataset(val_fraction=0, root=str(root), goal="final")
 
 
 def test_future_actions_are_edge_padded(tmp_path):
     T, n = 12, 2
     root = make(tmp_path / "ds", {"a": line(T, 0.0)}, {"train": ["a"]}, meta={"fps": 2})
-    ds = GNMDataset(root=str(root), context=n, action_horizon=6).split("train")
+    ds = GNMDataset(val_fraction=0, root=str(root), context=n, action_horizon=6).split("train")
     s = ds[len(ds) - 1]  # t = T-1-(n+1) = 8: poses 9, 10, 11 exist, then the last is repeated
     assert s["frame"] == 8 and s["future_actions"].shape == (6, 2) and s["future_actions"].dtype == torch.float32
     np.testing.assert_allclose(s["future_actions"][:, 0], 0.5 * np.array([1, 2, 3, 3, 3, 3]), atol=1e-5)
     np.testing.assert_allclose(s["future_actions"][:n], s["future_waypoints"], atol=1e-6)
-    default = GNMDataset(root=str(root), context=n).split("train")[0]
+    default = GNMDataset(val_fraction=0, root=str(root), context=n).split("train")[0]
     assert default["future_actions"].shape == (n, 2)
     with pytest.raises(UserError, match="action_horizon"):
-        GNMDataset(root=str(root), action_horizon=0)
+        GNMDataset(val_fraction=0, root=str(root), action_horizon=0)
 
 
 @pytest.mark.parametrize("fps, stride", [(4, 2), (2, 1), (8.0, 4)])
 def test_stride_follows_the_frame_rate(tmp_path, fps, stride):
     root = make(tmp_path / "ds", {"a": line(40, 0.0)}, {"train": ["a"]}, meta={"fps": fps})
-    plugin = GNMDataset(root=str(root), context=2, goal="horizon")
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2, goal="horizon")
     assert plugin.stride == stride and plugin.info.sample_fps == 2.0
     s = plugin.split("train")[0]
     assert (np.diff(s["future_frame_ids"].numpy()) == stride).all()
-    assert GNMDataset(root=str(root), context=2, stride=1).stride == 1  # an explicit stride wins
+    assert GNMDataset(val_fraction=0, root=str(root), context=2, stride=1).stride == 1  # an explicit stride wins
 
 
 def test_a_rate_that_cannot_give_2hz_is_refused(tmp_path):
     root = make(tmp_path / "ds", {"a": line(40, 0.0)}, {"train": ["a"]}, meta={"fps": 3})
     with pytest.raises(UserError, match="fps 3 cannot give the 2 Hz step rate"):
-        GNMDataset(root=str(root), context=2).split("train")
-    assert len(GNMDataset(root=str(root), context=2, stride=1).split("train"))  # explicit: the user's choice
+        GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
+    assert len(GNMDataset(val_fraction=0, root=str(root), context=2, stride=1).split("train"))  # explicit: the user's choice
     (root / "dataset.yaml").unlink()
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     with pytest.warns(DataWarning, match="no fps; assuming 2 Hz"):
         assert plugin.stride == 1
 
@@ -265,7 +265,7 @@ def test_a_rate_that_cannot_give_2hz_is_refused(tmp_path):
 def test_texts_scenarios_and_unlabeled(tmp_path):
     root = make(tmp_path / "ds", {"a": line(8, 0.0), "b": line(8, 0.0)}, {"train": ["a", "b"]},
                 narrations={("a", 3): "a person ahead", ("b", 4): "clear"}, scenarios={"a": "crowd"})
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     ds = plugin.split("train")
     by = {(s["traj"], s["frame"]): s for s in (ds[i] for i in range(len(ds)))}
     assert by[("a", 3)]["text"] == "a person ahead" and by[("a", 2)]["text"] is None
@@ -276,7 +276,7 @@ def test_texts_scenarios_and_unlabeled(tmp_path):
 
 
 def test_load_frames_modes(tmp_path):
-    plugin = GNMDataset(root=str(small(tmp_path)), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(small(tmp_path)), context=2)
     keys = {m: set(plugin.split("train", load_frames=m)[0]) for m in ("both", "past", "future", "none")}
     assert {"past_frames", "future_frames"} <= keys["both"]
     assert "past_frames" in keys["past"] and "future_frames" not in keys["past"]
@@ -293,26 +293,26 @@ def test_load_frames_modes(tmp_path):
 def test_image_size_resizes_on_load(tmp_path):
     root = small(tmp_path)
     for cache in (True, False):
-        s = GNMDataset(root=str(root), context=2, image_size=[8, 12], cache_frames=cache).split("train")[0]
+        s = GNMDataset(val_fraction=0, root=str(root), context=2, image_size=[8, 12], cache_frames=cache).split("train")[0]
         assert s["past_frames"].shape == (3, 3, 8, 12)
 
 
 def test_too_short_and_empty_splits(tmp_path):
     root = make(tmp_path / "ds", {"a": line(6, 0.0)}, {"train": ["a"], "test": []})
     with pytest.raises(UserError, match="no window of 11 frames"):
-        GNMDataset(root=str(root), context=5, goal="horizon").split("train")
+        GNMDataset(val_fraction=0, root=str(root), context=5, goal="horizon").split("train")
     with pytest.raises(UserError, match="no window of 12 frames"):  # beyond needs a step past the horizon
-        GNMDataset(root=str(root), context=5).split("train")
+        GNMDataset(val_fraction=0, root=str(root), context=5).split("train")
     with pytest.raises(UserError, match="lists no trajectories"):
-        GNMDataset(root=str(root), context=1).split("test")
+        GNMDataset(val_fraction=0, root=str(root), context=1).split("test")
 
 
 # ----------------------------------------------------------------------------- decoded-frame cache
 
 def test_frame_cache_matches_decoding_and_is_reused(tmp_path, monkeypatch):
     root = small(tmp_path)
-    cached = GNMDataset(root=str(root), context=2).split("train")
-    plain = GNMDataset(root=str(root), context=2, cache_frames=False).split("train")
+    cached = GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
+    plain = GNMDataset(val_fraction=0, root=str(root), context=2, cache_frames=False).split("train")
     for i in (0, len(cached) - 1):
         assert torch.equal(cached[i]["past_frames"], plain[i]["past_frames"])
         assert torch.equal(cached[i]["future_frames"], plain[i]["future_frames"])
@@ -325,27 +325,27 @@ def test_frame_cache_matches_decoding_and_is_reused(tmp_path, monkeypatch):
 
     monkeypatch.setattr(gnm, "decode_image", boom)
     monkeypatch.setattr(gnm, "verify_image", boom)  # the scan is cached too
-    again = GNMDataset(root=str(root), context=2).split("train")
+    again = GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
     assert torch.equal(again[0]["past_frames"], cached[0]["past_frames"])
 
 
 def test_frame_cache_is_keyed_by_content_and_size(tmp_path):
     root = small(tmp_path)
-    GNMDataset(root=str(root), context=2).split("train")
-    GNMDataset(root=str(root), context=2, image_size=[8, 8]).split("train")
-    GNMDataset(root=str(root), context=3).split("train")  # same frames: no new cache
+    GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
+    GNMDataset(val_fraction=0, root=str(root), context=2, image_size=[8, 8]).split("train")
+    GNMDataset(val_fraction=0, root=str(root), context=3).split("train")  # same frames: no new cache
     assert len(list((tmp_path / "cache" / "frames").glob("*.u8"))) == 2
     frame = np.full((SIZE, SIZE, 3), 200, np.uint8)
     from PIL import Image
 
     Image.fromarray(frame).save(root / "crowd_0000" / "0.jpg")
-    ds = GNMDataset(root=str(root), context=2).split("train")
+    ds = GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
     assert frame_code(ds.frames([0])[0]) == 200
     assert len(list((tmp_path / "cache" / "frames").glob("*.u8"))) == 3
 
 
 def test_dataloader_workers_reopen_the_memmap(tmp_path):
-    dm = N2NDataModule(GNMDataset(root=str(small(tmp_path)), context=2), batch_size=4, num_workers=2)
+    dm = N2NDataModule(GNMDataset(val_fraction=0, root=str(small(tmp_path)), context=2), batch_size=4, num_workers=2)
     batches = list(dm.train_dataloader())
     assert sum(len(b["traj"]) for b in batches) == len(dm.split_dataset("train"))
 
@@ -393,12 +393,12 @@ def test_bad_trajectories_are_skipped_with_a_warning(tmp_path, kind):
     for name in ("crowd_0001", "crowd_0003"):
         _damage(root, name, kind)
     with pytest.warns(DataWarning, match=r"skipped 2 of 5 trajectories with problems.*n2n data check"):
-        ds = GNMDataset(root=str(root), context=2).split("train")
+        ds = GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
     assert {t.name for t in ds.trajectories} == {"crowd_0000", "crowd_0002", "crowd_0004"}
     assert {ds[i]["traj"] for i in range(len(ds))} == {"crowd_0000", "crowd_0002", "crowd_0004"}
     assert ds.num_frames == 3 * 14
     with pytest.warns(DataWarning, match="skipped 2 of 5"):  # warned again from the cached scan
-        GNMDataset(root=str(root), context=2).split("train")
+        GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
 
 
 @pytest.mark.parametrize("kind", ["corrupt_image", "nan_positions", "malicious_pkl"])
@@ -406,14 +406,14 @@ def test_strict_refuses_bad_trajectories(tmp_path, kind):
     root = small(tmp_path, n_train=4, n_test=1)
     _damage(root, "crowd_0002", kind)
     with pytest.raises(UserError, match=r"1 of 4 trajectories with problems.*crowd_0002.*n2n data check"):
-        GNMDataset(root=str(root), context=2, strict=True).split("train")
+        GNMDataset(val_fraction=0, root=str(root), context=2, strict=True).split("train")
 
 
 def test_missing_trajectory_folder_is_skipped(tmp_path):
     root = small(tmp_path)
     (root / "data_splits" / "train" / "traj_names.txt").write_text("crowd_0000\nghost\n")
     with pytest.warns(DataWarning, match="skipped 1 of 2"):
-        ds = GNMDataset(root=str(root), context=2).split("train")
+        ds = GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
     assert [t.name for t in ds.trajectories] == ["crowd_0000"]
 
 
@@ -423,14 +423,14 @@ def test_all_bad_is_an_error(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DataWarning)
         with pytest.raises(UserError, match="no usable trajectory"):
-            GNMDataset(root=str(root), context=2).split("train")
+            GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
 
 
 # ----------------------------------------------------------------------------- no leakage
 
 def test_no_test_trajectory_leaks_into_training(tmp_path):
     root = small(tmp_path, n_train=3, n_test=2)
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     train, test = plugin.split("train"), plugin.split("test")
     train_names = set(gnm.read_split(root, "train"))
     test_names = set(gnm.read_split(root, "test"))
@@ -441,16 +441,48 @@ def test_no_test_trajectory_leaks_into_training(tmp_path):
     test_codes = {code(k, i) for k in (3, 4) for i in range(14)} - {code(k, i) for k in (0, 1, 2) for i in range(14)}
     train_codes = {frame_code(f) for f in train.frames(np.arange(train.num_frames))}
     assert not train_codes & test_codes
-    dm = N2NDataModule(plugin, batch_size=5)
-    assert dm.val_split == "test"
-    assert not {t for b in dm.train_dataloader() for t in b["traj"]} & test_names
+    with pytest.raises(UserError, match="no validation split.*never validates on test"):
+        N2NDataModule(plugin, batch_size=5).val_split  # val_fraction 0, no val folder: no stage may validate
+    carved = GNMDataset(root=str(root), context=2)
+    dm = N2NDataModule(carved, batch_size=5)
+    assert dm.val_split == "val"
+    val = {t for b in dm.val_dataloader() for t in b["traj"]}
+    fit = {t for b in dm.train_dataloader() for t in b["traj"]}
+    assert val and fit and not val & fit and not (val | fit) & test_names and val | fit == train_names
+
+
+def test_validation_is_carved_from_whole_training_trajectories_seeded_and_recorded(tmp_path):
+    from n2n.data.validation import carve_validation
+
+    root = small(tmp_path, n_train=8, n_test=2)
+    train_names = gnm.read_split(root, "train")
+    a, b = GNMDataset(root=str(root), context=2), GNMDataset(root=str(root), context=2)
+    assert a.has_split("val") and a.split_names("val") == b.split_names("val")      # seeded: the same twice
+    assert sorted(a.split_names("train") + a.split_names("val")) == sorted(train_names)
+    assert not set(a.split_names("train")) & set(a.split_names("val"))
+    other = GNMDataset(root=str(root), context=2, seed=5)
+    assert other.fingerprint() != a.fingerprint()                                  # the carve is part of the data
+    record = a.validation_source()
+    assert record["source"] == "carved" and record["trajectories"] == a.split_names("val")
+    assert "carved from train" in record["text"]
+    # every scenario with two or more trajectories is validated; a single one stays in training
+    carve = carve_validation([f"s{i}" for i in range(6)] + ["lonely"], {**{f"s{i}": "crowd" for i in range(3)},
+                             **{f"s{i}": "intersection" for i in range(3, 6)}, "lonely": "frontal"}, 0.2, 0)
+    scen = {n: ("crowd" if n in ("s0", "s1", "s2") else "intersection" if n.startswith("s") else "frontal")
+            for n in carve.train + carve.val}
+    assert {scen[n] for n in carve.val} == {"crowd", "intersection"} and "lonely" in carve.train
+    # the folder's own val split wins, and a single training trajectory leaves no validation at all
+    gnm.write_splits(root, {"val": [train_names[0]], "train": train_names[1:]})
+    assert GNMDataset(root=str(root), context=2).validation_source()["source"] == "folder"
+    one = small(tmp_path / "one", n_train=1, n_test=1)
+    assert not GNMDataset(root=str(one), context=2).has_split("val")
 
 
 def test_a_trajectory_in_train_and_test_is_refused(tmp_path):
     root = small(tmp_path, n_train=3, n_test=2)
     (root / "data_splits" / "test" / "traj_names.txt").write_text("crowd_0001\ncrowd_0004\n")
     with pytest.raises(UserError, match="both split 'train' and split 'test'.*crowd_0001"):
-        GNMDataset(root=str(root), context=2).split("train")
+        GNMDataset(val_fraction=0, root=str(root), context=2).split("train")
 
 
 # ----------------------------------------------------------------------------- plugins
@@ -473,28 +505,28 @@ def test_constructor_reads_no_data(tmp_path):
     with pytest.raises(UserError, match="data.root: missing required value for dataset 'gnm'"):
         load_experiment(None, ["data.name=gnm"])  # the schema checks it, before any plugin is built
     with pytest.raises(UserError, match="context"):
-        GNMDataset(root="x", context=0)
+        GNMDataset(val_fraction=0, root="x", context=0)
     with pytest.raises(UserError, match="image_size"):
-        GNMDataset(root="x", image_size=[16])
+        GNMDataset(val_fraction=0, root="x", image_size=[16])
 
 
 def test_fingerprint_tracks_content_and_params(tmp_path):
     root = small(tmp_path, narrations={("crowd_0000", 3): "hi"})
-    fp = GNMDataset(root=str(root)).fingerprint()
-    assert GNMDataset(root=str(root)).fingerprint() == fp
-    assert GNMDataset(root=str(root), context=3).fingerprint() != fp
-    assert GNMDataset(root=str(root), normalize=True, metric_waypoint_spacing=0.3).fingerprint() != fp
+    fp = GNMDataset(val_fraction=0, root=str(root)).fingerprint()
+    assert GNMDataset(val_fraction=0, root=str(root)).fingerprint() == fp
+    assert GNMDataset(val_fraction=0, root=str(root), context=3).fingerprint() != fp
+    assert GNMDataset(val_fraction=0, root=str(root), normalize=True, metric_waypoint_spacing=0.3).fingerprint() != fp
     (root / "narrations.jsonl").write_text(json.dumps({"traj": "crowd_0000", "frame": 3, "text": "ho"}) + "\n")
-    fp2 = GNMDataset(root=str(root)).fingerprint()
+    fp2 = GNMDataset(val_fraction=0, root=str(root)).fingerprint()
     assert fp2 != fp
     pos, yaw = random_walk(14, 99)
     (root / "crowd_0001" / "traj_data.pkl").write_bytes(pickle.dumps({"position": pos, "yaw": yaw}))
-    assert GNMDataset(root=str(root)).fingerprint() != fp2
+    assert GNMDataset(val_fraction=0, root=str(root)).fingerprint() != fp2
 
 
 def test_info(tmp_path):
     root = small(tmp_path, meta={"fps": 4, "metric_waypoint_spacing": 0.25}, scenarios={"crowd_0000": "crowd"})
-    info = GNMDataset(root=str(root), context=5, stride=2).info
+    info = GNMDataset(val_fraction=0, root=str(root), context=5, stride=2).info
     assert info.fps == 4 and info.sample_fps == 2 and info.metric_waypoint_spacing == 0.25
     assert info.splits == ("test", "train") and info.scenarios == ("crowd", "unlabeled") and info.horizon == 5
 
@@ -547,10 +579,10 @@ def test_datamodule_batches(tmp_path):
     assert isinstance(batch["text"], list) and len(batch["text"]) == 4
     assert isinstance(batch["scenario"], list) and batch["index"].dtype == torch.int64
     val = next(iter(dm.val_dataloader()))
-    assert set(val["traj"]) <= set(gnm.read_split(root, "test"))
+    assert set(val["traj"]) <= set(gnm.read_split(root, "train")) - set(dm.dataset.split_names("train"))
     # a val split, when present, is used for validation
     gnm.write_splits(root, {"val": ["crowd_0004"], "test": ["crowd_0003"]})
-    dm2 = N2NDataModule(GNMDataset(root=str(root), context=2), batch_size=4, load_frames="none")
+    dm2 = N2NDataModule(GNMDataset(val_fraction=0, root=str(root), context=2), batch_size=4, load_frames="none")
     assert dm2.val_split == "val"
     b = next(iter(dm2.val_dataloader()))
     assert set(b["traj"]) == {"crowd_0004"} and "past_frames" not in b

@@ -21,10 +21,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import numpy as np
+
 from n2n.analysis import report as rep
+from n2n.analysis.bootstrap import METHOD as BOOTSTRAP_METHOD, hierarchical_interval
 from n2n.analysis.stats import CONFIDENCE
-from n2n.analysis.table import (METRICS, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES, TABLE1_METRICS, Cell, ResultRow, Table,
-                                build_table)
+from n2n.analysis.table import (METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES, TABLE1_METRICS,
+                                Cell, ResultRow, Table, build_table)
+from n2n.runner.convergence import TRAINING_COLUMNS, run_training
 from n2n.errors import UserError
 from n2n.io import atomic_write_text, read_json_file
 
@@ -47,6 +51,7 @@ class RunRecord:
     seed: str
     stages: dict[str, Path]
     random_frozen: list[str] = field(default_factory=list)  # frozen encoders built with random weights
+    training: dict[str, Any] | None = None  # n2n.runner.convergence.run_training
 
     @property
     def eval_dir(self) -> Path | None:
@@ -72,8 +77,10 @@ def read_run(path: Path) -> RunRecord:
     stages = {str(k): (path / str(v)).resolve() for k, v in (rec.get("stages") or {}).items() if v}
     name = str(rec.get("name") or path.name)
     frozen = rec.get("random_frozen") or []
+    training = run_training(path, rec)
     return RunRecord(path.resolve(), name, str(rec.get("variant") or name), str(rec.get("seed", "0")), stages,
-                     [str(x) for x in frozen] if isinstance(frozen, list) else [str(frozen)])
+                     [str(x) for x in frozen] if isinstance(frozen, list) else [str(frozen)],
+                     training if training.get("converged") is not None else None)
 
 
 def _to_float(value: Any, where: str) -> float | None:
@@ -100,13 +107,27 @@ def read_results_csv(path: Path) -> list[ResultRow]:
             rows.append(ResultRow(variant=str(rec["variant"]), seed=str(rec.get("seed") or "0"),
                                   scenario=str(rec["scenario"]),
                                   metrics={m: _to_float(rec.get(m), where) for m in METRICS},
-                                  n=int(_to_float(rec.get("n"), where) or 0), source=str(path)))
+                                  n=int(_to_float(rec.get("n"), where) or 0), source=str(path),
+                                  training=_training_columns(rec, where)))
     return rows
 
 
-def rows_from_metrics(metrics: Mapping[str, Any], variant: str, seed: str | int, source: str = "") -> list[ResultRow]:
+def _training_columns(rec: Mapping[str, Any], where: str) -> dict[str, Any] | None:
+    """The training columns of a results.csv row (None where the sweep predates them)."""
+    flag = str(rec.get("converged") or "").strip().lower()
+    if flag not in ("true", "false"):
+        return None
+    out: dict[str, Any] = {k: _to_float(rec.get(k), where) for k in TRAINING_COLUMNS if k != "converged"}
+    return {**out, "converged": flag == "true"}
+
+
+def rows_from_metrics(metrics: Mapping[str, Any], variant: str, seed: str | int, source: str = "",
+                      training: dict[str, Any] | None = None) -> list[ResultRow]:
     """Table rows of one metrics.json (``evaluate``'s result): a row per scenario and ``all``."""
-    return [ResultRow(variant, str(seed), scen, {m: row.get(m) for m in METRICS}, int(row.get("n", 0)), source)
+    if training is not None and isinstance(training.get("converged"), str):
+        training = {**training, "converged": training["converged"] == "true"}
+    return [ResultRow(variant, str(seed), scen, {m: row.get(m) for m in METRICS}, int(row.get("n", 0)), source,
+                      training)
             for scen, row in metrics.items() if not scen.startswith("_") and isinstance(row, Mapping)]
 
 
@@ -172,7 +193,7 @@ def collect(dirs: Sequence[str | Path]) -> Collected:
             for k, v in (metrics.get("_conventions") or {}).items():
                 out.conventions.setdefault(k, set()).add(str(v))
             if (run.variant, run.seed) not in have:
-                out.rows += rows_from_metrics(metrics, run.variant, run.seed, str(mfile))
+                out.rows += rows_from_metrics(metrics, run.variant, run.seed, str(mfile), run.training)
                 have.add((run.variant, run.seed))
     if not out.rows:
         raise UserError(f"no results found in {', '.join(map(str, dirs))} (no results.csv rows, no eval metrics.json)")
@@ -216,14 +237,15 @@ def paired_csv(table: Table) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["variant", "reference", "scenario", "metric", "seeds", "diff_mean", "diff_std", "ci95_low",
-                "ci95_high", "excludes_zero"])
+                "ci95_high", "excludes_zero", "seeds_to_resolve"])
     fmt = lambda x: "" if x is None else f"{x:.12g}"
     for (v, scen, m), pc in table.paired.items():
         s = pc.summary
         if s is None:
             continue
         w.writerow([v, table.reference, scen, m, s.k, fmt(s.mean), fmt(s.std), fmt(s.ci_low), fmt(s.ci_high),
-                    "" if s.excludes_zero is None else str(s.excludes_zero).lower()])
+                    "" if s.excludes_zero is None else str(s.excludes_zero).lower(),
+                    "" if pc.seeds_needed is None else pc.seeds_needed])
     return buf.getvalue()
 
 
@@ -246,7 +268,8 @@ def table_csv(table: Table) -> str:
     """Aggregated results: a row per (variant, scenario), mean and std per metric."""
     buf = io.StringIO()
     keys = ("mean", "std", "ci95_low", "ci95_high")
-    cols = ["variant", "scenario", "seeds", "n"] + [f"{m}_{k}" for m in table.metrics for k in keys] + ["random_frozen"]
+    cols = ["variant", "scenario", "seeds", "n"] + [f"{m}_{k}" for m in table.metrics for k in keys] + \
+        ["random_frozen", *TRAINING_COLUMNS]
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
     for v in table.variants:
@@ -257,16 +280,74 @@ def table_csv(table: Table) -> str:
             row: list[Any] = [v, s, max(c.seeds for c in cells), max(c.n for c in cells)]
             for c in cells:
                 row += ["" if x is None else f"{x:.12g}" for x in (c.mean, c.std, c.ci_low, c.ci_high)]
-            w.writerow(row + [";".join(table.random_frozen.get(v, []))])
+            t = table.training.get(v)
+            train = ["" if t is None or x is None else f"{x:.6g}" for x in
+                     ((t.steps, t.samples, t.seconds, t.gflop) if t else (None,) * 4)]
+            flag = "" if t is None or t.converged is None else str(t.converged).lower()
+            w.writerow(row + [";".join(table.random_frozen.get(v, [])), *train, flag])
     return buf.getvalue()
+
+
+def per_sample_values(runs: Sequence[RunRecord]) -> dict[tuple[str, str], dict[str, dict[str, np.ndarray]]]:
+    """(variant, seed) -> scenario (and ``all``) -> metric -> per-sample values, recomputed from
+    each run's predictions file with the metrics and parameters it was evaluated with."""
+    from n2n.analysis.metrics import DEFAULT_METRICS, build_metrics
+    from n2n.analysis.predictions import load_predictions
+
+    out: dict[tuple[str, str], dict[str, dict[str, np.ndarray]]] = {}
+    for run in runs:
+        path = run.predictions_file()
+        if path is None:
+            continue
+        try:
+            data = load_predictions(path)
+        except UserError:
+            continue  # the interval falls back to the seeds alone
+        plugins = build_metrics(list(data.info.get("metrics", DEFAULT_METRICS)), data.info.get("metric_params", {}))
+        values = {m.name: m.compute(data).values for m in plugins}
+        scen = np.asarray(data.scenario).astype(str)
+        rows = {"all": values, **{sc: {k: v[scen == sc] for k, v in values.items()} for sc in set(scen.tolist())}}
+        out[(run.variant, run.seed)] = rows
+    return out
+
+
+def bootstrap_intervals(table: Table, collected: Collected) -> None:
+    """Every cell's interval becomes the two-level bootstrap (n2n.analysis.bootstrap)."""
+    samples = per_sample_values(collected.runs)
+    means = {(r.variant, r.seed, r.scenario): r.metrics for r in collected.rows}
+    for (variant, scen, metric), cell in table.cells.items():
+        if cell.mean is None or cell.seeds < 2:
+            continue
+        groups = []
+        for seed in table.seeds.get(variant, []):
+            values = samples.get((variant, seed), {}).get(scen, {}).get(metric)
+            if values is None:
+                mean = (means.get((variant, seed, scen)) or {}).get(metric)
+                values = np.asarray([np.nan if mean is None else mean])
+            groups.append(values)
+        ci = hierarchical_interval(groups)
+        if ci is not None:
+            cell.ci_low, cell.ci_high = ci
+    table.interval_method = BOOTSTRAP_METHOD
+
+
+def training_markdown(table: Table) -> str:
+    """A row per variant: what its training cost and whether it converged."""
+    lines = ["| Method | runs | steps | samples | train time (s) | train compute (GFLOP) | converged |",
+             "|:---|---:|---:|---:|---:|---:|:---|"]
+    for v in table.variants:
+        t = table.training.get(v)
+        if t is None:
+            continue
+        lines.append("| " + " | ".join([table.label(v), *t.cells()]) + " |")
+    return "\n".join(lines)
 
 
 def conventions_text(collected: Collected) -> list[str]:
     """What the numbers mean; a warning where runs disagree on a convention."""
     lines = ["ADE and FDE in metres; AOE in radians (CityWalker's arccos of the cosine similarity per "
              "waypoint vector from the current pose). Cells: mean ± sample std over seeds "
-             f"[{CONFIDENCE:.0%} confidence interval of the mean, Student t with seeds-1 degrees of freedom]; "
-             "lower is better."]
+             f"[{BOOTSTRAP_METHOD}]; lower is better."]
     for key in ("aoe", "collision"):
         values = sorted(collected.conventions.get(key, ()))
         if len(values) == 1:
@@ -303,6 +384,13 @@ def random_frozen_text(table: Table) -> list[str]:
             for v, lines in table.random_frozen.items()]
 
 
+def not_converged_text(table: Table) -> list[str]:
+    """One line per variant with a run stopped at its budget while its validation still improved."""
+    return [f"{NOT_CONVERGED_MARK} {v}: not converged: {', '.join(t.not_converged)} stopped at the budget while "
+            f"the validation metric was still improving (its figures are partly the budget's)"
+            for v, t in table.training.items() if t.not_converged]
+
+
 def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, device: str = "cpu",
             attention_samples: int = 2, topdown_samples: int = 3, reference: str | None = None) -> CompareResult:
     """Collect, tabulate and write results.md, results.csv (and paired.csv with ``reference``), the
@@ -317,13 +405,16 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     if reference is not None and reference not in variants:
         raise UserError(f"--reference {reference}: no such variant; the variants are {', '.join(variants)}")
     table = build_table(collected.rows, reference=reference)
+    bootstrap_intervals(table, collected)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
     notes = list(collected.notes)
     mark_random_frozen(table, collected)
-    conv = conventions_text(collected) + random_frozen_text(table)
+    conv = conventions_text(collected) + random_frozen_text(table) + not_converged_text(table)
 
-    md = ["# Results", "", *conv, "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table)]
+    md = ["# Results", "", *conv, "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table),
+          "", "## Training (means per run; compute = 3 x forward GFLOP per sample x samples seen)", "",
+          training_markdown(table)]
     if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
         md += ["", "## Collision rate (fraction of predictions within the radius of a pedestrian)", "",
                markdown_table(table, ("collision",))]

@@ -262,6 +262,21 @@ def html_table(table: Table, metrics: Sequence[str], paired: bool = False) -> st
     return f"<table>{head1}{head2}{''.join(body)}</table>"
 
 
+def training_html(table: Table) -> str:
+    """Per variant: steps, samples, time and compute per run, and whether every run converged."""
+    head = ("<tr><th>Method</th><th>runs</th><th>steps</th><th>samples</th><th>train time (s)</th>"
+            "<th>compute (GFLOP)</th><th>converged</th></tr>")
+    body = []
+    for v in table.variants:
+        t = table.training.get(v)
+        if t is None:
+            continue
+        cells = t.cells()
+        body.append(f"<tr><td>{html.escape(table.label(v))}</td>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells)
+                    + "</tr>")
+    return f"<table>{head}{''.join(body)}</table>"
+
+
 def write_report(table: Any, collected: Any, out: Path, images: Mapping[str, Path], notes: list[str],
                  conventions: Sequence[str], device: str = "cpu", attention_samples: int = 2,
                  topdown_samples: int = 3) -> Path:
@@ -291,6 +306,7 @@ def write_report(table: Any, collected: Any, out: Path, images: Mapping[str, Pat
              f"<style>{CSS}</style></head><body><h1>n2n comparison</h1>",
              "".join(f"<p class=small>{html.escape(c)}</p>" for c in conventions),
              "<h2>AOE / ADE / FDE (Table 1 layout)</h2>", html_table(table, ("aoe", "ade", "fde"))]
+    parts += ["<h2>Training</h2>", training_html(table)]
     if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
         parts += ["<h2>Collision rate</h2>", html_table(table, ("collision",))]
     if table.reference is not None:

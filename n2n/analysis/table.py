@@ -8,7 +8,7 @@ reference, so a negative difference means the variant is better (lower) than the
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 
 from n2n.analysis.metrics import scenario_order
@@ -20,8 +20,11 @@ SCENARIO_TITLES = {"crowd": "Navigation in Crowds", "frontal_approach": "Frontal
                    "human_following": "Human Following", "narrow_passageway": "Narrow Passageway",
                    "intersection": "Intersection", "all": "All", "unlabeled": "Unlabeled"}
 RANDOM_MARK = "†"
+NOT_CONVERGED_MARK = "‡"
 PAIRED_NOTE = (f"Mean of the per-seed differences (seeds matched by name) [{CONFIDENCE:.0%} Student-t interval]; "
-               "negative: lower (better) than the reference; * the interval excludes zero.")
+               "negative: lower (better) than the reference; * the interval excludes zero; "
+               "n≈K: the seeds that would resolve a difference of this size at this spread "
+               "(80% power, two-sided 95%).")
 
 
 @dataclass
@@ -32,6 +35,7 @@ class ResultRow:
     metrics: dict[str, float | None]
     n: int
     source: str
+    training: dict[str, Any] | None = None  # steps, samples, train_seconds, train_gflop, converged
 
 
 def _ci_text(low: float | None, high: float | None, digits: int) -> str:
@@ -66,13 +70,53 @@ class PairedCell:
     def excludes_zero(self) -> bool | None:
         return None if self.summary is None else self.summary.excludes_zero
 
+    @property
+    def seeds_needed(self) -> int | None:
+        """Seeds that would resolve this difference at its observed size and spread (power 0.8)."""
+        from n2n.analysis.bootstrap import seeds_to_resolve
+
+        s = self.summary
+        return None if s is None else seeds_to_resolve(s.mean, s.std)
+
     def text(self, digits: int = 3) -> str:
         s = self.summary
         if s is None:
             return "-"
         if s.ci_low is None:
             return f"{s.mean:+.{digits}f} (1 seed)"
-        return f"{s.mean:+.{digits}f}{_ci_text(s.ci_low, s.ci_high, digits)}{' *' if s.excludes_zero else ''}"
+        need = self.seeds_needed
+        power = "" if s.excludes_zero or need is None else (f" n>{need - 1}" if need > 1000 else f" n≈{need}")
+        return f"{s.mean:+.{digits}f}{_ci_text(s.ci_low, s.ci_high, digits)}{' *' if s.excludes_zero else ''}{power}"
+
+
+@dataclass
+class TrainingSummary:
+    """A variant's training over its runs: means per run, and the runs that did not converge."""
+
+    runs: int
+    steps: float | None
+    samples: float | None
+    seconds: float | None
+    gflop: float | None
+    not_converged: list[str]
+    unknown: int  # runs that recorded no training (older stores, results.csv without the columns)
+
+    @property
+    def converged(self) -> bool | None:
+        if self.unknown == self.runs:
+            return None
+        return not self.not_converged
+
+    def converged_text(self) -> str:
+        if self.converged is None:
+            return "not recorded"
+        return "yes" if self.converged else f"{NOT_CONVERGED_MARK} no ({', '.join(self.not_converged)})"
+
+    def cells(self) -> list[str]:
+        """runs, steps, samples, seconds, GFLOP, converged: as the training tables show them."""
+        num = lambda x, digits: "-" if x is None else f"{x:,.{digits}f}"
+        return [str(self.runs), num(self.steps, 0), num(self.samples, 0), num(self.seconds, 1), num(self.gflop, 1),
+                self.converged_text()]
 
 
 @dataclass
@@ -86,6 +130,8 @@ class Table:
     reference: str | None = None
     paired: dict[tuple[str, str, str], PairedCell] = field(default_factory=dict)
     random_frozen: dict[str, list[str]] = field(default_factory=dict)  # variant -> "run: encoder" lines
+    training: dict[str, TrainingSummary] = field(default_factory=dict)
+    interval_method: str = f"{CONFIDENCE:.0%} Student-t interval of the mean"
 
     def cell(self, variant: str, scenario: str, metric: str) -> Cell:
         return self.cells.get((variant, scenario, metric), Cell(None, None, 0, 0))
@@ -97,8 +143,11 @@ class Table:
         return self.paired.get((variant, scenario, metric), PairedCell(None, []))
 
     def label(self, variant: str) -> str:
-        """The variant's name, marked when one of its runs has a frozen encoder with random weights."""
-        return f"{variant} {RANDOM_MARK}" if self.random_frozen.get(variant) else variant
+        """The variant's name, marked † when one of its runs has a frozen encoder with random
+        weights, ‡ when one of its runs stopped at its budget while still improving."""
+        marks = (RANDOM_MARK if self.random_frozen.get(variant) else "") + \
+            (NOT_CONVERGED_MARK if self.training.get(variant) and self.training[variant].not_converged else "")
+        return f"{variant} {marks}" if marks else variant
 
 
 def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS, reference: str | None = None) -> Table:
@@ -142,4 +191,24 @@ def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS, ref
                     summary, common = paired({s: r.metrics.get(m) for s, r in mine.items()},
                                              {s: r.metrics.get(m) for s, r in ref.items()})
                     pairs[(v, scen, m)] = PairedCell(summary, common)
-    return Table(variants, scenarios, tuple(metrics), cells, best, seeds, reference, pairs)
+    return Table(variants, scenarios, tuple(metrics), cells, best, seeds, reference, pairs,
+                 training=summarise_training(rows))
+
+
+def summarise_training(rows: Sequence[ResultRow]) -> dict[str, TrainingSummary]:
+    """Per variant: mean steps, samples, seconds and GFLOP per run, and its unconverged runs."""
+    per_run: dict[str, dict[str, dict[str, Any] | None]] = {}
+    for r in rows:
+        per_run.setdefault(r.variant, {})[r.seed] = r.training
+    out = {}
+    for variant, runs in per_run.items():
+        known = [t for t in runs.values() if t and t.get("converged") is not None]
+
+        def mean(key: str) -> float | None:
+            vals = [float(t[key]) for t in known if t.get(key) is not None]
+            return sum(vals) / len(vals) if vals else None
+
+        bad = [f"seed {seed}" for seed, t in runs.items() if t and t.get("converged") is False]
+        out[variant] = TrainingSummary(len(runs), mean("steps"), mean("samples"), mean("train_seconds"),
+                                       mean("train_gflop"), bad, len(runs) - len(known))
+    return out

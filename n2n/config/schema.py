@@ -23,6 +23,7 @@ class Field:
     choices: tuple[Any, ...] | None = None
     minimum: float | None = None   # inclusive bounds for numbers
     maximum: float | None = None
+    default: Any = ...             # a missing key takes it (Ellipsis: the key is required)
 
 
 @dataclass(frozen=True)
@@ -65,11 +66,21 @@ NON_NEGATIVE_INT = Field((int,), minimum=0)
 NON_NEGATIVE = Field((float, int), minimum=0)
 PROBABILITY = Field((float, int), minimum=0, maximum=1)
 def stage_section(**extra: Any) -> dict[str, Any]:
-    """The options every training stage has, plus a stage's own."""
+    """The options every training stage has, plus a stage's own.
+
+    The budget is ``epochs``, or ``max_steps`` / ``max_samples`` when one is set (then epochs do
+    not bound the stage); ``patience`` validations without an improvement of ``monitor`` by more
+    than ``min_delta`` stop it early (null: train to the budget). Docs: docs/configuration.md.
+    """
     return {"epochs": POSITIVE_INT, "batch_size": POSITIVE_INT, "lr": Field((float, int), minimum=1e-12),
             "weight_decay": NON_NEGATIVE, "scheduler": Field((str,), choices=("cosine", "none")),
             "warmup_epochs": NON_NEGATIVE_INT, "limit_batches": Field((int, float), nullable=True, minimum=1e-9),
-            "val_every": POSITIVE_INT, **extra}
+            "val_every": POSITIVE_INT,
+            "max_steps": Field((int,), nullable=True, minimum=1, default=None),
+            "max_samples": Field((int,), nullable=True, minimum=1, default=None),
+            "patience": Field((int,), nullable=True, minimum=1, default=5),
+            "min_delta": Field((float, int), minimum=0, default=0.0),
+            "monitor": Field((str,), nullable=True, default=None), **extra}
 
 
 # The sections every experiment has; the chosen policy adds its own (``model`` and one per stage).
@@ -82,7 +93,7 @@ COMMON_SCHEMA: dict[str, Any] = {
     "data": Slot("dataset"),
     "eval": {"split": STR, "batch_size": POSITIVE_INT, "metrics": LIST},
     "trainer": Passthrough("lightning.pytorch:Trainer",
-                           forbidden=("max_epochs", "logger", "callbacks", "default_root_dir", "plugins",
+                           forbidden=("max_epochs", "max_steps", "min_steps", "logger", "callbacks", "default_root_dir", "plugins",
                                       "enable_checkpointing", "enable_progress_bar", "enable_model_summary",
                                       "num_sanity_val_steps", "check_val_every_n_epoch", "log_every_n_steps",
                                       "limit_train_batches", "limit_val_batches")),
@@ -161,6 +172,9 @@ class Validator:
         for key, spec in schema.items():
             sub = _join(path, key)
             if key not in node:
+                if isinstance(spec, Field) and spec.default is not ...:
+                    out[key] = spec.default
+                    continue
                 raise self.fail(sub, "missing required value")
             out[key] = self.value(spec, node[key], sub)
         return out
@@ -261,8 +275,9 @@ class Validator:
         accepted = [k for k in inspect.signature(target.__init__).parameters if k not in ("self", *spec.forbidden)]
         for key in value:
             if key in spec.forbidden:
-                raise self.fail(_join(path, key), "is set by the runner; use the stage's epochs, limit_batches and "
-                                                  "val_every keys and the logger section")
+                raise self.fail(_join(path, key), "is set by the runner; use the stage's epochs, max_steps, "
+                                                  "max_samples, patience, limit_batches and val_every keys and the "
+                                                  "logger section")
             if key not in accepted:
                 hint = nearest(key, accepted)
                 raise self.fail(_join(path, key), "unknown Trainer argument" + (f"; did you mean '{_join(path, hint)}'?" if hint else ""))
@@ -314,6 +329,11 @@ def validate(cfg: dict[str, Any], source: str) -> dict[str, Any]:
         if stage not in valid:
             raise UserError(f"{source}: stages[{i}]: unknown stage '{stage}' of policy '{out['policy']['name']}'; "
                             f"{did_you_mean(stage, valid)}")
+    for spec in policy.stages:
+        section = out.get(spec.name) or {}
+        if section.get("max_steps") and section.get("max_samples"):
+            raise UserError(f"{source}: {spec.name}.max_samples: set either max_steps or max_samples, not both "
+                            f"(max_steps={section['max_steps']}, max_samples={section['max_samples']})")
     policy.check(out, source)
     return out
 

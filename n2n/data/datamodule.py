@@ -107,7 +107,8 @@ def default_num_workers() -> int:
 class N2NDataModule(pl.LightningDataModule):
     """Train / val / test loaders over a ``dataset`` plugin (an object, or ``{"name": ..., params}``).
 
-    ``val`` is the plugin's ``val`` split when it has one, else ``test``. ``features`` maps a table
+    ``val`` is the plugin's ``val`` split (the folder's own, or carved from ``train``:
+    n2n.data.validation); never ``test``. ``features`` maps a table
     name (``vision`` -> ``future_feats``, ``past_vision`` -> ``past_feats``, ``text`` ->
     ``text_feats``) to a ``FeatureTable`` of the one split it is used on, or to a callable
     ``split -> FeatureTable`` such as ``n2n.data.cache.feature_provider(...)``.
@@ -138,8 +139,15 @@ class N2NDataModule(pl.LightningDataModule):
 
     @property
     def val_split(self) -> str:
+        """``val``; a dataset without one is refused: validating on ``test`` would leak it."""
         has = getattr(self.dataset, "has_split", None)
-        return "val" if callable(has) and has("val") else "test"
+        if callable(has) and not has("val"):
+            from n2n.errors import UserError
+
+            raise UserError(f"dataset {getattr(self.dataset, 'kind', type(self.dataset).__name__)}: no validation "
+                            f"split (no data_splits/val and data.val_fraction is 0); set data.val_fraction > 0 to "
+                            f"carve one from train (n2n never validates on test)")
+        return "val"
 
     def split_dataset(self, name: str) -> Dataset:
         """The samples of ``name``, with the feature tables attached (built once)."""

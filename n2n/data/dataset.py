@@ -23,6 +23,7 @@ from n2n.data import gnm
 from n2n.data.frames import FRAMES_VERSION, DecodedFrames, MemmapFrames, build_frame_cache, decode_workers
 from n2n.data.gnm import Problem, Trajectory
 from n2n.data.paths import cache_dir, cache_subdir
+from n2n.data.validation import DEFAULT_FRACTION, VAL, Carve, TooFewToCarve, carve_validation
 from n2n.io import atomic_write_json, file_lock, read_json_or_none
 from n2n.data.windows import (GOALS, LOAD_FRAMES, DatasetInfo, Sampling, SplitIndex, WindowDataset, check_goal,
                               stride_for_fps, window_starts)
@@ -69,7 +70,7 @@ class GNMDataset:
                  action_horizon: int | None = None,
                  image_size: Sequence[int] | None = None, strict: bool = False,
                  metric_waypoint_spacing: float | None = None, split_dir: str | None = None,
-                 cache_frames: bool = True, seed: int = 0):
+                 cache_frames: bool = True, seed: int = 0, val_fraction: float = DEFAULT_FRACTION):
         if root in (None, "", "???") and self.kind == "gnm":
             raise UserError("dataset gnm: root is required (the folder holding <traj>/traj_data.pkl and data_splits/)")
         for name, value in (("context", context), ("stride", stride), ("action_horizon", action_horizon)):
@@ -89,6 +90,10 @@ class GNMDataset:
         self.strict, self.cache_frames, self.seed = bool(strict), bool(cache_frames), seed
         self.metric_waypoint_spacing = metric_waypoint_spacing
         self.split_dir = split_dir
+        if isinstance(val_fraction, bool) or not isinstance(val_fraction, (int, float)) or not 0 <= val_fraction < 1:
+            raise UserError(f"dataset {self.kind}: val_fraction must be a number in [0, 1), got {val_fraction!r}")
+        self.val_fraction = float(val_fraction)
+        self._carve: Carve | None = None
         self._indexes: dict[str, SplitIndex] = {}
         self._datasets: dict[str, WindowDataset] = {}
         self._fingerprint: str | None = None
@@ -119,15 +124,15 @@ class GNMDataset:
                 "goal_max_offset": self.goal_max_offset, "action_horizon": self.action_horizon,
                 "image_size": list(self.image_size) if self.image_size else None,
                 "metric_waypoint_spacing": self.metric_waypoint_spacing, "seed": self.seed,
-                "split_dir": str(self.split_dir) if self.split_dir is not None else None}
+                "split_dir": str(self.split_dir) if self.split_dir is not None else None,
+                "val_fraction": self.val_fraction}
 
     def fingerprint(self) -> str:
         """Content identity (split files, traj_data bytes, every frame's name/size/mtime, the extras)
         together with the loading parameters."""
         if self._fingerprint is None:
             root = self.root
-            content = {s: gnm.frames_digest(root, gnm.split_file(root, s, self.split_dir),
-                                            gnm.read_split(root, s, self.split_dir))
+            content = {s: gnm.frames_digest(root, self._split_source(s), self.split_names(s))
                        for s in self.splits()}
             self._fingerprint = content_hash({"kind": self.kind, "content": content, "extras": gnm.extras_digest(root),
                                          "params": self.load_params()})
@@ -143,11 +148,57 @@ class GNMDataset:
         return self.index(split).texts_key
 
     # --- metadata
-    def splits(self) -> list[str]:
+    def folder_splits(self) -> list[str]:
+        """The splits the folder lists (``data_splits/<split>/traj_names.txt``)."""
         return gnm.available_splits(self.root, self.split_dir)
+
+    def splits(self) -> list[str]:
+        """The folder's splits, plus ``val`` when it is carved from ``train``."""
+        have = self.folder_splits()
+        return have + [VAL] if self.carves_validation(have) else have
 
     def has_split(self, name: str) -> bool:
         return name in self.splits()
+
+    def carves_validation(self, have: Sequence[str] | None = None) -> bool:
+        """True when ``val`` is carved from ``train``: the folder has none, ``val_fraction`` > 0 and
+        train has at least two trajectories (with one, there is no validation split at all)."""
+        have = self.folder_splits() if have is None else have
+        return VAL not in have and "train" in have and self.val_fraction > 0 and self.carve() is not None
+
+    def carve(self) -> Carve | None:
+        """The seeded train/val partition of the folder's ``train`` trajectories (None: too few)."""
+        if self._carve is None:
+            train = gnm.read_split(self.root, "train", self.split_dir)
+            try:
+                self._carve = carve_validation(train, gnm.read_scenarios(self.root), self.val_fraction, self.seed,
+                                               f"dataset {self.kind} {self.root}")
+            except TooFewToCarve:
+                self._carve = False  # type: ignore[assignment]
+        return self._carve or None
+
+    def split_names(self, split: str) -> list[str]:
+        """Trajectory names of ``split``, with a carved validation taken out of ``train``."""
+        carve = self.carve() if self.carves_validation() and split in ("train", VAL) else None
+        if carve is not None:
+            return list(carve.train if split == "train" else carve.val)
+        return gnm.read_split(self.root, split, self.split_dir)
+
+    def _split_source(self, split: str) -> Path:
+        """The split file a split's names come from (a carved ``val`` comes from train's)."""
+        return gnm.split_file(self.root, "train" if split == VAL and self.carves_validation() else split,
+                              self.split_dir)
+
+    def validation_source(self) -> dict[str, Any]:
+        """Where validation comes from, for the run's records and the report."""
+        if VAL in self.folder_splits():
+            return {"source": "folder", "text": "validation: the folder's own val split"}
+        if not self.carves_validation():
+            return {"source": "none", "text": "no validation split (val_fraction 0 and no val split in the folder)"}
+        carve = self.carve()
+        assert carve is not None
+        return {"source": "carved", "text": carve.describe(), "fraction": carve.fraction, "seed": carve.seed,
+                "trajectories": list(carve.val)}
 
     @property
     def info(self) -> DatasetInfo:
@@ -155,7 +206,7 @@ class GNMDataset:
         meta = gnm.read_meta(root)
         fps = meta.get("fps")
         scen = gnm.read_scenarios(root)
-        listed = {n for s in self.splits() for n in gnm.read_split(root, s, self.split_dir)}
+        listed = {n for s in self.splits() for n in self.split_names(s)}
         scenarios = sorted({scen.get(n, gnm.UNLABELED) for n in listed})
         return DatasetInfo(fps=float(fps) if fps else None, sample_fps=float(fps) / self.stride if fps else None,
                            metric_waypoint_spacing=self._spacing(meta), scenarios=tuple(scenarios),
@@ -206,11 +257,11 @@ class GNMDataset:
 
     def _build_index(self, split: str) -> SplitIndex:
         root = self.root
-        names = gnm.read_split(root, split, self.split_dir)
+        names = self.split_names(split)
         if not names:
-            raise UserError(f"{gnm.split_file(root, split, self.split_dir)}: split '{split}' lists no trajectories")
+            raise UserError(f"{self._split_source(split)}: split '{split}' lists no trajectories")
         self._refuse_leaks(split, names)
-        digest = gnm.frames_digest(root, gnm.split_file(root, split, self.split_dir), names)
+        digest = gnm.frames_digest(root, self._split_source(split), names)
         scenarios = gnm.read_scenarios(root)
         texts = gnm.read_narrations(root, keep=names)
         usable, problems, sizes = self._scan(split, names, digest, scenarios, texts)
@@ -249,7 +300,7 @@ class GNMDataset:
         held_out = ("test", "val")
         others = [s for s in self.splits() if s != split and (s in held_out or split in held_out)]
         for other in others:
-            shared = sorted(set(names) & set(gnm.read_split(self.root, other, self.split_dir)))
+            shared = sorted(set(names) & set(self.split_names(other)))
             if shared:
                 raise UserError(f"{self.root}: {len(shared)} trajector{'y is' if len(shared) == 1 else 'ies are'} "
                                 f"in both split '{split}' and split '{other}' (first: {shared[0]}); "
@@ -298,7 +349,7 @@ class SyntheticDataset(GNMDataset):
                  normalize: bool = False, goal: Literal["beyond", "horizon", "random"] = "beyond",
                  goal_max_offset: int | None = None, action_horizon: int | None = None, strict: bool = False,
                  metric_waypoint_spacing: float | None = None, split_dir: str | None = None,
-                 cache_frames: bool = True, workers: int = 0):
+                 cache_frames: bool = True, workers: int = 0, val_fraction: float = DEFAULT_FRACTION):
         size = _image_size(image_size, "synthetic")
         if size is None:
             raise UserError("dataset synthetic: image_size must be [H, W]")
@@ -311,7 +362,7 @@ class SyntheticDataset(GNMDataset):
         super().__init__(root=root, context=context, stride=stride, normalize=normalize, goal=goal,
                          goal_max_offset=goal_max_offset, action_horizon=action_horizon, image_size=None, strict=strict,
                          metric_waypoint_spacing=metric_waypoint_spacing, split_dir=split_dir,
-                         cache_frames=cache_frames, seed=seed)
+                         cache_frames=cache_frames, seed=seed, val_fraction=val_fraction)
         self.generator = {"episodes_per_scenario": episodes_per_scenario, "seed": seed,
                           "image_size": list(size), "noise": float(noise)}
         self.workers = workers

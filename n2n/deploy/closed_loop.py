@@ -157,13 +157,18 @@ class NavigatorDriver:
             goal_image = ep.render(self.camera, sub) if self.wants_goal_image else None
             past = self.past_positions(ep)
             t0 = time.perf_counter()
-            self.waypoints = self.nav.step(self.frame, self.goal, goal_image=goal_image, past_waypoints=past)
+            self.waypoints = self.plan(ep, self.frame, self.goal, goal_image, past)
             self.step_ms.append((time.perf_counter() - t0) * 1e3)
             self._pose0, self._t0 = pose.copy(), ep.time
         # the plan was made in the frame of pose0; the robot has moved since
         current = to_robot_frame(to_world_frame(self.waypoints, self._pose0), pose)
         origin = to_robot_frame(self._pose0[:2], pose)
         return self.tracker(current, speed=ep.robot.v, elapsed=ep.time - self._t0, origin=origin)
+
+    def plan(self, ep: Episode, frame: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None,
+             past: np.ndarray) -> np.ndarray:
+        """The n waypoints (robot frame now) the policy predicts from what its camera and odometry give."""
+        return self.nav.step(frame, goal, goal_image=goal_image, past_waypoints=past)
 
     def past_positions(self, ep: Episode) -> np.ndarray:
         """The robot's positions at the window's n past frames, oldest first, in its frame now
@@ -179,6 +184,36 @@ class NavigatorDriver:
         if self.waypoints is None:
             return None
         return to_robot_frame(to_world_frame(self.waypoints, self._pose0), ep.robot.pose)
+
+
+class OracleDriver(NavigatorDriver):
+    """The loop's own check: at each plan, the waypoints the expert *will* drive over the next n
+    frame periods (rolled out on a copy of the episode), in place of a network's prediction.
+
+    Everything else is the learned policies' path, inherited unchanged: the same sub-goal
+    schedule, frame rendering, plan rate, frame transforms and Pure Pursuit. If the oracle does not
+    reach the expert's success, the loop (not the policy) loses episodes.
+    """
+
+    def __init__(self, navigator: Navigator, camera: CameraModel, name: str = "oracle",
+                 params: LoopParams | None = None):
+        super().__init__(navigator, camera, name, params)
+        self.horizon = int((navigator.cfg.get("data") or {}).get("context", 5))
+
+    def plan(self, ep: Episode, frame: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None,
+             past: np.ndarray) -> np.ndarray:
+        import copy
+
+        future = copy.deepcopy(ep)
+        pose = ep.robot.pose.copy()
+        points = []
+        for _ in range(self.horizon):
+            for _ in range(self.replan_every):
+                if future.done:
+                    break
+                future.step(*expert_action(future))
+            points.append(future.robot.position.copy())
+        return to_robot_frame(np.array(points), pose)
 
 
 def goal_distance(cfg: dict[str, Any], data_info: dict[str, Any] | None = None) -> float:
@@ -202,6 +237,48 @@ def goal_distance(cfg: dict[str, Any], data_info: dict[str, Any] | None = None) 
 
 # ----------------------------------------------------------------------------- results
 
+#: why an episode failed, in order of precedence: it hit a wall or strayed over ROUTE_TOLERANCE
+#: from the route (left_route), a person had to yield or was touched (collision), it ran out of
+#: time while still moving (timeout) or having barely moved in its last STUCK_WINDOW_S (stuck)
+FAILURES = ("left_route", "collision", "stuck", "timeout")
+ROUTE_TOLERANCE = 1.5   # m
+STUCK_WINDOW_S, STUCK_DISTANCE = 10.0, 0.5   # s, m
+
+
+def route_deviation(trajectory: np.ndarray, route: np.ndarray) -> float:
+    """The largest distance (m) from a robot position to the route polyline."""
+    a, b = route[:-1], route[1:]
+    ab = b - a
+    p = trajectory[:, None, :2]
+    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    closest = a + t[..., None] * ab
+    return float(np.linalg.norm(p - closest, axis=-1).min(axis=1).max()) if len(route) > 1 else \
+        float(np.linalg.norm(trajectory[:, :2] - route[0], axis=1).max())
+
+
+def classify_failure(success: bool, wall: bool, deviation: float, collision: bool, trajectory: np.ndarray) -> str | None:
+    if success:
+        return None
+    if wall or deviation > ROUTE_TOLERANCE:
+        return "left_route"
+    if collision:
+        return "collision"
+    window = max(1, int(round(STUCK_WINDOW_S / DT)))
+    recent = trajectory[-window - 1:, :2]
+    moved = float(np.linalg.norm(np.diff(recent, axis=0), axis=1).sum()) if len(recent) > 1 else 0.0
+    return "stuck" if moved < STUCK_DISTANCE else "timeout"
+
+
+def wilson_interval(k: float, n: int, z: float = 1.959963984540054) -> tuple[float, float] | None:
+    """The 95% Wilson score interval of a binomial proportion k/n (None for n = 0)."""
+    if n <= 0:
+        return None
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
 @dataclass
 class EpisodeResult:
     policy: str
@@ -219,6 +296,8 @@ class EpisodeResult:
     policy_ms: float          # median wall-clock ms of one policy call (Navigator.step / expert)
     trajectory: np.ndarray    # (steps+1, 3) robot poses x, y, yaw (world frame)
     video: str | None = None
+    route_deviation: float = 0.0   # m, the farthest the robot got from the reference route
+    failure: str | None = None     # a failed episode's class (FAILURES); None on success
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -262,8 +341,31 @@ class ClosedLoopResults:
     def table(self) -> dict[str, dict[str, dict[str, float]]]:
         return {p: {s: self.counts(p, s) for s in [*self.scenarios, "all"]} for p in self.policies}
 
+    def pooled(self, policy: str) -> dict[str, Any]:
+        """Every scenario's episodes together: counts, 95% Wilson intervals, and failure classes."""
+        eps = [e for e in self.episodes if e.policy == policy]
+        n = len(eps)
+        success, collision = sum(e.success for e in eps), sum(e.collision for e in eps)
+        return {"trials": n, "success": success, "collision": collision,
+                "success_ci95": wilson_interval(success, n), "collision_ci95": wilson_interval(collision, n),
+                "failures": {f: sum(e.failure == f for e in eps) for f in FAILURES}}
+
     def to_json(self) -> dict[str, Any]:
-        return {"table": self.table(), "episodes": [e.to_json() for e in self.episodes]}
+        return {"table": self.table(), "pooled": {p: self.pooled(p) for p in self.policies},
+                "episodes": [e.to_json() for e in self.episodes]}
+
+    def format_summary(self) -> str:
+        """Per policy over all scenarios: success and collisions with 95% Wilson intervals, and why
+        the failed episodes failed."""
+        head = ["Method", "↑Success [95% Wilson]", "↓Collision [95% Wilson]", *(f"fail: {f}" for f in FAILURES)]
+        rows = []
+        for p in self.policies:
+            c = self.pooled(p)
+            rows.append([p, _interval_text(c["success"], c["trials"]), _interval_text(c["collision"], c["trials"]),
+                         *(str(c["failures"][f]) for f in FAILURES)])
+        widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+        line = lambda r: "| " + " | ".join(v.ljust(w) for v, w in zip(r, widths)) + " |"  # noqa: E731
+        return "\n".join([line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)])
 
     def format_table(self) -> str:
         """Markdown in the layout of the paper's Table 2: per scenario and All, collisions and
@@ -280,6 +382,11 @@ class ClosedLoopResults:
         widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
         line = lambda r: "| " + " | ".join(v.ljust(w) for v, w in zip(r, widths)) + " |"  # noqa: E731
         return "\n".join([line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)])
+
+
+def _interval_text(k: float, n: int) -> str:
+    ci = wilson_interval(k, n)
+    return "-" if ci is None else f"{int(k)}/{n} [{ci[0]:.2f}, {ci[1]:.2f}]"
 
 
 def _frac(k: float, n: int) -> str:
@@ -346,9 +453,12 @@ def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0
         frames.append(_video_frame(ep, driver, cam, contact))
         write_gif(video, frames)
     traj = np.array(poses)
+    success, collision = bool(ep.reached_goal and not wall), bool(contact or ep.forced_yields > 0)
+    deviation = route_deviation(traj, np.asarray(ep.scene.route, dtype=float))
     return EpisodeResult(
         policy=driver.name, scenario=scenario, seed=int(seed),
-        success=bool(ep.reached_goal and not wall), collision=bool(contact or ep.forced_yields > 0),
+        success=success, collision=collision,
+        route_deviation=deviation, failure=classify_failure(success, wall, deviation, collision, traj),
         contact=bool(contact), forced_yields=int(ep.forced_yields), wall_contact=wall,
         min_clearance=float(min_gap), time=float(ep.time), time_limit=float(ep.scene.max_time),
         path_length=float(np.linalg.norm(np.diff(traj[:, :2], axis=0), axis=1).sum()),

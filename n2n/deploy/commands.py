@@ -43,13 +43,16 @@ def _label(path: str) -> str:
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from n2n.deploy.closed_loop import (ClosedLoopResults, camera_for, check_scenarios, episode_seed,
+    from n2n.deploy.closed_loop import (ClosedLoopResults, OracleDriver, camera_for, check_scenarios, episode_seed,
                                         run_closed_loop)
     from n2n.deploy.navigator import Navigator
     from n2n.errors import UserError
 
     if not args.runs and not args.expert:
         raise UserError("sim: give at least one RUN, or --expert for the simulator's expert alone")
+    if args.oracle and not args.runs:
+        raise UserError("sim --oracle: give a RUN; the oracle drives through that run's loop (its sub-goal "
+                        "schedule, plan rate and horizon) with the expert's future waypoints")
     if args.threads is not None:
         if args.threads < 1:
             raise UserError(f"--threads must be >= 1, got {args.threads}")
@@ -74,6 +77,11 @@ def _sim(args: argparse.Namespace) -> int:
         results += run_closed_loop(nav, scenarios, args.episodes, args.seed, radius=args.radius,
                                    max_time=args.max_time, video_dir=args.video, name=label,
                                    progress=args.verbose)
+    if args.oracle:
+        nav = Navigator.from_checkpoint(args.runs[0], device=args.device)
+        oracle = OracleDriver(nav, camera or camera_for(nav, nav.cfg))
+        results += run_closed_loop(oracle, scenarios, args.episodes, args.seed, radius=args.radius,
+                                   max_time=args.max_time, video_dir=args.video, progress=args.verbose)
     if args.expert:
         results += run_closed_loop("expert", scenarios, args.episodes, args.seed, radius=args.radius,
                                    max_time=args.max_time, video_dir=args.video, camera=camera,
@@ -85,6 +93,8 @@ def _sim(args: argparse.Namespace) -> int:
     print(f"closed loop: {args.episodes} episode(s) per scenario, simulator seeds {first}..{last}, "
           f"contact radius +{args.radius:g} m")
     print(results.format_table())
+    print()
+    print(results.format_summary())
     if args.video:
         print(f"videos: {args.video}/")
     return 0
@@ -124,6 +134,9 @@ def add_commands(subparsers) -> None:
     p.add_argument("--radius", type=float, default=0.0,
                    help="extra contact distance in metres (collision: centre distance <= radius + radii)")
     p.add_argument("--expert", action="store_true", help="add the simulator's expert as the reference row")
+    p.add_argument("--oracle", action="store_true",
+                   help="add an 'oracle' row: the expert's own future waypoints fed through the first RUN's loop "
+                        "(sub-goals, plan rate, Pure Pursuit), which tells loop failures from policy failures")
     p.add_argument("--video", metavar="DIR", help="write an animated GIF per episode into DIR")
     p.add_argument("--max-time", type=float, default=None, help="cap each episode (s); default: the scenario's limit")
     p.add_argument("--device", default="cpu", help="torch device for the policies (default cpu)")

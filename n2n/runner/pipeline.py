@@ -108,8 +108,9 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
     report_random_frozen(policy, module, opts)
     dm = policy.datamodule(plan.stage, cfg, module, dataset, {u: folders[u] for u in plan.upstream})
     ctx = log_context(plan, cfg, folder, opts)
+    monitor = cfg[plan.stage].get("monitor") or getattr(module, "monitor", "val/loss")
     trainer = make_trainer(cfg, plan.stage, plan.hash, folder, create_loggers(cfg["logger"], ctx),
-                           stamp={"holds": spec.holds, "data_info": data_info(dataset)})
+                           stamp={"holds": spec.holds, "data_info": data_info(dataset)}, monitor=monitor)
     last = folder / "checkpoints" / "last.ckpt"
     ckpt_path = None
     if last.is_file():
@@ -127,12 +128,38 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
         raise StageFailed(f"{plan.folder_name} trained 0 steps: the training split has fewer samples than one "
                           f"batch per device ({plan.stage}.batch_size={cfg[plan.stage]['batch_size']}); lower it")
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
-    metrics.update(epochs=trainer.current_epoch, steps=trainer.global_step, seconds=round(time.time() - started, 2))
+    training = finish_training(trainer, module, cfg[plan.stage], time.time() - started)
+    metrics.update(training.pop("best_metrics"))  # the artifact's validation, not the last epoch's
+    metrics.update(epochs=trainer.current_epoch, steps=trainer.global_step, seconds=training["seconds"],
+                   training=training, validation=validation_source(dataset))
     if trainer.global_rank == 0:
         save_artifact(folder / ARTIFACT, stage=plan.stage, stage_hash=plan.hash, config=cfg,
                       state_dict=getattr(module, spec.holds).state_dict(), extra={"data_info": data_info(dataset)})
     trainer.strategy.barrier("n2n-artifact")  # other ranks move on only once the artifact exists
     return metrics
+
+
+def finish_training(trainer: Any, module: Any, stage_cfg: dict[str, Any], seconds: float) -> dict[str, Any]:
+    """Load the best validation checkpoint into ``module`` (it becomes the artifact) and return
+    the stage's training record (n2n.runner.convergence)."""
+    import torch
+    from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+
+    from n2n.runner.convergence import StageRecorder, training_record
+
+    recorder = next(c for c in trainer.callbacks if isinstance(c, StageRecorder))
+    best = next((c.best_model_path for c in trainer.callbacks if isinstance(c, ModelCheckpoint)), "")
+    stopper = next((c for c in trainer.callbacks if isinstance(c, EarlyStopping)), None)
+    early = stopper is not None and stopper.stopped_epoch > 0
+    if best and Path(best).is_file():
+        module.use_checkpoint(torch.load(best, map_location="cpu", weights_only=True))
+    return training_record(recorder, trainer, stage_cfg.get("patience"), early, best, seconds)
+
+
+def validation_source(dataset: Any) -> dict[str, Any]:
+    """Where the stage's validation came from (the folder's val split, or carved from train)."""
+    describe = getattr(dataset, "validation_source", None)
+    return describe() if callable(describe) else {"source": "plugin", "text": "the dataset plugin's val split"}
 
 
 def log_context(plan: StagePlan, cfg: dict[str, Any], folder: Path, opts: RunOptions) -> Any:
@@ -222,8 +249,9 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path]
         atomic_write_text(folder / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
         base = {"stage": plan.stage, "hash": plan.hash, "upstream": [folders[u].name for u in plan.upstream],
                 "n2n_version": __version__, "spec": plan.spec}
+        started = time.time()
         atomic_write_json(folder / STAGE_RECORD, {**base, "status": "running", "pid": os.getpid(),
-                                                  "started": time.time()})
+                                                  "started": started})
         opts.say(f"{'training' if plan.trains else 'evaluating'} {plan.folder_name}")
         try:
             metrics = _train(plan, cfg, folder, folders, opts, dataset) if plan.trains else \
@@ -239,7 +267,11 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path]
                 raise
             raise StageFailed(f"{plan.folder_name} failed: {message}") from exc
         atomic_write_json(folder / "metrics.json", metrics)
-        atomic_write_json(folder / STAGE_RECORD, {**base, "status": "done", "finished": time.time(),
+        finished = time.time()
+        timing = {"started": started, "finished": finished, "seconds": round(finished - started, 2)}
+        if plan.trains:
+            timing["training"] = {k: v for k, v in metrics["training"].items() if k != "curve"}
+        atomic_write_json(folder / STAGE_RECORD, {**base, "status": "done", **timing,
                                                   "artifacts": artifact_record(folder)})
 
 

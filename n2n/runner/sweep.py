@@ -19,11 +19,13 @@ from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
 from n2n.io import read_json_or_none
+from n2n.runner.convergence import TRAINING_COLUMNS, run_training
 from n2n.runner.pipeline import check_run_name, stage_status
 from n2n.runner.plan import plan_stages
 
-SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger")
-RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n", "run")
+SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger", "budget")
+BUDGET_KEYS = ("steps", "samples", "patience")
+RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n", "run", *TRAINING_COLUMNS)
 
 
 @dataclass
@@ -89,6 +91,40 @@ def _dotlist_value(v: Any) -> str:
     return "null" if v is None else yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
 
 
+def _budget(raw: Any, path: Path) -> list[str]:
+    """``budget: {steps: N}`` or ``{samples: N}`` (and optionally ``patience: P``): the fair protocol,
+    one budget for every training stage of every variant; the stage overrides it becomes."""
+    if raw is None:
+        return []
+    where = f"{path}: budget"
+    if not isinstance(raw, dict):
+        raise UserError(f"{where}: expected a mapping like {{samples: 20000}} or {{steps: 300, patience: 5}}")
+    for key in raw:
+        if key not in BUDGET_KEYS:
+            raise UserError(f"{where}.{key}: unknown budget key; valid: {', '.join(BUDGET_KEYS)}")
+    if ("steps" in raw) == ("samples" in raw):
+        raise UserError(f"{where}: give exactly one of steps (optimiser steps) or samples (training samples seen)")
+    out = []
+    for key, value in raw.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise UserError(f"{where}.{key}: expected a positive int, got {value!r}")
+        out.append({"steps": "max_steps={}", "samples": "max_samples={}", "patience": "patience={}"}[key].format(value))
+    # the other budget key is cleared, so a variant's own max_steps cannot outlive a sample budget
+    out.append("max_samples=null" if "steps" in raw else "max_steps=null")
+    return out
+
+
+def apply_budget(jobs: list[RunJob], budget: list[str]) -> None:
+    """Give every training stage of every job the sweep's budget (last, so it wins)."""
+    from n2n.policies import policy_for
+
+    if not budget:
+        return
+    for job in jobs:
+        stages = [s.name for s in policy_for(job.load().cfg).stages]
+        job.overrides = [*job.overrides, *(f"{stage}.{b}" for stage in stages for b in budget)]
+
+
 def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path = "runs",
                force: bool = False, launcher: str | None = None) -> Sweep:
     path = Path(path)
@@ -123,6 +159,7 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
             jobs.append(RunJob(run_name=f"{label}-s{seed}", variant=label, seed=seed,
                                experiment=exp or str(base), overrides=[*common, *v_over, *g_over, *overrides],
                                out=str(Path(out).resolve()), group=name, tags=[name, f"seed{seed}"], force=force))
+    apply_budget(jobs, _budget(raw.get("budget"), path))
     launch = raw.get("launcher") or {"name": "local"}
     if isinstance(launch, str):  # shorthand: `launcher: submitit`
         launch = {"name": launch}
@@ -186,11 +223,13 @@ def collect_results(sweep: Sweep) -> list[dict[str, Any]]:
         metrics = read_json_or_none(run_dir / folder / "metrics.json") if folder and record.get("status") == "done" else None
         if not metrics:
             continue
+        training = run_training(run_dir, record)
         for scenario, values in metrics.items():
             if scenario.startswith("_") or not isinstance(values, dict):
                 continue
             rows.append({"variant": job.variant, "seed": job.seed, "scenario": scenario,
-                         **{k: values.get(k) for k in ("aoe", "ade", "fde", "collision", "n")}, "run": job.run_name})
+                         **{k: values.get(k) for k in ("aoe", "ade", "fde", "collision", "n")}, "run": job.run_name,
+                         **training})
     return rows
 
 

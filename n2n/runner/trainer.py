@@ -1,6 +1,7 @@
 """Lightning Trainer construction for a stage: checkpoints, progress, loggers, YAML pass-through."""
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -15,6 +16,7 @@ from n2n import __version__
 from n2n.io import atomic_torch_save
 
 LAST = "last.ckpt"
+BEST = "best.ckpt"
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -90,7 +92,9 @@ class EpochPrinter(Callback):
         shown = {k: float(v) for k, v in trainer.callback_metrics.items() if k in ("train/loss", "val/loss", "val/ade")}
         parts = " ".join(f"{k} {v:.4f}" for k, v in shown.items())
         try:
-            print(f"  {self.label} epoch {trainer.current_epoch + 1}/{trainer.max_epochs} {parts} "
+            cap = f"/{trainer.max_epochs}" if trainer.max_epochs and trainer.max_epochs > 0 else \
+                f" (step {trainer.global_step}/{trainer.max_steps})"
+            print(f"  {self.label} epoch {trainer.current_epoch + 1}{cap} {parts} "
                   f"({time.time() - self.t0:.1f}s)", flush=True)
         except BrokenPipeError:  # `n2n run ... | head`: the reader left; training goes on
             pass
@@ -110,16 +114,69 @@ def quiet_lightning() -> None:
         warnings.filterwarnings("ignore", message=pattern)
 
 
+class StepBudget(Callback):
+    """A step budget. ``max_samples`` becomes the optimiser steps that see that many samples over
+    all ranks, set before the optimiser and its schedule are built (the schedule then spans exactly
+    this budget). The step that ends the budget mid-epoch asks to stop, which makes Lightning
+    validate it: the last steps are never left unscored."""
+
+    def __init__(self, max_samples: int | None, batch_size: int):
+        self.max_samples, self.batch_size = max_samples, batch_size
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        if self.max_samples:
+            per_step = self.batch_size * max(1, trainer.world_size) * max(1, trainer.accumulate_grad_batches)
+            trainer.fit_loop.epoch_loop.max_steps = max(1, math.ceil(self.max_samples / per_step))
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if 0 < trainer.max_steps <= trainer.global_step:
+            trainer.should_stop = True
+
+
+def budget_callbacks(stage_cfg: dict[str, Any], folder: Path, monitor: str) -> list[Callback]:
+    """The stage's best-validation checkpoint, early stopping (with ``patience``), its recorder and
+    a sample budget: Lightning's own ModelCheckpoint and EarlyStopping, monitored alike."""
+    from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+
+    from n2n.runner.convergence import StageRecorder
+
+    callbacks: list[Callback] = [
+        StageRecorder(monitor),
+        ModelCheckpoint(dirpath=folder / "checkpoints", filename=BEST.removesuffix(".ckpt"), monitor=monitor,
+                        mode="min", save_top_k=1, save_last=False, auto_insert_metric_name=False,
+                        enable_version_counter=False),
+    ]
+    if stage_cfg.get("patience"):
+        callbacks.append(EarlyStopping(monitor=monitor, mode="min", patience=int(stage_cfg["patience"]),
+                                       min_delta=float(stage_cfg.get("min_delta") or 0.0),
+                                       check_on_train_epoch_end=False))
+    if stage_cfg.get("max_steps") or stage_cfg.get("max_samples"):
+        callbacks.append(StepBudget(stage_cfg.get("max_samples"), int(stage_cfg["batch_size"])))
+    return callbacks
+
+
+def stage_limits(stage_cfg: dict[str, Any]) -> dict[str, int]:
+    """Lightning's ``max_epochs``/``max_steps`` for the stage's budget: steps (or samples, turned
+    into steps at set-up) when given, else epochs."""
+    if stage_cfg.get("max_steps") or stage_cfg.get("max_samples"):
+        return {"max_epochs": -1, "max_steps": int(stage_cfg.get("max_steps") or 1)}
+    return {"max_epochs": int(stage_cfg["epochs"]), "max_steps": -1}
+
+
 def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list,
-                 stamp: dict[str, Any] | None = None) -> Trainer:
+                 stamp: dict[str, Any] | None = None, monitor: str = "val/loss",
+                 extra_callbacks: list[Callback] | None = None) -> Trainer:
     """``stamp``: more of the stage's record for its checkpoints (which module attribute holds the
-    network, the data's fps and camera), so a ``last.ckpt`` loads like a ``model.pt``."""
+    network, the data's fps and camera), so a ``last.ckpt`` loads like a ``model.pt``. ``monitor``:
+    the validation metric that picks the best checkpoint and stops early."""
     stage_cfg = cfg[stage]
     limit = stage_cfg.get("limit_batches")
     callbacks: list[Callback] = [
         LastCheckpoint(folder / "checkpoints" / LAST),
         CheckpointOnSigterm(folder / "checkpoints" / LAST),
         StampCheckpoint(stage, stage_hash, cfg, stamp),
+        *budget_callbacks(stage_cfg, folder, monitor),
+        *(extra_callbacks or []),
     ]
     interactive = sys.stdout.isatty()
     if interactive:
@@ -140,14 +197,14 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
     if limit is not None:
         trainer_args.update(limit_train_batches=limit, limit_val_batches=limit)
     return Trainer(
-        max_epochs=stage_cfg["epochs"],
+        **stage_limits(stage_cfg),
         default_root_dir=str(folder),
         logger=loggers or False,
         callbacks=callbacks,
         plugins=[AtomicCheckpointIO()],
         enable_progress_bar=interactive,
         enable_model_summary=False,
-        enable_checkpointing=False,  # LastCheckpoint above does it
+        enable_checkpointing=True,  # the best-validation ModelCheckpoint; LastCheckpoint writes last.ckpt
         num_sanity_val_steps=0,
         check_val_every_n_epoch=stage_cfg["val_every"],
         log_every_n_steps=1,

@@ -27,6 +27,8 @@ class StageModule(pl.LightningModule):
     """Shared optimiser/schedule set-up and the NaN guard."""
 
     stage = ""
+    #: the validation metric that picks the best checkpoint and stops early (``<stage>.monitor`` overrides)
+    monitor = "val/loss"
 
     def __init__(self, cfg: dict[str, Any]):
         super().__init__()
@@ -49,9 +51,8 @@ class StageModule(pl.LightningModule):
         opt = opt_class(params, lr=self.stage_cfg["lr"], weight_decay=self.stage_cfg["weight_decay"], betas=betas)
         if self.stage_cfg["scheduler"] == "none":
             return opt
-        total = max(1, int(self.trainer.estimated_stepping_batches))
-        epochs = max(1, self.stage_cfg["epochs"])
-        warmup = int(total * self.stage_cfg["warmup_epochs"] / epochs)
+        total, per_epoch = schedule_steps(self.trainer)
+        warmup = min(total - 1, int(per_epoch * self.stage_cfg["warmup_epochs"]))
 
         def lr_lambda(step: int) -> float:
             if step < warmup:
@@ -62,14 +63,31 @@ class StageModule(pl.LightningModule):
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
+    def use_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Take the weights of a saved checkpoint (the best validation's) as the stage's result."""
+        self.load_state_dict(checkpoint["state_dict"])
+        self.on_load_checkpoint(checkpoint)
+
     def log_errors(self, prefix: str, pred: Tensor, gt: Tensor, batch_size: int) -> None:
         ade, fde = displacement_errors(pred.detach(), gt)
         self.log(f"{prefix}/ade", ade, batch_size=batch_size, prog_bar=prefix == "val", sync_dist=True)
         self.log(f"{prefix}/fde", fde, batch_size=batch_size, sync_dist=True)
 
 
+def schedule_steps(trainer: Any) -> tuple[int, int]:
+    """The optimiser steps of the stage's whole budget (``max_steps``, or epochs x steps an epoch)
+    and of one epoch: a schedule spans the budget, so it ends exactly where the budget does."""
+    total = max(1, int(trainer.estimated_stepping_batches))  # also sizes the train loader
+    batches = trainer.num_training_batches
+    accumulate = max(1, int(trainer.accumulate_grad_batches))
+    per_epoch = total if batches in (None, float("inf")) else max(1, math.ceil(int(batches) / accumulate))
+    return total, per_epoch
+
+
 class WaypointModule(StageModule):
     """A stage trained with the waypoint loss on the future waypoints (teacher, finetune)."""
+
+    monitor = "val/ade"
 
     def predict_waypoints(self, batch: dict[str, Any]) -> Tensor:
         raise NotImplementedError
@@ -183,6 +201,8 @@ class NetModule(StageModule):
     weights and the stage's artifact is the EMA (what the published code evaluates and deploys).
     """
 
+    monitor = "val/ade"
+
     def __init__(self, cfg: dict[str, Any], stage: str, net: Any):
         self.stage = stage
         super().__init__(cfg)
@@ -227,7 +247,14 @@ class NetModule(StageModule):
         return self.ema.weights(self.net) if self.ema is not None else contextlib.nullcontext()
 
     def on_train_end(self) -> None:
-        # the artifact is the averaged network, as the published code evaluates it
+        self.apply_ema()
+
+    def use_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        super().use_checkpoint(checkpoint)
+        self.apply_ema()
+
+    def apply_ema(self) -> None:
+        """The artifact is the averaged network, as the published code evaluates it."""
         if self.ema is not None:
             with torch.no_grad():
                 with self.ema.weights(self.net):
