@@ -136,13 +136,23 @@ class NavigatorDriver:
         self.waypoints, self.frame, self.goal, self.step_ms = None, None, None, []
 
     def subgoal_pose(self, ep: Episode) -> np.ndarray:
-        """(x, y, yaw) of the sub-goal in the world: on the route, facing along it."""
-        s = min(ep.route_progress + self.subgoal_m, ep.route_length)
-        target = point_on_polyline(ep.scene.route, ep.route_cum, s)
-        ahead = point_on_polyline(ep.scene.route, ep.route_cum, s + 0.5) - point_on_polyline(
-            ep.scene.route, ep.route_cum, s - 0.5)
-        if np.linalg.norm(ep.goal - ep.robot.position) <= self.subgoal_m:
-            target = ep.goal
+        """(x, y, yaw) of the sub-goal in the world: on the route, facing along it.
+
+        Near the end the sub-goal runs on past the final goal along the route's last heading (a
+        carrot beyond the goal), so the policy is never asked about a goal closer than any it was
+        trained on; the episode succeeds when the robot comes within tolerance of the real goal.
+        Clipping it at the goal made policies (and the oracle) slow to a stop just short of it.
+        """
+        s = ep.route_progress + self.subgoal_m
+        end = ep.route_length
+        target = point_on_polyline(ep.scene.route, ep.route_cum, min(s, end))
+        ahead = point_on_polyline(ep.scene.route, ep.route_cum, min(s, end) + 0.5) - point_on_polyline(
+            ep.scene.route, ep.route_cum, min(s, end) - 0.5)
+        if s > end:
+            last = ep.scene.route[-1] - ep.scene.route[-2]
+            last = last / max(float(np.linalg.norm(last)), 1e-9)
+            target = np.asarray(ep.goal, dtype=float) + (s - end) * last
+            ahead = last
         return np.array([target[0], target[1], float(np.arctan2(ahead[1], ahead[0]))])
 
     def subgoal(self, ep: Episode) -> np.ndarray:
@@ -209,8 +219,9 @@ class OracleDriver(NavigatorDriver):
         points = []
         for _ in range(self.horizon):
             for _ in range(self.replan_every):
-                if future.done:
+                if future.time >= future.scene.max_time - 1e-9:
                     break
+                # on through the goal tolerance: the expert's own approach to the goal, not a halt at its edge
                 future.step(*expert_action(future))
             points.append(future.robot.position.copy())
         return to_robot_frame(np.array(points), pose)
