@@ -77,7 +77,9 @@ class StageModule(pl.LightningModule):
 def schedule_steps(trainer: Any) -> tuple[int, int]:
     """The optimiser steps of the stage's whole budget (``max_steps``, or epochs x steps an epoch)
     and of one epoch: a schedule spans the budget, so it ends exactly where the budget does."""
-    total = max(1, int(trainer.estimated_stepping_batches))  # also sizes the train loader
+    total = max(1, int(trainer.estimated_stepping_batches))
+    if trainer.train_dataloader is None:  # a step budget (max_epochs -1) does not load it by itself
+        trainer.fit_loop.setup_data()
     batches = trainer.num_training_batches
     accumulate = max(1, int(trainer.accumulate_grad_batches))
     per_epoch = total if batches in (None, float("inf")) else max(1, math.ceil(int(batches) / accumulate))
