@@ -95,3 +95,26 @@ def baseline_overrides(root: Path, name: str, epochs: int = 2, batch_size: int =
     actions = ["data.action_horizon=8"] if name == "nomad" else []
     return ["data.name=gnm", f"data.root={root}", "data.image_size=null", *actions,
             f"train.epochs={epochs}", f"train.batch_size={batch_size}", "eval.batch_size=32"]
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def policy_card(name: str) -> Path:
+    """A policy's CPU-sized experiment: the quickstart for Narrate2Nav, a baseline's CPU card, or
+    (a policy with neither, e.g. a new plugin) the shared CPU settings with the policy named."""
+    if name == "narrate2nav":
+        return REPO / "experiments" / "quickstart.yaml"
+    card = REPO / "experiments" / "baselines" / "cpu" / f"{name}.yaml"
+    return card if card.is_file() else REPO / "experiments" / "cpu.yaml"
+
+
+def policy_overrides(name: str, root: Path, epochs: int = 2, batch_size: int = 16) -> list[str]:
+    """Overrides making ``policy_card(name)`` tiny, on a ``make_gnm`` folder."""
+    if name == "narrate2nav":
+        sizes = [f"{s}.{k}={v}" for s in ("teacher", "pretrain", "finetune")
+                 for k, v in (("epochs", epochs), ("batch_size", batch_size))]
+        return [*tiny_overrides(root), *sizes]
+    if (REPO / "experiments" / "baselines" / "cpu" / f"{name}.yaml").is_file():
+        return baseline_overrides(root, name, epochs, batch_size)
+    return ["data.name=gnm", f"data.root={root}", "data.image_size=null", f"policy.name={name}"]

@@ -147,7 +147,29 @@ def test_nomad_ema_averages_and_restores():
         # decay at the second update is 1 - 2^-0.75 ~ 0.41: the average lies between old and new
         torch.testing.assert_close(net.state_dict()[name], own + (1 - 0.4054), atol=1e-3, rtol=0)
     torch.testing.assert_close(net.state_dict()[name], moved)
-    assert "shadow_params" in ema.state_dict()
+    assert int(ema.state_dict()["updates"]) == 2
+
+
+def test_nomad_ema_matches_diffusers_ema_model_step_for_step():
+    """The EMA keeps diffusers' EMAModel(power=0.75) arithmetic (what NoMaD trained with), frozen
+    parameters copied; its averages are buffers, so they move with .to() and sit in its state_dict."""
+    from diffusers.training_utils import EMAModel
+
+    net = tiny("nomad")
+    net.dist_head.requires_grad_(False)
+    ema = net.make_ema()
+    ref = EMAModel(list(net.parameters()), decay=0.9999, use_ema_warmup=True, power=0.75)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn(p.shape, generator=g))
+        ema.step(net)
+        ref.step(list(net.parameters()))
+    for mine, theirs in zip(ema.shadow(), ref.shadow_params):
+        torch.testing.assert_close(mine, theirs)
+    assert {n for n, _ in ema.named_buffers()} == set(ema.state_dict())
+    assert len(ema.state_dict()) == len(list(net.parameters())) + 1  # the averages and the update count
 
 
 def test_nomad_group_norm_keeps_the_activation():

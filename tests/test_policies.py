@@ -151,12 +151,71 @@ def test_nomads_artifact_is_the_ema_of_its_weights(runs):
     art = artifact(runs, "nomad")["state_dict"]
     net = loaded_net(runs, "nomad")
     names = [n for n, _ in net.named_parameters()]
-    shadow = ckpt["ema"]["shadow_params"]
+    shadow = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("ema.shadow/")}
     assert len(shadow) == len(names)
-    for n, averaged in zip(names, shadow):
-        torch.testing.assert_close(art[n], averaged)
+    for n in names:
+        torch.testing.assert_close(art[n], shadow["ema.shadow/" + n.replace(".", "/")])
+    assert int(ckpt["state_dict"]["ema.updates"]) == ckpt["global_step"]  # one update per optimiser step
     raw = {k.removeprefix("net."): v for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
     assert any(not torch.equal(raw[n], art[n]) for n in names)  # the raw weights moved elsewhere
+
+
+def test_a_resumed_nomad_run_continues_its_ema(data, tmp_path, monkeypatch):
+    """Stopped after its first epoch (as SIGTERM stops it) and run again, NoMaD resumes the EMA
+    its checkpoint holds: at the restart the averages are the checkpoint's, and at the end one
+    update per optimiser step of both attempts is counted."""
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    from n2n.runner.trainer import LastCheckpoint
+    from n2n.training import NetModule
+
+    save = LastCheckpoint.on_train_epoch_end
+
+    def stop_after_first(self, trainer, pl_module):
+        save(self, trainer, pl_module)
+        if trainer.current_epoch == 0:
+            raise SIGTERMException
+
+    seen: list[tuple[int, torch.Tensor]] = []
+    monkeypatch.setattr(NetModule, "on_train_start",
+                        lambda self: seen.append((int(self.ema.updates), self.ema.shadow()[-1].clone())), raising=False)
+    args = ["run", str(card("nomad")), *baseline_overrides(data, "nomad"), "--out", str(tmp_path), "--stages", "train"]
+    monkeypatch.setattr(LastCheckpoint, "on_train_epoch_end", stop_after_first)
+    assert main(args) == 130
+    last = next((tmp_path / "stages").glob("train-*/checkpoints/last.ckpt"))
+    first = torch.load(last, weights_only=True)
+    monkeypatch.setattr(LastCheckpoint, "on_train_epoch_end", save)
+    assert main(args) == 0
+    final = torch.load(last, weights_only=True)
+    (_, fresh), (resumed_at, resumed) = seen
+    assert resumed_at == int(first["state_dict"]["ema.updates"]) == first["global_step"] > 0
+    torch.testing.assert_close(resumed, first["state_dict"][f"ema.{'shadow/' + last_param(data)}"])
+    assert not torch.equal(resumed, fresh)
+    assert int(final["state_dict"]["ema.updates"]) == final["global_step"] == 2 * first["global_step"]
+
+
+def last_param(data: Path) -> str:
+    from n2n.policies import policy_for
+
+    cfg = config("nomad", data)
+    return [n for n, _ in policy_for(cfg).build_net(cfg).named_parameters()][-1].replace(".", "/")
+
+
+def test_a_checkpoint_with_diffusers_ema_state_loads_into_the_module(data):
+    """NoMaD checkpoints written before the EMA owned buffers kept diffusers' EMAModel state under
+    "ema": loading one fills the module's EMA from it, so such an interrupted run resumes."""
+    from n2n.policies import policy_for
+
+    cfg = config("nomad", data)
+    module = policy_for(cfg).module("train", cfg, {})
+    state = {k: v for k, v in module.state_dict().items() if not k.startswith("ema.")}
+    shadow = [p.detach() + 1 for p in module.net.parameters()]
+    ckpt = {"state_dict": state, "ema": {"shadow_params": shadow, "optimization_step": 7, "power": 0.75}}
+    module.on_load_checkpoint(ckpt)
+    module.load_state_dict(ckpt["state_dict"])  # strict: every EMA buffer is there
+    assert int(module.ema.updates) == 7 and "ema" not in ckpt
+    for mine, old in zip(module.ema.shadow(), shadow):
+        torch.testing.assert_close(mine, old)
 
 
 def untrained_ade(cfg: dict[str, Any], split: str) -> float:

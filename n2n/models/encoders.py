@@ -243,11 +243,13 @@ class TextEncoder(nn.Module):
                 return self.encode([t or "" for t in texts])
             parts = [split_sentences(t) for t in texts]
             flat = self.encode([p for ps in parts for p in ps])
-            owner = torch.repeat_interleave(torch.arange(len(parts)), torch.tensor([len(p) for p in parts]))
-            owner = owner.to(flat.device)
+            # sentence counts are known here, on the host: made on the features' device, no bincount
+            counts = [len(p) for p in parts]
+            owner = torch.repeat_interleave(torch.arange(len(parts), device=flat.device),
+                                            torch.tensor(counts, device=flat.device), output_size=len(flat))
             summed = torch.zeros(len(parts), flat.shape[1], device=flat.device, dtype=flat.dtype)
             summed.index_add_(0, owner, flat)
-            return summed / torch.bincount(owner, minlength=len(parts)).unsqueeze(1).to(flat.dtype)
+            return summed / torch.tensor(counts, device=flat.device, dtype=flat.dtype).unsqueeze(1)
 
     def train(self, mode: bool = True):
         super().train(mode and not self.frozen)
@@ -333,7 +335,7 @@ class HashedBagOfWords(TextEncoder):
 
     def encode(self, texts: list[str]) -> Tensor:
         ids = [self.token_ids(t) for t in texts]
-        offsets = torch.tensor([0] + [len(i) for i in ids[:-1]]).cumsum(0)
-        flat = torch.tensor([j for i in ids for j in i], dtype=torch.long)
         device = self.bag.weight.device
-        return self.bag(flat.to(device), offsets.to(device))
+        offsets = torch.tensor([0] + [len(i) for i in ids[:-1]], device=device).cumsum(0)
+        flat = torch.tensor([j for i in ids for j in i], dtype=torch.long, device=device)
+        return self.bag(flat, offsets)

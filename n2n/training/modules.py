@@ -181,13 +181,19 @@ class NetModule(StageModule):
 
     A network with ``make_ema`` (NoMaD) trains an EMA of its weights; validation runs on the EMA
     weights and the stage's artifact is the EMA (what the published code evaluates and deploys).
+    The EMA is a submodule holding its averages as buffers, so it follows the module to any device
+    and resumes from a checkpoint with it.
     """
 
     def __init__(self, cfg: dict[str, Any], stage: str, net: Any):
         self.stage = stage
         super().__init__(cfg)
         self.net = net
+        # a submodule whose averages are buffers: they move with the module, and checkpoints carry them
         self.ema = net.make_ema() if hasattr(net, "make_ema") else None
+        if self.ema is not None:
+            # every rank averages the same synchronised weights: DDP need not broadcast them each step
+            self._ddp_params_and_buffers_to_ignore = [f"ema.{n}" for n, _ in self.ema.named_buffers()]
 
     def require_fields(self, batch: dict[str, Any]) -> None:
         from n2n.models.navnet import require_fields
@@ -234,10 +240,9 @@ class NetModule(StageModule):
                     averaged = {k: v.clone() for k, v in self.net.state_dict().items()}
             self.net.load_state_dict(averaged)
 
-    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        if self.ema is not None:
-            checkpoint["ema"] = self.ema.state_dict()
-
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        if self.ema is not None and "ema" in checkpoint:
-            self.ema.load_state_dict(checkpoint["ema"])
+        # A checkpoint from before the EMA's averages were buffers kept diffusers' EMAModel state
+        # under "ema"; it becomes the module state Lightning loads next, so such a run resumes too.
+        state = checkpoint.get("state_dict", {})
+        if self.ema is not None and "ema" in checkpoint and not any(k.startswith("ema.") for k in state):
+            state.update({f"ema.{k}": v for k, v in self.ema.load_diffusers_state(checkpoint.pop("ema")).items()})

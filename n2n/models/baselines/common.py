@@ -181,35 +181,72 @@ def count_parameters(module: nn.Module) -> dict[str, int]:
     return {"total": total, "trainable": sum(p.numel() for p in module.parameters() if p.requires_grad)}
 
 
-class WeightEMA:
-    """An exponential moving average of a net's weights (diffusers' EMAModel), as NoMaD trains with.
+class WeightEMA(nn.Module):
+    """An exponential moving average of a net's parameters, as NoMaD trains with (diffusers'
+    ``EMAModel(model, power=0.75)``: warm-up decay ``1 - (1 + step)^-power``, 0 at the first
+    update, capped at ``max_decay``; a frozen parameter is copied, not averaged).
 
-    Call ``step(net)`` after each optimiser step and evaluate or save inside ``with ema.weights(net):``.
-    Warm-up decay ``1 - (1 + step)^-power`` capped at 0.9999 is what NoMaD's diffusers version did
-    with ``EMAModel(model, power=0.75)``.
+    An ``nn.Module`` whose averages and update count are buffers: ``.to(device)`` moves them with
+    the module that owns it, and its ``state_dict`` (so every Lightning checkpoint) carries them.
+    Call ``step(net)`` after each optimiser step; evaluate or save inside ``with ema.weights(net):``.
     """
 
     def __init__(self, net: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
-        from diffusers.training_utils import EMAModel
+        super().__init__()
+        self.power, self.max_decay = float(power), float(max_decay)
+        # the net's parameter names, '.' spelled '/' (a buffer name may not contain '.')
+        self.names = [name for name, _ in net.named_parameters()]
+        for name, p in net.named_parameters():
+            self.register_buffer(self._key(name), p.detach().clone())
+        self.register_buffer("updates", torch.zeros((), dtype=torch.long))
 
-        self.ema = EMAModel(list(net.parameters()), decay=max_decay, use_ema_warmup=True, power=power)
+    @staticmethod
+    def _key(name: str) -> str:
+        return "shadow/" + name.replace(".", "/")
 
+    def shadow(self) -> list[Tensor]:
+        """The averaged copies, in the order of ``net.named_parameters()``."""
+        return [getattr(self, self._key(name)) for name in self.names]
+
+    def _params(self, net: nn.Module) -> list[nn.Parameter]:
+        params = dict(net.named_parameters())
+        if list(params) != self.names:
+            raise ValueError("WeightEMA.step: the net's parameters are not the ones this EMA was built from")
+        return list(params.values())
+
+    @torch.no_grad()
     def step(self, net: nn.Module) -> None:
-        self.ema.step(list(net.parameters()))
+        self.updates += 1
+        # on the buffers' device, as tensors: no host sync per optimiser step
+        steps = (self.updates - 1).clamp(min=0).float()
+        decay = (1 - (1 + steps) ** -self.power).clamp(max=self.max_decay)
+        for shadow, p in zip(self.shadow(), self._params(net)):
+            if p.requires_grad:
+                shadow.lerp_(p.detach().to(shadow.dtype), (1 - decay).to(shadow.dtype))
+            else:
+                shadow.copy_(p.detach())
 
     @contextmanager
     def weights(self, net: nn.Module) -> Iterator[nn.Module]:
         """The net with the averaged weights inside the block, its own weights again after."""
-        params = list(net.parameters())
-        self.ema.store(params)
-        self.ema.copy_to(params)
+        params = self._params(net)
+        with torch.no_grad():
+            own = [p.detach().clone() for p in params]
+            for p, shadow in zip(params, self.shadow()):
+                p.copy_(shadow)
         try:
             yield net
         finally:
-            self.ema.restore(params)
+            with torch.no_grad():
+                for p, saved in zip(params, own):
+                    p.copy_(saved)
 
-    def state_dict(self) -> dict:
-        return self.ema.state_dict()
-
-    def load_state_dict(self, state: dict) -> None:
-        self.ema.load_state_dict(state)
+    def load_diffusers_state(self, state: dict) -> dict[str, Tensor]:
+        """This module's ``state_dict`` from diffusers' ``EMAModel.state_dict()`` (what NoMaD's
+        checkpoints held before this class owned its buffers)."""
+        shadow = list(state["shadow_params"])
+        if len(shadow) != len(self.names):
+            raise ValueError(f"EMA state has {len(shadow)} averages for {len(self.names)} parameters")
+        out = {self._key(name): t for name, t in zip(self.names, shadow)}
+        out["updates"] = torch.tensor(int(state.get("optimization_step", 0)), dtype=torch.long)
+        return out

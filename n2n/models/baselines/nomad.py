@@ -118,6 +118,39 @@ def make_scheduler(steps: int):
                          prediction_type="epsilon")
 
 
+class DiffusionSchedule(nn.Module):
+    """diffusers' DDPM scheduler as a submodule: its tables (betas, alphas, cumulative products)
+    are plain tensor attributes of a non-module object, so ``_apply`` (what ``.to()``, ``.cuda()``
+    and ``.half()`` run through) moves them with the net. It holds no state worth saving.
+
+    The sampling steps are fixed by the config, so they are set once, as Python ints. Its
+    ``timesteps`` stay on the host: diffusers looks each step up in them with ``nonzero`` and an
+    ``if``, which on a GPU would sync with the host twice a step (``host_side`` names it for
+    tests/test_devices.py).
+    """
+
+    host_side = ("ddpm.timesteps",)
+
+    def __init__(self, steps: int):
+        super().__init__()
+        self.ddpm = make_scheduler(steps)
+        self.ddpm.set_timesteps(steps)
+        self.sampling_steps: list[int] = self.ddpm.timesteps.tolist()
+
+    @property
+    def train_steps(self) -> int:
+        return int(self.ddpm.config.num_train_timesteps)
+
+    def tensors(self) -> dict[str, Tensor]:
+        """The tables that follow the module's device (all but the host-side ``timesteps``)."""
+        return {k: v for k, v in vars(self.ddpm).items() if isinstance(v, Tensor) and k != "timesteps"}
+
+    def _apply(self, fn, *args, **kwargs):
+        for name, value in self.tensors().items():
+            setattr(self.ddpm, name, fn(value))
+        return super()._apply(fn, *args, **kwargs)
+
+
 def choose_sample(samples: Tensor, how: str) -> Tensor:
     """(B, S, L, 2) sampled paths -> (B, L, 2).
 
@@ -184,7 +217,7 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
         self.transformer = encoder_layers(d, mha_num_attention_heads, mha_num_attention_layers, mha_ff_dim_factor, "nomad")
         self.dist_head = mlp([d, d // 4, d // 16, 1], final_relu=False)
         self.noise_net = ConditionalUnet1D(2, d, down_dims, diffusion_step_embed_dim)
-        self.scheduler = make_scheduler(int(num_diffusion_iters))
+        self.scheduler = DiffusionSchedule(int(num_diffusion_iters))
         self.diffusion_steps = int(num_diffusion_iters)
 
     # -- the vision encoder -------------------------------------------------------------------
@@ -223,15 +256,14 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
         cond = cond.repeat_interleave(num_samples, dim=0)
         x = torch.randn((b * num_samples, self.len_traj_pred, 2), generator=generator, device=cond.device,
                         dtype=cond.dtype)
-        self.scheduler.set_timesteps(self.diffusion_steps)
-        for t in self.scheduler.timesteps.tolist():  # python ints index the scheduler's tables on any device
+        for t in self.scheduler.sampling_steps:
             eps = self.noise_net(x, torch.full((1,), t, device=cond.device), cond)
-            x = self.scheduler.step(eps, t, x, generator=generator).prev_sample
+            x = self.scheduler.ddpm.step(eps, t, x, generator=generator).prev_sample
         return x.view(b, num_samples, self.len_traj_pred, 2)
 
     def generator_for(self, device: torch.device) -> torch.Generator | None:
         """A fresh generator at ``sample_seed`` per call (same noise for the same input), or global RNG."""
-        if self.sample_seed is None:
+        if self.sample_seed is None or torch.device(device).type == "meta":  # meta tensors hold no values to draw
             return None
         return torch.Generator(device=device).manual_seed(int(self.sample_seed))
 
@@ -268,8 +300,8 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
             / (goal_kept.mean() + 1e-2)
         clean = self.normalise(self.future_labels(batch, self.len_traj_pred))
         noise = torch.randn_like(clean)
-        t = torch.randint(0, self.scheduler.config.num_train_timesteps, (b,), device=device)
-        noisy = self.scheduler.add_noise(clean, noise, t)
+        t = torch.randint(0, self.scheduler.train_steps, (b,), device=device)
+        noisy = self.scheduler.ddpm.add_noise(clean, noise, t)
         mask = goal_action_mask(batch["goal_offset"], *self.action_range)
         diffusion_loss = masked_mean(F.mse_loss(self.noise_net(noisy, t, cond), noise, reduction="none"), mask)
         loss = self.alpha * dist_loss + (1 - self.alpha) * diffusion_loss
