@@ -362,3 +362,55 @@ def test_a_crashed_worker_fails_its_run_and_a_fresh_one_serves_the_next(tmp_path
     assert all(r["error"].startswith("worker exited with code 3 (see ") for r in results)
     assert (tmp_path / "python.count").read_text().count("started") == 3   # a new worker per crash
     assert "[3/3] " in capsys.readouterr().out
+
+
+def fake_gpu_worker(tmp_path: Path) -> Path:
+    """A stand-in for ``python -m n2n.runner.jobs --serve`` that records the GPU and threads it was
+    given, holds each run a moment (so every slot takes one) and reports it done."""
+    fake = tmp_path / "python"
+    fake.write_text("#!/bin/sh\nwhile read line; do\n  echo \"$CUDA_VISIBLE_DEVICES $$ $OMP_NUM_THREADS\" >> \"$0.seen\"\n"
+                    "  sleep 0.5\n  echo '{\"run\": \"r\", \"status\": \"done\"}'\ndone\n")
+    fake.chmod(0o755)
+    return fake
+
+
+@pytest.mark.parametrize("visible, parallel, devices", [
+    ("0,1,2,3", None, ["0", "1", "2", "3"]),       # one worker per visible GPU
+    ("0,1,2,3", 2, ["0", "1"]),                    # parallel caps them
+    ("3,5,7", 8, ["3", "5", "7"]),                 # and cannot exceed them; the ids are the visible ones
+    ("GPU-a1,GPU-b2", None, ["GPU-a1", "GPU-b2"]),  # UUIDs, as nvidia-smi -L lists them
+])
+def test_local_launcher_gives_each_worker_its_own_gpu(visible, parallel, devices, tmp_path, monkeypatch, capsys):
+    from n2n.runner.jobs import RunJob
+    from n2n.runner.launchers import LocalLauncher
+
+    fake = fake_gpu_worker(tmp_path)
+    monkeypatch.setattr("n2n.runner.launchers.sys.executable", str(fake))
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", visible)
+    monkeypatch.setattr("os.cpu_count", lambda: 16)
+    jobs = [RunJob(f"r{i}", "r", 0, None, [], str(tmp_path / "out")) for i in range(len(devices))]
+    results = LocalLauncher(parallel=parallel).launch(jobs)
+    assert [r["status"] for r in results] == ["done"] * len(devices)
+    seen = [line.split() for line in (tmp_path / "python.seen").read_text().splitlines()]
+    assert sorted(gpu for gpu, _, _ in seen) == sorted(devices)        # k workers, k distinct GPUs
+    assert len({pid for _, pid, _ in seen}) == len(devices)             # each its own process
+    assert {threads for _, _, threads in seen} == {str(16 // len(devices))}  # the cores shared out
+
+
+def test_visible_gpus_reads_cuda_visible_devices_as_cuda_does(monkeypatch):
+    from n2n.runner.launchers import LocalLauncher, visible_gpus
+
+    for env, want in (("0,1", ["0", "1"]), ("", []), ("-1", []), ("2,-1,3", ["2"]), (" 4 , 6 ", ["4", "6"])):
+        monkeypatch.setenv("CUDA_VISIBLE_DEVICES", env)
+        assert visible_gpus() == want, env
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES")
+    monkeypatch.setattr("torch.cuda.device_count", lambda: 3)
+    assert visible_gpus() == ["0", "1", "2"]
+    # one GPU, or parallel 1: the runs go in this process, one after another, no workers
+    ran = []
+    monkeypatch.setattr("n2n.runner.launchers.execute_job", lambda job, forced: ran.append(job) or {"status": "done"})
+    monkeypatch.setattr(LocalLauncher, "_parallel", lambda *a: pytest.fail("no workers for one slot"))
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "5")
+    assert LocalLauncher().launch(["a", "b"]) == [{"status": "done"}] * 2
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")
+    assert LocalLauncher(parallel=1).launch(["c"]) == [{"status": "done"}] and ran == ["a", "b", "c"]

@@ -21,15 +21,30 @@ from n2n.runner.jobs import RunJob, dump, execute_job
 
 
 def visible_gpus() -> list[str]:
+    """The GPUs this process may use, as ``CUDA_VISIBLE_DEVICES`` entries (indices or UUIDs).
+
+    CUDA reads that list up to its first invalid entry, so ``-1`` (a common "no GPU") hides
+    every device from there on; without the variable, every GPU torch counts."""
     env = os.environ.get("CUDA_VISIBLE_DEVICES")
     if env is not None:
-        return [d for d in env.split(",") if d.strip()]
+        ids = []
+        for d in (d.strip() for d in env.split(",")):
+            if not d or (d.lstrip("-").isdigit() and int(d) < 0):
+                break
+            ids.append(d)
+        return ids
     try:
         import torch
 
         return [str(i) for i in range(torch.cuda.device_count())]
     except Exception:
         return []
+
+
+def cpu_share(workers: int) -> dict[str, str]:
+    """Thread limits giving each of ``workers`` processes its share of this machine's cores."""
+    threads = str(max(1, (os.cpu_count() or 1) // workers))
+    return {"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
 
 
 @register("launcher", "local")
@@ -45,12 +60,11 @@ class LocalLauncher:
         gpus = visible_gpus()
         if gpus:
             slots = min(len(gpus), self.parallel or len(gpus))
-            if slots > 1:
-                return self._parallel(list(jobs), [{"CUDA_VISIBLE_DEVICES": g} for g in gpus[:slots]])
+            if slots > 1:  # one GPU a worker; the CPU cores (data loading) shared between them
+                return self._parallel(list(jobs), [{"CUDA_VISIBLE_DEVICES": g, **cpu_share(slots)}
+                                                   for g in gpus[:slots]])
         elif (self.parallel or 1) > 1:
-            threads = str(max(1, (os.cpu_count() or 1) // self.parallel))
-            return self._parallel(list(jobs), [{"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
-                                               for _ in range(self.parallel)])
+            return self._parallel(list(jobs), [cpu_share(self.parallel) for _ in range(self.parallel)])
         forced: set[str] = set()
         return [execute_job(job, forced) for job in jobs]
 
