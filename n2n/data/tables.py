@@ -54,9 +54,16 @@ class TableDataModule(N2NDataModule):
 def sample_table(path: Path, encode: Callable[[dict[str, Any]], Tensor], datamodule: N2NDataModule,
                  split: str) -> np.ndarray:
     """``encode(batch)`` for every sample of ``split``, computed once and kept at ``path``
-    (memory-mapped on later reads), row i = split sample i."""
-    if path.is_file():
-        return np.load(path, mmap_mode="r")
+    (memory-mapped on later reads), row i = split sample i. Under DDP rank 0 alone computes it;
+    the other ranks wait for the file and read it."""
+    from n2n.distributed import computed_by_rank_zero
+
+    return computed_by_rank_zero(path, lambda: _compute_table(path, encode, datamodule, split),
+                                 lambda p: np.load(p, mmap_mode="r"))
+
+
+def _compute_table(path: Path, encode: Callable[[dict[str, Any]], Tensor], datamodule: N2NDataModule,
+                   split: str) -> np.ndarray:
     loader = datamodule.loader(split)
     table: np.ndarray | None = None
     for batch in loader:

@@ -159,12 +159,28 @@ def teacher_feature_sources(teacher: nn.Module, dataset: Any, enabled: bool) -> 
 
 def teacher_ctx_table(teacher_folder: Path, teacher: nn.Module, cfg: dict[str, Any], dataset: Any, split: str):
     """The frozen Teacher's ctx for every sample of a split, computed once per Teacher and kept in
-    its stage folder, so every Student variant sharing the Teacher reuses it."""
+    its stage folder, so every Student variant sharing the Teacher reuses it. Under DDP rank 0
+    alone computes it (the others wait for the file). It runs on the device the stage trains on
+    (a GPU unless ``trainer.accelerator`` says cpu): the module is still on the CPU here, before
+    Lightning moves it, and the Teacher goes back there after."""
+    import torch
+
     from n2n.data.datamodule import N2NDataModule
     from n2n.data.tables import sample_table
+    from n2n.device import device_for_accelerator
 
     teacher.eval()
     features, load_frames = teacher_feature_sources(teacher, dataset, cfg["teacher"]["feature_cache"])
     dm = N2NDataModule(dataset, batch_size=cfg["eval"]["batch_size"], features=features, load_frames=load_frames,
                        num_workers=0)
-    return sample_table(teacher_folder / TEACHER_CTX.format(split=split), lambda b: teacher.encode(b).ctx, dm, split)
+    device = torch.device(device_for_accelerator(cfg["trainer"].get("accelerator")))
+    home = next(teacher.parameters()).device
+
+    def encode(batch: dict[str, Any]) -> Any:
+        teacher.to(device)  # only when a table is computed: reading one moves nothing
+        return teacher.encode({k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}).ctx
+
+    try:
+        return sample_table(teacher_folder / TEACHER_CTX.format(split=split), encode, dm, split)
+    finally:
+        teacher.to(home)

@@ -25,6 +25,7 @@ from n2n import __version__
 from n2n.errors import UserError
 from n2n.io import atomic_write_json, atomic_write_text, file_lock, read_json_or_none
 from n2n.artifacts import ARTIFACT, save_artifact
+from n2n.distributed import global_rank
 from n2n.runner.plan import StagePlan, plan_stages
 
 STAGE_RECORD = "stage.json"
@@ -33,16 +34,6 @@ ARTIFACT_FILES = (ARTIFACT, "metrics.json", "predictions.npz")  # checksummed in
 
 class StageFailed(RuntimeError):
     """A stage stopped with an error; its folder is marked failed and the run records it."""
-
-
-def global_rank() -> int:
-    """This process's rank when Lightning (or SLURM via Lightning) started several."""
-    for var in ("RANK", "LOCAL_RANK"):
-        if var in os.environ:
-            return int(os.environ[var])
-    if int(os.environ.get("SLURM_NTASKS", "1") or 1) > 1:  # srun starts every task; Lightning reads these
-        return int(os.environ.get("SLURM_PROCID", "0") or 0)
-    return 0
 
 
 def stage_status(folder: Path) -> str:
