@@ -1,16 +1,18 @@
 """Training throughput: samples/s of every stage, the frozen-feature cache on and off, and the data
 loader's share of each step (ratios measured side by side in one process).
 
-    .venv/bin/python benchmarks/bench_train.py [--sizes quickstart,paper] [--batches 3] [--json]
-        [--device cuda --precision bf16-mixed --channels-last --compile]
+    .venv/bin/python benchmarks/bench_train.py [--sizes quickstart,paper] [--batches 3] [--json FILE]
+        [--device cuda] [--options bf16-mixed,channels-last,compile] [--batch N]
 
 Stages: Narrate2Nav's teacher, pretrain and finetune, and each baseline's train stage, at
 quickstart size (experiments/quickstart.yaml, experiments/baselines/cpu/) and at paper size
 (experiments/paper/narrate2nav.yaml, the baselines' published defaults) with a small batch.
 Random init, no hub. ``cache on`` is how the runner trains (the Teacher reads frozen encoder
 features from the cache; pretraining reads the frozen Teacher's ctx from its table); ``off``
-runs those encoders on decoded frames each step. Where a GPU is present, --precision,
---channels-last and --compile are each measured against the default. Prints figures; asserts nothing.
+runs those encoders on decoded frames each step. Each of --options is measured against the
+default (fp32) side by side: bf16-mixed on the CPU too (CPU autocast), channels-last and compile
+on a GPU only. --json is rewritten after every row, so a run cut short keeps what it measured.
+Prints figures; asserts nothing.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ PAPER_OFFLINE = ["model.vision.pretrained=null", "model.text.pretrained=null", "
 
 
 def experiment(size: str, policy: str, batch: int | None) -> dict[str, Any]:
+    """The stage configs of ``policy`` at ``size``; ``batch`` (if set) for every stage."""
     from n2n.config import load_experiment
 
     if policy == "narrate2nav":
@@ -140,7 +143,8 @@ def cases(sizes: list[str], stages: list[str]) -> Iterator[tuple[str, str, str, 
 
 
 def run(sizes: list[str], stages: list[str], steps: int, batch_paper: int, device: str = "cpu",
-        options: tuple[str, ...] = ()) -> list[dict[str, Any]]:
+        options: tuple[str, ...] = (), batch_quickstart: int | None = None,
+        on_row: Any = None) -> list[dict[str, Any]]:
     from n2n import registry
     from n2n.runner.stages import build_dataset
 
@@ -153,14 +157,13 @@ def run(sizes: list[str], stages: list[str], steps: int, batch_paper: int, devic
             print("paper      narrate2nav teacher   cache on   skipped on the CPU (the cache build is a ViT-L pass "
                   "over the dataset)", file=sys.stderr, flush=True)
             continue
-        cfg = experiment(size, policy, None if size == "quickstart" else batch_paper)
+        cfg = experiment(size, policy, batch_quickstart if size == "quickstart" else batch_paper)
         key = json.dumps(cfg["data"], sort_keys=True, default=str)
         dataset = datasets.setdefault(key, build_dataset(cfg))
         row = {"size": size, "policy": policy, "stage": stage, "cache": cache}
         variants = {"default": {}}
-        if device == "cuda":
-            variants.update({o: {"precision": "bf16-mixed"} if o == "bf16-mixed" else {o.replace("-", "_"): True}
-                             for o in options})
+        variants.update({o: {"precision": "bf16-mixed"} if o == "bf16-mixed" else {o.replace("-", "_"): True}
+                         for o in options})
         for label, kw in variants.items():
             module, batches = stage_loader(cfg, stage, cache, dataset)
             kw = {("compiled" if k == "compile" else k): v for k, v in kw.items()}
@@ -170,6 +173,8 @@ def run(sizes: list[str], stages: list[str], steps: int, batch_paper: int, devic
                 row[label]["vs_default"] = row[label]["samples_per_s"] / row["default"]["samples_per_s"]
         rows.append(row)
         print(format_row(row), file=sys.stderr, flush=True)
+        if on_row is not None:
+            on_row(rows)
     return rows
 
 
@@ -190,7 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batches", type=int, default=2, help="timed optimiser steps per case (after one warm-up)")
     p.add_argument("--paper-batch", type=int, default=2, help="batch size at paper size")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    p.add_argument("--options", default="", help="GPU only: comma-separated bf16-mixed, channels-last, compile")
+    p.add_argument("--options", default="", help="comma-separated bf16-mixed, channels-last, compile "
+                                                 "(the last two on a GPU only)")
+    p.add_argument("--batch", type=int, default=None, help="batch size at quickstart size (default: the card's)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = p.parse_args(argv)
@@ -202,14 +209,17 @@ def main(argv: list[str] | None = None) -> int:
     options = tuple(o for o in args.options.split(",") if o)
     bad = [s for s in sizes if s not in ("quickstart", "paper")] + [s for s in stages if s not in (*N2N_STAGES, *BASELINES)]
     bad += [o for o in options if o not in ("bf16-mixed", "channels-last", "compile")]
-    if bad or (options and args.device != "cuda") or (args.device == "cuda" and not torch.cuda.is_available()):
+    gpu_only = [o for o in options if o != "bf16-mixed"]
+    if bad or (gpu_only and args.device != "cuda") or (args.device == "cuda" and not torch.cuda.is_available()):
         print(f"bench_train: error: bad --sizes/--stages/--options {bad} or GPU options without a GPU", file=sys.stderr)
         return 2
-    rows = run(sizes, stages, args.batches, args.paper_batch, args.device, options)
-    if args.json:
-        from n2n.io import atomic_write_json
+    from n2n.io import atomic_write_json
 
-        atomic_write_json(Path(args.json), {"rows": rows, "device": args.device, "threads": torch.get_num_threads()})
+    def save(rows: list[dict[str, Any]]) -> None:
+        if args.json:
+            atomic_write_json(Path(args.json), {"rows": rows, "device": args.device, "threads": torch.get_num_threads()})
+
+    save(run(sizes, stages, args.batches, args.paper_batch, args.device, options, args.batch, save))
     return 0
 
 
