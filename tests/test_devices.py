@@ -48,8 +48,8 @@ def stray_tensors(module: nn.Module) -> Iterator[tuple[str, Tensor]]:
         elif isinstance(value, dict):
             for k, v in value.items():
                 yield from walk(v, f"{path}[{k!r}]", skip, depth + 1)
-        elif hasattr(value, "__dict__") and not isinstance(value, type) and not callable(value):
-            for k, v in vars(value).items():
+        elif isinstance(getattr(value, "__dict__", None), dict) and not isinstance(value, type):
+            for k, v in list(vars(value).items()):
                 yield from walk(v, f"{path}.{k}", skip, depth + 1)
 
     for name, sub in module.named_modules():

@@ -208,6 +208,8 @@ def test_a_checkpoint_with_diffusers_ema_state_loads_into_the_module(data):
 
     cfg = config("nomad", data)
     module = policy_for(cfg).module("train", cfg, {})
+    # DDP leaves the averages alone (every rank computes the same ones): named as DDP names them
+    assert set(module._ddp_params_and_buffers_to_ignore) == {n for n, _ in module.named_buffers() if n.startswith("ema.")}
     state = {k: v for k, v in module.state_dict().items() if not k.startswith("ema.")}
     shadow = [p.detach() + 1 for p in module.net.parameters()]
     ckpt = {"state_dict": state, "ema": {"shadow_params": shadow, "optimization_step": 7, "power": 0.75}}
