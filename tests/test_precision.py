@@ -52,7 +52,8 @@ def test_bf16_mixed_trains_every_stage_and_its_artifacts_evaluate_and_export(nam
     net = load_policy(run).net
     assert all(p.dtype == torch.float32 for p in net.parameters())
     capsys.readouterr()
-    assert main(["eval", str(run)]) == 0 and "ade" in capsys.readouterr().out
+    assert main(["eval", str(run), "--out", str(tmp_path / "eval")]) == 0 and "ade" in capsys.readouterr().out
+    assert (tmp_path / "eval" / "metrics.json").is_file()
     export = ["export", str(run), "--out", str(tmp_path / "export"), "--image-size", "24", "32", "--json"]
     blocker = getattr(net, "export_blocker", None)
     if blocker:  # NoMaD: no graph of a sampling loop; refused in one line, saying why
