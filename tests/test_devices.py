@@ -114,12 +114,29 @@ def test_every_policy_has_a_cpu_card_and_the_walk_finds_a_stray_tensor():
     assert holder.schedule.ddpm.alphas_cumprod.device == META and holder.schedule.ddpm.timesteps.device.type == "cpu"
 
 
+def component_variants() -> list[list[str]]:
+    """Narrate2Nav with each registered fusion and positional table (Teacher and Student), and the
+    ablations that change what a forward builds (no text, waypoint dropout's mask token)."""
+    variants = [[f"model.fusion={{name: {f}}}", f"model.student_fusion={{name: {f}}}"] for f in registry.names("fusion")]
+    variants += [[f"model.positional={{name: {p}}}"] for p in registry.names("positional")]
+    return variants + [["model.text=null"], ["teacher.waypoint_dropout=0.5"]]
+
+
 @pytest.mark.parametrize("name", registry.names("policy"))
 def test_every_stage_follows_the_module_to_another_device(name, data, tmp_path):
+    check_stages(name, policy_overrides(name, data), tmp_path)
+
+
+@pytest.mark.parametrize("extra", component_variants(), ids=lambda o: ",".join(o))
+def test_every_component_follows_the_module_to_another_device(extra, data, tmp_path):
+    check_stages("narrate2nav", [*policy_overrides("narrate2nav", data), *extra], tmp_path)
+
+
+def check_stages(name: str, overrides: list[str], tmp_path: Path) -> None:
     from n2n.config import load_experiment
     from n2n.runner.stages import build_dataset
 
-    cfg = load_experiment(policy_card(name), policy_overrides(name, data)).cfg
+    cfg = load_experiment(policy_card(name), overrides).cfg
     dataset = build_dataset(cfg)
     trained = []
     for stage, module, batch in stage_modules(cfg, dataset, tmp_path):
