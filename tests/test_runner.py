@@ -414,3 +414,22 @@ def test_visible_gpus_reads_cuda_visible_devices_as_cuda_does(monkeypatch):
     assert LocalLauncher().launch(["a", "b"]) == [{"status": "done"}] * 2
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")
     assert LocalLauncher(parallel=1).launch(["c"]) == [{"status": "done"}] and ran == ["a", "b", "c"]
+
+
+def test_local_gpu_workers_refuse_runs_asking_for_several_devices(tmp_path, monkeypatch, capsys):
+    """Each GPU worker sees one GPU (and Lightning's DDP launcher cannot re-run a worker): a sweep
+    whose runs ask for trainer.devices=8 stops before starting any, in one line saying what to do."""
+    from n2n.runner.jobs import RunJob
+    from n2n.runner.launchers import LocalLauncher, requested_devices
+
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")
+    monkeypatch.setattr(LocalLauncher, "_parallel", lambda *a: pytest.fail("no worker may start"))
+    jobs = [RunJob("one", "one", 0, str(QUICK), [], str(tmp_path)),
+            RunJob("ddp", "ddp", 0, str(QUICK), ["trainer.devices=8", "trainer.strategy=ddp"], str(tmp_path))]
+    from n2n.errors import UserError
+
+    with pytest.raises(UserError, match=r"launcher local: ddp \(8\) ask\(s\) for several trainer.devices, but each "
+                                         r"local worker gets one of the 2 visible GPUs; add trainer.devices=1"):
+        LocalLauncher().launch(jobs)
+    assert [requested_devices({"devices": d}) for d in (1, 4, "auto", -1, [0, 1], "0,1", "2", None)] == \
+        [1, 4, 1, 1, 2, 2, 2, 1]

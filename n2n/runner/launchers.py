@@ -47,6 +47,28 @@ def cpu_share(workers: int) -> dict[str, str]:
     return {"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
 
 
+def requested_devices(trainer: dict[str, Any]) -> int:
+    """How many devices a run's ``trainer.devices`` names explicitly (``auto``/-1: what it sees, 1)."""
+    devices = trainer.get("devices", 1)
+    if isinstance(devices, (list, tuple)):
+        return len(devices)
+    if isinstance(devices, str):
+        parts = [d for d in devices.split(",") if d.strip()]
+        return len(parts) if len(parts) > 1 else (int(parts[0]) if parts and parts[0].strip().isdigit() else 1)
+    return int(devices) if isinstance(devices, int) and devices > 1 else 1
+
+
+def refuse_multi_device_runs(jobs: Sequence[RunJob], gpus: int) -> None:
+    """A local GPU worker sees one GPU, and Lightning's DDP launcher cannot re-run a worker: a
+    run asking for several devices would fail in every worker, so the sweep stops first."""
+    multi = [f"{job.run_name} ({n})" for job in jobs if (n := requested_devices(job.load().cfg["trainer"])) > 1]
+    if multi:
+        raise UserError(f"launcher local: {', '.join(multi[:3])}{' ...' if len(multi) > 3 else ''} ask(s) for "
+                        f"several trainer.devices, but each local worker gets one of the {gpus} visible GPUs; add "
+                        f"trainer.devices=1 to the sweep's overrides (one run per GPU), or train a DDP run with "
+                        f"`n2n run` or the submitit launcher")
+
+
 @register("launcher", "local")
 class LocalLauncher:
     """With GPUs, one worker process per GPU (``parallel`` caps it). On CPU, sequential in-process,
@@ -61,6 +83,7 @@ class LocalLauncher:
         if gpus:
             slots = min(len(gpus), self.parallel or len(gpus))
             if slots > 1:  # one GPU a worker; the CPU cores (data loading) shared between them
+                refuse_multi_device_runs(jobs, len(gpus))
                 return self._parallel(list(jobs), [{"CUDA_VISIBLE_DEVICES": g, **cpu_share(slots)}
                                                    for g in gpus[:slots]])
         elif (self.parallel or 1) > 1:
