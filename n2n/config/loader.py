@@ -102,6 +102,11 @@ def parse_overrides(overrides: Sequence[str]) -> list[tuple[list[str], Any]]:
     return parsed
 
 
+def dotlist_value(v: Any) -> str:
+    """A value written as an override's right-hand side, read back equal by ``parse_overrides``."""
+    return "null" if v is None else yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
+
+
 def apply_overrides(cfg: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
     # A slot's `name` goes first: changing it resets the slot, which must not drop params set beside it.
     parsed = sorted(parse_overrides(overrides), key=lambda kv: kv[0][-1] != "name")

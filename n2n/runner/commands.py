@@ -1,4 +1,4 @@
-"""``n2n run`` and ``n2n sweep``."""
+"""``n2n run``, ``n2n sweep`` and ``n2n tune``."""
 from __future__ import annotations
 
 import argparse
@@ -63,6 +63,28 @@ def _sweep(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _tune(args: argparse.Namespace) -> int:
+    from n2n.runner.tune import run_tune
+    from n2n.runner.tune_args import spec_from_args
+    from n2n.runner.tune_report import write_reports
+
+    spec, launcher, params = spec_from_args(args)
+    started = time.time()
+    study = run_tune(spec, launcher["name"], args.parallel, params)
+    report = write_reports(study, spec)
+    print(report["table"], end="")
+    best = report["best"]
+    states = [r["state"] for r in report["rows"]]
+    print(f"tune {spec.study}: {states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned, "
+          f"{states.count('FAIL')} failed in {time.time() - started:.1f}s; table: {report['written']['csv']}")
+    if best is None:
+        sys.stderr.write(f"n2n: tune {spec.study}: no trial finished\n")
+        return 1
+    print(f"best: trial {best.number}, {spec.metric} {best.value:.4g}; n2n run {report['written']['best']} "
+          f"reproduces it (its stages: {Path(args.out) / 'runs' / best.user_attrs.get('run', '')})")
+    return 0
+
+
 def _verify(args: argparse.Namespace) -> int:
     from n2n.errors import UserError
     from n2n.runner.pipeline import STAGE_RECORD, damaged_artifacts
@@ -115,3 +137,9 @@ def add_commands(sub) -> None:
     p.add_argument("--launcher", choices=["local", "submitit"], help="override the sweep file's launcher")
     p.add_argument("--force", action="store_true", help="retrain every stage once")
     p.set_defaults(func=_sweep)
+
+    from n2n.runner.tune_args import add_tune_arguments
+
+    p = sub.add_parser("tune", help="hyper-parameter search with Optuna; every trial is a run in the store")
+    add_tune_arguments(p)
+    p.set_defaults(func=_tune)

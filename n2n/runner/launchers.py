@@ -32,6 +32,18 @@ def visible_gpus() -> list[str]:
         return []
 
 
+def local_slots(parallel: int | None) -> list[dict[str, str]]:
+    """The environment of each parallel worker: one per visible GPU (``parallel`` caps it), or on CPU
+    ``parallel`` workers with cores/parallel threads each. One slot: run in this process."""
+    gpus = visible_gpus()
+    if gpus:
+        return [{"CUDA_VISIBLE_DEVICES": g} for g in gpus[:min(len(gpus), parallel or len(gpus))]]
+    if (parallel or 1) > 1:
+        threads = str(max(1, (os.cpu_count() or 1) // parallel))
+        return [{"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads} for _ in range(parallel)]
+    return [{}]
+
+
 @register("launcher", "local")
 class LocalLauncher:
     """With GPUs, one worker process per GPU (``parallel`` caps it). On CPU, sequential in-process,
@@ -42,15 +54,9 @@ class LocalLauncher:
         self.parallel = parallel
 
     def launch(self, jobs: Sequence[RunJob]) -> list[dict[str, Any]]:
-        gpus = visible_gpus()
-        if gpus:
-            slots = min(len(gpus), self.parallel or len(gpus))
-            if slots > 1:
-                return self._parallel(list(jobs), [{"CUDA_VISIBLE_DEVICES": g} for g in gpus[:slots]])
-        elif (self.parallel or 1) > 1:
-            threads = str(max(1, (os.cpu_count() or 1) // self.parallel))
-            return self._parallel(list(jobs), [{"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
-                                               for _ in range(self.parallel)])
+        slots = local_slots(self.parallel)
+        if len(slots) > 1:
+            return self._parallel(list(jobs), slots)
         forced: set[str] = set()
         return [execute_job(job, forced) for job in jobs]
 

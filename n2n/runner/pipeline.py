@@ -35,6 +35,15 @@ class StageFailed(RuntimeError):
     """A stage stopped with an error; its folder is marked failed and the run records it."""
 
 
+class StagePruned(RuntimeError):
+    """A callback stopped the stage on purpose (``n2n tune``'s pruner). Its folder is marked
+    ``pruned`` with the epoch, so it is never reused as finished; the run records ``pruned``."""
+
+    def __init__(self, message: str, epoch: int):
+        super().__init__(message)
+        self.epoch = epoch
+
+
 def global_rank() -> int:
     """This process's rank when Lightning (or SLURM via Lightning) started several."""
     for var in ("RANK", "LOCAL_RANK"):
@@ -74,6 +83,7 @@ class RunOptions:
     forced: set[str] = field(default_factory=set)  # stages already retrained in this invocation
     quiet: bool = False
     random_frozen: set[str] = field(default_factory=set)  # frozen encoders found with random weights
+    callbacks: dict[str, list] = field(default_factory=dict)  # stage -> extra Lightning callbacks
 
     def say(self, message: str) -> None:
         if not self.quiet and global_rank() == 0:
@@ -109,7 +119,8 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
     dm = policy.datamodule(plan.stage, cfg, module, dataset, {u: folders[u] for u in plan.upstream})
     ctx = log_context(plan, cfg, folder, opts)
     trainer = make_trainer(cfg, plan.stage, plan.hash, folder, create_loggers(cfg["logger"], ctx),
-                           stamp={"holds": spec.holds, "data_info": data_info(dataset)})
+                           stamp={"holds": spec.holds, "data_info": data_info(dataset)},
+                           extra_callbacks=opts.callbacks.get(plan.stage, ()))
     last = folder / "checkpoints" / "last.ckpt"
     ckpt_path = None
     if last.is_file():
@@ -231,6 +242,10 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path]
         except KeyboardInterrupt:
             atomic_write_json(folder / STAGE_RECORD, {**base, "status": "interrupted"})
             raise
+        except StagePruned as exc:
+            atomic_write_json(folder / STAGE_RECORD, {**base, "status": "pruned", "pruned_epoch": exc.epoch,
+                                                      "error": str(exc)})
+            raise
         except Exception as exc:
             message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             atomic_write_json(folder / STAGE_RECORD, {**base, "status": "failed", "error": message,
@@ -324,5 +339,8 @@ def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = 
     except StageFailed as exc:
         finish("failed", str(exc))
         return RunRecord(opts.run_name, "failed", stages, str(exc), run_dir)
+    except StagePruned as exc:
+        finish("pruned", str(exc))
+        return RunRecord(opts.run_name, "pruned", stages, str(exc), run_dir)
     finish("done")
     return RunRecord(opts.run_name, "done", stages, None, run_dir)

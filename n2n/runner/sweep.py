@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from n2n import registry
-from n2n.config.loader import apply_overrides, read_yaml
+from n2n.config.loader import apply_overrides, dotlist_value as _dotlist_value, read_yaml
 from n2n.config.schema import Validator
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
@@ -81,12 +81,6 @@ def _grid_entries(raw: Any, path: Path) -> list[tuple[str, list[str]]]:
         label = ",".join(f"{k.split('.')[-2] if k.endswith('.name') else k.split('.')[-1]}={v}" for k, v in zip(keys, values))
         combos.append((label, overrides))
     return combos
-
-
-def _dotlist_value(v: Any) -> str:
-    import yaml
-
-    return "null" if v is None else yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
 
 
 def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path = "runs",

@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import lightning.pytorch as pl
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
@@ -111,9 +111,10 @@ def quiet_lightning() -> None:
 
 
 def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list,
-                 stamp: dict[str, Any] | None = None) -> Trainer:
+                 stamp: dict[str, Any] | None = None, extra_callbacks: Sequence[Callback] = ()) -> Trainer:
     """``stamp``: more of the stage's record for its checkpoints (which module attribute holds the
-    network, the data's fps and camera), so a ``last.ckpt`` loads like a ``model.pt``."""
+    network, the data's fps and camera), so a ``last.ckpt`` loads like a ``model.pt``.
+    ``extra_callbacks``: the caller's own, after n2n's (``n2n tune`` prunes through one)."""
     stage_cfg = cfg[stage]
     limit = stage_cfg.get("limit_batches")
     callbacks: list[Callback] = [
@@ -128,6 +129,7 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
         callbacks.append(RichProgressBar(leave=False))
     else:
         callbacks.append(EpochPrinter(f"{stage}-{stage_hash}"))
+    callbacks.extend(extra_callbacks)
     trainer_args = dict(cfg["trainer"])
     # Batch statistics over the global batch under DDP (the projector's BatchNorm beside Barlow
     # Twins' global cross-correlation). Lightning applies it only with a multi-process strategy,
