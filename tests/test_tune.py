@@ -1,6 +1,7 @@
 """``n2n tune``: studies on the tiny data, resumed, shared by two processes, pruned, and bad input."""
 import csv
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -121,6 +122,7 @@ def test_a_killed_study_resumes_and_retries_the_interrupted_trial(data, tmp_path
     assert len(study_of(out).get_trials()) == 5
 
 
+@pytest.mark.slow  # two interpreters importing torch at once: 35-60 s on 2 shared cores
 def test_two_processes_on_one_storage_run_disjoint_trials(data, tmp_path):
     out = tmp_path / "out"
     args = [sys.executable, "-m", "n2n.cli", *tune_args(data, tmp_path, out, 4)]
@@ -137,6 +139,36 @@ def test_two_processes_on_one_storage_run_disjoint_trials(data, tmp_path):
     owners = {t.number: t.user_attrs["owner"]["pid"] for t in trials}
     assert set(owners.values()) <= {p.pid for p in procs}
     assert {n for n, pid in owners.items() if pid == procs[0].pid} == started[0]
+
+
+def trial_owners(out: Path, study: optuna.Study | None = None) -> dict[int, int]:
+    return {t.number: t.user_attrs["owner"]["pid"] for t in (study or study_of(out)).get_trials()}
+
+
+@pytest.mark.slow
+def test_local_parallel_workers_share_a_journal_file(data, tmp_path, capsys):
+    out = tmp_path / "out"
+    journal = out / "journal.log"
+    assert main(tune_args(data, tmp_path, out, 3, "--parallel", "2", "--storage", str(journal))) == 0
+    logs = sorted((out / "tune").glob("quickstart-worker*.log"))
+    assert len(logs) == 2
+    from optuna.storages.journal import JournalFileBackend, JournalStorage
+
+    study = optuna.load_study(study_name="quickstart", storage=JournalStorage(JournalFileBackend(str(journal))))
+    assert [t.state.name for t in study.get_trials()] == ["COMPLETE"] * 3
+    ran = [json.loads(log.read_text().strip().splitlines()[-1])["trials"] for log in logs]
+    assert sorted(n for r in ran for n in r) == [0, 1, 2]
+    assert not (out / "study.db").exists() and len(list(csv.DictReader((out / "trials.csv").open()))) == 3
+
+
+@pytest.mark.slow
+def test_submitit_local_executor_runs_the_workers(data, tmp_path):
+    out = tmp_path / "out"
+    assert main(tune_args(data, tmp_path, out, 2, "--launcher", "submitit", "--parallel", "2",
+                          "--launcher-param", "cluster=local", "--launcher-param", "timeout_min=10")) == 0
+    assert (out / "submitit").is_dir()
+    assert [t.state.name for t in study_of(out).get_trials()] == ["COMPLETE"] * 2
+    assert os.getpid() not in trial_owners(out).values()  # the trials ran in the array tasks
 
 
 def test_a_pruned_trial_is_recorded_and_its_stage_never_reused_as_finished(data, tmp_path, capsys):
@@ -182,3 +214,41 @@ def test_bad_input_exits_2_with_one_line_before_any_trial(data, tmp_path, capsys
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and err.startswith("n2n: error: ")
     assert not (out / "runs").exists()
+
+
+def test_a_sweep_tunes_each_variant_with_the_same_budget_then_runs_its_seeds(data, tmp_path, capsys):
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text(yaml.safe_dump({
+        "name": "tuned", "base": str(QUICK), "seeds": [0, 1], "overrides": student_only(data),
+        "tune": {"trials": 2, "pruner": "none"},
+        "variants": {"student": {"experiment": str(QUICK), "tune": {"space": LR}},
+                     "plain": {"experiment": str(QUICK), "tune": False}}}))
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep), "--out", str(out), "--dry-run"]) == 0
+    assert "student              2 trials, minimize val/ade: finetune.lr float" in capsys.readouterr().out
+    assert main(["sweep", str(sweep), "--out", str(out)]) == 0
+    chosen = json.loads((out / "tuning.json").read_text())
+    assert list(chosen) == ["student"] and chosen["student"]["complete"] == 2
+    lr = chosen["student"]["params"]["finetune.lr"]
+    assert "Budget: 2 trials per variant (the same for every variant)" in (out / "tuning.md").read_text()
+    assert (out / "tuning" / "student" / "trials.csv").is_file() and (out / "tuning" / "student" / "best.yaml").is_file()
+    for seed in (0, 1):
+        assert yaml.safe_load((out / "runs" / f"student-s{seed}" / "config.yaml").read_text())["finetune"]["lr"] == lr
+        assert yaml.safe_load((out / "runs" / f"plain-s{seed}" / "config.yaml").read_text())["finetune"]["lr"] == 1e-3
+    # seed 0 is the best trial's configuration: its stages are the trial's, reused
+    best = json.loads((out / "runs" / f"tuned-student-t{chosen['student']['best_trial']:03d}" / "run.json").read_text())
+    s0 = json.loads((out / "runs" / "student-s0" / "run.json").read_text())
+    assert s0["stages"] == best["stages"]
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert {r["run"] for r in rows} == {"student-s0", "student-s1", "plain-s0", "plain-s1"}
+
+
+def test_a_bad_tune_section_in_a_sweep_exits_2(data, tmp_path, capsys):
+    sweep = tmp_path / "sweep.yaml"
+    for tune, message in (({"trials": 2, "spcae": LR}, "tune.spcae: unknown tune key; did you mean 'space'?"),
+                          ({"trials": 0, "space": LR}, "tune.trials: expected an int of at least 1, got 0"),
+                          ({"trials": 2, "space": {"finetune.lrr": LR["finetune.lr"]}}, "finetune.lrr: unknown key")):
+        sweep.write_text(yaml.safe_dump({"base": str(QUICK), "overrides": student_only(data), "tune": tune}))
+        assert main(["sweep", str(sweep), "--out", str(tmp_path / "out"), "--dry-run"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1

@@ -8,7 +8,7 @@ import csv
 import io
 import itertools
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -22,7 +22,7 @@ from n2n.io import read_json_or_none
 from n2n.runner.pipeline import check_run_name, stage_status
 from n2n.runner.plan import plan_stages
 
-SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger")
+SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger", "tune")
 RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n", "run")
 
 
@@ -32,6 +32,7 @@ class Sweep:
     jobs: list[RunJob]
     launcher: dict[str, Any]
     source: Path
+    tuning: dict[str, Any] = field(default_factory=dict)  # variant label -> TuneSpec (n2n.runner.sweep_tune)
 
 
 def _override_list(raw: Any, where: str) -> list[str]:
@@ -59,8 +60,8 @@ def _variant_entries(raw: Any, path: Path) -> dict[str, tuple[str | None, list[s
         if not isinstance(spec, dict):
             raise UserError(f"{where}: expected a list of overrides or {{experiment: FILE, overrides: [...]}}")
         for key in spec:
-            if key not in ("experiment", "overrides"):
-                raise UserError(f"{where}.{key}: unknown key; {did_you_mean(key, ('experiment', 'overrides'))}")
+            if key not in ("experiment", "overrides", "tune"):
+                raise UserError(f"{where}.{key}: unknown key; {did_you_mean(key, ('experiment', 'overrides', 'tune'))}")
         exp = spec.get("experiment")
         exp_path = str((path.parent / exp).resolve()) if exp else None
         if exp_path and not Path(exp_path).is_file():
@@ -109,10 +110,14 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     grid = _grid_entries(raw.get("grid"), path)
     name = str(raw.get("name") or path.stem)
     jobs = []
+    tune_settings = _tune_settings(raw, path, variants)
+    labels: dict[str, dict[str, Any]] = {}
     for vname in variants:
         check_run_name(vname)
     for (vname, (exp, v_over)), (glabel, g_over) in itertools.product(variants.items(), grid):
         label = vname if not glabel else (glabel if vname == "base" and len(variants) == 1 else f"{vname}[{glabel}]")
+        if tune_settings.get(vname):
+            labels[label] = tune_settings[vname]
         for seed in seeds:
             jobs.append(RunJob(run_name=f"{label}-s{seed}", variant=label, seed=seed,
                                experiment=exp or str(base), overrides=[*common, *v_over, *g_over, *overrides],
@@ -130,7 +135,27 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
         raise UserError(f"{path}: launcher.name: unknown launcher '{lname}'; {did_you_mean(lname, registry.names('launcher'))}")
     params = Validator(str(path)).plugin_params("launcher", lname, {k: v for k, v in launch.items() if k != "name"},
                                                 "launcher")
-    return Sweep(name, jobs, {"name": lname, **params}, path)
+    sweep = Sweep(name, jobs, {"name": lname, **params}, path)
+    if labels:
+        from n2n.runner.sweep_tune import tune_specs
+
+        sweep.tuning = tune_specs(sweep, labels)
+    return sweep
+
+
+def _tune_settings(raw: dict[str, Any], path: Path, variants: dict[str, Any]) -> dict[str, dict[str, Any] | None]:
+    """variant name -> its ``tune:`` settings (the sweep-wide ones, merged with the variant's own)."""
+    if "tune" not in raw and not any(isinstance(v, dict) and "tune" in v for v in (raw.get("variants") or {}).values()):
+        return {}
+    from n2n.runner.sweep_tune import check_tune_keys, parse_tune
+
+    top = None if raw.get("tune") is None else check_tune_keys(raw["tune"], f"{path}: tune")
+    out = {}
+    for vname in variants:
+        spec = (raw.get("variants") or {}).get(vname)
+        own = spec.get("tune") if isinstance(spec, dict) else None
+        out[vname] = parse_tune(own, f"{path}: variants.{vname}.tune" if own is not None else f"{path}: tune", top)
+    return out
 
 
 def plan_table(sweep: Sweep) -> tuple[list[tuple[RunJob, list]], dict[str, dict[str, Any]]]:
@@ -167,6 +192,11 @@ def format_plan(sweep: Sweep) -> str:
     todo = [n for n, s in stages.items() if s["status"] != "done"]
     lines += ["", f"finished: {status.get('done', 0)}; will train or evaluate: {len(todo)} "
                   f"({status.get('partial', 0)} resume from a checkpoint, {status.get('failed', 0)} retry after failure)"]
+    if sweep.tuning:
+        from n2n.runner.sweep_tune import check_tuning, format_tuning
+
+        check_tuning(sweep.tuning)
+        lines += format_tuning(sweep.tuning)
     return "\n".join(lines)
 
 
@@ -198,8 +228,33 @@ def write_results(rows: list[dict[str, Any]], path: Path) -> Path:
 
 def run_sweep(sweep: Sweep) -> tuple[list[dict[str, Any]], Path]:
     plan_table(sweep)  # validate every run's config before anything trains
-    launcher = registry.build("launcher", sweep.launcher["name"], **{k: v for k, v in sweep.launcher.items() if k != "name"})
-    results = launcher.launch(sweep.jobs)
     out = Path(sweep.jobs[0].out) if sweep.jobs else Path("runs")
+    jobs, untuned = list(sweep.jobs), []
+    if sweep.tuning:
+        jobs, untuned = _tune_first(sweep, out)
+    launcher = registry.build("launcher", sweep.launcher["name"], **{k: v for k, v in sweep.launcher.items() if k != "name"})
+    results = [*launcher.launch(jobs), *untuned]
     csv_path = write_results(collect_results(sweep), out / "results.csv")
     return results, csv_path
+
+
+def _tune_first(sweep: Sweep, out: Path) -> tuple[list[RunJob], list[dict[str, Any]]]:
+    """Tune each tuned variant, then give its seed runs the best values; a variant whose study
+    finished no trial fails its runs."""
+    from n2n.runner.sweep_tune import check_tuning, tune_variants, write_summary
+    from n2n.runner.tune_space import overrides_for
+
+    check_tuning(sweep.tuning)
+    chosen = tune_variants(sweep, sweep.tuning)
+    write_summary(out, chosen)
+    jobs, failed = [], []
+    for job in sweep.jobs:
+        best = chosen.get(job.variant)
+        if best is not None and best["params"] is None:
+            failed.append({"run": job.run_name, "status": "failed",
+                           "error": f"tuning of {job.variant} finished no trial (see {best['report']})"})
+            continue
+        if best is not None:
+            job.overrides = [*job.overrides, *overrides_for(best["params"])]
+        jobs.append(job)
+    return jobs, failed

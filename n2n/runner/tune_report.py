@@ -125,9 +125,9 @@ def save_plots(study: Any, out: Path) -> list[Path]:
     return written
 
 
-def write_reports(study: Any, spec: TuneSpec) -> dict[str, Any]:
-    """Every report in DIR; returns what was written and the best trial."""
-    out = Path(spec.out)
+def write_reports(study: Any, spec: TuneSpec, folder: Path | None = None) -> dict[str, Any]:
+    """Every report in ``folder`` (default DIR); returns what was written and the best trial."""
+    out = Path(folder or spec.out)
     rows = trial_rows(study, spec)
     best = best_trial(study)
     written = {"csv": write_csv(rows, spec, out / "trials.csv")}
