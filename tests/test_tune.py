@@ -241,6 +241,9 @@ def test_a_sweep_tunes_each_variant_with_the_same_budget_then_runs_its_seeds(dat
     assert s0["stages"] == best["stages"]
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert {r["run"] for r in rows} == {"student-s0", "student-s1", "plain-s0", "plain-s1"}
+    assert main(["compare", str(out), "--out", str(out / "report"), "--no-report"]) == 0
+    results = (out / "report" / "results.md").read_text()
+    assert "## Tuning (out)" in results and f"finetune.lr={lr:.4g}" in results
 
 
 def test_a_bad_tune_section_in_a_sweep_exits_2(data, tmp_path, capsys):
@@ -252,3 +255,36 @@ def test_a_bad_tune_section_in_a_sweep_exits_2(data, tmp_path, capsys):
         assert main(["sweep", str(sweep), "--out", str(tmp_path / "out"), "--dry-run"]) == 2
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1
+
+
+def test_ctrl_c_marks_the_trial_interrupted_and_the_next_tune_retries_it(data, tmp_path, monkeypatch, capsys):
+    import n2n.runner.pipeline as pipeline
+
+    out = tmp_path / "out"
+    real = pipeline.run_experiment
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "run_experiment", interrupted)
+    assert main(tune_args(data, tmp_path, out, 2)) == 130
+    first = study_of(out).get_trials()
+    assert [t.state.name for t in first] == ["FAIL"] and "Ctrl-C" in first[0].user_attrs["interrupted"]
+    monkeypatch.setattr(pipeline, "run_experiment", real)
+    assert main(tune_args(data, tmp_path, out, 2)) == 0
+    trials = study_of(out).get_trials()
+    assert [t.state.name for t in trials] == ["FAIL", "COMPLETE", "COMPLETE"]
+    assert trials[1].user_attrs["retry_of"] == 0 and trials[1].params == first[0].params
+
+
+def test_resuming_with_another_space_or_an_unlogged_metric_exits_2(data, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(tune_args(data, tmp_path, out, 1)) == 0
+    other = {"finetune.lr": {"type": "float", "low": 1.0e-3, "high": 1.0e-2}}
+    capsys.readouterr()
+    assert main(tune_args(data, tmp_path, out, 2, space=other)) == 2
+    assert "was started with a different space" in capsys.readouterr().err
+    assert main(tune_args(data, tmp_path, out, 2, "--metric", "val/adee", "--study", "m")) == 2
+    err = capsys.readouterr().err
+    assert "--metric: 'val/adee' is not among the metrics of the final stage (finetune): " in err and "val/ade" in err
+    assert [t.state.name for t in study_of(out, "m").get_trials()] == ["FAIL"]  # stopped after one trial

@@ -303,6 +303,17 @@ def random_frozen_text(table: Table) -> list[str]:
             for v, lines in table.random_frozen.items()]
 
 
+def tuning_text(dirs: Sequence[str | Path]) -> list[str]:
+    """A tuned sweep's budget and each variant's chosen values (its ``tuning.md``), for results.md."""
+    lines = []
+    for d in map(Path, dirs):
+        path = d / "tuning.md"
+        if path.is_file():
+            body = path.read_text().splitlines()
+            lines += ["", f"## Tuning ({d.name})", *(body[1:] if body and body[0].startswith("# ") else body)]
+    return lines
+
+
 def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, device: str = "cpu",
             attention_samples: int = 2, topdown_samples: int = 3, reference: str | None = None) -> CompareResult:
     """Collect, tabulate and write results.md, results.csv (and paired.csv with ``reference``), the
@@ -331,6 +342,7 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
         md += ["", f"## Paired differences against {reference} (variant − {reference}, per seed)", "",
                PAIRED_NOTE, "", paired_markdown(table)]
     md += ["", "Seeds per variant: " + "; ".join(f"{v}: {len(s)}" for v, s in table.seeds.items())]
+    md += tuning_text(dirs)
     files["results.md"] = atomic_write_text(out / "results.md", "\n".join(md) + "\n")
     files["results.csv"] = atomic_write_text(out / "results.csv", table_csv(table))
     if reference is not None:

@@ -178,13 +178,15 @@ def make_sampler(name: str, seed: int) -> Any:
     return optuna.samplers.TPESampler(seed=seed, constant_liar=True)
 
 
-def make_pruner(name: str, max_epochs: int) -> Any:
+def make_pruner(name: str, max_epochs: int | None) -> Any:
+    """``max_epochs`` None: Hyperband takes the epochs of the first finished trial."""
     import optuna
 
     if name == "median":  # after 2 finished trials, from the second validation on
         return optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=2)
     if name == "hyperband":
-        return optuna.pruners.HyperbandPruner(min_resource=1, max_resource=max(1, max_epochs), reduction_factor=3)
+        return optuna.pruners.HyperbandPruner(min_resource=1, reduction_factor=3,
+                                              max_resource="auto" if max_epochs is None else max(1, max_epochs))
     return optuna.pruners.NopPruner()
 
 
@@ -333,7 +335,8 @@ def run_worker(spec: TuneSpec) -> dict[str, Any]:
     from optuna.trial import TrialState
 
     study = load(spec)
-    study.pruner = make_pruner(spec.pruner, spec.final_epochs)
+    tuned_epochs = any(p.key.endswith(".epochs") for p in spec.space)  # then Hyperband learns the maximum
+    study.pruner = make_pruner(spec.pruner, None if tuned_epochs else spec.final_epochs)
     lock = lock_path(spec)
     ran: list[int] = []
     while True:
