@@ -70,7 +70,8 @@ def _tune(args: argparse.Namespace) -> int:
 
     spec, launcher, params = spec_from_args(args)
     started = time.time()
-    study = run_tune(spec, launcher["name"], args.parallel, params)
+    parallel = args.parallel if args.parallel is not None or launcher["name"] != "local" else params.get("parallel")
+    study = run_tune(spec, launcher["name"], parallel, {} if launcher["name"] == "local" else params)
     report = write_reports(study, spec)
     print(report["table"], end="")
     best = report["best"]

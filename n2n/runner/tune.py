@@ -228,10 +228,15 @@ def recover_interrupted(study: Any) -> list[int]:
                 optuna.storages.fail_stale_trials(study)
     host = socket.gethostname()
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        owner = t.user_attrs.get("owner") or {}
-        if owner.get("host") == host and not _alive(int(owner.get("pid", 0))):
-            storage.set_trial_user_attr(t._trial_id, "interrupted", f"its process {owner['pid']} ended mid-trial")
-            storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
+        owner = t.user_attrs.get("owner")
+        if owner is None:  # a worker records itself before it lets go of the lock we hold: it died first
+            reason = "its worker ended before it started the trial"
+        elif owner.get("host") == host and not _alive(int(owner.get("pid", 0))):
+            reason = f"its process {owner['pid']} ended mid-trial"
+        else:
+            continue
+        storage.set_trial_user_attr(t._trial_id, "interrupted", reason)
+        storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
     trials = study.get_trials(deepcopy=False)
     by_number = {t.number: t for t in trials}
     retried = {t.user_attrs.get("retry_of") for t in trials}

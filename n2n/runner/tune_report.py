@@ -59,7 +59,7 @@ def markdown(rows: list[dict[str, Any]], spec: TuneSpec, best: Any | None) -> st
         states[r["state"]] = states.get(r["state"], 0) + 1
     lines = [f"# Study {spec.study}", "",
              f"{spec.direction} `{spec.metric}` over {spec.trials} trials ({spec.sampler} sampler, "
-             f"{spec.pruner} pruner, seed {spec.seed}): "
+             f"{'no pruning' if spec.pruner == 'none' else spec.pruner + ' pruner'}, seed {spec.seed}): "
              + ", ".join(f"{n} {s.lower()}" for s, n in sorted(states.items())), ""]
     if best is not None:
         shown = ", ".join(f"`{k}={_cell(v)}`" for k, v in best.params.items())
@@ -74,8 +74,7 @@ def markdown(rows: list[dict[str, Any]], spec: TuneSpec, best: Any | None) -> st
 def best_trial(study: Any) -> Any | None:
     from optuna.trial import TrialState
 
-    done = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))]
-    if not done:
+    if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         return None
     return study.best_trial
 
