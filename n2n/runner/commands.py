@@ -64,7 +64,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    from n2n.runner.tune import run_tune
+    from n2n.runner.tune_worker import run_tune
     from n2n.runner.tune_args import spec_from_args
     from n2n.runner.tune_report import write_reports
 

@@ -88,7 +88,7 @@ def format_tuning(specs: dict[str, TuneSpec]) -> list[str]:
 
 def tune_variants(sweep: Any, specs: dict[str, TuneSpec]) -> dict[str, dict[str, Any]]:
     """Run each variant's study with the sweep's launcher; returns label -> chosen values."""
-    from n2n.runner.tune import run_tune
+    from n2n.runner.tune_worker import run_tune
     from n2n.runner.tune_report import best_trial, write_reports
 
     params = {k: v for k, v in sweep.launcher.items() if k != "name"}
