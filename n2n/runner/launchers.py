@@ -69,6 +69,19 @@ def refuse_multi_device_runs(jobs: Sequence[RunJob], gpus: int) -> None:
                         f"`n2n run` or the submitit launcher")
 
 
+def local_slots(parallel: int | None) -> list[dict[str, str]]:
+    """The environment of each parallel worker: one per visible GPU (``parallel`` caps it), each
+    with its share of the CPU cores, or on CPU ``parallel`` workers with cores/parallel threads
+    each. One slot: run in this process."""
+    gpus = visible_gpus()
+    if gpus:
+        slots = min(len(gpus), parallel or len(gpus))
+        return [{"CUDA_VISIBLE_DEVICES": g, **cpu_share(slots)} for g in gpus[:slots]]
+    if (parallel or 1) > 1:
+        return [cpu_share(parallel) for _ in range(parallel)]
+    return [{}]
+
+
 @register("launcher", "local")
 class LocalLauncher:
     """With GPUs, one worker process per GPU (``parallel`` caps it). On CPU, sequential in-process,
@@ -79,15 +92,11 @@ class LocalLauncher:
         self.parallel = parallel
 
     def launch(self, jobs: Sequence[RunJob]) -> list[dict[str, Any]]:
-        gpus = visible_gpus()
-        if gpus:
-            slots = min(len(gpus), self.parallel or len(gpus))
-            if slots > 1:  # one GPU a worker; the CPU cores (data loading) shared between them
-                refuse_multi_device_runs(jobs, len(gpus))
-                return self._parallel(list(jobs), [{"CUDA_VISIBLE_DEVICES": g, **cpu_share(slots)}
-                                                   for g in gpus[:slots]])
-        elif (self.parallel or 1) > 1:
-            return self._parallel(list(jobs), [cpu_share(self.parallel) for _ in range(self.parallel)])
+        slots = local_slots(self.parallel)
+        if len(slots) > 1:
+            if "CUDA_VISIBLE_DEVICES" in slots[0]:  # one GPU a worker; the CPU cores (data loading) shared
+                refuse_multi_device_runs(jobs, len(visible_gpus()))
+            return self._parallel(list(jobs), slots)
         forced: set[str] = set()
         return [execute_job(job, forced) for job in jobs]
 

@@ -5,7 +5,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import lightning.pytorch as pl
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
@@ -165,10 +165,11 @@ def stage_limits(stage_cfg: dict[str, Any]) -> dict[str, int]:
 
 def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list,
                  stamp: dict[str, Any] | None = None, monitor: str = "val/loss",
-                 extra_callbacks: list[Callback] | None = None) -> Trainer:
+                 extra_callbacks: Sequence[Callback] = ()) -> Trainer:
     """``stamp``: more of the stage's record for its checkpoints (which module attribute holds the
     network, the data's fps and camera), so a ``last.ckpt`` loads like a ``model.pt``. ``monitor``:
-    the validation metric that picks the best checkpoint and stops early."""
+    the validation metric that picks the best checkpoint and stops early. ``extra_callbacks``: the
+    caller's own, after n2n's (``n2n tune`` prunes through one)."""
     stage_cfg = cfg[stage]
     limit = stage_cfg.get("limit_batches")
     callbacks: list[Callback] = [
@@ -176,7 +177,6 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
         CheckpointOnSigterm(folder / "checkpoints" / LAST),
         StampCheckpoint(stage, stage_hash, cfg, stamp),
         *budget_callbacks(stage_cfg, folder, monitor),
-        *(extra_callbacks or []),
     ]
     interactive = sys.stdout.isatty()
     if interactive:
@@ -185,6 +185,7 @@ def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path,
         callbacks.append(RichProgressBar(leave=False))
     else:
         callbacks.append(EpochPrinter(f"{stage}-{stage_hash}"))
+    callbacks.extend(extra_callbacks)
     trainer_args = dict(cfg["trainer"])
     # Batch statistics over the global batch under DDP (the projector's BatchNorm beside Barlow
     # Twins' global cross-correlation). Lightning applies it only with a multi-process strategy,
