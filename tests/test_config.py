@@ -105,6 +105,47 @@ def test_yaml_is_data_not_code(tmp_path, capsys):
     assert not (Path.cwd() / "pwned").exists()
 
 
+def alias_bomb(levels: int = 9) -> str:
+    """``a: &a [lol x 9]``, ``b: &b [*a x 9]``, ...: 9**levels strings once expanded."""
+    lines = ["a: &a [" + ", ".join(["lol"] * 9) + "]"]
+    for prev, cur in zip("abcdefghij", "bcdefghijk"[:levels - 1]):
+        lines.append(f"{cur}: &{cur} [" + ", ".join([f"*{prev}"] * 9) + "]")
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("command", [["config", "show"], ["run", "--dry-run"], ["sweep", "--dry-run"]])
+@pytest.mark.parametrize("case, text, message", [
+    ("bomb", alias_bomb(), "expands to more than 100000 nodes"),
+    ("recursive", "a: &a [1, *a]\n", "inside its own anchor"),
+    ("deep", "a: " + "[" * 1500 + "]" * 1500 + "\n", "nests more than 64 levels deep"),
+    ("huge", "name: x\n" + "#" * (1 << 20) + "\n", "at most 1048576 bytes"),
+])
+def test_hostile_yaml_is_refused_in_a_second_before_omegaconf(tmp_path, capsys, monkeypatch, command, case, text,
+                                                               message):
+    import time
+
+    import omegaconf
+
+    monkeypatch.setattr(omegaconf.OmegaConf, "create", lambda *a, **k: pytest.fail("OmegaConf saw the file"))
+    path = write(tmp_path / f"{case}.yaml", text)
+    started = time.monotonic()
+    code, out = run_cli([*command, str(path)], capsys)
+    assert time.monotonic() - started < 1.0
+    assert code == 2 and message in out.err and str(path) in out.err and len(out.err.strip().splitlines()) == 1
+
+
+def test_a_bomb_in_an_override_is_refused(capsys):
+    flow = "{" + alias_bomb().strip().replace("\n", ", ") + "}"
+    code, out = run_cli(["config", "show", str(QUICK), f"description={flow}"], capsys)
+    assert code == 2 and "override 'description=...': refused" in out.err and "100000 nodes" in out.err
+
+
+@pytest.mark.parametrize("text", ["", "# only a comment\n", "---\n"])
+def test_an_empty_experiment_is_refused_not_run_with_every_default(tmp_path, capsys, text):
+    code, out = run_cli(["run", "--dry-run", str(write(tmp_path / "e.yaml", text))], capsys)
+    assert code == 2 and "empty experiment" in out.err
+
+
 def test_config_show_prints_resolved_yaml(capsys):
     code, out = run_cli(["config", "show", str(QUICK), "model.text=null"], capsys)
     assert code == 0

@@ -25,7 +25,54 @@ YamlLoader.add_implicit_resolver(
     list("-+0123456789"))
 
 
+MAX_YAML_BYTES = 1 << 20  # an experiment or sweep file is a few KB; refuse what is surely not one
+MAX_YAML_NODES = 100_000  # nodes after alias expansion: an alias bomb expands to billions
+MAX_YAML_DEPTH = 64       # configs nest about 5 deep; PyYAML's composer recurses per level
+
+
+class YamlTooLarge(Exception):
+    """The document would expand past the node budget, nests too deeply, or holds an alias cycle."""
+
+
+def check_yaml_size(text: str, budget: int = MAX_YAML_NODES, depth: int = MAX_YAML_DEPTH) -> int:
+    """How many nodes the document becomes once every alias is copied out (as the merge and
+    OmegaConf copy it). Measured on the parser's event stream, so a bomb is never expanded and
+    deep nesting never recurses: each alias adds its anchor's recorded size."""
+    sizes: dict[str, int] = {}    # anchor -> expanded size of its node
+    stack: list[list] = []        # open collections: [size so far, anchor]
+    total = 0
+
+    def close(size: int, anchor: str | None) -> None:
+        nonlocal total
+        if anchor is not None:
+            sizes[anchor] = size
+        if stack:
+            stack[-1][0] += size
+        else:
+            total += size
+        if (stack[0][0] if stack else total) > budget:
+            raise YamlTooLarge(f"it expands to more than {budget} nodes through its aliases (&anchor/*alias)")
+
+    for event in yaml.parse(text, Loader=YamlLoader):
+        if isinstance(event, yaml.AliasEvent):
+            if event.anchor not in sizes:  # still open: the alias is inside its own anchor
+                raise YamlTooLarge(f"alias *{event.anchor} is inside its own anchor (a recursive structure)")
+            close(sizes[event.anchor], None)
+        elif isinstance(event, yaml.ScalarEvent):
+            close(1, event.anchor)
+        elif isinstance(event, yaml.CollectionStartEvent):
+            if len(stack) >= depth:
+                raise YamlTooLarge(f"it nests more than {depth} levels deep")
+            stack.append([1, event.anchor])
+        elif isinstance(event, yaml.CollectionEndEvent):
+            size, anchor = stack.pop()
+            close(size, anchor)
+    return total
+
+
 def load_yaml_text(text: str) -> Any:
+    """Parse YAML as data, refusing (YamlTooLarge) what ``check_yaml_size`` refuses, before building it."""
+    check_yaml_size(text)
     return yaml.load(text, Loader=YamlLoader)  # noqa: S506 - a SafeLoader subclass
 
 
@@ -34,9 +81,15 @@ def read_yaml(path: Path, referrer: str = "") -> dict[str, Any]:
     where = f"{referrer}: " if referrer else ""
     if not path.is_file():
         raise UserError(f"{where}file '{path}' not found")
+    size = path.stat().st_size
+    if size > MAX_YAML_BYTES:
+        raise UserError(f"{path}: {size} bytes; n2n reads YAML files of at most {MAX_YAML_BYTES} bytes "
+                        f"(1 MB; an experiment or sweep file is a few KB)")
     try:
         with open(path, encoding="utf-8") as fh:
-            data = load_yaml_text(fh.read())
+            data = load_yaml_text(fh.read(MAX_YAML_BYTES + 1))
+    except YamlTooLarge as exc:
+        raise UserError(f"{path}: refused: {exc}") from None
     except UnicodeDecodeError:
         raise UserError(f"{path}: not a YAML text file (it is not UTF-8 text)") from None
     except yaml.YAMLError as exc:
@@ -98,6 +151,8 @@ def parse_overrides(overrides: Sequence[str]) -> list[tuple[list[str], Any]]:
             value = load_yaml_text(raw) if raw != "" else ""
         except yaml.YAMLError:
             raise UserError(f"override '{item}': cannot parse value '{raw}'") from None
+        except YamlTooLarge as exc:
+            raise UserError(f"override '{key}=...': refused: {exc}") from None
         parsed.append((key.split("."), value))
     return parsed
 
@@ -159,9 +214,13 @@ def load_experiment(path: str | Path | None, overrides: Sequence[str] = (),
         path = Path(path)
         if not path.is_file():
             raise UserError(f"experiment file '{path}' not found")
+        own = read_yaml(path)
+        if not own:  # an empty file would silently run every default
+            raise UserError(f"{path}: empty experiment (the file holds no keys); start from "
+                            f"experiments/quickstart.yaml or give an `extends:` line")
         user = deep_merge(user, load_yaml_tree(path))
         source = str(path)
-        if "name" not in read_yaml(path):  # not inherited: a child file is its own experiment
+        if "name" not in own:  # not inherited: a child file is its own experiment
             user["name"] = path.stem
     user = apply_overrides(user, overrides)
     cfg = policy_defaults(read_yaml(DEFAULTS), user, source)
