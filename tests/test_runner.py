@@ -13,6 +13,7 @@ import yaml
 from fixtures import make_gnm, tiny_overrides
 from n2n.cli import main
 from n2n.config import load_experiment
+from n2n.errors import UserError
 from n2n.runner.plan import plan_stages
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -245,6 +246,58 @@ def test_bad_sweep_files_exit_2(data, tmp_path, capsys):
     bad.write_text(yaml.safe_dump({"base": "missing.yaml"}))
     assert main(["sweep", str(bad)]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, problem", [
+    ("v" * 300, "300 characters, more than 100"), ("-x", "starts with '-'"), (".hidden", "starts with '.'"),
+    ("con", "'con' is a Windows device name"), ("LPT1.txt", "'LPT1' is a Windows device name"),
+    ("a/b", "holds '/'"), ("a b", "holds ' '"), ("a..b", "holds '..'"), ("end.", "ends with '.'"),
+])
+def test_bad_variant_and_run_names_are_refused_at_load_time(data, tmp_path, capsys, name, problem):
+    sweep = write_sweep(tmp_path, data, {name: [], "ok": []})
+    assert main(["sweep", str(sweep), "--dry-run", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert problem in err and "variant name" in err and "names are 1 to 100 letters" in err
+    assert len(err.splitlines()) == 1 and len(err) < 500
+    assert main(["run", str(QUICK), *tiny_overrides(data), f"--name={name}", "--dry-run"]) == 2
+    assert problem in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_names_the_rule_allows_and_grid_labels_that_keep_it(data, tmp_path):
+    from n2n.config.names import check_name
+    from n2n.runner.sweep import load_sweep
+
+    for name in ("full", "fusion=grouped,lr=0.1", "a[b]-s0", "console", "com10", "x" * 100, "v1.2"):
+        check_name(name)
+    sweep = yaml.safe_load(write_sweep(tmp_path, data, {"base": []}).read_text())
+    sweep.update(variants=None, grid={"model.projector": [[32, 32]]})
+    (tmp_path / "grid.yaml").write_text(yaml.safe_dump(sweep))
+    assert [j.run_name for j in load_sweep(tmp_path / "grid.yaml").jobs] == ["projector=[32,32]-s0"]
+    sweep["grid"] = {"model.projector": [[32] * 40]}  # a label past the length limit: refused before any run
+    (tmp_path / "grid.yaml").write_text(yaml.safe_dump(sweep))
+    with pytest.raises(UserError, match="run name of variant 'projector=.*more than 100"):
+        load_sweep(tmp_path / "grid.yaml")
+
+
+def test_a_run_failing_outside_its_stages_is_recorded_and_the_sweep_goes_on(data, tmp_path, monkeypatch, capsys):
+    import n2n.runner.pipeline as pipeline
+
+    real = pipeline.atomic_write_text
+
+    def write(path, text):  # the OS refusing one run's folder, as "File name too long" did
+        if "bad-s0" in str(path):
+            raise OSError(36, "File name too long", str(path))
+        return real(path, text)
+
+    monkeypatch.setattr(pipeline, "atomic_write_text", write)
+    sweep = write_sweep(tmp_path, data, {"bad": ["stages=[finetune,eval]"], "ok": ["stages=[finetune,eval]"]})
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep), "--out", str(out)]) == 1
+    captured = capsys.readouterr()
+    assert "n2n: run bad-s0 failed: OSError: [Errno 36] File name too long" in captured.err
+    assert json.loads((out / "runs" / "ok-s0" / "run.json").read_text())["status"] == "done"
+    assert "ok,0,all" in (out / "results.csv").read_text()
 
 
 def test_a_stage_that_trains_zero_steps_fails(data, tmp_path, capsys):

@@ -39,7 +39,21 @@ def execute_job(job: RunJob, forced: set[str] | None = None) -> dict[str, Any]:
         record = run_experiment(job.load().cfg, opts)
         return {"run": job.run_name, "status": record.status, "error": record.error}
     except UserError as exc:
-        return {"run": job.run_name, "status": "failed", "error": str(exc)}
+        error = str(exc)
+    except Exception as exc:  # noqa: BLE001 - any bug or OS error in one run must not end the sweep
+        traceback.print_exc()
+        error = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
+    mark_failed(Path(job.out) / "runs" / job.run_name / "run.json", error)
+    return {"run": job.run_name, "status": "failed", "error": error}
+
+
+def mark_failed(record: Path, error: str) -> None:
+    """A run record left saying ``running`` by a failure outside the stages now says ``failed``."""
+    from n2n.io import atomic_write_json, read_json_or_none
+
+    current = read_json_or_none(record)
+    if current and current.get("status") == "running":
+        atomic_write_json(record, {**current, "status": "failed", "error": error})
 
 
 def serve() -> int:

@@ -11,7 +11,6 @@ atomically, after the artifact and metrics.
 from __future__ import annotations
 
 import os
-import re
 import shutil
 import time
 import traceback
@@ -266,9 +265,10 @@ def data_fingerprint(dataset: Any) -> str:
 
 
 def check_run_name(name: str) -> None:
-    """Run names become folder names under --out: no separators, no '..'."""
-    if not re.fullmatch(r"[A-Za-z0-9_.,=\[\]+-]+", name) or name in (".", "..") or ".." in name:
-        raise UserError(f"run name '{name}': use letters, digits and _ . , = + - [ ] only (it becomes a folder name)")
+    """Run names become folder names under --out: the one name rule (n2n.config.names)."""
+    from n2n.config.names import check_name
+
+    check_name(name, "run name")
 
 
 def select_stages(plans: list[StagePlan], only: list[str] | None) -> list[StagePlan]:

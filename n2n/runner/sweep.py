@@ -14,12 +14,13 @@ from typing import Any, Sequence
 
 from n2n import registry
 from n2n.config.loader import apply_overrides, read_yaml
+from n2n.config.names import check_name
 from n2n.config.schema import Validator
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
 from n2n.io import read_json_or_none
-from n2n.runner.pipeline import check_run_name, stage_status
+from n2n.runner.pipeline import stage_status
 from n2n.runner.plan import plan_stages
 
 SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger")
@@ -78,7 +79,8 @@ def _grid_entries(raw: Any, path: Path) -> list[tuple[str, list[str]]]:
     combos = []
     for values in itertools.product(*(raw[k] for k in keys)):
         overrides = [f"{k}={_dotlist_value(v)}" for k, v in zip(keys, values)]
-        label = ",".join(f"{k.split('.')[-2] if k.endswith('.name') else k.split('.')[-1]}={v}" for k, v in zip(keys, values))
+        label = ",".join(f"{k.split('.')[-2] if k.endswith('.name') else k.split('.')[-1]}={str(v).replace(' ', '')}"
+                         for k, v in zip(keys, values))
         combos.append((label, overrides))
     return combos
 
@@ -116,13 +118,15 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     name = str(raw.get("name") or path.stem)
     jobs = []
     for vname in variants:
-        check_run_name(vname)
+        check_name(vname, f"{path}: variants: variant name")
     for (vname, (exp, v_over)), (glabel, g_over) in itertools.product(variants.items(), grid):
         label = vname if not glabel else (glabel if vname == "base" and len(variants) == 1 else f"{vname}[{glabel}]")
         for seed in seeds:
             jobs.append(RunJob(run_name=f"{label}-s{seed}", variant=label, seed=seed,
                                experiment=exp or str(base), overrides=[*common, *v_over, *g_over, *overrides],
                                out=str(Path(out).resolve()), group=name, tags=[name, f"seed{seed}"], force=force))
+    for job in jobs:  # a grid's labels and the seed make names too: check them before anything runs
+        check_name(job.run_name, f"{path}: run name of variant '{job.variant}'")
     launch = raw.get("launcher") or {"name": "local"}
     if isinstance(launch, str):  # shorthand: `launcher: submitit`
         launch = {"name": launch}
