@@ -106,6 +106,42 @@ def test_pretraining_starts_from_the_teachers_artifact_and_sample_i_gets_ctx_row
     assert spread > 0.01 and err < 0.05 * spread, (err, spread)  # vision features are cached as fp16
 
 
+def _same_shape_garbage(blob: bytes) -> bytes:
+    """The table's header with random float32 rows: same size, same shape, loads fine."""
+    return blob[:128] + np.random.default_rng(1).standard_normal((len(blob) - 128) // 4).astype(np.float32).tobytes()
+
+
+@pytest.mark.parametrize("damage", [
+    _same_shape_garbage,
+    lambda blob: blob[: len(blob) // 2],                                              # truncated
+    lambda blob: np.random.default_rng(2).integers(0, 256, 3000, dtype=np.uint8).tobytes(),  # random bytes
+    lambda blob: blob[:-1] + bytes([blob[-1] ^ 1]),                                    # one flipped bit
+])
+def test_a_damaged_teacher_table_is_found_by_verify_and_rebuilt_from_the_teacher(pipeline, data, capsys, damage):
+    from n2n.config import load_experiment
+    from n2n.runner.stages import build_dataset
+
+    teacher_folder = stage_folder(pipeline, "teacher")
+    table = teacher_folder / "teacher_ctx_train.npy"
+    assert table.is_file() and (teacher_folder / "teacher_ctx_train.npy.json").is_file()
+    good = np.load(table).copy()
+    capsys.readouterr()
+    assert main(["runs", "verify", str(pipeline)]) == 0
+    table.write_bytes(damage(table.read_bytes()))
+    assert main(["runs", "verify", str(pipeline)]) == 1
+    assert f"damaged  {teacher_folder.name}: teacher_ctx_train.npy: " in capsys.readouterr().out
+    cfg = load_experiment(QUICK, tiny_overrides(data)).cfg
+    _, samples = pretrain_inputs(cfg, build_dataset(cfg), teacher_folder)
+    said = [line for line in capsys.readouterr().out.splitlines() if "teacher_ctx" in line]
+    assert len(said) == 1 and said[0].startswith(f"rebuilding {table}: "), said
+    mine = np.stack([samples[i]["teacher_ctx"].numpy() for i in range(len(samples))])
+    np.testing.assert_allclose(mine, good, atol=1e-5)   # the Teacher's rows again, not the garbage
+    assert main(["runs", "verify", str(pipeline)]) == 0
+    capsys.readouterr()
+    pretrain_inputs(cfg, build_dataset(cfg), teacher_folder)   # intact now: read, not rebuilt
+    assert "rebuilding" not in capsys.readouterr().out
+
+
 def test_finetuning_starts_from_the_pretrained_student(pipeline, data):
     # a frozen encoder keeps its pretrained weights exactly: the fine-tuned artifact must hold them
     assert main(["run", str(QUICK), *tiny_overrides(data), "finetune.freeze_encoder=true", "--name", "frozen",

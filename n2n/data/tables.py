@@ -50,13 +50,75 @@ class TableDataModule(N2NDataModule):
         return self._splits[name]
 
 
+def table_record(path: Path) -> Path:
+    """The checksum record written beside a table (``teacher_ctx_train.npy.json``)."""
+    return path.with_name(path.name + ".json")
+
+
+def table_problem(path: Path) -> str | None:
+    """Why the table at ``path`` cannot be trusted (no record, size, checksum, not a float
+    table), or None when it matches the record its writer left."""
+    from n2n.hashing import file_digest
+    from n2n.io import read_json_or_none
+
+    record = read_json_or_none(table_record(path))
+    if not isinstance(record, dict):
+        return f"no checksum record {table_record(path).name}"
+    size = path.stat().st_size
+    if size != record.get("size"):
+        return f"{size} bytes, recorded {record.get('size')}"
+    if file_digest(path, 64) != record.get("sha256"):
+        return "checksum differs from its record"
+    try:
+        table = np.load(path, mmap_mode="r")
+    except (ValueError, OSError) as exc:
+        return f"not a numpy table ({str(exc).splitlines()[0]})"
+    if table.ndim != 2 or table.dtype != np.float32:
+        return f"holds a {table.dtype} array of shape {table.shape}, not float32 rows"
+    return None
+
+
+def damaged_tables(folder: Path) -> list[str]:
+    """Every table in a stage folder that its record does not vouch for (for ``n2n runs verify``)."""
+    bad = []
+    for path in sorted(folder.glob("*.npy")):
+        problem = table_problem(path)
+        if problem:
+            bad.append(f"{path.name}: {problem}")
+    return bad
+
+
+def _write_table(path: Path, table: np.ndarray) -> None:
+    """The table, then its record (size and SHA-256 of the bytes on disk): a crash between the
+    two leaves a table without a record, which the next reader rebuilds."""
+    from n2n.hashing import file_digest
+    from n2n.io import atomic_write_json
+
+    atomic_write(path, lambda fh: np.save(fh, table))
+    atomic_write_json(table_record(path), {"size": path.stat().st_size, "sha256": file_digest(path, 64),
+                                           "shape": list(table.shape), "dtype": str(table.dtype)})
+
+
 @torch.no_grad()
 def sample_table(path: Path, encode: Callable[[dict[str, Any]], Tensor], datamodule: N2NDataModule,
-                 split: str) -> np.ndarray:
+                 split: str, say: Callable[[str], None] = print) -> np.ndarray:
     """``encode(batch)`` for every sample of ``split``, computed once and kept at ``path``
-    (memory-mapped on later reads), row i = split sample i."""
-    if path.is_file():
-        return np.load(path, mmap_mode="r")
+    (memory-mapped on later reads, after its checksum is checked), row i = split sample i.
+    A table its record does not vouch for is rebuilt, with one line saying why."""
+    from n2n.io import file_lock
+
+    with file_lock(path.with_name(f".{path.name}.lock")):  # runs sharing the table build it once
+        if path.is_file():
+            problem = table_problem(path)
+            if problem is None:
+                return np.load(path, mmap_mode="r")
+            say(f"rebuilding {path}: {problem}")
+        table = _compute_table(encode, datamodule, split)
+        _write_table(path, table)
+    return table
+
+
+def _compute_table(encode: Callable[[dict[str, Any]], Tensor], datamodule: N2NDataModule, split: str) -> np.ndarray:
     loader = datamodule.loader(split)
     table: np.ndarray | None = None
     for batch in loader:
@@ -66,5 +128,4 @@ def sample_table(path: Path, encode: Callable[[dict[str, Any]], Tensor], datamod
         table[batch["index"].numpy()] = rows
     if table is None:
         raise ValueError(f"split '{split}' has no samples")
-    atomic_write(path, lambda fh: np.save(fh, table))
     return table

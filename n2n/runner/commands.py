@@ -64,6 +64,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
+    from n2n.data.tables import damaged_tables
     from n2n.errors import UserError
     from n2n.runner.pipeline import STAGE_RECORD, damaged_artifacts
     from n2n.io import read_json_or_none
@@ -77,13 +78,14 @@ def _verify(args: argparse.Namespace) -> int:
         if record.get("status") != "done":
             continue
         checked += 1
-        problems = damaged_artifacts(folder, record)
+        problems = damaged_artifacts(folder, record) + damaged_tables(folder)  # tables: checked beside
         if problems:
             bad += 1
             print(f"damaged  {folder.name}: {'; '.join(problems)}")
         elif args.verbose:
             print(f"ok       {folder.name}")
-    print(f"{checked} finished stages checked, {bad} damaged" + ("; a rerun retrains them" if bad else ""))
+    print(f"{checked} finished stages checked, {bad} damaged" +
+          ("; a rerun retrains them (or rebuilds a damaged table from its Teacher)" if bad else ""))
     return 1 if bad else 0
 
 
