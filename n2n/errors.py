@@ -22,3 +22,10 @@ def did_you_mean(word: str, choices: Iterable[str]) -> str:
     hint = nearest(word, choices)
     valid = ", ".join(choices) if choices else "(none)"
     return (f"did you mean '{hint}'? " if hint else "") + f"valid: {valid}"
+
+
+def listed(items: Iterable[object], limit: int = 8) -> str:
+    """``"2, 5, 9"``, or ``"2, 5, 9, ... and 40 more"``: every index a message names, up to a limit."""
+    items = list(items)
+    head = ", ".join(map(str, items[:limit]))
+    return head + (f" and {len(items) - limit} more" if len(items) > limit else "")

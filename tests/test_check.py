@@ -176,3 +176,57 @@ def test_narrations_over_clips_context_are_counted_exactly(tmp_path):
     assert "2 of 10 (longest 78 tokens)" in line and "long_text: sentences" in line
     report = check_dataset(build(tmp_path / "plain", narrate=False))
     assert report.long_narrations is None
+
+
+def three_bad_trajectories(root: Path) -> dict[str, str]:
+    """A real GNM folder (tests/fixtures.make_gnm) with one trajectory of each kind of bad data."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from fixtures import make_gnm
+
+    make_gnm(root, n_train=6, n_test=2, T=16)
+    names = (root / "data_splits" / "train" / "traj_names.txt").read_text().split()
+    nan, hole, short = names[1], names[2], names[3]
+    data = pickle.loads((root / nan / "traj_data.pkl").read_bytes())
+    data["position"][[5, 9]] = np.nan
+    (root / nan / "traj_data.pkl").write_bytes(pickle.dumps(data, protocol=4))
+    (root / hole / "7.jpg").unlink()                           # an image missing mid-trajectory
+    data = pickle.loads((root / short / "traj_data.pkl").read_bytes())
+    (root / short / "traj_data.pkl").write_bytes(pickle.dumps(
+        {"position": data["position"][:13], "yaw": data["yaw"][:13]}, protocol=4))  # 13 poses, 16 images
+    return {"nan": nan, "hole": hole, "short": short}
+
+
+def test_bad_gnm_data_is_named_by_check_and_refused_or_skipped_by_training(tmp_path, capsys):
+    import math
+
+    from fixtures import tiny_overrides
+    from n2n.cli import main
+    from n2n.data.dataset import DataWarning
+
+    root = tmp_path / "gnm"
+    bad = three_bad_trajectories(root)
+    assert main(["data", "check", str(root)]) == 2
+    captured = capsys.readouterr()
+    out = captured.out
+    assert (f"{root / bad['nan'] / 'traj_data.pkl'}: 'position' has NaN values in 2 row(s), first at row 5 "
+            f"(rows 5, 9)") in out
+    assert (f"{root / bad['hole'] / 'traj_data.pkl'}: 16 poses but 15 images (missing 1 frame(s), first "
+            f"{root / bad['hole'] / '7.jpg'} (frames 7))") in out
+    assert (f"{root / bad['short'] / 'traj_data.pkl'}: 13 poses but 16 images (3 frame(s) beyond the last pose, "
+            f"first 13.jpg (frames 13, 14, 15: 'position' is shorter than the images))") in out
+    assert "3 problem(s) in 3 file(s)" in captured.err and captured.err.count("\n") == 1
+
+    quick = ["run", str(Path(__file__).parent.parent / "experiments" / "quickstart.yaml"), *tiny_overrides(root),
+             "stages=[finetune,eval]", "finetune.epochs=1", "--out", str(tmp_path / "out")]
+    assert main([*quick, "data.strict=true"]) == 2                # refused: one line, nothing trained
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "3 of 6 trajectories with problems in split 'train'" in err
+    assert "set strict: false to skip them" in err and not list((tmp_path / "out").rglob("model.pt"))
+    with pytest.warns(DataWarning, match="skipped 3 of 6 trajectories with problems in split 'train'"):
+        assert main(quick) == 0                                   # skipped, with a warning
+    finetune = [f for f in (tmp_path / "out" / "stages").glob("finetune-*") if (f / "metrics.json").is_file()]
+    metrics = json.loads((finetune[0] / "metrics.json").read_text())
+    assert metrics and all(math.isfinite(v) for v in metrics.values())  # never a NaN loss
+    assert any("loss" in k for k in metrics)

@@ -27,7 +27,7 @@ import yaml
 from PIL import Image, ImageFile
 
 from n2n.data.safe_pickle import load_traj_data
-from n2n.errors import UserError
+from n2n.errors import UserError, listed
 from n2n.hashing import update_with_file
 from n2n.io import read_json_file
 
@@ -272,9 +272,11 @@ def scan_trajectory(root: Path, name: str, decode: bool = True, scenario: str = 
         if missing or extra:
             detail = []
             if missing:
-                detail.append(f"missing {len(missing)} frame(s), first {tdir / f'{missing[0]}.jpg'}")
+                detail.append(f"missing {len(missing)} frame(s), first {tdir / f'{missing[0]}.jpg'} "
+                              f"(frames {listed(missing)})")
             if extra:
-                detail.append(f"{len(extra)} frame(s) beyond the last pose, first {images[extra[0]].name}")
+                detail.append(f"{len(extra)} frame(s) beyond the last pose, first {images[extra[0]].name} "
+                              f"(frames {listed(extra)}: 'position' is shorter than the images)")
             problems.append(Problem(str(pkl), f"{T} poses but {len(images)} images ({'; '.join(detail)})", name))
         paths = [images[i] for i in range(T) if i in images]
     else:  # still check the frames, so one run of `n2n data check` reports everything

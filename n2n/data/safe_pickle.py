@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from n2n.errors import UserError
+from n2n.errors import UserError, listed
 
 # (module, name) pairs a trajectory pickle may reference; both numpy module spellings.
 _NUMPY_CORE = ("numpy.core", "numpy._core")
@@ -113,5 +113,5 @@ def load_traj_data(path: Path | str) -> dict[str, Any]:
         if bad_rows.any():
             kind = "NaN" if np.isnan(arr).any() else "inf"
             raise UserError(f"{path}: '{key}' has {kind} values in {int(bad_rows.sum())} row(s), "
-                            f"first at row {int(np.argmax(bad_rows))}")
+                            f"first at row {int(np.argmax(bad_rows))} (rows {listed(np.flatnonzero(bad_rows))})")
     return {**raw, "position": pos, "yaw": yaw}
