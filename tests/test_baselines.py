@@ -89,6 +89,35 @@ def test_predictions_scale_with_action_scale():
     assert "action_scale" in net.state_dict()
 
 
+@pytest.mark.parametrize("name", ["gnm", "vint"])
+def test_the_goal_image_steers_gnm_and_vint(name):
+    """Each sample given another sample's goal image (rolled across the batch, so none keeps its
+    own): every prediction changes. A net that encodes the current frame as the goal fails this."""
+    net, batch = tiny(name).eval(), make_batch()
+    rolled = {**batch, "goal_image": batch["goal_image"].roll(1, dims=0)}
+    with torch.no_grad():
+        own, other = net.predict(Observation.from_batch(batch)), net.predict(Observation.from_batch(rolled))
+        again = net.predict(Observation.from_batch(batch))
+    torch.testing.assert_close(own, again)     # deterministic: what changes is the goal's doing
+    change = (own - other).abs().amax(dim=(1, 2))
+    # untrained, ViNT's goal token moves its outputs by ~1e-4 of their size (measured 8e-5 to 2e-4);
+    # a net that never reads the goal image gives bit-identical outputs (0)
+    assert (change > 1e-5 * own.abs().amax()).all(), change
+
+
+def test_nomad_unnormalise_inverts_normalise_on_a_curved_path():
+    """Positions -> [-1, 1] deltas -> positions: the identity on a turning path (unnormalise sums
+    the deltas; returning them unsummed, or scaled wrongly, breaks it)."""
+    net = tiny("nomad")
+    steps = torch.arange(1, 9, dtype=torch.float32)
+    heading = 0.25 * steps                                           # turning left a bit more each step
+    path = torch.stack([torch.cos(heading), torch.sin(heading)], -1).mul(0.8).cumsum(0)[None]
+    path = torch.cat([path, path * torch.tensor([1.0, -1.0])])      # and its mirror, turning right
+    norm = net.normalise(path)
+    assert norm.abs().max() <= 1 and not torch.allclose(norm[:, 1:], norm[:, :-1])
+    torch.testing.assert_close(net.unnormalise(norm), path, atol=1e-5, rtol=1e-5)
+
+
 def test_nomad_goal_mask_selects_the_exploration_path():
     net = tiny("nomad").eval()
     batch = make_batch()

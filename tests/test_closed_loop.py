@@ -130,3 +130,35 @@ def test_gif_writer_is_atomic(tmp_path, monkeypatch):
         write_gif(tmp_path / "ep.gif", frames)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.gif"]  # the old GIF, whole; no temp file
     assert iio.imread(path).shape[0] == 2
+
+
+class StopsShort:
+    """The expert, until it is ``short`` metres from the goal; then it stands still until time runs out."""
+
+    name = "stops_short"
+
+    def __init__(self, short: float):
+        from n2n.deploy.closed_loop import ExpertDriver
+
+        self.expert, self.short, self.closest = ExpertDriver(), short, float("inf")
+
+    def reset(self, ep):
+        self.expert.reset(ep)
+        self.step_ms = []
+
+    def act(self, ep):
+        self.closest = min(self.closest, ep.distance_to_goal())
+        return (0.0, 0.0) if ep.distance_to_goal() < self.short else self.expert.act(ep)
+
+
+def test_a_driver_that_stops_short_of_the_goal_never_counts_as_a_success():
+    from n2n.data.sim import GOAL_TOLERANCE
+    from n2n.deploy.closed_loop import ExpertDriver
+
+    seed = episode_seed(0, 0)
+    assert run_episode(ExpertDriver(), "human_following", seed).success   # the same route, driven to the end
+    for short in (2.5 * GOAL_TOLERANCE, 3.0):       # stopped 1 m and 3 m away: both well inside 4 m
+        driver = StopsShort(short)
+        res = run_episode(driver, "human_following", seed)
+        assert GOAL_TOLERANCE < driver.closest < short + 0.3    # it came close, then stood still
+        assert not res.success and res.time == pytest.approx(res.time_limit)

@@ -352,6 +352,24 @@ def test_a_damaged_artifact_is_found_by_verify_and_retrained(data, tmp_path, cap
     assert main(["runs", "verify", str(tmp_path / "nowhere")]) == 2
 
 
+@pytest.mark.parametrize("name", ["model.pt", "metrics.json", "predictions.npz"])
+def test_a_same_size_flipped_byte_is_caught_by_the_checksum(data, tmp_path, capsys, name):
+    """The size check cannot see this damage: only comparing the recorded SHA-256 does."""
+    args = ["run", str(QUICK), *tiny_overrides(data), "stages=[finetune,eval]", "--out", str(tmp_path)]
+    assert main(args) == 0
+    folder = next((tmp_path / "stages").glob(("eval-*" if name == "predictions.npz" else "finetune-*")))
+    blob = bytearray((folder / name).read_bytes())
+    blob[len(blob) // 2] ^= 0x01
+    (folder / name).write_bytes(bytes(blob))
+    capsys.readouterr()
+    assert main(["runs", "verify", str(tmp_path)]) == 1
+    assert f"damaged  {folder.name}: {name} checksum differs" in capsys.readouterr().out
+    assert main(args) == 0
+    assert f"retraining {folder.name}: its artifact was damaged after it finished ({name} checksum differs)" \
+        in capsys.readouterr().out
+    assert main(["runs", "verify", str(tmp_path)]) == 0
+
+
 def test_lightning_checkpoints_load_like_model_files(data, tmp_path, capsys):
     from n2n.policies import load_policy
 

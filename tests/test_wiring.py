@@ -112,10 +112,11 @@ def _same_shape_garbage(blob: bytes) -> bytes:
 
 
 @pytest.mark.parametrize("damage", [
-    _same_shape_garbage,
-    lambda blob: blob[: len(blob) // 2],                                              # truncated
-    lambda blob: np.random.default_rng(2).integers(0, 256, 3000, dtype=np.uint8).tobytes(),  # random bytes
-    lambda blob: blob[:-1] + bytes([blob[-1] ^ 1]),                                    # one flipped bit
+    pytest.param(_same_shape_garbage, id="same-shape-garbage"),
+    pytest.param(lambda blob: blob[: len(blob) // 2], id="truncated"),
+    pytest.param(lambda blob: np.random.default_rng(2).integers(0, 256, 3000, dtype=np.uint8).tobytes(),
+                 id="random-bytes"),
+    pytest.param(lambda blob: blob[:-1] + bytes([blob[-1] ^ 1]), id="one-flipped-bit"),
 ])
 def test_a_damaged_teacher_table_is_found_by_verify_and_rebuilt_from_the_teacher(pipeline, data, capsys, damage):
     from n2n.config import load_experiment
