@@ -47,9 +47,12 @@ class Server:
     """Chat completions with a script: `fail_first` statuses for the first requests, and 500 for
     every request whose image is in `always_fail`."""
 
-    def __init__(self, fail_first=(), always_fail=(), status_all=None):
+    def __init__(self, fail_first=(), always_fail=(), status_all=None, bodies_first=(), always_body=None):
         self.requests: list[dict] = []
         self.fail_first = list(fail_first)
+        # 200s whose body is not a chat completion: (content type, bytes) for the first requests,
+        # and {image url: (content type, bytes)} for every request with that image
+        self.bodies_first, self.always_body = list(bodies_first), dict(always_body or {})
         self.always_fail = set(always_fail)
         self.status_all = status_all
         self.lock = threading.Lock()
@@ -67,9 +70,13 @@ class Server:
                     outer.requests.append({"path": self.path, "headers": {k.lower(): v for k, v in self.headers.items()}, "raw": body,
                                            "json": req, "image": url})
                     status = outer.status_all or (outer.fail_first.pop(0) if outer.fail_first else 200)
+                    body = outer.bodies_first.pop(0) if outer.bodies_first else outer.always_body.get(url)
                 if url in outer.always_fail:
                     status = 500
-                if status != 200:
+                ctype = "application/json"
+                if body is not None:
+                    ctype, payload = body
+                elif status != 200:
                     payload = json.dumps({"error": {"message": f"scripted {status}"}}).encode()
                 else:
                     payload = json.dumps({"id": "x", "object": "chat.completion", "created": 0,
@@ -77,7 +84,7 @@ class Server:
                                               "index": 0, "finish_reason": "stop",
                                               "message": {"role": "assistant", "content": REPLY}}]}).encode()
                 self.send_response(status)
-                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Type", ctype)
                 self.send_header("Content-Length", str(len(payload)))
                 self.end_headers()
                 self.wfile.write(payload)
@@ -154,6 +161,39 @@ def test_overlay_requests_retries_failures_and_resume(tmp_path, monkeypatch):
     for p in root.rglob("*"):
         if p.is_file():
             assert KEY.encode() not in p.read_bytes(), p
+
+
+def test_a_200_that_is_not_json_fails_that_sample_after_retries_with_the_key_redacted(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("N2N_TEST_VLM_KEY", KEY)
+    root = make_dataset(tmp_path / "ds")
+    page = f"<html><body>502 upstream: key {KEY} rejected by the gateway</body></html>".encode()
+    bad = data_url(root, "b", 2)
+    transient = [("application/json", b"{not json"), ("text/html", b"<html>busy</html>"),
+                 ("application/json", b'{"error": "overloaded"}'), ("application/json", b"[1, 2]")]
+    with Server(bodies_first=transient, always_body={bad: ("text/html", page)}) as srv:
+        code = main(["data", "narrate", str(root), "--base-url", srv.url, "--model", "test-vlm",
+                     "--api-key-env", "N2N_TEST_VLM_KEY", "--retries", "4", "--set", "backoff=0.01",
+                     "--concurrency", "1", "--no-progress"])
+    out = capsys.readouterr()
+    assert code == 0 and "Traceback" not in out.err and KEY not in out.out + out.err   # as other failures
+    assert len(srv.requests) == 11 + len(transient) + 4    # a/0 retried past the four transient replies; b/2 5 times
+    failed = [json.loads(line) for line in (root / FAILED).read_text().splitlines()]
+    assert [(f["traj"], f["frame"], f["attempts"]) for f in failed] == [("b", 2, 5)]
+    error = failed[0]["error"]
+    assert error.startswith("the server answered with a body that is not JSON: <html><body>502 upstream: key "
+                            "[API key redacted] rejected")
+    assert KEY not in (root / FAILED).read_text() and KEY not in (root / gnm.NARRATIONS).read_text()
+    assert "11 frame(s) narrated now, 0 from earlier runs, 1 failed" in out.out and f"b frame 2: {error}" in out.out
+    assert len(lines(root)) == 10
+
+
+def test_server_text_is_redacted_before_it_is_cut(tmp_path, monkeypatch):
+    from n2n.data.vlm import OpenAINarrator
+
+    monkeypatch.setenv("N2N_TEST_VLM_KEY", KEY)
+    nar = OpenAINarrator(api_key_env="N2N_TEST_VLM_KEY")
+    said = nar.relay("x" * 190 + KEY + "y" * 50)    # the key straddles the 200-character cut
+    assert len(said) <= 200 and said.startswith("x" * 190 + "[API") and KEY[:3] not in said
 
 
 def test_every_k_reuses_the_nearest_narration(tmp_path):

@@ -2,9 +2,10 @@
 
 vLLM, Ollama, llama.cpp's server and LM Studio all take the frame as a base64 data URL content
 part. The API key comes from an environment variable only (named by ``api_key_env``); it goes out
-as the Authorization header and is never stored. Retries with exponential backoff cover timeouts,
-lost connections, 429 and 5xx; other refusals fail the sample, and an unusable key or model
-stops the run, since no sample could succeed.
+as the Authorization header and is never stored, nor shown: server text relayed to the user has
+it redacted. Retries with exponential backoff cover timeouts, lost connections, 429, 5xx and a
+success status whose body is not a chat completion; other refusals fail the sample, and an
+unusable key or model stops the run, since no sample could succeed.
 """
 from __future__ import annotations
 
@@ -100,6 +101,7 @@ class OpenAINarrator:
         self.signature = f"openai:{self.model}:prompt-{sha}"
         # local servers take any key; the client insists on one, so send a harmless placeholder
         key = os.environ.get(api_key_env, "").strip() or "EMPTY"
+        self._secret = key if key != "EMPTY" else ""  # redacted from every server text relayed
         # n2n retries itself (its own backoff, counted attempts), so the client must not
         self._client = openai.OpenAI(base_url=self.base_url, api_key=key, timeout=float(timeout), max_retries=0)
 
@@ -122,26 +124,65 @@ class OpenAINarrator:
                     model=self.model, messages=messages, max_tokens=self.max_tokens,
                     temperature=self.temperature)
             except (oa.APITimeoutError, oa.APIConnectionError) as exc:
-                last = f"{type(exc).__name__}: {exc}"
+                last = self.relay(f"{type(exc).__name__}: {exc}")
                 continue
             except oa.APIStatusError as exc:
                 if exc.status_code in FATAL_STATUS:
                     raise UserError(f"{self.base_url}: the server refused the request with "
-                                    f"{exc.status_code} ({_short(exc)}); check --model {self.model} "
+                                    f"{exc.status_code} ({self.relay(exc)}); check --model {self.model} "
                                     f"and the API key variable") from None
-                last = f"HTTP {exc.status_code}: {_short(exc)}"
+                last = f"HTTP {exc.status_code}: {self.relay(exc)}"
                 if exc.status_code == 429 or exc.status_code >= 500:
                     continue
                 raise NarrationFailed(last, attempt + 1) from None
-            text = (reply.choices[0].message.content or "").strip() if reply.choices else ""
+            except ValueError as exc:  # json.JSONDecodeError: a success status whose body does not parse
+                last = self.relay(f"the server answered with a body that is not JSON: {getattr(exc, 'doc', exc)}")
+                continue  # a proxy's error page or a half-written reply: transient, like a 5xx
+            try:
+                text = reply_text(reply)
+            except BadReply as exc:
+                last = self.relay(f"the server answered with {exc}")
+                continue
             if not text:
                 last = "the server returned an empty narration"
                 continue
             return {"text": " ".join(text.split()), "model": self.model}
         raise NarrationFailed(last, self.retries + 1)
 
+    def relay(self, said: Any) -> str:
+        """Server text as shown to the user: the API key replaced wherever it appears (before
+        shortening, so no part of it survives a cut), then cut to one short line."""
+        text = str(getattr(said, "message", "") or said)
+        return _short(text.replace(self._secret, "[API key redacted]") if self._secret else text)
 
-def _short(exc: Exception) -> str:
-    msg = str(getattr(exc, "message", "") or exc)
+
+class BadReply(Exception):
+    """A reply that parsed but is not a chat completion."""
+
+
+def reply_text(reply: Any) -> str:
+    """The narration a chat-completion reply holds ("" when it has none); BadReply, saying what
+    came instead, when it is not one (the client hands back a str for a non-JSON content type)."""
+    if isinstance(reply, (str, bytes)):
+        body = reply.decode(errors="replace") if isinstance(reply, bytes) else reply
+        raise BadReply(f"a body that is not JSON: {body}")
+    choices = getattr(reply, "choices", None)
+    if choices is None or not isinstance(choices, list):
+        raise BadReply(f"JSON that is not a chat completion: {_body(reply)}")
+    if not choices:
+        return ""
+    content = getattr(getattr(choices[0], "message", None), "content", None)
+    if content is not None and not isinstance(content, str):
+        raise BadReply(f"a chat completion whose message is not text: {_body(reply)}")
+    return (content or "").strip()
+
+
+def _body(reply: Any) -> str:
+    dump = getattr(reply, "model_dump_json", None)
+    return dump(exclude_none=True) if callable(dump) else repr(reply)
+
+
+def _short(text: str) -> str:
+    msg = " ".join(text.split())
     return msg if len(msg) <= 200 else msg[:197] + "..."
 

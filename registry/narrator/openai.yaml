@@ -5,7 +5,7 @@ params:
   api_key_env: the environment variable holding the API key (never a value on the command line or in a file)
   prompt: 'the prompt file: a name under registry/narrator/ or a path'
   timeout: seconds per request
-  retries: retries after a timeout, 429 or 5xx
+  retries: retries after a timeout, 429, 5xx or a reply that is not a chat completion
   backoff: first retry delay in seconds (doubled each retry, jittered)
   max_backoff: longest retry delay in seconds
   max_tokens: the answer's token budget
