@@ -323,6 +323,28 @@ def test_dry_run_prints_the_plan_and_trains_nothing(data, tmp_path, capsys):
     assert capsys.readouterr().out.count("reuse (finished)") == 2
 
 
+def test_dry_run_on_data_not_yet_generated_generates_nothing(tmp_path, monkeypatch, capsys):
+    import n2n.data.synth as synth
+
+    monkeypatch.setattr(synth, "synthesize", lambda *a, **k: pytest.fail("a dry run generated the dataset"))
+    target = tmp_path / "synthetic"
+    data = ["data.name=synthetic", f"data.root={target}", "data.episodes_per_scenario=50"]
+    assert main(["run", str(QUICK), *data, "--out", str(tmp_path / "out"), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert f"data: dataset synthetic is not generated yet ({target}); a run generates it first" in out
+    assert out.count(" train") == 3 and "provisional" in out
+    sweep = write_sweep(tmp_path, tmp_path, {"a": [], "b": ["finetune.lr=0.01"]})
+    raw = yaml.safe_load(sweep.read_text())
+    raw["overrides"] = data
+    sweep.write_text(yaml.safe_dump(raw))
+    assert main(["sweep", str(sweep), "--out", str(tmp_path / "out"), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("not generated yet") == 1 and "2 runs, 6 distinct stages (8 stage uses)" in out
+    assert not target.exists() and not (tmp_path / "out").exists()
+    other = main(["run", str(QUICK), *data[:2], "data.episodes_per_scenario=51", "--dry-run", "--out", str(tmp_path)])
+    assert other == 0 and capsys.readouterr().out.split("\n")[2:] != out.split("\n")[2:]   # params move the hashes
+
+
 def _fingerprint(root: Path) -> str:
     from n2n.runner.stages import build_dataset
 

@@ -133,6 +133,11 @@ class GNMDataset:
                                          "params": self.load_params()})
         return self._fingerprint
 
+    def plan_fingerprint(self) -> tuple[str, bool]:
+        """(fingerprint, provisional) for a plan (``--dry-run``): here the real one, since the data
+        exists; a dataset generated on first use answers without generating it."""
+        return self.fingerprint(), False
+
     def frames_fingerprint(self, split: str) -> str:
         """Identity of the frames table of ``split`` (its poses, frames and loaded size), for caches
         that depend on pixels only: loading parameters such as context or goal don't change it."""
@@ -329,6 +334,16 @@ class SyntheticDataset(GNMDataset):
         if self._root is not None:
             return self._root
         return cache_dir() / "datasets" / f"synthetic-{self.generator_key()}"
+
+    def plan_fingerprint(self) -> tuple[str, bool]:
+        """Not generated yet: a provisional fingerprint from the generator's parameters and the
+        loading options as given (the real one hashes the generated files, so it differs)."""
+        if self._ready or (self.target() / gnm.META).is_file():
+            return self.fingerprint(), False
+        params = {"context": self.context, "stride": self._stride, "normalize": self.normalize, "goal": self.goal,
+                  "goal_max_offset": self.goal_max_offset, "action_horizon": self.action_horizon,
+                  "metric_waypoint_spacing": self.metric_waypoint_spacing, "seed": self.seed}
+        return content_hash({"kind": self.kind, "not_generated": self.generator_key(), "params": params}), True
 
     @property
     def root(self) -> Path:

@@ -30,14 +30,17 @@ def _run(args: argparse.Namespace) -> int:
 
 def format_run_plan(exp, name: str, out: Path, only: list[str] | None) -> str:
     """The stages `n2n run` would run, with their hashes and whether each is reused or trained."""
-    from n2n.runner.pipeline import data_fingerprint, select_stages, stage_status
+    from n2n.runner.pipeline import select_stages, stage_status
     from n2n.runner.plan import plan_stages
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.stages import plan_fingerprint
 
-    plans = select_stages(plan_stages(exp.cfg, data_fingerprint(build_dataset(exp.cfg))), only)
+    fingerprint, note = plan_fingerprint(exp.cfg)
+    plans = select_stages(plan_stages(exp.cfg, fingerprint), only)
     verdict = {"done": "reuse (finished)", "partial": "resume from its checkpoint", "failed": "retry (failed before)",
                "running": "train (another run may hold it)", "new": "train"}
     lines = [f"run {name}: policy {exp.cfg['policy']['name']}, {len(plans)} stages, store {out}"]
+    if note:
+        lines.append(f"  {note}")
     for p in plans:
         what = verdict[stage_status(out / "stages" / p.folder_name)]
         what = what if p.trains else what.replace("train", "evaluate")

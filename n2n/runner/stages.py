@@ -12,6 +12,21 @@ def build_dataset(cfg: dict[str, Any]) -> Any:
     return registry.build("dataset", cfg["data"]["name"], **params)
 
 
+def plan_fingerprint(cfg: dict[str, Any]) -> tuple[str, str | None]:
+    """The data fingerprint a plan (``--dry-run``) hashes its stages with, reading no data and
+    generating none, and a line saying so when it is provisional (data not generated yet)."""
+    dataset = build_dataset(cfg)
+    planned = getattr(dataset, "plan_fingerprint", None)
+    if planned is None:  # a dataset plugin without a cheap answer: its real fingerprint
+        return dataset.fingerprint(), None
+    fingerprint, provisional = planned()
+    if not provisional:
+        return fingerprint, None
+    where = dataset.target() if hasattr(dataset, "target") else "its folder"
+    return fingerprint, (f"data: dataset {cfg['data']['name']} is not generated yet ({where}); a run generates it "
+                         f"first, and the stage hashes below are provisional (from the generator's parameters)")
+
+
 def evaluate_stage(cfg: dict[str, Any], dataset: Any, upstream: Path, folder: Path) -> dict[str, Any]:
     from n2n.analysis.evaluate import evaluate
     from n2n.device import device_for_accelerator

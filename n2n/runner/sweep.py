@@ -143,9 +143,10 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     return Sweep(name, jobs, {"name": lname, **params}, path)
 
 
-def plan_table(sweep: Sweep) -> tuple[list[tuple[RunJob, list]], dict[str, dict[str, Any]]]:
-    """Every run's stage plans (validating every run's config first) and the distinct stages."""
-    from n2n.runner.stages import build_dataset
+def plan_table(sweep: Sweep, notes: list[str] | None = None) -> tuple[list[tuple[RunJob, list]], dict[str, dict[str, Any]]]:
+    """Every run's stage plans (validating every run's config first) and the distinct stages,
+    generating no data (``notes`` collects a line for each dataset not generated yet)."""
+    from n2n.runner.stages import plan_fingerprint
 
     runs, stages = [], {}
     fingerprints: dict[str, str] = {}
@@ -154,7 +155,9 @@ def plan_table(sweep: Sweep) -> tuple[list[tuple[RunJob, list]], dict[str, dict[
         cfg = job.load().cfg
         key = repr(sorted(cfg["data"].items()))
         if key not in fingerprints:
-            fingerprints[key] = build_dataset(cfg).fingerprint()
+            fingerprints[key], note = plan_fingerprint(cfg)
+            if note and notes is not None:
+                notes.append(note)
         plans = plan_stages(cfg, fingerprints[key])
         runs.append((job, plans))
         for p in plans:
@@ -165,10 +168,12 @@ def plan_table(sweep: Sweep) -> tuple[list[tuple[RunJob, list]], dict[str, dict[
 
 
 def format_plan(sweep: Sweep) -> str:
-    runs, stages = plan_table(sweep)
+    notes: list[str] = []
+    runs, stages = plan_table(sweep, notes)
     status = Counter(s["status"] for s in stages.values())
     lines = [f"sweep {sweep.name}: {len(runs)} runs, {len(stages)} distinct stages "
-             f"({sum(len(s['runs']) for s in stages.values())} stage uses); launcher {sweep.launcher['name']}", "", "runs:"]
+             f"({sum(len(s['runs']) for s in stages.values())} stage uses); launcher {sweep.launcher['name']}",
+             *(f"  {n}" for n in notes), "", "runs:"]
     for job, plans in runs:
         lines.append(f"  {job.run_name:<32} " + " ".join(p.folder_name for p in plans))
     lines += ["", "stages:"]
