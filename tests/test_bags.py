@@ -221,6 +221,19 @@ def test_bad_bags_are_skipped_and_reported(tmp_path, capsys):
     assert (tmp_path / "out" / "a_good_0" / gnm.TRAJ_DATA).is_file()
 
 
+def test_when_no_bag_converts_every_bad_bag_is_named_and_no_dataset_is_written(tmp_path, capsys):
+    bags = tmp_path / "bags"
+    write_bag(bags / "b_topic.bag", trajectory(3.0), image_topic="/image_raw/compresed")
+    write_bag(bags / "c_far.bag", trajectory(3.0), odom_shift=100.0)
+    (bags / "f_garbage.bag").write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 4)
+    assert run_cli(bags, "--out", tmp_path / "out", "--preset", "scand-spot") == 2
+    captured = capsys.readouterr()
+    for name in ("b_topic", "c_far", "f_garbage"):
+        assert f"skipped {bags / name}.bag: " in captured.out
+    assert captured.err.count("\n") == 1 and "no bag could be converted (3 tried, each listed above" in captured.err
+    assert not (tmp_path / "out" / gnm.META).exists() and not (tmp_path / "out" / gnm.SPLITS_DIR).exists()
+
+
 @pytest.mark.parametrize("args, message", [
     ([], "say which topics"),
     (["--preset", "scand", "--rate", "0"], "--rate"),

@@ -185,6 +185,25 @@ def test_every_subcommand_has_help():
     assert out.returncode == 0 and "--force" in out.stdout
 
 
+def test_no_help_text_shows_a_doubled_percent_sign():
+    """argparse %-formats help strings but prints descriptions as written: '95%%' there shows."""
+    import argparse
+
+    from n2n.cli import build_parser
+
+    def parsers(parser):
+        yield parser
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for child in action.choices.values():
+                    yield from parsers(child)
+
+    seen = list(parsers(build_parser()))
+    assert len(seen) > 20 and any(p.prog.endswith(" compare") for p in seen)
+    for parser in seen:
+        assert "%%" not in parser.format_help(), parser.prog
+
+
 def test_cli_usage_error_is_one_line(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["run"])

@@ -210,6 +210,15 @@ def test_sigterm_marks_interrupted_saves_a_checkpoint_and_resumes(data, tmp_path
     assert again.returncode == 0, again.stderr[-2000:]
     assert f"resuming {folder.name} from checkpoints/last.ckpt (epoch" in again.stdout
     assert json.loads((folder / "stage.json").read_text())["status"] == "done"
+    # the interrupted epoch is finished, then validated, by the resumed attempt: every epoch has
+    # exactly one validation row across the attempts' CSVs
+    import csv
+
+    validated = []
+    for path in sorted((folder / "logs").glob("attempt*/metrics.csv")):
+        with open(path) as fh:
+            validated += [int(r["epoch"]) for r in csv.DictReader(fh) if r.get("val/loss")]
+    assert sorted(validated) == list(range(40)), validated
 
 
 def test_submitit_local_executor(data, tmp_path):
@@ -364,7 +373,7 @@ def test_a_damaged_artifact_is_found_by_verify_and_retrained(data, tmp_path, cap
     assert main(["runs", "verify", str(tmp_path)]) == 1
     out = capsys.readouterr().out
     assert f"damaged  {finetune.name}: model.pt has {len(blob) // 2} bytes" in out
-    assert main(["eval", str(finetune)]) == 2  # a corrupt checkpoint: one short line
+    assert main(["eval", str(finetune), "--out", str(tmp_path / "eval")]) == 2  # a corrupt checkpoint: one short line
     err = capsys.readouterr().err
     assert "not a loadable checkpoint: the file is truncated or corrupt" in err and "Traceback" not in err
     assert main(args) == 0
@@ -403,8 +412,8 @@ def test_lightning_checkpoints_load_like_model_files(data, tmp_path, capsys):
     for k, v in from_pt.net.state_dict().items():
         torch.testing.assert_close(from_ckpt.net.state_dict()[k], v)  # the last epoch's weights are the artifact's
     capsys.readouterr()
-    assert main(["eval", str(finetune / "checkpoints" / "last.ckpt")]) == 0
-    assert "ade" in capsys.readouterr().out
+    assert main(["eval", str(finetune / "checkpoints" / "last.ckpt"), "--out", str(tmp_path / "eval")]) == 0
+    assert "ade" in capsys.readouterr().out and (tmp_path / "eval" / "metrics.json").is_file()
 
 
 def test_parallel_cpu_workers_share_stages_and_split_the_cores(data, tmp_path, monkeypatch, capsys):

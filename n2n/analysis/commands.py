@@ -164,7 +164,7 @@ def add_commands(subparsers: Any) -> None:
     p.set_defaults(func=_attention)
 
     p = subparsers.add_parser("compare", help="Table 1 for any runs or sweeps, with plots and an HTML report",
-                              description="Mean ± std and 95%% CI over seeds per variant and scenario from sweep folders "
+                              description="Mean ± std and 95% CI over seeds per variant and scenario from sweep folders "
                                           "(results.csv) and/or run folders (run.json).")
     p.add_argument("dirs", nargs="+", metavar="DIR", help="sweep folders or run folders")
     p.add_argument("--out", default="compare", metavar="REPORT_DIR", help="output folder (default: ./compare)")

@@ -49,6 +49,14 @@ IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
 
 
+class BagsFailed(UserError):
+    """No bag converted: the CLI lists every failed bag (``failed``) above this one line."""
+
+    def __init__(self, message: str, failed: list["BagResult"]):
+        super().__init__(message)
+        self.failed = failed
+
+
 class BagProblem(Exception):
     """Why one bag cannot be converted; the bag is skipped and reported."""
 
@@ -461,7 +469,8 @@ def convert_bags(src: Path, out: Path, opts: ConvertOptions, *, workers: int = 1
                              totals["spacing"], time.perf_counter() - t0)
     if failed and not summary.trajectories:
         r = failed[0]
-        raise UserError(f"no bag could be converted ({len(failed)} tried); first, {r.path}: {r.error}")
+        raise BagsFailed(f"no bag could be converted ({len(failed)} tried, each listed above; first, "
+                         f"{r.path}: {r.error})", failed)
     if strict and failed:
         r = failed[0]
         raise UserError(f"{r.path}: {r.error} (--strict; {summary.converted} bag(s) converted before "
@@ -485,6 +494,8 @@ def write_top_level(out: Path, opts: ConvertOptions, test_fraction: float) -> di
 
     from n2n.data.safe_pickle import load_traj_data
     recs = list(_records(out))
+    if not recs:  # nothing converted: no splits and no dataset.yaml, so the folder is no dataset
+        return {"trajectories": 0, "frames": 0, "spacing": 0.0, "train": 0, "test": 0}
     by_bag = {r["name"]: r["trajectories"] for r in recs}
     train_bags, test_bags = split_names({"bags": sorted(by_bag)}, test_fraction)
     splits = {"train": [t for b in train_bags for t in by_bag[b]],

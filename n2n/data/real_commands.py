@@ -64,14 +64,19 @@ def add_commands(data_subparsers: Any) -> None:
 
 
 def run_convert(args: argparse.Namespace) -> int:
-    from n2n.data.bags import Camera, convert_bags, options_for
+    from n2n.data.bags import BagsFailed, Camera, convert_bags, options_for
     camera = Camera(intrinsics=tuple(args.intrinsics) if args.intrinsics else None, hfov_deg=args.hfov,
                     height_m=args.camera_height, pitch_rad=args.camera_pitch)
     opts = options_for(args.preset, args.image_topic, args.odom_topic, rate=args.rate,
                        image_size=tuple(args.image_size), min_frames=args.min_frames,
                        max_gap=args.max_gap, camera=camera)
-    s = convert_bags(args.src, args.out, opts, workers=args.workers, limit=args.limit,
-                     strict=args.strict, test_fraction=args.test_fraction, progress=not args.no_progress)
+    try:
+        s = convert_bags(args.src, args.out, opts, workers=args.workers, limit=args.limit,
+                         strict=args.strict, test_fraction=args.test_fraction, progress=not args.no_progress)
+    except BagsFailed as exc:  # every bad bag by name, then the one-line error
+        for r in exc.failed:
+            print(f"skipped {r.path}: {r.error}")
+        raise
     for r in s.failed:
         print(f"skipped {r.path}: {r.error}")
     print(f"{s.out}: {s.bags} bag(s): {s.converted} converted, {s.skipped} already converted, "
