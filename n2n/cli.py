@@ -49,17 +49,28 @@ def _config_show(args: argparse.Namespace) -> int:
 
 def _summary(args: argparse.Namespace) -> int:
     from n2n.config import load_experiment
-    from n2n.models.networks import count_parameters
+    from n2n.models.networks import count_parameters, on_meta_device
+    from n2n.models.weights import without_pretrained
     from n2n.policies import policy_for
     from n2n.runner.plan import stages_to_run
 
     exp = load_experiment(args.experiment, args.overrides)
-    policy = policy_for(exp.cfg)
-    nets = policy.networks(exp.cfg, tuple(stages_to_run(exp.cfg, policy)))
+    cfg, unloaded = without_pretrained(exp.cfg)   # counts do not depend on weight values
+    policy = policy_for(cfg)
+    stages = tuple(stages_to_run(cfg, policy))
+    try:
+        with on_meta_device():
+            nets, where = policy.networks(cfg, stages), "on the meta device (no memory)"
+    except (NotImplementedError, RuntimeError):  # a builder that computes with its tensors: build them
+        nets, where = policy.networks(cfg, stages), "on the CPU"
     counts = {name: count_parameters(net) for name, net in nets.items()}
+    note = (f"counted {where} with random init; counts do not depend on weight values "
+            f"(published weights not loaded: {', '.join(unloaded) or 'none asked for'})")
     if args.json:
+        print(note, file=sys.stderr)
         print(json.dumps(counts))
         return 0
+    print(note)
     for model, c in counts.items():
         print(f"{model:<10} total {c['total'] / 1e6:8.2f}M   trainable {c['trainable'] / 1e6:8.2f}M")
     return 0

@@ -38,3 +38,19 @@ def test_bad_inputs_are_one_line_and_exit_2(capsys, argv, says):
     assert main(["bench", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert says in err and len(err.splitlines()) == 1, err
+
+
+def test_the_paper_student_is_built_for_timing_without_its_published_weights(capsys):
+    """Offline (the tests set HF_HUB_OFFLINE=1) the paper Student's ResNet50 weights cannot come:
+    the bench builds it with random init and says so in one line."""
+    from n2n.deploy.bench import UNLOADED, builders, format_report, run_bench
+    from n2n.models.networks import count_parameters
+
+    student, cfg = builders(None, ["paper"])["paper"]()
+    assert cfg["model"]["student_vision"]["pretrained"] is None and "model.student_vision.pretrained" in UNLOADED
+    assert 28e6 < count_parameters(student)["total"] < 30e6
+    out = run_bench(None, sizes="quickstart", steps=2, threads=1)
+    assert out["random_init"] == {"sizes": ["quickstart"], "published_weights_not_loaded": []}
+    line = [ln for ln in format_report(out).splitlines() if ln.startswith("random init")]
+    assert line == ["random init for quickstart: timing does not depend on weight values "
+                    "(published weights not loaded: none asked for)"]

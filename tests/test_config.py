@@ -172,6 +172,25 @@ def test_summary_json(capsys):
     assert counts["teacher"]["trainable"] < counts["teacher"]["total"]  # the frozen encoder
 
 
+def test_summary_counts_the_paper_models_offline_on_the_meta_device(capsys):
+    """No weights, no hub, no memory: the paper experiment's counts, said in one line how."""
+    from n2n.models.networks import count_parameters, on_meta_device
+    from n2n.policies import policy_for
+
+    code, out = run_cli(["summary", str(ROOT / "experiments" / "paper" / "narrate2nav.yaml")], capsys)
+    assert code == 0, out.err
+    lines = out.out.splitlines()
+    assert lines[0].startswith("counted on the meta device (no memory) with random init") and \
+        "model.student_vision.pretrained" in lines[0] and "model.vision.pretrained" in lines[0]
+    assert lines[1].split()[:3] == ["teacher", "total", "372.30M"] and lines[2].split()[:3] == ["student", "total", "29.15M"]
+    cfg = load_experiment(QUICK).cfg                      # the meta build counts what a real one holds
+    with on_meta_device():
+        meta = policy_for(cfg).networks(cfg, ("teacher", "pretrain", "finetune"))
+    real = policy_for(cfg).networks(cfg, ("teacher", "pretrain", "finetune"))
+    assert {k: count_parameters(v) for k, v in meta.items()} == {k: count_parameters(v) for k, v in real.items()}
+    assert all(p.is_meta for p in meta["teacher"].parameters())
+
+
 def test_every_subcommand_has_help():
     from n2n.cli import build_parser
 

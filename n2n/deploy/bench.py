@@ -211,12 +211,21 @@ def bench_student(name: str, build: Callable[[], tuple[Student, dict[str, Any]]]
     return report
 
 
+#: published-weight keys the sizes built from experiments/ left out (timing does not depend on them)
+UNLOADED: set[str] = set()
+
+
 def _experiment(path: Path, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """The experiment's config with random init everywhere: the published weights it asks for
+    (ResNet50's for the paper Student) would need a hub, and timing does not depend on them."""
     from n2n.config import load_experiment
+    from n2n.models.weights import without_pretrained
 
     if not path.is_file():
         raise UserError(f"{path} not found: the bench builds its random-init sizes from the repo's experiments/")
-    return load_experiment(str(path), list(overrides)).cfg
+    cfg, unloaded = without_pretrained(load_experiment(str(path), list(overrides)).cfg)
+    UNLOADED.update(unloaded)
+    return cfg
 
 
 def builders(run: str | Path | None, names: Sequence[str] = SIZES
@@ -275,12 +284,15 @@ def run_bench(run: str | Path | None = None, device: str = "cpu", sizes: Sequenc
     names = parse_sizes(sizes)
     if threads:
         torch.set_num_threads(int(threads))
+    UNLOADED.clear()
     make = builders(run, names)
     out: dict[str, Any] = {}
     for name in names:
         out[name] = bench_student(name, make[name], device, steps=steps).to_json()
     out["roof_gflops_per_s"] = matmul_roof(torch.device(device))
     out["targets"] = {**TARGETS, "met": _targets_met(out)}
+    out["random_init"] = {"sizes": [n for n in names if not (n == "quickstart" and run is not None)],
+                          "published_weights_not_loaded": sorted(UNLOADED)}
     out["env"] = {"device": device, "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
                   "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
                   "gpu": torch.cuda.get_device_name() if device == "cuda" else None}
@@ -315,6 +327,10 @@ def format_report(out: dict[str, Any]) -> str:
                  f"{out['roof_gflops_per_s']:.0f} GFLOP/s; the baselines side by side: n2n bench --policies")
     lines.append("targets: stream <= 1.3x encoder, paper-size step <= 500 ms: " + ", ".join(
         f"{k} {'met' if v else 'NOT met'}" for k, v in out["targets"]["met"].items()))
+    rand = out.get("random_init") or {}
+    if rand.get("sizes"):
+        lines.append(f"random init for {', '.join(rand['sizes'])}: timing does not depend on weight values "
+                     f"(published weights not loaded: {', '.join(rand['published_weights_not_loaded']) or 'none asked for'})")
     return "\n".join(lines)
 
 
@@ -387,7 +403,7 @@ def build_policy(name: str, image_size: tuple[int, int] | None = None) -> tuple[
     if name == "narrate2nav":
         from n2n.models.build import build_student
 
-        over = ["model.student_vision.pretrained=null"]
+        over: list[str] = []   # the published weights are left out by _experiment
         if image_size is not None:
             over += [f"data.image_size=[{image_size[0]}, {image_size[1]}]",
                      f"model.student_vision.image_size=[{image_size[0]}, {image_size[1]}]"]

@@ -6,7 +6,8 @@ frozen encoders' forward passes.
 """
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+from typing import Any, Iterator
 
 import torch
 from torch import Tensor, nn
@@ -102,6 +103,17 @@ class Student(NavigationNet):
 
     def gradcam_layer(self) -> nn.Module:
         return self.vision
+
+
+@contextlib.contextmanager
+def on_meta_device() -> Iterator[None]:
+    """Modules built inside hold no storage, for counting parameters in a moment and no memory:
+    tensors go to the meta device, and ``Module.to`` does nothing (builders such as open_clip's
+    move their module to a device, which a meta tensor cannot leave)."""
+    from unittest import mock
+
+    with torch.device("meta"), mock.patch.object(nn.Module, "to", lambda self, *args, **kwargs: self):
+        yield
 
 
 def count_parameters(module: nn.Module) -> dict[str, int]:

@@ -9,6 +9,7 @@ import os
 import socket
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from n2n.errors import UserError
 from n2n.hashing import file_digest
@@ -64,4 +65,24 @@ def resolve_weights(pretrained: str | bool | None, option: str = "pretrained") -
         raise UserError(f"{option}: pretrained weights '{spec}' need the model hub, which is unreachable "
                         f"(offline or HF_HUB_OFFLINE=1); set {option} to a local weights file, or null for random init")
     return WeightSource("hub", spec)
+
+
+
+def without_pretrained(cfg: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """A copy of an experiment config whose model asks for no published weights (random init),
+    and the keys that did: for timing and counting, which do not depend on weight values."""
+    changed: list[str] = []
+
+    def strip(node: Any, path: str) -> Any:
+        if not isinstance(node, dict):
+            return node
+        out = {}
+        for key, value in node.items():
+            if key == "pretrained" and value not in (None, False, "", "none", "random"):
+                changed.append(f"{path}.{key}")
+                value = None
+            out[key] = strip(value, f"{path}.{key}")
+        return out
+
+    return {**cfg, "model": strip(cfg.get("model") or {}, "model")}, changed
 
