@@ -261,8 +261,18 @@ def test_summary_counts_the_paper_card_as_docs_baselines_md_records(name, capsys
 
 
 def test_citywalkers_paper_card_asks_for_the_published_encoder_and_stops_fast_offline(capsys):
-    assert main(["summary", str(card("citywalker", paper=True)), "--json"]) == 2
-    assert error_line(capsys).startswith("n2n: error: model.pretrained:")
+    from n2n.config import load_experiment
+    from n2n.errors import UserError
+    from n2n.policies import policy_for
+
+    cfg = load_experiment(card("citywalker", paper=True)).cfg
+    with pytest.raises(UserError, match="^model.pretrained:"):   # building it to train: the weights are needed
+        policy_for(cfg).networks(cfg, ("train",))
+    # counting is not training: `n2n summary` builds it with random init and says so
+    assert main(["summary", str(card("citywalker", paper=True)), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["citywalker"]["total"] == PUBLISHED_ROW["citywalker"]
+    assert "published weights not loaded: model.pretrained" in captured.err
 
 
 # ----------------------------------------------------------------------------- bad input: exit 2, one line
