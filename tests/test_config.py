@@ -115,7 +115,8 @@ def alias_bomb(levels: int = 9) -> str:
 
 @pytest.mark.parametrize("command", [["config", "show"], ["run", "--dry-run"], ["sweep", "--dry-run"]])
 @pytest.mark.parametrize("case, text, message", [
-    ("bomb", alias_bomb(), "expands to more than 100000 nodes"),
+    ("bomb", alias_bomb(), "expands to more than 20000 nodes through its aliases"),
+    ("dense", "name: x\nk: [" + ", ".join(["[1, 2]"] * 50000) + "]\n", "holds more than 20000 nodes"),
     ("recursive", "a: &a [1, *a]\n", "inside its own anchor"),
     ("deep", "a: " + "[" * 1500 + "]" * 1500 + "\n", "nests more than 64 levels deep"),
     ("huge", "name: x\n" + "#" * (1 << 20) + "\n", "at most 1048576 bytes"),
@@ -137,7 +138,7 @@ def test_hostile_yaml_is_refused_in_a_second_before_omegaconf(tmp_path, capsys, 
 def test_a_bomb_in_an_override_is_refused(capsys):
     flow = "{" + alias_bomb().strip().replace("\n", ", ") + "}"
     code, out = run_cli(["config", "show", str(QUICK), f"description={flow}"], capsys)
-    assert code == 2 and "override 'description=...': refused" in out.err and "100000 nodes" in out.err
+    assert code == 2 and "override 'description=...': refused" in out.err and "20000 nodes" in out.err
 
 
 @pytest.mark.parametrize("text", ["", "# only a comment\n", "---\n"])

@@ -26,7 +26,8 @@ YamlLoader.add_implicit_resolver(
 
 
 MAX_YAML_BYTES = 1 << 20  # an experiment or sweep file is a few KB; refuse what is surely not one
-MAX_YAML_NODES = 100_000  # nodes after alias expansion: an alias bomb expands to billions
+MAX_YAML_NODES = 20_000   # nodes after alias expansion (configs hold hundreds; a bomb, billions):
+                          # also what PyYAML's pure-Python loader builds in well under a second
 MAX_YAML_DEPTH = 64       # configs nest about 5 deep; PyYAML's composer recurses per level
 
 
@@ -38,9 +39,11 @@ def check_yaml_size(text: str, budget: int = MAX_YAML_NODES, depth: int = MAX_YA
     """How many nodes the document becomes once every alias is copied out (as the merge and
     OmegaConf copy it). Measured on the parser's event stream, so a bomb is never expanded and
     deep nesting never recurses: each alias adds its anchor's recorded size."""
+    _check_flow_depth(text, depth)
     sizes: dict[str, int] = {}    # anchor -> expanded size of its node
     stack: list[list] = []        # open collections: [size so far, anchor]
     total = 0
+    aliased = False
 
     def close(size: int, anchor: str | None) -> None:
         nonlocal total
@@ -51,12 +54,14 @@ def check_yaml_size(text: str, budget: int = MAX_YAML_NODES, depth: int = MAX_YA
         else:
             total += size
         if (stack[0][0] if stack else total) > budget:
-            raise YamlTooLarge(f"it expands to more than {budget} nodes through its aliases (&anchor/*alias)")
+            raise YamlTooLarge(f"it expands to more than {budget} nodes through its aliases (&anchor/*alias)"
+                               if aliased else f"it holds more than {budget} nodes")
 
-    for event in yaml.parse(text, Loader=YamlLoader):
+    for event in yaml.parse(text, Loader=_EVENT_LOADER):
         if isinstance(event, yaml.AliasEvent):
             if event.anchor not in sizes:  # still open: the alias is inside its own anchor
                 raise YamlTooLarge(f"alias *{event.anchor} is inside its own anchor (a recursive structure)")
+            aliased = True
             close(sizes[event.anchor], None)
         elif isinstance(event, yaml.ScalarEvent):
             close(1, event.anchor)
@@ -68,6 +73,21 @@ def check_yaml_size(text: str, budget: int = MAX_YAML_NODES, depth: int = MAX_YA
             size, anchor = stack.pop()
             close(size, anchor)
     return total
+
+
+# libyaml's parser where PyYAML has it: the events (no resolvers involved) at C speed
+_EVENT_LOADER = getattr(yaml, "CSafeLoader", YamlLoader)
+_QUOTED_OR_COMMENT = re.compile(r'"(?:[^"\\\n]|\\.)*"|\'[^\'\n]*\'|(?:^|\s)#[^\n]*')
+
+
+def _check_flow_depth(text: str, depth: int) -> None:
+    """Deep ``[[[...`` / ``{{{...`` refused before PyYAML's scanner, which is quadratic in flow
+    nesting (1500 levels: a second). Brackets inside quotes and comments do not count."""
+    level = 0
+    for match in re.finditer(r"[\[\]{}]", _QUOTED_OR_COMMENT.sub(" ", text)):
+        level = level + 1 if match.group() in "[{" else max(0, level - 1)
+        if level > depth:
+            raise YamlTooLarge(f"it nests more than {depth} levels deep")
 
 
 def load_yaml_text(text: str) -> Any:
