@@ -116,7 +116,7 @@ def alias_bomb(levels: int = 9) -> str:
 @pytest.mark.parametrize("command", [["config", "show"], ["run", "--dry-run"], ["sweep", "--dry-run"]])
 @pytest.mark.parametrize("case, text, message", [
     ("bomb", alias_bomb(), "expands to more than 20000 nodes through its aliases"),
-    ("dense", "name: x\nk: [" + ", ".join(["[1, 2]"] * 50000) + "]\n", "holds more than 20000 nodes"),
+    ("dense", "name: x\nk: [" + ", ".join(["[1, 2]"] * 10000) + "]\n", "holds more than 20000 nodes"),
     ("recursive", "a: &a [1, *a]\n", "inside its own anchor"),
     ("deep", "a: " + "[" * 1500 + "]" * 1500 + "\n", "nests more than 64 levels deep"),
     ("huge", "name: x\n" + "#" * (1 << 20) + "\n", "at most 1048576 bytes"),
