@@ -105,6 +105,48 @@ def test_yaml_is_data_not_code(tmp_path, capsys):
     assert not (Path.cwd() / "pwned").exists()
 
 
+def alias_bomb(levels: int = 9) -> str:
+    """``a: &a [lol x 9]``, ``b: &b [*a x 9]``, ...: 9**levels strings once expanded."""
+    lines = ["a: &a [" + ", ".join(["lol"] * 9) + "]"]
+    for prev, cur in zip("abcdefghij", "bcdefghijk"[:levels - 1]):
+        lines.append(f"{cur}: &{cur} [" + ", ".join([f"*{prev}"] * 9) + "]")
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("command", [["config", "show"], ["run", "--dry-run"], ["sweep", "--dry-run"]])
+@pytest.mark.parametrize("case, text, message", [
+    ("bomb", alias_bomb(), "expands to more than 20000 nodes through its aliases"),
+    ("dense", "name: x\nk: [" + ", ".join(["[1, 2]"] * 10000) + "]\n", "holds more than 20000 nodes"),
+    ("recursive", "a: &a [1, *a]\n", "inside its own anchor"),
+    ("deep", "a: " + "[" * 1500 + "]" * 1500 + "\n", "nests more than 64 levels deep"),
+    ("huge", "name: x\n" + "#" * (1 << 20) + "\n", "at most 1048576 bytes"),
+])
+def test_hostile_yaml_is_refused_in_a_second_before_omegaconf(tmp_path, capsys, monkeypatch, command, case, text,
+                                                               message):
+    import time
+
+    import omegaconf
+
+    monkeypatch.setattr(omegaconf.OmegaConf, "create", lambda *a, **k: pytest.fail("OmegaConf saw the file"))
+    path = write(tmp_path / f"{case}.yaml", text)
+    started = time.monotonic()
+    code, out = run_cli([*command, str(path)], capsys)
+    assert time.monotonic() - started < 1.0
+    assert code == 2 and message in out.err and str(path) in out.err and len(out.err.strip().splitlines()) == 1
+
+
+def test_a_bomb_in_an_override_is_refused(capsys):
+    flow = "{" + alias_bomb().strip().replace("\n", ", ") + "}"
+    code, out = run_cli(["config", "show", str(QUICK), f"description={flow}"], capsys)
+    assert code == 2 and "override 'description=...': refused" in out.err and "20000 nodes" in out.err
+
+
+@pytest.mark.parametrize("text", ["", "# only a comment\n", "---\n"])
+def test_an_empty_experiment_is_refused_not_run_with_every_default(tmp_path, capsys, text):
+    code, out = run_cli(["run", "--dry-run", str(write(tmp_path / "e.yaml", text))], capsys)
+    assert code == 2 and "empty experiment" in out.err
+
+
 def test_config_show_prints_resolved_yaml(capsys):
     code, out = run_cli(["config", "show", str(QUICK), "model.text=null"], capsys)
     assert code == 0
@@ -131,6 +173,25 @@ def test_summary_json(capsys):
     assert counts["teacher"]["trainable"] < counts["teacher"]["total"]  # the frozen encoder
 
 
+def test_summary_counts_the_paper_models_offline_on_the_meta_device(capsys):
+    """No weights, no hub, no memory: the paper experiment's counts, said in one line how."""
+    from n2n.models.networks import count_parameters, on_meta_device
+    from n2n.policies import policy_for
+
+    code, out = run_cli(["summary", str(ROOT / "experiments" / "paper" / "narrate2nav.yaml")], capsys)
+    assert code == 0, out.err
+    lines = out.out.splitlines()
+    assert lines[0].startswith("counted on the meta device (no memory) with random init") and \
+        "model.student_vision.pretrained" in lines[0] and "model.vision.pretrained" in lines[0]
+    assert lines[1].split()[:3] == ["teacher", "total", "372.30M"] and lines[2].split()[:3] == ["student", "total", "29.15M"]
+    cfg = load_experiment(QUICK).cfg                      # the meta build counts what a real one holds
+    with on_meta_device():
+        meta = policy_for(cfg).networks(cfg, ("teacher", "pretrain", "finetune"))
+    real = policy_for(cfg).networks(cfg, ("teacher", "pretrain", "finetune"))
+    assert {k: count_parameters(v) for k, v in meta.items()} == {k: count_parameters(v) for k, v in real.items()}
+    assert all(p.is_meta for p in meta["teacher"].parameters())
+
+
 def test_every_subcommand_has_help():
     from n2n.cli import build_parser
 
@@ -142,6 +203,25 @@ def test_every_subcommand_has_help():
     assert all(name in top for name in sub.choices)
     out = subprocess.run([sys.executable, "-m", "n2n.cli", "run", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "--force" in out.stdout
+
+
+def test_no_help_text_shows_a_doubled_percent_sign():
+    """argparse %-formats help strings but prints descriptions as written: '95%%' there shows."""
+    import argparse
+
+    from n2n.cli import build_parser
+
+    def parsers(parser):
+        yield parser
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for child in action.choices.values():
+                    yield from parsers(child)
+
+    seen = list(parsers(build_parser()))
+    assert len(seen) > 20 and any(p.prog.endswith(" compare") for p in seen)
+    for parser in seen:
+        assert "%%" not in parser.format_help(), parser.prog
 
 
 def test_cli_usage_error_is_one_line(capsys):

@@ -13,6 +13,7 @@ import yaml
 from fixtures import make_gnm, tiny_overrides
 from n2n.cli import main
 from n2n.config import load_experiment
+from n2n.errors import UserError
 from n2n.runner.plan import plan_stages
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -209,6 +210,15 @@ def test_sigterm_marks_interrupted_saves_a_checkpoint_and_resumes(data, tmp_path
     assert again.returncode == 0, again.stderr[-2000:]
     assert f"resuming {folder.name} from checkpoints/last.ckpt (epoch" in again.stdout
     assert json.loads((folder / "stage.json").read_text())["status"] == "done"
+    # the interrupted epoch is finished, then validated, by the resumed attempt: every epoch has
+    # exactly one validation row across the attempts' CSVs
+    import csv
+
+    validated = []
+    for path in sorted((folder / "logs").glob("attempt*/metrics.csv")):
+        with open(path) as fh:
+            validated += [int(r["epoch"]) for r in csv.DictReader(fh) if r.get("val/loss")]
+    assert sorted(validated) == list(range(40)), validated
 
 
 def test_submitit_local_executor(data, tmp_path):
@@ -247,6 +257,58 @@ def test_bad_sweep_files_exit_2(data, tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("name, problem", [
+    ("v" * 300, "300 characters, more than 100"), ("-x", "starts with '-'"), (".hidden", "starts with '.'"),
+    ("con", "'con' is a Windows device name"), ("LPT1.txt", "'LPT1' is a Windows device name"),
+    ("a/b", "holds '/'"), ("a b", "holds ' '"), ("a..b", "holds '..'"), ("end.", "ends with '.'"),
+])
+def test_bad_variant_and_run_names_are_refused_at_load_time(data, tmp_path, capsys, name, problem):
+    sweep = write_sweep(tmp_path, data, {name: [], "ok": []})
+    assert main(["sweep", str(sweep), "--dry-run", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert problem in err and "variant name" in err and "names are 1 to 100 letters" in err
+    assert len(err.splitlines()) == 1 and len(err) < 500
+    assert main(["run", str(QUICK), *tiny_overrides(data), f"--name={name}", "--dry-run"]) == 2
+    assert problem in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_names_the_rule_allows_and_grid_labels_that_keep_it(data, tmp_path):
+    from n2n.config.names import check_name
+    from n2n.runner.sweep import load_sweep
+
+    for name in ("full", "fusion=grouped,lr=0.1", "a[b]-s0", "console", "com10", "x" * 100, "v1.2"):
+        check_name(name)
+    sweep = yaml.safe_load(write_sweep(tmp_path, data, {"base": []}).read_text())
+    sweep.update(variants=None, grid={"model.projector": [[32, 32]]})
+    (tmp_path / "grid.yaml").write_text(yaml.safe_dump(sweep))
+    assert [j.run_name for j in load_sweep(tmp_path / "grid.yaml").jobs] == ["projector=[32,32]-s0"]
+    sweep["grid"] = {"model.projector": [[32] * 40]}  # a label past the length limit: refused before any run
+    (tmp_path / "grid.yaml").write_text(yaml.safe_dump(sweep))
+    with pytest.raises(UserError, match="run name of variant 'projector=.*more than 100"):
+        load_sweep(tmp_path / "grid.yaml")
+
+
+def test_a_run_failing_outside_its_stages_is_recorded_and_the_sweep_goes_on(data, tmp_path, monkeypatch, capsys):
+    import n2n.runner.pipeline as pipeline
+
+    real = pipeline.atomic_write_text
+
+    def write(path, text):  # the OS refusing one run's folder, as "File name too long" did
+        if "bad-s0" in str(path):
+            raise OSError(36, "File name too long", str(path))
+        return real(path, text)
+
+    monkeypatch.setattr(pipeline, "atomic_write_text", write)
+    sweep = write_sweep(tmp_path, data, {"bad": ["stages=[finetune,eval]"], "ok": ["stages=[finetune,eval]"]})
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep), "--out", str(out)]) == 1
+    captured = capsys.readouterr()
+    assert "n2n: run bad-s0 failed: OSError: [Errno 36] File name too long" in captured.err
+    assert json.loads((out / "runs" / "ok-s0" / "run.json").read_text())["status"] == "done"
+    assert "ok,0,all" in (out / "results.csv").read_text()
+
+
 def test_a_stage_that_trains_zero_steps_fails(data, tmp_path, capsys):
     args = ["run", str(QUICK), *tiny_overrides(data), "pretrain.batch_size=500", "--stages", "pretrain",
             "--out", str(tmp_path)]
@@ -270,6 +332,28 @@ def test_dry_run_prints_the_plan_and_trains_nothing(data, tmp_path, capsys):
     assert capsys.readouterr().out.count("reuse (finished)") == 2
 
 
+def test_dry_run_on_data_not_yet_generated_generates_nothing(tmp_path, monkeypatch, capsys):
+    import n2n.data.synth as synth
+
+    monkeypatch.setattr(synth, "synthesize", lambda *a, **k: pytest.fail("a dry run generated the dataset"))
+    target = tmp_path / "synthetic"
+    data = ["data.name=synthetic", f"data.root={target}", "data.episodes_per_scenario=50"]
+    assert main(["run", str(QUICK), *data, "--out", str(tmp_path / "out"), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert f"data: dataset synthetic is not generated yet ({target}); a run generates it first" in out
+    assert out.count(" train") == 3 and "provisional" in out
+    sweep = write_sweep(tmp_path, tmp_path, {"a": [], "b": ["finetune.lr=0.01"]})
+    raw = yaml.safe_load(sweep.read_text())
+    raw["overrides"] = data
+    sweep.write_text(yaml.safe_dump(raw))
+    assert main(["sweep", str(sweep), "--out", str(tmp_path / "out"), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("not generated yet") == 1 and "2 runs, 6 distinct stages (8 stage uses)" in out
+    assert not target.exists() and not (tmp_path / "out").exists()
+    other = main(["run", str(QUICK), *data[:2], "data.episodes_per_scenario=51", "--dry-run", "--out", str(tmp_path)])
+    assert other == 0 and capsys.readouterr().out.split("\n")[2:] != out.split("\n")[2:]   # params move the hashes
+
+
 def _fingerprint(root: Path) -> str:
     from n2n.runner.stages import build_dataset
 
@@ -289,7 +373,7 @@ def test_a_damaged_artifact_is_found_by_verify_and_retrained(data, tmp_path, cap
     assert main(["runs", "verify", str(tmp_path)]) == 1
     out = capsys.readouterr().out
     assert f"damaged  {finetune.name}: model.pt has {len(blob) // 2} bytes" in out
-    assert main(["eval", str(finetune)]) == 2  # a corrupt checkpoint: one short line
+    assert main(["eval", str(finetune), "--out", str(tmp_path / "eval")]) == 2  # a corrupt checkpoint: one short line
     err = capsys.readouterr().err
     assert "not a loadable checkpoint: the file is truncated or corrupt" in err and "Traceback" not in err
     assert main(args) == 0
@@ -297,6 +381,24 @@ def test_a_damaged_artifact_is_found_by_verify_and_retrained(data, tmp_path, cap
     assert f"retraining {finetune.name}: its artifact was damaged after it finished (model.pt has" in out
     assert main(["runs", "verify", str(tmp_path)]) == 0
     assert main(["runs", "verify", str(tmp_path / "nowhere")]) == 2
+
+
+@pytest.mark.parametrize("name", ["model.pt", "metrics.json", "predictions.npz"])
+def test_a_same_size_flipped_byte_is_caught_by_the_checksum(data, tmp_path, capsys, name):
+    """The size check cannot see this damage: only comparing the recorded SHA-256 does."""
+    args = ["run", str(QUICK), *tiny_overrides(data), "stages=[finetune,eval]", "--out", str(tmp_path)]
+    assert main(args) == 0
+    folder = next((tmp_path / "stages").glob(("eval-*" if name == "predictions.npz" else "finetune-*")))
+    blob = bytearray((folder / name).read_bytes())
+    blob[len(blob) // 2] ^= 0x01
+    (folder / name).write_bytes(bytes(blob))
+    capsys.readouterr()
+    assert main(["runs", "verify", str(tmp_path)]) == 1
+    assert f"damaged  {folder.name}: {name} checksum differs" in capsys.readouterr().out
+    assert main(args) == 0
+    assert f"retraining {folder.name}: its artifact was damaged after it finished ({name} checksum differs)" \
+        in capsys.readouterr().out
+    assert main(["runs", "verify", str(tmp_path)]) == 0
 
 
 def test_lightning_checkpoints_load_like_model_files(data, tmp_path, capsys):
@@ -310,8 +412,8 @@ def test_lightning_checkpoints_load_like_model_files(data, tmp_path, capsys):
     for k, v in from_pt.net.state_dict().items():
         torch.testing.assert_close(from_ckpt.net.state_dict()[k], v)  # the last epoch's weights are the artifact's
     capsys.readouterr()
-    assert main(["eval", str(finetune / "checkpoints" / "last.ckpt")]) == 0
-    assert "ade" in capsys.readouterr().out
+    assert main(["eval", str(finetune / "checkpoints" / "last.ckpt"), "--out", str(tmp_path / "eval")]) == 0
+    assert "ade" in capsys.readouterr().out and (tmp_path / "eval" / "metrics.json").is_file()
 
 
 def test_parallel_cpu_workers_share_stages_and_split_the_cores(data, tmp_path, monkeypatch, capsys):

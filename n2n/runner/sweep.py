@@ -14,13 +14,14 @@ from typing import Any, Sequence
 
 from n2n import registry
 from n2n.config.loader import apply_overrides, dotlist_value as _dotlist_value, read_yaml
+from n2n.config.names import check_name
 from n2n.config.schema import Validator
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
 from n2n.io import read_json_or_none
 from n2n.runner.convergence import TRAINING_COLUMNS, run_training
-from n2n.runner.pipeline import check_run_name, stage_status
+from n2n.runner.pipeline import stage_status
 from n2n.runner.plan import plan_stages
 
 SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger", "budget",
@@ -82,7 +83,8 @@ def _grid_entries(raw: Any, path: Path) -> list[tuple[str, list[str]]]:
     combos = []
     for values in itertools.product(*(raw[k] for k in keys)):
         overrides = [f"{k}={_dotlist_value(v)}" for k, v in zip(keys, values)]
-        label = ",".join(f"{k.split('.')[-2] if k.endswith('.name') else k.split('.')[-1]}={v}" for k, v in zip(keys, values))
+        label = ",".join(f"{k.split('.')[-2] if k.endswith('.name') else k.split('.')[-1]}={str(v).replace(' ', '')}"
+                         for k, v in zip(keys, values))
         combos.append((label, overrides))
     return combos
 
@@ -150,7 +152,7 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     tune_settings = _tune_settings(raw, path, variants)
     labels: dict[str, dict[str, Any]] = {}
     for vname in variants:
-        check_run_name(vname)
+        check_name(vname, f"{path}: variants: variant name")
     for (vname, (exp, v_over)), (glabel, g_over) in itertools.product(variants.items(), grid):
         label = vname if not glabel else (glabel if vname == "base" and len(variants) == 1 else f"{vname}[{glabel}]")
         if tune_settings.get(vname):
@@ -159,6 +161,8 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
             jobs.append(RunJob(run_name=f"{label}-s{seed}", variant=label, seed=seed,
                                experiment=exp or str(base), overrides=[*common, *v_over, *g_over, *overrides],
                                out=str(Path(out).resolve()), group=name, tags=[name, f"seed{seed}"], force=force))
+    for job in jobs:  # a grid's labels and the seed make names too: check them before anything runs
+        check_name(job.run_name, f"{path}: run name of variant '{job.variant}'")
     apply_budget(jobs, _budget(raw.get("budget"), path))
     launch = raw.get("launcher") or {"name": "local"}
     if isinstance(launch, str):  # shorthand: `launcher: submitit`
@@ -196,9 +200,10 @@ def _tune_settings(raw: dict[str, Any], path: Path, variants: dict[str, Any]) ->
     return out
 
 
-def plan_table(sweep: Sweep) -> tuple[list[tuple[RunJob, list]], dict[str, dict[str, Any]]]:
-    """Every run's stage plans (validating every run's config first) and the distinct stages."""
-    from n2n.runner.stages import build_dataset
+def plan_table(sweep: Sweep, notes: list[str] | None = None) -> tuple[list[tuple[RunJob, list]], dict[str, dict[str, Any]]]:
+    """Every run's stage plans (validating every run's config first) and the distinct stages,
+    generating no data (``notes`` collects a line for each dataset not generated yet)."""
+    from n2n.runner.stages import plan_fingerprint
 
     runs, stages = [], {}
     fingerprints: dict[str, str] = {}
@@ -207,7 +212,9 @@ def plan_table(sweep: Sweep) -> tuple[list[tuple[RunJob, list]], dict[str, dict[
         cfg = job.load().cfg
         key = repr(sorted(cfg["data"].items()))
         if key not in fingerprints:
-            fingerprints[key] = build_dataset(cfg).fingerprint()
+            fingerprints[key], note = plan_fingerprint(cfg)
+            if note and notes is not None:
+                notes.append(note)
         plans = plan_stages(cfg, fingerprints[key])
         runs.append((job, plans))
         for p in plans:
@@ -218,10 +225,12 @@ def plan_table(sweep: Sweep) -> tuple[list[tuple[RunJob, list]], dict[str, dict[
 
 
 def format_plan(sweep: Sweep) -> str:
-    runs, stages = plan_table(sweep)
+    notes: list[str] = []
+    runs, stages = plan_table(sweep, notes)
     status = Counter(s["status"] for s in stages.values())
     lines = [f"sweep {sweep.name}: {len(runs)} runs, {len(stages)} distinct stages "
-             f"({sum(len(s['runs']) for s in stages.values())} stage uses); launcher {sweep.launcher['name']}", "", "runs:"]
+             f"({sum(len(s['runs']) for s in stages.values())} stage uses); launcher {sweep.launcher['name']}",
+             *(f"  {n}" for n in notes), "", "runs:"]
     for job, plans in runs:
         lines.append(f"  {job.run_name:<32} " + " ".join(p.folder_name for p in plans))
     lines += ["", "stages:"]
