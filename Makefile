@@ -33,7 +33,7 @@ mutation: install
 
 demo: install
 	$(VENV)/bin/n2n sweep experiments/sweeps/quickstart.yaml --out runs/demo
-	$(VENV)/bin/n2n compare runs/demo --out runs/demo/report
+	$(VENV)/bin/n2n compare runs/demo --reference narrate2nav --out runs/demo/report
 
 bench: install
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

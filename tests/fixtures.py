@@ -11,8 +11,9 @@ from PIL import Image
 SCENARIOS = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
 
 
-def make_gnm(root: Path, n_train: int = 4, n_test: int = 2, T: int = 16, size=(24, 32), seed: int = 0) -> Path:
-    """Curving trajectories whose frames encode the turn rate, so a model can learn something."""
+def make_gnm(root: Path, n_train: int = 5, n_test: int = 2, T: int = 16, size=(24, 32), seed: int = 0) -> Path:
+    """Curving trajectories whose frames encode the turn rate, so a model can learn something. Five
+    training trajectories: one is carved into validation, four (20 samples) remain for a batch of 16."""
     rng = np.random.default_rng(seed)
     root.mkdir(parents=True, exist_ok=True)
     names = {"train": [], "test": []}

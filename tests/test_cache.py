@@ -81,7 +81,7 @@ class FakeVision(nn.Module):
 
 
 def test_vision_features_match_the_encoder(root):
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     enc = cnn()
     table = frozen_features(enc, plugin, "train", "vision", batch_size=5, dtype="float32")
     ds = plugin.split("train")
@@ -96,7 +96,7 @@ def test_vision_features_match_the_encoder(root):
 
 
 def test_text_features_cover_every_frame(root):
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     enc = HashedBagOfWords(buckets=64, out_dim=6, frozen=True)
     counter = Counting(enc)
     table = frozen_features(enc, plugin, "train", batch_size=2)  # modality from the encoder
@@ -108,11 +108,11 @@ def test_text_features_cover_every_frame(root):
 
 
 def test_reused_on_later_calls(root, tmp_path):
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     enc = cnn()
     first = frozen_features(enc, plugin, "train")
     counter = Counting(enc)
-    again = frozen_features(enc, GNMDataset(root=str(root), context=3, goal="random"), "train")
+    again = frozen_features(enc, GNMDataset(val_fraction=0, root=str(root), context=3, goal="random"), "train")
     assert counter.calls == 0 and again.key == first.key  # loading params don't change pixel features
     folder = tmp_path / "cache" / "features"
     assert (folder / f"{first.key}.npy").is_file() and (folder / f"{first.key}.json").is_file()
@@ -122,7 +122,7 @@ def test_reused_on_later_calls(root, tmp_path):
 
 
 def test_reused_across_processes(root, tmp_path):
-    table = frozen_features(cnn(), GNMDataset(root=str(root), context=2), "train")
+    table = frozen_features(cnn(), GNMDataset(val_fraction=0, root=str(root), context=2), "train")
     script = f"""
 import numpy as np, torch
 from n2n.data.cache import frozen_features
@@ -133,7 +133,7 @@ enc = TinyCNN(channels=(4, 8), out_dim=8, frozen=True)
 def boom(*a, **k):
     raise SystemExit("recomputed")
 enc.forward = boom
-t = frozen_features(enc, GNMDataset(root={str(root)!r}, context=2), "train")
+t = frozen_features(enc, GNMDataset(val_fraction=0, root={str(root)!r}, context=2), "train")
 print(t.key, float(t[np.arange(len(t))].sum()))
 """
     env = {**os.environ, "N2N_CACHE": str(tmp_path / "cache"), "HF_HUB_OFFLINE": "1"}
@@ -149,29 +149,29 @@ def _key(encoder: nn.Module, plugin: GNMDataset, split: str = "train") -> str:
 
 
 def test_invalidated_by_dataset_content(root):
-    before = _key(cnn(), GNMDataset(root=str(root), context=2))
+    before = _key(cnn(), GNMDataset(val_fraction=0, root=str(root), context=2))
     rng = np.random.default_rng(5)
     (root / "b" / "traj_data.pkl").write_bytes(pickle.dumps({"position": rng.normal(size=(9, 2)), "yaw": np.zeros(9)}))
-    assert _key(cnn(), GNMDataset(root=str(root), context=2)) != before
+    assert _key(cnn(), GNMDataset(val_fraction=0, root=str(root), context=2)) != before
     from PIL import Image
 
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     after_pkl = _key(cnn(), plugin)
     Image.fromarray(np.zeros((16, 16, 3), np.uint8)).save(root / "a" / "4.jpg")
-    assert _key(cnn(), GNMDataset(root=str(root), context=2)) not in (before, after_pkl)
+    assert _key(cnn(), GNMDataset(val_fraction=0, root=str(root), context=2)) not in (before, after_pkl)
 
 
 def test_text_features_follow_narrations_only(root):
     text = HashedBagOfWords(buckets=64, out_dim=6, frozen=True)
-    t0 = frozen_features(text, GNMDataset(root=str(root), context=2), "train").key
-    v0 = _key(cnn(), GNMDataset(root=str(root), context=2))
+    t0 = frozen_features(text, GNMDataset(val_fraction=0, root=str(root), context=2), "train").key
+    v0 = _key(cnn(), GNMDataset(val_fraction=0, root=str(root), context=2))
     (root / "narrations.jsonl").write_text(json.dumps({"traj": "a", "frame": 2, "text": "nobody"}) + "\n")
-    assert frozen_features(text, GNMDataset(root=str(root), context=2), "train").key != t0
-    assert _key(cnn(), GNMDataset(root=str(root), context=2)) == v0  # vision features don't depend on narrations
+    assert frozen_features(text, GNMDataset(val_fraction=0, root=str(root), context=2), "train").key != t0
+    assert _key(cnn(), GNMDataset(val_fraction=0, root=str(root), context=2)) == v0  # vision features don't depend on narrations
 
 
 def test_invalidated_by_encoder_params(root):
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     assert _key(cnn(out_dim=8), plugin) != _key(cnn(out_dim=16), plugin)
     torch.manual_seed(0)
     wider = TinyCNN(channels=(4, 16), out_dim=8, frozen=True)
@@ -179,7 +179,7 @@ def test_invalidated_by_encoder_params(root):
 
 
 def test_invalidated_by_weights_digest(root):
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     a, b = FakeVision("file:aaaa"), FakeVision("file:bbbb")
     b.load_state_dict(a.state_dict())  # same tensors: only the declared digest differs
     assert _key(a, plugin) != _key(b, plugin)
@@ -192,7 +192,7 @@ def test_invalidated_by_weights_digest(root):
 def test_weights_file_digest(root, tmp_path):
     from n2n.models.weights import resolve_weights
 
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     enc = cnn()
     f1, f2 = tmp_path / "w1.pt", tmp_path / "w2.pt"
     torch.save(enc.state_dict(), f1)
@@ -205,19 +205,19 @@ def test_weights_file_digest(root, tmp_path):
 
 def test_invalidated_by_image_size(root):
     enc = cnn()
-    small = frozen_features(enc, GNMDataset(root=str(root), context=2, image_size=[8, 8]), "train")
-    full = frozen_features(enc, GNMDataset(root=str(root), context=2), "train")
+    small = frozen_features(enc, GNMDataset(val_fraction=0, root=str(root), context=2, image_size=[8, 8]), "train")
+    full = frozen_features(enc, GNMDataset(val_fraction=0, root=str(root), context=2), "train")
     assert small.key != full.key and small.meta["identity"]["image_size"] == [8, 8]
 
 
 def test_split_is_part_of_the_key(root):
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     train, test = frozen_features(cnn(), plugin, "train"), frozen_features(cnn(), plugin, "test")
     assert train.key != test.key and len(test) == 9 and test.split == "test"
 
 
 def test_refuses_trainable_encoders(root):
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     torch.manual_seed(0)
     with pytest.raises(ValueError, match="not frozen"):
         frozen_features(TinyCNN(channels=(4, 8), out_dim=8, frozen=False), plugin, "train")
@@ -228,7 +228,7 @@ def test_refuses_trainable_encoders(root):
 
 
 def test_datamodule_attaches_features(root):
-    plugin = GNMDataset(root=str(root), context=2)
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
     vis, txt = cnn(), HashedBagOfWords(buckets=64, out_dim=6, frozen=True)
     train_vis = frozen_features(vis, plugin, "train")
     dm = N2NDataModule(plugin, batch_size=4, load_frames="past",
@@ -237,7 +237,7 @@ def test_datamodule_attaches_features(root):
     assert batch["future_feats"].shape == (4, 2, 8) and batch["text_feats"].shape == (4, 6)
     assert "future_frames" not in batch and "past_frames" in batch
     torch.testing.assert_close(batch["future_feats"][0], train_vis[batch["future_frame_ids"][0]])
-    val = next(iter(dm.val_dataloader()))  # the test split gets its own tables
+    val = next(iter(dm.loader("test")))  # another split gets its own tables
     assert val["future_feats"].shape[1:] == (2, 8) and set(val["traj"]) == {"c"}
     # a fixed table is checked against the split it is used on
     dm_bad = N2NDataModule(plugin, batch_size=4, features={"vision": train_vis})

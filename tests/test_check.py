@@ -222,11 +222,13 @@ def test_bad_gnm_data_is_named_by_check_and_refused_or_skipped_by_training(tmp_p
              "stages=[finetune,eval]", "finetune.epochs=1", "--out", str(tmp_path / "out")]
     assert main([*quick, "data.strict=true"]) == 2                # refused: one line, nothing trained
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "3 of 6 trajectories with problems in split 'train'" in err
+    # (of the six training trajectories one good one is carved into validation: five remain in train)
+    assert err.count("\n") == 1 and "3 of 5 trajectories with problems in split 'train'" in err
     assert "set strict: false to skip them" in err and not list((tmp_path / "out").rglob("model.pt"))
-    with pytest.warns(DataWarning, match="skipped 3 of 6 trajectories with problems in split 'train'"):
+    with pytest.warns(DataWarning, match="skipped 3 of 5 trajectories with problems in split 'train'"):
         assert main(quick) == 0                                   # skipped, with a warning
     finetune = [f for f in (tmp_path / "out" / "stages").glob("finetune-*") if (f / "metrics.json").is_file()]
     metrics = json.loads((finetune[0] / "metrics.json").read_text())
-    assert metrics and all(math.isfinite(v) for v in metrics.values())  # never a NaN loss
+    scalars = [v for v in metrics.values() if isinstance(v, float)]
+    assert scalars and all(math.isfinite(v) for v in scalars)  # never a NaN loss
     assert any("loss" in k for k in metrics)

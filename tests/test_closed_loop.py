@@ -110,6 +110,14 @@ def test_cli_sim_runs_a_policy_and_the_expert_with_videos(tmp_path, capsys):
     assert main(["sim", "--expert", "--scenario", "crowds"]) == 2
     assert "did you mean 'crowd'" in capsys.readouterr().err
     assert main(["sim"]) == 2
+    assert main(["sim", "--oracle", "--expert"]) == 2
+    assert "sim --oracle: give a RUN" in capsys.readouterr().err
+    # the oracle row drives the run's loop; the summary gives intervals and failure classes
+    assert main([*args[:-2], "--oracle", "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert {"tiny-run", "oracle", "expert"} <= set(printed["pooled"])
+    assert set(printed["pooled"]["oracle"]["failures"]) == {"left_route", "collision", "stuck", "timeout"}
+    assert all("failure" in e and "route_deviation" in e for e in printed["episodes"])
 
 
 def test_gif_writer_is_atomic(tmp_path, monkeypatch):
@@ -162,3 +170,54 @@ def test_a_driver_that_stops_short_of_the_goal_never_counts_as_a_success():
         res = run_episode(driver, "human_following", seed)
         assert GOAL_TOLERANCE < driver.closest < short + 0.3    # it came close, then stood still
         assert not res.success and res.time == pytest.approx(res.time_limit)
+
+
+def test_the_oracle_drives_the_policies_own_loop_and_reaches_the_experts_success():
+    """The oracle overrides only the prediction: sub-goals, rendering, plan rate, frame transforms
+    and Pure Pursuit are the Navigator driver's own. With the expert's future as its plan it must
+    reach the goal where the expert does: if it did not, the loop would be losing episodes."""
+    from n2n.deploy.closed_loop import NavigatorDriver, OracleDriver
+
+    own = {k for k, v in vars(OracleDriver).items() if callable(v)}
+    assert own == {"__init__", "plan"}
+    assert OracleDriver.act is NavigatorDriver.act and OracleDriver.subgoal_pose is NavigatorDriver.subgoal_pose
+    nav = _nav()
+    calls = []
+    oracle = OracleDriver(nav, camera_for(nav))
+    real_plan = oracle.plan
+    oracle.plan = lambda *a: calls.append(a) or real_plan(*a)
+    res = run_closed_loop(oracle, ["frontal_approach", "intersection"], episodes=1, seed=0)
+    expert = run_closed_loop("expert", ["frontal_approach", "intersection"], episodes=1, seed=0)
+    assert [e.success for e in res.episodes] == [e.success for e in expert.episodes] == [True, True]
+    assert res.episodes[0].policy == "oracle" and res.episodes[0].failure is None
+    # replanned at the training frame rate through the same call a network gets
+    assert len(calls) == pytest.approx(sum(e.time for e in res.episodes) / 0.5, abs=3)
+
+
+def test_failed_episodes_are_classified():
+    from n2n.deploy.closed_loop import classify_failure, route_deviation
+
+    still = np.zeros((200, 3))
+    moving = np.stack([np.linspace(0, 20, 200), np.zeros(200), np.zeros(200)], 1)
+    assert classify_failure(True, False, 0.0, True, moving) is None
+    assert classify_failure(False, True, 0.0, True, moving) == "left_route"      # hit a wall
+    assert classify_failure(False, False, 2.0, True, moving) == "left_route"     # strayed over 1.5 m
+    assert classify_failure(False, False, 0.2, True, moving) == "collision"
+    assert classify_failure(False, False, 0.2, False, still) == "stuck"
+    assert classify_failure(False, False, 0.2, False, moving) == "timeout"
+    route = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    assert route_deviation(np.array([[5.0, 1.0, 0], [10.5, 5.0, 0]]), route) == pytest.approx(1.0)
+
+
+def test_success_and_collisions_come_with_wilson_intervals(capsys):
+    from n2n.deploy.closed_loop import wilson_interval
+
+    low, high = wilson_interval(3, 10)   # textbook value: 3/10 -> [0.108, 0.603]
+    assert (low, high) == (pytest.approx(0.1078, abs=1e-3), pytest.approx(0.6032, abs=1e-3))
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    assert wilson_interval(0, 0) is None
+    eps = [_result("n2n", "intersection", k < 3, k == 0) for k in range(10)]
+    res = ClosedLoopResults(eps)
+    pooled = res.pooled("n2n")
+    assert pooled["success"] == 3 and pooled["success_ci95"] == (pytest.approx(low), pytest.approx(high))
+    assert "3/10 [0.11, 0.60]" in res.format_summary() and "fail: stuck" in res.format_summary()

@@ -265,5 +265,7 @@ def test_every_shipped_sweep_and_its_variants_validate(sweep):
     loaded = load_sweep(sweep)
     policies = {job.load().cfg["policy"]["name"] for job in loaded.jobs}
     assert "narrate2nav" in policies
-    if sweep.stem in ("quickstart", "paper", "science", "science_gpu"):
+    if sweep.stem in ("paper", "science", "science_gpu"):
         assert {"gnm", "vint", "nomad"} <= policies
+    if sweep.stem == "quickstart":  # the demo holds what converges within its 15 minutes
+        assert {"gnm", "nomad"} <= policies

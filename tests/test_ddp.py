@@ -105,7 +105,7 @@ def test_ddp_two_cpu_processes(tmp_path):
     assert steps == expected
     assert procs[0]["steps"] == procs[1]["steps"] == sum(expected.values())
     # rank 0 wrote every record and the Teacher's ctx tables (train and val), which rank 1 read
-    assert procs[0]["records"] == set(RECORDS[:-1]) | {"teacher_ctx_train.npy", "teacher_ctx_test.npy"}
+    assert procs[0]["records"] == set(RECORDS[:-1]) | {"teacher_ctx_train.npy", "teacher_ctx_val.npy"}
 
 
 @pytest.mark.slow

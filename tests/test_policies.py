@@ -259,16 +259,23 @@ def test_training_beats_the_untrained_net(name, tmp_path):
 
 @pytest.mark.slow
 def test_nomad_training_learns_its_denoising_objective(tmp_path):
-    """NoMaD at this budget: its validation noise-prediction error falls several-fold, but sampled
-    paths need far more steps than a test has to beat standing still (docs/baselines.md)."""
+    """NoMaD within a fixed step budget on a small folder: its validation noise-prediction error
+    falls several-fold, and its sampled paths beat standing still by 2x on the test split."""
     import csv
 
-    data = make_gnm(tmp_path / "gnm", n_train=6, n_test=2, seed=1)
-    extra = ["train.epochs=20", "train.lr=3e-3", "train.batch_size=8"]
+    from n2n.analysis.predictions import load_predictions
+
+    data = make_gnm(tmp_path / "gnm", n_train=11, n_test=3, seed=1)
+    extra = ["train.max_steps=400", "train.lr=3e-3", "train.batch_size=16", "train.patience=null",
+             "train.val_every=5"]
     assert main(["run", str(card("nomad")), *baseline_overrides(data, "nomad"), *extra, "--out", str(tmp_path)]) == 0
     (metrics,) = (stage_folder(tmp_path, "nomad", "train") / "logs").glob("attempt*/metrics.csv")
     val = [float(r["val/loss"]) for r in csv.DictReader(metrics.open()) if r.get("val/loss")]
-    assert len(val) == 20 and val[-1] < 0.5 * val[0], val   # measured: 1.15 -> 0.35
+    assert val[-1] < 0.5 * val[0], val
+    pred = load_predictions(stage_folder(tmp_path, "nomad", "eval") / "predictions.npz")
+    still = np.linalg.norm(pred.gt, axis=-1).mean()           # standing still: every waypoint at the origin
+    learnt = np.linalg.norm(pred.pred - pred.gt, axis=-1).mean()
+    assert learnt < 0.5 * still, (learnt, still)
 
 
 # ----------------------------------------------------------------------------- consumers: attention, export

@@ -135,7 +135,7 @@ def test_resume_after_kill(data, tmp_path):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     epochs = 40  # the kill comes after the first: the second attempt trains the rest
     cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data), f"teacher.epochs={epochs}",
-           "--out", str(tmp_path), "--stages", "teacher"]
+           "teacher.patience=null", "--out", str(tmp_path), "--stages", "teacher"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     last = None
@@ -163,7 +163,8 @@ def test_resume_after_kill(data, tmp_path):
 
 
 def test_concurrent_runs_on_one_store_wait_then_reuse(data, tmp_path, capsys):
-    args = ["run", str(QUICK), *tiny_overrides(data), "teacher.epochs=40", "--stages", "teacher", "--out", str(tmp_path)]
+    args = ["run", str(QUICK), *tiny_overrides(data), "teacher.epochs=40", "teacher.patience=null", "--stages", "teacher",
+            "--out", str(tmp_path)]
     # warm this process up (imports, Lightning) elsewhere first: then run b reaches the stage at once
     assert main([*args[:-2], "teacher.epochs=1", "--out", str(tmp_path / "warm")]) == 0
     capsys.readouterr()
@@ -188,7 +189,7 @@ def test_concurrent_runs_on_one_store_wait_then_reuse(data, tmp_path, capsys):
 def test_sigterm_marks_interrupted_saves_a_checkpoint_and_resumes(data, tmp_path):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data), "teacher.epochs=40",
-           "--out", str(tmp_path), "--stages", "teacher"]
+           "teacher.patience=null", "--out", str(tmp_path), "--stages", "teacher"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     first = None

@@ -183,10 +183,12 @@ def test_the_finetuned_student_beats_constant_velocity(tmp_path):
     from n2n.analysis.predictions import load_predictions
     from n2n.analysis.metrics import ade
 
-    data = make_gnm(tmp_path / "gnm", n_train=8, n_test=3, seed=1)
+    # 13 training trajectories: one of each scenario is carved into validation, eight remain
+    data = make_gnm(tmp_path / "gnm", n_train=13, n_test=3, seed=1)
     out = tmp_path / "out"
     assert main(["run", str(QUICK), *tiny_overrides(data), "stages=[finetune,eval]", "finetune.epochs=20",
-                 "finetune.lr=3e-3", "finetune.batch_size=8", "finetune.scheduler=none", "eval.split=train", "--out", str(out)]) == 0
+                 "finetune.lr=3e-3", "finetune.batch_size=8", "finetune.scheduler=none", "finetune.patience=null",
+                 "eval.split=train", "--out", str(out)]) == 0
     pred = load_predictions(stage_folder(out, "eval") / "predictions.npz")
     cv = ade(constant_velocity(pred.past, pred.gt.shape[1]), pred.gt).mean()
     learnt = ade(pred.pred, pred.gt).mean()

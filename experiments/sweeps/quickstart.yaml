@@ -1,21 +1,19 @@
-# The main job (make demo): Narrate2Nav, its ablations, the from-scratch Student and the field's
-# baselines (CPU-sized GNM, ViNT, NoMaD), 2 seeds, on CPU, within 15 minutes on 2 cores: fewer
-# epochs than the experiments' own (docs/benchmarks.md has the curves that chose them);
-# experiments/sweeps/science.yaml trains every row alike and longer.
+# The main job (make demo): Narrate2Nav, its text ablation (does the language help?) and the
+# field's CPU-sized GNM and NoMaD, 2 seeds, on CPU, within 15 minutes on 2 cores. Every stage of
+# every variant trains under one budget (docs/runner.md, "Budgets and convergence"): it stops on
+# its validation plateau, at most 640 optimiser steps; a row that reached the cap still improving
+# is marked not converged. ViNT, CityWalker, the from-scratch Student and the Teacher-side
+# ablations (fusion, positional encoding, waypoint dropout) are in experiments/sweeps/science.yaml.
 name: quickstart
 base: ../narrate2nav.yaml
 seeds: [0, 1]
+budget: {steps: 640, patience: 4}   # the same cap and patience for every stage of every variant
 variants:
-  # the demo's budget: the Narrate2Nav stages stop where their validation curves flatten
-  narrate2nav: {experiment: ../narrate2nav.yaml, overrides: &demo [teacher.epochs=4, pretrain.epochs=4, finetune.epochs=5]}
-  no_text: {experiment: ../ablations/no_text.yaml, overrides: *demo}
-  fusion_interleaved: {experiment: ../ablations/fusion_interleaved.yaml, overrides: *demo}
-  fusion_grouped: {experiment: ../ablations/fusion_grouped.yaml, overrides: *demo}
-  pos_sinusoidal: {experiment: ../ablations/pos_sinusoidal.yaml, overrides: *demo}
-  no_pretrain: {experiment: ../ablations/no_pretrain.yaml, overrides: *demo}
-  gnm: {experiment: ../baselines/cpu/gnm.yaml, overrides: [train.epochs=3]}
-  vint: {experiment: ../baselines/cpu/vint.yaml, overrides: [train.epochs=3]}
-  nomad: {experiment: ../baselines/cpu/nomad.yaml, overrides: [train.epochs=3]}
+  # the longest runs first, so that the two slots finish together
+  nomad: {experiment: ../baselines/cpu/nomad.yaml}
+  gnm: {experiment: ../baselines/cpu/gnm.yaml}
+  narrate2nav: {experiment: ../narrate2nav.yaml}
+  no_text: {experiment: ../ablations/no_text.yaml}
 launcher: {name: local, parallel: 2}   # two runs at a time share the 2 cores
 logger:
   wandb: {project: n2n-quickstart}

@@ -12,4 +12,5 @@ params:
   metric_waypoint_spacing: metres per source frame; overrides dataset.yaml's
   split_dir: 'folder holding <split>/traj_names.txt; null: DIR/data_splits[/<name>]'
   cache_frames: decode every frame once into a uint8 memmap under $N2N_CACHE/frames
-  seed: seed of drawn goals (beyond, random)
+  seed: seed of drawn goals (beyond, random) and of the validation carve
+  val_fraction: 'share of each scenario''s train trajectories carved into validation when the folder has no val split (seeded by seed); 0: none'

@@ -16,3 +16,4 @@ params:
   split_dir: 'folder holding <split>/traj_names.txt; null: DIR/data_splits'
   cache_frames: decode every frame once into a uint8 memmap under $N2N_CACHE/frames
   workers: 'generator processes; 0: up to 4'
+  val_fraction: 'share of each scenario''s train trajectories carved into validation (seeded by seed); 0: none'
