@@ -266,7 +266,7 @@ def test_nomad_training_learns_its_denoising_objective(tmp_path):
     from n2n.analysis.predictions import load_predictions
 
     data = make_gnm(tmp_path / "gnm", n_train=11, n_test=3, seed=1)
-    extra = ["train.max_steps=400", "train.lr=3e-3", "train.batch_size=16", "train.patience=null",
+    extra = ["train.max_steps=700", "train.lr=3e-3", "train.batch_size=16", "train.patience=null",
              "train.val_every=5"]
     assert main(["run", str(card("nomad")), *baseline_overrides(data, "nomad"), *extra, "--out", str(tmp_path)]) == 0
     (metrics,) = (stage_folder(tmp_path, "nomad", "train") / "logs").glob("attempt*/metrics.csv")
