@@ -36,11 +36,17 @@ def computed_by_rank_zero(path: Path, compute: Callable[[], T], read: Callable[[
         return read(path)
     if global_rank() == 0:
         return compute()
+    wait_for_rank_zero(path, Path.is_file, poll_s, timeout_s)
+    return read(path)
+
+
+def wait_for_rank_zero(path: Path, ready: Callable[[Path], bool], poll_s: float = 0.2,
+                       timeout_s: float | None = None) -> None:
+    """Wait until ``ready(path)`` (rank 0 has written it), at most N2N_RANK0_WAIT_S seconds."""
     limit = timeout_s if timeout_s is not None else float(os.environ.get("N2N_RANK0_WAIT_S", RANK0_WAIT_S))
     deadline = time.monotonic() + limit
-    while not path.is_file():
+    while not ready(path):
         if time.monotonic() > deadline:
             raise TimeoutError(f"rank {global_rank()}: waited {limit:.0f} s for rank 0 to write {path}; "
                                f"see rank 0's error (N2N_RANK0_WAIT_S sets the wait)")
         time.sleep(poll_s)
-    return read(path)

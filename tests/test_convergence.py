@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from pathlib import Path
 
 import lightning.pytorch as pl
@@ -62,25 +61,7 @@ class Scripted(StageModule):
         self.log("val/ade", torch.tensor(self.script[min(self.current_epoch, len(self.script) - 1)]))
 
     def configure_optimizers(self):
-        opt = torch.optim.SGD([self.w], lr=self.stage_cfg["lr"])
-        if self.stage_cfg["scheduler"] == "none":
-            return opt
-        return super_schedule(self, opt)
-
-
-def super_schedule(module, opt):
-    """The stage's own cosine schedule (StageModule's), on this module's optimiser."""
-    from n2n.training.modules import schedule_steps
-
-    total, per_epoch = schedule_steps(module.trainer)
-    warmup = min(total - 1, int(per_epoch * module.stage_cfg["warmup_epochs"]))
-
-    def lr_lambda(step):
-        if step < warmup:
-            return (step + 1) / warmup
-        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
-    return {"optimizer": opt, "lr_scheduler": {"scheduler": torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda),
-                                               "interval": "step"}}
+        return self.with_schedule(torch.optim.SGD([self.w], lr=self.stage_cfg["lr"]))  # the stage's own schedule
 
 
 def stage_cfg(**kw):

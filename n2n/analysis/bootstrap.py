@@ -54,7 +54,14 @@ def seeds_to_resolve(effect: float, std: float | None, confidence: float = CONFI
     if std == 0:
         return 2
     ratio = abs(effect) / std
-    for k in range(2, most + 1):
-        if math.sqrt(k) * ratio >= t_quantile((1 + confidence) / 2, k - 1) + t_quantile(power, k - 1):
-            return k
-    return most + 1  # more than ``most``: in practice, no effect at this spread
+
+    def resolves(k: int) -> bool:  # monotone in k: sqrt(k) grows while both quantiles shrink
+        return math.sqrt(k) * ratio >= t_quantile((1 + confidence) / 2, k - 1) + t_quantile(power, k - 1)
+
+    if not resolves(most):
+        return most + 1  # more than ``most``: in practice, no effect at this spread
+    lo, hi = 1, most  # resolves(hi) holds; the least such k lies in (lo, hi]
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if resolves(mid) else (mid, hi)
+    return hi

@@ -124,8 +124,6 @@ def _training_columns(rec: Mapping[str, Any], where: str) -> dict[str, Any] | No
 def rows_from_metrics(metrics: Mapping[str, Any], variant: str, seed: str | int, source: str = "",
                       training: dict[str, Any] | None = None) -> list[ResultRow]:
     """Table rows of one metrics.json (``evaluate``'s result): a row per scenario and ``all``."""
-    if training is not None and isinstance(training.get("converged"), str):
-        training = {**training, "converged": training["converged"] == "true"}
     return [ResultRow(variant, str(seed), scen, {m: row.get(m) for m in METRICS}, int(row.get("n", 0)), source,
                       training)
             for scen, row in metrics.items() if not scen.startswith("_") and isinstance(row, Mapping)]
@@ -291,7 +289,7 @@ def table_csv(table: Table) -> str:
 def per_sample_values(runs: Sequence[RunRecord]) -> dict[tuple[str, str], dict[str, dict[str, np.ndarray]]]:
     """(variant, seed) -> scenario (and ``all``) -> metric -> per-sample values, recomputed from
     each run's predictions file with the metrics and parameters it was evaluated with."""
-    from n2n.analysis.metrics import DEFAULT_METRICS, build_metrics
+    from n2n.analysis.evaluate import metric_plugins
     from n2n.analysis.predictions import load_predictions
 
     out: dict[tuple[str, str], dict[str, dict[str, np.ndarray]]] = {}
@@ -303,8 +301,7 @@ def per_sample_values(runs: Sequence[RunRecord]) -> dict[tuple[str, str], dict[s
             data = load_predictions(path)
         except UserError:
             continue  # the interval falls back to the seeds alone
-        plugins = build_metrics(list(data.info.get("metrics", DEFAULT_METRICS)), data.info.get("metric_params", {}))
-        values = {m.name: m.compute(data).values for m in plugins}
+        values = {m.name: m.compute(data).values for m in metric_plugins(data)[1]}
         scen = np.asarray(data.scenario).astype(str)
         rows = {"all": values, **{sc: {k: v[scen == sc] for k, v in values.items()} for sc in set(scen.tolist())}}
         out[(run.variant, run.seed)] = rows
@@ -328,7 +325,6 @@ def bootstrap_intervals(table: Table, collected: Collected) -> None:
         ci = hierarchical_interval(groups)
         if ci is not None:
             cell.ci_low, cell.ci_high = ci
-    table.interval_method = BOOTSTRAP_METHOD
 
 
 def training_markdown(table: Table) -> str:

@@ -118,6 +118,14 @@ def _pad_people(items: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None], n
 
 # ----------------------------------------------------------------------------- metrics
 
+def metric_plugins(data: Predictions, metrics: Sequence[str] | None = None,
+                   metric_params: Mapping[str, Mapping[str, Any]] | None = None) -> tuple[list[str], list[Any]]:
+    """The metric names and plugins ``data`` was evaluated with (``data.info``), unless given."""
+    names = list(metrics if metrics is not None else data.info.get("metrics", DEFAULT_METRICS))
+    params = metric_params if metric_params is not None else data.info.get("metric_params", {})
+    return names, build_metrics(names, params)
+
+
 def compute_metrics(data: Predictions, metrics: Sequence[str] | None = None,
                     metric_params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """The metrics.json dict of ``data``: rows per scenario and ``all``, plus ``_conventions``.
@@ -125,9 +133,7 @@ def compute_metrics(data: Predictions, metrics: Sequence[str] | None = None,
     Metric names and parameters default to those recorded in ``data.info`` (so a predictions file
     reproduces its evaluation), then to all four metrics with their card defaults.
     """
-    names = list(metrics if metrics is not None else data.info.get("metrics", DEFAULT_METRICS))
-    params = metric_params if metric_params is not None else data.info.get("metric_params", {})
-    plugins = build_metrics(names, params)
+    names, plugins = metric_plugins(data, metrics, metric_params)
     results = {m.name: m.compute(data) for m in plugins}
     out: dict[str, Any] = aggregate(results, data.scenario)
     out["_conventions"] = conventions(plugins)

@@ -5,6 +5,7 @@ No SciPy: the t quantile is found by bisection on the t CDF, integrated with Sim
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -23,6 +24,7 @@ def _t_cdf(x: float, df: int, steps: int = 4000) -> float:
     return 0.5 + h / 3 * (pdf[0] + pdf[-1] + 4 * pdf[1:-1:2].sum() + 2 * pdf[2:-1:2].sum())
 
 
+@functools.lru_cache(maxsize=4096)
 def t_quantile(p: float, df: int) -> float:
     """The p-quantile (p in (0.5, 1)) of Student's t with ``df`` degrees of freedom."""
     if not 0.5 < p < 1 or df < 1:

@@ -7,6 +7,7 @@ reference, so a negative difference means the variant is better (lower) than the
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -70,7 +71,7 @@ class PairedCell:
     def excludes_zero(self) -> bool | None:
         return None if self.summary is None else self.summary.excludes_zero
 
-    @property
+    @functools.cached_property
     def seeds_needed(self) -> int | None:
         """Seeds that would resolve this difference at its observed size and spread (power 0.8)."""
         from n2n.analysis.bootstrap import seeds_to_resolve
@@ -131,7 +132,6 @@ class Table:
     paired: dict[tuple[str, str, str], PairedCell] = field(default_factory=dict)
     random_frozen: dict[str, list[str]] = field(default_factory=dict)  # variant -> "run: encoder" lines
     training: dict[str, TrainingSummary] = field(default_factory=dict)
-    interval_method: str = f"{CONFIDENCE:.0%} Student-t interval of the mean"
 
     def cell(self, variant: str, scenario: str, metric: str) -> Cell:
         return self.cells.get((variant, scenario, metric), Cell(None, None, 0, 0))

@@ -122,20 +122,11 @@ def sample_table(path: Path, encode: Callable[[dict[str, Any]], Tensor], datamod
     return table
 
 
-def _wait_for_table(path: Path, poll_s: float = 0.2) -> np.ndarray:
-    """A non-zero rank: wait (at most N2N_RANK0_WAIT_S) for rank 0's table and its record."""
-    import os
-    import time
+def _wait_for_table(path: Path) -> np.ndarray:
+    """A non-zero rank: wait for rank 0's table to match its record, then read it."""
+    from n2n.distributed import wait_for_rank_zero
 
-    from n2n.distributed import RANK0_WAIT_S, global_rank
-
-    limit = float(os.environ.get("N2N_RANK0_WAIT_S", RANK0_WAIT_S))
-    deadline = time.monotonic() + limit
-    while not (path.is_file() and table_problem(path) is None):
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"rank {global_rank()}: waited {limit:.0f} s for rank 0 to write {path}; "
-                               f"see rank 0's error (N2N_RANK0_WAIT_S sets the wait)")
-        time.sleep(poll_s)
+    wait_for_rank_zero(path, lambda p: p.is_file() and table_problem(p) is None)
     return np.load(path, mmap_mode="r")
 
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from n2n.data.sim import (DT, SCENARIOS, STEPS_PER_FRAME, CameraModel, Episode, expert_action,
                           make_episode)
-from n2n.data.sim.geometry import point_on_polyline, to_robot_frame, to_world_frame
+from n2n.data.sim.geometry import point_on_polyline, point_segment_gap, to_robot_frame, to_world_frame
 from n2n.deploy.gif import draw_frame, write_gif
 from n2n.deploy.navigator import Navigator
 from n2n.deploy.pure_pursuit import PurePursuit, PurePursuitParams
@@ -258,13 +258,10 @@ STUCK_WINDOW_S, STUCK_DISTANCE = 10.0, 0.5   # s, m
 
 def route_deviation(trajectory: np.ndarray, route: np.ndarray) -> float:
     """The largest distance (m) from a robot position to the route polyline."""
-    a, b = route[:-1], route[1:]
-    ab = b - a
-    p = trajectory[:, None, :2]
-    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    closest = a + t[..., None] * ab
-    return float(np.linalg.norm(p - closest, axis=-1).min(axis=1).max()) if len(route) > 1 else \
-        float(np.linalg.norm(trajectory[:, :2] - route[0], axis=1).max())
+    if len(route) < 2:
+        return float(np.linalg.norm(trajectory[:, :2] - route[0], axis=1).max())
+    segments = np.concatenate([route[:-1], route[1:]], axis=1)
+    return float(point_segment_gap(trajectory[:, :2], segments).min(axis=1).max())
 
 
 def classify_failure(success: bool, wall: bool, deviation: float, collision: bool, trajectory: np.ndarray) -> str | None:

@@ -10,7 +10,6 @@ budget while still improving is *not converged*, and every table that shows it s
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,7 +58,6 @@ class StageRecorder(Callback):
         self.samples = 0
         self.curve: list[ValidationPoint] = []
         self.forward_flops_per_sample: float | None = None
-        self.started = time.time()
         self._counter: Any = None
         self._local = self._batch = 0
 
@@ -164,4 +162,4 @@ def run_training(run_dir: Path, record: dict[str, Any]) -> dict[str, Any]:
         return {k: None for k in TRAINING_COLUMNS}
     totals["train_seconds"] = round(totals["train_seconds"], 2)
     totals["train_gflop"] = round(totals["train_gflop"], 3)
-    return {**totals, "converged": "true" if converged else "false"}
+    return {**totals, "converged": converged}

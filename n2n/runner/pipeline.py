@@ -273,10 +273,8 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path]
             raise StageFailed(f"{plan.folder_name} failed: {message}") from exc
         atomic_write_json(folder / "metrics.json", metrics)
         finished = time.time()
-        timing = {"started": started, "finished": finished, "seconds": round(finished - started, 2)}
-        if plan.trains:
-            timing["training"] = {k: v for k, v in metrics["training"].items() if k != "curve"}
-        atomic_write_json(folder / STAGE_RECORD, {**base, "status": "done", **timing,
+        atomic_write_json(folder / STAGE_RECORD, {**base, "status": "done", "started": started, "finished": finished,
+                                                  "seconds": round(finished - started, 2),
                                                   "artifacts": artifact_record(folder)})
 
 

@@ -118,9 +118,12 @@ def apply_budget(jobs: list[RunJob], budget: list[str]) -> None:
 
     if not budget:
         return
+    stages_of: dict[tuple[str | None, tuple[str, ...]], list[str]] = {}  # a variant's seeds share its policy
     for job in jobs:
-        stages = [s.name for s in policy_for(job.load().cfg).stages]
-        job.overrides = [*job.overrides, *(f"{stage}.{b}" for stage in stages for b in budget)]
+        key = (job.experiment, tuple(job.overrides))
+        if key not in stages_of:
+            stages_of[key] = [s.name for s in policy_for(job.load().cfg).stages]
+        job.overrides = [*job.overrides, *(f"{stage}.{b}" for stage in stages_of[key] for b in budget)]
 
 
 def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path = "runs",
@@ -258,6 +261,8 @@ def collect_results(sweep: Sweep) -> list[dict[str, Any]]:
         if not metrics:
             continue
         training = run_training(run_dir, record)
+        if training["converged"] is not None:  # lowercase, as CSV readers spell booleans
+            training["converged"] = str(training["converged"]).lower()
         for scenario, values in metrics.items():
             if scenario.startswith("_") or not isinstance(values, dict):
                 continue

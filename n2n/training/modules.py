@@ -49,6 +49,11 @@ class StageModule(pl.LightningModule):
         betas = tuple(self.stage_cfg.get("betas") or (0.9, 0.999))
         opt_class = torch.optim.Adam if kind == "adam" else torch.optim.AdamW
         opt = opt_class(params, lr=self.stage_cfg["lr"], weight_decay=self.stage_cfg["weight_decay"], betas=betas)
+        return self.with_schedule(opt)
+
+    def with_schedule(self, opt: torch.optim.Optimizer) -> Any:
+        """``opt`` with the stage's schedule: ``warmup_epochs`` of linear warm-up, then cosine to
+        zero at the budget's last step (``scheduler: none``: the optimiser alone)."""
         if self.stage_cfg["scheduler"] == "none":
             return opt
         total, per_epoch = schedule_steps(self.trainer)
