@@ -1,36 +1,56 @@
-"""Training throughput: samples/s of every stage, the frozen-feature cache on and off, and the data
-loader's share of each step (ratios measured side by side in one process).
+"""Training throughput near the hardware: every policy's training step at quickstart size (or
+paper size), where its time goes, and how close it runs to what the machine can do.
 
-    .venv/bin/python benchmarks/bench_train.py [--sizes quickstart,paper] [--batches 3] [--json FILE]
-        [--device cuda] [--options bf16-mixed,channels-last,compile] [--batch N]
+    .venv/bin/python benchmarks/bench_train.py [--sizes quickstart,paper] [--stages ...] [--batches 10]
+        [--threads 2] [--json FILE] [--device cuda] [--options bf16-mixed,channels-last,compile] [--batch N]
+        [--no-trainer] [--no-profile] [--top 8]
 
-Stages: Narrate2Nav's teacher, pretrain and finetune, and each baseline's train stage, at
-quickstart size (experiments/quickstart.yaml, experiments/baselines/cpu/) and at paper size
-(experiments/paper/narrate2nav.yaml, the baselines' published defaults) with a small batch.
-Random init, no hub. ``cache on`` is how the runner trains (the Teacher reads frozen encoder
-features from the cache; pretraining reads the frozen Teacher's ctx from its table); ``off``
-runs those encoders on decoded frames each step. Each of --options is measured against the
-default (fp32) side by side: bf16-mixed on the CPU too (CPU autocast), channels-last and compile
-on a GPU only. --json is rewritten after every row, so a run cut short keeps what it measured.
-Prints figures; asserts nothing.
+For each stage (Narrate2Nav's teacher, pretrain and finetune; each baseline's train), in one process:
+
+- ``step_ms``: the median of ``--batches`` timed optimiser steps (load + forward + backward + step)
+  after 3 warm-up steps, the loader in-process so its share is measured; samples/s from it.
+- ``train_gflop``: one step's FLOPs (forward + backward), counted by
+  ``torch.utils.flop_counter.FlopCounterMode``; GFLOP/s; ``of_roof``: the share of the fp32
+  matmul roof (a square GEMM at the same thread count) measured before and after the cases.
+- ``breakdown``: load (and collation), forward, backward and optimiser, in ms a step, from
+  ``torch.profiler`` record_function ranges; ``top``: the profiler's top operators by self time.
+- ``lightning``: the same step inside n2n's own ``make_trainer`` (its callbacks; no loggers,
+  no validation) against the bare loop: ms a step and the ratio.
+- ``layers_alone``: every convolution and linear layer of the step replayed alone at the shapes
+  it saw (forward + backward, random inputs), its FLOPs over its time: the throughput that
+  operator class reaches on this machine at these shapes. ``of_layers``: the step's GFLOP/s over
+  it. A step far below the roof but near its layers' own throughput is bound by its operators
+  (small convolutions, small GEMMs), not by the framework.
+
+``cache on`` is how the runner trains (the Teacher reads frozen encoder features from the cache;
+pretraining reads the frozen Teacher's ctx from its table); ``off`` runs those encoders each step.
+Each of ``--options`` is measured against the default (fp32) side by side: bf16-mixed also on the
+CPU (autocast), channels-last and compile on a GPU only. ``--json`` is rewritten after every row,
+so a run cut short keeps what it measured. Prints figures; asserts nothing.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import platform
+import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")   # random init only: never wait on a hub
+os.environ.setdefault("WANDB_MODE", "offline")
 REPO = Path(__file__).resolve().parents[1]
 BASELINES = ("gnm", "vint", "nomad", "citywalker")
 N2N_STAGES = ("teacher", "pretrain", "finetune")
+WARMUP = 3
 PAPER_OFFLINE = ["model.vision.pretrained=null", "model.text.pretrained=null", "model.student_vision.pretrained=null",
                  "trainer.accelerator=cpu", "trainer.devices=1", "trainer.strategy=auto", "trainer.precision=32"]
+PHASES = ("load", "forward", "backward", "optimizer")
 
 
 def experiment(size: str, policy: str, batch: int | None) -> dict[str, Any]:
@@ -53,8 +73,33 @@ def experiment(size: str, policy: str, batch: int | None) -> dict[str, Any]:
     return load_experiment(str(path), over).cfg
 
 
-def stage_loader(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any) -> tuple[Any, Iterator[dict]]:
-    """(module in train mode, endless batches) for one stage, as the runner feeds it."""
+class Batches:
+    """The stage's training batches, as the runner feeds them, endlessly (``next``) or one epoch
+    at a time (``iter``, for a Trainer)."""
+
+    def __init__(self, loader: Callable[[], Any], extra: Callable[[dict], dict]):
+        self.loader, self.extra = loader, extra
+        self._it: Iterator[dict] | None = None
+
+    def __iter__(self) -> Iterator[dict]:
+        for b in self.loader():
+            yield {**b, **self.extra(b)}
+
+    def __len__(self) -> int:
+        return len(self.loader())
+
+    def __next__(self) -> dict:
+        while True:
+            if self._it is None:
+                self._it = iter(self)
+            try:
+                return next(self._it)
+            except StopIteration:
+                self._it = None
+
+
+def stage_batches(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any) -> tuple[Any, Batches]:
+    """(module in train mode, its batches) for one stage."""
     import torch
 
     from n2n.data.datamodule import N2NDataModule
@@ -66,6 +111,7 @@ def stage_loader(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any) -> 
     if stage == "teacher":
         cfg = {**cfg, "teacher": {**cfg["teacher"], "feature_cache": cache}}
     module = policy.module(stage, cfg, upstream).train()
+    extra: Callable[[dict], dict] = lambda b: {}  # noqa: E731
     if stage == "pretrain":
         bs = cfg["pretrain"]["batch_size"]
         if cache:   # the frozen Teacher's ctx read from its table: a (B, d) tensor a batch
@@ -74,63 +120,212 @@ def stage_loader(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any) -> 
             extra = lambda b: {"teacher_ctx": torch.randn(len(b["traj"]), d)}  # noqa: E731
         else:
             feats, _ = teacher_feature_sources(module.teacher, dataset, False)
-            dm = N2NDataModule(dataset, batch_size=bs, features=feats, load_frames="both", drop_last=True, num_workers=0)
-            extra = lambda b: {}  # noqa: E731
+            dm = N2NDataModule(dataset, batch_size=bs, features=feats, load_frames="both", drop_last=True,
+                               num_workers=0)
     else:
         dm = policy.datamodule(stage, cfg, module, dataset, {})
         dm.num_workers = 0   # in-process, so the loader's share is measured, not hidden in workers
-        extra = lambda b: {}  # noqa: E731
-
-    def batches() -> Iterator[dict]:
-        while True:
-            for b in dm.train_dataloader():
-                yield {**b, **extra(b)}
-    return module, batches()
+    return module, Batches(dm.train_dataloader, extra)
 
 
-def time_stage(module: Any, batches: Iterator[dict], steps: int, device: str = "cpu", precision: str = "32",
-               channels_last: bool = False, compiled: bool = False) -> dict[str, float]:
-    """samples/s over ``steps`` optimiser steps (after one warm-up) and the loader's share of the time."""
+def stage_optimizer(module: Any) -> Any:
+    """The stage's own optimiser (``configure_optimizers``, as the runner trains), without its
+    schedule: a schedule needs a Trainer, and it does not change a step's cost."""
+    own = module.stage_cfg
+    module.stage_cfg = {**own, "scheduler": "none"}
+    try:
+        return module.configure_optimizers()
+    finally:
+        module.stage_cfg = own
+
+
+class Step:
+    """One bare optimiser step of ``module`` on the next batch: what every figure here times."""
+
+    def __init__(self, module: Any, batches: Batches, device: str = "cpu", precision: str = "32",
+                 channels_last: bool = False, compiled: bool = False):
+        import torch
+
+        self.torch, self.dev = torch, torch.device(device)
+        self.module = module.to(self.dev)
+        if channels_last:
+            self.module = self.module.to(memory_format=torch.channels_last)
+        self.module.log = lambda *a, **k: None   # outside a Trainer: logging is measured by the Trainer case
+        self.fn = torch.compile(self.module.training_step) if compiled else self.module.training_step
+        self.opt = stage_optimizer(self.module)
+        self.autocast = lambda: torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=precision == "bf16-mixed")
+        self.batches = batches
+        self.after_step = getattr(self.module, "on_train_batch_end", None)
+
+    def sync(self) -> None:
+        if self.dev.type == "cuda":
+            self.torch.cuda.synchronize(self.dev)
+
+    def __call__(self, clock: Callable[[str], None] = lambda _: None) -> int:
+        torch = self.torch
+        with torch.profiler.record_function("load"):
+            batch = next(self.batches)
+            batch = {k: v.to(self.dev, non_blocking=True) if isinstance(v, torch.Tensor) else v
+                     for k, v in batch.items()}
+        clock("load")
+        with torch.profiler.record_function("forward"), self.autocast():
+            loss = self.fn(batch, 0)
+        clock("forward")
+        with torch.profiler.record_function("backward"):
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+        clock("backward")
+        with torch.profiler.record_function("optimizer"):
+            self.opt.step()
+            if self.after_step is not None:   # the EMA update NoMaD trains with
+                self.after_step(None, batch, 0)
+        clock("optimizer")
+        return len(batch["traj"])
+
+
+def time_steps(step: Step, steps: int) -> dict[str, Any]:
+    """Median ms a step (and of each phase) over ``steps`` steps after the warm-up."""
+    for _ in range(WARMUP):
+        step()
+    step.sync()
+    if step.dev.type == "cuda":
+        step.torch.cuda.reset_peak_memory_stats(step.dev)
+    totals, phases, samples = [], {p: [] for p in PHASES}, 0
+    for _ in range(steps):
+        marks = [("start", time.perf_counter())]
+
+        def clock(name: str) -> None:
+            step.sync()
+            marks.append((name, time.perf_counter()))
+        samples += step(clock)
+        totals.append(marks[-1][1] - marks[0][1])
+        for (_, t0), (name, t1) in zip(marks, marks[1:]):
+            phases[name].append(t1 - t0)
+    step_s = statistics.median(totals)
+    peak = step.torch.cuda.max_memory_allocated(step.dev) / 2**20 if step.dev.type == "cuda" else None
+    return {"step_ms": step_s * 1e3, "samples_per_s": samples / steps / step_s, "step_s": step_s,
+            "loader_share": statistics.median(phases["load"]) / step_s, "peak_mem_mb": peak,
+            "phases_ms": {p: statistics.median(v) * 1e3 for p, v in phases.items()},
+            "timed_steps": steps}
+
+
+def count_flops(step: Step) -> float:
+    """One step's FLOPs (forward + backward) as FlopCounterMode counts them."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        step()
+    return float(counter.get_total_flops())
+
+
+def profile_step(step: Step, steps: int, top: int) -> dict[str, Any]:
+    """The profiler's view of ``steps`` steps: ms a step in each phase and the top operators."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(steps):
+            step()
+    events = prof.key_averages()
+    by_name = {e.key: e for e in events}
+    breakdown = {p: by_name[p].cpu_time_total / 1e3 / steps for p in PHASES if p in by_name}
+    ops = sorted((e for e in events if e.key.startswith("aten::")), key=lambda e: -e.self_cpu_time_total)
+    total = sum(e.self_cpu_time_total for e in events if e.key not in PHASES) or 1.0
+    return {"breakdown_ms": breakdown,
+            "top": [{"op": e.key, "self_ms": e.self_cpu_time_total / 1e3 / steps,
+                     "share": e.self_cpu_time_total / total, "calls": e.count // steps} for e in ops[:top]]}
+
+
+def layers_alone(step: Step, repeats: int = 5) -> dict[str, Any]:
+    """Every conv/linear layer of one step, replayed alone at its shapes (forward + backward):
+    per class, its FLOPs, its time alone and the GFLOP/s that gives."""
+    import torch
+    from torch import nn
+    from torch.utils.flop_counter import FlopCounterMode
+
+    classes = {"conv": (nn.Conv1d, nn.Conv2d, nn.Conv3d), "linear": (nn.Linear,)}
+    seen: list[tuple[str, nn.Module, tuple, bool]] = []
+    hooks = [m.register_forward_pre_hook(lambda m, a, c=c: seen.append((c, m, tuple(a[0].shape), a[0].requires_grad)))
+             for c, kinds in classes.items() for m in step.module.modules() if isinstance(m, kinds)]
+    try:
+        step()
+    finally:
+        for h in hooks:
+            h.remove()
+    out: dict[str, Any] = {}
+    for c in classes:
+        flops = seconds = 0.0
+        for _, m, shape, grad in (s for s in seen if s[0] == c):
+            x = torch.randn(shape, device=step.dev, requires_grad=grad)
+            train = any(p.requires_grad for p in m.parameters())
+
+            def once() -> None:
+                y = m(x)
+                if train or grad:
+                    y.backward(torch.ones_like(y))
+            with FlopCounterMode(display=False) as counter:
+                once()
+            once()
+            times = []
+            for _ in range(repeats):
+                step.sync()
+                t0 = time.perf_counter()
+                once()
+                step.sync()
+                times.append(time.perf_counter() - t0)
+            flops += counter.get_total_flops()
+            seconds += statistics.median(times)
+        m_zero = [p for s in seen if s[0] == c for p in s[1].parameters()]
+        for p in m_zero:
+            p.grad = None
+        if seconds:
+            out[c] = {"calls": sum(1 for s in seen if s[0] == c), "gflop": flops / 1e9, "ms": seconds * 1e3,
+                      "gflop_per_s": flops / 1e9 / seconds}
+    return out
+
+
+def in_trainer(cfg: dict[str, Any], stage: str, module: Any, batches: Batches, steps: int) -> dict[str, float]:
+    """ms a step of the same stage inside n2n's Trainer (its callbacks, no logger, no validation)."""
+    from lightning.pytorch.callbacks import Callback
+
+    from n2n.runner.trainer import make_trainer
+
+    starts: list[float] = []
+
+    class Clock(Callback):
+        def on_train_batch_start(self, *a: Any) -> None:
+            starts.append(time.perf_counter())
+
+        def on_train_end(self, *a: Any) -> None:
+            starts.append(time.perf_counter())
+
+    stage_cfg = {**cfg[stage], "max_steps": WARMUP + steps, "max_samples": None, "patience": None,
+                 "limit_batches": None}
+    run_cfg = {**cfg, stage: stage_cfg, "trainer": {**cfg["trainer"], "limit_val_batches": 0}}
+    with tempfile.TemporaryDirectory() as folder:
+        trainer = make_trainer(run_cfg, stage, "bench", Path(folder), [], extra_callbacks=[Clock()])
+        module.cfg, module.stage_cfg = run_cfg, stage_cfg
+        trainer.fit(module, train_dataloaders=batches)
+    gaps = [b - a for a, b in zip(starts, starts[1:])][WARMUP:]
+    return {"step_ms": statistics.median(gaps) * 1e3, "steps": len(gaps)}
+
+
+def matmul_roof(threads: int, device: str = "cpu", n: int = 1024, repeats: int = 20) -> float:
+    """GFLOP/s of an n x n fp32 GEMM: the roof a training step's share is read against."""
     import torch
 
-    dev = torch.device(device)
-    module = module.to(dev)
-    if channels_last:
-        module = module.to(memory_format=torch.channels_last)
-    step_fn = torch.compile(module.training_step) if compiled else module.training_step
-    module.log = lambda *a, **k: None   # outside a Trainer: logging is not what is timed
-    opt = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
-    autocast = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16-mixed")
-
-    def sync() -> None:
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-
-    def one() -> tuple[float, int]:
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    for _ in range(3):
+        a @ b
+    times = []
+    for _ in range(repeats):
+        if device == "cuda":
+            torch.cuda.synchronize()
         t0 = time.perf_counter()
-        batch = next(batches)
-        batch = {k: v.to(dev, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-        loaded = time.perf_counter() - t0
-        with autocast:
-            loss = step_fn(batch, 0)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return loaded, len(batch["traj"])
-
-    one()   # warm-up: allocations, compilation
-    sync()
-    if dev.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(dev)
-    start, load_s, samples = time.perf_counter(), 0.0, 0
-    for _ in range(steps):
-        loaded, n = one()
-        load_s, samples = load_s + loaded, samples + n
-    sync()
-    total = time.perf_counter() - start
-    peak = torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None
-    return {"samples_per_s": samples / total, "step_s": total / steps, "loader_share": load_s / total,
-            "peak_mem_mb": peak}
+        a @ b
+        if device == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / statistics.median(times) / 1e9
 
 
 def cases(sizes: list[str], stages: list[str]) -> Iterator[tuple[str, str, str, bool]]:
@@ -142,14 +337,44 @@ def cases(sizes: list[str], stages: list[str]) -> Iterator[tuple[str, str, str, 
                 yield size, policy, "train" if policy != "narrate2nav" else stage, cache
 
 
+def measure(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any, steps: int, device: str, kw: dict,
+            full: bool, trainer: bool, profile: bool, top: int) -> dict[str, Any]:
+    """Every figure of one case, each on a fresh module (what one figure does to the weights does
+    not change another's)."""
+    fresh = lambda: Step(*stage_batches(cfg, stage, cache, dataset), device, **kw)  # noqa: E731
+    step = fresh()
+    res = time_steps(step, steps)
+    if not full:
+        return res
+    res["train_gflop"] = count_flops(step) / 1e9
+    res["gflop_per_s"] = res["train_gflop"] / res["step_s"]
+    res["layers_alone"] = layers_alone(step)
+    alone = res["layers_alone"]
+    flops, ms = sum(v["gflop"] for v in alone.values()), sum(v["ms"] for v in alone.values())
+    if ms:
+        res["layers_gflop_per_s"] = flops / ms * 1e3
+        res["of_layers"] = res["gflop_per_s"] / res["layers_gflop_per_s"]
+    if profile:
+        res.update(profile_step(step, 3, top))
+    if trainer and device == "cpu":
+        module, batches = stage_batches(cfg, stage, cache, dataset)
+        res["lightning"] = in_trainer(cfg, stage, module, batches, steps)
+        res["lightning"]["vs_bare"] = res["lightning"]["step_ms"] / res["step_ms"]
+    return res
+
+
 def run(sizes: list[str], stages: list[str], steps: int, batch_paper: int, device: str = "cpu",
-        options: tuple[str, ...] = (), batch_quickstart: int | None = None,
-        on_row: Any = None) -> list[dict[str, Any]]:
+        options: tuple[str, ...] = (), batch_quickstart: int | None = None, on_row: Any = None,
+        trainer: bool = True, profile: bool = True, top: int = 8, threads: int = 1) -> dict[str, Any]:
+    import torch
+
     from n2n import registry
     from n2n.runner.stages import build_dataset
 
     registry.discover()
-    rows: list[dict[str, Any]] = []
+    out: dict[str, Any] = {"rows": [], "device": device, "threads": torch.get_num_threads(),
+                           "machine": machine(), "roof_gflop_per_s": [matmul_roof(threads, device)]}
+    print(f"fp32 matmul roof {out['roof_gflop_per_s'][0]:.1f} GFLOP/s ({out['machine']})", file=sys.stderr, flush=True)
     datasets: dict[str, Any] = {}
     for size, policy, stage, cache in cases(sizes, stages):
         if device == "cpu" and size == "paper" and stage == "teacher" and cache:
@@ -160,28 +385,49 @@ def run(sizes: list[str], stages: list[str], steps: int, batch_paper: int, devic
         cfg = experiment(size, policy, batch_quickstart if size == "quickstart" else batch_paper)
         key = json.dumps(cfg["data"], sort_keys=True, default=str)
         dataset = datasets.setdefault(key, build_dataset(cfg))
-        row = {"size": size, "policy": policy, "stage": stage, "cache": cache}
+        row: dict[str, Any] = {"size": size, "policy": policy, "stage": stage, "cache": cache}
         variants = {"default": {}}
-        variants.update({o: {"precision": "bf16-mixed"} if o == "bf16-mixed" else {o.replace("-", "_"): True}
-                         for o in options})
+        variants.update({o: {"precision": "bf16-mixed"} if o == "bf16-mixed" else
+                         {("compiled" if o == "compile" else o.replace("-", "_")): True} for o in options})
         for label, kw in variants.items():
-            module, batches = stage_loader(cfg, stage, cache, dataset)
-            kw = {("compiled" if k == "compile" else k): v for k, v in kw.items()}
-            row[label] = time_stage(module, batches, steps, device, **kw)
-        for label in variants:
+            row[label] = measure(cfg, stage, cache, dataset, steps, device, kw, full=label == "default",
+                                 trainer=trainer, profile=profile, top=top)
             if label != "default":
                 row[label]["vs_default"] = row[label]["samples_per_s"] / row["default"]["samples_per_s"]
-        rows.append(row)
-        print(format_row(row), file=sys.stderr, flush=True)
+        out["rows"].append(row)
+        print(format_row(row, out["roof_gflop_per_s"][0]), file=sys.stderr, flush=True)
         if on_row is not None:
-            on_row(rows)
-    return rows
+            on_row(out)
+    out["roof_gflop_per_s"].append(matmul_roof(threads, device))
+    for row in out["rows"]:
+        d = row["default"]
+        if "gflop_per_s" in d:
+            d["of_roof"] = d["gflop_per_s"] / statistics.mean(out["roof_gflop_per_s"])
+    return out
 
 
-def format_row(row: dict[str, Any]) -> str:
+def machine() -> str:
+    """The CPU model and core count, as a figure should name them."""
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} cores"
+
+
+def format_row(row: dict[str, Any], roof: float) -> str:
     d = row["default"]
     text = (f"{row['size']:<10} {row['policy']:<11} {row['stage']:<9} cache {'on ' if row['cache'] else 'off'} "
-            f"{d['samples_per_s']:8.1f} samples/s  {d['step_s'] * 1e3:8.0f} ms/step  loader {d['loader_share']:5.1%}")
+            f"{d['samples_per_s']:8.1f} samples/s {d['step_ms']:7.0f} ms/step  loader {d['loader_share']:5.1%}")
+    if "gflop_per_s" in d:
+        text += f"  {d['train_gflop']:.2f} GFLOP {d['gflop_per_s']:5.1f} GFLOP/s ({d['gflop_per_s'] / roof:.0%} of roof"
+        text += f", {d['of_layers']:.0%} of its layers alone)" if "of_layers" in d else ")"
+    if "lightning" in d:
+        text += f"  Trainer {d['lightning']['vs_bare']:.2f}x bare"
     for k, v in row.items():
         if isinstance(v, dict) and "vs_default" in v:
             text += f"  {k} {v['vs_default']:.2f}x"
@@ -190,15 +436,18 @@ def format_row(row: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--sizes", default="quickstart,paper")
+    p.add_argument("--sizes", default="quickstart")
     p.add_argument("--stages", default=",".join((*N2N_STAGES, *BASELINES)))
-    p.add_argument("--batches", type=int, default=2, help="timed optimiser steps per case (after one warm-up)")
+    p.add_argument("--batches", type=int, default=10, help="timed optimiser steps per case (after 3 warm-up)")
     p.add_argument("--paper-batch", type=int, default=2, help="batch size at paper size")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     p.add_argument("--options", default="", help="comma-separated bf16-mixed, channels-last, compile "
                                                  "(the last two on a GPU only)")
     p.add_argument("--batch", type=int, default=None, help="batch size at quickstart size (default: the card's)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-trainer", action="store_true", help="skip the step inside a Trainer")
+    p.add_argument("--no-profile", action="store_true", help="skip the profiler's breakdown")
+    p.add_argument("--top", type=int, default=8, help="top operators kept per case")
     p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = p.parse_args(argv)
     import torch
@@ -210,16 +459,19 @@ def main(argv: list[str] | None = None) -> int:
     bad = [s for s in sizes if s not in ("quickstart", "paper")] + [s for s in stages if s not in (*N2N_STAGES, *BASELINES)]
     bad += [o for o in options if o not in ("bf16-mixed", "channels-last", "compile")]
     gpu_only = [o for o in options if o != "bf16-mixed"]
-    if bad or (gpu_only and args.device != "cuda") or (args.device == "cuda" and not torch.cuda.is_available()):
-        print(f"bench_train: error: bad --sizes/--stages/--options {bad} or GPU options without a GPU", file=sys.stderr)
+    if bad or args.batches < 1 or (gpu_only and args.device != "cuda") or \
+            (args.device == "cuda" and not torch.cuda.is_available()):
+        print(f"bench_train: error: bad --sizes/--stages/--options {bad}, --batches < 1, or GPU options without "
+              f"a GPU", file=sys.stderr)
         return 2
     from n2n.io import atomic_write_json
 
-    def save(rows: list[dict[str, Any]]) -> None:
+    def save(out: dict[str, Any]) -> None:
         if args.json:
-            atomic_write_json(Path(args.json), {"rows": rows, "device": args.device, "threads": torch.get_num_threads()})
+            atomic_write_json(Path(args.json), {**out, "load_average": os.getloadavg()})
 
-    save(run(sizes, stages, args.batches, args.paper_batch, args.device, options, args.batch, save))
+    save(run(sizes, stages, args.batches, args.paper_batch, args.device, options, args.batch, save,
+             trainer=not args.no_trainer, profile=not args.no_profile, top=args.top, threads=args.threads))
     return 0
 
 

@@ -220,11 +220,15 @@ class WeightEMA(nn.Module):
         # on the buffers' device, as tensors: no host sync per optimiser step
         steps = (self.updates - 1).clamp(min=0).float()
         decay = (1 - (1 + steps) ** -self.power).clamp(max=self.max_decay)
-        for shadow, p in zip(self.shadow(), self._params(net)):
-            if p.requires_grad:
-                shadow.lerp_(p.detach().to(shadow.dtype), (1 - decay).to(shadow.dtype))
-            else:
-                shadow.copy_(p.detach())
+        pairs = list(zip(self.shadow(), self._params(net)))
+        # one foreach kernel for all averages (the shadows keep the parameters' dtypes), not two
+        # small ops per tensor
+        trained = [(s, p.detach()) for s, p in pairs if p.requires_grad]
+        frozen = [(s, p.detach()) for s, p in pairs if not p.requires_grad]
+        if trained:
+            torch._foreach_lerp_([s for s, _ in trained], [p for _, p in trained], 1 - decay)
+        if frozen:
+            torch._foreach_copy_([s for s, _ in frozen], [p for _, p in frozen])
 
     @contextmanager
     def weights(self, net: nn.Module) -> Iterator[nn.Module]:
