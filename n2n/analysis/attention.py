@@ -338,6 +338,7 @@ class Panel:
     gt: np.ndarray | None = None
     camera: Any = None                  # CameraModel, None: paths not drawn
     note: str = ""
+    title_colour: str = "black"         # the run's colour in the report's other plots
 
 
 @dataclass
@@ -390,7 +391,7 @@ def draw_attention_figure(panels: list[list[Panel]], caption: str, panel_px: int
             top = H - r * (panel_h + title_px) - title_px
             ax = fig.add_axes((c * panel_px / W, (top - panel_h) / H, panel_px / W, panel_h / H))
             ax.set_axis_off()
-            ax.set_title(p.title, fontsize=8, pad=3)
+            ax.set_title(p.title, fontsize=8, pad=3, color=p.title_colour, fontweight="bold")
             if p.image is None:
                 ax.text(0.5, 0.5, p.note or "no sample", ha="center", va="center", fontsize=8,
                         transform=ax.transAxes)
@@ -447,13 +448,17 @@ def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: st
 
 
 def attention_figure(runs: Sequence[Any], keys: Sequence[tuple[str, int]], method: str = "gradcam",
-                     split: str = "test", device: str = "cpu", panel_px: int = 320) -> AttentionFigure:
-    """The Figure-4 grid: a row per sample, a column per run, with a caption naming the method."""
+                     split: str = "test", device: str = "cpu", panel_px: int = 320,
+                     colours: dict[str, str] | None = None) -> AttentionFigure:
+    """The Figure-4 grid: a row per sample, a column per run, with a caption naming the method.
+    ``colours``: run label -> the colour of its panel titles (the report's variant colours)."""
     if method not in METHODS:
         raise UserError(f"unknown attention method '{method}'; valid: {', '.join(METHODS)}")
     columns, layers, no_camera = [], [], []
     for run in runs:
         panels, layer = run_panels(run, keys, method, split, device)
+        for p in panels:
+            p.title_colour = (colours or {}).get(run.label, p.title_colour)
         columns.append(panels)
         layers.append(f"{run.label}: {layer or '-'}")
         if any(p.image is not None and p.camera is None for p in panels):

@@ -102,29 +102,16 @@ def _attention(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- compare
 
 def _compare(args: argparse.Namespace) -> int:
-    from n2n.analysis.compare import compare, conventions_text, random_frozen_text, terminal_tables
+    from n2n.analysis.compare import compare, compare_summary
 
     res = compare(args.dirs, args.out, report=not args.no_report, device=args.device,
                   attention_samples=args.attention_samples, topdown_samples=args.topdown_samples,
                   reference=args.reference)
-    print(terminal_tables(res.table))
-    if args.reference:
-        from n2n.analysis.compare import paired_markdown
-        from n2n.analysis.table import PAIRED_NOTE
-
-        print(f"\nPaired differences against {args.reference}: {PAIRED_NOTE}")
-        print(paired_markdown(res.table))
-    print()
-    for line in conventions_text(res.collected) + random_frozen_text(res.table):
-        print(line)
-    print("* best of its column (lowest mean)")
-    print(f"\nwrote {', '.join(str(p) for p in res.files.values())}")
-    for note in res.notes:
-        print(f"note: {note}")
+    print(compare_summary(res))
     if args.wandb:
         from n2n.analysis.dashboards import log_compare
 
-        print(f"logged Table 1 and the report to wandb: {log_compare(res)}")
+        print(f"logged Table 1, its plots and the report to wandb: {log_compare(res)}")
     return 0
 
 

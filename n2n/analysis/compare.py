@@ -7,9 +7,10 @@ collision, n``; the runner writes it) and/or run folders holding ``run.json`` (`
 
 Cells are mean +- sample std (ddof=1) over seeds and the 95% Student-t interval of the mean; with
 one seed only the mean is shown. Lower is better for every metric; the best mean of each column is
-marked (bold in markdown, ``*`` in the terminal). ``reference``: every other variant's paired
-difference against it, per seed (``n2n.analysis.table``). A variant with a run whose run.json lists
-``random_frozen`` encoders is marked with a dagger.
+marked (bold in markdown and HTML, ``•`` in the terminal). ``reference``: every other variant's paired
+difference against it, per seed (``n2n.analysis.table``; ``*``: its interval excludes zero). A
+variant with a run whose run.json lists ``random_frozen`` encoders is marked ``†``, one stopped at
+its budget while still improving ``‡``. Scenarios are named by their ids everywhere.
 """
 from __future__ import annotations
 
@@ -26,8 +27,9 @@ import numpy as np
 from n2n.analysis import report as rep
 from n2n.analysis.bootstrap import METHOD as BOOTSTRAP_METHOD, hierarchical_interval
 from n2n.analysis.stats import CONFIDENCE
-from n2n.analysis.table import (METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES, TABLE1_METRICS,
-                                Cell, ResultRow, Table, build_table)
+from n2n.analysis.table import (BEST_MARK, METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES,
+                                SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Table, build_table,
+                                scenario_names_text)
 from n2n.runner.convergence import TRAINING_COLUMNS, run_training
 from n2n.errors import UserError
 from n2n.io import atomic_write_text, read_json_file
@@ -206,7 +208,7 @@ def _label(metric: str) -> str:
 
 def markdown_table(table: Table, metrics: Sequence[str] = TABLE1_METRICS, digits: int = 3) -> str:
     """Variants x (scenario, metric) columns, best marked bold; scenario order as in Table 1."""
-    head = ["Method"] + [f"{SCENARIO_TITLES.get(s, s)} ↓{_label(m)}" for s in table.scenarios for m in metrics]
+    head = ["Method"] + [f"{s} ↓{_label(m)}" for s in table.scenarios for m in metrics]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
     for v in table.variants:
         cells = []
@@ -220,7 +222,7 @@ def markdown_table(table: Table, metrics: Sequence[str] = TABLE1_METRICS, digits
 
 def paired_markdown(table: Table, metrics: Sequence[str] = TABLE1_METRICS, digits: int = 3) -> str:
     """Each variant minus the reference, per seed: mean [95% CI], ``*`` where the CI excludes zero."""
-    head = ["Method"] + [f"{SCENARIO_TITLES.get(s, s)} Δ{_label(m)}" for s in table.scenarios for m in metrics]
+    head = ["Method"] + [f"{s} Δ{_label(m)}" for s in table.scenarios for m in metrics]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
     for v in table.variants:
         if v == table.reference:
@@ -247,19 +249,68 @@ def paired_csv(table: Table) -> str:
     return buf.getvalue()
 
 
+def _text_table(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
+    """Aligned plain-text columns: the first left-aligned, the others right-aligned."""
+    widths = [max(len(x) for x in col) for col in zip(header, *body)]
+    fmt = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, body)]).rstrip()
+
+
+def _has(table: Table, metric: str, scenarios: Sequence[str] | None = None) -> bool:
+    return any(table.cell(v, s, metric).mean is not None for v in table.variants for s in scenarios or table.scenarios)
+
+
 def terminal_tables(table: Table, metrics: Sequence[str] | None = None, digits: int = 3) -> str:
-    """One compact block per metric (variants x scenarios); ``*`` marks the best of a column."""
+    """One compact block per metric (variants x scenarios); ``•`` marks the best of a column."""
     blocks = []
     for m in metrics or table.metrics:
-        if not any(table.cell(v, s, m).mean is not None for v in table.variants for s in table.scenarios):
+        if not _has(table, m):
             continue
-        header = [f"{_label(m)}", *table.scenarios]
-        body = [[table.label(v), *(table.cell(v, s, m).text(digits) + ("*" if table.is_best(v, s, m) else " ")
-                      for s in table.scenarios)] for v in table.variants]
-        widths = [max(len(x) for x in col) for col in zip(header, *body)]
-        fmt = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
-        blocks.append("\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, body)]))
+        body = [[table.label(v), *(table.cell(v, s, m).text(digits) + (BEST_MARK if table.is_best(v, s, m) else " ")
+                                   for s in table.scenarios)] for v in table.variants]
+        blocks.append(_text_table([_label(m), *table.scenarios], body))
     return "\n\n".join(blocks)
+
+
+UNITS = {"aoe": "rad", "ade": "m", "fde": "m", "collision": "rate"}
+
+
+def headline_scenario(table: Table) -> str:
+    """The column the summary shows: ``all`` (every test sample), else the last scenario."""
+    return "all" if "all" in table.scenarios else table.scenarios[-1]
+
+
+def marks_legend(table: Table, best: str = BEST_MARK) -> list[str]:
+    """What each mark means (the marks on variants are explained by their own lines)."""
+    lines = [f"{best}: the best (lowest) mean of its column"]
+    if table.reference is not None:
+        lines.append(f"{SIGNIFICANT_MARK}: the paired 95% interval against {table.reference} excludes zero; "
+                     "n≈K: the seeds that would resolve that difference")
+    return lines
+
+
+def summary_text(table: Table, digits: int = 3) -> str:
+    """The headline table for the terminal: every variant on the ``headline_scenario``, mean ±
+    std per metric, and with a reference the paired ADE difference; the full tables go to files."""
+    scen = headline_scenario(table)
+    metrics = [m for m in table.metrics if _has(table, m, [scen])]
+    header = ["Method", *(f"{_label(m)} ({UNITS.get(m, '-')})" for m in metrics)]
+    paired = table.reference is not None and "ade" in metrics
+    if paired:
+        header.append(f"ΔADE vs {table.reference}")
+    body = []
+    for v in table.variants:
+        row = [table.label(v)]
+        for m in metrics:
+            main, _ = table.cell(v, scen, m).lines(digits)
+            row.append(main + (BEST_MARK if table.is_best(v, scen, m) else " "))
+        if paired:
+            row.append("reference" if v == table.reference else table.pair(v, scen, "ade").lines(digits)[0])
+        body.append(row)
+    seeds = sorted({len(s) for s in table.seeds.values()})
+    title = (f"Scenario '{scen}', mean ± std over {'/'.join(map(str, seeds))} seed(s); lower is better. "
+             "Per-scenario tables with 95% intervals are in results.md and report.html.")
+    return title + "\n" + _text_table(header, body)
 
 
 def table_csv(table: Table) -> str:
@@ -419,7 +470,8 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     mark_random_frozen(table, collected)
     conv = conventions_text(collected) + random_frozen_text(table) + not_converged_text(table)
 
-    md = ["# Results", "", *conv, "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table),
+    md = ["# Results", "", *conv, "", *filter(None, [scenario_names_text(table.scenarios)]),
+          *marks_legend(table, "bold"), "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table),
           "", "## Training (means per run; compute = 3 x forward GFLOP per sample x samples seen)", "",
           training_markdown(table)]
     if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
@@ -436,9 +488,33 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
         files["paired.csv"] = atomic_write_text(out / "paired.csv", paired_csv(table))
 
     images = rep.make_plots(table, collected, out, notes)
+    if report:
+        images.update(rep.report_figures(table, collected, out, notes, device=device,
+                                         attention_samples=attention_samples, topdown_samples=topdown_samples))
     files.update(images)
     if report:
-        files["report.html"] = rep.write_report(table, collected, out, images, notes, conv, device=device,
-                                                attention_samples=attention_samples,
-                                                topdown_samples=topdown_samples)
+        files["report.html"] = rep.write_report(table, collected, out, images, notes, conv,
+                                                marks_legend(table, "bold"), dirs)
     return CompareResult(table, collected, out, files, notes)
+
+
+MAX_NOTES_SHOWN = 5
+
+
+def compare_summary(res: CompareResult) -> str:
+    """What ``n2n compare`` prints: the headline table, what its marks mean, convention warnings,
+    and where the full tables and the report are."""
+    table = res.table
+    lines = [summary_text(table), *marks_legend(table), *random_frozen_text(table), *not_converged_text(table)]
+    lines += [c for c in conventions_text(res.collected) if c.startswith("WARNING")]
+    names = [p.name for p in res.files.values()]
+    lines.append(f"\nwrote to {res.out}: {', '.join(names)}")
+    lines.append("  results.md: every scenario, 95% intervals, training and convergence"
+                 + (", paired differences" if table.reference else "") + " (results.csv: the same as numbers)")
+    if "report.html" in res.files:
+        lines.append(f"  open {res.files['report.html']} for the tables, plots, trajectories and attention maps")
+    shown = res.notes[:MAX_NOTES_SHOWN] if "report.html" in res.files else res.notes  # the report lists all
+    lines += [f"note: {note}" for note in shown]
+    if len(shown) < len(res.notes):
+        lines.append(f"note: {len(res.notes) - MAX_NOTES_SHOWN} more in report.html")
+    return "\n".join(lines)

@@ -14,13 +14,22 @@ import numpy as np
 
 from n2n.io import atomic_write
 
-# one colour per model, ground truth always black/white
-MODEL_COLOURS = ("#e6194b", "#4363d8", "#f58231", "#911eb4", "#3cb44b", "#f032e6", "#008080", "#9a6324")
+# One qualitative palette for the variants: matplotlib's tab10 and then its tab20 light tints, without
+# green and grey (pedestrians are green, the robot's past grey, ground truth black), so the first 16
+# variants each get a colour of their own.
+MODEL_COLOURS = ("#1f77b4", "#ff7f0e", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf",
+                 "#aec7e8", "#ffbb78", "#ff9896", "#c5b0d5", "#c49c94", "#f7b6d2", "#dbdb8d", "#9edae5")
 GT_COLOUR = "#111111"
 
 
 def colour(i: int) -> str:
     return MODEL_COLOURS[i % len(MODEL_COLOURS)]
+
+
+def variant_colours(variants: Sequence[str]) -> dict[str, str]:
+    """A colour per variant, by its place in ``variants`` (the table's order): every plot and
+    table marker of one report takes its colours from this one map."""
+    return {v: colour(i) for i, v in enumerate(dict.fromkeys(variants))}
 
 
 # ----------------------------------------------------------------------------- figures
@@ -148,8 +157,9 @@ def _xy(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return -p[:, 1], p[:, 0]
 
 
-def plot_topdown(ax, s: TopDownSample, legend: bool = True) -> None:
-    """The robot's past and true future, each model's prediction, pedestrians and their futures."""
+def plot_topdown(ax, s: TopDownSample, legend: bool = True, colours: Mapping[str, str] | None = None) -> None:
+    """The robot's past and true future, each model's prediction, pedestrians and their futures.
+    ``colours``: label -> colour (the report's variant colours); by default by order."""
     from matplotlib.patches import Circle
 
     ax.set_aspect("equal")
@@ -157,7 +167,8 @@ def plot_topdown(ax, s: TopDownSample, legend: bool = True) -> None:
     ax.plot(*_xy(np.concatenate([np.zeros((1, 2)), s.gt])), color=GT_COLOUR, lw=2.2, marker="o", ms=3.5,
             label="ground truth")
     for j, (label, pred) in enumerate(s.preds.items()):
-        ax.plot(*_xy(np.concatenate([np.zeros((1, 2)), pred])), color=colour(j), lw=1.8, marker="o", ms=3,
+        ax.plot(*_xy(np.concatenate([np.zeros((1, 2)), pred])), color=(colours or {}).get(label, colour(j)),
+                lw=1.8, marker="o", ms=3,
                 label=label)
     ax.plot([0], [0], marker=(3, 0, 0), ms=11, color="black", ls="none")  # the robot, facing up
     drew_ped = False
@@ -191,7 +202,8 @@ def plot_topdown(ax, s: TopDownSample, legend: bool = True) -> None:
         ax.legend(fontsize=7, loc="best")
 
 
-def topdown_figure(samples: Sequence[TopDownSample], cols: int = 3, panel_in: float = 3.6):
+def topdown_figure(samples: Sequence[TopDownSample], cols: int = 3, panel_in: float = 3.6,
+                   colours: Mapping[str, str] | None = None):
     """Panels side by side with one shared legend below them."""
     rows = max(1, -(-len(samples) // cols))
     cols = min(cols, max(1, len(samples)))
@@ -199,7 +211,7 @@ def topdown_figure(samples: Sequence[TopDownSample], cols: int = 3, panel_in: fl
     handles: dict[str, Any] = {}
     for k, s in enumerate(samples):
         ax = fig.add_subplot(rows, cols, k + 1)
-        plot_topdown(ax, s, legend=False)
+        plot_topdown(ax, s, legend=False, colours=colours)
         for h, label in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(label, h)
     fig.tight_layout(rect=(0, 0.8 / (panel_in * rows + 0.8), 1, 1))
@@ -210,21 +222,73 @@ def topdown_figure(samples: Sequence[TopDownSample], cols: int = 3, panel_in: fl
 
 # ----------------------------------------------------------------------------- bars and curves
 
+OUTLIER_FACTOR = 2.5   # a bar this many times the median bar is "far off": the axis is clipped below it
+HEADROOM = 1.25        # the clipped axis ends this far above the tallest bar that is not far off
+
+
+def bar_limit(values: Sequence[float]) -> float | None:
+    """The top of a bar axis that keeps ordinary bars readable: None (matplotlib's own) unless a
+    bar's top is over ``OUTLIER_FACTOR`` times the median top, else headroom above the rest."""
+    tops = np.asarray([v for v in values if np.isfinite(v) and v > 0], dtype=float)
+    if len(tops) < 3:
+        return None
+    far = tops > OUTLIER_FACTOR * np.median(tops)
+    if not far.any() or far.all():
+        return None
+    return float(HEADROOM * tops[~far].max())
+
+
 def metric_bars(means: Mapping[str, Mapping[str, float | None]], stds: Mapping[str, Mapping[str, float | None]],
-                scenarios: Sequence[str], metric: str, ax) -> None:
-    """Grouped bars: one group per scenario, one bar per variant (error bar: std over seeds)."""
+                scenarios: Sequence[str], metric: str, ax, colours: Mapping[str, str] | None = None,
+                unit: str = "") -> list[str]:
+    """Grouped bars: one group per scenario, one bar per variant (error bar: std over seeds).
+
+    A bar far above the others (``bar_limit``) is cut at the axis top, hatched and labelled with
+    its value, so one diverged variant does not squash the rest. Returns the variants cut.
+    """
     variants = list(means)
+    colours = colours or variant_colours(variants)
     width = 0.8 / max(1, len(variants))
     x = np.arange(len(scenarios))
+    num = lambda a: np.nan if a is None else float(a)
+    tops = [num(means[v].get(s)) + (0.0 if not np.isfinite(num(stds[v].get(s))) else num(stds[v].get(s)))
+            for v in variants for s in scenarios]
+    limit = bar_limit(tops)
+    cut: list[str] = []
     for j, v in enumerate(variants):
-        m = [means[v].get(s) for s in scenarios]
-        e = [stds[v].get(s) for s in scenarios]
-        ax.bar(x + (j - (len(variants) - 1) / 2) * width, [np.nan if a is None else a for a in m], width,
-               yerr=[0 if b is None or np.isnan(b) else b for b in e], capsize=2, color=colour(j), label=v)
+        m = np.asarray([num(means[v].get(s)) for s in scenarios])
+        e = np.asarray([num(stds[v].get(s)) for s in scenarios])
+        e = np.where(np.isfinite(e), e, 0.0)
+        xs = x + (j - (len(variants) - 1) / 2) * width
+        over = np.isfinite(m) & (m > limit) if limit is not None else np.zeros(len(m), bool)
+        ax.bar(xs[~over], m[~over], width, yerr=e[~over], capsize=2, color=colours[v], label=v)
+        if over.any():
+            cut.append(v)
+            ax.bar(xs[over], np.full(over.sum(), limit), width, color=colours[v], hatch="//", edgecolor="white",
+                   lw=0)
+            for xi, mi in zip(xs[over], m[over]):
+                ax.text(xi, limit * 0.98, f"{mi:.2f}", rotation=90, ha="center", va="top", fontsize=7,
+                        color="black", bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.85})
+    if limit is not None:
+        ax.set_ylim(0, limit)
     ax.set_xticks(x)
     ax.set_xticklabels([s.replace("_", "\n") for s in scenarios], fontsize=8)
-    ax.set_ylabel(f"{metric.upper()} (m)" if metric in ("ade", "fde") else metric.upper())
+    ax.set_ylabel(f"{metric.upper()} ({unit})" if unit else metric.upper())
     ax.grid(axis="y", alpha=0.3)
+    return cut
+
+
+def legend_outside(fig, handles: Sequence[Any], labels: Sequence[str], width_in: float) -> None:
+    """One legend in a strip of ``width_in`` inches right of every axis, so it covers no data."""
+    right = 1 - width_in / fig.get_figwidth()
+    fig.tight_layout(rect=(0, 0, right, 1))
+    fig.legend(list(handles), list(labels), loc="center left", bbox_to_anchor=(right, 0.5), fontsize=8,
+               frameon=False)
+
+
+def legend_width(labels: Sequence[str]) -> float:
+    """Inches a legend of ``labels`` needs at 8 pt (its swatch, and the longest label)."""
+    return 0.55 + 0.075 * max((len(x) for x in labels), default=0)
 
 
 def read_lightning_csv(path: str | Path) -> dict[str, list[float]]:
@@ -269,41 +333,55 @@ CURVE_METRICS = ("train/loss", "val/loss", "val/ade")
 LINESTYLES = ("-", "--", ":", "-.")
 
 
+def curve_ylabel(metric: str, distance_unit: str = "m") -> str:
+    """The y label of a training curve, with its unit: displacement errors in ``distance_unit``,
+    losses in arbitrary units (each stage's loss has its own scale)."""
+    name = metric.split("/")[-1]
+    split = metric.split("/")[0] if "/" in metric else ""
+    if name in ("ade", "fde"):
+        return f"{split} {name.upper()} ({distance_unit})".strip()
+    if name == "loss":
+        return f"{split} loss (a.u.)".strip()
+    return metric
+
+
 def training_curves_figure(logs: Mapping[str, Mapping[str, Mapping[str, list[float]]]],
                            metrics: Sequence[str] = CURVE_METRICS,
-                           styles: Mapping[str, tuple[str, str]] | None = None):
-    """``logs[stage][line label] = columns``: a row per stage, a column per metric, a line per label.
-
-    ``styles[label] = (colour, linestyle)``; by default a colour per label. One legend, at the right.
+                           styles: Mapping[str, tuple[str, str]] | None = None,
+                           distance_units: Mapping[str, str] | None = None):
+    """``logs[stage][line label] = columns``: a row per stage, a panel per metric the stage logged
+    (a metric no line of the stage logged gets no panel), a line per label; None when nothing is
+    logged. ``styles[label] = (colour, linestyle)``, by default a colour per label;
+    ``distance_units[stage]``: the unit of its ADE/FDE (default metres). One legend, at the right.
     """
-    stages = [s for s in logs if logs[s]]
+    from matplotlib.ticker import MaxNLocator
+
+    curves = {stage: {metric: {label: c for label, cols in logs[stage].items()
+                               if (c := epoch_curve(cols, metric)) is not None} for metric in metrics}
+              for stage in logs}
+    curves = {stage: {m: lines for m, lines in per.items() if lines} for stage, per in curves.items()}
+    stages = [s for s in curves if curves[s]]
     if not stages:
         return None
-    labels = list(dict.fromkeys(label for s in stages for label in logs[s]))
+    labels = list(dict.fromkeys(label for s in stages for lines in curves[s].values() for label in lines))
     styles = dict(styles or {})
     for j, label in enumerate(labels):
         styles.setdefault(label, (colour(j), LINESTYLES[(j // len(MODEL_COLOURS)) % len(LINESTYLES)]))
-    legend_in = 0.3 + 0.075 * max(len(x) for x in labels)
-    fig = new_figure(3.6 * len(metrics) + legend_in, 2.6 * len(stages))
+    cols = max(len(curves[s]) for s in stages)
+    legend_in = legend_width(labels)
+    fig = new_figure(3.6 * cols + legend_in, 2.6 * len(stages))
     handles: dict[str, Any] = {}
     for r, stage in enumerate(stages):
-        for c, metric in enumerate(metrics):
-            ax = fig.add_subplot(len(stages), len(metrics), r * len(metrics) + c + 1)
-            drew = False
-            for label, cols in logs[stage].items():
-                curve = epoch_curve(cols, metric)
-                if curve is not None:
-                    col, ls = styles[label]
-                    (line,) = ax.plot(*curve, color=col, ls=ls, lw=1.4, label=label)
-                    handles.setdefault(label, line)
-                    drew = True
+        for c, (metric, lines) in enumerate(curves[stage].items()):
+            ax = fig.add_subplot(len(stages), cols, r * cols + c + 1)
+            for label, (x, y) in lines.items():
+                col, ls = styles[label]
+                (line,) = ax.plot(x, y, color=col, ls=ls, lw=1.4, marker="." if len(x) < 8 else None, label=label)
+                handles.setdefault(label, line)
             ax.set_title(f"{stage}: {metric}", fontsize=9)
             ax.set_xlabel("epoch")
+            ax.set_ylabel(curve_ylabel(metric, (distance_units or {}).get(stage, "m")), fontsize=8)
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # epochs are whole numbers
             ax.grid(alpha=0.3)
-            if not drew:
-                ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes, color="0.5")
-    right = 1 - legend_in / (3.6 * len(metrics) + legend_in)
-    fig.tight_layout(rect=(0, 0, right, 1))
-    fig.legend(list(handles.values()), list(handles), loc="center left", bbox_to_anchor=(right, 0.5), fontsize=7,
-               frameon=False)
+    legend_outside(fig, list(handles.values()), list(handles), legend_in)
     return fig

@@ -1,6 +1,9 @@
 """The comparison report: PNG plots beside results.md and one self-contained ``report.html``.
 
-The HTML embeds every image as base64, so the file can be mailed or attached alone. Top-down
+The HTML embeds every image as base64, so the file can be mailed or attached alone; the images are
+also written beside it (``n2n compare --wandb`` logs them). Every variant keeps one colour
+(``plots.variant_colours`` of the table's order) in every plot and as the swatch by its name in the
+tables; Table 1 is a table per metric whose cells hold two lines at most, so it fits a 1400 px window. Top-down
 trajectory plots come from the runs' ``predictions.npz`` (written by the eval stage) or, failing
 that, from the checkpoints run on a few samples; the attention grid needs checkpoints and their
 dataset. Whatever is unavailable is skipped with a note in the report.
@@ -13,7 +16,7 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from n2n.analysis.table import PAIRED_NOTE, SCENARIO_TITLES, Table
+from n2n.analysis.table import PAIRED_NOTE, Table
 from n2n.errors import UserError
 from n2n.io import atomic_write_text
 
@@ -54,12 +57,14 @@ def stage_logs(run: Any) -> dict[str, dict[str, list[float]]]:
     return out
 
 
-def curve_logs(runs: Sequence[Any]) -> tuple[dict[str, dict[str, Any]], dict[str, tuple[str, str]]]:
-    """Curves per stage and line label, and a style per label: a colour per variant, a line style
-    per seed. A stage folder shared by several runs (sweeps reuse stages) is drawn once."""
-    from n2n.analysis.plots import LINESTYLES, colour
+def curve_logs(runs: Sequence[Any], colours: Mapping[str, str] | None = None
+               ) -> tuple[dict[str, dict[str, Any]], dict[str, tuple[str, str]]]:
+    """Curves per stage and line label, and a style per label: the variant's colour
+    (``colours``, by default by order of appearance), a line style per seed. A stage folder shared
+    by several runs (sweeps reuse stages) is drawn once."""
+    from n2n.analysis.plots import LINESTYLES, variant_colours
 
-    variants = list(dict.fromkeys(r.variant for r in runs))
+    colours = colours or variant_colours([r.variant for r in runs])
     seeds = sorted({r.seed for r in runs}, key=_seed_key)
     logs: dict[str, dict[str, Any]] = {}
     styles: dict[str, tuple[str, str]] = {}
@@ -77,35 +82,66 @@ def curve_logs(runs: Sequence[Any]) -> tuple[dict[str, dict[str, Any]], dict[str
             others = len(users[folder]) - 1
             label = f"{run.variant} s{run.seed}" + (f" (+{others} sharing it)" if others else "")
             logs.setdefault(stage, {})[label] = cols
-            styles[label] = (colour(variants.index(run.variant)), LINESTYLES[seeds.index(run.seed) % len(LINESTYLES)])
+            styles[label] = (colours.get(run.variant, "#000000"), LINESTYLES[seeds.index(run.seed) % len(LINESTYLES)])
     return logs, styles
 
 
-def make_plots(table: Any, collected: Any, out: Path, notes: list[str]) -> dict[str, Path]:
-    """``ade_fde.png`` (per-scenario bars per variant) and ``curves.png`` (training curves)."""
-    from n2n.analysis.plots import metric_bars, new_figure, save_figure, training_curves_figure
+def distance_units(runs: Sequence[Any]) -> dict[str, str]:
+    """Per stage, the unit its training ADE/FDE are logged in: metres, or waypoint spacings where
+    the stage's config.yaml normalises the data (``data.normalize``); both where runs differ."""
+    import yaml
 
+    units: dict[str, set[str]] = {}
+    for run in runs:
+        for stage, folder in run.stages.items():
+            try:
+                cfg = yaml.safe_load((folder / "config.yaml").read_text()) or {}
+            except (OSError, yaml.YAMLError):
+                continue
+            normalised = bool((cfg.get("data") or {}).get("normalize")) if isinstance(cfg, dict) else False
+            units.setdefault(stage, set()).add("waypoint spacings" if normalised else "m")
+    return {stage: " or ".join(sorted(u)) for stage, u in units.items()}
+
+
+STAGE_ORDER = ("teacher", "pretrain", "finetune", "train")
+
+
+def make_plots(table: Any, collected: Any, out: Path, notes: list[str]) -> dict[str, Path]:
+    """``ade_fde.png`` (per-scenario bars per variant) and ``curves.png`` (training curves), each
+    variant in its colour of ``variant_colours(table.variants)``."""
+    from n2n.analysis.plots import (legend_outside, legend_width, metric_bars, new_figure, save_figure,
+                                    training_curves_figure, variant_colours)
+
+    colours = variant_colours(table.variants)
     files: dict[str, Path] = {}
     metrics = [m for m in ("ade", "fde") if any(table.cell(v, s, m).mean is not None
                                                 for v in table.variants for s in table.scenarios)]
     if metrics:
-        fig = new_figure(max(6.0, 1.3 * len(table.scenarios) * max(1, len(table.variants)) ** 0.5), 3.2 * len(metrics))
+        legend_in = legend_width(table.variants)
+        fig = new_figure(max(6.0, 1.3 * len(table.scenarios) * max(1, len(table.variants)) ** 0.5) + legend_in,
+                         3.2 * len(metrics))
+        handles: dict[str, Any] = {}
         for k, m in enumerate(metrics):
             ax = fig.add_subplot(len(metrics), 1, k + 1)
             means = {v: {s: table.cell(v, s, m).mean for s in table.scenarios} for v in table.variants}
             stds = {v: {s: table.cell(v, s, m).std for s in table.scenarios} for v in table.variants}
-            metric_bars(means, stds, table.scenarios, m, ax)
-            if k == 0:
-                ax.legend(fontsize=8, ncol=min(4, len(table.variants)))
-        fig.tight_layout()
+            cut = metric_bars(means, stds, table.scenarios, m, ax, colours, unit="m")
+            if cut:
+                notes.append(f"ade_fde.png: {m.upper()} of {', '.join(cut)} is cut at the axis top (hatched, "
+                             f"labelled with its value) so the other variants stay readable")
+            for h, label in zip(*ax.get_legend_handles_labels()):
+                handles.setdefault(label, h)
+        legend_outside(fig, list(handles.values()), list(handles), legend_in)
         files["ade_fde.png"] = save_figure(fig, out / "ade_fde.png")
-    logs, styles = curve_logs(collected.runs)
-    order = [s for s in ("teacher", "pretrain", "finetune") if s in logs] + sorted(set(logs) - {"teacher", "pretrain", "finetune"})
-    fig = training_curves_figure({s: logs[s] for s in order}, styles=styles)
+    logs, styles = curve_logs(collected.runs, colours)
+    order = [s for s in STAGE_ORDER if s in logs] + sorted(set(logs) - set(STAGE_ORDER))
+    fig = training_curves_figure({s: logs[s] for s in order}, styles=styles,
+                                 distance_units=distance_units(collected.runs))
     if fig is not None:
         files["curves.png"] = save_figure(fig, out / "curves.png")
     elif collected.runs:
-        notes.append("no Lightning CSV logs (<stage>/logs/**/metrics.csv) found: no training curves")
+        notes.append("no training curves: no Lightning CSV log (<stage>/logs/**/metrics.csv) holds train/loss, "
+                     "val/loss or val/ade")
     return files
 
 
@@ -153,7 +189,8 @@ def loadable_runs(reps: Sequence[Any], notes: list[str], purpose: str) -> list[A
     return loaded
 
 
-def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str = "cpu") -> bytes | None:
+def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str = "cpu",
+                colours: Mapping[str, str] | None = None) -> bytes | None:
     """Top-down plots of ``count`` close encounters with every variant's prediction."""
     from n2n.analysis.attention import choose_samples, prediction_candidates, sample_key_lookup, score_candidates
     from n2n.analysis.evaluate import collect_predictions, split_samples
@@ -200,10 +237,15 @@ def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str =
         panels.append(topdown_sample(base, i, preds))
     if not panels:
         return None
-    return figure_png(topdown_figure(panels))
+    return figure_png(topdown_figure(panels, colours=colours))
 
 
-def attention_png(reps: Sequence[Any], count: int, notes: list[str], device: str = "cpu") -> bytes | None:
+ATTENTION_WIDTH_PX = 960  # the attention grid is at least this wide, so one run's heat map still reads
+MAX_PANEL_PX = 640
+
+
+def attention_png(reps: Sequence[Any], count: int, notes: list[str], device: str = "cpu",
+                  colours: Mapping[str, str] | None = None) -> bytes | None:
     from n2n.analysis.attention import attention_figure, choose_samples, score_candidates
     from n2n.analysis.evaluate import split_samples
 
@@ -214,7 +256,9 @@ def attention_png(reps: Sequence[Any], count: int, notes: list[str], device: str
     try:
         first = split_samples(loaded[0].dataset, "test")
         picks = choose_samples(score_candidates(first, loaded[0].dataset.root), count)
-        fig = attention_figure(loaded, [(c.traj, c.frame) for c in picks], "gradcam", "test", device)
+        panel_px = max(320, min(MAX_PANEL_PX, ATTENTION_WIDTH_PX // len(loaded)))
+        fig = attention_figure(loaded, [(c.traj, c.frame) for c in picks], "gradcam", "test", device, panel_px,
+                               dict(colours or {}))
     except UserError as exc:
         notes.append(f"attention grid skipped: {exc}")
         return None
@@ -225,14 +269,23 @@ def attention_png(reps: Sequence[Any], count: int, notes: list[str], device: str
 
 # ----------------------------------------------------------------------------- HTML
 
-CSS = """
-body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1400px; color: #222; }
-table { border-collapse: collapse; margin: 1em 0; font-size: 0.85em; }
-th, td { border: 1px solid #ccc; padding: 3px 7px; text-align: right; }
-th { background: #f2f2f2; } td:first-child, th:first-child { text-align: left; }
-td.best { font-weight: bold; background: #eaf6ea; }
-img { max-width: 100%; border: 1px solid #ddd; margin: 0.5em 0; }
-.note { color: #8a5a00; } .small { color: #666; font-size: 0.85em; }
+# The tables' font is named, not left to the browser: the layout test measures text in DejaVu
+# Sans (as wide as any common sans), so a table that fits in it fits in the narrower fallbacks.
+TABLE_FONT_PX = 13
+CELL_PAD_PX = 7
+PAGE_WIDTH_PX = 1400      # Table 1 fits a window this wide without a horizontal scrollbar
+BODY_MARGIN_PX = 32
+CSS = f"""
+body {{ font-family: system-ui, sans-serif; margin: 2em {BODY_MARGIN_PX}px; max-width: {PAGE_WIDTH_PX}px; color: #222; }}
+table {{ border-collapse: collapse; margin: 0.6em 0 1.2em; font: {TABLE_FONT_PX}px/1.35 "DejaVu Sans", Verdana, sans-serif; }}
+th, td {{ border: 1px solid #ccc; padding: 3px {CELL_PAD_PX}px; text-align: right; white-space: nowrap; }}
+th {{ background: #f2f2f2; }} td:first-child, th:first-child {{ text-align: left; }}
+td.best {{ background: #eaf6ea; }} td.best .m {{ font-weight: bold; }}
+td small {{ color: #555; font-size: 11px; }}
+.sw {{ display: inline-block; width: 0.8em; height: 0.8em; margin-right: 0.4em; border-radius: 2px; }}
+img {{ max-width: 100%; border: 1px solid #ddd; margin: 0.5em 0; }}
+.note {{ color: #8a5a00; }} .small {{ color: #666; font-size: 0.85em; }}
+pre {{ font-size: 0.8em; background: #f7f7f7; padding: 0.6em; overflow-x: auto; }}
 """
 
 
@@ -240,30 +293,63 @@ def _img(data: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(data).decode()}">'
 
 
-def html_table(table: Table, metrics: Sequence[str], paired: bool = False) -> str:
-    """Table 1 cells (mean ± std [95% CI]); ``paired``: each variant minus the reference instead."""
-    head1 = "<tr><th rowspan=2>Method</th>" + "".join(
-        f"<th colspan={len(metrics)}>{html.escape(SCENARIO_TITLES.get(s, s))}</th>" for s in table.scenarios) + "</tr>"
-    sign = "Δ" if paired else "↓"
-    head2 = "<tr>" + "".join(f"<th>{sign}{html.escape(m.upper())}</th>" for _ in table.scenarios for m in metrics) + "</tr>"
+def _method_cell(table: Table, variant: str, colours: Mapping[str, str]) -> str:
+    """The variant's name and marks, after a swatch of its colour in the plots."""
+    swatch = f'<span class=sw style="background:{colours.get(variant, "#000")}"></span>'
+    return f"<td>{swatch}{html.escape(table.label(variant))}</td>"
+
+
+def _two_line_cell(main: str, interval: str, best: bool) -> str:
+    """A cell of at most two lines: the figure (and its mark) on one, its interval on a smaller second."""
+    second = f"<br><small>{html.escape(interval)}</small>" if interval else ""
+    return f"<td class=\"{'best' if best else ''}\"><span class=m>{html.escape(main)}</span>{second}</td>"
+
+
+def _scenario_header(scenario: str) -> str:
+    """The scenario id, allowed to break after an underscore (never more than once: ids have at
+    most one), so a long id takes two short header lines."""
+    head, sep, tail = scenario.partition("_")
+    return f"<th>{html.escape(head)}{sep}<wbr>{html.escape(tail)}</th>" if sep else f"<th>{html.escape(scenario)}</th>"
+
+
+def html_table(table: Table, metric: str, paired: bool = False, colours: Mapping[str, str] | None = None) -> str:
+    """One metric: a row per variant, a column per scenario; cells mean ± std over a [95% interval]
+    line, the best in bold. ``paired``: each variant minus the reference instead, ``*`` where the
+    interval excludes zero."""
+    from n2n.analysis.plots import variant_colours
+
+    colours = colours or variant_colours(table.variants)
+    head = "<tr><th>Method</th>" + "".join(_scenario_header(s) for s in table.scenarios) + "</tr>"
     body = []
     for v in table.variants:
         if paired and v == table.reference:
             continue
         if paired:
-            cells = "".join(
-                f"<td class=\"{'best' if table.pair(v, s, m).excludes_zero else ''}\">"
-                f"{html.escape(table.pair(v, s, m).text())}</td>" for s in table.scenarios for m in metrics)
+            cells = "".join(_two_line_cell(*table.pair(v, s, metric).lines(), bool(table.pair(v, s, metric).excludes_zero))
+                            for s in table.scenarios)
         else:
-            cells = "".join(
-                f"<td class=\"{'best' if table.is_best(v, s, m) else ''}\">{html.escape(table.cell(v, s, m).text())}</td>"
-                for s in table.scenarios for m in metrics)
-        body.append(f"<tr><td>{html.escape(table.label(v))}</td>{cells}</tr>")
-    return f"<table>{head1}{head2}{''.join(body)}</table>"
+            cells = "".join(_two_line_cell(*table.cell(v, s, metric).lines(), table.is_best(v, s, metric))
+                            for s in table.scenarios)
+        body.append(f"<tr>{_method_cell(table, v, colours)}{cells}</tr>")
+    return f"<table class=metric>{head}{''.join(body)}</table>"
 
 
-def training_html(table: Table) -> str:
+METRIC_TITLES = {"aoe": "AOE (rad)", "ade": "ADE (m)", "fde": "FDE (m)", "collision": "Collision rate"}
+
+
+def metric_tables(table: Table, metrics: Sequence[str], paired: bool = False,
+                  colours: Mapping[str, str] | None = None) -> list[str]:
+    """A heading and a table per metric (one wide Table 1 would not fit a window)."""
+    sign = "Δ" if paired else "↓"
+    return [part for m in metrics for part in (f"<h3>{sign}{METRIC_TITLES.get(m, m.upper())}</h3>",
+                                               html_table(table, m, paired, colours))]
+
+
+def training_html(table: Table, colours: Mapping[str, str] | None = None) -> str:
     """Per variant: steps, samples, time and compute per run, and whether every run converged."""
+    from n2n.analysis.plots import variant_colours
+
+    colours = colours or variant_colours(table.variants)
     head = ("<tr><th>Method</th><th>runs</th><th>steps</th><th>samples</th><th>train time (s)</th>"
             "<th>compute (GFLOP)</th><th>converged</th></tr>")
     body = []
@@ -272,53 +358,93 @@ def training_html(table: Table) -> str:
         if t is None:
             continue
         cells = t.cells()
-        body.append(f"<tr><td>{html.escape(table.label(v))}</td>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells)
+        body.append(f"<tr>{_method_cell(table, v, colours)}" + "".join(f"<td>{html.escape(c)}</td>" for c in cells)
                     + "</tr>")
     return f"<table>{head}{''.join(body)}</table>"
 
 
-def write_report(table: Any, collected: Any, out: Path, images: Mapping[str, Path], notes: list[str],
-                 conventions: Sequence[str], device: str = "cpu", attention_samples: int = 2,
-                 topdown_samples: int = 3) -> Path:
-    """``out/report.html``: tables, conventions, plots, trajectories and attention, all embedded."""
+FIGURE_CAPTIONS = {
+    "ade_fde.png": ("ADE and FDE per scenario", "Bars: mean over seeds; error bars: std over seeds. A hatched bar "
+                    "is cut at the axis top and labelled with its value."),
+    "curves.png": ("Training curves", "Per stage, each metric the stage logged, averaged per epoch; colour: the "
+                   "variant, line style: the seed."),
+    "topdown.png": ("Trajectories (top-down)",
+                    "Robot frame at t, forward up. Black: ground truth; colours: each variant's prediction (goal "
+                    "given); green: pedestrians at t and their true future positions. Samples: the closest "
+                    "encounters between a person in view and the robot's path, one per scenario in turn."),
+    "attention.png": ("Attention maps",
+                      "Grad-CAM of the norm of the predicted waypoints on the last layer of each variant's vision "
+                      "encoder (Jet, red = highest); white dashed: ground truth, magenta: prediction; titles in the "
+                      "variant's colour."),
+}
+
+
+def report_figures(table: Any, collected: Any, out: Path, notes: list[str], device: str = "cpu",
+                   attention_samples: int = 2, topdown_samples: int = 3) -> dict[str, Path]:
+    """``topdown.png`` and ``attention.png`` in ``out`` (what can be drawn from the runs; the rest
+    is skipped with a note): the report embeds them and ``n2n compare --wandb`` logs them."""
+    from n2n.analysis.plots import variant_colours
+    from n2n.io import atomic_write_bytes
+
     reps = representatives(collected.runs)
-    extra: list[tuple[str, bytes, str]] = []
-    if reps:
-        for title, make, count, caption in (
-                ("Trajectories (top-down)", topdown_png, topdown_samples,
-                 "Robot frame at t, forward up. Black: ground truth; colours: each variant's prediction (goal "
-                 "given); green: pedestrians at t and their true future positions. Samples: the closest "
-                 "encounters between a person in view and the robot's path, one per scenario in turn."),
-                ("Attention maps", attention_png, attention_samples,
-                 "Grad-CAM of the norm of the predicted waypoints on the last layer of each variant's vision "
-                 "encoder (Jet, red = highest); white dashed: ground truth, magenta: prediction.")):
-            try:
-                png = make(reps, count, notes, device)
-            except Exception as exc:  # a figure must never cost the whole report
-                log.warning("report: %s failed", title, exc_info=True)
-                notes.append(f"{title} skipped: {type(exc).__name__}: {exc}")
-                png = None
-            if png:
-                extra.append((title, png, caption))
-    else:
+    if not reps:
         notes.append("no run folders (run.json) found: no trajectories, attention maps or training curves")
+        return {}
+    colours = variant_colours(table.variants)
+    files: dict[str, Path] = {}
+    for name, make, count in (("topdown.png", topdown_png, topdown_samples),
+                              ("attention.png", attention_png, attention_samples)):
+        title = FIGURE_CAPTIONS[name][0]
+        try:
+            png = make(reps, count, notes, device, colours)
+        except Exception as exc:  # a figure must never cost the whole report
+            log.warning("report: %s failed", title, exc_info=True)
+            notes.append(f"{title} skipped: {type(exc).__name__}: {exc}")
+            png = None
+        if png:
+            files[name] = atomic_write_bytes(out / name, png)
+    return files
+
+
+def tuning_html(dirs: Sequence[str | Path]) -> list[str]:
+    """A tuned sweep's budget and chosen values (its ``tuning.md``), as the sweep wrote them."""
+    parts = []
+    for d in map(Path, dirs):
+        path = d / "tuning.md"
+        if path.is_file():
+            parts += [f"<h2>Tuning ({html.escape(d.name)})</h2>", f"<pre>{html.escape(path.read_text())}</pre>"]
+    return parts
+
+
+def write_report(table: Any, collected: Any, out: Path, images: Mapping[str, Path], notes: list[str],
+                 conventions: Sequence[str], legend: Sequence[str] = (), dirs: Sequence[str | Path] = ()) -> Path:
+    """``out/report.html``: tables, conventions, marks, plots, trajectories and attention, all
+    embedded; ``images`` by file name (``FIGURE_CAPTIONS``)."""
+    from n2n.analysis.plots import variant_colours
+    from n2n.analysis.table import scenario_names_text
+
+    colours = variant_colours(table.variants)
+    metrics = [m for m in ("aoe", "ade", "fde") if any(table.cell(v, s, m).mean is not None
+                                                        for v in table.variants for s in table.scenarios)]
     parts = ["<!doctype html><html><head><meta charset='utf-8'><title>n2n comparison</title>",
              f"<style>{CSS}</style></head><body><h1>n2n comparison</h1>",
-             "".join(f"<p class=small>{html.escape(c)}</p>" for c in conventions),
-             "<h2>AOE / ADE / FDE (Table 1 layout)</h2>", html_table(table, ("aoe", "ade", "fde"))]
-    parts += ["<h2>Training</h2>", training_html(table)]
+             "".join(f"<p class=small>{html.escape(c)}</p>" for c in
+                     [*conventions, scenario_names_text(table.scenarios), *legend] if c),
+             "<h2>AOE / ADE / FDE per scenario (Table 1)</h2>", *metric_tables(table, metrics, colours=colours)]
+    parts += ["<h2>Training</h2>", training_html(table, colours)]
     if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
-        parts += ["<h2>Collision rate</h2>", html_table(table, ("collision",))]
+        parts += ["<h2>Collision rate</h2>", html_table(table, "collision", colours=colours)]
     if table.reference is not None:
         parts += [f"<h2>Paired differences against {html.escape(table.reference)}</h2>",
-                  f"<p class=small>{html.escape(PAIRED_NOTE)}</p>", html_table(table, ("aoe", "ade", "fde"), paired=True)]
+                  f"<p class=small>{html.escape(PAIRED_NOTE)}</p>",
+                  *metric_tables(table, metrics, paired=True, colours=colours)]
     parts.append("<p class=small>Seeds: " + html.escape("; ".join(f"{v}: {', '.join(s)}" for v, s in table.seeds.items()))
                  + "</p>")
-    for name, title in (("ade_fde.png", "ADE and FDE per scenario"), ("curves.png", "Training curves")):
+    parts += tuning_html(dirs)
+    for name, (title, caption) in FIGURE_CAPTIONS.items():
         if name in images:
-            parts += [f"<h2>{title}</h2>", _img(Path(images[name]).read_bytes(), title)]
-    for title, png, caption in extra:
-        parts += [f"<h2>{html.escape(title)}</h2>", _img(png, title), f"<p class=small>{html.escape(caption)}</p>"]
+            parts += [f"<h2>{html.escape(title)}</h2>", _img(Path(images[name]).read_bytes(), title),
+                      f"<p class=small>{html.escape(caption)}</p>"]
     if notes:
         parts += ["<h2>Notes</h2><ul>", *(f"<li class=note>{html.escape(n)}</li>" for n in notes), "</ul>"]
     parts.append("</body></html>")

@@ -17,15 +17,26 @@ from n2n.analysis.stats import CONFIDENCE, Summary, paired, summarize
 
 METRICS = ("aoe", "ade", "fde", "collision")
 TABLE1_METRICS = ("aoe", "ade", "fde")
+# The paper's names of the scenario ids. Every table, plot and line shows the id (the name the
+# data, metrics.json and the CSVs use); this map is printed once beside them, to match the paper.
 SCENARIO_TITLES = {"crowd": "Navigation in Crowds", "frontal_approach": "Frontal Approach",
                    "human_following": "Human Following", "narrow_passageway": "Narrow Passageway",
-                   "intersection": "Intersection", "all": "All", "unlabeled": "Unlabeled"}
+                   "intersection": "Intersection", "all": "All"}
+# One meaning per mark, in every output (markdown and HTML show the best in bold instead).
+BEST_MARK = "•"
+SIGNIFICANT_MARK = "*"
 RANDOM_MARK = "†"
 NOT_CONVERGED_MARK = "‡"
 PAIRED_NOTE = (f"Mean of the per-seed differences (seeds matched by name) [{CONFIDENCE:.0%} Student-t interval]; "
-               "negative: lower (better) than the reference; * the interval excludes zero; "
+               f"negative: lower (better) than the reference; {SIGNIFICANT_MARK} the interval excludes zero; "
                "n≈K: the seeds that would resolve a difference of this size at this spread "
                "(80% power, two-sided 95%).")
+
+
+def scenario_names_text(scenarios: Sequence[str]) -> str:
+    """One line naming the scenario ids shown as the paper names them."""
+    named = [f"{s} = {SCENARIO_TITLES[s]}" for s in scenarios if s in SCENARIO_TITLES and s != "all"]
+    return ("Scenarios (the paper's Table 1 names): " + "; ".join(named) + "; all = every test sample.") if named else ""
 
 
 @dataclass
@@ -53,11 +64,16 @@ class Cell:
     ci_high: float | None = None
 
     def text(self, digits: int = 3) -> str:
+        main, ci = self.lines(digits)
+        return f"{main} {ci}" if ci else main
+
+    def lines(self, digits: int = 3) -> tuple[str, str]:
+        """(mean ± std, [95% interval]): a two-line cell; the interval is "" with one seed."""
         if self.mean is None:
-            return "-"
+            return "-", ""
         if self.std is None:
-            return f"{self.mean:.{digits}f}"
-        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}{_ci_text(self.ci_low, self.ci_high, digits)}"
+            return f"{self.mean:.{digits}f}", ""
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}", _ci_text(self.ci_low, self.ci_high, digits).strip()
 
 
 @dataclass
@@ -85,9 +101,23 @@ class PairedCell:
             return "-"
         if s.ci_low is None:
             return f"{s.mean:+.{digits}f} (1 seed)"
-        need = self.seeds_needed
-        power = "" if s.excludes_zero or need is None else (f" n>{need - 1}" if need > 1000 else f" n≈{need}")
-        return f"{s.mean:+.{digits}f}{_ci_text(s.ci_low, s.ci_high, digits)}{' *' if s.excludes_zero else ''}{power}"
+        return f"{s.mean:+.{digits}f}{_ci_text(s.ci_low, s.ci_high, digits)}{self._mark()}"
+
+    def _mark(self) -> str:
+        """`` *`` where the interval excludes zero, else `` n≈K`` (the seeds that would resolve it)."""
+        s, need = self.summary, self.seeds_needed
+        if s is None or s.ci_low is None:
+            return ""
+        if s.excludes_zero:
+            return f" {SIGNIFICANT_MARK}"
+        return "" if need is None else (f" n>{need - 1}" if need > 1000 else f" n≈{need}")
+
+    def lines(self, digits: int = 3) -> tuple[str, str]:
+        """(difference and its mark, [95% interval]): a two-line cell."""
+        s = self.summary
+        if s is None or s.ci_low is None:
+            return self.text(digits), ""
+        return f"{s.mean:+.{digits}f}{self._mark()}", _ci_text(s.ci_low, s.ci_high, digits).strip()
 
 
 @dataclass
