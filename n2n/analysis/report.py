@@ -189,45 +189,23 @@ def loadable_runs(reps: Sequence[Any], notes: list[str], purpose: str) -> list[A
     return loaded
 
 
-def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str = "cpu",
-                colours: Mapping[str, str] | None = None) -> bytes | None:
-    """Top-down plots of ``count`` close encounters with every variant's prediction."""
-    from n2n.analysis.attention import choose_samples, prediction_candidates, sample_key_lookup, score_candidates
-    from n2n.analysis.evaluate import collect_predictions, split_samples
-    from n2n.analysis.predictions import load_predictions
+def topdown_from_predictions(datas: Mapping[str, Any], count: int,
+                             colours: Mapping[str, str] | None = None) -> bytes | None:
+    """Top-down plots of ``count`` close encounters (chosen from the first ``Predictions``) with
+    each label's prediction for them; None when no sample is in every file."""
+    from n2n.analysis.attention import choose_samples, prediction_candidates
+
+    if not datas:
+        return None
+    base = next(iter(datas.values()))
+    keys = [(c.traj, c.frame) for c in choose_samples(prediction_candidates(base), count)]
+    return _topdown_panels(base, datas, keys, colours)
+
+
+def _topdown_panels(base: Any, datas: Mapping[str, Any], keys: Sequence[tuple[str, int]],
+                    colours: Mapping[str, str] | None) -> bytes | None:
     from n2n.analysis.plots import figure_png, topdown_figure, topdown_sample
 
-    datas: dict[str, Any] = {}
-    for rep in reps[:MAX_RUNS_SHOWN]:
-        f = rep.predictions_file()
-        if f is not None:
-            try:
-                datas[rep.variant] = load_predictions(f)
-            except UserError as exc:
-                notes.append(f"top-down plots: {exc}")
-    if datas:
-        base = next(iter(datas.values()))
-        picks = choose_samples(prediction_candidates(base), count)
-        keys = [(c.traj, c.frame) for c in picks]
-    else:
-        loaded = loadable_runs(reps, notes, "top-down plots")
-        if not loaded:
-            notes.append("top-down plots skipped: no run has predictions.npz in its eval stage, "
-                         "nor a checkpoint with its dataset on disk")
-            return None
-        first = split_samples(loaded[0].dataset, "test")
-        picks = choose_samples(score_candidates(first, loaded[0].dataset.root), count)
-        keys = [(c.traj, c.frame) for c in picks]
-        for run in loaded:
-            samples = split_samples(run.dataset, "test")
-            lookup = sample_key_lookup(samples)
-            idx = [lookup[k] for k in keys if k in lookup]
-            if idx:
-                datas[run.label] = collect_predictions(run.net, run.dataset, run.cfg, "test", device=device,
-                                                       indices=idx)
-        if not datas:
-            return None
-        base = next(iter(datas.values()))
     panels = []
     for traj, frame in keys:
         i = base.find(traj, frame)
@@ -238,6 +216,42 @@ def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str =
     if not panels:
         return None
     return figure_png(topdown_figure(panels, colours=colours))
+
+
+def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str = "cpu",
+                colours: Mapping[str, str] | None = None) -> bytes | None:
+    """Top-down plots of ``count`` close encounters with every variant's prediction: from the
+    runs' predictions files, else from their checkpoints run on those samples."""
+    from n2n.analysis.attention import choose_samples, sample_key_lookup, score_candidates
+    from n2n.analysis.evaluate import collect_predictions, split_samples
+    from n2n.analysis.predictions import load_predictions
+
+    datas: dict[str, Any] = {}
+    for rep in reps[:MAX_RUNS_SHOWN]:
+        f = rep.predictions_file()
+        if f is not None:
+            try:
+                datas[rep.variant] = load_predictions(f)
+            except UserError as exc:
+                notes.append(f"top-down plots: {exc}")
+    if datas:
+        return topdown_from_predictions(datas, count, colours)
+    loaded = loadable_runs(reps, notes, "top-down plots")
+    if not loaded:
+        notes.append("top-down plots skipped: no run has predictions.npz in its eval stage, "
+                     "nor a checkpoint with its dataset on disk")
+        return None
+    first = split_samples(loaded[0].dataset, "test")
+    keys = [(c.traj, c.frame) for c in choose_samples(score_candidates(first, loaded[0].dataset.root), count)]
+    for run in loaded:
+        samples = split_samples(run.dataset, "test")
+        lookup = sample_key_lookup(samples)
+        idx = [lookup[k] for k in keys if k in lookup]
+        if idx:
+            datas[run.label] = collect_predictions(run.net, run.dataset, run.cfg, "test", device=device, indices=idx)
+    if not datas:
+        return None
+    return _topdown_panels(next(iter(datas.values())), datas, keys, colours)
 
 
 ATTENTION_WIDTH_PX = 960  # the attention grid is at least this wide, so one run's heat map still reads

@@ -1,8 +1,12 @@
 """Logger plugins. Each is configured from YAML and creates a Lightning logger per stage.
 
 wandb runs offline unless an API key is configured (or ``mode: online`` is set), so nothing
-fails on a machine without network; a sweep's name becomes the wandb group, so its variants
-group together on the dashboard.
+fails on a machine without network. As wandb's reference for ``wandb.init`` recommends for the
+jobs of one experiment (train, eval), each stage is a wandb run of job type ``<stage>`` in the
+group of its experiment run (``<run name>``); the sweep and the variant are tags and config
+values, so the dashboard groups by run and compares variants. The eval stage logs its metrics as
+scalars, as a table with a row per scenario and, when it saved predictions, a top-down figure of
+a few samples; TensorBoard (when enabled) gets the same scalars, table (as text) and figure.
 """
 from __future__ import annotations
 
@@ -10,7 +14,7 @@ import netrc
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Literal, Mapping, Sequence
 
 from n2n.errors import UserError
 from n2n.registry import register
@@ -29,8 +33,25 @@ class LogContext:
     variant: str | None = None  # the sweep variant's name; dashboards compare variants by it
 
     def dashboard_tags(self) -> dict[str, str]:
-        """The names a dashboard groups and compares eval results by."""
-        return {"run": self.run_name, "variant": self.variant or self.run_name, "group": self.group or ""}
+        """The names a dashboard groups and compares eval results by (``sweep``: the sweep's name)."""
+        return {"run": self.run_name, "variant": self.variant or self.run_name, "sweep": self.group or "",
+                "stage": self.stage}
+
+
+@dataclass
+class EvalLog:
+    """What an eval stage logs: ``eval/<scenario>/<metric>`` scalars, the same figures as a table
+    with a row per scenario, and PNG figures by name (logged as ``eval/<name>``)."""
+
+    scalars: dict[str, float]
+    columns: list[str]
+    rows: list[list[Any]]
+    images: dict[str, Path] = field(default_factory=dict)
+
+    def markdown(self) -> str:
+        fmt = lambda x: f"{x:.4g}" if isinstance(x, float) else str(x)
+        lines = ["| " + " | ".join(self.columns) + " |", "|" + "---|" * len(self.columns)]
+        return "\n".join(lines + ["| " + " | ".join(fmt(x) for x in row) + " |" for row in self.rows])
 
 
 @register("logger", "csv")
@@ -48,10 +69,10 @@ class CSVLoggerPlugin:
         return CSVLogger(save_dir=str(ctx.save_dir), name="logs", version=f"attempt{len(attempts)}",
                          flush_logs_every_n_steps=self.flush)
 
-    def log_eval(self, ctx: LogContext, metrics: dict[str, float]) -> None:
+    def log_eval(self, ctx: LogContext, record: EvalLog) -> None:
         logger = self.create(ctx)  # hparams.yaml holds the tags, metrics.csv the metrics
         logger.log_hyperparams(ctx.dashboard_tags())
-        logger.log_metrics(metrics, step=0)
+        logger.log_metrics(record.scalars, step=0)
         logger.finalize("success")
 
 
@@ -71,9 +92,15 @@ class TensorBoardLoggerPlugin:
             raise UserError("logger.tensorboard: the tensorboard package is not installed; "
                             "pip install 'n2n[tensorboard]' or set logger.tensorboard=null") from None
 
-    def log_eval(self, ctx: LogContext, metrics: dict[str, float]) -> None:
+    def log_eval(self, ctx: LogContext, record: EvalLog) -> None:
+        import matplotlib.image
+
         logger = self.create(ctx)  # the HParams tab: one row per run, its tags against its metrics
-        logger.log_hyperparams(ctx.dashboard_tags(), metrics=metrics)
+        logger.log_hyperparams(ctx.dashboard_tags(), metrics=record.scalars)
+        writer = logger.experiment
+        writer.add_text("eval/metrics", record.markdown(), 0)  # TensorBoard's text tab renders markdown tables
+        for name, path in record.images.items():
+            writer.add_image(f"eval/{name}", matplotlib.image.imread(str(path))[..., :3], 0, dataformats="HWC")
         logger.finalize("success")
 
 
@@ -108,14 +135,20 @@ class WandbLoggerPlugin:
             raise UserError("logger.wandb.mode=online needs an API key (wandb login, or WANDB_API_KEY); "
                             "use mode=offline to log locally and `wandb sync` later")
         return WandbLogger(name=f"{ctx.run_name}/{ctx.stage}", project=self.project, entity=self.entity,
-                           group=self.group or ctx.group, tags=[*self.tags, *ctx.tags, ctx.stage],
+                           group=self.group or ctx.run_name, job_type=ctx.stage,
+                           tags=[*self.tags, *ctx.tags, *([f"sweep:{ctx.group}"] if ctx.group else []), ctx.stage],
                            save_dir=str(ctx.save_dir), dir=str(ctx.save_dir), mode=mode,
-                           config=ctx.config, reinit="finish_previous")
+                           config={**ctx.config, "n2n": ctx.dashboard_tags()}, reinit="finish_previous")
 
-    def log_eval(self, ctx: LogContext, metrics: dict[str, float]) -> None:
-        run = self.create(ctx).experiment  # the summary feeds wandb's runs table and parallel coordinates
+    def log_eval(self, ctx: LogContext, record: EvalLog) -> None:
+        import wandb
+
+        run = self.create(ctx).experiment
         run.config.update(ctx.dashboard_tags(), allow_val_change=True)
-        run.summary.update(metrics)
+        media: dict[str, Any] = {"eval/metrics": wandb.Table(columns=record.columns, data=record.rows)}
+        media.update({f"eval/{name}": wandb.Image(str(path)) for name, path in record.images.items()})
+        run.log({**record.scalars, **media})
+        run.summary.update(record.scalars)  # the summary feeds wandb's runs table and parallel coordinates
         finish_loggers()
 
 
@@ -137,21 +170,60 @@ def create_loggers(logger_cfg: dict[str, Any], ctx: LogContext) -> list:
 def eval_scalars(metrics: dict[str, Any]) -> dict[str, float]:
     """``eval/<scenario>/<metric>`` for each numeric entry of an eval stage's metrics.json."""
     return {f"eval/{scenario}/{name}": float(value)
-            for scenario, row in metrics.items() if not scenario.startswith("_") and isinstance(row, dict)
-            for name, value in row.items() if isinstance(value, (int, float)) and not isinstance(value, bool)}
+            for scenario, row in _scenario_rows(metrics).items()
+            for name, value in row.items() if _number(value)}
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _scenario_rows(metrics: Mapping[str, Any]) -> dict[str, Mapping[str, Any]]:
+    return {s: row for s, row in metrics.items() if not s.startswith("_") and isinstance(row, Mapping)}
+
+
+def eval_table(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
+    """Columns and rows of the eval table: a row per scenario (``all`` last), a column per metric."""
+    from n2n.analysis.metrics import scenario_order
+
+    rows = _scenario_rows(metrics)
+    names = list(dict.fromkeys(k for row in rows.values() for k, v in row.items() if _number(v) and k != "n"))
+    columns = ["scenario", *names, "n"]
+    body = [[scen, *(float(rows[scen][k]) if _number(rows[scen].get(k)) else None for k in names),
+             int(rows[scen].get("n") or 0)] for scen in scenario_order(rows)]
+    return columns, body
+
+
+EVAL_FIGURE = "topdown"  # logged as eval/topdown, written as topdown.png in the stage folder
+EVAL_FIGURE_SAMPLES = 3
+
+
+def eval_figures(ctx: LogContext) -> dict[str, Path]:
+    """A top-down figure of a few close encounters from the eval stage's ``predictions.npz``,
+    written beside it; none where the stage saved no predictions."""
+    from n2n.analysis.predictions import load_predictions
+    from n2n.analysis.report import topdown_from_predictions
+    from n2n.io import atomic_write_bytes
+
+    path = ctx.save_dir / "predictions.npz"
+    if not path.is_file():
+        return {}
+    png = topdown_from_predictions({ctx.variant or ctx.run_name: load_predictions(path)}, EVAL_FIGURE_SAMPLES)
+    return {EVAL_FIGURE: atomic_write_bytes(ctx.save_dir / f"{EVAL_FIGURE}.png", png)} if png else {}
 
 
 def log_eval_metrics(logger_cfg: dict[str, Any], ctx: LogContext, metrics: dict[str, Any]) -> None:
     """Log an eval stage's per-scenario metrics to the run's loggers, tagged with the run, its
-    variant and its sweep group, so dashboards compare variants without n2n's own report."""
+    variant and its sweep, so dashboards compare variants without n2n's own report: scalars for
+    every logger, and for the dashboards (wandb, TensorBoard) a table and the stage's figure."""
     from n2n import registry
 
-    scalars = eval_scalars(metrics)
-    table = dict(logger_cfg or {})
-    table.setdefault("csv", {})
+    table = {name: params for name, params in {"csv": {}, **dict(logger_cfg or {})}.items() if params is not None}
+    columns, rows = eval_table(metrics)
+    record = EvalLog(eval_scalars(metrics), columns, rows,
+                     eval_figures(ctx) if set(table) - {"csv"} else {})  # the CSV log holds no image
     for name, params in table.items():
-        if params is not None:
-            registry.build("logger", name, **params).log_eval(ctx, scalars)
+        registry.build("logger", name, **params).log_eval(ctx, record)
 
 
 def finish_loggers() -> None:
