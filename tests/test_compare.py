@@ -50,7 +50,7 @@ def test_mean_std_and_best(tmp_path):
                           ("no_text", "all", "aoe"), ("n2n", "all", "ade"), ("no_text", "all", "fde"),
                           *((v, s, "collision") for v in ("n2n", "no_text") for s in ("crowd", "all"))}  # ties: both
     md = markdown_table(table).splitlines()
-    assert md[0].startswith("| Method | Navigation in Crowds ↓AOE | Navigation in Crowds ↓ADE")
+    assert md[0].startswith("| Method | crowd ↓AOE | crowd ↓ADE")  # one name per scenario: its id
     n2n_row = next(line for line in md if line.startswith("| n2n "))
     cells = [c.strip() for c in n2n_row.strip("|").split("|")]
     # 95% t-interval with 3 seeds: 0.2 +- t(0.975, 2) * 0.1 / sqrt(3) = 0.2 +- 4.3027 * 0.05774
@@ -58,7 +58,7 @@ def test_mean_std_and_best(tmp_path):
     assert cells[1] == "**0.200 ± 0.100 [-0.048, 0.448]**" and cells[2] == "0.200 ± 0.000 [0.200, 0.200]"
     assert cells[5] == "**0.400 ± 0.100 [0.152, 0.648]**"
     term = terminal_tables(table, ["aoe"])
-    assert re.search(r"n2n\s+0\.200 ± 0\.100 \[-0\.048, 0\.448\]\*", term)
+    assert re.search(r"n2n\s+0\.200 ± 0\.100 \[-0\.048, 0\.448\]•", term)
     assert re.search(r"no_text\s+0\.300 ± 0\.000 \[0\.300, 0\.300\] ", term)
 
 
@@ -104,7 +104,7 @@ def test_paired_differences_against_a_reference_by_hand(tmp_path):
     assert float(row["diff_mean"]) == pytest.approx(-0.11) and row["excludes_zero"] == "true" and row["seeds"] == "3"
     assert float(row["ci95_low"]) == pytest.approx(-0.11 - half / 10, abs=1e-6)
     html = (tmp_path / "out" / "report.html").read_text()
-    assert "-0.110 [-0.135, -0.085] *" in html and "Paired differences against a" in html
+    assert "-0.110 *</span><br><small>[-0.135, -0.085]</small>" in html and "Paired differences against a" in html
     agg = next(r for r in csv.DictReader(open(tmp_path / "out" / "results.csv"))
                if r["variant"] == "b" and r["scenario"] == "all")
     assert float(agg["ade_ci95_low"]) == pytest.approx(res.table.cell("b", "all", "ade").ci_low)
@@ -153,13 +153,18 @@ def test_run_folders_files_and_report(tmp_path, capsys):
     out = tmp_path / "report"
     assert main(["compare", str(sweep), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    # two seeds and no per-sample predictions: the bootstrap over seeds spans the seeds' own values,
-    # where a Student-t interval would reach below zero ([-0.871, 1.671])
-    assert "0.400 ± 0.141 [0.300, 0.500]*" in printed and "min_gt_norm=0" in printed
+    # the terminal: the headline table (scenario 'all', mean ± std), its marks, where the files are
+    assert re.search(r"n2n\s+0\.100 ± 0\.000•\s+0\.400 ± 0\.141•", printed), printed
+    assert "•: the best (lowest) mean of its column" in printed and f"wrote to {out}: results.md" in printed
+    assert "crowd" not in printed and "[0.300, 0.500]" not in printed  # per-scenario tables, intervals: files only
+    assert len(printed.splitlines()) <= 16  # the table, 2 marks, 3 file lines, at most 5 notes and a count
     for name in ("results.md", "results.csv", "ade_fde.png", "curves.png", "report.html"):
         assert (out / name).is_file(), name
     md = (out / "results.md").read_text()
+    # two seeds and no per-sample predictions: the bootstrap over seeds spans the seeds' own values,
+    # where a Student-t interval would reach below zero ([-0.871, 1.671])
     assert "**0.400 ± 0.141 [0.300, 0.500]**" in md and "radians" in md and "two-level bootstrap" in md
+    assert "min_gt_norm=0" in md and "bold: the best (lowest) mean of its column" in md
     agg = list(csv.DictReader(open(out / "results.csv")))
     row = next(r for r in agg if r["variant"] == "n2n" and r["scenario"] == "all")
     assert float(row["ade_mean"]) == pytest.approx(0.4) and float(row["ade_std"]) == pytest.approx(np.std([0.3, 0.5], ddof=1))
@@ -226,12 +231,17 @@ def test_compare_wandb_logs_table1_and_the_report_offline(tmp_path, capsys, monk
         _run_folder(sweep, f"n2n_s{seed}", "n2n", seed, _metrics(ade), logs=False)
     out = tmp_path / "report"
     assert main(["compare", str(sweep), "--out", str(out), "--no-report", "--wandb"]) == 0
-    assert "logged Table 1 and the report to wandb" in capsys.readouterr().out
+    assert "logged Table 1, its plots and the report to wandb" in capsys.readouterr().out
     (run,) = (out / "wandb").glob("offline-run-*")
     (table,) = run.glob("files/media/table/table1_*.table.json")
     logged = json.loads(table.read_text())
     assert logged["columns"][:2] == ["variant", "scenario"]
     row = next(r for r in logged["data"] if r[:2] == ["n2n", "all"])
     assert row[logged["columns"].index("ade_mean")] == pytest.approx(0.4)
+    (bars,) = run.glob("files/media/images/report/ade_fde_*.png")  # the report's plots as images
+    assert bars.read_bytes()[:4] == b"\x89PNG"
+    import wandb
+
+    wandb.teardown()  # wandb's service writes the run file out after finish returns (as at exit)
     data = next(run.glob("run-*.wandb")).read_bytes()  # the artifact's record, for `wandb sync`
     assert b"compare-report" in data and b"results.md" in data

@@ -493,7 +493,7 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
                                          attention_samples=attention_samples, topdown_samples=topdown_samples))
     files.update(images)
     if report:
-        files["report.html"] = rep.write_report(table, collected, out, images, notes, conv,
+        files["report.html"] = rep.write_report(table, out, images, notes, conv,
                                                 marks_legend(table, "bold"), dirs)
     return CompareResult(table, collected, out, files, notes)
 

@@ -1,4 +1,5 @@
-"""`n2n compare --wandb`: Table 1 as a wandb Table and the report folder as an artifact.
+"""`n2n compare --wandb`: Table 1 as a wandb Table, the report's plots and attention figure as
+images, and the report folder as an artifact.
 
 Offline unless an API key is configured (the wandb logger's ``auto`` mode), so it works on a
 machine without network; `wandb sync` uploads the run later.
@@ -22,7 +23,9 @@ def log_compare(res: CompareResult, project: str = "n2n") -> Path:
     run = wandb.init(project=project, job_type="compare", dir=str(res.out), mode=WandbLoggerPlugin().resolved_mode(),
                      config={"variants": list(res.table.variants), "scenarios": list(res.table.scenarios)})
     try:
-        run.log({"table1": wandb.Table(columns=rows[0], data=[_cells(r) for r in rows[1:]])})
+        images = {f"report/{Path(p).stem}": wandb.Image(str(p)) for name, p in res.files.items()
+                  if name.endswith(".png") and Path(p).is_file()}
+        run.log({"table1": wandb.Table(columns=rows[0], data=[_cells(r) for r in rows[1:]]), **images})
         artifact = wandb.Artifact("compare-report", type="report")
         for path in res.files.values():
             if Path(path).is_file():

@@ -430,7 +430,7 @@ def tuning_html(dirs: Sequence[str | Path]) -> list[str]:
     return parts
 
 
-def write_report(table: Any, collected: Any, out: Path, images: Mapping[str, Path], notes: list[str],
+def write_report(table: Any, out: Path, images: Mapping[str, Path], notes: list[str],
                  conventions: Sequence[str], legend: Sequence[str] = (), dirs: Sequence[str | Path] = ()) -> Path:
     """``out/report.html``: tables, conventions, marks, plots, trajectories and attention, all
     embedded; ``images`` by file name (``FIGURE_CAPTIONS``)."""
