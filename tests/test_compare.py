@@ -220,6 +220,12 @@ def test_report_with_checkpoints_embeds_trajectories_and_attention(tmp_path):
     assert "Trajectories (top-down)" in html and "Attention maps" in html
     assert html.count("data:image/png;base64,") >= 3
     assert not any("skipped" in n for n in res.notes), res.notes
+    # the figures are files too (compare --wandb logs them); the attention grid is wide enough to read
+    import struct
+
+    width, height = struct.unpack(">II", res.files["attention.png"].read_bytes()[16:24])
+    assert width >= 960 and height > width / 4, (width, height)
+    assert res.files["topdown.png"].is_file()
 
 
 def test_compare_wandb_logs_table1_and_the_report_offline(tmp_path, capsys, monkeypatch):

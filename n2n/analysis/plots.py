@@ -14,11 +14,12 @@ import numpy as np
 
 from n2n.io import atomic_write
 
-# One qualitative palette for the variants: matplotlib's tab10 and then its tab20 light tints, without
-# green and grey (pedestrians are green, the robot's past grey, ground truth black), so the first 16
-# variants each get a colour of their own.
+# One qualitative palette for the variants: matplotlib's tab10 without green and grey (pedestrians
+# are green, the robot's past grey, ground truth black), then eight more from tab20/tab20b/tab20c,
+# each picked the farthest (RGB distance) from those before it and from the fixed colours, so the
+# first 16 variants each get a colour of their own (pairwise distance > 0.2; tests/test_report.py).
 MODEL_COLOURS = ("#1f77b4", "#ff7f0e", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf",
-                 "#aec7e8", "#ffbb78", "#ff9896", "#c5b0d5", "#c49c94", "#f7b6d2", "#dbdb8d", "#9edae5")
+                 "#dbdb8d", "#9edae5", "#393b79", "#d6616b", "#6baed6", "#f7b6d2", "#fdae6b", "#8ca252")
 GT_COLOUR = "#111111"
 
 
