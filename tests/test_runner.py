@@ -239,10 +239,23 @@ def test_wandb_offline_without_a_key(data, tmp_path, monkeypatch):
     monkeypatch.setenv("NETRC", str(tmp_path / "no-netrc"))
     monkeypatch.setenv("HOME", str(tmp_path))
     args = ["run", str(QUICK), *tiny_overrides(data), "finetune.epochs=1", "logger.wandb={}",
-            "stages=[finetune]", "--out", str(tmp_path / "o")]
+            "stages=[finetune,eval]", "--out", str(tmp_path / "o")]
     assert main(args) == 0
     runs = list((tmp_path / "o" / "stages").glob("finetune-*/wandb/offline-run-*"))
     assert runs, "no offline wandb run folder"
+    # one experiment run on the dashboard: its stages are wandb runs in its group, a job type each
+    import wandb
+    from test_dashboards import logged_values, wandb_records
+
+    wandb.teardown()  # wandb's service writes the run files out after finish returns
+    found = {}
+    for path in (tmp_path / "o" / "stages").glob("*/wandb/offline-run-*/run-*.wandb"):
+        records = list(wandb_records(path))
+        (run,) = [r.run for r in records if r.HasField("run")]
+        found[run.job_type] = (run.run_group, logged_values(records))
+    assert sorted(found) == ["eval", "finetune"] and {g for g, _ in found.values()} == {"quickstart-s0"}
+    assert found["eval"][1]["eval/metrics"]["_type"] == "table-file"
+    assert found["eval"][1]["eval/topdown"]["_type"] == "image-file"
 
 
 def test_bad_sweep_files_exit_2(data, tmp_path, capsys):
