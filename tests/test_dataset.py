@@ -588,6 +588,57 @@ def test_datamodule_batches(tmp_path):
     assert set(b["traj"]) == {"crowd_0004"} and "past_frames" not in b
 
 
+def _same_batch(a: dict, b: dict) -> None:
+    assert set(a) == set(b)
+    for key, want in b.items():
+        got = a[key]
+        if isinstance(want, torch.Tensor):
+            assert got.dtype == want.dtype and got.shape == want.shape and torch.equal(got, want), key
+            assert got.is_contiguous(), key
+        else:
+            assert got == want, key
+
+
+@pytest.mark.parametrize("load_frames", ["both", "past", "future", "none"])
+@pytest.mark.parametrize("goal", ["beyond", "horizon", "random"])
+def test_a_batch_fetched_at_once_equals_its_samples_collated(tmp_path, load_frames, goal):
+    """The DataLoader's batched fetch (one frame read, vectorised poses) is the per-sample path."""
+    root = small(tmp_path, n_train=4, T=24, narrations={("crowd_0001", 9): "someone left"})
+    ds = GNMDataset(val_fraction=0, root=str(root), context=2, stride=2, goal=goal, action_horizon=4,
+                    metric_waypoint_spacing=0.5).split("train", load_frames=load_frames)
+    keys = [(len(ds) - 1, 3), 0, (5, 1), (2, 0), (5, 2)]
+    _same_batch(ds.__getitems__(keys), collate_samples([ds[k] for k in keys]))
+    with pytest.raises(IndexError, match="out of range"):
+        ds.__getitems__([0, len(ds)])
+
+
+def test_batched_fetch_attaches_feature_tables_and_sample_rows(tmp_path):
+    from n2n.data.cache import FeatureTable
+    from n2n.data.datamodule import WithFeatures
+    from n2n.data.tables import WithSampleRows
+
+    root = small(tmp_path, n_train=3, T=16)
+    base = GNMDataset(val_fraction=0, root=str(root), context=2).split("train", load_frames="past")
+    rng = np.random.default_rng(0)
+    tables = {}
+    for name in ("vision", "past_vision", "text"):
+        path = tmp_path / f"{name}.npy"
+        np.save(path, rng.normal(size=(base.num_frames, 3)).astype(np.float16))
+        tables[name] = FeatureTable(path, name, "train", "vision", {"shape": [base.num_frames, 3]})
+    rows = rng.normal(size=(len(base), 4)).astype(np.float32)
+    ds = WithSampleRows(WithFeatures(base, tables), "teacher_ctx", rows)
+    keys = [4, (1, 2), 0]
+    batch = ds.__getitems__(keys)
+    _same_batch(batch, collate_samples([ds[k] for k in keys]))
+    assert batch["future_feats"].shape == (3, 2, 3) and batch["text_feats"].shape == (3, 3)
+    # the DataLoader takes the batched path, and its batches are the per-sample ones
+    dm = N2NDataModule(GNMDataset(val_fraction=0, root=str(root), context=2), batch_size=4)
+    loader = dm.train_dataloader()
+    fetched = next(iter(loader))
+    keys = list(next(iter(loader.batch_sampler)))
+    _same_batch(fetched, collate_samples([dm.split_dataset("train")[k] for k in keys]))
+
+
 def test_epoch_sampler_is_seeded_and_follows_epochs():
     s = EpochSampler(10, shuffle=True, seed=3)
     first = list(s)

@@ -22,7 +22,10 @@ FeatureSource = Union[FeatureTable, Callable[[str], FeatureTable]]
 
 
 def collate_samples(batch: list[dict[str, Any]]) -> dict[str, Any]:
-    """Stack tensors, turn ints into int64 tensors, keep strings (and None texts) as lists."""
+    """Stack tensors, turn ints into int64 tensors, keep strings (and None texts) as lists. A batch
+    a dataset's ``__getitems__`` already collated (a dict) passes through."""
+    if isinstance(batch, Mapping):
+        return dict(batch)
     out: dict[str, Any] = {}
     for key in batch[0]:
         values = [sample[key] for sample in batch]
@@ -92,6 +95,17 @@ class WithFeatures(Dataset):
             else:
                 sample[field] = table[int(sample["past_frame_ids"][-1])]
         return sample
+
+    def __getitems__(self, keys: list[Any]) -> Any:
+        """A batch with its table rows, in one lookup per table where the base fetches batches."""
+        if not hasattr(self.base, "__getitems__"):
+            return [self[key] for key in keys]
+        batch = self.base.__getitems__(keys)
+        for name, table in self.tables.items():
+            field, which = FEATURE_FIELDS[name]
+            ids = {"future": batch["future_frame_ids"], "past": batch["past_frame_ids"]}.get(which)
+            batch[field] = table[ids] if ids is not None else table[batch["past_frame_ids"][:, -1]]
+        return batch
 
     def __getattr__(self, name: str) -> Any:  # split-level views (num_frames, frames, ...) of the base
         if name in ("base", "tables"):

@@ -30,6 +30,14 @@ class WithSampleRows(Dataset):
         sample[self.key] = torch.from_numpy(np.asarray(self.table[int(sample["index"])], dtype=np.float32))
         return sample
 
+    def __getitems__(self, keys: list[Any]) -> Any:
+        """A batch with its rows, in one lookup where the base fetches batches."""
+        if not hasattr(self.base, "__getitems__"):
+            return [self[key] for key in keys]
+        batch = self.base.__getitems__(keys)
+        batch[self.key] = torch.from_numpy(np.asarray(self.table[batch["index"].numpy()], dtype=np.float32))
+        return batch
+
     def __getattr__(self, name: str) -> Any:
         if name in ("base", "key", "table"):
             raise AttributeError(name)

@@ -221,6 +221,72 @@ class WindowDataset(Dataset):
             return self.sample(int(key[0]), int(key[1]))
         return self.sample(int(key))
 
+    def __getitems__(self, keys: Sequence[Any]) -> dict[str, Any]:
+        """A whole batch in one pass, already collated (``DataLoader`` fetches a batch's keys with
+        this): one frame read for the batch, the waypoint math vectorised. Equal to collating
+        ``self[key]`` for each key (``collate_samples``)."""
+        keys = [(int(k[0]), int(k[1])) if isinstance(k, (tuple, list)) else (int(k), 0) for k in keys]
+        idx = np.array([i for i, _ in keys], dtype=np.int64)
+        if len(idx) and not (0 <= idx.min() and idx.max() < len(self)):
+            bad = int(idx[(idx < 0) | (idx >= len(self))][0])
+            raise IndexError(f"sample {bad} out of range for split '{self.split}' ({len(self)} samples)")
+        k, t = self.index.windows[idx, 0], self.index.windows[idx, 1]
+        offset = self.index.offsets[k]
+        last = self.index.offsets[k + 1] - offset - 1
+        past, future = t[:, None] + self._past, t[:, None] + self._future
+        actions = np.minimum(t[:, None] + self._actions, last[:, None])
+        steps = np.array([goal_steps(self.sampling, int((last[j] - t[j]) // self.stride), e, i)
+                          for j, (i, e) in enumerate(keys)], dtype=np.int64)
+        goal_t = t + steps * self.stride
+        pos, yaw = self._poses()
+        here = pos[offset + t][:, None]                                    # (B, 1, 2)
+        c, s = np.cos(yaw[offset + t]), np.sin(yaw[offset + t])
+        rot = np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], 1)   # (B, 2, 2): R(-yaw_t)
+
+        def local(q: np.ndarray) -> torch.Tensor:   # (B, m) frame indices -> (B, m, 2) robot frame at t
+            d = pos[offset[:, None] + q] - here
+            return torch.from_numpy((np.matmul(d, rot.transpose(0, 2, 1)) * self.sampling.scale).astype(np.float32))
+
+        out: dict[str, Any] = {}
+        want_past = self.load_frames in ("both", "past")
+        want_future = self.load_frames in ("both", "future")
+        if want_past or want_future:
+            parts = ([past, goal_t[:, None]] if want_past else []) + ([future] if want_future else [])
+            ids = offset[:, None] + np.concatenate(parts, axis=1)
+            flat = self.frames(ids.reshape(-1))
+            frames = flat.view(len(keys), ids.shape[1], *flat.shape[1:])
+            n_past = past.shape[1]
+            if want_past:
+                out["past_frames"] = frames[:, :n_past].contiguous()
+                out["goal_image"] = frames[:, n_past].contiguous()
+            if want_future:
+                out["future_frames"] = frames[:, ids.shape[1] - future.shape[1]:].contiguous()
+        trajs = [self.index.trajectories[j] for j in k]
+        out.update({
+            "past_frame_ids": torch.from_numpy(offset[:, None] + past),
+            "future_frame_ids": torch.from_numpy(offset[:, None] + future),
+            "future_waypoints": local(future),
+            "past_waypoints": local(past[:, :-1]),
+            "future_actions": local(actions),
+            "goal": local(goal_t[:, None])[:, 0],
+            "goal_offset": torch.from_numpy(steps),
+            "goal_frame_id": torch.from_numpy(offset + goal_t),
+            "text": [traj.texts.get(int(tj)) for traj, tj in zip(trajs, t)],
+            "scenario": [traj.scenario for traj in trajs],
+            "traj": [traj.name for traj in trajs],
+            "frame": torch.from_numpy(t.copy()),
+            "index": torch.from_numpy(idx),
+        })
+        return out
+
+    def _poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every trajectory's positions and yaw, concatenated in frame-id order (built once)."""
+        if getattr(self, "_all_poses", None) is None:
+            trajs = self.index.trajectories
+            self._all_poses = (np.concatenate([tr.positions for tr in trajs]).reshape(-1, 2),
+                               np.concatenate([tr.yaw for tr in trajs]).reshape(-1))
+        return self._all_poses
+
     def sample(self, i: int, epoch: int = 0) -> dict[str, Any]:
         if not 0 <= i < len(self):
             raise IndexError(f"sample {i} out of range for split '{self.split}' ({len(self)} samples)")

@@ -1,0 +1,143 @@
+"""This version's training throughput against an earlier one, side by side in one run.
+
+    .venv/bin/python benchmarks/bench_versions.py [--old REV] [--stages nomad,gnm,...] [--rounds 3]
+        [--batches 10] [--threads 1] [--json FILE]
+
+REV (default: the commit before this branch's first change to the training step, ``43d75c2``)
+is checked out into a temporary git worktree. Each round times every stage once in each tree, in
+fresh processes that alternate old, new, old, new (so the machine's drift falls on both alike):
+samples/s of the median of ``--batches`` optimiser steps after 3 warm-up steps, each step the
+stage's own optimiser (``configure_optimizers``, without its schedule) and its after-step hook
+(NoMaD's EMA), the loader in-process. Prints, per stage, the median over rounds of each tree and
+their ratio; asserts nothing.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_OLD = "43d75c2"
+STAGES = ("teacher", "pretrain", "finetune", "gnm", "vint", "nomad", "citywalker")
+
+# Runs inside one tree: only the API both versions share (experiments, policies, datamodules).
+DRIVER = r'''
+import json, os, statistics, sys, time
+tree, stage, batches, threads = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+sys.path.insert(0, tree)
+os.environ["HF_HUB_OFFLINE"] = "1"
+import torch
+torch.set_num_threads(threads)
+from types import SimpleNamespace
+from n2n import registry
+from n2n.config import load_experiment
+from n2n.policies import policy_for
+from n2n.runner.stages import build_dataset
+registry.discover()
+n2n = stage in ("teacher", "pretrain", "finetune")
+path = os.path.join(tree, "experiments", "quickstart.yaml" if n2n else f"baselines/cpu/{stage}.yaml")
+cfg = load_experiment(path, []).cfg
+name = stage if n2n else "train"
+policy = policy_for(cfg)
+upstream = {"teacher": SimpleNamespace(state_dict=None)} if name == "pretrain" else {}
+module = policy.module(name, cfg, upstream).train()
+dataset = build_dataset(cfg)
+extra = lambda b: {}
+if name == "pretrain":   # the frozen Teacher's ctx, as its table serves it
+    from n2n.data.datamodule import N2NDataModule
+    dm = N2NDataModule(dataset, batch_size=cfg["pretrain"]["batch_size"], load_frames="past", drop_last=True,
+                       num_workers=0)
+    extra = lambda b: {"teacher_ctx": torch.randn(len(b["traj"]), cfg["model"]["d_model"])}
+else:
+    dm = policy.datamodule(name, cfg, module, dataset, {})
+    dm.num_workers = 0
+module.log = lambda *a, **k: None
+module.trainer = None
+own = module.stage_cfg
+module.stage_cfg = {**own, "scheduler": "none"}
+opt = module.configure_optimizers()
+module.stage_cfg = own
+opt = opt["optimizer"] if isinstance(opt, dict) else opt
+after = getattr(module, "on_train_batch_end", None)
+def endless():
+    while True:
+        for b in dm.train_dataloader():
+            yield {**b, **extra(b)}
+it = endless()
+def step():
+    b = next(it)
+    loss = module.training_step(b, 0)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    if after is not None:
+        after(None, b, 0)
+    return len(b["traj"])
+for _ in range(3):
+    step()
+times, n = [], 0
+for _ in range(batches):
+    t0 = time.perf_counter()
+    n = step()
+    times.append(time.perf_counter() - t0)
+print(json.dumps({"samples_per_s": n / statistics.median(times)}))
+'''
+
+
+def measure(tree: Path, stage: str, batches: int, threads: int) -> float:
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "offline"}
+    out = subprocess.run([sys.executable, "-c", DRIVER, str(tree), stage, str(batches), str(threads)],
+                         capture_output=True, text=True, env=env, cwd=tree)
+    if out.returncode != 0:
+        raise RuntimeError(f"{stage} in {tree}: {out.stderr.strip().splitlines()[-1:]}")
+    return float(json.loads(out.stdout.strip().splitlines()[-1])["samples_per_s"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--old", default=DEFAULT_OLD, help="the earlier version (a git revision)")
+    p.add_argument("--stages", default=",".join(STAGES))
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--batches", type=int, default=10)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", metavar="FILE")
+    args = p.parse_args(argv)
+    stages = [s for s in args.stages.split(",") if s]
+    if any(s not in STAGES for s in stages) or args.rounds < 1 or args.batches < 1:
+        print(f"bench_versions: error: --stages takes {', '.join(STAGES)}; --rounds and --batches >= 1",
+              file=sys.stderr)
+        return 2
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        old = Path(tmp) / "old"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(old), args.old],
+                       check=True, capture_output=True)
+        try:
+            for stage in stages:
+                got: dict[str, list[float]] = {"old": [], "new": []}
+                for _ in range(args.rounds):
+                    for label, tree in (("old", old), ("new", REPO)):
+                        got[label].append(measure(tree, stage, args.batches, args.threads))
+                row = {"stage": stage, **{k: statistics.median(v) for k, v in got.items()}, "runs": got}
+                row["ratio"] = row["new"] / row["old"]
+                rows.append(row)
+                print(f"{stage:<11} old {row['old']:8.1f}  new {row['new']:8.1f} samples/s  new/old "
+                      f"{row['ratio']:.2f}x", flush=True)
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(old)], capture_output=True)
+    if args.json:
+        from n2n.io import atomic_write_json
+
+        atomic_write_json(Path(args.json), {"old": args.old, "threads": args.threads, "rows": rows,
+                                            "load_average": os.getloadavg()})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
