@@ -209,11 +209,26 @@ def time_steps(step: Step, steps: int) -> dict[str, Any]:
             "timed_steps": steps}
 
 
+def conv_backward_flops(grad_out_shape, x_shape, w_shape, _bias, _stride, _padding, _dilation, transposed,
+                        _output_padding, _groups, output_mask, out_shape, **kwargs) -> int:
+    """A convolution's backward: its input and weight gradients each cost the forward's
+    multiply-adds. torch's own formula leaves ``groups`` out, so it counts a depthwise
+    convolution's backward as a dense one (64x the forward for 64 channels): GNM's MobileNet
+    step read 23.6 GFLOP, 4.6x its true count."""
+    from torch.utils.flop_counter import conv_flop_count
+
+    forward = conv_flop_count(x_shape, w_shape, grad_out_shape, transposed)
+    return forward * (int(bool(output_mask[0])) + int(bool(output_mask[1])))
+
+
 def count_flops(step: Step) -> float:
-    """One step's FLOPs (forward + backward) as FlopCounterMode counts them."""
+    """One step's FLOPs (forward + backward), counted by FlopCounterMode (convolution
+    backwards by ``conv_backward_flops``)."""
+    import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False, custom_mapping={torch.ops.aten.convolution_backward: conv_backward_flops}) \
+            as counter:
         step()
     return float(counter.get_total_flops())
 
@@ -262,7 +277,8 @@ def layers_alone(step: Step, repeats: int = 5) -> dict[str, Any]:
                 y = m(x)
                 if train or grad:
                     y.backward(torch.ones_like(y))
-            with FlopCounterMode(display=False) as counter:
+            with FlopCounterMode(display=False,
+                                 custom_mapping={torch.ops.aten.convolution_backward: conv_backward_flops}) as counter:
                 once()
             once()
             times = []
@@ -434,6 +450,35 @@ def format_row(row: dict[str, Any], roof: float) -> str:
     return text
 
 
+def markdown(out: dict[str, Any]) -> str:
+    """The rows as docs/benchmarks.md tables: the step and its roof, where its time goes, its top operators."""
+    roof = statistics.mean(out["roof_gflop_per_s"])
+    lines = [f"{out['machine']}, {out['threads']} threads; fp32 matmul roof "
+             f"{' / '.join(f'{r:.1f}' for r in out['roof_gflop_per_s'])} GFLOP/s (before / after)", "",
+             "| stage | cache | ms a step | samples/s | train GFLOP a step | GFLOP/s | of roof | conv+linear alone, "
+             "GFLOP/s | of that | in n2n's Trainer |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in out["rows"]:
+        d = r["default"]
+        if "train_gflop" not in d:
+            continue
+        name = f"{r['policy']} {r['stage']}"
+        cache = ("on" if r["cache"] else "off") if r["stage"] in ("teacher", "pretrain") else "—"
+        light = f"{d['lightning']['step_ms']:.0f} ms ({d['lightning']['vs_bare']:.2f}x)" if "lightning" in d else "—"
+        lines.append(f"| {name} | {cache} | {d['step_ms']:.0f} | {d['samples_per_s']:.0f} | {d['train_gflop']:.2f} | "
+                     f"{d['gflop_per_s']:.1f} | {d['gflop_per_s'] / roof:.0%} | "
+                     f"{d.get('layers_gflop_per_s', float('nan')):.1f} | {d.get('of_layers', float('nan')):.0%} | {light} |")
+    lines += ["", "| stage | cache | load | forward | backward | optimiser (ms a step, timed) | profiler's top operators "
+              "(self ms a step) |", "|---|---|---|---|---|---|---|"]
+    for r in out["rows"]:
+        d = r["default"]
+        ph = d["phases_ms"]
+        top = ", ".join(f"{t['op'].removeprefix('aten::')} {t['self_ms']:.1f}" for t in d.get("top", [])[:5])
+        cache = ("on" if r["cache"] else "off") if r["stage"] in ("teacher", "pretrain") else "—"
+        lines.append(f"| {r['policy']} {r['stage']} | {cache} | {ph['load']:.1f} | {ph['forward']:.1f} | "
+                     f"{ph['backward']:.1f} | {ph['optimizer']:.1f} | {top} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="quickstart")
@@ -470,8 +515,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             atomic_write_json(Path(args.json), {**out, "load_average": os.getloadavg()})
 
-    save(run(sizes, stages, args.batches, args.paper_batch, args.device, options, args.batch, save,
-             trainer=not args.no_trainer, profile=not args.no_profile, top=args.top, threads=args.threads))
+    out = run(sizes, stages, args.batches, args.paper_batch, args.device, options, args.batch, save,
+              trainer=not args.no_trainer, profile=not args.no_profile, top=args.top, threads=args.threads)
+    save(out)
+    print(markdown(out))
     return 0
 
 
