@@ -303,6 +303,9 @@ class ClipText(TextEncoder):
         return self.clip.encode_text(tokens).float()
 
 
+TOKEN_MEMO_SIZE = 1 << 16   # distinct sentences whose ids tiny_text keeps (a dataset's narrations fit)
+
+
 @register("encoder", "tiny_text")
 class HashedBagOfWords(TextEncoder):
     """Hashed bag of words and bigrams (EmbeddingBag): CPU-sized, no weights, no tokenizer files.
@@ -318,6 +321,7 @@ class HashedBagOfWords(TextEncoder):
         self.frozen = bool(frozen)
         self.config = {"buckets": buckets, "out_dim": out_dim}
         self.buckets = buckets
+        self._token_memo: dict[str, tuple[int, ...]] = {}
         self.bag = nn.EmbeddingBag(buckets + 1, out_dim, mode="mean", padding_idx=buckets)
         self.out_dim = out_dim
         if self.weights.kind == "file":
@@ -328,10 +332,18 @@ class HashedBagOfWords(TextEncoder):
             freeze_(self)
 
     def token_ids(self, text: str | None) -> list[int]:
-        words = "".join(c.lower() if c.isalnum() else " " for c in (text or "")).split()
-        grams = words + [f"{a}_{b}" for a, b in zip(words, words[1:])]
-        # crc32 is stable across processes (str hash is salted), so features are reproducible
-        return [zlib.crc32(g.encode()) % self.buckets for g in grams] or [self.buckets]
+        # a dataset's narrations repeat every epoch: hashing them again cost a quickstart Teacher
+        # step 40% of its time
+        key = text or ""
+        ids = self._token_memo.get(key)
+        if ids is None:
+            words = "".join(c.lower() if c.isalnum() else " " for c in key).split()
+            grams = words + [f"{a}_{b}" for a, b in zip(words, words[1:])]
+            # crc32 is stable across processes (str hash is salted), so features are reproducible
+            ids = tuple(zlib.crc32(g.encode()) % self.buckets for g in grams) or (self.buckets,)
+            if len(self._token_memo) < TOKEN_MEMO_SIZE:
+                self._token_memo[key] = ids
+        return list(ids)
 
     def encode(self, texts: list[str]) -> Tensor:
         ids = [self.token_ids(t) for t in texts]
