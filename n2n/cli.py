@@ -26,15 +26,14 @@ class Parser(argparse.ArgumentParser):
 def _registry_list(args: argparse.Namespace) -> int:
     from n2n import registry
 
-    kinds = [args.kind] if args.kind else list(registry.kinds())
-    table = {k: registry.names(k) for k in kinds}
+    table = registry.catalogue(args.kind)
     if args.json:
-        print(json.dumps(table))
+        print(json.dumps({kind: list(plugins) for kind, plugins in table.items()}))
         return 0
-    for kind, names in table.items():
+    for kind, plugins in table.items():
         print(f"{kind}:")
-        for name in names:
-            print(f"  {name:<14} {registry.entry(kind, name).card.description}")
+        for name, description in plugins.items():
+            print(f"  {name:<14} {description}")
     return 0
 
 

@@ -186,6 +186,35 @@ def entry(kind: str, name: str) -> Entry:
         raise UserError(f"unknown {kind} '{name}'; {did_you_mean(name, _ENTRIES[kind])}") from None
 
 
+def catalogue(kind: str | None = None) -> dict[str, dict[str, str]]:
+    """``{kind: {name: description}}`` of every plugin (of one kind, if given), sorted by name.
+
+    Read from the cards alone when that is the whole answer: every built-in module present and no
+    third-party plugin installed. The built-in modules import torch, so this keeps
+    ``n2n registry list`` instant; otherwise (or once discovered anyway) it asks the registry.
+    """
+    if kind is not None:
+        _check_kind(kind)
+    wanted = [kind] if kind else list(KINDS)
+    if not _discovered and _builtins_complete() and not metadata.entry_points(group=ENTRY_POINT_GROUP):
+        root = cards_dir()
+        table = {}
+        for k in wanted:
+            folder = root.joinpath(k)
+            files = sorted(f.name for f in folder.iterdir() if f.name.endswith(".yaml")) if folder.is_dir() else []
+            table[k] = {f.removesuffix(".yaml"): load_card(k, f.removesuffix(".yaml")).description for f in files}
+        return table
+    return {k: {name: entry(k, name).card.description for name in names(k)} for k in wanted}
+
+
+def _builtins_complete() -> bool:
+    """Every built-in plugin module is in this build, checked by file (finding a module's spec
+    would import its package, and some packages import torch)."""
+    package = importlib.resources.files("n2n")
+    return all(package.joinpath(*m.split(".")[1:-1], m.rpartition(".")[2] + ".py").is_file()
+               for m in BUILTIN_MODULES)
+
+
 def get(kind: str, name: str) -> Callable[..., Any]:
     """The registered class or factory."""
     return entry(kind, name).obj

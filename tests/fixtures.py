@@ -1,4 +1,5 @@
-"""Tiny GNM-format datasets written by the tests themselves (no generator, no download)."""
+"""Tiny GNM-format datasets written by the tests themselves (no generator, no download), and a
+progress bar that counts."""
 from __future__ import annotations
 
 import json
@@ -7,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from n2n.progress import Bar
 
 SCENARIOS = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
 
@@ -119,3 +122,20 @@ def policy_overrides(name: str, root: Path, epochs: int = 2, batch_size: int = 1
     if (REPO / "experiments" / "baselines" / "cpu" / f"{name}.yaml").is_file():
         return baseline_overrides(root, name, epochs, batch_size)
     return ["data.name=gnm", f"data.root={root}", "data.image_size=null", f"policy.name={name}"]
+
+
+class Counting(Bar):
+    """A bar that records what it is told."""
+
+    def __init__(self):
+        super().__init__()
+        self.done, self.total, self.texts = 0.0, None, []
+
+    def advance(self, n: float = 1) -> None:
+        self.done += n
+
+    def set_total(self, total) -> None:
+        self.total = total
+
+    def describe(self, text: str) -> None:
+        self.texts.append(text)

@@ -16,7 +16,7 @@ from n2n.data import gnm
 from n2n.models.build import build_student
 from n2n.artifacts import save_artifact
 from n2n.models.navnet import NavigationNet, Observation
-from fixtures import tiny_model
+from fixtures import Counting, tiny_model
 
 N, H, W = 5, 24, 32
 SPACING = 0.4
@@ -221,3 +221,10 @@ def test_eval_refuses_a_malicious_checkpoint_and_runs_none_of_it(data_root, tmp_
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "not a loadable checkpoint" in err
     assert not marker.exists()
+
+
+def test_evaluate_counts_its_samples_on_the_bar(data_root):
+    cfg = tiny_cfg(data_root)
+    bar = Counting()
+    result = evaluate(build_student(cfg), cfg, dataset_of(cfg), metrics=["ade"], batch_size=4, bar=bar)
+    assert bar.total == bar.done == result["all"]["n"]

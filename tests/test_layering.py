@@ -8,7 +8,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parent.parent / "n2n"
 # lowest first; a module may import from its own layer or any below it
 LAYERS = [
-    ("n2n.errors", "n2n.io", "n2n.hashing", "n2n.device", "n2n.distributed", "n2n.registry", "n2n.artifacts", "n2n.cards"),
+    ("n2n.errors", "n2n.io", "n2n.progress", "n2n.hashing", "n2n.device", "n2n.distributed", "n2n.registry", "n2n.artifacts", "n2n.cards"),
     ("n2n.config",),
     ("n2n.data", "n2n.models"),
     ("n2n.training",),

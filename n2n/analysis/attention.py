@@ -23,6 +23,7 @@ import numpy as np
 
 from n2n.analysis.metrics import SCENARIO_ORDER
 from n2n.errors import UserError
+from n2n.progress import NO_BAR, Bar
 
 METHODS = ("gradcam", "activation")
 GT_STYLE = {"colour_": "#ffffff", "dashed": True}
@@ -447,13 +448,17 @@ def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: st
 
 
 def attention_figure(runs: Sequence[Any], keys: Sequence[tuple[str, int]], method: str = "gradcam",
-                     split: str = "test", device: str = "cpu", panel_px: int = 320) -> AttentionFigure:
-    """The Figure-4 grid: a row per sample, a column per run, with a caption naming the method."""
+                     split: str = "test", device: str = "cpu", panel_px: int = 320,
+                     bar: Bar = NO_BAR) -> AttentionFigure:
+    """The Figure-4 grid: a row per sample, a column per run, with a caption naming the method;
+    ``bar`` advances by one per run."""
     if method not in METHODS:
         raise UserError(f"unknown attention method '{method}'; valid: {', '.join(METHODS)}")
     columns, layers, no_camera = [], [], []
     for run in runs:
+        bar.describe(f"attention maps of {run.label}")
         panels, layer = run_panels(run, keys, method, split, device)
+        bar.advance()
         columns.append(panels)
         layers.append(f"{run.label}: {layer or '-'}")
         if any(p.image is not None and p.camera is None for p in panels):

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from n2n.errors import UserError
+from n2n.progress import add_progress_flag, progress_bar
 
 
 def _min_gt_norm(text: str) -> float | str:
@@ -59,10 +60,11 @@ def _eval(args: argparse.Namespace) -> int:
     if args.radius is not None and "collision" in names:
         params["collision"] = {"radius": args.radius}
     out = Path(args.out)
-    result = evaluate(run.net, run.cfg, run.dataset, split=split, metrics=names,
-                      batch_size=args.batch_size or int(eval_cfg.get("batch_size") or 64), device=args.device,
-                      save_predictions=args.save_predictions, metric_params=params,
-                      info={"checkpoint": str(run.artifact.path)})
+    with progress_bar(f"eval {split}", enabled=not args.no_progress) as bar:
+        result = evaluate(run.net, run.cfg, run.dataset, split=split, metrics=names,
+                          batch_size=args.batch_size or int(eval_cfg.get("batch_size") or 64), device=args.device,
+                          save_predictions=args.save_predictions, metric_params=params,
+                          info={"checkpoint": str(run.artifact.path)}, bar=bar)
     write_metrics(result, out / "metrics.json")
     if args.json:
         print(json.dumps(result, indent=2, sort_keys=True))
@@ -76,23 +78,31 @@ def _eval(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- attention
 
 def _attention(args: argparse.Namespace) -> int:
-    from n2n.analysis.attention import attention_figure, check_sample, choose_samples, score_candidates
-    from n2n.analysis.evaluate import load_run, split_samples
-
     out = Path(args.out)
     if out.suffix.lower() != ".png":
         raise UserError(f"--out {out}: the figure is written as PNG; give a file name ending in .png")
     if (args.traj is None) != (args.frame is None):
         raise UserError("--traj and --frame go together (a sample is a trajectory and a frame)")
-    runs = [load_run(path, args.data) for path in args.runs]
-    first = split_samples(runs[0].dataset, args.split)
-    if args.traj is not None:
-        check_sample(first, args.traj, args.frame)
-        keys = [(args.traj, int(args.frame))]
-    else:
-        picks = choose_samples(score_candidates(first, runs[0].dataset.root), args.samples)
-        keys = [(c.traj, c.frame) for c in picks]
-    fig = attention_figure(runs, keys, args.method, args.split, args.device, args.panel_px)
+    from n2n.analysis.attention import attention_figure, check_sample, choose_samples, score_candidates
+    from n2n.analysis.evaluate import load_run, split_samples
+
+    # steps: load each run, pick the samples, each run's maps
+    with progress_bar("attention", 2 * len(args.runs) + 1, not args.no_progress) as bar:
+        runs = []
+        for path in args.runs:
+            bar.describe(f"attention: loading {path}")
+            runs.append(load_run(path, args.data))
+            bar.advance()
+        bar.describe("attention: choosing samples")
+        first = split_samples(runs[0].dataset, args.split)
+        if args.traj is not None:
+            check_sample(first, args.traj, args.frame)
+            keys = [(args.traj, int(args.frame))]
+        else:
+            picks = choose_samples(score_candidates(first, runs[0].dataset.root), args.samples)
+            keys = [(c.traj, c.frame) for c in picks]
+        bar.advance()
+        fig = attention_figure(runs, keys, args.method, args.split, args.device, args.panel_px, bar=bar)
     fig.save(out)
     print(f"wrote {out} ({fig.width_px}x{fig.height_px} px): {', '.join(f'{t} @ {f}' for t, f in keys)}")
     print(fig.caption)
@@ -104,9 +114,10 @@ def _attention(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     from n2n.analysis.compare import compare, conventions_text, random_frozen_text, terminal_tables
 
-    res = compare(args.dirs, args.out, report=not args.no_report, device=args.device,
-                  attention_samples=args.attention_samples, topdown_samples=args.topdown_samples,
-                  reference=args.reference)
+    with progress_bar("compare", enabled=not args.no_progress) as bar:
+        res = compare(args.dirs, args.out, report=not args.no_report, device=args.device,
+                      attention_samples=args.attention_samples, topdown_samples=args.topdown_samples,
+                      reference=args.reference, bar=bar)
     print(terminal_tables(res.table))
     if args.reference:
         from n2n.analysis.compare import paired_markdown
@@ -145,6 +156,7 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 or auto (default)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of the table")
+    add_progress_flag(p)
     p.set_defaults(func=_eval)
 
     p = subparsers.add_parser("attention", help="attention maps and projected trajectories of runs (Figure 4)",
@@ -161,6 +173,7 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--out", required=True, metavar="FIG.png")
     p.add_argument("--panel-px", type=int, default=320, help="width of one panel in pixels")
     p.add_argument("--device", default="auto")
+    add_progress_flag(p)
     p.set_defaults(func=_attention)
 
     p = subparsers.add_parser("compare", help="Table 1 for any runs or sweeps, with plots and an HTML report",
@@ -176,4 +189,5 @@ def add_commands(subparsers: Any) -> None:
                    help="add each other variant's paired difference against VARIANT (per seed, 95%% CI)")
     p.add_argument("--wandb", action="store_true", help="also log Table 1 as a wandb Table and the report as an "
                                                          "artifact (offline unless an API key is configured)")
+    add_progress_flag(p)
     p.set_defaults(func=_compare)

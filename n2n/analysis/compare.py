@@ -31,6 +31,7 @@ from n2n.analysis.table import (METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM
 from n2n.runner.convergence import TRAINING_COLUMNS, run_training
 from n2n.errors import UserError
 from n2n.io import atomic_write_text, read_json_file
+from n2n.progress import NO_BAR, Bar
 
 __all__ = ["Cell", "METRICS", "ResultRow", "SCENARIO_TITLES", "TABLE1_METRICS", "Table", "build_table", "collect",
            "compare", "markdown_table", "paired_markdown", "read_results_csv", "results_csv_rows", "table_csv",
@@ -399,20 +400,26 @@ def tuning_text(dirs: Sequence[str | Path]) -> list[str]:
 
 
 def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, device: str = "cpu",
-            attention_samples: int = 2, topdown_samples: int = 3, reference: str | None = None) -> CompareResult:
+            attention_samples: int = 2, topdown_samples: int = 3, reference: str | None = None,
+            bar: Bar = NO_BAR) -> CompareResult:
     """Collect, tabulate and write results.md, results.csv (and paired.csv with ``reference``), the
-    plots and report.html into ``out``."""
+    plots and report.html into ``out``; ``bar`` advances at each of these steps."""
     out = Path(out)
     for d in map(Path, dirs):
         if d.is_dir() and out.resolve() == d.resolve() and (d / "results.csv").is_file():
             raise UserError(f"--out {out} is an input sweep folder: writing results.csv there would replace "
                             f"the sweep's own; choose another folder (e.g. {d / 'report'})")
+    bar.set_total(4 if report else 3)
+    bar.describe("compare: collecting runs")
     collected = collect(dirs)
+    bar.advance()
     variants = list(dict.fromkeys(r.variant for r in collected.rows))
     if reference is not None and reference not in variants:
         raise UserError(f"--reference {reference}: no such variant; the variants are {', '.join(variants)}")
+    bar.describe("compare: intervals")
     table = build_table(collected.rows, reference=reference)
     bootstrap_intervals(table, collected)
+    bar.advance()
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
     notes = list(collected.notes)
@@ -435,10 +442,14 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     if reference is not None:
         files["paired.csv"] = atomic_write_text(out / "paired.csv", paired_csv(table))
 
+    bar.describe("compare: plots")
     images = rep.make_plots(table, collected, out, notes)
     files.update(images)
+    bar.advance()
     if report:
+        bar.describe("compare: report")
         files["report.html"] = rep.write_report(table, collected, out, images, notes, conv, device=device,
                                                 attention_samples=attention_samples,
                                                 topdown_samples=topdown_samples)
+        bar.advance()
     return CompareResult(table, collected, out, files, notes)

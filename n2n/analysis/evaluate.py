@@ -21,6 +21,7 @@ from n2n.analysis.predictions import Predictions, load_predictions, save_predict
 from n2n.device import resolve_device
 from n2n.errors import UserError
 from n2n.io import atomic_write_json
+from n2n.progress import NO_BAR, Bar
 
 PEDESTRIANS = "pedestrians.npz"
 TRAJ_DATA = "traj_data.pkl"
@@ -206,8 +207,9 @@ def predict_split(net: Any, samples: Any, batch_size: int = 64, device: str = "c
 
 def collect_predictions(net: Any, dataset: Any, cfg: Mapping[str, Any], split: str = "test",
                         batch_size: int = 64, device: str = "cpu", num_workers: int = 0,
-                        indices: Sequence[int] | None = None) -> Predictions:
-    """Run a policy's network over a split (or some of its samples) and gather a ``Predictions``."""
+                        indices: Sequence[int] | None = None, bar: Bar = NO_BAR) -> Predictions:
+    """Run a policy's network over a split (or some of its samples) and gather a ``Predictions``;
+    ``bar`` counts the samples."""
     import torch
 
     device = resolve_device(device)
@@ -224,8 +226,10 @@ def collect_predictions(net: Any, dataset: Any, cfg: Mapping[str, Any], split: s
         require_fields(net, samples[0], str(getattr(dataset, "kind", type(dataset).__name__)),
                        str((cfg.get("policy") or {}).get("name", type(net).__name__)))
     cols: dict[str, list] = {k: [] for k in ("pred", "gt", "past", "goal", "scenario", "traj", "frame", "people")}
+    bar.set_total(len(samples) if indices is None else len(indices))
     try:
         for batch, pred in predict_split(net, samples, batch_size, device, num_workers, indices):
+            bar.advance(len(pred))
             cols["pred"].append(pred * unit)
             cols["gt"].append(batch["future_waypoints"].numpy() * unit)
             cols["past"].append(batch["past_waypoints"].numpy() * unit)
@@ -258,17 +262,18 @@ def evaluate(net: Any, cfg: Mapping[str, Any], dataset: Any, split: str = "test"
              save_predictions: str | Path | None = None, *,
              metric_params: Mapping[str, Mapping[str, Any]] | None = None,
              metrics_path: str | Path | None = None, num_workers: int = 0,
-             info: Mapping[str, Any] | None = None) -> dict[str, Any]:
+             info: Mapping[str, Any] | None = None, bar: Bar = NO_BAR) -> dict[str, Any]:
     """Evaluate a policy's ``net`` (a NavigationNet) on ``dataset.split(split)``; returns the metrics.json dict.
 
     ``metric_params``: per-metric overrides, e.g. ``{"aoe": {"min_gt_norm": 0.38}, "collision":
     {"radius": 0.4}}``. ``metrics_path`` writes metrics.json there (atomically);
     ``save_predictions`` writes the predictions .npz; ``info`` adds entries to the ``_info`` record
-    (e.g. the checkpoint). The network is returned to its device and mode afterwards.
+    (e.g. the checkpoint); ``bar`` counts the samples. The network is returned to its device and
+    mode afterwards.
     """
     names = list(metrics)
     build_metrics(names, metric_params)  # bad names or params fail before the model runs
-    data = collect_predictions(net, dataset, cfg, split, batch_size, device, num_workers)
+    data = collect_predictions(net, dataset, cfg, split, batch_size, device, num_workers, bar=bar)
     data.info.update(dict(info or {}))
     data.info.update({"metrics": names, "metric_params": {k: dict(v) for k, v in (metric_params or {}).items()}})
     result = compute_metrics(data)

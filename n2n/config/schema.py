@@ -92,7 +92,7 @@ COMMON_SCHEMA: dict[str, Any] = {
     "policy": {"name": STR},
     "data": Slot("dataset"),
     "eval": {"split": STR, "batch_size": POSITIVE_INT, "metrics": LIST},
-    "trainer": Passthrough("lightning.pytorch:Trainer",
+    "trainer": Passthrough("lightning.pytorch.trainer.trainer:Trainer",
                            forbidden=("max_epochs", "max_steps", "min_steps", "logger", "callbacks", "default_root_dir", "plugins",
                                       "enable_checkpointing", "enable_progress_bar", "enable_model_summary",
                                       "num_sanity_val_steps", "check_val_every_n_epoch", "log_every_n_steps",
@@ -100,6 +100,54 @@ COMMON_SCHEMA: dict[str, Any] = {
     "logger": LoggerTable(),
 }
 EVAL_STAGE = "eval"  # the runner's own last stage: it evaluates the policy's deployable network
+
+
+# ----------------------------------------------------------------------------- passthrough targets
+
+def init_parameters(target: str) -> list[str]:
+    """The parameter names of ``"module:Class"``'s ``__init__``, in order.
+
+    Read from the module's source when it can be found without importing it: importing Lightning
+    for its Trainer's argument names costs seconds at start and a second more at exit, in every
+    ``config show`` and ``--dry-run``. Imported when the source does not say (no file, no
+    ``__init__`` written in the class).
+    """
+    module, attr = target.split(":")
+    found = _init_parameters_from_source(module, attr)
+    if found is not None:
+        return found
+    import importlib
+
+    return list(inspect.signature(getattr(importlib.import_module(module), attr).__init__).parameters)
+
+
+def _init_parameters_from_source(module: str, attr: str) -> list[str] | None:
+    import ast
+    import importlib.util
+
+    top, _, rest = module.partition(".")
+    try:
+        spec = importlib.util.find_spec(top)  # a top-level name: found on sys.path, nothing imported
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    candidates = [Path(loc).joinpath(*rest.split(".")) if rest else Path(loc) for loc in spec.submodule_search_locations]
+    path = next((p for c in candidates for p in (c.with_suffix(".py"), c / "__init__.py") if p.is_file()), None)
+    if path is None:
+        return None
+    try:
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+    except (OSError, SyntaxError, UnicodeDecodeError):
+        return None
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef) and node.name == attr:
+            for item in node.body:
+                if isinstance(item, ast.FunctionDef) and item.name == "__init__":
+                    a = item.args
+                    return [x.arg for x in (*a.posonlyargs, *a.args, *([a.vararg] if a.vararg else []),
+                                            *a.kwonlyargs, *([a.kwarg] if a.kwarg else []))]
+    return None
 
 
 # ----------------------------------------------------------------------------- types
@@ -268,11 +316,7 @@ class Validator:
     def passthrough(self, spec: Passthrough, value: Any, path: str) -> dict[str, Any]:
         if not isinstance(value, dict):
             raise self.fail(path, f"expected a mapping, got {type(value).__name__}")
-        module, attr = spec.target.split(":")
-        import importlib
-
-        target = getattr(importlib.import_module(module), attr)
-        accepted = [k for k in inspect.signature(target.__init__).parameters if k not in ("self", *spec.forbidden)]
+        accepted = [k for k in init_parameters(spec.target) if k not in ("self", *spec.forbidden)]
         for key in value:
             if key in spec.forbidden:
                 raise self.fail(_join(path, key), "is set by the runner; use the stage's epochs, max_steps, "

@@ -27,6 +27,7 @@ from n2n.data.overlay import Frame, dataset_camera, future_waypoints, horizon_fr
 from n2n.data.safe_pickle import load_traj_data
 from n2n.errors import UserError
 from n2n.io import atomic_write_text
+from n2n.progress import progress_bar
 
 JOURNALS = ".narrate"
 FAILED = "narrations.failed.jsonl"
@@ -155,17 +156,9 @@ def _run(nar: Any, sig: str, todo: list[tuple[_Traj, int]], root: Path, horizon:
         return nar.narrate(_frame(t, f, root, horizon))
 
     failed: list[dict[str, Any]] = []
-    bar = task = None
-    if progress:
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
-        bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                       TimeElapsedColumn(), console=Console(stderr=True))
-        bar.start()
-        task = bar.add_task("narrate", total=len(todo))
     pool = ThreadPoolExecutor(concurrency)
     try:
-        with open(journal, "a", encoding="utf-8") as jf:
+        with open(journal, "a", encoding="utf-8") as jf, progress_bar("narrate", len(todo), progress) as bar:
             pending = {pool.submit(one, item): item for item in todo}
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -181,12 +174,9 @@ def _run(nar: Any, sig: str, todo: list[tuple[_Traj, int]], root: Path, horizon:
                         jf.write(json.dumps(rec) + "\n")
                         jf.flush()
                         done[(t.name, f)] = rec
-                    if bar:
-                        bar.advance(task)
+                    bar.advance()
     finally:
         pool.shutdown(wait=True, cancel_futures=True)   # a fatal error stops what has not started
-        if bar:
-            bar.stop()
     return sorted(failed, key=lambda r: (r["traj"], r["frame"]))
 
 

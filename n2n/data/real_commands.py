@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from n2n.errors import UserError
+from n2n.progress import add_progress_flag
 
 
 def add_commands(data_subparsers: Any) -> None:
@@ -36,7 +37,7 @@ def add_commands(data_subparsers: Any) -> None:
     p.add_argument("--workers", type=int, default=1, metavar="K", help="bags converted in parallel")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="convert only the first N bags")
     p.add_argument("--strict", action="store_true", help="stop with exit 2 at the first bad bag")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_flag(p)
     p.set_defaults(func=run_convert)
 
     n = data_subparsers.add_parser(
@@ -59,7 +60,7 @@ def add_commands(data_subparsers: Any) -> None:
     n.add_argument("--limit", type=int, default=None, metavar="N", help="send at most N requests")
     n.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="any other narrator parameter (see registry/narrator/<name>.yaml)")
-    n.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_flag(n)
     n.set_defaults(func=run_narrate)
 
 

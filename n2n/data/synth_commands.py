@@ -6,9 +6,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from n2n.data.safe_pickle import load_traj_data
-from n2n.io import atomic_write
 from n2n.errors import UserError, did_you_mean
+from n2n.progress import add_progress_flag
 
 def add_commands(data_subparsers: Any) -> None:
     """Add `synth` and `show` to the `n2n data` sub-parser group."""
@@ -26,7 +25,7 @@ def add_commands(data_subparsers: Any) -> None:
     p.add_argument("--test-fraction", type=float, default=0.25, metavar="F")
     p.add_argument("--max-seconds", type=float, default=None, metavar="T",
                    help="cap each episode at T simulated seconds (quick tests)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_flag(p)
     p.set_defaults(func=run_synth)
 
     s = data_subparsers.add_parser(
@@ -66,6 +65,8 @@ def show_frame(data_dir: Path, traj: str, frame: int, out: Path, *, scale: int |
     from PIL import Image
 
     from n2n.data import gnm
+    from n2n.data.safe_pickle import load_traj_data
+    from n2n.io import atomic_write
     from n2n.data.overlay import dataset_camera, draw_overlay, future_waypoints, horizon_frames, scale_for
     data_dir, out = Path(data_dir), Path(out)
     if not data_dir.is_dir():

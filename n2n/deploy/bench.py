@@ -33,6 +33,7 @@ import torch
 
 from n2n.deploy.navigator import Navigator, goal_tensor, prepare_image
 from n2n.errors import UserError
+from n2n.progress import NO_BAR, Bar
 from n2n.models.navnet import Observation
 from n2n.models.networks import Student, count_parameters
 
@@ -273,8 +274,9 @@ def parse_sizes(text: str | Sequence[str] | None) -> list[str]:
 
 
 def run_bench(run: str | Path | None = None, device: str = "cpu", sizes: Sequence[str] | str | None = None,
-              steps: int = 20, threads: int | None = 2) -> dict[str, Any]:
-    """The bench as one JSON-ready dict: a SizeReport per size, the roof note, the baselines."""
+              steps: int = 20, threads: int | None = 2, bar: Bar = NO_BAR) -> dict[str, Any]:
+    """The bench as one JSON-ready dict: a SizeReport per size, the roof note, the baselines;
+    ``bar`` advances by one per size (give a steady one: no redraws while a step is timed)."""
     if device not in ("cpu", "cuda"):
         raise UserError(f"--device {device!r}: valid: cpu, cuda")
     if device == "cuda" and not torch.cuda.is_available():
@@ -287,8 +289,11 @@ def run_bench(run: str | Path | None = None, device: str = "cpu", sizes: Sequenc
     UNLOADED.clear()
     make = builders(run, names)
     out: dict[str, Any] = {}
+    bar.set_total(len(names))
     for name in names:
+        bar.describe(f"bench {name}")
         out[name] = bench_student(name, make[name], device, steps=steps).to_json()
+        bar.advance()
     out["roof_gflops_per_s"] = matmul_roof(torch.device(device))
     out["targets"] = {**TARGETS, "met": _targets_met(out)}
     out["random_init"] = {"sizes": [n for n in names if not (n == "quickstart" and run is not None)],
@@ -446,10 +451,11 @@ def step_gflops(nav: Navigator, case: PolicyCase) -> float:
 
 def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[Any] | None = None,
                  backends: Sequence[str] | str | None = None, steps: int = 20, warmup: int = 3,
-                 threads: int | None = 2) -> dict[str, Any]:
+                 threads: int | None = 2, bar: Bar = NO_BAR) -> dict[str, Any]:
     """``{"policies": {NAME: {"step_ms": {median, p95}, "params", "gflops", "gflops_per_s",
     "streaming", ...}}, "roof_gflops_per_s"}``; with several backends each policy also has
-    ``backends: {B: {"step_ms", "vs_eager"}}`` and its ``step_ms`` is the first backend's."""
+    ``backends: {B: {"step_ms", "vs_eager"}}`` and its ``step_ms`` is the first backend's.
+    ``bar`` advances per policy built and per timed round (give a steady one)."""
     names, backend_names = parse_policies(names), parse_backends(backends)
     size = parse_image_size(image_size)
     if steps < 1:
@@ -457,7 +463,9 @@ def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[
     if threads:
         torch.set_num_threads(int(threads))
     cases: list[PolicyCase] = []
+    bar.set_total(len(names) + steps)
     for name in names:
+        bar.describe(f"bench: building {name}")
         net, cfg, hw = build_policy(name, size)
         case = PolicyCase(name, net, cfg, hw, {}, {})
         for backend in backend_names:
@@ -466,6 +474,7 @@ def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[
             except UserError as exc:   # e.g. NoMaD's sampling loop has no graph
                 case.errors[backend] = str(exc)
         cases.append(case)
+        bar.advance()
     runs = [(c, b) for c in cases for b in c.navs]
     counters = {id(c): iter(range(10**9)) for c in cases}
 
@@ -478,9 +487,11 @@ def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[
             step(case, backend)
     times: dict[tuple[str, str], list[float]] = {(c.name, b): [] for c, b in runs}
     cpu = torch.device("cpu")
+    bar.describe("bench: timed rounds")
     for i in range(steps):   # round-robin, starting one further each round
         for case, backend in runs[i % len(runs):] + runs[: i % len(runs)]:
             times[(case.name, backend)].append(_clock(lambda: step(case, backend), cpu))
+        bar.advance()
     roof = matmul_roof(cpu)
     out: dict[str, Any] = {}
     for case in cases:

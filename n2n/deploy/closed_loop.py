@@ -38,6 +38,7 @@ from n2n.deploy.gif import draw_frame, write_gif
 from n2n.deploy.navigator import Navigator
 from n2n.deploy.pure_pursuit import PurePursuit, PurePursuitParams
 from n2n.errors import UserError, did_you_mean
+from n2n.progress import NO_BAR, Bar
 
 # The generator (n2n.data.synth.episode_seed) hashes (dataset seed, scenario, index) into simulator
 # seeds >= synth.TRAIN_SEED_MIN (2**24); evaluation uses small seeds from here on, so no training
@@ -488,9 +489,10 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
                     episodes: int = 10, seed: int = 0, *, radius: float = 0.0, max_time: float | None = None,
                     video_dir: str | Path | None = None, name: str | None = None,
                     camera: CameraModel | None = None, params: LoopParams | None = None,
-                    progress: bool = False) -> ClosedLoopResults:
+                    progress: bool = False, bar: Bar = NO_BAR) -> ClosedLoopResults:
     """Run `episodes` episodes per scenario. `policy`: a Navigator (wrapped with Pure Pursuit at
-    its training frame rate), a ready driver, or "expert"."""
+    its training frame rate), a ready driver, or "expert". `progress`: a line per episode; `bar`
+    advances by one per episode."""
     names = check_scenarios(scenarios)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise UserError(f"--episodes must be an int >= 1, got {episodes!r}")
@@ -505,6 +507,7 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
     elif name is not None:
         policy.name = name
     out: list[EpisodeResult] = []
+    bar.describe(f"sim {policy.name}")
     for scenario in names:
         for i in range(episodes):
             s = episode_seed(seed, i)
@@ -513,6 +516,7 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
                 video = Path(video_dir) / f"{_slug(policy.name)}_{scenario}_{s}.gif"
             res = run_episode(policy, scenario, s, radius=radius, max_time=max_time, video=video, camera=camera)
             out.append(res)
+            bar.advance()
             if progress:
                 print(f"  {policy.name} {scenario} seed {s}: {'success' if res.success else 'fail'}"
                       f"{', collision' if res.collision else ''} ({res.time:.1f} s)", flush=True)

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from n2n.device import resolve_device
+from n2n.progress import add_progress_flag, progress_bar
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -67,25 +68,23 @@ def _sim(args: argparse.Namespace) -> int:
     results = ClosedLoopResults([])
     camera = None
     labels: list[str] = []
-    for run in args.runs:
-        nav = Navigator.from_checkpoint(run, device=args.device)
-        label = _label(run)
-        while label in labels:   # two runs with the same folder name
-            label += "'"
-        labels.append(label)
-        camera = camera or camera_for(nav, nav.cfg)
-        results += run_closed_loop(nav, scenarios, args.episodes, args.seed, radius=args.radius,
-                                   max_time=args.max_time, video_dir=args.video, name=label,
-                                   progress=args.verbose)
-    if args.oracle:
-        nav = Navigator.from_checkpoint(args.runs[0], device=args.device)
-        oracle = OracleDriver(nav, camera or camera_for(nav, nav.cfg))
-        results += run_closed_loop(oracle, scenarios, args.episodes, args.seed, radius=args.radius,
-                                   max_time=args.max_time, video_dir=args.video, progress=args.verbose)
-    if args.expert:
-        results += run_closed_loop("expert", scenarios, args.episodes, args.seed, radius=args.radius,
-                                   max_time=args.max_time, video_dir=args.video, camera=camera,
-                                   progress=args.verbose)
+    rows = len(args.runs) + bool(args.oracle) + bool(args.expert)
+    with progress_bar("sim", rows * len(scenarios) * args.episodes, not args.no_progress) as bar:
+        loop = dict(radius=args.radius, max_time=args.max_time, video_dir=args.video, progress=args.verbose, bar=bar)
+        for run in args.runs:
+            nav = Navigator.from_checkpoint(run, device=args.device)
+            label = _label(run)
+            while label in labels:   # two runs with the same folder name
+                label += "'"
+            labels.append(label)
+            camera = camera or camera_for(nav, nav.cfg)
+            results += run_closed_loop(nav, scenarios, args.episodes, args.seed, name=label, **loop)
+        if args.oracle:
+            nav = Navigator.from_checkpoint(args.runs[0], device=args.device)
+            oracle = OracleDriver(nav, camera or camera_for(nav, nav.cfg))
+            results += run_closed_loop(oracle, scenarios, args.episodes, args.seed, **loop)
+        if args.expert:
+            results += run_closed_loop("expert", scenarios, args.episodes, args.seed, camera=camera, **loop)
     if args.json:
         print(json.dumps(results.to_json()))
         return 0
@@ -103,13 +102,17 @@ def _sim(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from n2n.deploy.bench import format_policies, format_report, run_bench, run_policies
 
-    if args.policies is not None or args.backend is not None or args.image_size is not None:
-        out = run_policies(args.policies or "narrate2nav", image_size=args.image_size, backends=args.backend,
-                           steps=args.steps, threads=args.threads)
-        print(json.dumps(out) if args.json else format_policies(out))
-        return 0
-    out = run_bench(args.run, device=args.device, sizes=args.sizes, steps=args.steps, threads=args.threads)
-    print(json.dumps(out) if args.json else format_report(out))
+    # steady: the bar redraws only between timed steps, never from a thread during one
+    with progress_bar("bench", enabled=not args.no_progress, steady=True) as bar:
+        if args.policies is not None or args.backend is not None or args.image_size is not None:
+            out = run_policies(args.policies or "narrate2nav", image_size=args.image_size, backends=args.backend,
+                               steps=args.steps, threads=args.threads, bar=bar)
+            text = json.dumps(out) if args.json else format_policies(out)
+        else:
+            out = run_bench(args.run, device=args.device, sizes=args.sizes, steps=args.steps, threads=args.threads,
+                            bar=bar)
+            text = json.dumps(out) if args.json else format_report(out)
+    print(text)
     return 0
 
 
@@ -144,6 +147,7 @@ def add_commands(subparsers) -> None:
                    help="torch CPU threads (CPU-sized Students run best on 1 when the machine is busy)")
     p.add_argument("--json", action="store_true", help="print the table and every episode as JSON")
     p.add_argument("-v", "--verbose", action="store_true", help="a line per episode")
+    add_progress_flag(p)
     p.set_defaults(func=_sim)
 
     p = subparsers.add_parser("bench", help="per-step latency: streaming Navigator vs recomputing the window")
@@ -162,4 +166,5 @@ def add_commands(subparsers) -> None:
     p.add_argument("--steps", type=int, default=20, help="timed steps per size (recompute uses half)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2, as the reference figures)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_progress_flag(p)
     p.set_defaults(func=_bench)

@@ -146,7 +146,8 @@ def finish_training(trainer: Any, module: Any, stage_cfg: dict[str, Any], second
     import torch
     from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 
-    from n2n.runner.convergence import StageRecorder, training_record
+    from n2n.runner.convergence import training_record
+    from n2n.runner.recorder import StageRecorder
 
     recorder = next(c for c in trainer.callbacks if isinstance(c, StageRecorder))
     best = next((c.best_model_path for c in trainer.callbacks if isinstance(c, ModelCheckpoint)), "")
