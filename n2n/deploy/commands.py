@@ -44,9 +44,6 @@ def _label(path: str) -> str:
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from n2n.deploy.closed_loop import (ClosedLoopResults, OracleDriver, camera_for, check_scenarios, episode_seed,
-                                        run_closed_loop)
-    from n2n.deploy.navigator import Navigator
     from n2n.errors import UserError
 
     if not args.runs and not args.expert:
@@ -54,15 +51,20 @@ def _sim(args: argparse.Namespace) -> int:
     if args.oracle and not args.runs:
         raise UserError("sim --oracle: give a RUN; the oracle drives through that run's loop (its sub-goal "
                         "schedule, plan rate and horizon) with the expert's future waypoints")
+    if args.threads is not None and args.threads < 1:
+        raise UserError(f"--threads must be >= 1, got {args.threads}")
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    # the checks above need no torch: they answer at once
+    from n2n.deploy.closed_loop import (ClosedLoopResults, OracleDriver, camera_for, check_scenarios, episode_seed,
+                                        run_closed_loop)
+    from n2n.deploy.navigator import Navigator
+
     if args.threads is not None:
-        if args.threads < 1:
-            raise UserError(f"--threads must be >= 1, got {args.threads}")
         import torch
 
         torch.set_num_threads(args.threads)
     scenarios = check_scenarios(args.scenario)
-    if args.episodes < 1:
-        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     episode_seed(args.seed, args.episodes - 1)   # validates the range before any work
     resolve_device(args.device, "--device")  # before any work: a missing GPU is one line
     results = ClosedLoopResults([])
