@@ -82,20 +82,26 @@ def test_a_bad_argument_exits_2_with_one_line_before_any_heavy_import(argv, says
     assert seen["heavy"] == [], f"{argv} imported {seen['heavy']} before its error"
 
 
-def test_registry_list_reads_the_cards_without_torch():
-    seen, out, _ = run_cli(["registry", "list", "--json"])
-    assert seen["codes"] == [0] and seen["heavy"] == []
+def built_in() -> dict[str, dict[str, str]]:
+    """What n2n's own modules register, description by name (other tests register plugins of
+    their own in this process)."""
     from n2n import registry
 
     registry.discover()
-    assert json.loads(out) == {k: registry.names(k) for k in registry.KINDS}
+    return {k: {n: registry.entry(k, n).card.description for n in registry.names(k)
+                if registry.entry(k, n).obj.__module__.startswith("n2n.")} for k in registry.KINDS}
+
+
+def test_registry_list_reads_the_cards_without_torch():
+    seen, out, _ = run_cli(["registry", "list", "--json"])
+    assert seen["codes"] == [0] and seen["heavy"] == []
+    assert json.loads(out) == {k: list(names) for k, names in built_in().items()}
 
 
 def test_the_cards_list_what_the_registry_holds(monkeypatch):
     from n2n import registry
 
-    registry.discover()
-    held = {k: {n: registry.entry(k, n).card.description for n in registry.names(k)} for k in registry.KINDS}
+    held = built_in()
     monkeypatch.setattr(registry, "_discovered", False)
     assert registry._builtins_complete()
     assert registry.catalogue() == held                     # read from the cards
@@ -103,7 +109,7 @@ def test_the_cards_list_what_the_registry_holds(monkeypatch):
     monkeypatch.setattr(registry, "_builtins_complete", lambda: False)   # a slim build: ask the registry
     asked = []
     monkeypatch.setattr(registry, "discover", lambda: asked.append(1))
-    assert registry.catalogue("loss") == {"loss": held["loss"]} and asked
+    assert set(registry.catalogue("loss")["loss"]) >= set(held["loss"]) and asked
 
 
 def test_a_dry_run_loads_no_trainer_and_builds_no_dataset(tmp_path):
