@@ -70,3 +70,35 @@ def test_the_closed_loop_advances_a_bar_per_episode():
     bar = Counting()
     run_closed_loop("expert", "crowd,intersection", episodes=2, seed=0, max_time=0.3, bar=bar)
     assert bar.done == 4 and bar.texts == ["sim expert"]
+
+
+def test_data_synth_and_narrate_draw_their_bars_on_a_terminal_only(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "syn"
+    synth = ["data", "synth", "--out", str(out), "--episodes-per-scenario", "1", "--max-seconds", "1",
+             "--image-size", "24", "32"]
+    term = Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
+    assert main(synth) == 0
+    assert "synth" in term.getvalue() and "5/5" in term.getvalue() and "eta" in term.getvalue()
+    term.seek(0), term.truncate()
+    # a rerun narrates only what is missing: the first narrates 3 frames, the second the rest
+    assert main(["data", "narrate", str(out), "--narrator", "template", "--limit", "3", "--no-progress"]) == 0
+    assert term.getvalue() == ""
+    assert main(["data", "narrate", str(out), "--narrator", "template"]) == 0
+    assert "narrate" in term.getvalue() and "eta" in term.getvalue()
+    assert "3 frame(s) narrated now" in capsys.readouterr().out
+
+
+def test_attention_counts_loading_choosing_and_mapping_on_a_terminal(tmp_path, monkeypatch, capsys):
+    from n2n.models.build import build_student
+    from test_evaluate import make_dataset, save_run, tiny_cfg
+
+    cfg = tiny_cfg(make_dataset(tmp_path / "gnm"))
+    run = save_run(tmp_path / "run", cfg, build_student(cfg))
+    term = Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
+    args = ["attention", str(run), "--out", str(tmp_path / "fig.png"), "--panel-px", "64", "--device", "cpu"]
+    assert main([*args, "--no-progress"]) == 0 and term.getvalue() == ""
+    assert main(args) == 0
+    assert "attention maps of" in term.getvalue() and "3/3" in term.getvalue()   # load, choose, map
+    assert "wrote" in capsys.readouterr().out
