@@ -122,6 +122,8 @@ def init_parameters(target: str) -> list[str]:
 
 
 def _init_parameters_from_source(module: str, attr: str) -> list[str] | None:
+    """``attr.__init__``'s parameter names as the module's file writes them, or None when the file
+    or the method is not there (a re-export, a compiled module, an inherited ``__init__``)."""
     import ast
     import importlib.util
 

@@ -482,6 +482,7 @@ def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[
         frame, kw = _step_inputs(case, next(counters[id(case)]))
         case.navs[backend].step(frame, (2.0, 0.5), **kw)
 
+    bar.describe("bench: warm-up")
     for case, backend in runs:   # a full window first: the steady state
         for _ in range(case.navs[backend].context + 1 + warmup):
             step(case, backend)
