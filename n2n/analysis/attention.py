@@ -339,6 +339,7 @@ class Panel:
     gt: np.ndarray | None = None
     camera: Any = None                  # CameraModel, None: paths not drawn
     note: str = ""
+    title_colour: str = "black"         # the run's colour in the report's other plots
 
 
 @dataclass
@@ -391,7 +392,7 @@ def draw_attention_figure(panels: list[list[Panel]], caption: str, panel_px: int
             top = H - r * (panel_h + title_px) - title_px
             ax = fig.add_axes((c * panel_px / W, (top - panel_h) / H, panel_px / W, panel_h / H))
             ax.set_axis_off()
-            ax.set_title(p.title, fontsize=8, pad=3)
+            ax.set_title(p.title, fontsize=8, pad=3, color=p.title_colour, fontweight="bold")
             if p.image is None:
                 ax.text(0.5, 0.5, p.note or "no sample", ha="center", va="center", fontsize=8,
                         transform=ax.transAxes)
@@ -449,8 +450,9 @@ def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: st
 
 def attention_figure(runs: Sequence[Any], keys: Sequence[tuple[str, int]], method: str = "gradcam",
                      split: str = "test", device: str = "cpu", panel_px: int = 320,
-                     bar: Bar = NO_BAR) -> AttentionFigure:
-    """The Figure-4 grid: a row per sample, a column per run, with a caption naming the method;
+                     colours: dict[str, str] | None = None, bar: Bar = NO_BAR) -> AttentionFigure:
+    """The Figure-4 grid: a row per sample, a column per run, with a caption naming the method.
+    ``colours``: run label -> the colour of its panel titles (the report's variant colours);
     ``bar`` advances by one per run."""
     if method not in METHODS:
         raise UserError(f"unknown attention method '{method}'; valid: {', '.join(METHODS)}")
@@ -458,6 +460,8 @@ def attention_figure(runs: Sequence[Any], keys: Sequence[tuple[str, int]], metho
     for run in runs:
         bar.describe(f"attention maps of {run.label}")
         panels, layer = run_panels(run, keys, method, split, device)
+        for p in panels:
+            p.title_colour = (colours or {}).get(run.label, p.title_colour)
         bar.advance()
         columns.append(panels)
         layers.append(f"{run.label}: {layer or '-'}")
