@@ -23,6 +23,7 @@ import numpy as np
 
 from n2n.analysis.metrics import SCENARIO_ORDER
 from n2n.errors import UserError
+from n2n.progress import NO_BAR, Bar
 
 METHODS = ("gradcam", "activation")
 GT_STYLE = {"colour_": "#ffffff", "dashed": True}
@@ -449,16 +450,19 @@ def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: st
 
 def attention_figure(runs: Sequence[Any], keys: Sequence[tuple[str, int]], method: str = "gradcam",
                      split: str = "test", device: str = "cpu", panel_px: int = 320,
-                     colours: dict[str, str] | None = None) -> AttentionFigure:
+                     colours: dict[str, str] | None = None, bar: Bar = NO_BAR) -> AttentionFigure:
     """The Figure-4 grid: a row per sample, a column per run, with a caption naming the method.
-    ``colours``: run label -> the colour of its panel titles (the report's variant colours)."""
+    ``colours``: run label -> the colour of its panel titles (the report's variant colours);
+    ``bar`` advances by one per run."""
     if method not in METHODS:
         raise UserError(f"unknown attention method '{method}'; valid: {', '.join(METHODS)}")
     columns, layers, no_camera = [], [], []
     for run in runs:
+        bar.describe(f"attention maps of {run.label}")
         panels, layer = run_panels(run, keys, method, split, device)
         for p in panels:
             p.title_colour = (colours or {}).get(run.label, p.title_colour)
+        bar.advance()
         columns.append(panels)
         layers.append(f"{run.label}: {layer or '-'}")
         if any(p.image is not None and p.camera is None for p in panels):
