@@ -18,3 +18,17 @@ torch.set_num_threads(1)
 def _seed():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(autouse=True)
+def _registry_isolated():
+    """A plugin a test registers is gone after it: the registry tests see n2n's own whatever the
+    order tests run in (or the worker they land on)."""
+    from n2n import registry
+
+    registry.discover()  # the built-ins, once: restoring must not drop them
+    saved = {kind: dict(entries) for kind, entries in registry._ENTRIES.items()}
+    yield
+    for kind, entries in registry._ENTRIES.items():
+        entries.clear()
+        entries.update(saved.get(kind, {}))
