@@ -188,3 +188,33 @@ def test_bad_budgets_are_one_line_errors(data, tmp_path, capsys):
         sweep.write_text(json.dumps({"base": str(QUICK), "budget": budget}))
         assert main(["sweep", str(sweep), "--out", str(tmp_path), "--dry-run"]) == 2
         assert message in capsys.readouterr().err
+
+
+def test_a_stage_steps_with_the_fused_adam_kernel_and_matches_the_per_tensor_loop():
+    """One kernel over all parameters (the CPU default is a loop of small ops per tensor), with
+    the same result as that loop."""
+    from n2n.training.modules import fused_supported
+
+    class Net(StageModule):
+        stage = "train"
+
+        def __init__(self, cfg):
+            super().__init__(cfg)
+            self.a, self.b = nn.Linear(4, 3), nn.Linear(3, 2)
+
+    cfg = stage_cfg(lr=0.01, weight_decay=0.1)
+    torch.manual_seed(0)
+    net = Net(cfg)
+    opt = net.configure_optimizers()
+    assert isinstance(opt, torch.optim.AdamW) and opt.defaults["fused"] is True
+    ref_params = [p.detach().clone().requires_grad_() for p in net.parameters()]
+    ref = torch.optim.AdamW(ref_params, lr=0.01, weight_decay=0.1, foreach=False)
+    for _ in range(3):
+        for p, q in zip(net.parameters(), ref_params):
+            p.grad = torch.full_like(p, 0.5)
+            q.grad = torch.full_like(q, 0.5)
+        opt.step()
+        ref.step()
+    for p, q in zip(net.parameters(), ref_params):
+        torch.testing.assert_close(p, q)
+    assert not fused_supported([torch.zeros(2, dtype=torch.long)]) and not fused_supported([])
