@@ -139,6 +139,16 @@ def stage_optimizer(module: Any) -> Any:
         module.stage_cfg = own
 
 
+def attach_trainer(module: Any, device: str) -> None:
+    """Give ``module`` a bare Lightning Trainer and run its ``configure_model`` hook, as ``fit``
+    does before the first step."""
+    import lightning.pytorch as pl
+
+    module.trainer = pl.Trainer(accelerator="gpu" if device == "cuda" else "cpu", devices=1, logger=False,
+                                enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    module.configure_model()
+
+
 class Step:
     """One bare optimiser step of ``module`` on the next batch: what every figure here times."""
 
@@ -148,6 +158,7 @@ class Step:
 
         self.torch, self.dev = torch, torch.device(device)
         self.module = module.to(self.dev)
+        attach_trainer(self.module, device)   # the runner's own model set-up (channels-last conv nets on the CPU)
         if channels_last:
             self.module = self.module.to(memory_format=torch.channels_last)
         self.module.log = lambda *a, **k: None   # outside a Trainer: logging is measured by the Trainer case

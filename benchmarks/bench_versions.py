@@ -7,8 +7,8 @@ REV (default: the commit before this branch's first change to the training step,
 is checked out into a temporary git worktree. Each round times every stage once in each tree, in
 fresh processes that alternate old, new, old, new (so the machine's drift falls on both alike):
 samples/s of the median of ``--batches`` optimiser steps after 3 warm-up steps, each step the
-stage's own optimiser (``configure_optimizers``, without its schedule) and its after-step hook
-(NoMaD's EMA), the loader in-process. Prints, per stage, the median over rounds of each tree and
+stage's own model set-up (``configure_model``), optimiser (``configure_optimizers``, without its
+schedule) and after-step hook (NoMaD's EMA), the loader in-process. Prints, per stage, the median over rounds of each tree and
 their ratio; asserts nothing.
 """
 from __future__ import annotations
@@ -58,7 +58,10 @@ else:
     dm = policy.datamodule(name, cfg, module, dataset, {})
     dm.num_workers = 0
 module.log = lambda *a, **k: None
-module.trainer = None
+import lightning.pytorch as pl   # a bare Trainer: the version's own model set-up hook runs, as fit runs it
+module.trainer = pl.Trainer(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
+                            enable_progress_bar=False, enable_model_summary=False)
+module.configure_model()
 own = module.stage_cfg
 module.stage_cfg = {**own, "scheduler": "none"}
 opt = module.configure_optimizers()

@@ -218,3 +218,49 @@ def test_a_stage_steps_with_the_fused_adam_kernel_and_matches_the_per_tensor_loo
     for p, q in zip(net.parameters(), ref_params):
         torch.testing.assert_close(p, q)
     assert not fused_supported([torch.zeros(2, dtype=torch.long)]) and not fused_supported([])
+
+
+class ConvStage(StageModule):
+    """A small conv net on fixed images: what a baseline's or the Student's encoder trains like."""
+
+    stage = "train"
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        torch.manual_seed(0)
+        self.conv = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1), nn.ReLU(), nn.Conv2d(8, 4, 3, stride=2))
+        self.images = torch.rand(4, 3, 12, 12, generator=torch.Generator().manual_seed(1))
+        self.layouts: list[bool] = []
+
+    def training_step(self, batch, _):
+        self.layouts.append(self.conv[0].weight.is_contiguous(memory_format=torch.channels_last))
+        return self.conv(self.images).square().mean()
+
+    def validation_step(self, batch, _):
+        self.log("val/ade", self.conv(self.images).square().mean())
+
+
+def test_conv_stages_train_channels_last_and_resume_exactly(tmp_path):
+    """Channels-last on the CPU; a resumed run's optimiser state (saved NCHW or NHWC) is laid out
+    like its parameters again, so fused Adam continues exactly as an uninterrupted run."""
+    cfg = stage_cfg(lr=0.05, weight_decay=0.01, patience=None, epochs=4)
+    straight = ConvStage(cfg)
+    fit(straight, cfg, tmp_path / "straight", batches=3)
+    assert straight.layouts and all(straight.layouts)
+
+    half = stage_cfg(lr=0.05, weight_decay=0.01, patience=None, epochs=2)
+    first = ConvStage(half)
+    fit(first, half, tmp_path / "resumed", batches=3)
+    ckpt = tmp_path / "resumed" / "checkpoints" / "last.ckpt"
+    state = torch.load(ckpt, weights_only=True)
+    for opt_state in state["optimizer_states"][0]["state"].values():   # as an older (NCHW) save held it
+        for key, value in opt_state.items():
+            if value.dim() == 4:
+                opt_state[key] = value.contiguous()
+    torch.save(state, ckpt)
+    resumed = ConvStage(cfg)
+    trainer = make_trainer(cfg, "train", "h", tmp_path / "resumed", [], monitor="val/ade")
+    trainer.fit(resumed, train_dataloaders=Loader(3), val_dataloaders=Loader(1), ckpt_path=str(ckpt))
+    assert trainer.global_step == 12
+    for a, b in zip(straight.parameters(), resumed.parameters()):
+        torch.testing.assert_close(a, b)

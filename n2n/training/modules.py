@@ -37,6 +37,25 @@ class StageModule(pl.LightningModule):
         # The resolved config is the hyperparameters: loggers and checkpoints record it.
         self.save_hyperparameters({"config": cfg, "stage": self.stage})
 
+    def configure_model(self) -> None:
+        """Convolution nets train channels-last (NHWC) on the CPU: oneDNN's convolutions and
+        their backwards ran a quickstart step 1.2-1.4x faster for GNM, ViNT, NoMaD and the
+        Student (benchmarks/bench_train.py). Idempotent; the weights' values are unchanged."""
+        from lightning.pytorch.accelerators import CPUAccelerator
+
+        if isinstance(self.trainer.accelerator, CPUAccelerator) and \
+                any(isinstance(m, torch.nn.Conv2d) for m in self.modules()):
+            self.to(memory_format=torch.channels_last)
+
+    def on_train_start(self) -> None:
+        # A resumed optimiser's state comes back in the layout it was saved in: fused Adam reads
+        # a state tensor as laid out like its parameter, so align them (values unchanged).
+        for opt in self.trainer.optimizers:
+            for param, state in opt.state.items():
+                for key, value in list(state.items()):
+                    if torch.is_tensor(value) and value.shape == param.shape and value.stride() != param.stride():
+                        state[key] = torch.empty_like(param).copy_(value)
+
     def check_finite(self, loss: Tensor) -> Tensor:
         if not torch.isfinite(loss):
             raise NonFiniteLossError(f"{self.stage}: loss became {loss.item()} at epoch {self.current_epoch}, "
