@@ -225,8 +225,11 @@ class WeightEMA(nn.Module):
         # small ops per tensor
         trained = [(s, p.detach()) for s, p in pairs if p.requires_grad]
         frozen = [(s, p.detach()) for s, p in pairs if not p.requires_grad]
-        if trained:
-            torch._foreach_lerp_([s for s, _ in trained], [p for _, p in trained], 1 - decay)
+        if trained:   # shadow += (1 - decay) (param - shadow); a tensor weight: no host read of decay
+            shadows = [s for s, _ in trained]
+            moves = torch._foreach_sub([p for _, p in trained], shadows)
+            torch._foreach_mul_(moves, 1 - decay)
+            torch._foreach_add_(shadows, moves)
         if frozen:
             torch._foreach_copy_([s for s, _ in frozen], [p for _, p in frozen])
 
