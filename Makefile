@@ -17,8 +17,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test,onnx]'
 	@touch $(STAMP)
 
+# One pytest-xdist worker a core (each single-threaded, tests/conftest.py); worksteal keeps a
+# module's tests together, so its module fixtures are mostly built once. TEST_WORKERS=0: serial.
+TEST_WORKERS ?= 2
 test: install
-	$(PY) -m pytest -q -m "not slow" -p no:cacheprovider --durations=15
+	$(PY) -m pytest -q -m "not slow" -p no:cacheprovider -n $(TEST_WORKERS) --dist worksteal --durations=15
 
 test-slow: install
 	$(PY) -m pytest -q -m slow -p no:cacheprovider || [ $$? -eq 5 ]  # 5: none collected

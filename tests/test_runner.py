@@ -131,12 +131,13 @@ def train_rows(csv_path: Path) -> list[tuple[int, int]]:
         return [(int(r["epoch"]), int(r["step"])) for r in csv.DictReader(fh) if r.get("train/loss")]
 
 
-def test_resume_after_kill(data, tmp_path):
+def test_resume_after_kill(data, tmp_path, capsys):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     epochs = 40  # the kill comes after the first: the second attempt trains the rest
-    cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data), f"teacher.epochs={epochs}",
-           "teacher.patience=null", "--out", str(tmp_path), "--stages", "teacher"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    args = ["run", str(QUICK), *tiny_overrides(data), f"teacher.epochs={epochs}",
+            "teacher.patience=null", "--out", str(tmp_path), "--stages", "teacher"]
+    proc = subprocess.Popen([sys.executable, "-m", "n2n.cli", *args], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     last = None
     while time.time() < deadline and last is None and proc.poll() is None:
@@ -149,9 +150,9 @@ def test_resume_after_kill(data, tmp_path):
     folder = last.parent.parent
     assert json.loads((folder / "stage.json").read_text())["status"] == "running"  # not marked finished
     ckpt = torch.load(last, weights_only=True)  # the checkpoint on disk is whole
-    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
-    assert again.returncode == 0, again.stderr[-2000:]
-    assert f"resuming {folder.name} from checkpoints/last.ckpt (epoch" in again.stdout
+    capsys.readouterr()
+    assert main(args) == 0  # the second attempt in this process: its imports are paid already
+    assert f"resuming {folder.name} from checkpoints/last.ckpt (epoch" in capsys.readouterr().out
     assert json.loads((folder / "stage.json").read_text())["status"] == "done"
     # it went on from the checkpoint: the second attempt's curves start at its step and next epoch
     before, after = (train_rows(folder / "logs" / f"attempt{k}" / "metrics.csv") for k in (0, 1))
@@ -186,11 +187,12 @@ def test_concurrent_runs_on_one_store_wait_then_reuse(data, tmp_path, capsys):
     assert json.loads((folder / "stage.json").read_text())["status"] == "done"
 
 
-def test_sigterm_marks_interrupted_saves_a_checkpoint_and_resumes(data, tmp_path):
+def test_sigterm_marks_interrupted_saves_a_checkpoint_and_resumes(data, tmp_path, capsys):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "n2n.cli", "run", str(QUICK), *tiny_overrides(data), "teacher.epochs=40",
-           "teacher.patience=null", "--out", str(tmp_path), "--stages", "teacher"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    args = ["run", str(QUICK), *tiny_overrides(data), "teacher.epochs=40",
+            "teacher.patience=null", "--out", str(tmp_path), "--stages", "teacher"]
+    proc = subprocess.Popen([sys.executable, "-m", "n2n.cli", *args], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     first = None
     while time.time() < deadline and first is None and proc.poll() is None:
@@ -207,9 +209,9 @@ def test_sigterm_marks_interrupted_saves_a_checkpoint_and_resumes(data, tmp_path
     assert json.loads((folder / "stage.json").read_text())["status"] == "interrupted"
     saved = torch.load(first, weights_only=True)
     assert saved["global_step"] >= step_before and "n2n" in saved  # the checkpoint written at the signal
-    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
-    assert again.returncode == 0, again.stderr[-2000:]
-    assert f"resuming {folder.name} from checkpoints/last.ckpt (epoch" in again.stdout
+    capsys.readouterr()
+    assert main(args) == 0  # resumed in this process: its imports are paid already
+    assert f"resuming {folder.name} from checkpoints/last.ckpt (epoch" in capsys.readouterr().out
     assert json.loads((folder / "stage.json").read_text())["status"] == "done"
     # the interrupted epoch is finished, then validated, by the resumed attempt: every epoch has
     # exactly one validation row across the attempts' CSVs
@@ -226,9 +228,7 @@ def test_submitit_local_executor(data, tmp_path):
     sweep = write_sweep(tmp_path, data, {"scratch": ["stages=[finetune,eval]", "finetune.epochs=1"]},
                         launcher={"name": "submitit", "cluster": "local", "timeout_min": 10})
     out = tmp_path / "out"
-    res = subprocess.run([sys.executable, "-m", "n2n.cli", "sweep", str(sweep), "--out", str(out)],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-2000:]
+    assert main(["sweep", str(sweep), "--out", str(out)]) == 0  # the sweep here, its job in submitit's process
     assert (out / "submitit").is_dir()
     assert json.loads((out / "runs" / "scratch-s0" / "run.json").read_text())["status"] == "done"
 
@@ -437,7 +437,9 @@ def test_parallel_cpu_workers_share_stages_and_split_the_cores(data, tmp_path, m
     from n2n.runner.sweep import load_sweep
 
     monkeypatch.setattr("n2n.runner.launchers.visible_gpus", lambda: [])
-    monkeypatch.setattr("os.cpu_count", lambda: 4)
+    # two cores for the real workers: one thread each (two each spin-wait beside the test's own
+    # process on a 2-core machine); the split of four cores is checked below
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
     variants = {name: ["stages=[finetune,eval]", f"finetune.lr={lr}"]
                 for name, lr in (("a", 0.001), ("b", 0.002), ("c", 0.003))}
     sweep = write_sweep(tmp_path, data, variants, launcher={"name": "local", "parallel": 2})
@@ -458,6 +460,7 @@ def test_parallel_cpu_workers_share_stages_and_split_the_cores(data, tmp_path, m
     from n2n.runner.jobs import RunJob
 
     seen = []
+    monkeypatch.setattr("os.cpu_count", lambda: 4)
     monkeypatch.setattr(LocalLauncher, "_parallel", lambda self, jobs, slots: seen.append(slots) or [])
     LocalLauncher(parallel=2).launch([RunJob("x", "x", 0, None, [], str(out))])
     assert seen == [[{"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}] * 2]
