@@ -36,8 +36,11 @@ def test_bf16_mixed_trains_every_stage_and_its_artifacts_evaluate_and_export(nam
 
     monkeypatch.setattr(StageModule, "check_finite", spy)
     out = tmp_path / "out"
-    assert main(["run", str(policy_card(name)), *policy_overrides(name, data), "trainer.precision=bf16-mixed",
-                 "--out", str(out)]) == 0
+    # the fewest epochs that train and validate every stage (NoMaD's card validates every second
+    # epoch): the precision's wiring is what is checked here, not learning
+    epochs = 2 if name == "nomad" else 1
+    assert main(["run", str(policy_card(name)), *policy_overrides(name, data, epochs=epochs),
+                 "trainer.precision=bf16-mixed", "--out", str(out)]) == 0
     (run,) = [p for p in (out / "runs").iterdir() if p.is_dir()]
     stages = json.loads((run / "run.json").read_text())["stages"]
     trained = [s for s in stages if s != "eval"]
