@@ -1,13 +1,14 @@
 # The main job (make demo): Narrate2Nav, its text ablation (does the language help?) and the
 # field's CPU-sized GNM and NoMaD, 2 seeds, on CPU, within 15 minutes on 2 cores. Every stage of
 # every variant trains under one budget (docs/runner.md, "Budgets and convergence"): it stops on
-# its validation plateau, at most 640 optimiser steps; a row that reached the cap still improving
-# is marked not converged. ViNT, CityWalker, the from-scratch Student and the Teacher-side
-# ablations (fusion, positional encoding, waypoint dropout) are in experiments/sweeps/science.yaml.
+# its validation plateau, at most 1280 optimiser steps (NoMaD needs them: at 640 it still improved);
+# a row that reached the cap still improving is marked not converged. ViNT, CityWalker, the
+# from-scratch Student and the Teacher-side ablations (fusion, positional encoding, waypoint
+# dropout) are in experiments/sweeps/science.yaml.
 name: quickstart
 base: ../narrate2nav.yaml
 seeds: [0, 1]
-budget: {steps: 640, patience: 4}   # the same cap and patience for every stage of every variant
+budget: {steps: 1280, patience: 4}   # the same cap and patience for every stage of every variant
 variants:
   # the longest runs first, so that the two slots finish together
   nomad: {experiment: ../baselines/cpu/nomad.yaml}
