@@ -139,3 +139,18 @@ class Counting(Bar):
 
     def describe(self, text: str) -> None:
         self.texts.append(text)
+
+
+#: Python source that runs each argv of the JSON list in ``sys.argv[1]`` through ``n2n.cli.main``
+#: in one interpreter (imports once), leaving their exit codes in ``codes``: tests append what
+#: they print.
+CLI_EACH = """
+import json, sys
+from n2n.cli import main
+codes = []
+for argv in json.loads(sys.argv[1]):
+    try:
+        codes.append(main(argv))
+    except SystemExit as exc:
+        codes.append(exc.code)
+"""

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from fixtures import make_gnm, tiny_overrides
+from fixtures import CLI_EACH, make_gnm, tiny_overrides
 
 ROOT = Path(__file__).resolve().parent.parent
 QUICK = ROOT / "experiments" / "quickstart.yaml"
@@ -19,15 +19,7 @@ HEAVY = ("torch", "lightning", "pytorch_lightning", "timm", "wandb", "open_clip"
 
 # Runs each argv (a JSON list of argv lists) through n2n.cli.main in this one interpreter, then
 # prints the exit codes and the heavy top-level modules loaded by then.
-RUNNER = f"""
-import json, sys
-from n2n.cli import main
-codes = []
-for argv in json.loads(sys.argv[1]):
-    try:
-        codes.append(main(argv))
-    except SystemExit as exc:
-        codes.append(exc.code)
+RUNNER = CLI_EACH + f"""
 heavy = sorted({{m.split(".")[0] for m in sys.modules}} & set({HEAVY!r}))
 loaded = sorted(m for m in sys.modules if m.startswith("n2n."))
 print(json.dumps({{"codes": codes, "heavy": heavy, "n2n": loaded}}), file=sys.__stderr__)

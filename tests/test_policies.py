@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from fixtures import baseline_overrides, make_gnm
+from fixtures import CLI_EACH, baseline_overrides, make_gnm
 from n2n.cli import main
 from n2n.models.navnet import Observation
 
@@ -443,17 +443,7 @@ class ConstantVelocity(Policy):
 '''
 
 #: runs each command in one interpreter (imports once) and prints their exit codes
-DRIVER = '''
-import json, sys
-from n2n.cli import main
-codes = []
-for args in json.loads(sys.argv[1]):
-    try:
-        codes.append(main(args))
-    except SystemExit as exc:
-        codes.append(exc.code)
-print("EXIT CODES " + json.dumps(codes))
-'''
+DRIVER = CLI_EACH + 'print("EXIT CODES " + json.dumps(codes))\n'
 
 
 def test_a_policy_from_another_package_runs_evals_and_sims(data, tmp_path):
