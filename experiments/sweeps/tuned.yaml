@@ -1,31 +1,29 @@
-# The same tuning budget for every policy (docs/runner.md, "Tuning"): each row's learning rate (and
-# NoMaD's step budget, its epochs) is searched with 8 Optuna trials (TPE, median pruning, on the
-# final stage's validation ADE), then its 2 seeds run with the best values (seed 0 is the best
-# trial itself, reused). Narrate2Nav tunes its Student's fine-tuning lr: every trial shares one
-# Teacher and one pretraining. CPU-sized like experiments/sweeps/quickstart.yaml; estimated at
-# 40-60 minutes on 2 cores (not measured).
+# The same tuning budget for every policy (docs/runner.md, "Tuning"): each row's learning rate is
+# searched with 8 Optuna trials (TPE, median pruning, on the final stage's validation ADE), then
+# its 2 seeds run with the best values (seed 0 is the best trial itself, reused). Every trial and
+# every run trains under the demo's matched budget (at most 1280 steps a stage, early stopping,
+# patience 4), so no row is decided by how long it trained. NoMaD's step budget is that cap, the
+# same for every variant, not a tuned value: tuning it per variant would undo the matched budget.
+# Narrate2Nav tunes its Student's fine-tuning lr: every trial shares one Teacher and one
+# pretraining. CPU-sized like experiments/sweeps/quickstart.yaml; about an hour on 2 cores,
+# estimated from the demo's runs (NoMaD's 8 trials, ~460 s each two at a time, are half of it).
+# The epoch-budget version this replaces ran in 7 min 45 s with every row unconverged
+# (docs/results.md, "Tuned comparison").
 #   n2n sweep experiments/sweeps/tuned.yaml --out runs/tuned
 #   n2n compare runs/tuned --out runs/tuned/report        # runs/tuned/tuning.md: budget and choices
 name: tuned
 base: ../narrate2nav.yaml
 seeds: [0, 1]
+budget: {steps: 1280, patience: 4}   # the demo's matched budget, for every trial and run
 tune: {trials: 8, metric: val/ade, direction: minimize, sampler: tpe, pruner: median, seed: 0}
 variants:
   narrate2nav:
     experiment: ../narrate2nav.yaml
-    overrides: [teacher.epochs=4, pretrain.epochs=4, finetune.epochs=5]
     tune: {space: {finetune.lr: {type: float, low: 1.0e-4, high: 1.0e-2, log: true}}}
   gnm:
     experiment: ../baselines/cpu/gnm.yaml
-    overrides: &base [train.epochs=3]
     tune: {space: &lr {train.lr: {type: float, low: 1.0e-4, high: 1.0e-2, log: true}}}
-  vint: {experiment: ../baselines/cpu/vint.yaml, overrides: *base, tune: {space: *lr}}
-  nomad:
-    experiment: ../baselines/cpu/nomad.yaml
-    overrides: *base
-    tune:
-      space:
-        train.lr: {type: float, low: 1.0e-4, high: 1.0e-2, log: true}
-        train.epochs: {type: int, low: 3, high: 8}      # its step budget: the denoiser learns slowly
-  citywalker: {experiment: ../baselines/cpu/citywalker.yaml, overrides: *base, tune: {space: *lr}}
+  vint: {experiment: ../baselines/cpu/vint.yaml, tune: {space: *lr}}
+  nomad: {experiment: ../baselines/cpu/nomad.yaml, tune: {space: *lr}}
+  citywalker: {experiment: ../baselines/cpu/citywalker.yaml, tune: {space: *lr}}
 launcher: {name: local, parallel: 2}   # two trials (then two runs) at a time share the 2 cores
