@@ -53,16 +53,17 @@ PAPER_OFFLINE = ["model.vision.pretrained=null", "model.text.pretrained=null", "
 PHASES = ("load", "forward", "backward", "optimizer")
 
 
-def experiment(size: str, policy: str, batch: int | None) -> dict[str, Any]:
-    """The stage configs of ``policy`` at ``size``; ``batch`` (if set) for every stage."""
+def experiment(size: str, policy: str, batch: int | None, repo: Path = REPO) -> dict[str, Any]:
+    """The stage configs of ``policy`` at ``size`` in the checkout ``repo``; ``batch`` (if set)
+    for every stage."""
     from n2n.config import load_experiment
 
     if policy == "narrate2nav":
-        path = REPO / "experiments" / ("quickstart.yaml" if size == "quickstart" else "paper/narrate2nav.yaml")
+        path = repo / "experiments" / ("quickstart.yaml" if size == "quickstart" else "paper/narrate2nav.yaml")
         over = [] if size == "quickstart" else list(PAPER_OFFLINE)
         stages = N2N_STAGES
     else:
-        path = REPO / "experiments" / "baselines" / "cpu" / f"{policy}.yaml"
+        path = repo / "experiments" / "baselines" / "cpu" / f"{policy}.yaml"
         # paper size: the network's published defaults (the constructor's), on the CPU dataset
         over = [] if size == "quickstart" else ["model={}", "data.image_size=[96, 96]"]
         if size != "quickstart" and policy == "nomad":

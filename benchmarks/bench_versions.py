@@ -26,76 +26,31 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_OLD = "43d75c2"
 STAGES = ("teacher", "pretrain", "finetune", "gnm", "vint", "nomad", "citywalker")
 
-# Runs inside one tree: only the API both versions share (experiments, policies, datamodules).
+# Runs with one tree's n2n (and its experiments) first on the path, timing with this checkout's
+# bench_train: it uses only the API both versions share (experiments, policies, datamodules).
 DRIVER = r'''
-import json, os, statistics, sys, time
-tree, stage, batches, threads = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-sys.path.insert(0, tree)
+import json, os, sys
+from pathlib import Path
+tree, bench, stage, batches, threads = sys.argv[1:6]
+sys.path[:0] = [tree, bench]
 os.environ["HF_HUB_OFFLINE"] = "1"
 import torch
-torch.set_num_threads(threads)
-from types import SimpleNamespace
+torch.set_num_threads(int(threads))
+import bench_train as bt
 from n2n import registry
-from n2n.config import load_experiment
-from n2n.policies import policy_for
 from n2n.runner.stages import build_dataset
 registry.discover()
-n2n = stage in ("teacher", "pretrain", "finetune")
-path = os.path.join(tree, "experiments", "quickstart.yaml" if n2n else f"baselines/cpu/{stage}.yaml")
-cfg = load_experiment(path, []).cfg
-name = stage if n2n else "train"
-policy = policy_for(cfg)
-upstream = {"teacher": SimpleNamespace(state_dict=None)} if name == "pretrain" else {}
-module = policy.module(name, cfg, upstream).train()
-dataset = build_dataset(cfg)
-extra = lambda b: {}
-if name == "pretrain":   # the frozen Teacher's ctx, as its table serves it
-    from n2n.data.datamodule import N2NDataModule
-    dm = N2NDataModule(dataset, batch_size=cfg["pretrain"]["batch_size"], load_frames="past", drop_last=True,
-                       num_workers=0)
-    extra = lambda b: {"teacher_ctx": torch.randn(len(b["traj"]), cfg["model"]["d_model"])}
-else:
-    dm = policy.datamodule(name, cfg, module, dataset, {})
-    dm.num_workers = 0
-module.log = lambda *a, **k: None
-import lightning.pytorch as pl   # a bare Trainer: the version's own model set-up hook runs, as fit runs it
-module.trainer = pl.Trainer(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
-                            enable_progress_bar=False, enable_model_summary=False)
-module.configure_model()
-own = module.stage_cfg
-module.stage_cfg = {**own, "scheduler": "none"}
-opt = module.configure_optimizers()
-module.stage_cfg = own
-opt = opt["optimizer"] if isinstance(opt, dict) else opt
-after = getattr(module, "on_train_batch_end", None)
-def endless():
-    while True:
-        for b in dm.train_dataloader():
-            yield {**b, **extra(b)}
-it = endless()
-def step():
-    b = next(it)
-    loss = module.training_step(b, 0)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
-    if after is not None:
-        after(None, b, 0)
-    return len(b["traj"])
-for _ in range(3):
-    step()
-times, n = [], 0
-for _ in range(batches):
-    t0 = time.perf_counter()
-    n = step()
-    times.append(time.perf_counter() - t0)
-print(json.dumps({"samples_per_s": n / statistics.median(times)}))
+policy = "narrate2nav" if stage in bt.N2N_STAGES else stage
+cfg = bt.experiment("quickstart", policy, None, repo=Path(tree))
+step = bt.Step(*bt.stage_batches(cfg, stage if policy == "narrate2nav" else "train", True, build_dataset(cfg)))
+print(json.dumps({"samples_per_s": bt.time_steps(step, int(batches))["samples_per_s"]}))
 '''
 
 
 def measure(tree: Path, stage: str, batches: int, threads: int) -> float:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "offline"}
-    out = subprocess.run([sys.executable, "-c", DRIVER, str(tree), stage, str(batches), str(threads)],
+    out = subprocess.run([sys.executable, "-c", DRIVER, str(tree), str(REPO / "benchmarks"), stage, str(batches),
+                          str(threads)],
                          capture_output=True, text=True, env=env, cwd=tree)
     if out.returncode != 0:
         raise RuntimeError(f"{stage} in {tree}: {out.stderr.strip().splitlines()[-1:]}")

@@ -85,27 +85,21 @@ class WithFeatures(Dataset):
         return len(self.base)
 
     def __getitem__(self, key: Any) -> dict[str, Any]:
-        sample = self.base[key]
-        for name, table in self.tables.items():
-            field, which = FEATURE_FIELDS[name]
-            if which == "future":
-                sample[field] = table[sample["future_frame_ids"]]
-            elif which == "past":
-                sample[field] = table[sample["past_frame_ids"]]
-            else:
-                sample[field] = table[int(sample["past_frame_ids"][-1])]
-        return sample
+        return self._attach(self.base[key])
 
     def __getitems__(self, keys: list[Any]) -> Any:
         """A batch with its table rows, in one lookup per table where the base fetches batches."""
         if not hasattr(self.base, "__getitems__"):
             return [self[key] for key in keys]
-        batch = self.base.__getitems__(keys)
+        return self._attach(self.base.__getitems__(keys))
+
+    def _attach(self, sample: dict[str, Any]) -> dict[str, Any]:
+        """The tables' rows for one sample or one collated batch (ids index either alike)."""
         for name, table in self.tables.items():
             field, which = FEATURE_FIELDS[name]
-            ids = {"future": batch["future_frame_ids"], "past": batch["past_frame_ids"]}.get(which)
-            batch[field] = table[ids] if ids is not None else table[batch["past_frame_ids"][:, -1]]
-        return batch
+            ids = {"future": sample["future_frame_ids"], "past": sample["past_frame_ids"]}.get(which)
+            sample[field] = table[ids if ids is not None else sample["past_frame_ids"][..., -1]]
+        return sample
 
     def __getattr__(self, name: str) -> Any:  # split-level views (num_frames, frames, ...) of the base
         if name in ("base", "tables"):

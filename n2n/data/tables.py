@@ -26,17 +26,19 @@ class WithSampleRows(Dataset):
         return len(self.base)
 
     def __getitem__(self, item: Any) -> dict[str, Any]:
-        sample = self.base[item]
-        sample[self.key] = torch.from_numpy(np.asarray(self.table[int(sample["index"])], dtype=np.float32))
-        return sample
+        return self._attach(self.base[item])
 
     def __getitems__(self, keys: list[Any]) -> Any:
         """A batch with its rows, in one lookup where the base fetches batches."""
         if not hasattr(self.base, "__getitems__"):
             return [self[key] for key in keys]
-        batch = self.base.__getitems__(keys)
-        batch[self.key] = torch.from_numpy(np.asarray(self.table[batch["index"].numpy()], dtype=np.float32))
-        return batch
+        return self._attach(self.base.__getitems__(keys))
+
+    def _attach(self, sample: dict[str, Any]) -> dict[str, Any]:
+        """The row (or rows) of one sample or one collated batch, by its ``index``."""
+        rows = self.table[np.asarray(sample["index"])]
+        sample[self.key] = torch.from_numpy(np.asarray(rows, dtype=np.float32))
+        return sample
 
     def __getattr__(self, name: str) -> Any:
         if name in ("base", "key", "table"):

@@ -234,7 +234,7 @@ class WindowDataset(Dataset):
         offset = self.index.offsets[k]
         last = self.index.offsets[k + 1] - offset - 1
         past, future = t[:, None] + self._past, t[:, None] + self._future
-        actions = np.minimum(t[:, None] + self._actions, last[:, None])
+        actions = np.minimum(t[:, None] + self._actions, last[:, None])  # edge-padded with the last pose, as visualnav-transformer
         steps = np.array([goal_steps(self.sampling, int((last[j] - t[j]) // self.stride), e, i)
                           for j, (i, e) in enumerate(keys)], dtype=np.int64)
         goal_t = t + steps * self.stride
@@ -288,49 +288,6 @@ class WindowDataset(Dataset):
         return self._all_poses
 
     def sample(self, i: int, epoch: int = 0) -> dict[str, Any]:
-        if not 0 <= i < len(self):
-            raise IndexError(f"sample {i} out of range for split '{self.split}' ({len(self)} samples)")
-        k, t = (int(v) for v in self.index.windows[i])
-        traj = self.index.trajectories[k]
-        offset = int(self.index.offsets[k])
-        last = len(traj) - 1
-        past, future = t + self._past, t + self._future
-        actions = np.minimum(t + self._actions, last)  # edge-padded with the last pose, as visualnav-transformer
-        steps = goal_steps(self.sampling, (last - t) // self.stride, epoch, i)
-        goal_t = t + steps * self.stride
-        p = traj.positions
-        c, s = np.cos(traj.yaw[t]), np.sin(traj.yaw[t])
-        rot = np.array([[c, s], [-s, c]])  # R(-yaw_t): world -> robot frame at t
-
-        def local(q: np.ndarray) -> np.ndarray:
-            return ((q - p[t]) @ rot.T * self.sampling.scale).astype(np.float32)
-
-        out: dict[str, Any] = {}
-        want_past = self.load_frames in ("both", "past")
-        want_future = self.load_frames in ("both", "future")
-        if want_past or want_future:
-            # one read: past (and the goal frame, which goes with the observation), then future
-            ids = np.concatenate([past if want_past else past[:0], [goal_t] if want_past else past[:0],
-                                  future if want_future else future[:0]])
-            frames = self.frames(offset + ids)
-            if want_past:
-                out["past_frames"] = frames[:len(past)]
-                out["goal_image"] = frames[len(past)]
-            if want_future:
-                out["future_frames"] = frames[len(frames) - len(future):]
-        out.update({
-            "past_frame_ids": torch.from_numpy(offset + past),
-            "future_frame_ids": torch.from_numpy(offset + future),
-            "future_waypoints": torch.from_numpy(local(p[future])),
-            "past_waypoints": torch.from_numpy(local(p[past[:-1]])),
-            "future_actions": torch.from_numpy(local(p[actions])),
-            "goal": torch.from_numpy(local(p[goal_t][None])[0]),
-            "goal_offset": torch.tensor(steps, dtype=torch.int64),
-            "goal_frame_id": torch.tensor(offset + goal_t, dtype=torch.int64),
-            "text": traj.texts.get(t),
-            "scenario": traj.scenario,
-            "traj": traj.name,
-            "frame": t,
-            "index": i,
-        })
-        return out
+        """One sample: the batch of one, unstacked (one code path for the frame math)."""
+        batch = self.__getitems__([(i, epoch)])
+        return {key: (int(value[0]) if key in ("frame", "index") else value[0]) for key, value in batch.items()}

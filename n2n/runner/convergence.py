@@ -82,12 +82,3 @@ def run_training(run_dir: Path, record: dict[str, Any]) -> dict[str, Any]:
     totals["train_gflop"] = round(totals["train_gflop"], 3)
     return {**totals, "converged": converged}
 
-
-def __getattr__(name: str) -> Any:
-    # The Lightning callback lives in n2n.runner.recorder, so that reading records (a sweep's plan
-    # and results, compare) imports no Lightning; its old address keeps working.
-    if name in ("StageRecorder", "ValidationPoint"):
-        from n2n.runner import recorder
-
-        return getattr(recorder, name)
-    raise AttributeError(f"module 'n2n.runner.convergence' has no attribute {name!r}")

@@ -138,7 +138,7 @@ def budget_callbacks(stage_cfg: dict[str, Any], folder: Path, monitor: str) -> l
     a sample budget: Lightning's own ModelCheckpoint and EarlyStopping, monitored alike."""
     from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 
-    from n2n.runner.convergence import StageRecorder
+    from n2n.runner.recorder import StageRecorder
 
     callbacks: list[Callback] = [
         StageRecorder(monitor),
