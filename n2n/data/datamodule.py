@@ -67,8 +67,37 @@ class EpochSampler(Sampler):
         return iter([(i, self.epoch) for i in order])
 
 
-class WithFeatures(Dataset):
+class WithRows(Dataset):
+    """A split's samples with rows attached by ``_attach``, one sample at a time or a whole batch
+    at once where the base fetches batches (``__getitems__``); everything else is the base's."""
+
+    base: Any
+    _OWN: tuple[str, ...] = ("base",)   # set in __init__: never looked up on the base
+
+    def _attach(self, sample: dict[str, Any]) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, key: Any) -> dict[str, Any]:
+        return self._attach(self.base[key])
+
+    def __getitems__(self, keys: list[Any]) -> Any:
+        if not hasattr(self.base, "__getitems__"):
+            return [self[key] for key in keys]
+        return self._attach(self.base.__getitems__(keys))
+
+    def __getattr__(self, name: str) -> Any:  # split-level views (num_frames, frames, ...) of the base
+        if name in self._OWN:
+            raise AttributeError(name)
+        return getattr(self.base, name)
+
+
+class WithFeatures(WithRows):
     """A split's samples with rows of cached feature tables attached."""
+
+    _OWN = ("base", "tables")
 
     def __init__(self, base: Any, tables: Mapping[str, FeatureTable]):
         for name, table in tables.items():
@@ -81,18 +110,6 @@ class WithFeatures(Dataset):
                 raise ValueError(f"feature table '{name}' is for split '{table.split}', not '{base.split}'")
         self.base, self.tables = base, dict(tables)
 
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def __getitem__(self, key: Any) -> dict[str, Any]:
-        return self._attach(self.base[key])
-
-    def __getitems__(self, keys: list[Any]) -> Any:
-        """A batch with its table rows, in one lookup per table where the base fetches batches."""
-        if not hasattr(self.base, "__getitems__"):
-            return [self[key] for key in keys]
-        return self._attach(self.base.__getitems__(keys))
-
     def _attach(self, sample: dict[str, Any]) -> dict[str, Any]:
         """The tables' rows for one sample or one collated batch (ids index either alike)."""
         for name, table in self.tables.items():
@@ -100,11 +117,6 @@ class WithFeatures(Dataset):
             ids = {"future": sample["future_frame_ids"], "past": sample["past_frame_ids"]}.get(which)
             sample[field] = table[ids if ids is not None else sample["past_frame_ids"][..., -1]]
         return sample
-
-    def __getattr__(self, name: str) -> Any:  # split-level views (num_frames, frames, ...) of the base
-        if name in ("base", "tables"):
-            raise AttributeError(name)
-        return getattr(self.base, name)
 
 
 def default_num_workers() -> int:

@@ -10,40 +10,25 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from n2n.data.datamodule import N2NDataModule
+from n2n.data.datamodule import N2NDataModule, WithRows
 from n2n.io import atomic_write
 
 
-class WithSampleRows(Dataset):
+class WithSampleRows(WithRows):
     """Attach a per-sample table row under ``key`` (row i belongs to split sample i)."""
+
+    _OWN = ("base", "key", "table")
 
     def __init__(self, base: Dataset, key: str, table: np.ndarray):
         if len(table) != len(base):
             raise ValueError(f"{key} table has {len(table)} rows for {len(base)} samples")
         self.base, self.key, self.table = base, key, table
 
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def __getitem__(self, item: Any) -> dict[str, Any]:
-        return self._attach(self.base[item])
-
-    def __getitems__(self, keys: list[Any]) -> Any:
-        """A batch with its rows, in one lookup where the base fetches batches."""
-        if not hasattr(self.base, "__getitems__"):
-            return [self[key] for key in keys]
-        return self._attach(self.base.__getitems__(keys))
-
     def _attach(self, sample: dict[str, Any]) -> dict[str, Any]:
         """The row (or rows) of one sample or one collated batch, by its ``index``."""
         rows = self.table[np.asarray(sample["index"])]
         sample[self.key] = torch.from_numpy(np.asarray(rows, dtype=np.float32))
         return sample
-
-    def __getattr__(self, name: str) -> Any:
-        if name in ("base", "key", "table"):
-            raise AttributeError(name)
-        return getattr(self.base, name)
 
 
 class TableDataModule(N2NDataModule):
