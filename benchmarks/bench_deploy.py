@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_deploy.py [RUN] [--device cpu|cuda] [--sizes ...] [--json]
 
-The same measurement as ``n2n bench`` (n2n.deploy.bench); it prints figures and asserts nothing
+The same measurement as ``n2n bench`` (n2n.deploy.bench_sizes); it prints figures and asserts nothing
 about time. Without RUN the quickstart size is a random-init Student of experiments/quickstart.yaml.
 """
 from __future__ import annotations
@@ -16,7 +16,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")   # random init only: never wait on
 
 
 def main(argv: list[str] | None = None) -> int:
-    from n2n.deploy.bench import format_report, run_bench
+    from n2n.deploy.bench_sizes import format_report, run_bench
     from n2n.errors import UserError
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -44,7 +44,10 @@ BUILTIN_MODULES = (
     "n2n.data.narrators",
     "n2n.data.vlm",
     "n2n.policies.narrate2nav",
-    "n2n.policies.baselines",
+    "n2n.policies.gnm",
+    "n2n.policies.vint",
+    "n2n.policies.nomad",
+    "n2n.policies.citywalker",
 )
 
 T = TypeVar("T")

@@ -104,6 +104,46 @@ def baseline_overrides(root: Path, name: str, epochs: int = 2, batch_size: int =
 REPO = Path(__file__).resolve().parents[1]
 
 
+def baseline_names() -> list[str]:
+    """Every registered policy built on BaselinePolicy (one network, one ``train`` stage): the
+    tests over the baselines iterate this, never a list of names, so a new one is tested too."""
+    from n2n import registry
+    from n2n.policies.baselines import BaselinePolicy
+
+    return [n for n in registry.names("policy") if issubclass(registry.get("policy", n), BaselinePolicy)]
+
+
+def tiny_net(name: str, **overrides):
+    """A baseline's network at its CPU size (``Policy.tiny``)."""
+    from n2n.policies import get_policy
+
+    policy = get_policy(name)
+    return policy.net_class(**{**policy.tiny.get("model", {}), **overrides})
+
+
+def published_counts(name: str) -> tuple[int, int, int]:
+    """(total, trainable, published total) of a policy's network at its published defaults; the
+    published total adds what the published code holds and ours does not."""
+    import torch
+
+    from n2n.models.networks import count_parameters
+    from n2n.policies import get_policy
+
+    policy = get_policy(name)
+    with torch.device("meta"):  # count only: no memory, no init time
+        net = policy.net_class()
+    ours = count_parameters(net)
+    return ours["total"], ours["trainable"], ours["total"] + policy.unpublished_params(net)
+
+
+def published_row(name: str) -> str:
+    """The row docs/baselines.md's table holds for a policy: our counts and the published one."""
+    from n2n.policies import get_policy
+
+    total, trainable, published = published_counts(name)
+    return f"| {name} | {total:,} | {trainable:,} | {published:,} | {get_policy(name).published.params_m:.2f}M |"
+
+
 def policy_card(name: str) -> Path:
     """A policy's CPU-sized experiment: the quickstart for Narrate2Nav, a baseline's CPU card, or
     (a policy with neither, e.g. a new plugin) the shared CPU settings with the policy named."""

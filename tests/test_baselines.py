@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from n2n.errors import UserError
-from n2n.models.baselines import NETS, TINY, CityWalkerNet, GNMNet, NoMaDNet
+from fixtures import baseline_names, published_counts, published_row, tiny_net
+from n2n.models.baselines import CityWalkerNet, GNMNet, NoMaDNet
 from n2n.models.baselines.common import count_parameters, group_norm_, path_headings, timm_backbone
 from n2n.models.baselines.nomad import choose_sample, make_scheduler
 from n2n.models.navnet import Observation
@@ -18,7 +19,13 @@ DOCS = Path(__file__).resolve().parents[1] / "docs" / "baselines.md"
 
 
 def tiny(name: str, **overrides) -> torch.nn.Module:
-    return NETS[name](**{**TINY[name], **overrides})
+    return tiny_net(name, **overrides)
+
+
+def tiny_model(name: str) -> dict:
+    from n2n.policies import get_policy
+
+    return dict(get_policy(name).tiny["model"])
 
 
 def make_batch(seed: int = 0) -> dict:
@@ -40,7 +47,7 @@ def seeded_loss(net, batch) -> float:
         return net.training_loss(batch)[0].item()
 
 
-@pytest.mark.parametrize("name", sorted(NETS))
+@pytest.mark.parametrize("name", baseline_names())
 def test_shapes_and_a_few_steps_lower_the_loss(name):
     net, batch = tiny(name), make_batch()
     assert count_parameters(net)["total"] < 5_000_000
@@ -238,12 +245,12 @@ def test_citywalker_has_a_frozen_encoder_and_no_attention_layer():
 
 
 @pytest.mark.parametrize("bad", [
-    lambda: GNMNet(**TINY["gnm"], horizon=6),
-    lambda: GNMNet(**{**TINY["gnm"], "image_size": [36]}),
-    lambda: NoMaDNet(**TINY["nomad"], sample_choice="best"),
-    lambda: NoMaDNet(**TINY["nomad"], len_traj_pred=6),
-    lambda: NoMaDNet(**{**TINY["nomad"], "mha_num_attention_heads": 5}),
-    lambda: CityWalkerNet(**TINY["citywalker"], context_size=0),
+    lambda: GNMNet(**tiny_model("gnm"), horizon=6),
+    lambda: GNMNet(**{**tiny_model("gnm"), "image_size": [36]}),
+    lambda: NoMaDNet(**tiny_model("nomad"), sample_choice="best"),
+    lambda: NoMaDNet(**tiny_model("nomad"), len_traj_pred=6),
+    lambda: NoMaDNet(**{**tiny_model("nomad"), "mha_num_attention_heads": 5}),
+    lambda: CityWalkerNet(**tiny_model("citywalker"), context_size=0),
     lambda: GNMNet(backbone="no_such_backbone"),
 ])
 def test_bad_model_options_are_user_errors(bad):
@@ -251,27 +258,13 @@ def test_bad_model_options_are_user_errors(bad):
         bad()
 
 
-#: Parameters the published code registers but never uses: efficientnet_pytorch's ImageNet
-#: classifier (Linear 1280 -> 1000) in each EfficientNet, the template layer nn.TransformerEncoder
-#: deep-copies (registered beside its copies), and DINOv2's mask token.
-def unused_published(name: str, net) -> int:
-    if name == "gnm":
-        return 0  # GNM keeps MobileNetV2's features only
-    fc = 1280 * 1000 + 1000
-    template = count_parameters(net.transformer.layers[0])["total"]
-    return template + (net.feature_dim if name == "citywalker" else 2 * fc)
-
-
-#: Millions, counted from the published code (REFERENCE.md; CityWalker: docs/baselines.md).
-PUBLISHED_M = {"gnm": 8.66, "vint": 29.66, "nomad": 19.05, "citywalker": 208.42}
-
-
-@pytest.mark.parametrize("name", sorted(NETS))
+@pytest.mark.parametrize("name", baseline_names())
 def test_parameter_counts_at_published_defaults_match_the_docs(name):
-    with torch.device("meta"):  # count only: no memory, no init time
-        net = NETS[name]()
-    ours = count_parameters(net)
-    docs = DOCS.read_text()
-    published = ours["total"] + unused_published(name, net)
-    assert round(published / 1e6, 2) == PUBLISHED_M[name]
-    assert f"| {name} | {ours['total']:,} | {ours['trainable']:,} | {published:,} | {PUBLISHED_M[name]:.2f}M |" in docs
+    """Millions counted from the published code (REFERENCE.md; CityWalker: docs/baselines.md),
+    as each policy records them (``Policy.published``)."""
+    from n2n.policies import get_policy
+
+    published = get_policy(name).published
+    total, _, with_unused = published_counts(name)
+    assert round(with_unused / 1e6, 2) == published.params_m and total == published.ours
+    assert published_row(name) in DOCS.read_text()

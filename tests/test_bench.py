@@ -4,7 +4,7 @@ import json
 import pytest
 
 from n2n.cli import main
-from n2n.deploy.bench import parse_policies
+from n2n.deploy.bench_policies import parse_policies
 
 
 def test_policies_json_has_the_documented_shape(capsys):
@@ -43,7 +43,7 @@ def test_bad_inputs_are_one_line_and_exit_2(capsys, argv, says):
 def test_the_paper_student_is_built_for_timing_without_its_published_weights(capsys):
     """Offline (the tests set HF_HUB_OFFLINE=1) the paper Student's ResNet50 weights cannot come:
     the bench builds it with random init and says so in one line."""
-    from n2n.deploy.bench import UNLOADED, builders, format_report, run_bench
+    from n2n.deploy.bench_sizes import UNLOADED, builders, format_report, run_bench
     from n2n.models.networks import count_parameters
 
     student, cfg = builders(None, ["paper"])["paper"]()

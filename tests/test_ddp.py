@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from fixtures import make_gnm, policy_card, policy_overrides
+from fixtures import baseline_names, make_gnm, policy_card, policy_overrides
 from n2n.distributed import computed_by_rank_zero
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -50,7 +50,7 @@ def _dump():
 
 
 RECORDS = ("stage.json", "run.json", "metrics.json", "model.pt", "config.yaml", "last.ckpt", ".npy")
-BASELINES = ("gnm", "vint", "nomad", "citywalker")
+BASELINES = baseline_names()
 
 
 def run_ddp(tmp_path: Path, name: str, batch_size: int = 4) -> tuple[dict, dict, dict[int, dict]]:

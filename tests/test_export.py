@@ -94,13 +94,14 @@ def test_runs_without_a_recorded_image_size_need_one(tmp_path):
 
 def _backend_case(name):
     from n2n import registry
-    from n2n.models.baselines import NETS, TINY
+    from n2n.policies import get_policy
 
     if name == "narrate2nav":
         cfg = tiny_cfg()
         return _student(cfg), cfg
     registry.discover()
-    net = NETS[name](**TINY[name], horizon=N).eval()
+    policy = get_policy(name)
+    net = policy.net_class(**policy.tiny["model"], horizon=N).eval()
     return net, {"data": {"name": "synthetic", "context": N, "image_size": [36, 48]}, "policy": {"name": name}}
 
 

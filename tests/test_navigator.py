@@ -114,7 +114,7 @@ def test_from_checkpoint_accepts_run_stage_and_file(tmp_path):
 
 
 def test_bench_reports_the_documented_keys():
-    from n2n.deploy.bench import bench_student, tensor_mb
+    from n2n.deploy.bench_sizes import bench_student, tensor_mb
 
     cfg = tiny_cfg()
 
@@ -136,7 +136,7 @@ def test_peak_rss_resets_and_sees_a_new_allocation():
     # A fresh interpreter: a long test session may hold freed heap that an allocation reuses.
     code = """
 import torch
-from n2n.deploy.bench import _peak_rss_mb, _reset_peak_rss, _status_mb
+from n2n.deploy.bench_sizes import _peak_rss_mb, _reset_peak_rss, _status_mb
 big = torch.ones(32 * 2**20); del big          # a high-water mark from before the reset
 rss0 = _status_mb("VmRSS"); assert _reset_peak_rss()
 before = _peak_rss_mb(True) - rss0

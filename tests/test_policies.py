@@ -21,12 +21,13 @@ import numpy as np
 import pytest
 import torch
 
-from fixtures import CLI_EACH, baseline_overrides, make_gnm
+from fixtures import CLI_EACH, baseline_names, baseline_overrides, make_gnm
 from n2n.cli import main
 from n2n.models.navnet import Observation
+from n2n.policies import get_policy
 
 ROOT = Path(__file__).resolve().parents[1]
-BASELINES = ("gnm", "vint", "nomad", "citywalker")
+BASELINES = baseline_names()
 DOCS = ROOT / "docs" / "baselines.md"
 
 
@@ -312,9 +313,6 @@ def test_export_refuses_nomad_saying_why(name, why, runs, tmp_path, capsys):
 
 # ----------------------------------------------------------------------------- published sizes
 
-PUBLISHED_ROW = {"gnm": 8_663_797, "vint": 23_948_013, "nomad": 15_697_915, "citywalker": 201_329_739}
-
-
 @pytest.mark.parametrize("name", BASELINES)
 def test_summary_counts_the_paper_card_as_docs_baselines_md_records(name, capsys):
     # the weights' values don't change a count: build on the meta device (no memory, no init time)
@@ -324,7 +322,7 @@ def test_summary_counts_the_paper_card_as_docs_baselines_md_records(name, capsys
     counts = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert list(counts) == [name]
     total, trainable = counts[name]["total"], counts[name]["trainable"]
-    assert total == PUBLISHED_ROW[name]
+    assert total == get_policy(name).published.ours
     assert f"| {name} | {total:,} | {trainable:,} |" in DOCS.read_text()
 
 
@@ -339,7 +337,7 @@ def test_citywalkers_paper_card_asks_for_the_published_encoder_and_stops_fast_of
     # counting is not training: `n2n summary` builds it with random init and says so
     assert main(["summary", str(card("citywalker", paper=True)), "--json"]) == 0
     captured = capsys.readouterr()
-    assert json.loads(captured.out)["citywalker"]["total"] == PUBLISHED_ROW["citywalker"]
+    assert json.loads(captured.out)["citywalker"]["total"] == get_policy("citywalker").published.ours
     assert "published weights not loaded: model.pretrained" in captured.err
 
 
@@ -394,7 +392,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from n2n.config.schema import Field, stage_section
+from n2n.config.schema import Field
+from n2n.config.stages import StageConfig
 from n2n.models.navnet import NavigationNet, Observation
 from n2n.policies import Policy, StageSpec
 from n2n.registry import register
@@ -421,13 +420,13 @@ class ConstantVelocityNet(NavigationNet):
 class ConstantVelocity(Policy):
     stages = (StageSpec("train", holds="net"),)
 
+    train = StageConfig(epochs=3, batch_size=16, lr=0.05)   # what it changes of every stage's defaults
+
     def schema(self):
-        return {"model": {"init_scale": Field((float, int))}, "train": stage_section()}
+        return {"model": {"init_scale": Field((float, int))}, "train": self.train.schema()}
 
     def defaults(self):
-        return {"model": {"init_scale": 0.5},
-                "train": {"epochs": 3, "batch_size": 16, "lr": 0.05, "weight_decay": 0.0, "scheduler": "none",
-                          "warmup_epochs": 0, "limit_batches": None, "val_every": 1}}
+        return {"model": {"init_scale": 0.5}, "train": self.train.defaults()}
 
     def build_net(self, cfg):
         return ConstantVelocityNet(int(cfg["data"]["context"]), cfg["model"]["init_scale"])

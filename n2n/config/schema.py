@@ -65,22 +65,6 @@ POSITIVE_INT = Field((int,), minimum=1)
 NON_NEGATIVE_INT = Field((int,), minimum=0)
 NON_NEGATIVE = Field((float, int), minimum=0)
 PROBABILITY = Field((float, int), minimum=0, maximum=1)
-def stage_section(**extra: Any) -> dict[str, Any]:
-    """The options every training stage has, plus a stage's own.
-
-    The budget is ``epochs``, or ``max_steps`` / ``max_samples`` when one is set (then epochs do
-    not bound the stage); ``patience`` validations without an improvement of ``monitor`` by more
-    than ``min_delta`` stop it early (null: train to the budget). Docs: docs/configuration.md.
-    """
-    return {"epochs": POSITIVE_INT, "batch_size": POSITIVE_INT, "lr": Field((float, int), minimum=1e-12),
-            "weight_decay": NON_NEGATIVE, "scheduler": Field((str,), choices=("cosine", "none")),
-            "warmup_epochs": NON_NEGATIVE_INT, "limit_batches": Field((int, float), nullable=True, minimum=1e-9),
-            "val_every": POSITIVE_INT,
-            "max_steps": Field((int,), nullable=True, minimum=1, default=None),
-            "max_samples": Field((int,), nullable=True, minimum=1, default=None),
-            "patience": Field((int,), nullable=True, minimum=1, default=5),
-            "min_delta": Field((float, int), minimum=0, default=0.0),
-            "monitor": Field((str,), nullable=True, default=None), **extra}
 
 
 # The sections every experiment has; the chosen policy adds its own (``model`` and one per stage).

@@ -34,6 +34,7 @@ import numpy as np
 from n2n.data.sim import (DT, SCENARIOS, STEPS_PER_FRAME, CameraModel, Episode, expert_action,
                           make_episode)
 from n2n.data.sim.geometry import point_on_polyline, point_segment_gap, to_robot_frame, to_world_frame
+from n2n.config.context import context_of
 from n2n.deploy.gif import draw_frame, write_gif
 from n2n.deploy.navigator import Navigator
 from n2n.deploy.pure_pursuit import PurePursuit, PurePursuitParams
@@ -118,7 +119,7 @@ class NavigatorDriver:
         self.wants_goal_image = "goal_image" in navigator.net.needs
         # the robot at the window's frames: as many past positions as training's samples carried
         # (data.context), which may exceed the frames the network reads (a constant-velocity policy reads none)
-        past = max(int(navigator.context), int((navigator.cfg.get("data") or {}).get("context", 5)))
+        past = max(int(navigator.context), context_of(navigator.cfg))
         self.poses: deque[np.ndarray] = deque(maxlen=past + 1)
         period = navigator.spec.frame_period_s
         # the waypoints are one training frame period apart (2 Hz unless the data's stride says otherwise)
@@ -209,7 +210,7 @@ class OracleDriver(NavigatorDriver):
     def __init__(self, navigator: Navigator, camera: CameraModel, name: str = "oracle",
                  params: LoopParams | None = None):
         super().__init__(navigator, camera, name, params)
-        self.horizon = int((navigator.cfg.get("data") or {}).get("context", 5))
+        self.horizon = context_of(navigator.cfg)
 
     def plan(self, ep: Episode, frame: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None,
              past: np.ndarray) -> np.ndarray:
@@ -237,7 +238,7 @@ def goal_distance(cfg: dict[str, Any], data_info: dict[str, Any] | None = None) 
 
     data = cfg.get("data") or {}
     info = data_info or {}
-    n = int(data.get("context", 5))
+    n = context_of(cfg)
     mode = data.get("goal", "beyond")
     top = data.get("goal_max_offset") or default_goal_max_offset(mode, n)
     steps = {"horizon": n, "random": (1 + top) / 2}.get(mode, (n + 1 + top) / 2)

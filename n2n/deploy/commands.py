@@ -102,12 +102,14 @@ def _sim(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from n2n.deploy.bench import format_policies, format_report, run_bench, run_policies
+    from n2n.deploy.bench_policies import format_policies, run_policies
+    from n2n.deploy.bench_sizes import format_report, run_bench
+    from n2n.policies import DEFAULT_POLICY
 
     # steady: the bar redraws only between timed steps, never from a thread during one
     with progress_bar("bench", enabled=not args.no_progress, steady=True) as bar:
         if args.policies is not None or args.backend is not None or args.image_size is not None:
-            out = run_policies(args.policies or "narrate2nav", image_size=args.image_size, backends=args.backend,
+            out = run_policies(args.policies or DEFAULT_POLICY, image_size=args.image_size, backends=args.backend,
                                steps=args.steps, threads=args.threads, bar=bar)
             text = json.dumps(out) if args.json else format_policies(out)
         else:
@@ -154,12 +156,13 @@ def add_commands(subparsers) -> None:
 
     p = subparsers.add_parser("bench", help="per-step latency: streaming Navigator vs recomputing the window")
     p.add_argument("run", nargs="?", default=None,
-                   help="run whose Student is the 'quickstart' size (default: random init from experiments/quickstart.yaml)")
+                   help="run whose network is the 'quickstart' size (default: random init at the policy's CPU size)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--sizes", default="quickstart,paper,paper96", help="comma-separated: quickstart, paper, paper96")
     p.add_argument("--policies", default=None,
-                   help="compare policies side by side instead: narrate2nav,gnm,vint,nomad[,citywalker] "
-                        "(nomad adds nomad-1sample), each at its published size, random weights")
+                   help="compare policies side by side instead: registered policy names (default: narrate2nav,gnm,"
+                        "nomad,vint; nomad adds nomad-1sample), bench cases or experiment files, comma-separated, "
+                        "each at its published size, random weights")
     p.add_argument("--image-size", nargs=2, metavar=("H", "W"), default=None,
                    help="with --policies: every policy at this input size instead of its published one")
     p.add_argument("--backend", default=None,

@@ -6,6 +6,7 @@ from typing import Any
 from torch import nn
 
 from n2n import registry
+from n2n.config.context import context_of
 from n2n.errors import UserError
 from n2n.models.networks import Student, Teacher
 from n2n.models.transformer import CrossModalTransformer
@@ -19,11 +20,6 @@ def build_slot(kind: str, slot: dict[str, Any], path: str, **injected: Any) -> A
     except UserError as exc:
         msg = str(exc)
         raise UserError(f"{path}.{msg}" if msg.startswith("pretrained:") else f"{path}: {msg}") from None
-
-
-def context_length(cfg: dict[str, Any]) -> int:
-    """n: the Student sees n+1 past frames, the Teacher n future frames and waypoints."""
-    return int(cfg["data"].get("context", 5))
 
 
 def _transformer_and_positional(cfg: dict[str, Any], n_tokens: int, has_extra: bool, who: str):
@@ -43,7 +39,8 @@ def _transformer_and_positional(cfg: dict[str, Any], n_tokens: int, has_extra: b
 
 
 def build_teacher(cfg: dict[str, Any]) -> Teacher:
-    m, n = cfg["model"], context_length(cfg)
+    # n: the Teacher sees n future frames and waypoints, the Student n+1 past frames
+    m, n = cfg["model"], context_of(cfg)
     d = m["d_model"]
     vision = build_slot("encoder", m["vision"], "model.vision")
     text = build_slot("encoder", m["text"], "model.text") if m["text"] is not None else None
@@ -55,7 +52,7 @@ def build_teacher(cfg: dict[str, Any]) -> Teacher:
 
 
 def build_student(cfg: dict[str, Any]) -> Student:
-    m, n = cfg["model"], context_length(cfg)
+    m, n = cfg["model"], context_of(cfg)
     d = m["d_model"]
     vision = build_slot("encoder", m["student_vision"], "model.student_vision")
     # The Student's own observation path; configs from before it existed used model.fusion.

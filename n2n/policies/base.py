@@ -4,21 +4,30 @@ The runner walks ``Policy.stages`` in order and never tests a stage's or a polic
 sim, attention, bench and export load a ``LoadedPolicy`` and call only the ``NavigationNet``
 contract (n2n/models/navnet.py). A policy is registered like every other plugin::
 
-    @register("policy", "mine")
+    @register_policy
     class Mine(Policy):
+        name = "mine"
         stages = (StageSpec("train", holds="net"),)
         ...
+
+Everything specific to a policy lives on its class, in its own module (timm's one file per
+model family): its stages and config, its CPU-size overrides (``tiny``), the networks
+``n2n bench --policies`` times (``bench_cases``) and its published parameter count
+(``published``). The bench and the tests iterate ``registry.names("policy")`` and read these.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 from torch import nn
 
 from n2n.artifacts import Artifact
 from n2n.models.navnet import NavigationNet
+from n2n.registry import register
+
+P = TypeVar("P", bound="type[Policy]")
 
 
 @dataclass(frozen=True)
@@ -42,13 +51,54 @@ class StageSpec:
     deployable: bool = True
 
 
+@dataclass(frozen=True)
+class Published:
+    """A policy's size as its authors published it (docs/baselines.md's table checks both)."""
+
+    #: millions of parameters the published code holds (REFERENCE.md), two decimals
+    params_m: float
+    #: parameters of n2n's network at the published defaults (what `n2n summary` counts)
+    ours: int
+
+
+@dataclass
+class BenchNet:
+    """A network built for timing: in eval mode, random init, with the config a Navigator reads
+    and the published-weight keys left out (timing does not depend on weight values)."""
+
+    net: NavigationNet
+    cfg: dict[str, Any]
+    unloaded: tuple[str, ...] = ()
+
+
+#: a bench case's builder: an input size (None: the published one) -> the network
+BenchBuild = Callable[["tuple[int, int] | None"], BenchNet]
+
+
+@dataclass(frozen=True)
+class BenchCase:
+    """One network `n2n bench --policies` times, at the policy's published size, random init."""
+
+    name: str        # the key a user gives to --policies
+    note: str        # what it times, printed under the table
+    build: BenchBuild
+
+
 class Policy:
     """Base class of policy plugins; see the module docstring and docs/plugins.md."""
 
+    #: the registry name (``register_policy`` registers the class under it)
+    name: str = ""
     #: the training stages in order; the runner appends ``eval`` after the last deployable one
     stages: tuple[StageSpec, ...] = ()
     #: a one-line note shown by `n2n registry list` and kept in reports (e.g. horizon caveats)
     note: str = ""
+    #: config sections overlaid on the defaults for a CPU run (small backbones, small images)
+    tiny: Mapping[str, Any] = {}
+    #: its published parameter count, when a paper gives one
+    published: Published | None = None
+    #: `n2n bench --policies` with no list times this policy's cases
+    bench_default: bool = False
 
     # ------------------------------------------------------------------ config
     def schema(self) -> dict[str, Any]:
@@ -90,6 +140,27 @@ class Policy:
         """Encoders a stage keeps frozen, by config path, so a random one can be reported."""
         return {}
 
+    # ------------------------------------------------------------------ bench and published size
+    def bench_cases(self) -> tuple[BenchCase, ...]:
+        """The networks `n2n bench --policies` times for this policy (none: it is not benched)."""
+        return ()
+
+    def unpublished_params(self, net: nn.Module) -> int:
+        """Parameters the published code holds that ``net`` does not (heads it never uses):
+        ``published.params_m`` counts them."""
+        return 0
+
+    def config(self, *layers: Mapping[str, Any], overrides: Sequence[str] = ()) -> dict[str, Any]:
+        """This policy's validated config from its defaults, ``layers`` (e.g. ``self.tiny``) and
+        dotlist ``overrides``, without an experiment file."""
+        from n2n.config import load_experiment
+        from n2n.config.loader import deep_merge
+
+        base: dict[str, Any] = {"policy": {"name": self.name}}
+        for layer in layers:
+            base = deep_merge(base, dict(layer))
+        return load_experiment(None, list(overrides), base=base).cfg
+
     # ------------------------------------------------------------------ helpers
     def stage(self, name: str) -> StageSpec:
         for spec in self.stages:
@@ -101,6 +172,13 @@ class Policy:
     def final_stage(self) -> str:
         """The last deployable stage: its artifact is what eval, sim and export load."""
         return [s.name for s in self.stages if s.deployable][-1]
+
+
+def register_policy(cls: P) -> P:
+    """Register a Policy subclass under its ``name``."""
+    if not cls.name:
+        raise ValueError(f"{cls.__qualname__}: a policy sets `name` before it is registered")
+    return register("policy", cls.name)(cls)
 
 
 @dataclass

@@ -1,4 +1,7 @@
-"""The field's baselines as policies: GNM, ViNT, NoMaD and CityWalker, one ``train`` stage each.
+"""What the field's baselines share as policies: one network, one ``train`` stage with the
+network's published loss and optimiser. Each baseline is its own module (n2n/policies/gnm.py,
+vint.py, nomad.py, citywalker.py): its network class, published stage options, CPU size, bench
+cases and published parameter count.
 
 The ``model`` section is the network's constructor (n2n/models/baselines/), so its defaults are
 the published ones, kept once, in the signature. ``horizon`` is injected: every policy is scored
@@ -13,19 +16,16 @@ from typing import Any, Mapping
 from torch import nn
 
 from n2n.artifacts import Artifact
-from n2n.config.schema import LIST, Field, Signature, stage_section
+from n2n.config.context import context_of
+from n2n.config.schema import Signature
+from n2n.config.stages import OPTIMIZER, StageConfig
 from n2n.errors import UserError
-from n2n.models.baselines import NETS
 from n2n.models.navnet import NavigationNet
-from n2n.policies.base import Policy, StageSpec
-from n2n.registry import register
+from n2n.policies.base import BenchCase, BenchNet, Policy, StageSpec
 
 STAGE = "train"
-
-
-def horizon_of(cfg: Mapping[str, Any]) -> int:
-    """The benchmark's horizon: the dataset's context (n future waypoints)."""
-    return int(cfg["data"].get("context", 5))
+#: the horizon every baseline is benched at (the paper's 5 waypoints)
+BENCH_HORIZON = 5
 
 
 class BaselinePolicy(Policy):
@@ -33,27 +33,20 @@ class BaselinePolicy(Policy):
 
     net_class: type[NavigationNet]
     stages = (StageSpec(STAGE, holds="net"),)
+    #: the ``train`` section: each baseline states the optimiser, learning rate, batch size and
+    #: epochs its authors published
+    train: StageConfig = StageConfig(OPTIMIZER)
 
     def schema(self) -> dict[str, Any]:
         return {"model": Signature(self.net_class, f"{self.name} network", injected=("horizon",)),
-                STAGE: stage_section(optimizer=Field((str,), choices=("adam", "adamw")), betas=LIST)}
-
-    @property
-    def name(self) -> str:
-        return next(k for k, v in NETS.items() if v is self.net_class)
+                STAGE: self.train.schema()}
 
     def defaults(self) -> dict[str, Any]:
-        published = dict(self.net_class.optimizer_defaults)
-        train = {"epochs": published.get("epochs", 30), "batch_size": published.get("batch_size", 256),
-                 "lr": published["lr"], "weight_decay": published.get("weight_decay", 0.0),
-                 "scheduler": published.get("scheduler", "none"), "warmup_epochs": published.get("warmup_epochs", 0),
-                 "limit_batches": None, "val_every": 1, "optimizer": published.get("optimizer", "adamw"),
-                 "betas": list(published.get("betas", (0.9, 0.999)))}
-        return {"model": {}, STAGE: train}
+        return {"model": {}, STAGE: self.train.defaults()}
 
     def check(self, cfg: dict[str, Any], source: str) -> None:
-        native = int(cfg["model"].get("len_traj_pred", horizon_of(cfg)))
-        horizon = horizon_of(cfg)
+        horizon = context_of(cfg)
+        native = int(cfg["model"].get("len_traj_pred", horizon))
         if native < horizon:
             raise UserError(f"{source}: model.len_traj_pred: {self.name} predicts {native} waypoints, fewer than the "
                             f"benchmark's horizon (data.context = {horizon})")
@@ -62,12 +55,12 @@ class BaselinePolicy(Policy):
             raise UserError(f"{source}: data.action_horizon: {self.name} trains on {native} future waypoints "
                             f"(model.len_traj_pred); set data.action_horizon >= {native} (now {actions})")
         frames = int(cfg["model"].get("context_size", 0))
-        if frames > int(cfg["data"].get("context", 5)) + 1:
+        if frames > horizon + 1:
             raise UserError(f"{source}: model.context_size: {self.name} reads {frames} past frames; the dataset gives "
-                            f"data.context + 1 = {int(cfg['data'].get('context', 5)) + 1}")
+                            f"data.context + 1 = {horizon + 1}")
 
     def build_net(self, cfg: dict[str, Any]) -> NavigationNet:
-        return self.net_class(**cfg["model"], horizon=horizon_of(cfg))
+        return self.net_class(**cfg["model"], horizon=context_of(cfg))
 
     def networks(self, cfg: dict[str, Any], stages: tuple[str, ...]) -> dict[str, nn.Module]:
         return {self.name: self.build_net(cfg)}
@@ -101,6 +94,34 @@ class BaselinePolicy(Policy):
         return {"model.encoder": SimpleNamespace(frozen=True, weights=source)}
 
 
+    # ------------------------------------------------------------------ bench
+    def bench_cases(self) -> tuple[BenchCase, ...]:
+        return (self.bench_case(self.name, "published defaults"),)
+
+    def bench_case(self, name: str, note: str, **model: Any) -> BenchCase:
+        """The network at its published defaults (changed by ``model``), at an input size."""
+        def build(image_size: tuple[int, int] | None) -> BenchNet:
+            kwargs = {**model, **(self.bench_input(image_size) if image_size is not None else {})}
+            net = self.net_class(horizon=BENCH_HORIZON, **kwargs).eval()
+            size = [int(v) for v in net.images.size]
+            cfg = {"data": {"name": "synthetic", "context": BENCH_HORIZON, "image_size": size},
+                   "policy": {"name": self.name}}
+            return BenchNet(net, cfg)
+        return BenchCase(name, note, build)
+
+    def bench_input(self, image_size: tuple[int, int]) -> dict[str, Any]:
+        """The constructor keywords that set the network's input size."""
+        return {"image_size": list(image_size)}
+
+
+def transformer_template(net: nn.Module) -> int:
+    """Parameters of the template layer nn.TransformerEncoder deep-copies, which the published
+    code registers beside its copies (n2n's networks hold only the copies)."""
+    from n2n.models.networks import count_parameters
+
+    return count_parameters(net.transformer.layers[0])["total"]
+
+
 def set_action_scale(net: nn.Module, dataset: Any, cfg: Mapping[str, Any]) -> None:
     """The baseline's own normalisation: data units per step (metres per strided frame, or 1 when
     the dataset already normalises), from the data it trains on; saved with the weights."""
@@ -118,16 +139,3 @@ def set_action_scale(net: nn.Module, dataset: Any, cfg: Mapping[str, Any]) -> No
                             "actions by it; set it (metres per frame)")
         scale = float(spacing) * int(info.stride or 1)
     net.action_scale.copy_(torch.tensor(scale))
-
-
-def _policy(name: str, description: str) -> type[BaselinePolicy]:
-    cls = type(f"{NETS[name].__name__.removesuffix('Net')}Policy", (BaselinePolicy,),
-               {"net_class": NETS[name], "__doc__": description, "__module__": __name__})
-    return register("policy", name)(cls)
-
-
-GNMPolicy = _policy("gnm", "GNM (Shah et al.): stacked-frame MobileNetV2, image goal, distance and action heads.")
-ViNTPolicy = _policy("vint", "ViNT (Shah et al.): per-frame EfficientNet-B0 tokens, image goal, 4-layer transformer.")
-NoMaDPolicy = _policy("nomad", "NoMaD (Sridhar et al.): ViNT encoders with goal masking and a diffusion action head.")
-CityWalkerPolicy = _policy("citywalker", "CityWalker (Liu et al.): frozen image encoder, past positions and a target "
-                                         "coordinate, transformer, waypoints and arrival.")

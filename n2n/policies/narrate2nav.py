@@ -8,11 +8,11 @@ from typing import Any, Mapping
 from torch import nn
 
 from n2n.artifacts import Artifact
-from n2n.config.schema import BOOL, LIST, POSITIVE_INT, PROBABILITY, Slot, stage_section
+from n2n.config.schema import BOOL, LIST, POSITIVE_INT, PROBABILITY, Slot
+from n2n.config.stages import Option, StageConfig
 from n2n.errors import UserError
 from n2n.models.navnet import NavigationNet
-from n2n.policies.base import Policy, StageSpec
-from n2n.registry import register
+from n2n.policies.base import BenchCase, BenchNet, Policy, StageSpec, register_policy
 
 TEACHER_CTX = "teacher_ctx_{split}.npy"
 TEACHER_MODEL = ("d_model", "vision", "text", "fusion", "positional", "transformer", "decoder")
@@ -20,15 +20,35 @@ STUDENT_MODEL = ("d_model", "student_vision", "student_fusion", "positional", "t
                  "goal_mask_prob")
 
 
-def _stage_defaults(epochs: int, **extra: Any) -> dict[str, Any]:
-    return {"epochs": epochs, "batch_size": 64, "lr": 2.0e-4, "weight_decay": 0.01, "scheduler": "cosine",
-            "warmup_epochs": 0, "limit_batches": None, "val_every": 1, **extra}
+# The paper's optimiser (AdamW, lr 2e-4) for every stage; 267 Teacher epochs, 747 Student ones.
+PAPER_STAGE = StageConfig(batch_size=64, lr=2.0e-4, weight_decay=0.01, scheduler="cosine")
+TEACHER = PAPER_STAGE.replace({"feature_cache": Option(BOOL, True), "waypoint_dropout": Option(PROBABILITY, 0.0)},
+                              epochs=267)
+PRETRAIN = PAPER_STAGE.replace({"loss": Option(Slot("loss"), {"name": "barlow_twins"})}, epochs=300)
+FINETUNE = PAPER_STAGE.replace({"freeze_encoder": Option(BOOL, False)}, epochs=447)
 
 
-@register("policy", "narrate2nav")
+#: the paper's input size and the Student's published encoder weights, over the defaults (the
+#: paper's architecture): the size `n2n bench` times (experiments/paper/narrate2nav.yaml trains it)
+PAPER_STUDENT = {"data": {"image_size": [224, 224]},
+                 "model": {"student_vision": {"name": "resnet50", "image_size": 224, "pretrained": "a1_in1k"}}}
+
+
+@register_policy
 class Narrate2Nav(Policy):
     """The paper's policy. Fusion variants (``model.fusion``) change the Teacher only; the Student
     keeps ``model.student_fusion`` (early fusion of its observation tokens) unless set."""
+
+    name = "narrate2nav"
+    #: experiments/quickstart.yaml's sizes: tiny encoders, a 2-layer transformer, 36x48 frames
+    tiny = {"data": {"image_size": [36, 48]},
+            "model": {"d_model": 64, "vision": {"name": "tiny_cnn", "channels": [16, 32, 32, 64], "out_dim": 64,
+                                                "frozen": True},
+                      "text": {"name": "tiny_text", "out_dim": 64},
+                      "student_vision": {"name": "tiny_cnn", "channels": [16, 32, 32, 64], "out_dim": 64},
+                      "transformer": {"layers": 2, "heads": 4, "ff_mult": 2, "dropout": 0.1},
+                      "decoder": {"name": "mlp", "hidden": [128]}, "projector": [256, 256, 256]}}
+    bench_default = True
 
     stages = (
         StageSpec("teacher", holds="teacher", hashed=("loss",), model_keys=TEACHER_MODEL, deployable=False),
@@ -53,9 +73,9 @@ class Narrate2Nav(Policy):
                 "projector": LIST,
             },
             "loss": Slot("loss"),
-            "teacher": stage_section(feature_cache=BOOL, waypoint_dropout=PROBABILITY),
-            "pretrain": stage_section(loss=Slot("loss")),
-            "finetune": stage_section(freeze_encoder=BOOL),
+            "teacher": TEACHER.schema(),
+            "pretrain": PRETRAIN.schema(),
+            "finetune": FINETUNE.schema(),
         }
 
     def defaults(self) -> dict[str, Any]:
@@ -74,9 +94,9 @@ class Narrate2Nav(Policy):
                 "projector": [1024, 1024, 1024],       # Barlow Twins projector widths (Linear-BN-ReLU x2, Linear)
             },
             "loss": {"name": "mse"},                   # the waypoint loss of the teacher and finetune stages
-            "teacher": _stage_defaults(267, feature_cache=True, waypoint_dropout=0.0),
-            "pretrain": _stage_defaults(300, loss={"name": "barlow_twins"}),
-            "finetune": _stage_defaults(447, freeze_encoder=False),
+            "teacher": TEACHER.defaults(),
+            "pretrain": PRETRAIN.defaults(),
+            "finetune": FINETUNE.defaults(),
         }
 
     def check(self, cfg: dict[str, Any], source: str) -> None:
@@ -102,6 +122,19 @@ class Narrate2Nav(Policy):
             out["teacher"] = build_teacher(cfg)
         out["student"] = self.build_net(cfg)
         return out
+
+    def bench_cases(self) -> tuple[BenchCase, ...]:
+        return (BenchCase(self.name, "paper-size Student (ResNet50, 6x256x8 transformer)", self.paper_student),)
+
+    def paper_student(self, image_size: tuple[int, int] | None = None) -> BenchNet:
+        """The paper-size Student in eval mode with random init (timing and counting do not
+        depend on weight values; the published weights would need a hub), and its config."""
+        from n2n.models.weights import without_pretrained
+
+        size = [] if image_size is None else [f"data.image_size=[{image_size[0]}, {image_size[1]}]",
+                                              f"model.student_vision.image_size=[{image_size[0]}, {image_size[1]}]"]
+        cfg, unloaded = without_pretrained(self.config(PAPER_STUDENT, overrides=size))
+        return BenchNet(self.build_net(cfg).eval(), cfg, tuple(unloaded))
 
     # ------------------------------------------------------------------ training
     def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:

@@ -53,7 +53,6 @@ class CityWalkerNet(ScaledActionsNet):
     needs = ("goal", "past_waypoints")
     batch_needs = ("future_frames",)  # its feature loss predicts the future frames' features
     # why `n2n export` writes no graph of it (n2n/deploy/export.py reads this)
-    optimizer_defaults = {"optimizer": "adamw", "lr": 2e-4, "scheduler": "cosine", "batch_size": 32, "epochs": 10}
 
     def __init__(self, context_size: int = 5, len_traj_pred: int = 5, encoder: str = "vit_base_patch14_dinov2",
                  encoder_image_size: list[int] = [350, 630], pretrained: str | None = None,

@@ -21,8 +21,6 @@ class GNMNet(ScaledActionsNet):
 
     streaming = False
     needs = ("goal_image",)
-    #: train/config/gnm.yaml's optimisation, for the training stage.
-    optimizer_defaults = {"optimizer": "adam", "lr": 7e-4, "betas": [0.9, 0.98], "batch_size": 400, "epochs": 30}
 
     def __init__(self, context_size: int = 5, len_traj_pred: int = 5, learn_angle: bool = True,
                  obs_encoding_size: int = 1024, goal_encoding_size: int = 1024,

@@ -177,8 +177,6 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
     # why `n2n export` writes no graph of it (n2n/deploy/export.py reads this)
     export_blocker = ("its actions come from a 10-step DDPM sampling loop with fresh noise at every call, which a "
                       "traced graph would freeze; deploy it with n2n's Navigator (PyTorch), which runs the loop")
-    optimizer_defaults = {"optimizer": "adamw", "lr": 1e-4, "scheduler": "cosine", "warmup_epochs": 4,
-                          "batch_size": 256, "epochs": 100, "ema_power": 0.75}
 
     def __init__(self, context_size: int = 3, len_traj_pred: int = 8, encoding_size: int = 256,
                  mha_num_attention_heads: int = 4, mha_num_attention_layers: int = 4, mha_ff_dim_factor: int = 4,

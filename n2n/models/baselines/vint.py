@@ -36,8 +36,6 @@ class ViNTNet(FrameTokens, ScaledActionsNet):
 
     streaming = True
     needs = ("goal_image",)
-    optimizer_defaults = {"optimizer": "adamw", "lr": 5e-4, "scheduler": "cosine", "warmup_epochs": 4,
-                          "batch_size": 256, "epochs": 100}
 
     def __init__(self, context_size: int = 5, len_traj_pred: int = 5, learn_angle: bool = True,
                  obs_encoding_size: int = 512, mha_num_attention_heads: int = 4,

@@ -1,0 +1,87 @@
+"""A training stage's config section, defined once: each option's schema and its default.
+
+Every stage has ``COMMON``'s options; a policy states only what its stage changes (the
+defaults it publishes) and the options its stage adds::
+
+    TEACHER = StageConfig(epochs=267, weight_decay=0.01, own={"feature_cache": Option(BOOL, True)})
+    schema = {"teacher": TEACHER.schema()}       # what validation checks
+    defaults = {"teacher": TEACHER.defaults()}   # what the config starts from
+
+The budget is ``epochs``, or ``max_steps`` / ``max_samples`` when one is set (then epochs do not
+bound the stage); ``patience`` validations without an improvement of ``monitor`` by more than
+``min_delta`` stop it early (null: train to the budget). Docs: docs/configuration.md.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field, replace
+from typing import Any, Mapping
+
+from n2n.config.schema import LIST, NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE_INT, Field
+
+
+@dataclass(frozen=True)
+class Option:
+    """One key of a stage section: its schema (a Field, Slot or mapping) and its default value."""
+
+    spec: Any
+    default: Any
+
+
+#: the options every training stage has, in the order configs print them
+COMMON: dict[str, Option] = {
+    "epochs": Option(POSITIVE_INT, 30),
+    "batch_size": Option(POSITIVE_INT, 64),
+    "lr": Option(Field((float, int), minimum=1e-12), 2.0e-4),
+    "weight_decay": Option(NON_NEGATIVE, 0.0),
+    "scheduler": Option(Field((str,), choices=("cosine", "none")), "none"),
+    "warmup_epochs": Option(NON_NEGATIVE_INT, 0),
+    "limit_batches": Option(Field((int, float), nullable=True, minimum=1e-9), None),
+    "val_every": Option(POSITIVE_INT, 1),
+    "max_steps": Option(Field((int,), nullable=True, minimum=1), None),
+    "max_samples": Option(Field((int,), nullable=True, minimum=1), None),
+    "patience": Option(Field((int,), nullable=True, minimum=1), 5),
+    "min_delta": Option(Field((float, int), minimum=0), 0.0),
+    "monitor": Option(Field((str,), nullable=True), None),
+}
+
+#: the optimiser a stage trains with, for stages that let a config choose it (the baselines')
+OPTIMIZER: dict[str, Option] = {
+    "optimizer": Option(Field((str,), choices=("adam", "adamw")), "adamw"),
+    "betas": Option(LIST, [0.9, 0.999]),
+}
+
+
+@dataclass(frozen=True, init=False)
+class StageConfig:
+    """A stage section: ``COMMON`` plus ``own`` options, with ``changes`` to their defaults."""
+
+    changes: Mapping[str, Any] = field(default_factory=dict)
+    own: Mapping[str, Option] = field(default_factory=dict)
+
+    def __init__(self, own: Mapping[str, Option] | None = None, **changes: Any):
+        own = dict(own or {})
+        unknown = sorted(set(changes) - set(COMMON) - set(own))
+        if unknown:  # a policy author's typo, caught at import
+            raise ValueError(f"StageConfig: unknown option(s) {', '.join(unknown)}; "
+                             f"valid: {', '.join([*COMMON, *own])}")
+        object.__setattr__(self, "changes", changes)
+        object.__setattr__(self, "own", own)
+
+    @property
+    def options(self) -> dict[str, Option]:
+        return {**COMMON, **self.own}
+
+    def schema(self) -> dict[str, Any]:
+        """Each option's spec; a plain value's spec carries its default, so that a section
+        missing a key (a config written before the key existed) validates with it."""
+        return {k: replace(o.spec, default=copy.deepcopy(self.changes.get(k, o.default)))
+                if isinstance(o.spec, Field) else o.spec for k, o in self.options.items()}
+
+    def defaults(self) -> dict[str, Any]:
+        """A fresh copy: callers merge into it."""
+        return {k: copy.deepcopy(self.changes.get(k, o.default)) for k, o in self.options.items()}
+
+    def replace(self, own: Mapping[str, Option] | None = None, **changes: Any) -> StageConfig:
+        """This stage with more changes (and options): stages sharing defaults state them once."""
+        return StageConfig({**self.own, **(own or {})}, **{**self.changes, **changes})
