@@ -46,7 +46,7 @@ def main() -> None:
     from n2n.data.cache import feature_provider
     from n2n.data.datamodule import N2NDataModule
     from n2n.runner.stages import build_dataset
-    from n2n.training import TeacherModule
+    from n2n.policies import policy_for
 
     cases = {
         "quickstart (tiny_cnn, 36x48)": [],
@@ -56,7 +56,7 @@ def main() -> None:
     for label, overrides in cases.items():
         cfg = load_experiment("experiments/narrate2nav.yaml", overrides).cfg
         ds = build_dataset(cfg)
-        module = TeacherModule(cfg).train()
+        module = policy_for(cfg).module("teacher", cfg, {}).train()
         bs = cfg["teacher"]["batch_size"]
         features = {"vision": feature_provider(module.teacher.vision, ds, "vision")}
         t0 = time.perf_counter()

@@ -1,4 +1,5 @@
 import itertools
+from pathlib import Path
 
 import pytest
 import torch
@@ -29,6 +30,7 @@ def tiny_cfg(*args, **kwargs):
     cfg = _tiny_cfg(*args, **kwargs)
     cfg["pretrain"]["loss"] = {"name": "barlow_twins", "lambd": 0.0051, "eps": 1e-5, "scale": 1.0}
     cfg["finetune"]["freeze_encoder"] = False
+    cfg["teacher"]["waypoint_dropout"] = 0.0
     return cfg
 
 
@@ -133,9 +135,19 @@ def test_goal_mask_rate_and_inference_modes():
     assert not torch.allclose(enc(goal, 3), enc.mask_embedding.expand(3, -1))
 
 
+def stage_module(stage: str, cfg: dict, **upstream_states):
+    """The stage's LightningModule as the policy builds it, upstream weights given by stage."""
+    from n2n.artifacts import Artifact
+    from n2n.policies import policy_for
+
+    upstream = {s: Artifact(s, "-", cfg, state, "-", Path("-")) for s, state in upstream_states.items()}
+    return policy_for(cfg).module(stage, cfg, upstream)
+
+
 def test_no_gradient_reaches_a_frozen_encoder():
     cfg = tiny_cfg()
-    module = TeacherModule(cfg).train()
+    module = stage_module("teacher", cfg).train()
+    assert isinstance(module, TeacherModule)
     assert not module.teacher.vision.training  # frozen stays in eval mode (BN statistics)
     loss = module.training_step(fake_batch(), 0)
     loss.backward()
@@ -147,14 +159,16 @@ def test_no_gradient_reaches_a_frozen_encoder():
 def test_pretrain_trains_student_not_teacher_and_finetune_loads_it():
     cfg = tiny_cfg()
     teacher_state = build_teacher(cfg).state_dict()
-    pre = StudentPretrainModule(cfg, teacher_state).train()
+    pre = stage_module("pretrain", cfg, teacher=teacher_state).train()
+    assert isinstance(pre, StudentPretrainModule)
     assert not pre.teacher.training
     loss = pre.training_step(fake_batch(), 0)
     loss.backward()
     assert all(p.grad is None for p in pre.teacher.parameters())
     assert any(p.grad is not None for p in pre.student.vision.parameters())
     assert any(p.grad is not None for p in pre.proj_teacher.parameters())
-    fine = StudentFinetuneModule(cfg, pre.student.state_dict())
+    fine = stage_module("finetune", cfg, pretrain=pre.student.state_dict())
+    assert isinstance(fine, StudentFinetuneModule)
     for a, b in zip(fine.student.parameters(), pre.student.parameters()):
         assert torch.equal(a, b)
 
@@ -162,7 +176,7 @@ def test_pretrain_trains_student_not_teacher_and_finetune_loads_it():
 def test_finetune_can_freeze_the_encoder():
     cfg = tiny_cfg()
     cfg["finetune"]["freeze_encoder"] = True
-    fine = StudentFinetuneModule(cfg).train()
+    fine = stage_module("finetune", cfg).train()
     fine.training_step(fake_batch(), 0).backward()
     assert all(p.grad is None for p in fine.student.vision.parameters())
     assert fine.student.decoder.net[0].weight.grad is not None
@@ -171,7 +185,7 @@ def test_finetune_can_freeze_the_encoder():
 def test_nonfinite_loss_raises():
     from n2n.training import NonFiniteLossError
 
-    module = TeacherModule(tiny_cfg())
+    module = stage_module("teacher", tiny_cfg())
     batch = fake_batch()
     batch["future_waypoints"] = torch.full((B, N, 2), float("nan"))
     with pytest.raises(NonFiniteLossError, match="teacher"):

@@ -226,11 +226,13 @@ class Experiment:
 
 
 def load_experiment(path: str | Path | None, overrides: Sequence[str] = (),
-                    base: dict[str, Any] | None = None) -> Experiment:
+                    base: dict[str, Any] | None = None, policy: Any | None = None) -> Experiment:
     """Resolve and validate an experiment file (or only defaults + overrides when ``path`` is None).
 
     Layers, lowest first: n2n's defaults, the chosen policy's defaults, ``base``, the file with its
-    ``extends`` chain, the overrides."""
+    ``extends`` chain, the overrides. ``policy``: the policy object the config is for (a Policy
+    building its own config hands itself); without it, the one ``policy.name`` selects, looked up
+    once here and handed to validation."""
     from n2n.config.schema import validate
 
     user: dict[str, Any] = copy.deepcopy(base) if base is not None else {}
@@ -248,15 +250,30 @@ def load_experiment(path: str | Path | None, overrides: Sequence[str] = (),
         if "name" not in own:  # not inherited: a child file is its own experiment
             user["name"] = path.stem
     user = apply_overrides(user, overrides)
-    cfg = policy_defaults(read_yaml(DEFAULTS), user, source)
+    common = read_yaml(DEFAULTS)
+    policy = policy or policy_named(deep_merge(common, {k: user[k] for k in ("policy",) if k in user}), source)
+    cfg = policy_defaults(common, policy)
     cfg = resolve_interpolations(deep_merge(cfg, user), source)
-    return Experiment(validate(cfg, source), Path(path).resolve() if path else None, list(overrides))
+    return Experiment(validate(cfg, source, policy), Path(path).resolve() if path else None, list(overrides))
 
 
-def policy_defaults(common: dict[str, Any], user: dict[str, Any], source: str) -> dict[str, Any]:
-    """n2n's defaults with those of the policy ``user`` (or, without one, the defaults) selects."""
-    from n2n.config.schema import EVAL_STAGE, policy_for_config
+def policy_named(cfg: dict[str, Any], source: str) -> Any:
+    """The policy plugin ``policy.name`` names (a plugin lookup, as every slot's); an unknown
+    one is a one-line error on that key."""
+    from n2n import registry
+    from n2n.errors import did_you_mean
 
-    chosen = deep_merge(common, {k: user[k] for k in ("policy",) if k in user})
-    policy = policy_for_config(chosen, source)
+    name = (cfg.get("policy") or {}).get("name")
+    valid = registry.names("policy")
+    if name is None:
+        raise UserError(f"{source}: policy.name: missing required value; valid: {', '.join(valid)}")
+    if name not in valid:
+        raise UserError(f"{source}: policy.name: unknown policy '{name}'; {did_you_mean(name, valid)}")
+    return registry.get("policy", name)()
+
+
+def policy_defaults(common: dict[str, Any], policy: Any) -> dict[str, Any]:
+    """n2n's defaults with ``policy``'s: its stages (and the runner's eval) and its sections."""
+    from n2n.config.schema import EVAL_STAGE
+
     return deep_merge(common, {"stages": [*(s.name for s in policy.stages), EVAL_STAGE], **policy.defaults()})

@@ -8,7 +8,7 @@ import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from n2n import registry
 from n2n.errors import UserError, did_you_mean, nearest
@@ -342,13 +342,24 @@ def _plain(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
 
 
-def schema_for(policy: Any) -> dict[str, Any]:
+class ConfigOwner(Protocol):
+    """What validation needs of the policy an experiment uses (n2n.policies.Policy is one):
+    handed in by the caller, so this layer never builds a policy."""
+
+    stages: Sequence[Any]  # each has a ``name``
+
+    def schema(self) -> dict[str, Any]: ...
+
+    def check(self, cfg: dict[str, Any], source: str) -> None: ...
+
+
+def schema_for(policy: ConfigOwner) -> dict[str, Any]:
     """The full schema of an experiment using ``policy``: its sections after the common ones."""
     return {**COMMON_SCHEMA, **policy.schema()}
 
 
-def validate(cfg: dict[str, Any], source: str) -> dict[str, Any]:
-    policy = policy_for_config(cfg, source)
+def validate(cfg: dict[str, Any], source: str, policy: ConfigOwner) -> dict[str, Any]:
+    """``cfg`` checked against the common schema and ``policy``'s, defaults filled in."""
     out = Validator(source).mapping(schema_for(policy), cfg, "")
     metrics = registry.names("metric")
     for i, metric in enumerate(out["eval"]["metrics"]):
@@ -367,11 +378,3 @@ def validate(cfg: dict[str, Any], source: str) -> dict[str, Any]:
     policy.check(out, source)
     return out
 
-
-def policy_for_config(cfg: dict[str, Any], source: str) -> Any:
-    """The policy plugin ``policy.name`` names; an unknown one is a one-line error on that key."""
-    name = str((cfg.get("policy") or {}).get("name") or "narrate2nav")
-    valid = registry.names("policy")
-    if name not in valid:
-        raise UserError(f"{source}: policy.name: unknown policy '{name}'; {did_you_mean(name, valid)}")
-    return registry.get("policy", name)()

@@ -35,6 +35,7 @@ from n2n.deploy.spec import NavigatorSpec, navigator_spec
 from n2n.errors import UserError
 from n2n.io import atomic_write_json
 from n2n.models.navnet import NavigationNet, Observation
+from n2n.policies import policy_name
 
 FORMATS = ("torchscript", "onnx")
 SUFFIX = {"torchscript": ".pt", "onnx": ".onnx"}
@@ -210,7 +211,7 @@ def export_policy(net: NavigationNet, cfg: dict[str, Any], fmt: str, out: str | 
         for name, graph in graphs.items():
             (_export_torchscript if fmt == "torchscript" else _export_onnx)(name, graph, inputs[name], names[name],
                                                                               paths[name])
-    meta = {"format": fmt, "policy": cfg.get("policy", {}).get("name", "narrate2nav"), "spec": spec.to_json(),
+    meta = {"format": fmt, "policy": policy_name(cfg), "spec": spec.to_json(),
             **{name: paths[name].name for name in graphs},
             "inputs": {name: [INPUT_DOCS[i] for i in names[name]] for name in graphs},
             "outputs": {name: ("feature float32 (1, d)" if name == "encoder" else "waypoints float32 (1, n, 2) metres")

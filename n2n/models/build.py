@@ -38,7 +38,9 @@ def _transformer_and_positional(cfg: dict[str, Any], n_tokens: int, has_extra: b
     return transformer, positional
 
 
-def build_teacher(cfg: dict[str, Any]) -> Teacher:
+def build_teacher(cfg: dict[str, Any], waypoint_dropout: float = 0.0) -> Teacher:
+    """The Teacher ``cfg["model"]`` describes; ``waypoint_dropout`` (the teacher stage's option)
+    adds the learnt mask token its training replaces dropped waypoints with."""
     # n: the Teacher sees n future frames and waypoints, the Student n+1 past frames
     m, n = cfg["model"], context_of(cfg)
     d = m["d_model"]
@@ -47,8 +49,7 @@ def build_teacher(cfg: dict[str, Any]) -> Teacher:
     fusion = build_slot("fusion", m["fusion"], "model.fusion", d_model=d, has_actions=True)
     transformer, positional = _transformer_and_positional(cfg, fusion.num_tokens(n), text is not None, "teacher")
     decoder = build_slot("decoder", m["decoder"], "model.decoder", d_model=d, horizon=n)
-    return Teacher(vision, text, fusion, positional, transformer, decoder, d,
-                   waypoint_dropout=cfg["teacher"].get("waypoint_dropout", 0.0))
+    return Teacher(vision, text, fusion, positional, transformer, decoder, d, waypoint_dropout=waypoint_dropout)
 
 
 def build_student(cfg: dict[str, Any]) -> Student:

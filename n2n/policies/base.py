@@ -159,7 +159,7 @@ class Policy:
         base: dict[str, Any] = {"policy": {"name": self.name}}
         for layer in layers:
             base = deep_merge(base, dict(layer))
-        return load_experiment(None, list(overrides), base=base).cfg
+        return load_experiment(None, list(overrides), base=base, policy=self).cfg
 
     # ------------------------------------------------------------------ helpers
     def stage(self, name: str) -> StageSpec:

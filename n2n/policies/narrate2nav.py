@@ -114,12 +114,15 @@ class Narrate2Nav(Policy):
 
         return build_student(cfg)
 
-    def networks(self, cfg: dict[str, Any], stages: tuple[str, ...]) -> dict[str, nn.Module]:
+    def build_teacher(self, cfg: dict[str, Any]) -> nn.Module:
         from n2n.models.build import build_teacher
 
+        return build_teacher(cfg, waypoint_dropout=cfg["teacher"]["waypoint_dropout"])
+
+    def networks(self, cfg: dict[str, Any], stages: tuple[str, ...]) -> dict[str, nn.Module]:
         out: dict[str, nn.Module] = {}
         if "teacher" in stages:  # a from-scratch Student builds no Teacher
-            out["teacher"] = build_teacher(cfg)
+            out["teacher"] = self.build_teacher(cfg)
         out["student"] = self.build_net(cfg)
         return out
 
@@ -138,14 +141,24 @@ class Narrate2Nav(Policy):
 
     # ------------------------------------------------------------------ training
     def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:
+        """The stage's networks built here (in the order that draws their initial weights) and
+        handed to its LightningModule, upstream weights loaded."""
+        from n2n.models.build import build_projector, build_slot
         from n2n.training import StudentFinetuneModule, StudentPretrainModule, TeacherModule
 
         if stage == "teacher":
-            return TeacherModule(cfg)
+            return TeacherModule(cfg, self.build_teacher(cfg), build_slot("loss", cfg["loss"], "loss"))
+        student = self.build_net(cfg)
         if stage == "pretrain":
-            return StudentPretrainModule(cfg, teacher_state=upstream["teacher"].state_dict)
+            teacher = self.build_teacher(cfg)
+            teacher.load_state_dict(upstream["teacher"].state_dict)
+            d, dims = cfg["model"]["d_model"], list(cfg["model"]["projector"])
+            return StudentPretrainModule(cfg, student, teacher, build_projector(d, dims), build_projector(d, dims),
+                                         build_slot("loss", cfg["pretrain"]["loss"], "pretrain.loss"))
         pre = upstream.get("pretrain")
-        return StudentFinetuneModule(cfg, student_state=pre.state_dict if pre is not None else None)
+        if pre is not None:
+            student.load_state_dict(pre.state_dict)
+        return StudentFinetuneModule(cfg, student, build_slot("loss", cfg["loss"], "loss"))
 
     def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any,
                    upstream: Mapping[str, Path]) -> Any:

@@ -16,7 +16,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
@@ -26,6 +26,9 @@ from n2n.io import atomic_write_json, atomic_write_text, file_lock, read_json_or
 from n2n.artifacts import ARTIFACT, save_artifact
 from n2n.distributed import global_rank
 from n2n.runner.plan import StagePlan, plan_stages
+
+if TYPE_CHECKING:
+    from n2n.policies import Policy
 
 STAGE_RECORD = "stage.json"
 ARTIFACT_FILES = (ARTIFACT, "metrics.json", "predictions.npz")  # checksummed in stage.json
@@ -94,14 +97,12 @@ def _upstream_artifacts(plan: StagePlan, folders: dict[str, Path]) -> dict[str, 
 
 
 def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str, Path], opts: RunOptions,
-           dataset: Any) -> dict[str, Any]:
+           dataset: Any, policy: Policy) -> dict[str, Any]:
     import lightning.pytorch as pl
 
-    from n2n.policies import policy_for
     from n2n.runner.loggers import create_loggers, finish_loggers
     from n2n.runner.trainer import make_trainer
 
-    policy = policy_for(cfg)
     spec = policy.stage(plan.stage)
     pl.seed_everything(cfg["seed"], workers=True, verbose=False)
     module = policy.module(plan.stage, cfg, _upstream_artifacts(plan, folders))
@@ -232,14 +233,19 @@ def _reusable(folder: Path, plan: StagePlan, opts: RunOptions, how: str, explain
 
 
 def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path], opts: RunOptions,
-                  dataset: Any) -> None:
+                  dataset: Any, policy: Policy | None = None) -> None:
+    """Reuse, or train (or evaluate) one stage; ``policy``: the run's, looked up once by the caller."""
+    if policy is None:
+        from n2n.policies import policy_for
+
+        policy = policy_for(cfg)
     folder = folders[plan.stage]
     rank0 = global_rank() == 0
     if rank0 and _reusable(folder, plan, opts, "finished", explain=False):
         return
     if not rank0:  # DDP children follow rank 0 through training; rank 0 alone writes records
         if plan.trains and stage_status(folder) != "done":
-            _train(plan, cfg, folder, folders, opts, dataset)
+            _train(plan, cfg, folder, folders, opts, dataset, policy)
         return
     with stage_lock(folder, opts.say):
         if _reusable(folder, plan, opts, "finished by another run"):
@@ -256,7 +262,7 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path]
                                                   "started": started})
         opts.say(f"{'training' if plan.trains else 'evaluating'} {plan.folder_name}")
         try:
-            metrics = _train(plan, cfg, folder, folders, opts, dataset) if plan.trains else \
+            metrics = _train(plan, cfg, folder, folders, opts, dataset, policy) if plan.trains else \
                 _evaluate(plan, cfg, folders, opts, dataset)
         except KeyboardInterrupt:
             atomic_write_json(folder / STAGE_RECORD, {**base, "status": "interrupted"})
@@ -332,13 +338,14 @@ def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = 
     from n2n.policies import policy_for
     from n2n.runner.stages import build_dataset
 
+    policy = policy_for(cfg)  # once per run, handed down to every stage
     dataset = dataset if dataset is not None else build_dataset(cfg)
-    plans = select_stages(plan_stages(cfg, data_fingerprint(dataset)), only)
+    plans = select_stages(plan_stages(cfg, data_fingerprint(dataset), policy), only)
     store = opts.out / "stages"
     run_dir = opts.out / "runs" / opts.run_name
     stages = {p.stage: os.path.relpath(store / p.folder_name, run_dir) for p in plans}
     record = {"name": opts.run_name, "variant": opts.variant, "seed": cfg["seed"], "group": opts.group,
-              "policy": cfg["policy"]["name"], "final": policy_for(cfg).final_stage,
+              "policy": cfg["policy"]["name"], "final": policy.final_stage,
               "stages": stages, "n2n_version": __version__}
     rank0 = global_rank() == 0
     if rank0:
@@ -354,7 +361,7 @@ def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = 
 
     try:
         for plan in plans:
-            execute_stage(plan, cfg, folders, opts, dataset)
+            execute_stage(plan, cfg, folders, opts, dataset, policy)
     except UserError as exc:  # a config or data mistake: the caller reports it (exit 2)
         finish("failed", str(exc))
         raise

@@ -49,8 +49,8 @@ def stages_to_run(cfg: dict[str, Any], policy: Policy | None = None) -> list[str
     return [s for s in stage_order(policy) if s in wanted]
 
 
-def plan_stages(cfg: dict[str, Any], data_fingerprint: str) -> list[StagePlan]:
-    policy = policy_for(cfg)
+def plan_stages(cfg: dict[str, Any], data_fingerprint: str, policy: Policy | None = None) -> list[StagePlan]:
+    policy = policy or policy_for(cfg)
     stages = stages_to_run(cfg, policy)
     trainer = {k: v for k, v in cfg["trainer"].items() if k not in TRAINER_PLACEMENT}
     common = {"seed": cfg["seed"], "policy": cfg["policy"], "data": cfg["data"], "data_fingerprint": data_fingerprint,

@@ -8,8 +8,8 @@ import lightning.pytorch as pl
 import torch
 from torch import Tensor
 
-from n2n import registry
-from n2n.models.build import build_projector, build_slot, build_student, build_teacher
+from torch import nn
+
 from n2n.models.networks import Student, Teacher
 
 
@@ -144,14 +144,16 @@ class WaypointModule(StageModule):
 
 
 class TeacherModule(WaypointModule):
-    """Stage 1: reproduce the future waypoints from future frames, waypoints and narration (MSE)."""
+    """Stage 1: reproduce the future waypoints from future frames, waypoints and narration (MSE).
+    The policy builds the Teacher and the loss (n2n/policies/narrate2nav.py); ``cfg`` gives the
+    stage's optimiser and schedule, and is recorded as the hyperparameters."""
 
     stage = "teacher"
 
-    def __init__(self, cfg: dict[str, Any]):
+    def __init__(self, cfg: dict[str, Any], teacher: Teacher, loss_fn: nn.Module):
         super().__init__(cfg)
-        self.teacher: Teacher = build_teacher(cfg)
-        self.loss_fn = build_slot("loss", cfg["loss"], "loss")
+        self.teacher = teacher
+        self.loss_fn = loss_fn
 
     def predict_waypoints(self, batch: dict[str, Any]) -> Tensor:
         return self.teacher(batch)
@@ -160,26 +162,24 @@ class TeacherModule(WaypointModule):
 class StudentPretrainModule(StageModule):
     """Stage 2a: Barlow Twins between the Student's and the frozen Teacher's projected ctx tokens.
 
-    Both projectors train; the Teacher does not. A batch may carry ``teacher_ctx`` (the frozen
-    Teacher's ctx, precomputed once per sample), which then replaces the Teacher's forward pass.
+    Both projectors train; the Teacher (given with its trained weights) does not. A batch may
+    carry ``teacher_ctx`` (the frozen Teacher's ctx, precomputed once per sample), which then
+    replaces the Teacher's forward pass.
     """
 
     stage = "pretrain"
 
-    def __init__(self, cfg: dict[str, Any], teacher_state: dict[str, Tensor] | None = None):
+    def __init__(self, cfg: dict[str, Any], student: Student, teacher: Teacher, proj_student: nn.Module,
+                 proj_teacher: nn.Module, loss_fn: nn.Module):
         super().__init__(cfg)
-        self.student: Student = build_student(cfg)
+        self.student = student
         # the decoder learns only in fine-tuning; frozen here, so DDP sees no unused trainable parameters
         self.student.decoder.requires_grad_(False)
-        self.teacher: Teacher = build_teacher(cfg)
-        if teacher_state is not None:
-            self.teacher.load_state_dict(teacher_state)
+        self.teacher = teacher
         self.teacher.requires_grad_(False)
         self.teacher.eval()
-        d, dims = cfg["model"]["d_model"], list(cfg["model"]["projector"])
-        self.proj_student = build_projector(d, dims)
-        self.proj_teacher = build_projector(d, dims)
-        self.loss_fn = build_slot("loss", cfg["pretrain"]["loss"], "pretrain.loss")
+        self.proj_student, self.proj_teacher = proj_student, proj_teacher
+        self.loss_fn = loss_fn
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -213,15 +213,13 @@ class StudentFinetuneModule(WaypointModule):
 
     stage = "finetune"
 
-    def __init__(self, cfg: dict[str, Any], student_state: dict[str, Tensor] | None = None):
+    def __init__(self, cfg: dict[str, Any], student: Student, loss_fn: nn.Module):
         super().__init__(cfg)
-        self.student: Student = build_student(cfg)
-        if student_state is not None:
-            self.student.load_state_dict(student_state)
-        if cfg["finetune"]["freeze_encoder"]:
+        self.student = student  # pretrained, or fresh when no pretrain stage ran
+        if self.stage_cfg["freeze_encoder"]:
             self.student.vision.requires_grad_(False)
             self.student.vision.frozen = True
-        self.loss_fn = build_slot("loss", cfg["loss"], "loss")
+        self.loss_fn = loss_fn
 
     def predict_waypoints(self, batch: dict[str, Any]) -> Tensor:
         return self.student(batch)
