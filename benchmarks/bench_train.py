@@ -108,7 +108,8 @@ def stage_batches(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any) ->
     from n2n.policies.narrate2nav import teacher_feature_sources
 
     policy = policy_for(cfg)
-    upstream = {"teacher": SimpleNamespace(state_dict=None)} if stage == "pretrain" else {}
+    upstream = {"teacher": SimpleNamespace(state_dict=policy.build_teacher(cfg).state_dict())} \
+        if stage == "pretrain" else {}
     if stage == "teacher":
         cfg = {**cfg, "teacher": {**cfg["teacher"], "feature_cache": cache}}
     module = policy.module(stage, cfg, upstream).train()
@@ -124,6 +125,7 @@ def stage_batches(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any) ->
             dm = N2NDataModule(dataset, batch_size=bs, features=feats, load_frames="both", drop_last=True,
                                num_workers=0)
     else:
+        policy.prepare(stage, cfg, module, dataset)
         dm = policy.datamodule(stage, cfg, module, dataset, {})
         dm.num_workers = 0   # in-process, so the loader's share is measured, not hidden in workers
     return module, Batches(dm.train_dataloader, extra)

@@ -21,6 +21,7 @@ from n2n.errors import UserError
 from n2n.io import atomic_torch_save
 
 ARTIFACT = "model.pt"
+STAGE_RECORD = "stage.json"  # a stage folder's record: status, and the checksums of what it holds
 
 
 @dataclass
@@ -32,6 +33,14 @@ class Artifact:
     n2n_version: str
     path: Path
     extra: dict[str, Any] = field(default_factory=dict)  # e.g. data_info: fps, spacing, camera
+    #: per-sample tables the runner derived from this stage for a downstream one, by name and split
+    #: (n2n/runner/tables.py): e.g. ``tables["teacher_ctx"]["train"]``
+    tables: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def folder(self) -> Path:
+        """The stage folder the artifact was read from."""
+        return self.path.parent
 
     @property
     def data_info(self) -> dict[str, Any]:

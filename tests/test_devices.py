@@ -64,9 +64,9 @@ def stage_modules(cfg: dict[str, Any], dataset: Any, store: Path) -> Iterator[tu
     built from its upstream stages' artifacts as the runner builds it."""
     import lightning.pytorch as pl
 
-    from n2n.artifacts import ARTIFACT, load_artifact, save_artifact
+    from n2n.artifacts import ARTIFACT, save_artifact
     from n2n.policies import policy_for
-    from n2n.runner.pipeline import data_fingerprint
+    from n2n.runner.pipeline import data_fingerprint, stage_inputs
     from n2n.runner.plan import plan_stages
 
     policy = policy_for(cfg)
@@ -75,10 +75,8 @@ def stage_modules(cfg: dict[str, Any], dataset: Any, store: Path) -> Iterator[tu
         if not plan.trains:
             continue
         pl.seed_everything(cfg["seed"], verbose=False)
-        upstream = {u: load_artifact(folders[u] / ARTIFACT) for u in plan.upstream}
-        module = policy.module(plan.stage, cfg, upstream)
+        module, dm = stage_inputs(policy, plan.stage, cfg, dataset, plan.upstream, folders)
         folder = folders[plan.stage] = store / plan.folder_name
-        dm = policy.datamodule(plan.stage, cfg, module, dataset, {u: folders[u] for u in plan.upstream})
         batch = next(iter(dm.loader("train", train=True)))
         save_artifact(folder / ARTIFACT, stage=plan.stage, stage_hash=plan.hash, config=cfg,
                       state_dict=getattr(module, policy.stage(plan.stage).holds).state_dict())

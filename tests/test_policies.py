@@ -84,6 +84,7 @@ def test_card_builds_the_net_and_a_few_steps_on_a_dataset_batch_lower_its_loss(n
     module = policy.module("train", cfg, {})
     assert type(module.net) is type(policy.build_net(cfg))
     dataset = build_dataset(cfg)
+    policy.prepare("train", cfg, module, dataset)
     dm = policy.datamodule("train", cfg, module, dataset, {})
     batch = next(iter(dm.loader("train", train=True)))
     # the data's metres per strided frame: the fixture's 0.5 m spacing x the dataset's stride

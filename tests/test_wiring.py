@@ -47,12 +47,10 @@ def teacher_encoding(teacher: torch.nn.Module, sample: dict[str, Any]) -> np.nda
 
 def pretrain_inputs(cfg: dict[str, Any], dataset: Any, teacher_folder: Path) -> tuple[torch.nn.Module, Any]:
     """(the module the pretrain stage trains, the training split its loader reads)."""
-    from n2n.artifacts import load_artifact
     from n2n.policies import policy_for
+    from n2n.runner.pipeline import stage_inputs
 
-    policy = policy_for(cfg)
-    module = policy.module("pretrain", cfg, {"teacher": load_artifact(teacher_folder / "model.pt")})
-    dm = policy.datamodule("pretrain", cfg, module, dataset, {"teacher": teacher_folder})
+    module, dm = stage_inputs(policy_for(cfg), "pretrain", cfg, dataset, ["teacher"], {"teacher": teacher_folder})
     return module, dm.split_dataset("train")
 
 
@@ -124,7 +122,8 @@ def test_a_damaged_teacher_table_is_found_by_verify_and_rebuilt_from_the_teacher
 
     teacher_folder = stage_folder(pipeline, "teacher")
     table = teacher_folder / "teacher_ctx_train.npy"
-    assert table.is_file() and (teacher_folder / "teacher_ctx_train.npy.json").is_file()
+    record = json.loads((teacher_folder / "stage.json").read_text())
+    assert table.is_file() and record["tables"]["teacher_ctx_train.npy"]["size"] == table.stat().st_size
     good = np.load(table).copy()
     capsys.readouterr()
     assert main(["runs", "verify", str(pipeline)]) == 0
@@ -141,6 +140,33 @@ def test_a_damaged_teacher_table_is_found_by_verify_and_rebuilt_from_the_teacher
     capsys.readouterr()
     pretrain_inputs(cfg, build_dataset(cfg), teacher_folder)   # intact now: read, not rebuilt
     assert "rebuilding" not in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("tamper", ["delete-table", "forge-record"])
+def test_a_missing_table_or_a_forged_record_is_found_by_verify_and_rebuilt(pipeline, data, capsys, tamper):
+    """The table's checksum lives in the Teacher's stage.json: removing the table, or changing
+    its record, is caught by `n2n runs verify` (exit 1) and by the next use, which rebuilds it."""
+    from n2n.config import load_experiment
+    from n2n.runner.stages import build_dataset
+
+    teacher_folder = stage_folder(pipeline, "teacher")
+    table, record_file = teacher_folder / "teacher_ctx_val.npy", teacher_folder / "stage.json"
+    good = np.load(table).copy()
+    if tamper == "delete-table":
+        table.unlink()
+        says = "teacher_ctx_val.npy: missing"
+    else:
+        record = json.loads(record_file.read_text())
+        record["tables"]["teacher_ctx_val.npy"]["sha256"] = "0" * 64
+        record_file.write_text(json.dumps(record))
+        says = "teacher_ctx_val.npy: checksum differs from its record"
+    capsys.readouterr()
+    assert main(["runs", "verify", str(pipeline)]) == 1
+    assert f"damaged  {teacher_folder.name}: {says}" in capsys.readouterr().out
+    cfg = load_experiment(QUICK, tiny_overrides(data)).cfg
+    pretrain_inputs(cfg, build_dataset(cfg), teacher_folder)
+    np.testing.assert_allclose(np.load(table), good, atol=1e-5)
+    assert main(["runs", "verify", str(pipeline)]) == 0
 
 
 def test_finetuning_starts_from_the_pretrained_student(pipeline, data):

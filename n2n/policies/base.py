@@ -18,7 +18,6 @@ model family): its stages and config, its CPU-size overrides (``tiny``), the net
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 from torch import nn
@@ -49,6 +48,19 @@ class StageSpec:
     hashed: tuple[str, ...] = ()
     model_keys: tuple[str, ...] | None = None
     deployable: bool = True
+
+
+@dataclass(frozen=True)
+class DerivedTable:
+    """A per-sample table a stage computes from an upstream stage's artifact once, and every
+    stage sharing that artifact reuses (Narrate2Nav: the frozen Teacher's ctx for each sample).
+    The runner keeps it in the upstream folder, checksummed in its stage.json (n2n/runner/tables.py),
+    and attaches it to the upstream artifact: ``upstream[upstream].tables[name][split]``."""
+
+    name: str                            # the file stem (``<name>_<split>.npy``) and the batch key
+    upstream: str                        # the stage whose folder keeps it
+    splits: tuple[str, ...]
+    compute: Callable[[str], Any]        # split -> float32 rows, row i for split sample i
 
 
 @dataclass(frozen=True)
@@ -128,12 +140,22 @@ class Policy:
 
     # ------------------------------------------------------------------ training
     def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:
-        """The LightningModule training ``stage``, from the artifacts of the stages it needs/uses."""
+        """The LightningModule training ``stage``: the policy builds its networks (upstream
+        weights loaded) and hands them to it."""
         raise NotImplementedError
 
+    def prepare(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> None:
+        """Set what the stage's networks take from the data before training (a baseline's action
+        scale); saved with their weights. Runs after ``module``, before ``tables``."""
+
+    def tables(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> tuple[DerivedTable, ...]:
+        """The per-sample tables the stage derives from its upstream stages (the runner keeps them)."""
+        return ()
+
     def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any,
-                   upstream: Mapping[str, Path]) -> Any:
-        """The LightningDataModule feeding ``stage`` (upstream: stage name -> stage folder)."""
+                   upstream: Mapping[str, Artifact]) -> Any:
+        """The LightningDataModule feeding ``stage``; it only builds data. ``upstream``: the same
+        artifacts ``module`` had, with the tables ``tables`` asked for attached."""
         raise NotImplementedError
 
     def frozen_encoders(self, module: Any) -> dict[str, nn.Module]:

@@ -10,7 +10,6 @@ trained in full and scored on its first steps.
 """
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, Mapping
 
 from torch import nn
@@ -70,11 +69,13 @@ class BaselinePolicy(Policy):
 
         return NetModule(cfg, stage, self.build_net(cfg))
 
+    def prepare(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> None:
+        set_action_scale(module.net, dataset, cfg)
+
     def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any,
-                   upstream: Mapping[str, Path]) -> Any:
+                   upstream: Mapping[str, Artifact]) -> Any:
         from n2n.data.datamodule import N2NDataModule
 
-        set_action_scale(module.net, dataset, cfg)
         stage_cfg = cfg[stage]
         # future frames only where the loss reads them (CityWalker's feature loss)
         frames = "both" if "future_frames" in getattr(self.net_class, "batch_needs", ()) else "past"

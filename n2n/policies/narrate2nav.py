@@ -2,7 +2,6 @@
 on the ctx token) -> Student fine-tuning (waypoint loss). The Student is the deployable network."""
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, Mapping
 
 from torch import nn
@@ -12,9 +11,9 @@ from n2n.config.schema import BOOL, LIST, POSITIVE_INT, PROBABILITY, Slot
 from n2n.config.stages import Option, StageConfig
 from n2n.errors import UserError
 from n2n.models.navnet import NavigationNet
-from n2n.policies.base import BenchCase, BenchNet, Policy, StageSpec, register_policy
+from n2n.policies.base import BenchCase, BenchNet, DerivedTable, Policy, StageSpec, register_policy
 
-TEACHER_CTX = "teacher_ctx_{split}.npy"
+TEACHER_CTX = "teacher_ctx"  # the derived table's name: teacher_ctx_<split>.npy in the Teacher's folder
 TEACHER_MODEL = ("d_model", "vision", "text", "fusion", "positional", "transformer", "decoder")
 STUDENT_MODEL = ("d_model", "student_vision", "student_fusion", "positional", "transformer", "decoder",
                  "goal_mask_prob")
@@ -160,8 +159,19 @@ class Narrate2Nav(Policy):
             student.load_state_dict(pre.state_dict)
         return StudentFinetuneModule(cfg, student, build_slot("loss", cfg["loss"], "loss"))
 
+    def tables(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> tuple[DerivedTable, ...]:
+        """Pretraining reads the frozen Teacher's ctx from a table per split, computed once per
+        Teacher: every Student variant sharing the Teacher reuses it."""
+        if stage != "pretrain":
+            return ()
+        from n2n.data.datamodule import N2NDataModule
+
+        splits = ("train", N2NDataModule(dataset).val_split)
+        return (DerivedTable(TEACHER_CTX, "teacher", splits,
+                             lambda split: teacher_ctx_rows(module.teacher, cfg, dataset, split)),)
+
     def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any,
-                   upstream: Mapping[str, Path]) -> Any:
+                   upstream: Mapping[str, Artifact]) -> Any:
         from n2n.data.datamodule import N2NDataModule
         from n2n.data.tables import TableDataModule
 
@@ -172,10 +182,8 @@ class Narrate2Nav(Policy):
             features, load_frames = teacher_feature_sources(module.teacher, dataset, stage_cfg["feature_cache"])
             return N2NDataModule(dataset, features=features, load_frames=load_frames, **common)
         if stage == "pretrain":
-            val_split = N2NDataModule(dataset).val_split
-            tables = {s: teacher_ctx_table(upstream["teacher"], module.teacher, cfg, dataset, s)
-                      for s in ("train", val_split)}
-            return TableDataModule(dataset, "teacher_ctx", tables, load_frames="past", **common)
+            return TableDataModule(dataset, TEACHER_CTX, upstream["teacher"].tables[TEACHER_CTX], load_frames="past",
+                                   **common)
         return N2NDataModule(dataset, load_frames="past", **common)
 
     def frozen_encoders(self, module: Any) -> dict[str, nn.Module]:
@@ -203,16 +211,14 @@ def teacher_feature_sources(teacher: nn.Module, dataset: Any, enabled: bool) -> 
     return features, ("none" if "vision" in features else "future")
 
 
-def teacher_ctx_table(teacher_folder: Path, teacher: nn.Module, cfg: dict[str, Any], dataset: Any, split: str):
-    """The frozen Teacher's ctx for every sample of a split, computed once per Teacher and kept in
-    its stage folder, so every Student variant sharing the Teacher reuses it. Under DDP rank 0
-    alone computes it (the others wait for the file). It runs on the device the stage trains on
-    (a GPU unless ``trainer.accelerator`` says cpu): the module is still on the CPU here, before
-    Lightning moves it, and the Teacher goes back there after."""
+def teacher_ctx_rows(teacher: nn.Module, cfg: dict[str, Any], dataset: Any, split: str) -> Any:
+    """The frozen Teacher's ctx for every sample of a split. It runs on the device the stage
+    trains on (a GPU unless ``trainer.accelerator`` says cpu): the module is still on the CPU
+    here, before Lightning moves it, and the Teacher goes back there after."""
     import torch
 
     from n2n.data.datamodule import N2NDataModule
-    from n2n.data.tables import sample_table
+    from n2n.data.tables import compute_table
     from n2n.device import device_for_accelerator
 
     teacher.eval()
@@ -223,10 +229,10 @@ def teacher_ctx_table(teacher_folder: Path, teacher: nn.Module, cfg: dict[str, A
     home = next(teacher.parameters()).device
 
     def encode(batch: dict[str, Any]) -> Any:
-        teacher.to(device)  # only when a table is computed: reading one moves nothing
+        teacher.to(device)
         return teacher.encode({k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}).ctx
 
     try:
-        return sample_table(teacher_folder / TEACHER_CTX.format(split=split), encode, dm, split)
+        return compute_table(encode, dm, split)
     finally:
         teacher.to(home)

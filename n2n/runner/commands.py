@@ -90,9 +90,9 @@ def _tune(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
-    from n2n.data.tables import damaged_tables
     from n2n.errors import UserError
     from n2n.runner.pipeline import STAGE_RECORD, damaged_artifacts
+    from n2n.runner.tables import damaged_tables
     from n2n.io import read_json_or_none
 
     store = Path(args.dir) / "stages"
@@ -104,7 +104,7 @@ def _verify(args: argparse.Namespace) -> int:
         if record.get("status") != "done":
             continue
         checked += 1
-        problems = damaged_artifacts(folder, record) + damaged_tables(folder)  # tables: checked beside
+        problems = damaged_artifacts(folder, record) + damaged_tables(folder, record)
         if problems:
             bad += 1
             print(f"damaged  {folder.name}: {'; '.join(problems)}")

@@ -16,21 +16,20 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import yaml
 
 from n2n import __version__
 from n2n.errors import UserError
 from n2n.io import atomic_write_json, atomic_write_text, file_lock, read_json_or_none
-from n2n.artifacts import ARTIFACT, save_artifact
+from n2n.artifacts import ARTIFACT, STAGE_RECORD, save_artifact
 from n2n.distributed import global_rank
 from n2n.runner.plan import StagePlan, plan_stages
 
 if TYPE_CHECKING:
     from n2n.policies import Policy
 
-STAGE_RECORD = "stage.json"
 ARTIFACT_FILES = (ARTIFACT, "metrics.json", "predictions.npz")  # checksummed in stage.json
 
 
@@ -90,10 +89,19 @@ def _resume_point(last: Path) -> tuple[int, int]:
     return int(ckpt.get("epoch", 0)), int(ckpt.get("global_step", 0))
 
 
-def _upstream_artifacts(plan: StagePlan, folders: dict[str, Path]) -> dict[str, Any]:
+def stage_inputs(policy: Policy, stage: str, cfg: dict[str, Any], dataset: Any, upstream: Sequence[str],
+                 folders: Mapping[str, Path], say: Callable[[str], None] = print) -> tuple[Any, Any]:
+    """(LightningModule, LightningDataModule) of a stage as the runner trains it: the upstream
+    stages' artifacts loaded, the module built and prepared from the data, the tables it derives
+    from upstream kept (or rebuilt) in their folders and attached to their artifacts."""
     from n2n.artifacts import load_artifact
+    from n2n.runner.tables import attach_tables
 
-    return {u: load_artifact(folders[u] / ARTIFACT) for u in plan.upstream}
+    artifacts = {u: load_artifact(folders[u] / ARTIFACT) for u in upstream}
+    module = policy.module(stage, cfg, artifacts)
+    policy.prepare(stage, cfg, module, dataset)
+    attach_tables(policy.tables(stage, cfg, module, dataset), artifacts, say)
+    return module, policy.datamodule(stage, cfg, module, dataset, artifacts)
 
 
 def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str, Path], opts: RunOptions,
@@ -105,9 +113,8 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
 
     spec = policy.stage(plan.stage)
     pl.seed_everything(cfg["seed"], workers=True, verbose=False)
-    module = policy.module(plan.stage, cfg, _upstream_artifacts(plan, folders))
+    module, dm = stage_inputs(policy, plan.stage, cfg, dataset, plan.upstream, folders)
     report_random_frozen(policy, module, opts)
-    dm = policy.datamodule(plan.stage, cfg, module, dataset, {u: folders[u] for u in plan.upstream})
     ctx = log_context(plan, cfg, folder, opts)
     monitor = cfg[plan.stage].get("monitor") or getattr(module, "monitor", "val/loss")
     trainer = make_trainer(cfg, plan.stage, plan.hash, folder, create_loggers(cfg["logger"], ctx),
