@@ -14,6 +14,7 @@ import importlib
 import importlib.resources
 import importlib.util
 import inspect
+import pkgutil
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -43,12 +44,10 @@ BUILTIN_MODULES = (
     "n2n.runner.launchers",
     "n2n.data.narrators",
     "n2n.data.vlm",
-    "n2n.policies.narrate2nav",
-    "n2n.policies.gnm",
-    "n2n.policies.vint",
-    "n2n.policies.nomad",
-    "n2n.policies.citywalker",
 )
+# Built-in packages whose every module is imported: a policy module dropped into n2n/policies/
+# registers itself (with its card in registry/policy/), no list to edit.
+BUILTIN_PACKAGES = ("n2n.policies",)
 
 T = TypeVar("T")
 
@@ -148,6 +147,10 @@ def discover() -> None:
     for module in BUILTIN_MODULES:
         if _module_exists(module):  # an area may be absent from a slim build
             importlib.import_module(module)
+    for package in BUILTIN_PACKAGES:
+        if _module_exists(package):
+            for info in pkgutil.iter_modules(importlib.import_module(package).__path__, package + "."):
+                importlib.import_module(info.name)
     for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
         try:
             ep.load()
@@ -215,7 +218,8 @@ def _builtins_complete() -> bool:
     would import its package, and some packages import torch)."""
     package = importlib.resources.files("n2n")
     return all(package.joinpath(*m.split(".")[1:-1], m.rpartition(".")[2] + ".py").is_file()
-               for m in BUILTIN_MODULES)
+               for m in BUILTIN_MODULES) and \
+        all(package.joinpath(*p.split(".")[1:], "__init__.py").is_file() for p in BUILTIN_PACKAGES)
 
 
 def get(kind: str, name: str) -> Callable[..., Any]:

@@ -18,6 +18,7 @@ model family): its stages and config, its CPU-size overrides (``tiny``), the net
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 from torch import nn
@@ -196,11 +197,15 @@ class Policy:
         return [s.name for s in self.stages if s.deployable][-1]
 
 
-def register_policy(cls: P) -> P:
-    """Register a Policy subclass under its ``name``."""
-    if not cls.name:
-        raise ValueError(f"{cls.__qualname__}: a policy sets `name` before it is registered")
-    return register("policy", cls.name)(cls)
+def register_policy(cls: P | None = None, *, card: dict | str | Path | None = None) -> Any:
+    """Register a Policy subclass under its ``name`` (``@register_policy``, or
+    ``@register_policy(card=...)`` for a card outside registry/policy/)."""
+    def decorator(policy: P) -> P:
+        if not policy.name:
+            raise ValueError(f"{policy.__qualname__}: a policy sets `name` before it is registered")
+        return register("policy", policy.name, card=card)(policy)
+
+    return decorator(cls) if cls is not None else decorator
 
 
 @dataclass
