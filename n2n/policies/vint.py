@@ -12,12 +12,6 @@ from n2n.policies.baselines import BaselinePolicy, transformer_template
 EFFICIENTNET_CLASSIFIER = 1280 * 1000 + 1000
 
 
-def efficientnet_transformer_unused(net: nn.Module) -> int:
-    """ViNT's published code (and NoMaD's, which reuses its encoders): two EfficientNet
-    classifiers and the transformer's template layer, none of them used."""
-    return transformer_template(net) + 2 * EFFICIENTNET_CLASSIFIER
-
-
 @register_policy
 class ViNTPolicy(BaselinePolicy):
     """ViNT (Shah et al.): per-frame EfficientNet-B0 tokens, image goal, 4-layer transformer."""
@@ -32,4 +26,6 @@ class ViNTPolicy(BaselinePolicy):
     bench_default = True
 
     def unpublished_params(self, net: nn.Module) -> int:
-        return efficientnet_transformer_unused(net)
+        # the published code (NoMaD's too) keeps two EfficientNet classifiers and the
+        # transformer's template layer, none of them used
+        return transformer_template(net) + 2 * EFFICIENTNET_CLASSIFIER
