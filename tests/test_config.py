@@ -71,6 +71,10 @@ def test_hash_is_stable_under_key_order_and_location(tmp_path):
     (["logger.wandbb={}"], "logger.wandbb: unknown logger; did you mean 'wandb'?"),
     (["nonsense"], "expected key.path=value"),
     (["eval.metrics=[ade, fdee]"], "eval.metrics[1]: unknown metric 'fdee'; did you mean 'fde'?"),
+    (["policy.name=null"], "policy.name: missing required value; valid: citywalker, gnm, narrate2nav"),
+    (["policy.name=gmn"], "policy.name: unknown policy 'gmn'; did you mean 'gnm'?"),
+    (["teacher.patience=0"], "teacher.patience: must be at least 1, got 0"),
+    (["finetune.freeze_encoder=1"], "finetune.freeze_encoder: expected bool, got int 1"),
 ])
 def test_config_errors_exit_2_with_one_line(overrides, message, capsys):
     code, out = run_cli(["config", "show", str(QUICK), *overrides], capsys)
