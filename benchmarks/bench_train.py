@@ -108,8 +108,11 @@ def stage_batches(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any) ->
     from n2n.policies.narrate2nav import teacher_feature_sources
 
     policy = policy_for(cfg)
-    upstream = {"teacher": SimpleNamespace(state_dict=policy.build_teacher(cfg).state_dict())} \
-        if stage == "pretrain" else {}
+    # bench_versions also drives trees from before the policy built the nets (no build_teacher,
+    # no prepare): there a None state meant "random Teacher"
+    build_teacher = getattr(policy, "build_teacher", None)
+    teacher = build_teacher(cfg).state_dict() if build_teacher else None
+    upstream = {"teacher": SimpleNamespace(state_dict=teacher)} if stage == "pretrain" else {}
     if stage == "teacher":
         cfg = {**cfg, "teacher": {**cfg["teacher"], "feature_cache": cache}}
     module = policy.module(stage, cfg, upstream).train()
@@ -125,7 +128,8 @@ def stage_batches(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any) ->
             dm = N2NDataModule(dataset, batch_size=bs, features=feats, load_frames="both", drop_last=True,
                                num_workers=0)
     else:
-        policy.prepare(stage, cfg, module, dataset)
+        if hasattr(policy, "prepare"):
+            policy.prepare(stage, cfg, module, dataset)
         dm = policy.datamodule(stage, cfg, module, dataset, {})
         dm.num_workers = 0   # in-process, so the loader's share is measured, not hidden in workers
     return module, Batches(dm.train_dataloader, extra)
