@@ -8,6 +8,7 @@
 name: quickstart
 base: ../narrate2nav.yaml
 seeds: [0, 1]
+overrides: [data.episodes_per_scenario=12]   # 60 episodes: at 8, NoMaD's test ADE stayed above half of standing still's
 budget: {steps: 1280, patience: 4}   # the same cap and patience for every stage of every variant
 variants:
   # the longest runs first, so that the two slots finish together

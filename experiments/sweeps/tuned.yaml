@@ -14,6 +14,7 @@
 name: tuned
 base: ../narrate2nav.yaml
 seeds: [0, 1]
+overrides: [data.episodes_per_scenario=12]   # the demo's data
 budget: {steps: 1280, patience: 4}   # the demo's matched budget, for every trial and run
 tune: {trials: 8, metric: val/ade, direction: minimize, sampler: tpe, pruner: median, seed: 0}
 variants:

@@ -270,8 +270,10 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
     def decode(self, feats: Tensor, obs: Observation, generator: torch.Generator | None = None) -> Tensor:
         cond = self.condition(feats, obs, self.explore_of(obs))
         generator = generator if generator is not None else self.generator_for(cond.device)
-        paths = self.unnormalise(self.sample(cond, self.num_samples, generator).flatten(0, 1))
-        chosen = choose_sample(paths.view(cond.shape[0], self.num_samples, self.len_traj_pred, 2), self.sample_choice)
+        # "first" keeps one draw, so drawing the other samples would only cost denoising passes
+        drawn = 1 if self.sample_choice == "first" else self.num_samples
+        paths = self.unnormalise(self.sample(cond, drawn, generator).flatten(0, 1))
+        chosen = choose_sample(paths.view(cond.shape[0], drawn, self.len_traj_pred, 2), self.sample_choice)
         return self.to_units(chosen[:, : self.horizon])
 
     def predict(self, obs: Observation, generator: torch.Generator | None = None) -> Tensor:
