@@ -20,7 +20,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def make_gnm(root: Path, trajectories: int, frames: int, size: tuple[int, int]) -> Path:
     import numpy as np
 
-    from n2n.data import gnm
+    from n2n.ingest import gnm
 
     rng = np.random.default_rng(0)
     h, w = size
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             if args.gnm:
                 raise ImportError
-            import n2n.data.synth  # noqa: F401
+            import n2n.sim.synth  # noqa: F401
             from n2n.data.dataset import SyntheticDataset
 
             t0 = time.perf_counter()

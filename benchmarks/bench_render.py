@@ -14,7 +14,10 @@ from pathlib import Path
 
 
 def bench_render(size: tuple[int, int], frames: int) -> float:
-    from n2n.data.sim import SCENARIOS, CameraModel, expert_action, make_episode
+    from n2n.sim.camera import CameraModel
+    from n2n.sim.expert import expert_action
+    from n2n.sim.scenarios import make_episode
+    from n2n.sim.world import SCENARIOS
     cam = CameraModel.default(size)
     eps = []
     for sc in SCENARIOS:          # mid-episode states: people and walls in view
@@ -31,7 +34,9 @@ def bench_render(size: tuple[int, int], frames: int) -> float:
 
 def bench_steps(steps: int) -> tuple[float, float]:
     """(expert + crowd steps/s, crowd-only steps/s) over the five scenarios."""
-    from n2n.data.sim import SCENARIOS, expert_action, make_episode
+    from n2n.sim.expert import expert_action
+    from n2n.sim.scenarios import make_episode
+    from n2n.sim.world import SCENARIOS
     t_all = t_crowd = 0.0
     n = 0
     for sc in SCENARIOS:
@@ -61,7 +66,7 @@ def main() -> None:
     print(f"simulation: {both:7.1f} steps/s with the expert, {crowd:7.1f} steps/s crowd + robot only")
     if args.skip_dataset:
         return
-    from n2n.data.synth import synthesize
+    from n2n.sim.synth import synthesize
     for workers in sorted({1, args.workers}):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()

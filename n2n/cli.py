@@ -12,7 +12,7 @@ from n2n.errors import UserError
 
 # Each area adds its subcommands; the list mirrors the pipeline.
 COMMAND_MODULES = ("n2n.runner.commands", "n2n.analysis.commands", "n2n.deploy.commands")
-DATA_COMMAND_MODULES = ("n2n.data.synth_commands", "n2n.data.check_commands", "n2n.data.real_commands")
+DATA_COMMAND_MODULES = ("n2n.sim.commands", "n2n.narration.commands", "n2n.ingest.commands")
 
 
 class Parser(argparse.ArgumentParser):

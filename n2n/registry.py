@@ -41,8 +41,8 @@ BUILTIN_MODULES = (
     "n2n.analysis.metrics",
     "n2n.runner.loggers",
     "n2n.runner.launchers",
-    "n2n.data.narrators",
-    "n2n.data.vlm",
+    "n2n.narration.plugins",
+    "n2n.narration.vlm",
     "n2n.policies.narrate2nav",
     "n2n.policies.baselines",
 )

@@ -13,10 +13,10 @@ from PIL import Image
 
 from n2n import registry
 from n2n.cli import main
-from n2n.data import gnm
-from n2n.data.bags import Camera, convert_bags, crop_box, forward_pieces, options_for
-from n2n.data.check import check_dataset
-from n2n.data.safe_pickle import load_traj_data
+from n2n.ingest import gnm
+from n2n.ingest.bags import Camera, convert_bags, crop_box, forward_pieces, options_for
+from n2n.ingest.check import check_dataset
+from n2n.ingest.safe_pickle import load_traj_data
 from n2n.errors import UserError
 
 rosbags = pytest.importorskip("rosbags")
@@ -138,7 +138,7 @@ def test_conversion_matches_the_odometry_and_splits_at_backwards_motion(tmp_path
 
 
 def test_yaw_from_quaternion_handles_every_quadrant():
-    from n2n.data.bags import yaw_from_quaternion
+    from n2n.ingest.bags import yaw_from_quaternion
     for yaw in np.linspace(-3.1, 3.1, 13):
         assert yaw_from_quaternion(0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)) == pytest.approx(yaw)
 

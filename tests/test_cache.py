@@ -14,7 +14,7 @@ import pytest
 import torch
 from torch import nn
 
-from n2n.data import gnm
+from n2n.ingest import gnm
 from n2n.data.cache import FeatureTable, feature_provider, frozen_features
 from n2n.data.datamodule import N2NDataModule
 from n2n.data.dataset import GNMDataset

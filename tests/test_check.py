@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from n2n.data import gnm
-from n2n.data.check import check_dataset, run_check
-from n2n.data.check_commands import add_commands
+from n2n.ingest import gnm
+from n2n.ingest.check import check_dataset, run_check
+from n2n.ingest.commands import add_commands
 from n2n.errors import UserError
 
 

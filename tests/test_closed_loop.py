@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from n2n.cli import main
-from n2n.data.sim import SCENARIOS
+from n2n.sim.world import SCENARIOS
 from n2n.deploy import Navigator
 from n2n.deploy.closed_loop import (EVAL_SEED_OFFSET, ClosedLoopResults, EpisodeResult, NavigatorDriver,
                                     camera_for, episode_seed, goal_distance, run_closed_loop, run_episode)
@@ -67,7 +67,7 @@ def test_contact_radius_counts_collisions():
 
 
 def test_evaluation_seeds_are_not_training_seeds():
-    from n2n.data.synth import TRAIN_SEED_MIN, episode_seed as train_seed
+    from n2n.sim.synth import TRAIN_SEED_MIN, episode_seed as train_seed
 
     assert episode_seed(0, 0) == EVAL_SEED_OFFSET and episode_seed(2, 5) == EVAL_SEED_OFFSET + 2005
     assert min(train_seed(s, sc, i) for s in range(3) for sc in SCENARIOS for i in range(20)) >= TRAIN_SEED_MIN
@@ -160,7 +160,7 @@ class StopsShort:
 
 
 def test_a_driver_that_stops_short_of_the_goal_never_counts_as_a_success():
-    from n2n.data.sim import GOAL_TOLERANCE
+    from n2n.sim.world import GOAL_TOLERANCE
     from n2n.deploy.closed_loop import ExpertDriver
 
     seed = episode_seed(0, 0)

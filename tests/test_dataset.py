@@ -14,7 +14,7 @@ import torch
 
 from n2n import registry
 from n2n.config import load_experiment
-from n2n.data import gnm
+from n2n.ingest import gnm
 from n2n.data.datamodule import EpochSampler, N2NDataModule, collate_samples
 from n2n.data.dataset import DataWarning, GNMDataset
 from n2n.errors import UserError
@@ -532,7 +532,7 @@ def test_info(tmp_path):
 
 
 def test_synthetic_plugin_generates_into_the_cache_dir(tmp_path, monkeypatch):
-    synth = pytest.importorskip("n2n.data.synth", reason="the generator is not part of this build yet")
+    synth = pytest.importorskip("n2n.sim.synth", reason="the generator is not part of this build yet")
     calls = []
     real = synth.synthesize
 

@@ -12,7 +12,7 @@ from n2n import registry
 from n2n.analysis.evaluate import (evaluate, format_metrics_table, metrics_from_predictions, robot_frame)
 from n2n.analysis.predictions import load_predictions
 from n2n.cli import main
-from n2n.data import gnm
+from n2n.ingest import gnm
 from n2n.models.build import build_student
 from n2n.artifacts import save_artifact
 from n2n.models.navnet import NavigationNet, Observation

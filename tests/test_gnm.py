@@ -9,8 +9,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from n2n.data import gnm
-from n2n.data.safe_pickle import load_traj_data, restricted_load
+from n2n.ingest import gnm
+from n2n.ingest.safe_pickle import load_traj_data, restricted_load
 from n2n.errors import UserError
 
 

@@ -8,9 +8,12 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parent.parent / "n2n"
 # lowest first; a module may import from its own layer or any below it
 LAYERS = [
-    ("n2n.errors", "n2n.io", "n2n.progress", "n2n.hashing", "n2n.device", "n2n.distributed", "n2n.registry", "n2n.artifacts", "n2n.cards"),
+    ("n2n.errors", "n2n.io", "n2n.progress", "n2n.parallel", "n2n.hashing", "n2n.device", "n2n.distributed",
+     "n2n.registry", "n2n.artifacts", "n2n.cards"),
     ("n2n.config",),
-    ("n2n.data", "n2n.models"),
+    ("n2n.ingest", "n2n.models"),        # the GNM format; `n2n data check` counts tokens with models.text
+    ("n2n.sim",),                        # writes its episodes in the GNM format
+    ("n2n.data", "n2n.narration"),       # the dataset core (generates the embedded data); narrators
     ("n2n.training",),
     ("n2n.policies",),
     ("n2n.runner", "n2n.analysis", "n2n.deploy"),

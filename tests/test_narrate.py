@@ -14,9 +14,9 @@ import yaml
 from PIL import Image
 
 from n2n.cli import main
-from n2n.data import gnm
-from n2n.data.narrate import FAILED, narrate_dataset, source_frame
-from n2n.data.overlay import Frame, dataset_camera, future_waypoints, horizon_frames, overlay_jpeg
+from n2n.ingest import gnm
+from n2n.narration.folder import FAILED, narrate_dataset, source_frame
+from n2n.narration.overlay import Frame, dataset_camera, future_waypoints, horizon_frames, overlay_jpeg
 from n2n.errors import UserError
 
 pytest.importorskip("openai")
@@ -104,7 +104,7 @@ class Server:
 
 
 def frame_of(root: Path, traj: str, i: int) -> Frame:
-    from n2n.data.safe_pickle import load_traj_data
+    from n2n.ingest.safe_pickle import load_traj_data
     d = load_traj_data(root / traj / gnm.TRAJ_DATA)
     wps = future_waypoints(d["position"], d["yaw"], i, horizon_frames(2.0))
     return Frame(traj, i, root / traj / f"{i}.jpg", wps, dataset_camera(root, root / traj, (24, 32)))
@@ -188,7 +188,7 @@ def test_a_200_that_is_not_json_fails_that_sample_after_retries_with_the_key_red
 
 
 def test_server_text_is_redacted_before_it_is_cut(tmp_path, monkeypatch):
-    from n2n.data.vlm import OpenAINarrator
+    from n2n.narration.vlm import OpenAINarrator
 
     monkeypatch.setenv("N2N_TEST_VLM_KEY", KEY)
     nar = OpenAINarrator(api_key_env="N2N_TEST_VLM_KEY")
@@ -233,7 +233,7 @@ def test_custom_prompt_file_is_sent(tmp_path):
 
 
 def test_template_narrator_writes_what_the_generator_writes(tmp_path):
-    from n2n.data.synth import synthesize
+    from n2n.sim.synth import synthesize
     synthesize(tmp_path / "syn", episodes_per_scenario=1, image_size=(24, 32), max_seconds=6.0,
                progress=False, scenarios=["crowd"])
     root = tmp_path / "syn"
@@ -246,7 +246,7 @@ def test_template_narrator_writes_what_the_generator_writes(tmp_path):
 
 
 def test_show_puts_the_narration_beside_the_overlay(tmp_path):
-    from n2n.data.synth_commands import show_frame
+    from n2n.narration.commands import show_frame
     root = make_dataset(tmp_path / "ds")
     plain = show_frame(root, "a", 1, tmp_path / "plain.png")
     assert plain == ""
@@ -258,9 +258,10 @@ def test_show_puts_the_narration_beside_the_overlay(tmp_path):
 
 def test_template_narrations_fit_clips_77_tokens():
     open_clip = pytest.importorskip("open_clip")
-    from n2n.data.narrator import TEXT_TOKENS, narrate, token_estimate
-    from n2n.data.sim import CameraModel, make_episode
-    from n2n.data.sim.recording import record_episode
+    from n2n.sim.template_narration import TEXT_TOKENS, narrate, token_estimate
+    from n2n.sim.camera import CameraModel
+    from n2n.sim.scenarios import make_episode
+    from n2n.sim.recording import record_episode
     tok = open_clip.get_tokenizer("ViT-B-32")
     longest = 0
     for sc in ("crowd", "intersection"):

@@ -5,7 +5,7 @@ import sys
 import pytest
 
 from n2n.cli import main
-from n2n.data.parallel import run_jobs
+from n2n.parallel import run_jobs
 from n2n.progress import NO_BAR, progress_bar, shows
 from fixtures import Counting
 

@@ -347,7 +347,7 @@ def test_dry_run_prints_the_plan_and_trains_nothing(data, tmp_path, capsys):
 
 
 def test_dry_run_on_data_not_yet_generated_generates_nothing(tmp_path, monkeypatch, capsys):
-    import n2n.data.synth as synth
+    import n2n.sim.synth as synth
 
     monkeypatch.setattr(synth, "synthesize", lambda *a, **k: pytest.fail("a dry run generated the dataset"))
     target = tmp_path / "synthetic"

@@ -4,10 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from n2n.data.sim import (DT, INTENTIONS, SCENARIOS, V_MAX, W_MAX, Appearance, CameraModel, Crowd,
-                          PedestrianSpec, expert_action, make_episode, render_view)
-from n2n.data.sim.geometry import point_segment_distance, to_robot_frame
-from n2n.data.sim.recording import record_episode
+from n2n.sim.camera import CameraModel, render_view
+from n2n.sim.crowd import INTENTIONS, Crowd, PedestrianSpec
+from n2n.sim.expert import expert_action
+from n2n.sim.scenarios import make_episode
+from n2n.sim.world import DT, SCENARIOS, V_MAX, W_MAX, Appearance
+from n2n.sim.geometry import point_segment_distance, to_robot_frame
+from n2n.sim.recording import record_episode
 
 SEEDS = (0, 1, 2, 3)
 
@@ -204,7 +207,7 @@ def test_render_agrees_with_projection():
     cam = CameraModel.default((72, 96))
     pose = np.array([1.0, 2.0, 0.7])
     target = np.array([4.0, 1.0])            # robot frame
-    from n2n.data.sim.geometry import to_world_frame
+    from n2n.sim.geometry import to_world_frame
     pos, rad, act, app = _one_person(to_world_frame(target, pose))
     img = render_view(cam, pose, np.zeros((0, 4)), pos, rad, act, app, "outdoor")
     empty = render_view(cam, pose, np.zeros((0, 4)), pos, rad, ~act, app, "outdoor")

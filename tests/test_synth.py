@@ -12,10 +12,14 @@ import pytest
 import yaml
 from PIL import Image
 
-from n2n.data.narrator import narrate
-from n2n.data.sim import SCENARIOS, make_episode, record_episode
-from n2n.data.synth import load_record, split_names, synthesize, traj_name
-from n2n.data.synth_commands import add_commands
+from n2n.sim.template_narration import narrate
+from n2n.sim.recording import record_episode
+from n2n.sim.scenarios import make_episode
+from n2n.sim.world import SCENARIOS
+from n2n.sim.synth import load_record, synthesize, traj_name
+from n2n.ingest.writer import split_names
+from n2n.narration import commands as narration_commands
+from n2n.sim import commands as sim_commands
 from n2n.errors import UserError
 
 SIZE = (24, 32)
@@ -226,7 +230,9 @@ def test_load_record_round_trip(tiny):
 # ----------------------------------------------------------------------- commands
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="n2n data")
-    add_commands(ap.add_subparsers(dest="cmd"))
+    sub = ap.add_subparsers(dest="cmd")
+    sim_commands.add_commands(sub)
+    narration_commands.add_commands(sub)
     return ap
 
 

@@ -420,7 +420,7 @@ def run_panels(run: Any, keys: Sequence[tuple[str, int]], method: str, split: st
     from n2n.analysis.evaluate import metres_per_unit, split_samples
     from n2n.device import resolve_device
     from n2n.analysis.plots import camera_from_meta
-    from n2n.data.gnm import read_meta
+    from n2n.ingest.gnm import read_meta
 
     samples = split_samples(run.dataset, split)
     unit = metres_per_unit(samples, run.dataset, run.cfg)

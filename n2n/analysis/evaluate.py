@@ -71,7 +71,7 @@ class SceneData:
 
     def poses(self, traj: str) -> tuple[np.ndarray, np.ndarray]:
         if traj not in self._poses:
-            from n2n.data.safe_pickle import load_traj_data
+            from n2n.ingest.safe_pickle import load_traj_data
 
             data = load_traj_data(self.root / traj / TRAJ_DATA)
             self._poses[traj] = (data["position"], data["yaw"])

@@ -60,7 +60,7 @@ def save_figure(fig, path: str | Path, tight: bool = True) -> Path:
 
 def camera_from_meta(meta: Mapping[str, Any], image_size: Sequence[int] | None = None):
     """The ``CameraModel`` that ``dataset.yaml`` records (``camera`` + ``image_size``), or None."""
-    from n2n.data.sim.camera import CameraModel
+    from n2n.sim.camera import CameraModel
 
     cam = meta.get("camera") if isinstance(meta, Mapping) else None
     size = image_size or meta.get("image_size")
@@ -74,7 +74,7 @@ def camera_from_meta(meta: Mapping[str, Any], image_size: Sequence[int] | None =
 
 def as_camera(camera: Any, image_size: Sequence[int] | None = None):
     """A ``CameraModel`` from itself or from dataset.yaml's ``camera`` mapping plus ``image_size``."""
-    from n2n.data.sim.camera import CameraModel
+    from n2n.sim.camera import CameraModel
 
     if isinstance(camera, CameraModel):
         return camera
@@ -94,7 +94,7 @@ def project_ground_points(points_xy: np.ndarray, camera: Any, image_size: Sequen
     ``display_size`` [H, W] rescales u, v to a frame shown at another size. (u, v) are continuous
     image coordinates: the point lands in pixel (row floor(v), column floor(u)). ``visible``: in
     front of the camera and inside the image. Uses the simulator's pinhole model
-    (``n2n.data.sim.camera``), so drawing and rendering agree exactly.
+    (``n2n.sim.camera``), so drawing and rendering agree exactly.
     """
     cam = as_camera(camera, image_size)
     pts = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)

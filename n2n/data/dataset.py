@@ -19,9 +19,9 @@ from typing import Any, Literal, Sequence
 import numpy as np
 
 from n2n.hashing import content_hash
-from n2n.data import gnm
+from n2n.ingest import gnm
 from n2n.data.frames import FRAMES_VERSION, DecodedFrames, MemmapFrames, build_frame_cache, decode_workers
-from n2n.data.gnm import Problem, Trajectory
+from n2n.ingest.gnm import Problem, Trajectory
 from n2n.data.paths import cache_dir, cache_subdir
 from n2n.data.validation import DEFAULT_FRACTION, VAL, Carve, TooFewToCarve, carve_validation
 from n2n.io import atomic_write_json, file_lock, read_json_or_none
@@ -376,7 +376,7 @@ class SyntheticDataset(GNMDataset):
 
     def generator_key(self) -> str:
         """Short hash of what the generated data depends on (params and generator version)."""
-        from n2n.data import synth
+        from n2n.sim import synth
 
         return content_hash({**self.generator, "version": getattr(synth, "GENERATOR_VERSION", None)}, 10)
 
@@ -405,7 +405,7 @@ class SyntheticDataset(GNMDataset):
 
     def _ensure_generated(self, target: Path) -> Path:
         if not (target / gnm.META).is_file():  # dataset.yaml is the generator's last write
-            from n2n.data.synth import synthesize
+            from n2n.sim.synth import synthesize
 
             target.parent.mkdir(parents=True, exist_ok=True)
             with file_lock(target.parent / f".{target.name}.lock"):  # one generator per target

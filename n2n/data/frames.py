@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from n2n.data import gnm
+from n2n.ingest import gnm
 from n2n.data.paths import cache_subdir
 from n2n.io import atomic_file, atomic_write_json, file_lock, read_json_or_none
 from n2n.errors import UserError

@@ -17,7 +17,7 @@ import torch
 from torch.utils.data import Dataset
 
 from n2n.data.frames import FrameStore
-from n2n.data.gnm import Problem, Trajectory
+from n2n.ingest.gnm import Problem, Trajectory
 from n2n.errors import UserError
 
 LOAD_FRAMES = ("both", "past", "future", "none")

@@ -31,16 +31,18 @@ from typing import Any, Protocol, Sequence
 
 import numpy as np
 
-from n2n.data.sim import (DT, SCENARIOS, STEPS_PER_FRAME, CameraModel, Episode, expert_action,
-                          make_episode)
-from n2n.data.sim.geometry import point_on_polyline, point_segment_gap, to_robot_frame, to_world_frame
+from n2n.sim.camera import CameraModel
+from n2n.sim.expert import expert_action
+from n2n.sim.scenarios import make_episode
+from n2n.sim.world import DT, SCENARIOS, STEPS_PER_FRAME, Episode
+from n2n.sim.geometry import point_on_polyline, point_segment_gap, to_robot_frame, to_world_frame
 from n2n.deploy.gif import draw_frame, write_gif
 from n2n.deploy.navigator import Navigator
 from n2n.deploy.pure_pursuit import PurePursuit, PurePursuitParams
 from n2n.errors import UserError, did_you_mean
 from n2n.progress import NO_BAR, Bar
 
-# The generator (n2n.data.synth.episode_seed) hashes (dataset seed, scenario, index) into simulator
+# The generator (n2n.sim.synth.episode_seed) hashes (dataset seed, scenario, index) into simulator
 # seeds >= synth.TRAIN_SEED_MIN (2**24); evaluation uses small seeds from here on, so no training
 # layout is ever an evaluation episode.
 EVAL_SEED_OFFSET = 10_000
@@ -52,7 +54,7 @@ TITLES = {"crowd": "Crowd", "frontal_approach": "Frontal Approach", "human_follo
 
 def episode_seed(seed: int, episode: int) -> int:
     """The simulator seed of evaluation episode `episode` (0-based) under `seed`."""
-    from n2n.data.synth import TRAIN_SEED_MIN
+    from n2n.sim.synth import TRAIN_SEED_MIN
 
     if not 0 <= episode < MAX_EPISODES:
         raise UserError(f"--episodes: at most {MAX_EPISODES} episodes per scenario")
@@ -424,7 +426,7 @@ def _dataset_meta(cfg: dict[str, Any]) -> dict[str, Any]:
     """dataset.yaml of the run's training data, if it is on this machine ({} otherwise)."""
     try:
         from n2n import registry
-        from n2n.data import gnm
+        from n2n.ingest import gnm
 
         data = dict(cfg.get("data") or {})
         name = data.pop("name")

@@ -7,8 +7,9 @@ from typing import Sequence
 
 import numpy as np
 
-from n2n.data.sim import CameraModel, Episode
-from n2n.data.sim.geometry import to_robot_frame
+from n2n.sim.camera import CameraModel
+from n2n.sim.world import Episode
+from n2n.sim.geometry import to_robot_frame
 from n2n.io import atomic_file
 
 SCALE = 4           # egocentric frame upscaling in the GIF

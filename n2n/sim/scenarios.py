@@ -10,9 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from n2n.data.sim.crowd import Crowd, PedestrianSpec, SocialForceParams
-from n2n.data.sim.geometry import box_segments, rotation, transform_segments
-from n2n.data.sim.world import SCENARIOS, Appearance, Bottleneck, Episode, RobotState, Scene
+from n2n.sim.crowd import Crowd, PedestrianSpec, SocialForceParams
+from n2n.sim.geometry import box_segments, rotation, transform_segments
+from n2n.sim.world import SCENARIOS, Appearance, Bottleneck, Episode, RobotState, Scene
 
 _ID = {name: i for i, name in enumerate(SCENARIOS)}
 

@@ -1,4 +1,4 @@
-"""`n2n data synth` and `n2n data show` (added to the `n2n data` sub-parser group)."""
+"""`n2n data show` and `n2n data narrate` (added to the `n2n data` sub-parser group)."""
 from __future__ import annotations
 
 import argparse
@@ -10,24 +10,7 @@ from n2n.errors import UserError, did_you_mean
 from n2n.progress import add_progress_flag
 
 def add_commands(data_subparsers: Any) -> None:
-    """Add `synth` and `show` to the `n2n data` sub-parser group."""
-    p = data_subparsers.add_parser(
-        "synth", help="generate the embedded procedural social-navigation dataset",
-        description="Simulate the five social scenarios with a socially aware expert and write "
-                    "a GNM-format dataset with per-frame narrations.")
-    p.add_argument("--out", type=Path, required=True, help="output directory (resumable)")
-    p.add_argument("--episodes-per-scenario", type=int, default=8, metavar="N")
-    p.add_argument("--seed", type=int, default=0, metavar="S")
-    p.add_argument("--image-size", type=int, nargs=2, default=[72, 96], metavar=("H", "W"))
-    p.add_argument("--workers", type=int, default=1, metavar="K")
-    p.add_argument("--noise", type=float, default=0.0, metavar="P",
-                   help="narration error rate (left/right swaps, distances, dropped sentences)")
-    p.add_argument("--test-fraction", type=float, default=0.25, metavar="F")
-    p.add_argument("--max-seconds", type=float, default=None, metavar="T",
-                   help="cap each episode at T simulated seconds (quick tests)")
-    add_progress_flag(p)
-    p.set_defaults(func=run_synth)
-
+    """Add `show` and `narrate` to the `n2n data` sub-parser group."""
     s = data_subparsers.add_parser(
         "show", help="draw a frame with the next 2.5 s of waypoints, its narration beside it")
     s.add_argument("dir", type=Path, help="dataset directory")
@@ -37,17 +20,28 @@ def add_commands(data_subparsers: Any) -> None:
     s.add_argument("--scale", type=int, default=None, help="upscaling factor (default: ~480 px wide)")
     s.set_defaults(func=run_show)
 
-
-def run_synth(args: argparse.Namespace) -> int:
-    from n2n.data.synth import synthesize
-    s = synthesize(args.out, episodes_per_scenario=args.episodes_per_scenario, seed=args.seed,
-                   image_size=tuple(args.image_size), workers=args.workers, noise=args.noise,
-                   test_fraction=args.test_fraction, progress=not args.no_progress,
-                   max_seconds=args.max_seconds)
-    print(f"{s.out}: {s.trajectories} trajectories ({s.generated} generated, {s.skipped} already "
-          f"complete), {s.frames} frames, train {s.train} / test {s.test}, "
-          f"metric_waypoint_spacing {s.metric_waypoint_spacing:.3f} m, {s.seconds:.1f} s")
-    return 0
+    n = data_subparsers.add_parser(
+        "narrate", help="narrate every frame of a GNM folder with a VLM (or the templates)",
+        description="Draw each frame's next 2.5 s of waypoints onto it, ask the narrator, and write "
+                    "narrations.jsonl. Resumable: a rerun sends only frames with no narration yet. "
+                    "The API key is read from the environment variable --api-key-env names.")
+    n.add_argument("dir", type=Path, help="dataset folder")
+    n.add_argument("--narrator", default="openai", help="narrator plugin (openai, template, ...)")
+    n.add_argument("--base-url", default=None, help="OpenAI-compatible server, e.g. http://127.0.0.1:8000/v1")
+    n.add_argument("--model", default=None, help="model name the server knows")
+    n.add_argument("--api-key-env", default=None, metavar="VAR",
+                   help="environment variable holding the API key (default OPENAI_API_KEY)")
+    n.add_argument("--prompt", default=None, metavar="FILE", help="prompt file (default: the registry's)")
+    n.add_argument("--timeout", type=float, default=None, metavar="S", help="per-request timeout")
+    n.add_argument("--retries", type=int, default=None, help="retries on timeouts, 429 and 5xx")
+    n.add_argument("--concurrency", type=int, default=4, metavar="N", help="requests in flight")
+    n.add_argument("--every", type=int, default=1, metavar="K",
+                   help="narrate every K-th frame; the others reuse the nearest narrated one")
+    n.add_argument("--limit", type=int, default=None, metavar="N", help="send at most N requests")
+    n.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other narrator parameter (see registry/narrator/<name>.yaml)")
+    add_progress_flag(n)
+    n.set_defaults(func=run_narrate)
 
 
 def run_show(args: argparse.Namespace) -> int:
@@ -64,10 +58,10 @@ def show_frame(data_dir: Path, traj: str, frame: int, out: Path, *, scale: int |
     import numpy as np
     from PIL import Image
 
-    from n2n.data import gnm
-    from n2n.data.safe_pickle import load_traj_data
+    from n2n.ingest import gnm
+    from n2n.ingest.safe_pickle import load_traj_data
     from n2n.io import atomic_write
-    from n2n.data.overlay import dataset_camera, draw_overlay, future_waypoints, horizon_frames, scale_for
+    from n2n.narration.overlay import dataset_camera, draw_overlay, future_waypoints, horizon_frames, scale_for
     data_dir, out = Path(data_dir), Path(out)
     if not data_dir.is_dir():
         raise UserError(f"dataset directory {data_dir} does not exist")
@@ -137,3 +131,39 @@ def _narration(data_dir: Path, traj_dir: Path, traj: str, frame: int) -> str:
                 if rec.get("traj") == traj and int(rec.get("frame", -1)) == frame:
                     return str(rec.get("text", ""))
     return ""
+
+
+def _narrator_params(args: argparse.Namespace) -> dict[str, Any]:
+    import yaml
+    params: dict[str, Any] = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--set {item!r}: expected KEY=VALUE")
+        params[key] = yaml.safe_load(value)
+    for key, value in (("base_url", args.base_url), ("model", args.model), ("api_key_env", args.api_key_env),
+                       ("prompt", args.prompt), ("timeout", args.timeout), ("retries", args.retries)):
+        if value is not None:
+            params[key] = value
+    return params
+
+
+def run_narrate(args: argparse.Namespace) -> int:
+    from n2n import registry
+    from n2n.narration.folder import FAILED, narrate_dataset
+    params = _narrator_params(args)
+    accepted = registry.signature_params("narrator", args.narrator)
+    unknown = sorted(set(params) - set(accepted))
+    if unknown:
+        raise UserError(f"narrator {args.narrator} takes no parameter {unknown[0]!r}; "
+                        f"valid: {', '.join(sorted(accepted))}")
+    s = narrate_dataset(args.dir, args.narrator, params, concurrency=args.concurrency, every=args.every,
+                        limit=args.limit, progress=not args.no_progress)
+    print(f"{s.root}: {s.requested} frame(s) narrated now, {s.resumed} from earlier runs, "
+          f"{len(s.failed)} failed; narrations.jsonl has {s.written} of {s.frames} frames "
+          f"({s.narrator}), {s.seconds:.1f} s")
+    if s.failed:
+        first = s.failed[0]
+        print(f"failed frames are listed in {s.root / FAILED} (first: {first['traj']} frame "
+              f"{first['frame']}: {first['error']}); rerun to retry them")
+    return 0

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from n2n.data.sim.geometry import to_robot_frame, wrap_angle
-from n2n.data.sim.recording import EpisodeRecord
+from n2n.sim.geometry import to_robot_frame, wrap_angle
+from n2n.sim.recording import EpisodeRecord
 
 HORIZON = 5                 # future frames described (2.5 s at 2 Hz)
 VIEW_HALF_ANGLE = np.radians(50.0)   # the camera's 45 deg half FOV plus a little margin

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from n2n.data.narrators import NarrationFailed
-from n2n.data.overlay import HORIZON_S, Frame, overlay_jpeg
+from n2n.narration.plugins import NarrationFailed
+from n2n.narration.overlay import HORIZON_S, Frame, overlay_jpeg
 from n2n.errors import UserError
 from n2n.registry import cards_dir, register
 

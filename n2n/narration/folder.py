@@ -21,10 +21,10 @@ from typing import Any
 import numpy as np
 
 from n2n import registry
-from n2n.data import gnm
-from n2n.data.narrators import NarrationFailed
-from n2n.data.overlay import Frame, dataset_camera, future_waypoints, horizon_frames
-from n2n.data.safe_pickle import load_traj_data
+from n2n.ingest import gnm
+from n2n.narration.plugins import NarrationFailed
+from n2n.narration.overlay import Frame, dataset_camera, future_waypoints, horizon_frames
+from n2n.ingest.safe_pickle import load_traj_data
 from n2n.errors import UserError
 from n2n.io import atomic_write_text
 from n2n.progress import progress_bar

@@ -27,8 +27,8 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
-from n2n.data import gnm
-from n2n.data.synth import _clean_stale, split_names
+from n2n.ingest import gnm
+from n2n.ingest.writer import clean_stale, split_names
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write, atomic_write_json, atomic_write_text
 
@@ -445,7 +445,7 @@ def convert_bags(src: Path, out: Path, opts: ConvertOptions, *, workers: int = 1
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    _clean_stale(out)
+    clean_stale(out)
     names = bag_names(paths, src)
     dupes = {n for n in names if names.count(n) > 1}
     if dupes:
@@ -453,7 +453,7 @@ def convert_bags(src: Path, out: Path, opts: ConvertOptions, *, workers: int = 1
     jobs = [BagJob(str(p), n, str(out), opts) for p, n in zip(paths, names)]
     todo = [j for j in jobs if not _done(out, j)]
     failed: list[BagResult] = []
-    from n2n.data.parallel import run_jobs
+    from n2n.parallel import run_jobs
     results = run_jobs(convert_bag, todo, workers, progress, "bags")
     try:
         for r in results:
@@ -492,7 +492,7 @@ def write_top_level(out: Path, opts: ConvertOptions, test_fraction: float) -> di
     """Splits (by bag) and dataset.yaml from every bag converted into ``out`` so far."""
     import yaml
 
-    from n2n.data.safe_pickle import load_traj_data
+    from n2n.ingest.safe_pickle import load_traj_data
     recs = list(_records(out))
     if not recs:  # nothing converted: no splits and no dataset.yaml, so the folder is no dataset
         return {"trajectories": 0, "frames": 0, "spacing": 0.0, "train": 0, "test": 0}

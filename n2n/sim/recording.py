@@ -6,9 +6,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from n2n.data.sim.camera import CameraModel
-from n2n.data.sim.expert import ExpertDecision, expert_decision
-from n2n.data.sim.world import FPS, STEPS_PER_FRAME, Episode
+from n2n.sim.camera import CameraModel
+from n2n.sim.expert import ExpertDecision, expert_decision
+from n2n.sim.world import FPS, STEPS_PER_FRAME, Episode
 
 Policy = Callable[[Episode], "tuple[float, float] | ExpertDecision"]
 

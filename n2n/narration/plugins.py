@@ -9,8 +9,8 @@ A narrator is built with ``registry.build("narrator", name, **params)`` and has
 It raises ``NarrationFailed`` when one sample cannot be narrated (recorded, the others go on) and
 ``UserError`` when none can (a wrong key, a dataset the backend cannot read).
 
-Built-ins: ``template`` (the embedded simulator's ground-truth templates, n2n.data.narrator) and
-``openai`` (any OpenAI-compatible chat-completions server, n2n.data.vlm).
+Built-ins: ``template`` (the embedded simulator's ground-truth templates, n2n.sim.template_narration) and
+``openai`` (any OpenAI-compatible chat-completions server, n2n.narration.vlm).
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from n2n.data.overlay import Frame
+from n2n.narration.overlay import Frame
 from n2n.errors import UserError
 from n2n.registry import register
 
@@ -45,7 +45,7 @@ class TemplateNarrator:
         self._lock = threading.Lock()
 
     def _record(self, traj_dir: Path) -> Any:
-        from n2n.data.synth import load_record
+        from n2n.sim.synth import load_record
         with self._lock:
             if traj_dir not in self._records:
                 if not (traj_dir / "scene.json").is_file() or not (traj_dir / "pedestrians.npz").is_file():
@@ -56,5 +56,5 @@ class TemplateNarrator:
             return self._records[traj_dir]
 
     def narrate(self, frame: Frame) -> dict[str, Any]:
-        from n2n.data.narrator import narrate
+        from n2n.sim.template_narration import narrate
         return narrate(self._record(frame.image_path.parent), frame.index, noise=self.noise, seed=self.seed)

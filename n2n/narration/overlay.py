@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from n2n.data import gnm
-from n2n.data.sim import CameraModel
-from n2n.data.sim.geometry import to_robot_frame
+from n2n.ingest import gnm
+from n2n.sim.camera import CameraModel
+from n2n.sim.geometry import to_robot_frame
 
 HORIZON_S = 2.5          # seconds of future drawn (the paper's 5 waypoints at 2 Hz)
 DEFAULT_FPS = 2.0        # datasets without dataset.yaml: the embedded generator's rate

@@ -21,12 +21,13 @@ from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
-from n2n.data.safe_pickle import load_traj_data
+from n2n.ingest.safe_pickle import load_traj_data
+from n2n.ingest.writer import clean_stale, split_names
 from n2n.errors import UserError
 from n2n.io import atomic_write_bytes
 
 if TYPE_CHECKING:
-    from n2n.data.sim.recording import EpisodeRecord
+    from n2n.sim.recording import EpisodeRecord
 
 GENERATOR_VERSION = "1.2"   # 1.2: narrations fit CLIP's 77 tokens
 MIN_FRAMES = 11
@@ -119,9 +120,11 @@ def _is_complete(traj_dir: Path) -> bool:
 
 def _generate(job: _Job) -> tuple[str, int]:
     """Simulate, render, narrate and write one trajectory. Returns (name, frames)."""
-    from n2n.data.narrator import narrate
-    from n2n.data.sim import ROBOT_RADIUS, CameraModel, make_episode
-    from n2n.data.sim.recording import record_episode
+    from n2n.sim.template_narration import narrate
+    from n2n.sim.camera import CameraModel
+    from n2n.sim.scenarios import make_episode
+    from n2n.sim.world import ROBOT_RADIUS
+    from n2n.sim.recording import record_episode
 
     out = Path(job.out)
     final = out / job.name
@@ -168,7 +171,7 @@ def _generate(job: _Job) -> tuple[str, int]:
 # ------------------------------------------------------------------- reading
 def load_record(traj_dir: Path) -> EpisodeRecord:
     """Rebuild the EpisodeRecord of a generated trajectory (e.g. to narrate it again)."""
-    from n2n.data.sim.recording import EpisodeRecord
+    from n2n.sim.recording import EpisodeRecord
     traj_dir = Path(traj_dir)
     scene = json.loads((traj_dir / "scene.json").read_text())
     traj = load_traj_data(traj_dir / "traj_data.pkl")  # restricted unpickler: never plain pickle.load
@@ -186,53 +189,6 @@ def load_record(traj_dir: Path) -> EpisodeRecord:
         reached_goal=bool(ex["reached_goal"]), min_clearance=float(ex["min_clearance_m"]),
         forced_yields=int(ex["forced_yields"]), duration=float(ex["duration_s"]),
         fps=float(scene["fps"]))
-
-
-# -------------------------------------------------------------------- splits
-def split_names(names: dict[str, list[str]], test_fraction: float) -> tuple[list[str], list[str]]:
-    """Split by episode, per scenario: the last round(n * f) episodes of each scenario (at least
-    one and at most n - 1 when n >= 2) go to test, so every scenario is in both splits. With a
-    single episode per scenario, whole scenarios (the last ones) go to test instead."""
-    train, test = [], []
-    for sc, ns in names.items():
-        n = len(ns)
-        k = int(round(n * test_fraction))
-        if n >= 2 and test_fraction > 0:
-            k = min(max(k, 1), n - 1)
-        else:
-            k = 0
-        train += ns[: n - k]
-        test += ns[n - k:]
-    total = sum(len(v) for v in names.values())
-    if not test and test_fraction > 0 and total >= 2:
-        k = max(1, int(round(total * test_fraction)))
-        test = train[-k:]
-        train = train[:-k]
-    return train, test
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError):
-        return True
-    return True
-
-
-def _clean_stale(out: Path) -> int:
-    """Remove temp folders left by killed runs (their process is gone)."""
-    n = 0
-    for p in out.glob(".tmp-*"):
-        try:
-            pid = int(p.name.rsplit("-", 1)[1])
-        except (IndexError, ValueError):
-            pid = -1
-        if pid == os.getpid() or pid < 0 or not _pid_alive(pid):
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-            n += 1
-    return n
 
 
 def _check_existing(final: Path, job: _Job) -> None:
@@ -279,7 +235,7 @@ def synthesize(out: Path, episodes_per_scenario: int = 8, seed: int = 0,
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    _clean_stale(out)
+    clean_stale(out)
     jobs = [_Job(str(out), sc, i, int(seed), size, float(noise),
                  None if max_seconds is None else float(max_seconds))
             for sc in scenarios for i in range(episodes_per_scenario)]
@@ -303,7 +259,7 @@ def synthesize(out: Path, episodes_per_scenario: int = 8, seed: int = 0,
 
 
 def _run_jobs(todo: list[_Job], workers: int, progress: bool) -> None:
-    from n2n.data.parallel import run_jobs
+    from n2n.parallel import run_jobs
     for _ in run_jobs(_generate, todo, workers, progress, "synth"):
         pass
 
@@ -312,7 +268,7 @@ def _write_top_level(out: Path, jobs: list[_Job], seed: int, size: tuple[int, in
                      episodes: int, test_fraction: float, scenarios: list[str]) -> dict[str, Any]:
     import yaml
 
-    from n2n.data.sim import CameraModel
+    from n2n.sim.camera import CameraModel
     names: dict[str, list[str]] = {sc: [] for sc in scenarios}
     steps, frames, lines = [], 0, []
     for job in jobs:

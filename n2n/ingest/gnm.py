@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 from PIL import Image, ImageFile
 
-from n2n.data.safe_pickle import load_traj_data
+from n2n.ingest.safe_pickle import load_traj_data
 from n2n.errors import UserError, listed
 from n2n.hashing import update_with_file
 from n2n.io import read_json_file

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from n2n.data.sim.geometry import to_robot_frame
+from n2n.sim.geometry import to_robot_frame
 
 WALL_HEIGHT = 2.5   # m
 

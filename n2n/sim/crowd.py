@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from n2n.data.sim.geometry import point_segment_distance
+from n2n.sim.geometry import point_segment_distance
 
 INTENTIONS = ("crossing", "approaching", "walking_ahead", "stopping", "standing")
 

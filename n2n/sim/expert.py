@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from n2n.data.sim.geometry import (point_on_polyline, point_segment_distance, point_segment_gap,
+from n2n.sim.geometry import (point_on_polyline, point_segment_distance, point_segment_gap,
                                    to_robot_frame)
-from n2n.data.sim.world import DT, V_MAX, W_MAX, Episode
+from n2n.sim.world import DT, V_MAX, W_MAX, Episode
 
 _V_SET = np.array([0.0, 0.2, 0.45, 0.7, 0.95, 1.2, 1.6])
 _W_SET = np.array([-1.5, -0.8, -0.4, -0.18, -0.06, 0.0, 0.06, 0.18, 0.4, 0.8, 1.5])

@@ -1,4 +1,4 @@
-"""`n2n data convert-bags` and `n2n data narrate`: real robot data in (added to `n2n data`)."""
+"""`n2n data check` and `n2n data convert-bags`: datasets and robot data in (added to `n2n data`)."""
 from __future__ import annotations
 
 import argparse
@@ -10,6 +10,18 @@ from n2n.progress import add_progress_flag
 
 
 def add_commands(data_subparsers: Any) -> None:
+    p = data_subparsers.add_parser(
+        "check", help="check a GNM-format dataset folder and summarise it",
+        description="Report every problem of a dataset folder (corrupt or missing images, missing, "
+                    "truncated or refused traj_data.pkl, NaN/inf poses, pose/image count mismatches, "
+                    "split names without a folder) with its file, and exit 2; with none, print a summary.")
+    p.add_argument("dir", help="dataset folder (holds <traj>/traj_data.pkl and data_splits/)")
+    p.add_argument("--split-dir", default=None,
+                   help="folder holding <split>/traj_names.txt (default: DIR/data_splits[/<name>])")
+    p.add_argument("--context", type=int, default=5, help="context n for the sample count (default 5)")
+    p.add_argument("--stride", type=int, default=1, help="frame stride for the sample count (default 1)")
+    p.set_defaults(func=_check)
+
     p = data_subparsers.add_parser(
         "convert-bags", help="convert ROS1/ROS2 bags into a GNM-format dataset",
         description="Read image and odometry topics with rosbags (no ROS install), sample pairs at "
@@ -40,32 +52,17 @@ def add_commands(data_subparsers: Any) -> None:
     add_progress_flag(p)
     p.set_defaults(func=run_convert)
 
-    n = data_subparsers.add_parser(
-        "narrate", help="narrate every frame of a GNM folder with a VLM (or the templates)",
-        description="Draw each frame's next 2.5 s of waypoints onto it, ask the narrator, and write "
-                    "narrations.jsonl. Resumable: a rerun sends only frames with no narration yet. "
-                    "The API key is read from the environment variable --api-key-env names.")
-    n.add_argument("dir", type=Path, help="dataset folder")
-    n.add_argument("--narrator", default="openai", help="narrator plugin (openai, template, ...)")
-    n.add_argument("--base-url", default=None, help="OpenAI-compatible server, e.g. http://127.0.0.1:8000/v1")
-    n.add_argument("--model", default=None, help="model name the server knows")
-    n.add_argument("--api-key-env", default=None, metavar="VAR",
-                   help="environment variable holding the API key (default OPENAI_API_KEY)")
-    n.add_argument("--prompt", default=None, metavar="FILE", help="prompt file (default: the registry's)")
-    n.add_argument("--timeout", type=float, default=None, metavar="S", help="per-request timeout")
-    n.add_argument("--retries", type=int, default=None, help="retries on timeouts, 429 and 5xx")
-    n.add_argument("--concurrency", type=int, default=4, metavar="N", help="requests in flight")
-    n.add_argument("--every", type=int, default=1, metavar="K",
-                   help="narrate every K-th frame; the others reuse the nearest narrated one")
-    n.add_argument("--limit", type=int, default=None, metavar="N", help="send at most N requests")
-    n.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="any other narrator parameter (see registry/narrator/<name>.yaml)")
-    add_progress_flag(n)
-    n.set_defaults(func=run_narrate)
+
+def _check(args: argparse.Namespace) -> int:
+    from n2n.ingest.check import run_check  # imported on use: keeps `n2n --help` fast
+
+    if args.context < 1 or args.stride < 1:
+        raise UserError(f"--context and --stride must be at least 1, got {args.context} and {args.stride}")
+    return run_check(args.dir, split_dir=args.split_dir, context=args.context, stride=args.stride)
 
 
 def run_convert(args: argparse.Namespace) -> int:
-    from n2n.data.bags import BagsFailed, Camera, convert_bags, options_for
+    from n2n.ingest.bags import BagsFailed, Camera, convert_bags, options_for
     camera = Camera(intrinsics=tuple(args.intrinsics) if args.intrinsics else None, hfov_deg=args.hfov,
                     height_m=args.camera_height, pitch_rad=args.camera_pitch)
     opts = options_for(args.preset, args.image_topic, args.odom_topic, rate=args.rate,
@@ -84,40 +81,4 @@ def run_convert(args: argparse.Namespace) -> int:
           f"{len(s.failed)} skipped; {s.trajectories} trajectories, {s.frames} frames, "
           f"train {s.train} / test {s.test}, metric_waypoint_spacing {s.metric_waypoint_spacing:.3f} m, "
           f"{s.seconds:.1f} s")
-    return 0
-
-
-def _narrator_params(args: argparse.Namespace) -> dict[str, Any]:
-    import yaml
-    params: dict[str, Any] = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise UserError(f"--set {item!r}: expected KEY=VALUE")
-        params[key] = yaml.safe_load(value)
-    for key, value in (("base_url", args.base_url), ("model", args.model), ("api_key_env", args.api_key_env),
-                       ("prompt", args.prompt), ("timeout", args.timeout), ("retries", args.retries)):
-        if value is not None:
-            params[key] = value
-    return params
-
-
-def run_narrate(args: argparse.Namespace) -> int:
-    from n2n import registry
-    from n2n.data.narrate import FAILED, narrate_dataset
-    params = _narrator_params(args)
-    accepted = registry.signature_params("narrator", args.narrator)
-    unknown = sorted(set(params) - set(accepted))
-    if unknown:
-        raise UserError(f"narrator {args.narrator} takes no parameter {unknown[0]!r}; "
-                        f"valid: {', '.join(sorted(accepted))}")
-    s = narrate_dataset(args.dir, args.narrator, params, concurrency=args.concurrency, every=args.every,
-                        limit=args.limit, progress=not args.no_progress)
-    print(f"{s.root}: {s.requested} frame(s) narrated now, {s.resumed} from earlier runs, "
-          f"{len(s.failed)} failed; narrations.jsonl has {s.written} of {s.frames} frames "
-          f"({s.narrator}), {s.seconds:.1f} s")
-    if s.failed:
-        first = s.failed[0]
-        print(f"failed frames are listed in {s.root / FAILED} (first: {first['traj']} frame "
-              f"{first['frame']}: {first['error']}); rerun to retry them")
     return 0

@@ -6,11 +6,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from n2n.data.sim.crowd import Crowd, Pedestrians
-from n2n.data.sim.geometry import point_segment_distance, polyline_arclength, project_on_polyline
+from n2n.sim.crowd import Crowd, Pedestrians
+from n2n.sim.geometry import point_segment_distance, polyline_arclength, project_on_polyline
 
 if TYPE_CHECKING:
-    from n2n.data.sim.camera import CameraModel
+    from n2n.sim.camera import CameraModel
 
 SCENARIOS = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
 DT = 0.1                 # s, simulation step
@@ -208,6 +208,6 @@ class Episode:
     def render(self, camera: CameraModel, pose: np.ndarray | None = None) -> np.ndarray:
         """The egocentric RGB view, uint8 (H, W, 3), from the robot (or from ``pose`` (x, y, yaw):
         the view at a goal, for image-goal policies)."""
-        from n2n.data.sim.camera import render_view
+        from n2n.sim.camera import render_view
         return render_view(camera, self.robot.pose if pose is None else pose, self.walls, self.crowd.pos,
                            self.crowd.radius, self.crowd.active, self.appearance, self.scene.style)

@@ -12,8 +12,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from n2n.data import gnm
-from n2n.data.gnm import Problem, Trajectory
+from n2n.ingest import gnm
+from n2n.ingest.gnm import Problem, Trajectory
 from n2n.errors import UserError
 
 
