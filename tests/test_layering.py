@@ -9,14 +9,15 @@ PACKAGE = Path(__file__).resolve().parent.parent / "n2n"
 # lowest first; a module may import from its own layer or any below it
 LAYERS = [
     ("n2n.errors", "n2n.io", "n2n.progress", "n2n.parallel", "n2n.hashing", "n2n.device", "n2n.distributed",
-     "n2n.registry", "n2n.artifacts", "n2n.cards"),
+     "n2n.registry", "n2n.artifacts", "n2n.wandb_mode", "n2n.cards"),
     ("n2n.config",),
     ("n2n.ingest", "n2n.models"),        # the GNM format; `n2n data check` counts tokens with models.text
     ("n2n.sim",),                        # writes its episodes in the GNM format
     ("n2n.data", "n2n.narration"),       # the dataset core (generates the embedded data); narrators
     ("n2n.training",),
     ("n2n.policies",),
-    ("n2n.runner", "n2n.analysis", "n2n.deploy"),
+    ("n2n.analysis",),                   # evaluation, metrics, reports: what the runner's eval stage calls
+    ("n2n.runner", "n2n.deploy"),
     ("n2n.cli", "n2n.__main__"),
 ]
 
@@ -62,9 +63,8 @@ def test_imports_point_down_the_stack():
     assert not upward, "imports pointing up the stack:\n" + "\n".join(sorted(upward))
 
 
-def test_no_import_cycles():
-    known = modules()
-    graph = {m: {t for t in imports(p, known) if t != m and not m.startswith(t + ".")} for m, p in known.items()}
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """A cycle of ``graph`` (node -> the nodes it imports) as a path that ends where it starts."""
     seen: dict[str, int] = {}  # 1: on the current path, 2: done
 
     def visit(node: str, path: list[str]) -> list[str] | None:
@@ -77,6 +77,54 @@ def test_no_import_cycles():
         seen[node] = 2
         return None
 
-    for module in sorted(graph):
-        if module not in seen and (cycle := visit(module, [module])):
-            raise AssertionError("import cycle: " + " -> ".join(cycle))
+    for node in sorted(graph):
+        if node not in seen and (cycle := visit(node, [node])):
+            return cycle
+    return None
+
+
+def package_of(module: str) -> str:
+    """The top-level package (or base module) a module belongs to: ``n2n.runner.stages`` -> ``n2n.runner``."""
+    return ".".join(module.split(".")[:2])
+
+
+def package_graph(known: dict[str, Path]) -> dict[str, set[str]]:
+    """Which top-level package imports which, from every module's imports; the package root
+    (n2n/__init__.py) is left out, being no room of its own."""
+    graph: dict[str, set[str]] = {}
+    for module, path in known.items():
+        source = package_of(module)
+        if source == "n2n":
+            continue
+        targets = {package_of(t) for t in imports(path, known)} - {source, "n2n"}
+        graph.setdefault(source, set()).update(targets)
+    return graph
+
+
+def test_no_import_cycles():
+    known = modules()
+    graph = {m: {t for t in imports(p, known) if t != m and not m.startswith(t + ".")} for m, p in known.items()}
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+def test_no_import_cycles_between_packages():
+    """Module by module there may be no cycle while two packages still import each other (one
+    module of each, different ones): then neither is below the other, and this fails."""
+    cycle = find_cycle(package_graph(modules()))
+    assert cycle is None, "packages importing each other: " + " -> ".join(cycle or [])
+
+
+def test_package_cycle_check_sees_two_modules_of_each_package(tmp_path):
+    # runner.a -> analysis.b and analysis.c -> runner.d: no module cycle, a package cycle
+    files = {"n2n/runner/a.py": "from n2n.analysis import b\n", "n2n/analysis/b.py": "",
+             "n2n/analysis/c.py": "import n2n.runner.d\n", "n2n/runner/d.py": "", "n2n/io.py": ""}
+    known = {}
+    for rel, text in files.items():
+        path = tmp_path / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+        known[".".join(Path(rel).with_suffix("").parts)] = path
+    module_graph = {m: imports(p, known) for m, p in known.items()}
+    assert find_cycle(module_graph) is None
+    assert find_cycle(package_graph(known)) == ["n2n.analysis", "n2n.runner", "n2n.analysis"]

@@ -30,7 +30,7 @@ from n2n.analysis.stats import CONFIDENCE
 from n2n.analysis.table import (BEST_MARK, METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES,
                                 SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Table, build_table,
                                 scenario_names_text)
-from n2n.runner.convergence import TRAINING_COLUMNS, run_training
+from n2n.analysis.training_totals import TRAINING_COLUMNS, run_training
 from n2n.errors import UserError
 from n2n.io import atomic_write_text, read_json_file
 from n2n.progress import NO_BAR, Bar
@@ -54,7 +54,7 @@ class RunRecord:
     seed: str
     stages: dict[str, Path]
     random_frozen: list[str] = field(default_factory=list)  # frozen encoders built with random weights
-    training: dict[str, Any] | None = None  # n2n.runner.convergence.run_training
+    training: dict[str, Any] | None = None  # n2n.analysis.training_totals.run_training
 
     @property
     def eval_dir(self) -> Path | None:

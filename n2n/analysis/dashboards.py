@@ -11,16 +11,15 @@ import io
 from pathlib import Path
 
 from n2n.analysis.compare import CompareResult, table_csv
+from n2n.wandb_mode import resolve_wandb_mode
 
 
 def log_compare(res: CompareResult, project: str = "n2n") -> Path:
     """Log ``res`` to a wandb run of job type ``compare``; returns the run's local folder."""
     import wandb
 
-    from n2n.runner.loggers import WandbLoggerPlugin
-
     rows = list(csv.reader(io.StringIO(table_csv(res.table))))
-    run = wandb.init(project=project, job_type="compare", dir=str(res.out), mode=WandbLoggerPlugin().resolved_mode(),
+    run = wandb.init(project=project, job_type="compare", dir=str(res.out), mode=resolve_wandb_mode("auto"),
                      config={"variants": list(res.table.variants), "scenarios": list(res.table.scenarios)})
     try:
         images = {f"report/{Path(p).stem}": wandb.Image(str(p)) for name, p in res.files.items()

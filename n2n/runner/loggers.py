@@ -10,7 +10,6 @@ a few samples; TensorBoard (when enabled) gets the same scalars, table (as text)
 """
 from __future__ import annotations
 
-import netrc
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any, Literal, Mapping, Sequence
 
 from n2n.errors import UserError
 from n2n.registry import register
+from n2n.wandb_mode import resolve_wandb_mode, wandb_key_configured
 
 
 @dataclass
@@ -104,15 +104,6 @@ class TensorBoardLoggerPlugin:
         logger.finalize("success")
 
 
-def wandb_key_configured() -> bool:
-    if os.environ.get("WANDB_API_KEY"):
-        return True
-    try:
-        return netrc.netrc().authenticators("api.wandb.ai") is not None
-    except (FileNotFoundError, netrc.NetrcParseError, OSError):
-        return False
-
-
 @register("logger", "wandb")
 class WandbLoggerPlugin:
     """Weights & Biases. ``mode``: auto (online only with an API key), offline, online, disabled."""
@@ -122,9 +113,7 @@ class WandbLoggerPlugin:
         self.mode, self.project, self.entity, self.group, self.tags = mode, project, entity, group, list(tags)
 
     def resolved_mode(self) -> str:
-        if self.mode == "auto":
-            return "online" if wandb_key_configured() else "offline"
-        return self.mode
+        return resolve_wandb_mode(self.mode)
 
     def create(self, ctx: LogContext):
         from lightning.pytorch.loggers import WandbLogger

@@ -20,7 +20,7 @@ from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
 from n2n.io import read_json_or_none
-from n2n.runner.convergence import TRAINING_COLUMNS, run_training
+from n2n.analysis.training_totals import TRAINING_COLUMNS, run_training
 from n2n.runner.pipeline import stage_status
 from n2n.runner.plan import plan_stages
 
