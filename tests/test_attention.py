@@ -9,8 +9,9 @@ import torch
 from n2n.models.navnet import Observation
 from PIL import Image
 
-from n2n.analysis.attention import (Candidate, activation, attention_maps, check_sample, choose_samples,
-                                    figure_size, gradcam, score_candidates)
+from n2n.analysis.attention import activation, attention_maps, gradcam
+from n2n.analysis.attention_figure import figure_size
+from n2n.analysis.attention_samples import Candidate, check_sample, choose_samples, score_candidates
 from n2n.analysis.evaluate import split_samples
 from n2n.analysis.plots import project_ground_points
 from n2n.cli import main

@@ -83,7 +83,8 @@ def _attention(args: argparse.Namespace) -> int:
         raise UserError(f"--out {out}: the figure is written as PNG; give a file name ending in .png")
     if (args.traj is None) != (args.frame is None):
         raise UserError("--traj and --frame go together (a sample is a trajectory and a frame)")
-    from n2n.analysis.attention import attention_figure, check_sample, choose_samples, score_candidates
+    from n2n.analysis.attention_figure import attention_figure
+    from n2n.analysis.attention_samples import check_sample, choose_samples, score_candidates
     from n2n.analysis.evaluate import load_run, split_samples
 
     # steps: load each run, pick the samples, each run's maps

@@ -193,7 +193,7 @@ def topdown_from_predictions(datas: Mapping[str, Any], count: int,
                              colours: Mapping[str, str] | None = None) -> bytes | None:
     """Top-down plots of ``count`` close encounters (chosen from the first ``Predictions``) with
     each label's prediction for them; None when no sample is in every file."""
-    from n2n.analysis.attention import choose_samples, prediction_candidates
+    from n2n.analysis.attention_samples import choose_samples, prediction_candidates
 
     if not datas:
         return None
@@ -222,7 +222,7 @@ def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str =
                 colours: Mapping[str, str] | None = None) -> bytes | None:
     """Top-down plots of ``count`` close encounters with every variant's prediction: from the
     runs' predictions files, else from their checkpoints run on those samples."""
-    from n2n.analysis.attention import choose_samples, sample_key_lookup, score_candidates
+    from n2n.analysis.attention_samples import choose_samples, sample_key_lookup, score_candidates
     from n2n.analysis.evaluate import collect_predictions, split_samples
     from n2n.analysis.predictions import load_predictions
 
@@ -260,7 +260,8 @@ MAX_PANEL_PX = 640
 
 def attention_png(reps: Sequence[Any], count: int, notes: list[str], device: str = "cpu",
                   colours: Mapping[str, str] | None = None) -> bytes | None:
-    from n2n.analysis.attention import attention_figure, choose_samples, score_candidates
+    from n2n.analysis.attention_figure import attention_figure
+    from n2n.analysis.attention_samples import choose_samples, score_candidates
     from n2n.analysis.evaluate import split_samples
 
     loaded = loadable_runs(reps, notes, "attention grid")
