@@ -42,8 +42,8 @@ BUILTIN_MODULES = (
     "n2n.analysis.metrics",
     "n2n.runner.loggers",
     "n2n.runner.launchers",
-    "n2n.data.narrators",
-    "n2n.data.vlm",
+    "n2n.narration.plugins",
+    "n2n.narration.vlm",
 )
 # Built-in packages whose every module is imported: a policy module dropped into n2n/policies/
 # registers itself (with its card in registry/policy/), no list to edit.
