@@ -60,7 +60,7 @@ def main() -> None:
     ks = [int(k) for k in args.ks.split(",")]
     tmp = Path(tempfile.mkdtemp(prefix="n2n-bench-sweep-"))
     # the dataset is generated once, outside the timings
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.runner.stages import build_dataset
 
     build_dataset(load_experiment(BASE, SMALL).cfg).split("train", load_frames="none")

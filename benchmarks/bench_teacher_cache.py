@@ -42,7 +42,7 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=6)
     args = parser.parse_args()
     torch.set_num_threads(2)
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.data.cache import feature_provider
     from n2n.data.datamodule import N2NDataModule
     from n2n.runner.stages import build_dataset

@@ -56,7 +56,7 @@ PHASES = ("load", "forward", "backward", "optimizer")
 def experiment(size: str, policy: str, batch: int | None, repo: Path = REPO) -> dict[str, Any]:
     """The stage configs of ``policy`` at ``size`` in the checkout ``repo``; ``batch`` (if set)
     for every stage."""
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
 
     if policy == "narrate2nav":
         path = repo / "experiments" / ("quickstart.yaml" if size == "quickstart" else "paper/narrate2nav.yaml")

@@ -38,7 +38,7 @@ def _registry_list(args: argparse.Namespace) -> int:
 
 
 def _config_show(args: argparse.Namespace) -> int:
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
 
     exp = load_experiment(args.experiment, args.overrides)
     print(f"# {exp.name}  hash {exp.hash}")
@@ -47,7 +47,7 @@ def _config_show(args: argparse.Namespace) -> int:
 
 
 def _summary(args: argparse.Namespace) -> int:
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.models.networks import count_parameters, on_meta_device
     from n2n.models.weights import without_pretrained
     from n2n.policies import policy_for

@@ -7,7 +7,7 @@ import yaml
 
 from n2n.cli import main
 from n2n.config.loader import load_yaml_tree
-from n2n.config import load_experiment
+from n2n.policies.loading import load_experiment
 from n2n.errors import UserError
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from n2n import registry
-from n2n.config import load_experiment
+from n2n.policies.loading import load_experiment
 from n2n.ingest import gnm
 from n2n.data.datamodule import EpochSampler, N2NDataModule, collate_samples
 from n2n.data.dataset import DataWarning, GNMDataset

@@ -111,7 +111,7 @@ def test_ddp_two_cpu_processes(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", BASELINES)
 def test_ddp_trains_each_baseline_on_two_processes(name, tmp_path):
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.runner.stages import build_dataset
 
     run, steps, procs = run_ddp(tmp_path, name)

@@ -63,6 +63,46 @@ def test_imports_point_down_the_stack():
     assert not upward, "imports pointing up the stack:\n" + "\n".join(sorted(upward))
 
 
+# Plugin kinds whose plugins live in a layer: a module below it that looks one up through the
+# registry calls up the stack with no import the test above sees (the config layer once built the
+# policy this way to get its schema).
+KIND_LAYERS = {"policy": "n2n.policies"}
+LOOKUPS = ("get", "build", "create", "entry", "defaults", "signature_params")
+
+
+def hidden_lookups(path: Path) -> set[str]:
+    """The kinds ``path`` looks a plugin up of, as ``registry.<lookup>("<kind>", ...)``."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr in LOOKUPS
+                and isinstance(node.func.value, ast.Name) and node.func.value.id == "registry"
+                and node.args and isinstance(node.args[0], ast.Constant) and node.args[0].value in KIND_LAYERS):
+            found.add(node.args[0].value)
+    return found
+
+
+def upward_lookups(known: dict[str, Path]) -> list[str]:
+    return sorted(f"{module} -> registry '{kind}' ({KIND_LAYERS[kind]})" for module, path in known.items()
+                  for kind in hidden_lookups(path) if layer_of(module) < layer_of(KIND_LAYERS[kind]))
+
+
+def test_no_registry_lookups_up_the_stack():
+    found = upward_lookups(modules())
+    assert not found, "registry lookups of plugins from a layer above:\n" + "\n".join(found)
+
+
+def test_the_lookup_check_sees_a_config_module_building_a_policy(tmp_path):
+    files = {"n2n/config/x.py": "from n2n import registry\nregistry.get('policy', name)()\n",
+             "n2n/config/y.py": "from n2n import registry\nregistry.names('policy')\n",  # names only: no plugin
+             "n2n/runner/z.py": "from n2n import registry\nregistry.get('policy', name)\n"}
+    known = {}
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+        known[".".join(Path(rel).with_suffix("").parts)] = tmp_path / rel
+    assert upward_lookups(known) == ["n2n.config.x -> registry 'policy' (n2n.policies)"]
+
+
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     """A cycle of ``graph`` (node -> the nodes it imports) as a path that ends where it starts."""
     seen: dict[str, int] = {}  # 1: on the current path, 2: done

@@ -36,7 +36,7 @@ def card(name: str, paper: bool = False) -> Path:
 
 
 def config(name: str, root: Path, *extra: str) -> dict[str, Any]:
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
 
     return load_experiment(card(name), [*baseline_overrides(root, name), *extra]).cfg
 
@@ -328,7 +328,7 @@ def test_summary_counts_the_paper_card_as_docs_baselines_md_records(name, capsys
 
 
 def test_citywalkers_paper_card_asks_for_the_published_encoder_and_stops_fast_offline(capsys):
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.errors import UserError
     from n2n.policies import policy_for
 

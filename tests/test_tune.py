@@ -13,7 +13,7 @@ import yaml
 
 from fixtures import make_gnm, tiny_overrides
 from n2n.cli import main
-from n2n.config import load_experiment
+from n2n.policies.loading import load_experiment
 from n2n.runner.pipeline import stage_status
 
 ROOT = Path(__file__).resolve().parent.parent

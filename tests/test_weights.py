@@ -57,7 +57,7 @@ def test_missing_weights_file_names_the_file():
 
 
 def test_model_builder_prefixes_the_key_path():
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.models.build import build_student
 
     exp = load_experiment("experiments/quickstart.yaml", ["model.student_vision.pretrained=/nope/w.pth"])
@@ -94,7 +94,7 @@ def test_encoders_record_their_weights_and_random_frozen_ones_are_listed(tmp_pat
 def test_paper_experiments_ask_for_published_weights_and_fail_fast_offline(monkeypatch):
     from pathlib import Path
 
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.models.build import build_teacher
 
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")

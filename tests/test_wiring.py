@@ -85,7 +85,7 @@ def same_state(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
 
 
 def test_pretraining_starts_from_the_teachers_artifact_and_sample_i_gets_ctx_row_i(pipeline, data):
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.runner.stages import build_dataset
 
     teacher_folder = stage_folder(pipeline, "teacher")
@@ -117,7 +117,7 @@ def _same_shape_garbage(blob: bytes) -> bytes:
     pytest.param(lambda blob: blob[:-1] + bytes([blob[-1] ^ 1]), id="one-flipped-bit"),
 ])
 def test_a_damaged_teacher_table_is_found_by_verify_and_rebuilt_from_the_teacher(pipeline, data, capsys, damage):
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.runner.stages import build_dataset
 
     teacher_folder = stage_folder(pipeline, "teacher")
@@ -146,7 +146,7 @@ def test_a_damaged_teacher_table_is_found_by_verify_and_rebuilt_from_the_teacher
 def test_a_missing_table_or_a_forged_record_is_found_by_verify_and_rebuilt(pipeline, data, capsys, tamper):
     """The table's checksum lives in the Teacher's stage.json: removing the table, or changing
     its record, is caught by `n2n runs verify` (exit 1) and by the next use, which rebuilds it."""
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.runner.stages import build_dataset
 
     teacher_folder = stage_folder(pipeline, "teacher")
@@ -188,7 +188,7 @@ def test_eval_scores_the_finetuned_student(pipeline, data):
 
     student = build_net(artifact(stage_folder(pipeline, "finetune")))
     pred = load_predictions(stage_folder(pipeline, "eval") / "predictions.npz")
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.runner.stages import build_dataset
 
     test = build_dataset(load_experiment(QUICK, tiny_overrides(data)).cfg).split("test")

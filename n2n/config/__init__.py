@@ -1,5 +1,8 @@
-"""Experiments as YAML: loading with ``extends`` and overrides, validation, hashing."""
-from n2n.config.loader import Experiment, load_experiment, load_yaml_tree
+"""Experiments as YAML: reading with ``extends`` and overrides, validation, hashing.
+
+This layer is handed the policy an experiment is for (``resolve_experiment``); looking it up by
+``policy.name`` is the policies layer's job (``n2n.policies.loading.load_experiment``)."""
+from n2n.config.loader import Draft, Experiment, load_yaml_tree, read_experiment, resolve_experiment
 from n2n.config.hashing import config_hash
 
-__all__ = ["Experiment", "load_experiment", "load_yaml_tree", "config_hash"]
+__all__ = ["Draft", "Experiment", "load_yaml_tree", "read_experiment", "resolve_experiment", "config_hash"]

@@ -225,16 +225,27 @@ class Experiment:
         return yaml.safe_dump(self.cfg, sort_keys=False, default_flow_style=None)
 
 
-def load_experiment(path: str | Path | None, overrides: Sequence[str] = (),
-                    base: dict[str, Any] | None = None, policy: Any | None = None) -> Experiment:
-    """Resolve and validate an experiment file (or only defaults + overrides when ``path`` is None).
+@dataclass
+class Draft:
+    """An experiment as its user wrote it (the file, its ``extends`` chain, the overrides), before
+    its policy's defaults and validation: what a caller reads ``policy.name`` from to look the
+    policy up (n2n/policies/loading.py) and hand it to ``resolve_experiment``."""
 
-    Layers, lowest first: n2n's defaults, the chosen policy's defaults, ``base``, the file with its
-    ``extends`` chain, the overrides. ``policy``: the policy object the config is for (a Policy
-    building its own config hands itself); without it, the one ``policy.name`` selects, looked up
-    once here and handed to validation."""
-    from n2n.config.schema import validate
+    user: dict[str, Any]
+    source: str
+    path: Path | None = None
+    overrides: list[str] = field(default_factory=list)
 
+    def policy_name(self) -> Any:
+        """``policy.name`` as the draft or n2n's defaults give it (None when neither does)."""
+        cfg = deep_merge(read_yaml(DEFAULTS), {k: self.user[k] for k in ("policy",) if k in self.user})
+        return (cfg.get("policy") or {}).get("name")
+
+
+def read_experiment(path: str | Path | None, overrides: Sequence[str] = (),
+                    base: dict[str, Any] | None = None) -> Draft:
+    """An experiment file (or only ``base`` + overrides when ``path`` is None) read and merged:
+    ``base``, the file with its ``extends`` chain, the overrides, lowest first."""
     user: dict[str, Any] = copy.deepcopy(base) if base is not None else {}
     source = "(defaults)"
     if path is not None:
@@ -250,26 +261,17 @@ def load_experiment(path: str | Path | None, overrides: Sequence[str] = (),
         if "name" not in own:  # not inherited: a child file is its own experiment
             user["name"] = path.stem
     user = apply_overrides(user, overrides)
-    common = read_yaml(DEFAULTS)
-    policy = policy or policy_named(deep_merge(common, {k: user[k] for k in ("policy",) if k in user}), source)
-    cfg = policy_defaults(common, policy)
-    cfg = resolve_interpolations(deep_merge(cfg, user), source)
-    return Experiment(validate(cfg, source, policy), Path(path).resolve() if path else None, list(overrides))
+    return Draft(user, source, Path(path).resolve() if path is not None else None, list(overrides))
 
 
-def policy_named(cfg: dict[str, Any], source: str) -> Any:
-    """The policy plugin ``policy.name`` names (a plugin lookup, as every slot's); an unknown
-    one is a one-line error on that key."""
-    from n2n import registry
-    from n2n.errors import did_you_mean
+def resolve_experiment(draft: Draft, policy: Any) -> Experiment:
+    """``draft`` over n2n's defaults and ``policy``'s, validated against ``policy``'s schema.
+    The policy is handed in (n2n.policies.Policy is one): this layer never looks one up."""
+    from n2n.config.schema import validate
 
-    name = (cfg.get("policy") or {}).get("name")
-    valid = registry.names("policy")
-    if name is None:
-        raise UserError(f"{source}: policy.name: missing required value; valid: {', '.join(valid)}")
-    if name not in valid:
-        raise UserError(f"{source}: policy.name: unknown policy '{name}'; {did_you_mean(name, valid)}")
-    return registry.get("policy", name)()
+    cfg = policy_defaults(read_yaml(DEFAULTS), policy)
+    cfg = resolve_interpolations(deep_merge(cfg, draft.user), draft.source)
+    return Experiment(validate(cfg, draft.source, policy), draft.path, list(draft.overrides))
 
 
 def policy_defaults(common: dict[str, Any], policy: Any) -> dict[str, Any]:

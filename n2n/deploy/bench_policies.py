@@ -83,7 +83,7 @@ def find_case(key: str) -> BenchCase:
 
 def experiment_net(path: Path, image_size: tuple[int, int] | None) -> BenchNet:
     """An experiment's deployable network, random init (its published weights left out)."""
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.models.weights import without_pretrained
     from n2n.policies import policy_for
 

@@ -176,13 +176,13 @@ class Policy:
     def config(self, *layers: Mapping[str, Any], overrides: Sequence[str] = ()) -> dict[str, Any]:
         """This policy's validated config from its defaults, ``layers`` (e.g. ``self.tiny``) and
         dotlist ``overrides``, without an experiment file."""
-        from n2n.config import load_experiment
+        from n2n.config import read_experiment, resolve_experiment
         from n2n.config.loader import deep_merge
 
         base: dict[str, Any] = {"policy": {"name": self.name}}
         for layer in layers:
             base = deep_merge(base, dict(layer))
-        return load_experiment(None, list(overrides), base=base, policy=self).cfg
+        return resolve_experiment(read_experiment(None, list(overrides), base=base), self).cfg
 
     # ------------------------------------------------------------------ helpers
     def stage(self, name: str) -> StageSpec:

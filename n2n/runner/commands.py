@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def _run(args: argparse.Namespace) -> int:
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.runner.pipeline import RunOptions, check_run_name, run_experiment
 
     exp = load_experiment(args.experiment, args.overrides)

@@ -23,7 +23,7 @@ class RunJob:
     force: bool = False
 
     def load(self):
-        from n2n.config import load_experiment
+        from n2n.policies.loading import load_experiment
 
         return load_experiment(self.experiment, [*self.overrides, f"seed={self.seed}"])
 

@@ -51,7 +51,7 @@ class TuneSpec:
 
     @property
     def final_epochs(self) -> int:
-        from n2n.config import load_experiment
+        from n2n.policies.loading import load_experiment
         from n2n.policies import policy_for
 
         cfg = load_experiment(self.experiment, self.overrides).cfg

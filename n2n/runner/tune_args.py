@@ -42,7 +42,7 @@ def launcher_params(name: str, items: list[str]) -> dict[str, Any]:
 
 def spec_from_args(args: argparse.Namespace) -> tuple[TuneSpec, dict[str, Any], dict[str, Any]]:
     """The study's spec, checked before anything runs: experiment, space, names, trial count."""
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.runner.pipeline import check_run_name
     from n2n.runner.tune_space import load_space
 

@@ -82,7 +82,7 @@ def best_trial(study: Any) -> Any | None:
 def best_yaml(spec: TuneSpec, best: Any, out: Path) -> str:
     """An experiment that ``extends:`` EXP with the tune's overrides and the best values, so
     ``n2n run best.yaml`` resolves to the best trial's config (and its hash)."""
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
 
     name = load_experiment(spec.experiment, spec.overrides).name
     values = apply_overrides({}, [*spec.overrides, *overrides_for(best.params)])

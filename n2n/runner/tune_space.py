@@ -121,7 +121,7 @@ def overrides_for(params: dict[str, Any]) -> list[str]:
 def check_space(space: Sequence[Param], experiment: str | Path, overrides: Sequence[str], where: str) -> None:
     """Each key and value through the experiment's schema (unknown keys, rejected choices), so a
     mistake stops the study before any trial trains."""
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
 
     first = {p.key: p.probes()[0] for p in space}
     for param in space:

@@ -56,7 +56,7 @@ def final_metric(record: Any, final: str, metric: str) -> float:
 def objective(trial: Any, spec: TuneSpec, unlock: Callable[[], None]) -> float:
     import optuna
 
-    from n2n.config import load_experiment
+    from n2n.policies.loading import load_experiment
     from n2n.policies import policy_for
     from n2n.runner.pipeline import RunOptions, run_experiment
 
