@@ -45,33 +45,69 @@ from typing import Any, Callable, Iterator
 os.environ.setdefault("HF_HUB_OFFLINE", "1")   # random init only: never wait on a hub
 os.environ.setdefault("WANDB_MODE", "offline")
 REPO = Path(__file__).resolve().parents[1]
-BASELINES = ("gnm", "vint", "nomad", "citywalker")
-N2N_STAGES = ("teacher", "pretrain", "finetune")
 WARMUP = 3
-PAPER_OFFLINE = ["model.vision.pretrained=null", "model.text.pretrained=null", "model.student_vision.pretrained=null",
-                 "trainer.accelerator=cpu", "trainer.devices=1", "trainer.strategy=auto", "trainer.precision=32"]
+# the paper-size configs on this machine's CPU (their published weights are left out after loading)
+ON_CPU = ["trainer.accelerator=cpu", "trainer.devices=1", "trainer.strategy=auto", "trainer.precision=32"]
+# a policy with no paper-size experiment: its CPU card with the network's published sizes
+PUBLISHED_SIZES = ["model={}", "data.image_size=[96, 96]"]
 PHASES = ("load", "forward", "backward", "optimizer")
+# the stages stage_batches runs with and without their cache (Narrate2Nav's Teacher reads frozen
+# encoder features, its pretraining the Teacher's ctx table): stage names, no policy's
+CACHED_STAGES = ("teacher", "pretrain")
+
+
+def case_keys() -> dict[str, tuple[str, str]]:
+    """``--stages`` keys, each a (policy, stage) of the registry's policies: a one-stage policy
+    by its own name (``gnm``), the stages of a policy with several by theirs (``teacher``)."""
+    from n2n import registry
+    from n2n.policies import get_policy
+
+    keys: dict[str, tuple[str, str]] = {}
+    for name in registry.names("policy"):
+        stages = [s.name for s in get_policy(name).stages]
+        for key, stage in ([(name, stages[0])] if len(stages) == 1 else [(s, s) for s in stages]):
+            if key in keys:
+                raise ValueError(f"bench_train: key '{key}' names a stage of {keys[key][0]} and of {name}")
+            keys[key] = (name, stage)
+    return keys
+
+
+def experiment_file(size: str, policy: str) -> tuple[str, list[str]]:
+    """The experiment (relative to experiments/) that trains ``policy`` at ``size``, with the
+    overrides that make it so (bench_versions reads them here and loads them in an older tree)."""
+    from n2n.policies import get_policy
+
+    files = get_policy(policy).experiments
+    if size == "quickstart":
+        return files["quickstart"], []
+    if "paper" in files:
+        return files["paper"], list(ON_CPU)
+    return files["quickstart"], [*PUBLISHED_SIZES, *ON_CPU]
+
+
+def stage_config(path: Path, over: list[str], stages: list[str], batch: int | None) -> dict[str, Any]:
+    """An experiment's config with ``batch`` (if set) for each of ``stages``, random init."""
+    try:
+        from n2n.policies.loading import load_experiment
+    except ImportError:  # trees from before the policies layer looked the policy up (bench_versions)
+        from n2n.config import load_experiment  # type: ignore[attr-defined,no-redef]
+
+    over = [*over, *(f"{s}.batch_size={batch}" for s in stages if batch)]
+    cfg = load_experiment(str(path), over).cfg
+    try:
+        from n2n.models.weights import without_pretrained
+    except ImportError:
+        return cfg
+    return without_pretrained(cfg)[0]
 
 
 def experiment(size: str, policy: str, batch: int | None, repo: Path = REPO) -> dict[str, Any]:
     """The stage configs of ``policy`` at ``size`` in the checkout ``repo``; ``batch`` (if set)
     for every stage."""
-    from n2n.policies.loading import load_experiment
+    from n2n.policies import get_policy
 
-    if policy == "narrate2nav":
-        path = repo / "experiments" / ("quickstart.yaml" if size == "quickstart" else "paper/narrate2nav.yaml")
-        over = [] if size == "quickstart" else list(PAPER_OFFLINE)
-        stages = N2N_STAGES
-    else:
-        path = repo / "experiments" / "baselines" / "cpu" / f"{policy}.yaml"
-        # paper size: the network's published defaults (the constructor's), on the CPU dataset
-        over = [] if size == "quickstart" else ["model={}", "data.image_size=[96, 96]"]
-        if size != "quickstart" and policy == "nomad":
-            over.append("data.action_horizon=8")
-        stages = ("train",)
-    if batch:
-        over += [f"{s}.batch_size={batch}" for s in stages]
-    return load_experiment(str(path), over).cfg
+    rel, over = experiment_file(size, policy)
+    return stage_config(repo / "experiments" / rel, over, [s.name for s in get_policy(policy).stages], batch)
 
 
 class Batches:
@@ -362,13 +398,14 @@ def matmul_roof(threads: int, device: str = "cpu", n: int = 1024, repeats: int =
     return 2 * n ** 3 / statistics.median(times) / 1e9
 
 
-def cases(sizes: list[str], stages: list[str]) -> Iterator[tuple[str, str, str, bool]]:
+def cases(sizes: list[str], keys: list[str]) -> Iterator[tuple[str, str, str, bool]]:
     """(size, policy, stage, cache) in measuring order; cache on/off only where a stage has one."""
+    known = case_keys()
     for size in sizes:
-        for stage in stages:
-            policy = "narrate2nav" if stage in N2N_STAGES else stage
-            for cache in ((True, False) if stage in ("teacher", "pretrain") else (True,)):
-                yield size, policy, "train" if policy != "narrate2nav" else stage, cache
+        for key in keys:
+            policy, stage = known[key]
+            for cache in ((True, False) if stage in CACHED_STAGES else (True,)):
+                yield size, policy, stage, cache
 
 
 def measure(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any, steps: int, device: str, kw: dict,
@@ -413,7 +450,7 @@ def run(sizes: list[str], stages: list[str], steps: int, batch_paper: int, devic
     for size, policy, stage, cache in cases(sizes, stages):
         if device == "cpu" and size == "paper" and stage == "teacher" and cache:
             # building the cache runs the frozen ViT-L over every frame of the dataset: hours on 2 cores
-            print("paper      narrate2nav teacher   cache on   skipped on the CPU (the cache build is a ViT-L pass "
+            print(f"paper      {policy:<11} teacher   cache on   skipped on the CPU (the cache build is a ViT-L pass "
                   "over the dataset)", file=sys.stderr, flush=True)
             continue
         cfg = experiment(size, policy, batch_quickstart if size == "quickstart" else batch_paper)
@@ -480,7 +517,7 @@ def markdown(out: dict[str, Any]) -> str:
         if "train_gflop" not in d:
             continue
         name = f"{r['policy']} {r['stage']}"
-        cache = ("on" if r["cache"] else "off") if r["stage"] in ("teacher", "pretrain") else "—"
+        cache = ("on" if r["cache"] else "off") if r["stage"] in CACHED_STAGES else "—"
         light = f"{d['lightning']['step_ms']:.0f} ms ({d['lightning']['vs_bare']:.2f}x)" if "lightning" in d else "—"
         lines.append(f"| {name} | {cache} | {d['step_ms']:.0f} | {d['samples_per_s']:.0f} | {d['train_gflop']:.2f} | "
                      f"{d['gflop_per_s']:.1f} | {d['gflop_per_s'] / roof:.0%} | "
@@ -491,7 +528,7 @@ def markdown(out: dict[str, Any]) -> str:
         d = r["default"]
         ph = d["phases_ms"]
         top = ", ".join(f"{t['op'].removeprefix('aten::')} {t['self_ms']:.1f}" for t in d.get("top", [])[:5])
-        cache = ("on" if r["cache"] else "off") if r["stage"] in ("teacher", "pretrain") else "—"
+        cache = ("on" if r["cache"] else "off") if r["stage"] in CACHED_STAGES else "—"
         lines.append(f"| {r['policy']} {r['stage']} | {cache} | {ph['load']:.1f} | {ph['forward']:.1f} | "
                      f"{ph['backward']:.1f} | {ph['optimizer']:.1f} | {top} |")
     return "\n".join(lines)
@@ -500,7 +537,8 @@ def markdown(out: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="quickstart")
-    p.add_argument("--stages", default=",".join((*N2N_STAGES, *BASELINES)))
+    p.add_argument("--stages", default=None, help="comma-separated keys (default: every registered policy's "
+                                                  "stages; a one-stage policy by its name)")
     p.add_argument("--batches", type=int, default=10, help="timed optimiser steps per case (after 3 warm-up)")
     p.add_argument("--paper-batch", type=int, default=2, help="batch size at paper size")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
@@ -517,9 +555,10 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     sizes = [s for s in args.sizes.split(",") if s]
-    stages = [s for s in args.stages.split(",") if s]
+    keys = case_keys()
+    stages = [s for s in args.stages.split(",") if s] if args.stages is not None else list(keys)
     options = tuple(o for o in args.options.split(",") if o)
-    bad = [s for s in sizes if s not in ("quickstart", "paper")] + [s for s in stages if s not in (*N2N_STAGES, *BASELINES)]
+    bad = [s for s in sizes if s not in ("quickstart", "paper")] + [s for s in stages if s not in keys]
     bad += [o for o in options if o not in ("bf16-mixed", "channels-last", "compile")]
     gpu_only = [o for o in options if o != "bf16-mixed"]
     if bad or args.batches < 1 or (gpu_only and args.device != "cuda") or \

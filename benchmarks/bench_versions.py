@@ -24,14 +24,14 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_OLD = "43d75c2"
-STAGES = ("teacher", "pretrain", "finetune", "gnm", "vint", "nomad", "citywalker")
 
 # Runs with one tree's n2n (and its experiments) first on the path, timing with this checkout's
-# bench_train: it uses only the API both versions share (experiments, policies, datamodules).
+# bench_train: it uses only the API both versions share (experiment files, policies, datamodules).
+# Which file and stage a key means is read in this checkout (an older tree's policies may not say).
 DRIVER = r'''
 import json, os, sys
 from pathlib import Path
-tree, bench, stage, batches, threads = sys.argv[1:6]
+tree, bench, case, batches, threads = sys.argv[1:6]
 sys.path[:0] = [tree, bench]
 os.environ["HF_HUB_OFFLINE"] = "1"
 import torch
@@ -40,35 +40,48 @@ import bench_train as bt
 from n2n import registry
 from n2n.runner.stages import build_dataset
 registry.discover()
-policy = "narrate2nav" if stage in bt.N2N_STAGES else stage
-cfg = bt.experiment("quickstart", policy, None, repo=Path(tree))
-step = bt.Step(*bt.stage_batches(cfg, stage if policy == "narrate2nav" else "train", True, build_dataset(cfg)))
+case = json.loads(case)
+cfg = bt.stage_config(Path(tree) / "experiments" / case["file"], case["overrides"], [], None)
+step = bt.Step(*bt.stage_batches(cfg, case["stage"], True, build_dataset(cfg)))
 print(json.dumps({"samples_per_s": bt.time_steps(step, int(batches))["samples_per_s"]}))
 '''
 
 
-def measure(tree: Path, stage: str, batches: int, threads: int) -> float:
+def stage_cases() -> dict[str, dict]:
+    """Each bench_train key (every registered policy's stages) with its quickstart file and stage."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import bench_train as bt
+
+    out = {}
+    for key, (policy, stage) in bt.case_keys().items():
+        rel, over = bt.experiment_file("quickstart", policy)
+        out[key] = {"file": rel, "overrides": over, "stage": stage}
+    return out
+
+
+def measure(tree: Path, case: dict, batches: int, threads: int) -> float:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "offline"}
-    out = subprocess.run([sys.executable, "-c", DRIVER, str(tree), str(REPO / "benchmarks"), stage, str(batches),
-                          str(threads)],
+    out = subprocess.run([sys.executable, "-c", DRIVER, str(tree), str(REPO / "benchmarks"), json.dumps(case),
+                          str(batches), str(threads)],
                          capture_output=True, text=True, env=env, cwd=tree)
     if out.returncode != 0:
-        raise RuntimeError(f"{stage} in {tree}: {out.stderr.strip().splitlines()[-1:]}")
+        raise RuntimeError(f"{case['stage']} of {case['file']} in {tree}: {out.stderr.strip().splitlines()[-1:]}")
     return float(json.loads(out.stdout.strip().splitlines()[-1])["samples_per_s"])
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--old", default=DEFAULT_OLD, help="the earlier version (a git revision)")
-    p.add_argument("--stages", default=",".join(STAGES))
+    p.add_argument("--stages", default=None, help="bench_train's keys (default: all)")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--batches", type=int, default=10)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
-    stages = [s for s in args.stages.split(",") if s]
-    if any(s not in STAGES for s in stages) or args.rounds < 1 or args.batches < 1:
-        print(f"bench_versions: error: --stages takes {', '.join(STAGES)}; --rounds and --batches >= 1",
+    known = stage_cases()
+    stages = [s for s in args.stages.split(",") if s] if args.stages is not None else list(known)
+    if any(s not in known for s in stages) or args.rounds < 1 or args.batches < 1:
+        print(f"bench_versions: error: --stages takes {', '.join(known)}; --rounds and --batches >= 1",
               file=sys.stderr)
         return 2
     rows = []
@@ -81,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
                 got: dict[str, list[float]] = {"old": [], "new": []}
                 for _ in range(args.rounds):
                     for label, tree in (("old", old), ("new", REPO)):
-                        got[label].append(measure(tree, stage, args.batches, args.threads))
+                        got[label].append(measure(tree, known[stage], args.batches, args.threads))
                 row = {"stage": stage, **{k: statistics.median(v) for k, v in got.items()}, "runs": got}
                 row["ratio"] = row["new"] / row["old"]
                 rows.append(row)

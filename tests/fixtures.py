@@ -94,10 +94,13 @@ def fake_run(folder: Path, cfg: dict, state_dict: dict) -> Path:
 
 
 def baseline_overrides(root: Path, name: str, epochs: int = 2, batch_size: int = 16) -> list[str]:
-    """A baseline's CPU card on a tiny GNM folder: its own data slot (so NoMaD's 8 actions are
-    set again), its ``train`` stage short."""
-    actions = ["data.action_horizon=8"] if name == "nomad" else []
-    return ["data.name=gnm", f"data.root={root}", "data.image_size=null", *actions,
+    """A baseline's CPU card on a tiny GNM folder: its own data slot, with the card's
+    ``data.action_horizon`` set again (NoMaD's 8 actions), its ``train`` stage short."""
+    from n2n.config import load_yaml_tree
+
+    actions = (load_yaml_tree(policy_card(name)).get("data") or {}).get("action_horizon")
+    return ["data.name=gnm", f"data.root={root}", "data.image_size=null",
+            *([f"data.action_horizon={actions}"] if actions else []),
             f"train.epochs={epochs}", f"train.batch_size={batch_size}", "eval.batch_size=32"]
 
 
@@ -145,23 +148,26 @@ def published_row(name: str) -> str:
 
 
 def policy_card(name: str) -> Path:
-    """A policy's CPU-sized experiment: the quickstart for Narrate2Nav, a baseline's CPU card, or
-    (a policy with neither, e.g. a new plugin) the shared CPU settings with the policy named."""
-    if name == "narrate2nav":
-        return REPO / "experiments" / "quickstart.yaml"
-    card = REPO / "experiments" / "baselines" / "cpu" / f"{name}.yaml"
-    return card if card.is_file() else REPO / "experiments" / "cpu.yaml"
+    """A policy's CPU-sized experiment (its ``experiments["quickstart"]``), or (a policy without
+    one, e.g. a new plugin) the shared CPU settings with the policy named."""
+    from n2n.policies import get_policy
+
+    own = get_policy(name).experiments.get("quickstart")
+    card = REPO / "experiments" / own if own else None
+    return card if card is not None and card.is_file() else REPO / "experiments" / "cpu.yaml"
 
 
 def policy_overrides(name: str, root: Path, epochs: int = 2, batch_size: int = 16) -> list[str]:
     """Overrides making ``policy_card(name)`` tiny, on a ``make_gnm`` folder."""
-    if name == "narrate2nav":
-        sizes = [f"{s}.{k}={v}" for s in ("teacher", "pretrain", "finetune")
-                 for k, v in (("epochs", epochs), ("batch_size", batch_size))]
-        return [*tiny_overrides(root), *sizes]
-    if (REPO / "experiments" / "baselines" / "cpu" / f"{name}.yaml").is_file():
+    from n2n.policies import get_policy
+
+    if policy_card(name) == REPO / "experiments" / "cpu.yaml":
+        return ["data.name=gnm", f"data.root={root}", "data.image_size=null", f"policy.name={name}"]
+    if name in baseline_names():
         return baseline_overrides(root, name, epochs, batch_size)
-    return ["data.name=gnm", f"data.root={root}", "data.image_size=null", f"policy.name={name}"]
+    sizes = [f"{s.name}.{k}={v}" for s in get_policy(name).stages
+             for k, v in (("epochs", epochs), ("batch_size", batch_size))]
+    return [*tiny_overrides(root), *sizes]
 
 
 class Counting(Bar):

@@ -93,21 +93,27 @@ def test_runs_without_a_recorded_image_size_need_one(tmp_path):
 
 
 def _backend_case(name):
+    """A policy's deployable network at its CPU size (``Policy.tiny``) on N-step synthetic data,
+    with non-trivial BatchNorm statistics (so eval-mode BN matters), and its config."""
     from n2n import registry
     from n2n.policies import get_policy
 
-    if name == "narrate2nav":
-        cfg = tiny_cfg()
-        return _student(cfg), cfg
     registry.discover()
     policy = get_policy(name)
-    net = policy.net_class(**policy.tiny["model"], horizon=N).eval()
-    return net, {"data": {"name": "synthetic", "context": N, "image_size": [36, 48]}, "policy": {"name": name}}
+    cfg = policy.config(policy.tiny, {"data": {"name": "synthetic", "context": N}})
+    net = policy.build_net(cfg).eval()
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 1.5)
+    return net, cfg
 
 
 @pytest.mark.skipif(not HAS_ONNX, reason="the ONNX extra is not installed")
-@pytest.mark.parametrize("name", ["narrate2nav", "gnm", "citywalker"], ids=["streaming", "stacked", "past-positions"])
-def test_backends_step_like_eager(name):
+@pytest.mark.parametrize("name, explores", [("narrate2nav", True), ("gnm", False), ("citywalker", False)],
+                         ids=["streaming", "stacked", "past-positions"])
+def test_backends_step_like_eager(name, explores):
     """TorchScript and ONNX Runtime Navigators equal eager PyTorch within 1e-4 at every step
     (filling, exploration and goal modes; a stacked policy; one that reads past positions)."""
     net, cfg = _backend_case(name)
@@ -118,7 +124,7 @@ def test_backends_step_like_eager(name):
         kw = {"goal_image": rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)} if "goal_image" in net.needs else {}
         if "past_waypoints" in net.needs:
             kw["past_waypoints"] = rng.normal(size=(net.context, 2))
-        goal = None if name == "narrate2nav" and t % 3 == 2 else (1.0 + 0.2 * t, -0.4)
+        goal = None if explores and t % 3 == 2 else (1.0 + 0.2 * t, -0.4)
         ref = navs["eager"].step(frame, goal, **kw)
         for b in ("torchscript", "onnx"):
             np.testing.assert_allclose(navs[b].step(frame, goal, **kw), ref, atol=1e-4, rtol=0, err_msg=f"{b} t={t}")

@@ -112,6 +112,10 @@ class Policy:
     published: Published | None = None
     #: `n2n bench --policies` with no list times this policy's cases
     bench_default: bool = False
+    #: the repository's experiment files (under experiments/) that train it at CPU size
+    #: ("quickstart") and, where it has one, at the paper's ("paper"): the tests and
+    #: benchmarks/bench_train.py read them (a wheel ships neither; nothing in n2n does)
+    experiments: Mapping[str, str] = {}
 
     # ------------------------------------------------------------------ config
     def schema(self) -> dict[str, Any]:

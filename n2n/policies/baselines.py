@@ -36,6 +36,11 @@ class BaselinePolicy(Policy):
     #: epochs its authors published
     train: StageConfig = StageConfig(OPTIMIZER)
 
+    @property
+    def experiments(self) -> Mapping[str, str]:  # type: ignore[override]
+        """Each baseline's CPU card (experiments/baselines/cpu/<name>.yaml)."""
+        return {"quickstart": f"baselines/cpu/{self.name}.yaml"}
+
     def schema(self) -> dict[str, Any]:
         return {"model": Signature(self.net_class, f"{self.name} network", injected=("horizon",)),
                 STAGE: self.train.schema()}

@@ -48,6 +48,7 @@ class Narrate2Nav(Policy):
                       "transformer": {"layers": 2, "heads": 4, "ff_mult": 2, "dropout": 0.1},
                       "decoder": {"name": "mlp", "hidden": [128]}, "projector": [256, 256, 256]}}
     bench_default = True
+    experiments = {"quickstart": "quickstart.yaml", "paper": "paper/narrate2nav.yaml"}
 
     stages = (
         StageSpec("teacher", holds="teacher", hashed=("loss",), model_keys=TEACHER_MODEL, deployable=False),
