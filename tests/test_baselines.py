@@ -67,6 +67,44 @@ def test_shapes_and_a_few_steps_lower_the_loss(name):
     assert seeded_loss(net, batch) < before
 
 
+# Each baseline's training loss on make_batch(0), net init seed 0, loss seed 123, train mode:
+# pinned by running the code of 6ef289f once (the nets' own training_loss; the same figures with
+# 1 and 2 torch threads). Moving the losses off the nets (issue 20, item 4) must keep them.
+PINNED_LOSSES = {
+    "citywalker": (3.9998152256011963, {"waypoints_loss": 1.3908925, "arrived_loss": 0.7091669,
+                                        "direction_loss": 0.3442405, "feature_loss": 1.7855333}),
+    "gnm": (1.6778031587600708, {"dist_loss": 37.8818703, "action_loss": 2.9767876}),
+    "nomad": (1.1019545793533325, {"dist_loss": 31.5651264, "diffusion_loss": 1.0989079,
+                                   "goal_mask_rate": 0.6666667}),
+    "vint": (1.6518876552581787, {"dist_loss": 37.6340485, "action_loss": 2.9274349}),
+}
+
+
+def pinned_case_loss(name: str) -> tuple[float, dict[str, float]]:
+    """The loss and its terms of ``name``'s tiny net (init seed 0) on make_batch(0), seed 123."""
+    torch.manual_seed(0)
+    net = tiny(name).train()
+    torch.manual_seed(123)
+    with torch.no_grad():
+        loss, terms = net.training_loss(make_batch(0))
+    return loss.item(), {k: v.item() for k, v in terms.items()}
+
+
+@pytest.mark.parametrize("name", sorted(PINNED_LOSSES))
+def test_each_baseline_loss_keeps_its_pinned_value(name):
+    loss, terms = pinned_case_loss(name)
+    want, want_terms = PINNED_LOSSES[name]
+    assert loss == pytest.approx(want, rel=1e-5)
+    assert {k: terms[k] for k in want_terms} == pytest.approx(want_terms, rel=1e-5, abs=1e-6)
+
+
+def test_every_built_in_baseline_has_a_pinned_loss():
+    from n2n import registry
+
+    built_in = [n for n in baseline_names() if registry.get("policy", n).__module__.startswith("n2n.")]
+    assert sorted(PINNED_LOSSES) == sorted(built_in)  # a new one pins its own (test plugins aside)
+
+
 @pytest.mark.parametrize("name", ["vint", "nomad", "citywalker"])
 def test_streaming_equals_predict(name):
     net = tiny(name, sample_seed=7) if name == "nomad" else tiny(name)
