@@ -14,7 +14,7 @@ from n2n.deploy.export import ONNX_HINT, export_policy, load_exported, output_pa
 from n2n.errors import UserError
 from n2n.models.build import build_student
 from fixtures import fake_run
-from test_navigator import H, N, W, _frames, _student, tiny_cfg
+from test_navigator import H, N, W, _frames, _student, tiny_cfg, with_bn_statistics
 
 HAS_ONNX = all(importlib.util.find_spec(m) for m in ("onnx", "onnxruntime", "onnxscript"))
 
@@ -101,13 +101,7 @@ def _backend_case(name):
     registry.discover()
     policy = get_policy(name)
     cfg = policy.config(policy.tiny, {"data": {"name": "synthetic", "context": N}})
-    net = policy.build_net(cfg).eval()
-    with torch.no_grad():
-        for m in net.modules():
-            if isinstance(m, torch.nn.BatchNorm2d):
-                m.running_mean.uniform_(-0.2, 0.2)
-                m.running_var.uniform_(0.5, 1.5)
-    return net, cfg
+    return with_bn_statistics(policy.build_net(cfg).eval()), cfg
 
 
 @pytest.mark.skipif(not HAS_ONNX, reason="the ONNX extra is not installed")

@@ -27,13 +27,17 @@ def tiny_cfg(**data):
 
 
 def _student(cfg):
-    student = build_student(cfg).eval()
-    with torch.no_grad():   # non-trivial BatchNorm statistics, so eval-mode BN matters
-        for m in student.modules():
+    return with_bn_statistics(build_student(cfg).eval())
+
+
+def with_bn_statistics(net):
+    """``net`` with non-trivial BatchNorm statistics, so eval-mode BN matters."""
+    with torch.no_grad():
+        for m in net.modules():
             if isinstance(m, torch.nn.BatchNorm2d):
                 m.running_mean.uniform_(-0.2, 0.2)
                 m.running_var.uniform_(0.5, 1.5)
-    return student
+    return net
 
 
 def _frames(k, size=(H, W), seed=0):
