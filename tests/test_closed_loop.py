@@ -190,8 +190,14 @@ def test_the_oracle_drives_the_policies_own_loop_and_reaches_the_experts_success
     expert = run_closed_loop("expert", ["frontal_approach", "intersection"], episodes=1, seed=0)
     assert [e.success for e in res.episodes] == [e.success for e in expert.episodes] == [True, True]
     assert res.episodes[0].policy == "oracle" and res.episodes[0].failure is None
-    # replanned at the training frame rate through the same call a network gets
-    assert len(calls) == pytest.approx(sum(e.time for e in res.episodes) / 0.5, abs=3)
+    # replanned at the training frame rate through the same call a network gets, until the final approach
+    from n2n.sim.scenarios import make_episode
+
+    outside = 0.0
+    for e in res.episodes:
+        goal = np.asarray(make_episode(e.scenario, e.seed).goal, dtype=float)
+        outside += 0.1 * int((np.linalg.norm(e.trajectory[:-1, :2] - goal, axis=1) >= oracle.capture_m).sum())
+    assert len(calls) == pytest.approx(outside / 0.5, abs=3)
 
 
 def test_failed_episodes_are_classified():
@@ -221,3 +227,47 @@ def test_success_and_collisions_come_with_wilson_intervals(capsys):
     pooled = res.pooled("n2n")
     assert pooled["success"] == 3 and pooled["success_ci95"] == (pytest.approx(low), pytest.approx(high))
     assert "3/10 [0.11, 0.60]" in res.format_summary() and "fail: stuck" in res.format_summary()
+
+
+def test_the_last_metres_are_a_final_approach_to_the_goal_not_a_question_the_policy_never_trained_on():
+    """Inside the nearest goal distance training gave ((n+1) steps of 0.5 m for goals beyond the
+    horizon), the tracker drives straight at the goal and the policy is not asked; with
+    ``capture_m=0`` the policy plans to the end."""
+    from n2n.deploy.closed_loop import LoopParams, nearest_goal_distance
+    from n2n.sim.scenarios import make_episode
+
+    nav = _nav()
+    n = nav.cfg["data"]["context"]
+    assert nearest_goal_distance(nav.cfg, nav.data_info) == pytest.approx((n + 1) * 0.5)
+    assert nearest_goal_distance(dict(nav.cfg, data={**nav.cfg["data"], "goal": "random"})) == pytest.approx(0.5)
+    driver = NavigatorDriver(nav, camera_for(nav))
+    assert driver.capture_m == pytest.approx((n + 1) * 0.5)
+
+    def near_goal(side: float):
+        ep = make_episode("frontal_approach", episode_seed(0, 0))
+        gx, gy = np.asarray(ep.goal, dtype=float)
+        # 1.5 m short of the goal, 0.6 m to one side, heading along +x of the world
+        ep.robot.x, ep.robot.y, ep.robot.yaw, ep.robot.v = gx - 1.5, gy + side, 0.0, 0.5
+        return ep
+
+    def refuse(*_):
+        raise AssertionError("the policy was asked inside the capture radius")
+
+    driver.plan = refuse
+    for side in (-0.6, 0.6):
+        v, w = driver.act(near_goal(side))
+        assert v > 0 and np.sign(w) == -np.sign(side)   # turns towards the goal, whichever side it lies
+    asked = []
+    free = NavigatorDriver(nav, camera_for(nav), params=LoopParams(capture_m=0.0))
+    free.plan = lambda *a: asked.append(a) or np.zeros((n, 2))
+    free.act(near_goal(0.6))
+    assert len(asked) == 1
+    with pytest.raises(UserError, match="--capture"):
+        NavigatorDriver(nav, camera_for(nav), params=LoopParams(capture_m=-1.0))
+
+
+@pytest.mark.parametrize("bad", ["-1", "nan", "inf"])
+def test_sim_rejects_a_capture_radius_that_is_not_a_distance(bad, capsys):
+    assert main(["sim", "--expert", "--capture", bad]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--capture" in err[0]

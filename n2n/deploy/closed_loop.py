@@ -100,6 +100,10 @@ class LoopParams:
     subgoal_m: float | None = None  # goal fed to the model: this far ahead along the route; None: as in training
     subgoal_steps: float | None = None  # (set from the run) training's mean goal offset in steps
     tracker: PurePursuitParams = field(default_factory=PurePursuitParams)
+    # final approach: within this many metres of the final goal the tracker drives straight to it;
+    # None: the nearest goal training ever gave (closer goals are out of the policy's training
+    # distribution); 0: the policy drives all the way
+    capture_m: float | None = None
 
 
 class NavigatorDriver:
@@ -118,6 +122,10 @@ class NavigatorDriver:
         self.nav, self.camera, self.name = navigator, camera, name
         self.params = params or LoopParams()
         self.subgoal_m = self.params.subgoal_m or goal_distance(navigator.cfg, navigator.data_info)
+        capture = self.params.capture_m
+        self.capture_m = nearest_goal_distance(navigator.cfg, navigator.data_info) if capture is None else capture
+        if self.capture_m < 0:
+            raise UserError(f"--capture must be >= 0 m, got {self.capture_m}")
         self.wants_goal_image = "goal_image" in navigator.net.needs
         # the robot at the window's frames: as many past positions as training's samples carried
         # (data.context), which may exceed the frames the network reads (a constant-velocity policy reads none)
@@ -164,6 +172,8 @@ class NavigatorDriver:
 
     def act(self, ep: Episode) -> tuple[float, float]:
         pose = ep.robot.pose
+        if self.capture_m > 0 and ep.distance_to_goal() < self.capture_m:
+            return self.final_approach(ep)
         if self.waypoints is None or ep.steps % self.replan_every == 0:
             self.frame = ep.render(self.camera)
             sub = self.subgoal_pose(ep)
@@ -178,6 +188,17 @@ class NavigatorDriver:
         current = to_robot_frame(to_world_frame(self.waypoints, self._pose0), pose)
         origin = to_robot_frame(self._pose0[:2], pose)
         return self.tracker(current, speed=ep.robot.v, elapsed=ep.time - self._t0, origin=origin)
+
+    def final_approach(self, ep: Episode) -> tuple[float, float]:
+        """The last metres, as a navigation stack's goal capture drives them: Pure Pursuit along the
+        straight line to the final goal, its n points one frame period apart, so the robot slows as
+        the goal nears. The policy is trained on goals no closer than ``capture_m``; asked about a
+        nearer one it would be outside its training distribution."""
+        goal = to_robot_frame(np.asarray(ep.goal, dtype=float), ep.robot.pose)
+        n = max(1, context_of(self.nav.cfg))
+        line = goal[None, :] * (np.arange(1, n + 1, dtype=float)[:, None] / n)
+        self.waypoints, self._pose0, self._t0 = line, ep.robot.pose.copy(), ep.time
+        return self.tracker(line, speed=ep.robot.v)
 
     def plan(self, ep: Episode, frame: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None,
              past: np.ndarray) -> np.ndarray:
@@ -231,23 +252,33 @@ class OracleDriver(NavigatorDriver):
         return to_robot_frame(np.array(points), pose)
 
 
-def goal_distance(cfg: dict[str, Any], data_info: dict[str, Any] | None = None) -> float:
-    """Metres ahead that training's goals lay on average: the mean goal offset of the run's
-    ``data.goal`` protocol (beyond: n+1 .. goal_max_offset; horizon: n; random: 1 .. max) times
-    the training data's metres per step (spacing x stride; 0.5 m, a 1 m/s walk at 2 Hz, when
-    unrecorded)."""
+def _goal_offsets(cfg: dict[str, Any], data_info: dict[str, Any] | None) -> tuple[int, int, float]:
+    """The run's ``data.goal`` protocol as (nearest, farthest) goal offsets in steps (beyond: n+1 ..
+    goal_max_offset; horizon: n; random: 1 .. max) and the training data's metres per step
+    (spacing x stride; 0.5 m, a 1 m/s walk at 2 Hz, when unrecorded)."""
     from n2n.data.windows import default_goal_max_offset
 
     data = cfg.get("data") or {}
     info = data_info or {}
     n = context_of(cfg)
     mode = data.get("goal", "beyond")
-    top = data.get("goal_max_offset") or default_goal_max_offset(mode, n)
-    steps = {"horizon": n, "random": (1 + top) / 2}.get(mode, (n + 1 + top) / 2)
+    top = int(data.get("goal_max_offset") or default_goal_max_offset(mode, n))
+    low, high = {"horizon": (n, n), "random": (1, top)}.get(mode, (n + 1, top))
     spacing = info.get("metric_waypoint_spacing") or data.get("metric_waypoint_spacing")
     stride = int(info.get("stride") or data.get("stride") or 1)
-    per_step = float(spacing) * stride if spacing else 0.5
-    return float(steps * per_step)
+    return low, high, float(spacing) * stride if spacing else 0.5
+
+
+def goal_distance(cfg: dict[str, Any], data_info: dict[str, Any] | None = None) -> float:
+    """Metres ahead that training's goals lay on average: the mean goal offset times the metres per step."""
+    low, high, per_step = _goal_offsets(cfg, data_info)
+    return float((low + high) / 2 * per_step)
+
+
+def nearest_goal_distance(cfg: dict[str, Any], data_info: dict[str, Any] | None = None) -> float:
+    """Metres ahead of the nearest goal training gave: the smallest goal offset times the metres per step."""
+    low, _, per_step = _goal_offsets(cfg, data_info)
+    return float(low * per_step)
 
 
 # ----------------------------------------------------------------------------- results

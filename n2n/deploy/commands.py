@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from n2n.device import resolve_device
@@ -55,9 +56,11 @@ def _sim(args: argparse.Namespace) -> int:
         raise UserError(f"--threads must be >= 1, got {args.threads}")
     if args.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.capture is not None and not (math.isfinite(args.capture) and args.capture >= 0):
+        raise UserError(f"--capture must be a distance >= 0 m (0: the policy drives to the goal), got {args.capture}")
     # the checks above need no torch: they answer at once
-    from n2n.deploy.closed_loop import (ClosedLoopResults, OracleDriver, camera_for, check_scenarios, episode_seed,
-                                        run_closed_loop)
+    from n2n.deploy.closed_loop import (ClosedLoopResults, LoopParams, OracleDriver, camera_for, check_scenarios,
+                                        episode_seed, run_closed_loop)
     from n2n.deploy.navigator import Navigator
 
     if args.threads is not None:
@@ -71,6 +74,7 @@ def _sim(args: argparse.Namespace) -> int:
     camera = None
     labels: list[str] = []
     rows = len(args.runs) + bool(args.oracle) + bool(args.expert)
+    params = LoopParams(capture_m=args.capture)
     with progress_bar("sim", rows * len(scenarios) * args.episodes, not args.no_progress) as bar:
         loop = dict(radius=args.radius, max_time=args.max_time, video_dir=args.video, progress=args.verbose, bar=bar)
         for run in args.runs:
@@ -80,10 +84,10 @@ def _sim(args: argparse.Namespace) -> int:
                 label += "'"
             labels.append(label)
             camera = camera or camera_for(nav, nav.cfg)
-            results += run_closed_loop(nav, scenarios, args.episodes, args.seed, name=label, **loop)
+            results += run_closed_loop(nav, scenarios, args.episodes, args.seed, name=label, params=params, **loop)
         if args.oracle:
             nav = Navigator.from_checkpoint(args.runs[0], device=args.device)
-            oracle = OracleDriver(nav, camera or camera_for(nav, nav.cfg))
+            oracle = OracleDriver(nav, camera or camera_for(nav, nav.cfg), params=params)
             results += run_closed_loop(oracle, scenarios, args.episodes, args.seed, **loop)
         if args.expert:
             results += run_closed_loop("expert", scenarios, args.episodes, args.seed, camera=camera, **loop)
@@ -144,6 +148,9 @@ def add_commands(subparsers) -> None:
     p.add_argument("--oracle", action="store_true",
                    help="add an 'oracle' row: the expert's own future waypoints fed through the first RUN's loop "
                         "(sub-goals, plan rate, Pure Pursuit), which tells loop failures from policy failures")
+    p.add_argument("--capture", type=float, default=None, metavar="M",
+                   help="final approach: within M metres of the goal Pure Pursuit drives straight to it (default: "
+                        "the nearest goal the run trained on; 0: the policy drives all the way)")
     p.add_argument("--video", metavar="DIR", help="write an animated GIF per episode into DIR")
     p.add_argument("--max-time", type=float, default=None, help="cap each episode (s); default: the scenario's limit")
     p.add_argument("--device", default="cpu", help="torch device for the policies (default cpu)")
