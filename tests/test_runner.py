@@ -52,6 +52,12 @@ def test_run_end_to_end_then_reuse(data, tmp_path, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert out.count("reusing") == 4 and "training" not in out
+    # a run that reuses every stage still says its frozen encoder has random weights (from the stage records)
+    again = json.loads((tmp_path / "runs" / "quickstart-s0" / "run.json").read_text())
+    assert run["random_frozen"] == again["random_frozen"] == ["model.vision"]
+    assert main([*args, "--name", "reuser"]) == 0
+    assert json.loads((tmp_path / "runs" / "reuser" / "run.json").read_text())["random_frozen"] == ["model.vision"]
+    capsys.readouterr()
     assert main([*args, "--stages", "eval"]) == 0  # evaluates this pipeline's own Student: nothing new
     out = capsys.readouterr().out
     assert out.count("reusing") == 4 and "training" not in out

@@ -75,6 +75,7 @@ class RunOptions:
     forced: set[str] = field(default_factory=set)  # stages already retrained in this invocation
     quiet: bool = False
     random_frozen: set[str] = field(default_factory=set)  # frozen encoders found with random weights
+    stage_random_frozen: dict[str, list[str]] = field(default_factory=dict)  # per stage folder, for its record
     callbacks: dict[str, list] = field(default_factory=dict)  # stage -> extra Lightning callbacks
 
     def say(self, message: str) -> None:
@@ -114,7 +115,7 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
     spec = policy.stage(plan.stage)
     pl.seed_everything(cfg["seed"], workers=True, verbose=False)
     module, dm = stage_inputs(policy, plan.stage, cfg, dataset, plan.upstream, folders)
-    report_random_frozen(policy, module, opts)
+    opts.stage_random_frozen[plan.folder_name] = report_random_frozen(policy, module, opts)
     ctx = log_context(plan, cfg, folder, opts)
     monitor = cfg[plan.stage].get("monitor") or getattr(module, "monitor", "val/loss")
     trainer = make_trainer(cfg, plan.stage, plan.hash, folder, create_loggers(cfg["logger"], ctx),
@@ -230,12 +231,15 @@ def _reusable(folder: Path, plan: StagePlan, opts: RunOptions, how: str, explain
     """A finished stage is reused unless forced or damaged (then it is retrained, with a line why)."""
     if stage_status(folder) != "done" or (opts.force and plan.folder_name not in opts.forced):
         return False
-    bad = damaged_artifacts(folder, read_json_or_none(folder / STAGE_RECORD) or {})
+    record = read_json_or_none(folder / STAGE_RECORD) or {}
+    bad = damaged_artifacts(folder, record)
     if bad:
         if explain:
             opts.say(f"retraining {plan.folder_name}: its artifact was damaged after it finished ({'; '.join(bad)})")
         return False
     opts.say(f"reusing {plan.folder_name} ({how})")
+    # a reused stage's random frozen encoders still mark the run that reuses it
+    opts.random_frozen.update(record.get("random_frozen") or [])
     return True
 
 
@@ -289,6 +293,7 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path]
         finished = time.time()
         atomic_write_json(folder / STAGE_RECORD, {**base, "status": "done", "started": started, "finished": finished,
                                                   "seconds": round(finished - started, 2),
+                                                  "random_frozen": opts.stage_random_frozen.get(plan.folder_name, []),
                                                   "artifacts": artifact_record(folder)})
 
 
