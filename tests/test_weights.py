@@ -191,3 +191,19 @@ def test_an_artifact_round_trips_and_a_run_folder_resolves_to_its_stages(tmp_pat
         resolve_artifact(run)
     with pytest.raises(UserError, match="does not exist; give a run folder, a stage folder or a model.pt file"):
         resolve_artifact(tmp_path / "nowhere")
+
+
+def test_a_baselines_frozen_random_image_encoder_is_reported():
+    """CityWalker freezes its image encoder: with random weights its rows must carry the † mark."""
+    from types import SimpleNamespace
+
+    from n2n.models.encoders import random_frozen_encoders
+    from n2n.policies import get_policy
+
+    policy = get_policy("citywalker")
+    random = SimpleNamespace(cfg={"model": {"freeze_encoder": True, "pretrained": None}})
+    loaded = SimpleNamespace(cfg={"model": {"freeze_encoder": True, "pretrained": "/weights/vit.pt"}})
+    trained = SimpleNamespace(cfg={"model": {"freeze_encoder": False, "pretrained": None}})
+    assert random_frozen_encoders(policy.frozen_encoders(random)) == ["model.encoder"]
+    assert random_frozen_encoders(policy.frozen_encoders(loaded)) == []
+    assert random_frozen_encoders(policy.frozen_encoders(trained)) == []

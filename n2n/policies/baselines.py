@@ -91,13 +91,15 @@ class BaselinePolicy(Policy):
         """A baseline that freezes its image encoder (CityWalker) names it with its weight source."""
         from types import SimpleNamespace
 
+        from n2n.models.encoders import weights_source
         from n2n.models.weights import WeightSource
 
         model = module.cfg["model"]
         if not model.get("freeze_encoder"):
             return {}
         source = WeightSource("file" if model.get("pretrained") else "random", model.get("pretrained"))
-        return {"model.encoder": SimpleNamespace(frozen=True, weights=source)}
+        # what random_frozen_encoders reads of an encoder: frozen, and None for random weights
+        return {"model.encoder": SimpleNamespace(frozen=True, weights=source, weights_source=weights_source(source))}
 
 
     # ------------------------------------------------------------------ bench
