@@ -124,6 +124,14 @@ def tiny_net(name: str, **overrides):
     return policy.net_class(**{**policy.tiny.get("model", {}), **overrides})
 
 
+def tiny_loss(name: str, **options):
+    """A baseline's training criterion at its published ``train`` options (changed by ``options``)."""
+    from n2n.policies import get_policy
+
+    policy = get_policy(name)
+    return policy.build_loss({"train": {**policy.train.defaults(), **options}})
+
+
 def published_counts(name: str) -> tuple[int, int, int]:
     """(total, trainable, published total) of a policy's network at its published defaults; the
     published total adds what the published code holds and ours does not."""

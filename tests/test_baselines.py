@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from n2n.errors import UserError
-from fixtures import baseline_names, published_counts, published_row, tiny_net
+from fixtures import baseline_names, published_counts, published_row, tiny_loss, tiny_net
 from n2n.models.baselines import CityWalkerNet, GNMNet, NoMaDNet
 from n2n.models.baselines.common import count_parameters, group_norm_, path_headings, timm_backbone
 from n2n.models.baselines.nomad import choose_sample, make_scheduler
@@ -41,35 +41,35 @@ def make_batch(seed: int = 0) -> dict:
             "future_waypoints": future[:, :5].clone()}
 
 
-def seeded_loss(net, batch) -> float:
+def seeded_loss(net, loss_fn, batch) -> float:
     torch.manual_seed(123)  # NoMaD's masks, noise and steps, CityWalker's input noise: the same each time
     with torch.no_grad():
-        return net.training_loss(batch)[0].item()
+        return loss_fn(net, batch)[0].item()
 
 
 @pytest.mark.parametrize("name", baseline_names())
 def test_shapes_and_a_few_steps_lower_the_loss(name):
-    net, batch = tiny(name), make_batch()
+    net, loss_fn, batch = tiny(name), tiny_loss(name), make_batch()
     assert count_parameters(net)["total"] < 5_000_000
     net.eval()
     with torch.no_grad():
         assert net.predict(Observation.from_batch(batch)).shape == (B, 5, 2)
     net.train()
-    loss, terms = net.training_loss(batch)
+    loss, terms = loss_fn(net, batch)
     assert loss.dim() == 0 and torch.isfinite(loss) and terms and all(t.dim() == 0 for t in terms.values())
-    before = seeded_loss(net, batch)
+    before = seeded_loss(net, loss_fn, batch)
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-3)
     for step in range(8):
         torch.manual_seed(123)
         opt.zero_grad()
-        net.training_loss(batch)[0].backward()
+        loss_fn(net, batch)[0].backward()
         opt.step()
-    assert seeded_loss(net, batch) < before
+    assert seeded_loss(net, loss_fn, batch) < before
 
 
 # Each baseline's training loss on make_batch(0), net init seed 0, loss seed 123, train mode:
 # pinned by running the code of 6ef289f once (the nets' own training_loss; the same figures with
-# 1 and 2 torch threads). Moving the losses off the nets (issue 20, item 4) must keep them.
+# 1 and 2 torch threads). The losses moved off the nets (issue 20, item 4) keep them.
 PINNED_LOSSES = {
     "citywalker": (3.9998152256011963, {"waypoints_loss": 1.3908925, "arrived_loss": 0.7091669,
                                         "direction_loss": 0.3442405, "feature_loss": 1.7855333}),
@@ -81,12 +81,13 @@ PINNED_LOSSES = {
 
 
 def pinned_case_loss(name: str) -> tuple[float, dict[str, float]]:
-    """The loss and its terms of ``name``'s tiny net (init seed 0) on make_batch(0), seed 123."""
+    """The loss (the policy's criterion at its published train options) and its terms of
+    ``name``'s tiny net (init seed 0) on make_batch(0), seed 123."""
     torch.manual_seed(0)
     net = tiny(name).train()
     torch.manual_seed(123)
     with torch.no_grad():
-        loss, terms = net.training_loss(make_batch(0))
+        loss, terms = tiny_loss(name)(net, make_batch(0))
     return loss.item(), {k: v.item() for k, v in terms.items()}
 
 
@@ -279,7 +280,7 @@ def test_citywalker_has_a_frozen_encoder_and_no_attention_layer():
         net.gradcam_layer()
     batch = make_batch()
     with pytest.raises(ValueError, match="future frames"):
-        net.training_loss({**batch, "future_frames": batch["future_frames"][:, :2]})
+        tiny_loss("citywalker")(net, {**batch, "future_frames": batch["future_frames"][:, :2]})
 
 
 @pytest.mark.parametrize("bad", [

@@ -413,8 +413,10 @@ class ConstantVelocityNet(NavigationNet):
         ahead = torch.arange(1, self.horizon + 1, dtype=step.dtype, device=step.device)
         return self.scale * step[:, None, :] * ahead[None, :, None]
 
-    def training_loss(self, batch):
-        return F.mse_loss(self.predict(Observation.from_batch(batch)), batch["future_waypoints"]), {}
+
+
+def scale_loss(net, batch):                  # the criterion: (net, batch) -> (loss, terms to log)
+    return F.mse_loss(net.predict(Observation.from_batch(batch)), batch["future_waypoints"]), {}
 
 
 @register("policy", "constvel", card={"description": "Constant velocity with one learnt scale.", "params": {}})
@@ -434,7 +436,7 @@ class ConstantVelocity(Policy):
 
     def module(self, stage, cfg, upstream):
         from n2n.training import NetModule
-        return NetModule(cfg, stage, self.build_net(cfg))
+        return NetModule(cfg, stage, self.build_net(cfg), scale_loss)
 
     def datamodule(self, stage, cfg, module, dataset, upstream):
         from n2n.data.datamodule import N2NDataModule

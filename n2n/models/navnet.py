@@ -63,11 +63,11 @@ class Observation:
 
 
 def require_fields(net: "NavigationNet", batch: Mapping[str, Any], data: str, policy: str,
-                   training: bool = False) -> None:
+                   loss: Any = None) -> None:
     """A dataset whose samples lack what a network reads (a goal image, future frames) is the
     user's mismatch of data and policy: one line naming both, not a KeyError deep in a model."""
-    # Observation fields are sample keys; ``batch_needs``: what only its training loss reads
-    wanted = (*getattr(net, "needs", ()), *(getattr(net, "batch_needs", ()) if training else ()))
+    # Observation fields are sample keys; a training loss's ``batch_needs``: what only it reads
+    wanted = (*getattr(net, "needs", ()), *getattr(loss, "batch_needs", ()))
     missing = [f for f in wanted if batch.get(f) is None]
     if missing:
         from n2n.errors import UserError

@@ -37,6 +37,7 @@ def load_policy(path: str | Path, stage: str | None = None) -> LoadedPolicy:
     cfg = dict(art.config)
     cfg.setdefault("policy", {"name": DEFAULT_POLICY})
     policy = policy_for(cfg)
+    cfg = policy.upgrade(cfg)  # a run stored before keys moved (a baseline's loss options)
     try:
         spec = policy.stage(art.stage)
     except KeyError:

@@ -130,6 +130,31 @@ class Policy:
     def check(self, cfg: dict[str, Any], source: str) -> None:
         """Cross-key checks the schema cannot express; raise UserError."""
 
+    #: keys that moved, old dotted path -> new (a baseline's loss options, ``model.`` -> ``train.``):
+    #: an experiment setting an old one is a one-line error naming the new one, and a stored
+    #: config is read with them moved (``upgrade``)
+    moved: Mapping[str, str] = {}
+
+    def upgrade(self, cfg: dict[str, Any]) -> dict[str, Any]:
+        """A config a run stored before keys moved, with them at their new paths (a copy)."""
+        import copy
+
+        out = copy.deepcopy(cfg)
+        for old, new in self.moved.items():
+            *parents, key = old.split(".")
+            node = out
+            for part in parents:
+                node = node.get(part) if isinstance(node, dict) else None
+            if not isinstance(node, dict) or key not in node:
+                continue
+            value = node.pop(key)
+            *new_parents, new_key = new.split(".")
+            target = out
+            for part in new_parents:
+                target = target.setdefault(part, {})
+            target.setdefault(new_key, value)
+        return out
+
     # ------------------------------------------------------------------ networks
     def build_net(self, cfg: dict[str, Any]) -> NavigationNet:
         """The deployable network (random init); a deployable artifact's state loads into it."""

@@ -1,7 +1,13 @@
 """What the field's baselines share as policies: one network, one ``train`` stage with the
 network's published loss and optimiser. Each baseline is its own module (n2n/policies/gnm.py,
-vint.py, nomad.py, citywalker.py): its network class, published stage options, CPU size, bench
-cases and published parameter count.
+vint.py, nomad.py, citywalker.py): its network and loss classes, published stage options, CPU
+size, bench cases and published parameter count.
+
+The loss's options (its weights, goal masking, the goal offsets that carry an action loss) are
+training-only, so they are ``train`` options, not the net's; the loss is built from them and
+handed to the LightningModule with the net. Before, they were ``model`` options: a stored config
+that has them there is read with them moved (``Policy.moved``), an experiment that sets them
+there is a one-line error naming the new key.
 
 The ``model`` section is the network's constructor (n2n/models/baselines/), so its defaults are
 the published ones, kept once, in the signature. ``horizon`` is injected: every policy is scored
@@ -10,14 +16,15 @@ trained in full and scored on its first steps.
 """
 from __future__ import annotations
 
+import inspect
 from typing import Any, Mapping
 
 from torch import nn
 
 from n2n.artifacts import Artifact
 from n2n.config.context import context_of
-from n2n.config.schema import Signature
-from n2n.config.stages import OPTIMIZER, StageConfig
+from n2n.config.schema import NON_NEGATIVE_INT, PROBABILITY, Signature
+from n2n.config.stages import OPTIMIZER, Option, StageConfig
 from n2n.errors import UserError
 from n2n.models.navnet import NavigationNet
 from n2n.policies.base import BenchCase, BenchNet, Policy, StageSpec
@@ -31,9 +38,12 @@ class BaselinePolicy(Policy):
     """One network, one training stage with the network's published loss and optimiser."""
 
     net_class: type[NavigationNet]
+    #: the training criterion: ``loss_class(**its options from the train section)(net, batch)``
+    #: -> (loss, terms); its constructor's parameters are ``train`` options the policy states
+    loss_class: type[nn.Module]
     stages = (StageSpec(STAGE, holds="net"),)
     #: the ``train`` section: each baseline states the optimiser, learning rate, batch size and
-    #: epochs its authors published
+    #: epochs its authors published, and its loss's options with their published values
     train: StageConfig = StageConfig(OPTIMIZER)
 
     @property
@@ -66,13 +76,25 @@ class BaselinePolicy(Policy):
     def build_net(self, cfg: dict[str, Any]) -> NavigationNet:
         return self.net_class(**cfg["model"], horizon=context_of(cfg))
 
+    def loss_options(self) -> tuple[str, ...]:
+        """The ``train`` options the loss takes: its constructor's parameters."""
+        return tuple(k for k in inspect.signature(self.loss_class).parameters)
+
+    def build_loss(self, cfg: dict[str, Any], stage: str = STAGE) -> nn.Module:
+        return self.loss_class(**{k: cfg[stage][k] for k in self.loss_options()})
+
+    @property
+    def moved(self) -> dict[str, str]:  # type: ignore[override]
+        # n2n kept the loss's options in `model` before they moved to `train`
+        return {f"model.{k}": f"{STAGE}.{k}" for k in self.loss_options()}
+
     def networks(self, cfg: dict[str, Any], stages: tuple[str, ...]) -> dict[str, nn.Module]:
         return {self.name: self.build_net(cfg)}
 
     def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:
         from n2n.training import NetModule
 
-        return NetModule(cfg, stage, self.build_net(cfg))
+        return NetModule(cfg, stage, self.build_net(cfg), self.build_loss(cfg, stage))
 
     def prepare(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> None:
         set_action_scale(module.net, dataset, cfg)
@@ -83,7 +105,7 @@ class BaselinePolicy(Policy):
 
         stage_cfg = cfg[stage]
         # future frames only where the loss reads them (CityWalker's feature loss)
-        frames = "both" if "future_frames" in getattr(self.net_class, "batch_needs", ()) else "past"
+        frames = "both" if "future_frames" in getattr(self.loss_class, "batch_needs", ()) else "past"
         return N2NDataModule(dataset, batch_size=stage_cfg["batch_size"], seed=cfg["seed"],
                              eval_batch_size=cfg["eval"]["batch_size"], load_frames=frames)
 
@@ -118,6 +140,14 @@ class BaselinePolicy(Policy):
     def bench_input(self, image_size: tuple[int, int]) -> dict[str, Any]:
         """The constructor keywords that set the network's input size."""
         return {"image_size": list(image_size)}
+
+
+def action_loss(alpha: float, min_action_distance: int, max_action_distance: int) -> dict[str, Option]:
+    """visualnav-transformer's loss options (GNM, ViNT, NoMaD) at a baseline's published values:
+    the weight of the distance loss, and the goal offsets (steps) between which a sample carries
+    an action loss."""
+    return {"alpha": Option(PROBABILITY, alpha), "min_action_distance": Option(NON_NEGATIVE_INT, min_action_distance),
+            "max_action_distance": Option(NON_NEGATIVE_INT, max_action_distance)}
 
 
 def transformer_template(net: nn.Module) -> int:

@@ -7,7 +7,9 @@ from typing import Any
 
 from torch import nn
 
-from n2n.models.baselines.citywalker import CityWalkerNet
+from n2n.config.schema import NON_NEGATIVE, NON_NEGATIVE_INT
+from n2n.config.stages import Option
+from n2n.models.baselines.citywalker import CityWalkerLoss, CityWalkerNet
 from n2n.policies.base import BenchCase, Published, register_policy
 from n2n.policies.baselines import BaselinePolicy, transformer_template
 
@@ -21,8 +23,13 @@ class CityWalkerPolicy(BaselinePolicy):
 
     name = "citywalker"
     net_class = CityWalkerNet
-    #: config/citywalk_2000hr.yaml's optimisation
-    train = BaselinePolicy.train.replace(lr=2e-4, scheduler="cosine", batch_size=32, epochs=10)
+    loss_class = CityWalkerLoss
+    #: config/citywalk_2000hr.yaml's optimisation and loss (arrived_threshold: steps past the
+    #: last waypoint; input_noise: normalised units on the past positions)
+    train = BaselinePolicy.train.replace(
+        {"direction_loss_weight": Option(NON_NEGATIVE, 5.0), "feature_loss_weight": Option(NON_NEGATIVE, 0.1),
+         "arrived_threshold": Option(NON_NEGATIVE_INT, 5), "input_noise": Option(NON_NEGATIVE, 0.1)},
+        lr=2e-4, scheduler="cosine", batch_size=32, epochs=10)
     tiny = {"model": {"encoder": "test_vit", "encoder_image_size": [64, 64], "num_heads": 4, "num_layers": 2}}
     published = Published(params_m=208.42, ours=201_329_739)
 

@@ -2,9 +2,9 @@
 encoders, distance and action heads (n2n/models/baselines/gnm.py), one ``train`` stage."""
 from __future__ import annotations
 
-from n2n.models.baselines.gnm import GNMNet
+from n2n.models.baselines.gnm import GNMNet, VNTLoss
 from n2n.policies.base import Published, register_policy
-from n2n.policies.baselines import BaselinePolicy
+from n2n.policies.baselines import BaselinePolicy, action_loss
 
 
 @register_policy
@@ -13,8 +13,10 @@ class GNMPolicy(BaselinePolicy):
 
     name = "gnm"
     net_class = GNMNet
-    #: train/config/gnm.yaml's optimisation
-    train = BaselinePolicy.train.replace(optimizer="adam", lr=7e-4, betas=[0.9, 0.98], batch_size=400, epochs=30)
+    loss_class = VNTLoss
+    #: train/config/gnm.yaml's optimisation and loss
+    train = BaselinePolicy.train.replace(action_loss(alpha=0.5, min_action_distance=2, max_action_distance=10),
+                                         optimizer="adam", lr=7e-4, betas=[0.9, 0.98], batch_size=400, epochs=30)
     tiny = {"model": {"image_size": [36, 48], "backbone": "mobilenetv2_050", "obs_encoding_size": 128,
                       "goal_encoding_size": 128}}
     published = Published(params_m=8.66, ours=8_663_797)   # GNM keeps MobileNetV2's features only

@@ -3,8 +3,11 @@
 policy with its own network: the same published schedule and the same unused published parameters."""
 from __future__ import annotations
 
-from n2n.models.baselines.nomad import NoMaDNet
+from n2n.config.schema import PROBABILITY
+from n2n.config.stages import Option
+from n2n.models.baselines.nomad import NoMaDLoss, NoMaDNet
 from n2n.policies.base import BenchCase, Published, register_policy
+from n2n.policies.baselines import action_loss
 from n2n.policies.vint import ViNTPolicy
 
 
@@ -14,8 +17,11 @@ class NoMaDPolicy(ViNTPolicy):
 
     name = "nomad"
     net_class = NoMaDNet
-    #: train/config/nomad.yaml's optimisation: ViNT's, at a lower learning rate
-    train = ViNTPolicy.train.replace(lr=1e-4)
+    loss_class = NoMaDLoss
+    #: train/config/nomad.yaml's optimisation: ViNT's, at a lower learning rate; its own loss
+    train = ViNTPolicy.train.replace({"goal_mask_prob": Option(PROBABILITY, 0.5),
+                                      **action_loss(alpha=1e-4, min_action_distance=3, max_action_distance=20)},
+                                     lr=1e-4)
     tiny = {"model": {"image_size": [36, 48], "backbone": "test_efficientnet", "encoding_size": 64,
                       "mha_num_attention_heads": 4, "mha_num_attention_layers": 2, "down_dims": [16, 32, 64],
                       "diffusion_step_embed_dim": 32}}

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Callable
 
 import lightning.pytorch as pl
 import torch
@@ -227,9 +227,15 @@ class StudentFinetuneModule(WaypointModule):
     forward = predict_waypoints
 
 
+#: a training criterion: (net, batch) -> (loss, its terms to log); an nn.Module or a function
+Criterion = Callable[[nn.Module, dict[str, Any]], tuple[Tensor, dict[str, Tensor]]]
+
+
 class NetModule(StageModule):
-    """One training stage of a whole network with its own loss (``net.training_loss``), as the
-    baselines train; validation also scores goal-directed waypoints (``net.predict``) in data units.
+    """One training stage of a whole network with the criterion its policy gives (the module
+    takes both, as lightning-hydra-template's does), as the baselines train; validation also
+    scores goal-directed waypoints (``net.predict``) in data units. A criterion's ``batch_needs``
+    names batch keys only it reads (CityWalker's future frames).
 
     A network with ``make_ema`` (NoMaD) trains an EMA of its weights; validation runs on the EMA
     weights and the stage's artifact is the EMA (what the published code evaluates and deploys).
@@ -239,10 +245,11 @@ class NetModule(StageModule):
 
     monitor = "val/ade"
 
-    def __init__(self, cfg: dict[str, Any], stage: str, net: Any):
+    def __init__(self, cfg: dict[str, Any], stage: str, net: Any, loss: Criterion):
         self.stage = stage
         super().__init__(cfg)
         self.net = net
+        self.loss_fn = loss  # a criterion module holds no state: the stage's state_dict is the net's
         # a submodule whose averages are buffers: they move with the module, and checkpoints carry them
         self.ema = net.make_ema() if hasattr(net, "make_ema") else None
         if self.ema is not None:
@@ -253,11 +260,11 @@ class NetModule(StageModule):
         from n2n.models.navnet import require_fields
 
         require_fields(self.net, batch, str(self.cfg["data"].get("name")), str(self.cfg["policy"]["name"]),
-                       training=True)
+                       self.loss_fn)
 
     def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
         self.require_fields(batch)
-        loss, terms = self.net.training_loss(batch)
+        loss, terms = self.loss_fn(self.net, batch)
         loss = self.check_finite(loss)
         bs = len(batch["traj"])
         self.log("train/loss", loss, batch_size=bs, prog_bar=True, sync_dist=True)
@@ -275,7 +282,7 @@ class NetModule(StageModule):
         self.require_fields(batch)
         bs = len(batch["traj"])
         with self._averaged():
-            loss, _ = self.net.training_loss(batch)
+            loss, _ = self.loss_fn(self.net, batch)
             pred = self.net.predict(Observation.from_batch(batch))
         gt = batch["future_waypoints"][:, : pred.shape[1]]
         self.log("val/loss", loss, batch_size=bs, sync_dist=True)

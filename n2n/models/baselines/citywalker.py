@@ -5,8 +5,8 @@ A frozen DINOv2 encodes each of the ``context_size`` frames to its CLS token. Th
 positions in the current robot frame and the target coordinate, each in a polar Fourier embedding,
 are flattened into one coordinate token. A pre-norm transformer over [frame tokens, coordinate
 token] predicts features; its flattened output goes through an MLP to waypoint deltas (summed) and
-an arrival logit. Training also regresses the frame tokens' outputs onto the frozen encoder's
-features of the future frames. The encoder is per frame, so the net streams.
+an arrival logit. Training (``CityWalkerLoss``) also regresses the frame tokens' outputs onto the
+frozen encoder's features of the future frames. The encoder is per frame, so the net streams.
 """
 from __future__ import annotations
 
@@ -51,23 +51,18 @@ class CityWalkerNet(ScaledActionsNet):
 
     streaming = True
     needs = ("goal", "past_waypoints")
-    batch_needs = ("future_frames",)  # its feature loss predicts the future frames' features
     # why `n2n export` writes no graph of it (n2n/deploy/export.py reads this)
 
     def __init__(self, context_size: int = 5, len_traj_pred: int = 5, encoder: str = "vit_base_patch14_dinov2",
                  encoder_image_size: list[int] = [350, 630], pretrained: str | None = None,
                  freeze_encoder: bool = True, num_freqs: int = 6, num_heads: int = 8, num_layers: int = 16,
-                 ff_dim_factor: int = 4, output_layers: list[int] = [256, 128, 64, 32],
-                 direction_loss_weight: float = 5.0, feature_loss_weight: float = 0.1,
-                 arrived_threshold: int = 5, input_noise: float = 0.1, horizon: int = 5):
+                 ff_dim_factor: int = 4, output_layers: list[int] = [256, 128, 64, 32], horizon: int = 5):
         super().__init__(horizon, len_traj_pred, "citywalker")
         if context_size < 1:
             raise UserError(f"citywalker: context_size counts the frames read, current one included: >= 1, got {context_size}")
         self.frames_read = int(context_size)
         self.context = self.frames_read - 1
         self.len_traj_pred = int(len_traj_pred)
-        self.direction_loss_weight, self.feature_loss_weight = float(direction_loss_weight), float(feature_loss_weight)
-        self.arrived_threshold, self.input_noise = int(arrived_threshold), float(input_noise)
         size = size_hw(encoder_image_size, "citywalker")
         self.images = ImageInput(size)
         # a ViT keeps its native position grid (DINOv2: 518 px, as the hub checkpoint) and interpolates
@@ -129,24 +124,36 @@ class CityWalkerNet(ScaledActionsNet):
         raise NotImplementedError("citywalker's image encoder is a frozen ViT with no convolutional map; "
                                   "the paper shows no attention map for it either")
 
-    def training_loss(self, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
-        """``L1(waypoints) + BCE(arrived) + 5 (1 - cos) + 0.1 MSE(predicted, future frame features)``.
 
-        Arrived: the goal lies at most ``arrived_threshold`` steps past the last waypoint. Past
-        positions (not the current one, not the target) get Gaussian noise of ``input_noise``
-        normalised units, as CityWalker's dataset adds.
-        """
+class CityWalkerLoss(nn.Module):
+    """``L1(waypoints) + BCE(arrived) + 5 (1 - cos) + 0.1 MSE(predicted, future frame features)``.
+
+    Arrived: the goal lies at most ``arrived_threshold`` steps past the last waypoint. Past
+    positions (not the current one, not the target) get Gaussian noise of ``input_noise``
+    normalised units, as CityWalker's dataset adds. Its options are the policy's ``train``
+    section: training only.
+    """
+
+    batch_needs = ("future_frames",)  # the feature loss predicts the future frames' features
+
+    def __init__(self, direction_loss_weight: float, feature_loss_weight: float, arrived_threshold: int,
+                 input_noise: float):
+        super().__init__()
+        self.direction_loss_weight, self.feature_loss_weight = float(direction_loss_weight), float(feature_loss_weight)
+        self.arrived_threshold, self.input_noise = int(arrived_threshold), float(input_noise)
+
+    def forward(self, net: CityWalkerNet, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
         obs = Observation.from_batch(batch)
-        feats = self.frame_features(obs.frames[:, -self.frames_read:])
-        coords = self.positions(obs)
-        if self.input_noise > 0 and self.context > 0:
+        feats = net.frame_features(obs.frames[:, -net.frames_read:])
+        coords = net.positions(obs)
+        if self.input_noise > 0 and net.context > 0:
             noise = torch.zeros_like(coords)
-            noise[:, : self.context] = torch.randn_like(coords[:, : self.context]) * self.input_noise
+            noise[:, : net.context] = torch.randn_like(coords[:, : net.context]) * self.input_noise
             coords = coords + noise
-        waypoints, arrive, predicted = self.forward_from(feats, coords)
-        label = self.future_labels(batch, self.len_traj_pred)
+        waypoints, arrive, predicted = net.forward_from(feats, coords)
+        label = net.future_labels(batch, net.len_traj_pred)
         wp_loss = F.l1_loss(waypoints, label)
-        arrived = (batch["goal_offset"] <= self.len_traj_pred + self.arrived_threshold).float()
+        arrived = (batch["goal_offset"] <= net.len_traj_pred + self.arrived_threshold).float()
         arrived_loss = F.binary_cross_entropy_with_logits(arrive, arrived)
         cos = F.cosine_similarity(waypoints.reshape(-1, 2), label.reshape(-1, 2), dim=-1, eps=1e-8)
         direction_loss = 1 - cos.mean()
@@ -155,10 +162,10 @@ class CityWalkerNet(ScaledActionsNet):
                  "direction_loss": direction_loss.detach()}
         if self.feature_loss_weight > 0:
             future = batch.get("future_frames")
-            if future is None or future.shape[1] < self.frames_read:
+            if future is None or future.shape[1] < net.frames_read:
                 have = "none" if future is None else future.shape[1]
-                raise ValueError(f"citywalker's feature loss needs {self.frames_read} future frames; the batch has {have}")
-            target = self.frame_features(future[:, : self.frames_read]).detach()
+                raise ValueError(f"citywalker's feature loss needs {net.frames_read} future frames; the batch has {have}")
+            target = net.frame_features(future[:, : net.frames_read]).detach()
             feature_loss = F.mse_loss(predicted, target)
             loss = loss + self.feature_loss_weight * feature_loss
             terms["feature_loss"] = feature_loss.detach()

@@ -24,15 +24,11 @@ class GNMNet(ScaledActionsNet):
 
     def __init__(self, context_size: int = 5, len_traj_pred: int = 5, learn_angle: bool = True,
                  obs_encoding_size: int = 1024, goal_encoding_size: int = 1024,
-                 image_size: list[int] = [64, 85], backbone: str = "mobilenetv2_100",
-                 alpha: float = 0.5, min_action_distance: int = 2, max_action_distance: int = 10,
-                 horizon: int = 5):
+                 image_size: list[int] = [64, 85], backbone: str = "mobilenetv2_100", horizon: int = 5):
         super().__init__(horizon, len_traj_pred, "gnm")
         self.context = int(context_size)
         self.len_traj_pred = int(len_traj_pred)
         self.learn_angle = bool(learn_angle)
-        self.alpha = float(alpha)
-        self.action_range = (int(min_action_distance), int(max_action_distance))
         self.images = ImageInput(size_hw(image_size, "gnm"))
         frames = self.context + 1
         self.obs_encoder = timm_backbone(backbone, in_chans=3 * frames)
@@ -59,9 +55,6 @@ class GNMNet(ScaledActionsNet):
     def gradcam_layer(self) -> nn.Module:
         return self.obs_encoder.bn2  # the last conv's norm + ReLU6: (B, 1280, h, w)
 
-    def training_loss(self, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
-        return vnt_loss(self, batch)
-
 
 def actions_from(raw: Tensor, steps: int, learn_angle: bool) -> Tensor:
     """The action head's output -> waypoints (summed deltas) and unit (cos, sin) when learning angles."""
@@ -72,22 +65,32 @@ def actions_from(raw: Tensor, steps: int, learn_angle: bool) -> Tensor:
     return torch.cat(parts, dim=-1)
 
 
-def vnt_loss(net: "GNMNet", batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
+class VNTLoss(nn.Module):
     """visualnav-transformer's GNM / ViNT loss: ``alpha 1e-2 MSE(dist) + (1 - alpha) masked MSE(actions)``.
 
     The action label is (x, y) in normalised units, plus (cos, sin) of the heading when the net
-    learns angles; samples whose goal is too close or too far carry no action loss.
+    learns angles; samples whose goal is too close or too far (``min_action_distance`` <
+    goal_offset < ``max_action_distance``) carry no action loss. Its options are the policy's
+    ``train`` section (training only: the net never reads them).
     """
-    dist, actions = net.heads(Observation.from_batch(batch))
-    positions = net.future_labels(batch, net.len_traj_pred)
-    label = torch.cat([positions, path_headings(positions)], dim=-1) if net.learn_angle else positions
-    mask = goal_action_mask(batch["goal_offset"], *net.action_range)
-    dist_loss = F.mse_loss(dist, batch["goal_offset"].float())
-    action_loss = masked_mean(F.mse_loss(actions, label, reduction="none"), mask)
-    loss = net.alpha * 1e-2 * dist_loss + (1 - net.alpha) * action_loss
-    terms = {"dist_loss": dist_loss.detach(), "action_loss": action_loss.detach(),
-             **waypoint_cosines(actions[..., :2], label[..., :2], mask, prefix="action_")}
-    if net.learn_angle:
-        angles = waypoint_cosines(actions[..., 2:], label[..., 2:], mask, prefix="action_")
-        terms.update({k.replace("waypts", "orien"): v for k, v in angles.items()})
-    return loss, terms
+
+    def __init__(self, alpha: float, min_action_distance: int, max_action_distance: int):
+        super().__init__()
+        self.alpha = float(alpha)
+        self.action_range = (int(min_action_distance), int(max_action_distance))
+
+    def forward(self, net: nn.Module, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
+        """``net``: GNM's or ViNT's (their ``heads``)."""
+        dist, actions = net.heads(Observation.from_batch(batch))
+        positions = net.future_labels(batch, net.len_traj_pred)
+        label = torch.cat([positions, path_headings(positions)], dim=-1) if net.learn_angle else positions
+        mask = goal_action_mask(batch["goal_offset"], *self.action_range)
+        dist_loss = F.mse_loss(dist, batch["goal_offset"].float())
+        action_loss = masked_mean(F.mse_loss(actions, label, reduction="none"), mask)
+        loss = self.alpha * 1e-2 * dist_loss + (1 - self.alpha) * action_loss
+        terms = {"dist_loss": dist_loss.detach(), "action_loss": action_loss.detach(),
+                 **waypoint_cosines(actions[..., :2], label[..., :2], mask, prefix="action_")}
+        if net.learn_angle:
+            angles = waypoint_cosines(actions[..., 2:], label[..., 2:], mask, prefix="action_")
+            terms.update({k.replace("waypts", "orien"): v for k, v in angles.items()})
+        return loss, terms

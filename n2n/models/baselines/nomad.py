@@ -3,8 +3,8 @@
 The ViNT encoders with GroupNorm for BatchNorm give context+1 observation tokens and a goal token
 from [current frame, goal image]; a transformer mixes them and the mean of its output tokens
 conditions a 1-D U-Net that denoises the normalised waypoint deltas (DDPM, 10 steps). With
-probability ``goal_mask_prob`` in training, and wherever the goal is withheld at inference, the
-goal token is masked from attention and left out of the mean: the exploration mode.
+probability ``goal_mask_prob`` in training (``NoMaDLoss``), and wherever the goal is withheld at
+inference, the goal token is masked from attention and left out of the mean: the exploration mode.
 """
 from __future__ import annotations
 
@@ -181,9 +181,8 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
     def __init__(self, context_size: int = 3, len_traj_pred: int = 8, encoding_size: int = 256,
                  mha_num_attention_heads: int = 4, mha_num_attention_layers: int = 4, mha_ff_dim_factor: int = 4,
                  down_dims: list[int] = [64, 128, 256], diffusion_step_embed_dim: int = 256,
-                 num_diffusion_iters: int = 10, goal_mask_prob: float = 0.5, alpha: float = 1e-4,
+                 num_diffusion_iters: int = 10,
                  action_min: list[float] = [-2.5, -4.0], action_max: list[float] = [5.0, 4.0],
-                 min_action_distance: int = 3, max_action_distance: int = 20,
                  image_size: list[int] = [96, 96], backbone: str = "tf_efficientnet_b0",
                  num_samples: int = 8, sample_choice: str = "first", sample_seed: int | None = None,
                  ema_power: float = 0.75, horizon: int = 5):
@@ -193,14 +192,10 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
                             f"= {2 ** (len(down_dims) - 1)} for the U-Net")
         if sample_choice not in SAMPLE_CHOICES:
             raise UserError(f"nomad: sample_choice must be one of {', '.join(SAMPLE_CHOICES)}, got {sample_choice!r}")
-        if num_samples < 1 or not 0.0 <= goal_mask_prob <= 1.0:
-            raise UserError(f"nomad: num_samples must be >= 1 and goal_mask_prob in [0, 1], "
-                            f"got {num_samples} and {goal_mask_prob}")
+        if num_samples < 1:
+            raise UserError(f"nomad: num_samples must be >= 1, got {num_samples}")
         self.context = int(context_size)
         self.len_traj_pred = int(len_traj_pred)
-        self.goal_mask_prob = float(goal_mask_prob)
-        self.alpha = float(alpha)
-        self.action_range = (int(min_action_distance), int(max_action_distance))
         self.num_samples, self.sample_choice, self.sample_seed = int(num_samples), sample_choice, sample_seed
         self.ema_power = float(ema_power)
         self.register_buffer("action_min", torch.tensor(action_min, dtype=torch.float32))
@@ -287,27 +282,41 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
         return self.obs_encoder.bn2  # the head conv's GroupNorm + SiLU: (B*T, 1280, h, w)
 
     # -- training ---------------------------------------------------------------------------------
-    def training_loss(self, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
-        """``alpha MSE(dist on goal-conditioned samples) + (1 - alpha) masked MSE(eps_hat, eps)``."""
-        obs = Observation.from_batch(batch)
-        b, device = obs.batch_size, obs.frames.device
-        explore = torch.rand(b, device=device) < self.goal_mask_prob
-        feats = self.frame_features(obs.frames[:, -(self.context + 1):])
-        cond = self.condition(feats, obs, explore)
-        goal_kept = (~explore).float()
-        dist = self.dist_head(cond).squeeze(-1)
-        dist_loss = (F.mse_loss(dist, batch["goal_offset"].float(), reduction="none") * goal_kept).mean() \
-            / (goal_kept.mean() + 1e-2)
-        clean = self.normalise(self.future_labels(batch, self.len_traj_pred))
-        noise = torch.randn_like(clean)
-        t = torch.randint(0, self.scheduler.train_steps, (b,), device=device)
-        noisy = self.scheduler.ddpm.add_noise(clean, noise, t)
-        mask = goal_action_mask(batch["goal_offset"], *self.action_range)
-        diffusion_loss = masked_mean(F.mse_loss(self.noise_net(noisy, t, cond), noise, reduction="none"), mask)
-        loss = self.alpha * dist_loss + (1 - self.alpha) * diffusion_loss
-        return loss, {"dist_loss": dist_loss.detach(), "diffusion_loss": diffusion_loss.detach(),
-                      "goal_mask_rate": explore.float().mean()}
-
     def make_ema(self) -> WeightEMA:
         """The EMA of the weights NoMaD evaluates and deploys (power ``ema_power``)."""
         return WeightEMA(self, power=self.ema_power)
+
+
+class NoMaDLoss(nn.Module):
+    """``alpha MSE(dist on goal-conditioned samples) + (1 - alpha) masked MSE(eps_hat, eps)``.
+
+    Each sample's goal is masked with probability ``goal_mask_prob`` (the exploration mode it
+    learns); samples whose goal is too close or too far carry no diffusion loss, as in
+    visualnav-transformer. Its options are the policy's ``train`` section: training only.
+    """
+
+    def __init__(self, goal_mask_prob: float, alpha: float, min_action_distance: int, max_action_distance: int):
+        super().__init__()
+        self.goal_mask_prob = float(goal_mask_prob)
+        self.alpha = float(alpha)
+        self.action_range = (int(min_action_distance), int(max_action_distance))
+
+    def forward(self, net: NoMaDNet, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
+        obs = Observation.from_batch(batch)
+        b, device = obs.batch_size, obs.frames.device
+        explore = torch.rand(b, device=device) < self.goal_mask_prob
+        feats = net.frame_features(obs.frames[:, -(net.context + 1):])
+        cond = net.condition(feats, obs, explore)
+        goal_kept = (~explore).float()
+        dist = net.dist_head(cond).squeeze(-1)
+        dist_loss = (F.mse_loss(dist, batch["goal_offset"].float(), reduction="none") * goal_kept).mean() \
+            / (goal_kept.mean() + 1e-2)
+        clean = net.normalise(net.future_labels(batch, net.len_traj_pred))
+        noise = torch.randn_like(clean)
+        t = torch.randint(0, net.scheduler.train_steps, (b,), device=device)
+        noisy = net.scheduler.ddpm.add_noise(clean, noise, t)
+        mask = goal_action_mask(batch["goal_offset"], *self.action_range)
+        diffusion_loss = masked_mean(F.mse_loss(net.noise_net(noisy, t, cond), noise, reduction="none"), mask)
+        loss = self.alpha * dist_loss + (1 - self.alpha) * diffusion_loss
+        return loss, {"dist_loss": dist_loss.detach(), "diffusion_loss": diffusion_loss.detach(),
+                      "goal_mask_rate": explore.float().mean()}

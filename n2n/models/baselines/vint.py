@@ -11,7 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from n2n.models.baselines.common import FrameTokens, ImageInput, ScaledActionsNet, mlp, size_hw, timm_backbone
-from n2n.models.baselines.gnm import actions_from, vnt_loss
+from n2n.models.baselines.gnm import actions_from
 from n2n.models.navnet import Observation
 from n2n.models.positional import SinusoidalPositional
 from n2n.errors import UserError
@@ -41,14 +41,11 @@ class ViNTNet(FrameTokens, ScaledActionsNet):
                  obs_encoding_size: int = 512, mha_num_attention_heads: int = 4,
                  mha_num_attention_layers: int = 4, mha_ff_dim_factor: int = 4,
                  output_layers: list[int] = [256, 128, 64, 32], image_size: list[int] = [64, 85],
-                 backbone: str = "tf_efficientnet_b0", alpha: float = 0.5,
-                 min_action_distance: int = 0, max_action_distance: int = 10, horizon: int = 5):
+                 backbone: str = "tf_efficientnet_b0", horizon: int = 5):
         super().__init__(horizon, len_traj_pred, "vint")
         self.context = int(context_size)
         self.len_traj_pred = int(len_traj_pred)
         self.learn_angle = bool(learn_angle)
-        self.alpha = float(alpha)
-        self.action_range = (int(min_action_distance), int(max_action_distance))
         self.images = ImageInput(size_hw(image_size, "vint"))
         d = int(obs_encoding_size)
         self.d = d
@@ -81,6 +78,3 @@ class ViNTNet(FrameTokens, ScaledActionsNet):
 
     def gradcam_layer(self) -> nn.Module:
         return self.obs_encoder.bn2  # the head conv's norm + SiLU: (B*T, 1280, h, w)
-
-    def training_loss(self, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
-        return vnt_loss(self, batch)
