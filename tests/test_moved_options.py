@@ -121,3 +121,14 @@ def test_a_gnm_run_stored_with_the_old_keys_evaluates_and_exports(gnm_data, tmp_
                  "--out", str(tmp_path / "x" / "gnm.pt")]) == 0
     assert (tmp_path / "x" / "gnm.pt").is_file() and (tmp_path / "x" / "gnm.json").is_file()
 
+
+
+def test_docs_baselines_md_lists_each_loss_option_at_its_default():
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "baselines.md").read_text()
+    for name, keys in MOVED.items():
+        row = next(line for line in text.splitlines() if line.startswith(f"| {name} | `"))
+        documented = {k: float(v) for k, v in re.findall(r"`(\w+)` ([-+.\de]+)", row)}
+        defaults = get_policy(name).train.defaults()
+        assert documented == {k: float(defaults[k]) for k in keys}, name
