@@ -81,6 +81,10 @@ class BaselinePolicy(Policy):
         return tuple(k for k in inspect.signature(self.loss_class).parameters)
 
     def build_loss(self, cfg: dict[str, Any], stage: str = STAGE) -> nn.Module:
+        missing = [k for k in self.loss_options() if k not in cfg[stage]]
+        if missing:  # the policy author's omission, not the user's
+            raise ValueError(f"{self.name}: {self.loss_class.__name__} takes {', '.join(missing)}, which the "
+                             f"policy's `{stage}` StageConfig does not define; add them as its own options")
         return self.loss_class(**{k: cfg[stage][k] for k in self.loss_options()})
 
     @property
