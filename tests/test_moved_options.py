@@ -132,3 +132,18 @@ def test_docs_baselines_md_lists_each_loss_option_at_its_default():
         documented = {k: float(v) for k, v in re.findall(r"`(\w+)` ([-+.\de]+)", row)}
         defaults = get_policy(name).train.defaults()
         assert documented == {k: float(defaults[k]) for k in keys}, name
+
+
+def test_a_loss_option_the_train_section_lacks_is_named():
+    from n2n.models.baselines import VNTLoss
+    from n2n.policies.gnm import GNMPolicy
+
+    class Weighted(VNTLoss):
+        def __init__(self, alpha: float, min_action_distance: int, max_action_distance: int, weight: float):
+            super().__init__(alpha, min_action_distance, max_action_distance)
+
+    class Careless(GNMPolicy):
+        loss_class = Weighted
+
+    with pytest.raises(ValueError, match="Weighted takes weight, which the policy's `train` StageConfig"):
+        Careless().build_loss({"train": GNMPolicy.train.defaults()})
