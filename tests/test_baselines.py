@@ -11,6 +11,7 @@ from n2n.errors import UserError
 from fixtures import baseline_names, published_counts, published_row, tiny_loss, tiny_net
 from n2n.models.baselines import CityWalkerNet, GNMNet, NoMaDNet
 from n2n.models.baselines.common import count_parameters, group_norm_, path_headings, timm_backbone
+from n2n.models.baselines.common import WeightEMA
 from n2n.models.baselines.nomad import choose_sample, make_scheduler
 from n2n.models.navnet import Observation
 
@@ -209,7 +210,7 @@ def test_nomad_sampling_is_reproducible_with_a_seed_and_chooses_as_documented():
 
 def test_nomad_ema_averages_and_restores():
     net = tiny("nomad")
-    ema = net.make_ema()
+    ema = WeightEMA(net, power=0.75)   # NoMaD's policy's train.ema_power default
     name = next(iter(dict(net.named_parameters())))
     ema.step(net)  # the first update copies (decay 0 in the warm-up)
     own = net.state_dict()[name].clone()
@@ -232,7 +233,7 @@ def test_nomad_ema_matches_diffusers_ema_model_step_for_step():
 
     net = tiny("nomad")
     net.dist_head.requires_grad_(False)
-    ema = net.make_ema()
+    ema = WeightEMA(net, power=0.75)   # NoMaD's policy's train.ema_power default
     ref = EMAModel(list(net.parameters()), decay=0.9999, use_ema_warmup=True, power=0.75)
     g = torch.Generator().manual_seed(0)
     for _ in range(5):

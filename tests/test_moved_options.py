@@ -33,15 +33,20 @@ def one_line_error(capsys) -> str:
     return err
 
 
+#: training-only options that moved beside the loss's: NoMaD's EMA power
+TRAINING_ONLY = {"nomad": ("ema_power",)}
+
+
 def test_each_baseline_moves_exactly_its_loss_options():
     for name, keys in MOVED.items():
         policy = get_policy(name)
         assert set(policy.loss_options()) == set(keys)
-        assert policy.moved == {f"model.{k}": f"train.{k}" for k in keys}
-        assert not set(keys) & set(tiny_config(name)["model"])
+        every = (*keys, *TRAINING_ONLY.get(name, ()))
+        assert policy.moved == {f"model.{k}": f"train.{k}" for k in every}
+        assert not set(every) & set(tiny_config(name)["model"])
 
 
-@pytest.mark.parametrize("name,key", [(n, k) for n, keys in MOVED.items() for k in keys])
+@pytest.mark.parametrize("name,key", [(n, k) for n, keys in MOVED.items() for k in (*keys, *TRAINING_ONLY.get(n, ()))])
 def test_an_old_model_key_is_one_line_naming_its_train_key(name, key, capsys):
     assert main(["config", "show", str(policy_card(name)), f"model.{key}=1"]) == 2
     err = one_line_error(capsys)
@@ -65,6 +70,15 @@ def test_bad_train_loss_options_are_one_line(name, override, message, capsys):
 def test_the_train_options_reach_the_loss():
     loss = get_policy("nomad").build_loss(tiny_config("nomad", "train.goal_mask_prob=0.25", "train.alpha=0.5"))
     assert (loss.goal_mask_prob, loss.alpha, loss.action_range) == (0.25, 0.5, (3, 20))
+
+
+def test_nomads_ema_power_is_a_train_option_its_module_trains_with():
+    policy = get_policy("nomad")
+    module = policy.module("train", tiny_config("nomad", "train.ema_power=0.5"), {})
+    assert module.ema is not None and module.ema.power == 0.5
+    assert not hasattr(module.net, "ema_power")   # the net holds what inference needs, not the EMA
+    assert policy.module("train", tiny_config("nomad"), {}).ema.power == 0.75   # the published power
+    assert get_policy("gnm").module("train", tiny_config("gnm"), {}).ema is None
 
 
 def test_upgrade_moves_old_keys_into_a_copy_and_keeps_a_newer_value():

@@ -98,7 +98,12 @@ class BaselinePolicy(Policy):
     def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:
         from n2n.training import NetModule
 
-        return NetModule(cfg, stage, self.build_net(cfg), self.build_loss(cfg, stage))
+        net = self.build_net(cfg)
+        return NetModule(cfg, stage, net, self.build_loss(cfg, stage), self.build_ema(cfg, stage, net))
+
+    def build_ema(self, cfg: dict[str, Any], stage: str, net: nn.Module) -> nn.Module | None:
+        """An EMA of the net's weights to train, validate and deploy (None: the weights themselves)."""
+        return None
 
     def prepare(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> None:
         set_action_scale(module.net, dataset, cfg)

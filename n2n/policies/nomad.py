@@ -3,8 +3,13 @@
 policy with its own network: the same published schedule and the same unused published parameters."""
 from __future__ import annotations
 
-from n2n.config.schema import PROBABILITY
+from typing import Any
+
+from torch import nn
+
+from n2n.config.schema import NON_NEGATIVE, PROBABILITY
 from n2n.config.stages import Option
+from n2n.models.baselines.common import WeightEMA
 from n2n.models.baselines.nomad import NoMaDLoss, NoMaDNet
 from n2n.policies.base import BenchCase, Published, register_policy
 from n2n.policies.baselines import action_loss
@@ -19,13 +24,23 @@ class NoMaDPolicy(ViNTPolicy):
     net_class = NoMaDNet
     loss_class = NoMaDLoss
     #: train/config/nomad.yaml's optimisation: ViNT's, at a lower learning rate; its own loss
+    #: and the EMA of its weights it evaluates and deploys (diffusers' EMAModel(power=0.75))
     train = ViNTPolicy.train.replace({"goal_mask_prob": Option(PROBABILITY, 0.5),
-                                      **action_loss(alpha=1e-4, min_action_distance=3, max_action_distance=20)},
+                                      **action_loss(alpha=1e-4, min_action_distance=3, max_action_distance=20),
+                                      "ema_power": Option(NON_NEGATIVE, 0.75)},
                                      lr=1e-4)
     tiny = {"model": {"image_size": [36, 48], "backbone": "test_efficientnet", "encoding_size": 64,
                       "mha_num_attention_heads": 4, "mha_num_attention_layers": 2, "down_dims": [16, 32, 64],
                       "diffusion_step_embed_dim": 32}}
     published = Published(params_m=19.05, ours=15_697_915)
+
+    @property
+    def moved(self) -> dict[str, str]:  # type: ignore[override]
+        # the EMA power was the net's before it moved to `train`, with the loss's options
+        return {**super().moved, "model.ema_power": "train.ema_power"}
+
+    def build_ema(self, cfg: dict[str, Any], stage: str, net: nn.Module) -> nn.Module:
+        return WeightEMA(net, power=float(cfg[stage]["ema_power"]))
 
     def bench_cases(self) -> tuple[BenchCase, ...]:
         # timed twice: its published deployment setting, and one sample

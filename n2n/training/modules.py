@@ -237,21 +237,22 @@ class NetModule(StageModule):
     scores goal-directed waypoints (``net.predict``) in data units. A criterion's ``batch_needs``
     names batch keys only it reads (CityWalker's future frames).
 
-    A network with ``make_ema`` (NoMaD) trains an EMA of its weights; validation runs on the EMA
-    weights and the stage's artifact is the EMA (what the published code evaluates and deploys).
+    Given an ``ema`` (NoMaD's policy gives one), the stage trains an EMA of the net's weights;
+    validation runs on the EMA weights and the stage's artifact is the EMA (what the published code
+    evaluates and deploys).
     The EMA is a submodule holding its averages as buffers, so it follows the module to any device
     and resumes from a checkpoint with it.
     """
 
     monitor = "val/ade"
 
-    def __init__(self, cfg: dict[str, Any], stage: str, net: Any, loss: Criterion):
+    def __init__(self, cfg: dict[str, Any], stage: str, net: Any, loss: Criterion, ema: nn.Module | None = None):
         self.stage = stage
         super().__init__(cfg)
         self.net = net
         self.loss_fn = loss  # a criterion module holds no state: the stage's state_dict is the net's
         # a submodule whose averages are buffers: they move with the module, and checkpoints carry them
-        self.ema = net.make_ema() if hasattr(net, "make_ema") else None
+        self.ema = ema
         if self.ema is not None:
             # every rank averages the same synchronised weights: DDP need not broadcast them each step
             self._ddp_params_and_buffers_to_ignore = [f"ema.{n}" for n, _ in self.ema.named_buffers()]

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from n2n.errors import UserError
-from n2n.models.baselines.common import (FrameTokens, ImageInput, ScaledActionsNet, WeightEMA, deltas, goal_action_mask,
+from n2n.models.baselines.common import (FrameTokens, ImageInput, ScaledActionsNet, deltas, goal_action_mask,
                                          group_norm_, masked_mean, mlp, size_hw)
 from n2n.models.baselines.vint import efficientnet, encoder_layers
 from n2n.models.navnet import Observation
@@ -185,7 +185,7 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
                  action_min: list[float] = [-2.5, -4.0], action_max: list[float] = [5.0, 4.0],
                  image_size: list[int] = [96, 96], backbone: str = "tf_efficientnet_b0",
                  num_samples: int = 8, sample_choice: str = "first", sample_seed: int | None = None,
-                 ema_power: float = 0.75, horizon: int = 5):
+                 horizon: int = 5):
         super().__init__(horizon, len_traj_pred, "nomad")
         if len_traj_pred % 2 ** (len(down_dims) - 1):
             raise UserError(f"nomad: len_traj_pred ({len_traj_pred}) must be divisible by 2^(len(down_dims) - 1) "
@@ -197,7 +197,6 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
         self.context = int(context_size)
         self.len_traj_pred = int(len_traj_pred)
         self.num_samples, self.sample_choice, self.sample_seed = int(num_samples), sample_choice, sample_seed
-        self.ema_power = float(ema_power)
         self.register_buffer("action_min", torch.tensor(action_min, dtype=torch.float32))
         self.register_buffer("action_max", torch.tensor(action_max, dtype=torch.float32))
         self.images = ImageInput(size_hw(image_size, "nomad"))
@@ -281,10 +280,6 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
     def gradcam_layer(self) -> nn.Module:
         return self.obs_encoder.bn2  # the head conv's GroupNorm + SiLU: (B*T, 1280, h, w)
 
-    # -- training ---------------------------------------------------------------------------------
-    def make_ema(self) -> WeightEMA:
-        """The EMA of the weights NoMaD evaluates and deploys (power ``ema_power``)."""
-        return WeightEMA(self, power=self.ema_power)
 
 
 class NoMaDLoss(nn.Module):
