@@ -129,7 +129,8 @@ class NavigatorDriver:
         self.wants_goal_image = "goal_image" in navigator.net.needs
         # the robot at the window's frames: as many past positions as training's samples carried
         # (data.context), which may exceed the frames the network reads (a constant-velocity policy reads none)
-        past = max(int(navigator.context), context_of(navigator.cfg))
+        self.horizon = context_of(navigator.cfg)   # n: the waypoints a plan holds
+        past = max(int(navigator.context), self.horizon)
         self.poses: deque[np.ndarray] = deque(maxlen=past + 1)
         period = navigator.spec.frame_period_s
         # the waypoints are one training frame period apart (2 Hz unless the data's stride says otherwise)
@@ -195,7 +196,7 @@ class NavigatorDriver:
         the goal nears. The policy is trained on goals no closer than ``capture_m``; asked about a
         nearer one it would be outside its training distribution."""
         goal = to_robot_frame(np.asarray(ep.goal, dtype=float), ep.robot.pose)
-        n = max(1, context_of(self.nav.cfg))
+        n = self.horizon
         line = goal[None, :] * (np.arange(1, n + 1, dtype=float)[:, None] / n)
         self.waypoints, self._pose0, self._t0 = line, ep.robot.pose.copy(), ep.time
         return self.tracker(line, speed=ep.robot.v)
@@ -233,7 +234,6 @@ class OracleDriver(NavigatorDriver):
     def __init__(self, navigator: Navigator, camera: CameraModel, name: str = "oracle",
                  params: LoopParams | None = None):
         super().__init__(navigator, camera, name, params)
-        self.horizon = context_of(navigator.cfg)
 
     def plan(self, ep: Episode, frame: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None,
              past: np.ndarray) -> np.ndarray:

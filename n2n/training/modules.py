@@ -6,9 +6,7 @@ from typing import Any, Callable
 
 import lightning.pytorch as pl
 import torch
-from torch import Tensor
-
-from torch import nn
+from torch import Tensor, nn
 
 from n2n.models.networks import Student, Teacher
 

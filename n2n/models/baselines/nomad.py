@@ -281,7 +281,6 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
         return self.obs_encoder.bn2  # the head conv's GroupNorm + SiLU: (B*T, 1280, h, w)
 
 
-
 class NoMaDLoss(nn.Module):
     """``alpha MSE(dist on goal-conditioned samples) + (1 - alpha) masked MSE(eps_hat, eps)``.
 
