@@ -173,6 +173,25 @@ def test_pretrain_trains_student_not_teacher_and_finetune_loads_it():
         assert torch.equal(a, b)
 
 
+def test_pretrain_validates_on_one_cross_correlation_of_the_whole_split():
+    cfg = tiny_cfg()
+    pre = stage_module("pretrain", cfg, teacher=build_teacher(cfg).state_dict()).eval()
+    batches = [fake_batch(), fake_batch(), fake_batch(2)]
+    logged = {}
+    pre.log = lambda name, value, **kw: logged.__setitem__(name, value)
+    with torch.no_grad():
+        pre.on_validation_epoch_start()
+        for i, batch in enumerate(batches):
+            pre.validation_step(batch, i)
+        pre.on_validation_epoch_end()
+        z_s, z_t = (torch.cat(side) for side in zip(*(pre._embeddings(b) for b in batches)))
+        whole = pre.loss_fn(z_s, z_t)
+        per_batch = torch.stack([pre.loss_fn(*pre._embeddings(b)) for b in batches]).mean()
+    assert torch.allclose(logged["val/loss"], whole)
+    assert not torch.allclose(whole, per_batch)  # the mean of batch losses is a different (noisier) number
+    assert pre._val_embeddings == []  # nothing held past the epoch
+
+
 def test_finetune_can_freeze_the_encoder():
     cfg = tiny_cfg()
     cfg["finetune"]["freeze_encoder"] = True

@@ -77,6 +77,22 @@ def test_stage_hashes_follow_their_dependencies(data):
     assert {p.stage: p.hash for p in plan_stages(base, "other-data")}["teacher"] != plans["teacher"]
 
 
+def test_a_revised_stage_gets_a_new_hash_and_so_do_its_downstream(data, monkeypatch):
+    import dataclasses
+
+    from n2n.policies import policy_for
+
+    cfg = load_experiment(QUICK, tiny_overrides(data)).cfg
+    policy = policy_for(cfg)
+    plans = {p.stage: p.hash for p in plan_stages(cfg, "fp", policy)}
+    revised = tuple(dataclasses.replace(s, revision=s.revision + 1) if s.name == "pretrain" else s
+                    for s in policy.stages)
+    monkeypatch.setattr(type(policy), "stages", revised)
+    again = {p.stage: p.hash for p in plan_stages(cfg, "fp", policy)}
+    assert again["teacher"] == plans["teacher"]  # a stage not revised keeps its stored work
+    assert all(again[s] != plans[s] for s in ("pretrain", "finetune", "eval"))
+
+
 def write_sweep(tmp_path: Path, data: Path, variants: dict, seeds=(0,), launcher=None) -> Path:
     sweep = {"name": "t", "base": str(QUICK), "seeds": list(seeds), "overrides": tiny_overrides(data),
              "variants": variants}

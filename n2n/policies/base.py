@@ -40,6 +40,9 @@ class StageSpec:
     change its result. ``model_keys``: the slice of ``model`` it builds (None: all of it).
     ``holds``: the LightningModule attribute whose state is the stage's artifact.
     ``deployable``: its artifact is the policy's ``NavigationNet``.
+    ``revision``: bumped when the stage's training changes in a way its config does not show (how
+    it validates or stops), so stored stages of the older kind are retrained, not reused; 0 is
+    left out of the hash, which keeps the hashes of stages never revised.
     """
 
     name: str
@@ -49,6 +52,7 @@ class StageSpec:
     hashed: tuple[str, ...] = ()
     model_keys: tuple[str, ...] | None = None
     deployable: bool = True
+    revision: int = 0
 
 
 @dataclass(frozen=True)

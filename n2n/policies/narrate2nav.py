@@ -52,7 +52,9 @@ class Narrate2Nav(Policy):
 
     stages = (
         StageSpec("teacher", holds="teacher", hashed=("loss",), model_keys=TEACHER_MODEL, deployable=False),
-        StageSpec("pretrain", holds="student", needs=("teacher",), model_keys=(*STUDENT_MODEL, "projector")),
+        # revision 1: validates on one Barlow Twins loss over the whole split (it stops on that)
+        StageSpec("pretrain", holds="student", needs=("teacher",), model_keys=(*STUDENT_MODEL, "projector"),
+                  revision=1),
         StageSpec("finetune", holds="student", uses=("pretrain",), hashed=("loss",), model_keys=STUDENT_MODEL),
     )
 

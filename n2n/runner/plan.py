@@ -66,7 +66,8 @@ def plan_stages(cfg: dict[str, Any], data_fingerprint: str, policy: Policy | Non
             continue
         model = cfg["model"] if s.model_keys is None else {k: cfg["model"].get(k) for k in s.model_keys}
         upstream = tuple(u for u in (*s.needs, *s.uses) if u in stages)
-        add(s.name, upstream, True, {"model": model, **{k: cfg[k] for k in (*s.hashed, s.name)}})
+        revision = {"revision": s.revision} if s.revision else {}
+        add(s.name, upstream, True, {"model": model, **{k: cfg[k] for k in (*s.hashed, s.name)}, **revision})
     if EVAL_STAGE in stages:
         add(EVAL_STAGE, (policy.final_stage,), False, {EVAL_STAGE: cfg[EVAL_STAGE]})
     return [plans[s] for s in stages]

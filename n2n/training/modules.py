@@ -178,6 +178,7 @@ class StudentPretrainModule(StageModule):
         self.teacher.eval()
         self.proj_student, self.proj_teacher = proj_student, proj_teacher
         self.loss_fn = loss_fn
+        self._val_embeddings: list[tuple[Tensor, Tensor]] = []  # this validation's, scored at its end
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -191,19 +192,29 @@ class StudentPretrainModule(StageModule):
         with torch.no_grad():
             return self.teacher.encode(batch).ctx
 
-    def _loss(self, batch: dict[str, Any]) -> Tensor:
-        z_student = self.proj_student(self.student.encode(batch).ctx)
-        z_teacher = self.proj_teacher(self.teacher_ctx(batch))
-        return self.loss_fn(z_student, z_teacher)
+    def _embeddings(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        return self.proj_student(self.student.encode(batch).ctx), self.proj_teacher(self.teacher_ctx(batch))
 
     def training_step(self, batch: dict[str, Any], _idx: int) -> Tensor:
-        loss = self.check_finite(self._loss(batch))
+        loss = self.check_finite(self.loss_fn(*self._embeddings(batch)))
         self.log("train/loss", loss, batch_size=len(batch["traj"]), prog_bar=True, sync_dist=True)
         return loss
 
+    def on_validation_epoch_start(self) -> None:
+        self._val_embeddings = []
+
     def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
-        if len(batch["traj"]) > 1:
-            self.log("val/loss", self._loss(batch), batch_size=len(batch["traj"]), sync_dist=True)
+        self._val_embeddings.append(self._embeddings(batch))
+
+    def on_validation_epoch_end(self) -> None:
+        """The validation loss is Barlow Twins over the whole split at once: one cross-correlation
+        of every validation embedding (the loss gathers the ranks' rows). A mean of per-batch
+        losses moved +-10% between epochs, its off-diagonal terms mostly the noise of a
+        64-sample estimate, and early stopping read that noise as a plateau."""
+        parts, self._val_embeddings = self._val_embeddings, []
+        if sum(len(z) for z, _ in parts) > 1:
+            z_student, z_teacher = (torch.cat(side) for side in zip(*parts))
+            self.log("val/loss", self.loss_fn(z_student, z_teacher), batch_size=len(z_student), sync_dist=True)
 
 
 class StudentFinetuneModule(WaypointModule):
