@@ -244,6 +244,10 @@ def test_a_sweep_tunes_each_variant_with_the_same_budget_then_runs_its_seeds(dat
     assert main(["compare", str(out), "--out", str(out / "report"), "--no-report"]) == 0
     results = (out / "report" / "results.md").read_text()
     assert "## Tuning (out)" in results and f"finetune.lr={lr:.4g}" in results
+    assert best["trial"] == chosen["student"]["best_trial"] and "trial" not in s0
+    # the table's rows are the seed runs: the trials (variant tuned-student) are left out, and it says so
+    assert "tuned-student" not in results.split("## Tuning")[0]
+    assert "2 tuning trial runs" in capsys.readouterr().out + results
 
 
 def test_a_bad_tune_section_in_a_sweep_exits_2(data, tmp_path, capsys):

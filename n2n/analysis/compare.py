@@ -55,6 +55,7 @@ class RunRecord:
     stages: dict[str, Path]
     random_frozen: list[str] = field(default_factory=list)  # frozen encoders built with random weights
     training: dict[str, Any] | None = None  # n2n.analysis.training_totals.run_training
+    trial: int | None = None  # a tuning trial (n2n tune), not one of a sweep's seed runs
 
     @property
     def eval_dir(self) -> Path | None:
@@ -83,7 +84,8 @@ def read_run(path: Path) -> RunRecord:
     training = run_training(path, rec)
     return RunRecord(path.resolve(), name, str(rec.get("variant") or name), str(rec.get("seed", "0")), stages,
                      [str(x) for x in frozen] if isinstance(frozen, list) else [str(frozen)],
-                     training if training.get("converged") is not None else None)
+                     training if training.get("converged") is not None else None,
+                     rec["trial"] if isinstance(rec.get("trial"), int) else None)
 
 
 def _to_float(value: Any, where: str) -> float | None:
@@ -177,6 +179,12 @@ def collect(dirs: Sequence[str | Path]) -> Collected:
             rows = read_results_csv(csv_path)
             out.rows += rows
             have |= {(r.variant, r.seed) for r in rows}
+            # a tuned sweep's table is its seed runs; its trials have their own (tuning/<variant>/)
+            trials = [r for r in runs if r.trial is not None]
+            if trials:
+                out.notes.append(f"{len(trials)} tuning trial runs in {d} left out of the table "
+                                 f"(their table: {d / 'tuning'}/<variant>/trials.md)")
+                runs = [r for r in runs if r.trial is None]
         for run in runs:
             if run.path in seen_runs:
                 continue

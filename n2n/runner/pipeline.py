@@ -77,6 +77,7 @@ class RunOptions:
     random_frozen: set[str] = field(default_factory=set)  # frozen encoders found with random weights
     stage_random_frozen: dict[str, list[str]] = field(default_factory=dict)  # per stage folder, for its record
     callbacks: dict[str, list] = field(default_factory=dict)  # stage -> extra Lightning callbacks
+    trial: int | None = None  # the tuning trial this run is (n2n tune): a sweep's tables leave it out
 
     def say(self, message: str) -> None:
         if not self.quiet and global_rank() == 0:
@@ -358,7 +359,8 @@ def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = 
     stages = {p.stage: os.path.relpath(store / p.folder_name, run_dir) for p in plans}
     record = {"name": opts.run_name, "variant": opts.variant, "seed": cfg["seed"], "group": opts.group,
               "policy": cfg["policy"]["name"], "final": policy.final_stage,
-              "stages": stages, "n2n_version": __version__}
+              "stages": stages, "n2n_version": __version__,
+              **({"trial": opts.trial} if opts.trial is not None else {})}
     rank0 = global_rank() == 0
     if rank0:
         atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))

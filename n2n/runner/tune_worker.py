@@ -74,7 +74,8 @@ def objective(trial: Any, spec: TuneSpec, unlock: Callable[[], None]) -> float:
         final = policy_for(exp.cfg).final_stage
         pruning = _pruning_callback(trial, spec.metric)
         opts = RunOptions(out=Path(spec.out), run_name=run_name, variant=spec.study, group=spec.group or spec.study,
-                          tags=[*spec.tags, f"trial{trial.number}"], callbacks={final: [pruning]})
+                          tags=[*spec.tags, f"trial{trial.number}"], callbacks={final: [pruning]},
+                          trial=trial.number)
         record = run_experiment(exp.cfg, opts)
         if record.status == "pruned":
             trial.set_user_attr("pruned_epoch", pruning.pruned_epoch)
