@@ -67,7 +67,7 @@ class Scripted(StageModule):
 def stage_cfg(**kw):
     base = {"epochs": 20, "batch_size": 4, "lr": 1.0, "weight_decay": 0.0, "scheduler": "none", "warmup_epochs": 0,
             "limit_batches": None, "val_every": 1, "max_steps": None, "max_samples": None, "patience": 2,
-            "min_delta": 0.0, "monitor": None}
+            "min_delta": 0.0, "monitor": None, "min_steps": None}
     return {"seed": 0, "trainer": {"accelerator": "cpu", "devices": 1}, "train": {**base, **kw}, "logger": {}}
 
 
@@ -88,6 +88,28 @@ def test_early_stopping_stops_on_a_plateau_and_keeps_the_best_checkpoint(tmp_pat
     assert module.w.item() == pytest.approx(6.0)         # 3 steps an epoch: the weights of epoch 2, not of the last
     assert record["steps"] == 12 and record["samples"] == 48 and record["forward_gflop_per_sample"] is not None
     assert [p["value"] for p in record["curve"]] == pytest.approx([1.0, 0.5, 0.7, 0.6])
+
+
+def test_early_stopping_waits_for_min_steps_then_keeps_the_best(tmp_path):
+    # NoMaD's shape: validation first gets worse, then improves past where it started
+    script = [3.0, 3.4, 3.5, 3.3, 2.0, 1.0, 1.2, 1.3, 1.4]
+    cfg = stage_cfg(patience=2)
+    trainer = fit(Scripted(cfg, script), cfg, tmp_path / "plain")
+    assert trainer.current_epoch == 3  # without a floor, the rise reads as a plateau after epoch 3
+    cfg = stage_cfg(patience=2, min_steps=12)
+    module = Scripted(cfg, script)
+    trainer = fit(module, cfg, tmp_path / "floor")
+    record = finish_training(trainer, module, cfg["train"], 1.0)
+    assert record["stopped"] == "plateau" and record["best_epoch"] == 6 and record["best_value"] == pytest.approx(1.0)
+    assert trainer.current_epoch == 8  # epochs 7 and 8 without improving after the floor's 12 steps
+    assert module.w.item() == pytest.approx(18.0)  # the best epoch's weights
+
+
+def test_nomad_waits_out_its_first_validations():
+    from n2n.policies import get_policy
+
+    assert get_policy("nomad").defaults()["train"]["min_steps"] == 400
+    assert get_policy("gnm").defaults()["train"]["min_steps"] is None
 
 
 def test_a_stage_stopped_at_its_budget_while_improving_is_not_converged(tmp_path):

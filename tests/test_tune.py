@@ -194,6 +194,20 @@ def test_a_pruned_trial_is_recorded_and_its_stage_never_reused_as_finished(data,
     assert stage_status(folder) != "done" and not (run_dir / run["stages"]["eval"]).exists()
 
 
+def test_no_trial_is_pruned_before_its_stage_min_steps(data, tmp_path):
+    # the same set-up as above, with a floor past the whole stage: the trial it pruned completes
+    out = tmp_path / "out"
+    floor = [*student_only(data), "finetune.min_steps=100000"]
+    assert main(tune_args(data, tmp_path, out, 1, overrides=floor)) == 0
+    study = study_of(out)
+    dist = {"finetune.lr": optuna.distributions.FloatDistribution(1e-4, 1e-2, log=True)}
+    for _ in range(2):
+        study.add_trial(optuna.trial.create_trial(params={"finetune.lr": 1e-3}, distributions=dist, value=0.0,
+                                                  intermediate_values={1: 0.0, 2: 0.0}))
+    assert main(tune_args(data, tmp_path, out, 4, pruner="median", overrides=floor)) == 0
+    assert study_of(out).get_trials()[3].state.name == "COMPLETE"
+
+
 @pytest.mark.parametrize("space, extra, message", [
     ({"finetune.lrr": LR["finetune.lr"]}, [], "finetune.lrr: unknown key; did you mean 'finetune.lr'?"),
     ({"finetune.lr": {"type": "float", "low": 0.01, "high": 0.01}}, [], "empty range: low 0.01 must be below high 0.01"),

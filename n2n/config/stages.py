@@ -9,7 +9,8 @@ defaults it publishes) and the options its stage adds::
 
 The budget is ``epochs``, or ``max_steps`` / ``max_samples`` when one is set (then epochs do not
 bound the stage); ``patience`` validations without an improvement of ``monitor`` by more than
-``min_delta`` stop it early (null: train to the budget). Docs: docs/configuration.md.
+``min_delta`` stop it early (null: train to the budget), never before ``min_steps`` optimiser
+steps (for a metric that first gets worse before it improves). Docs: docs/configuration.md.
 """
 from __future__ import annotations
 
@@ -41,6 +42,7 @@ COMMON: dict[str, Option] = {
     "max_steps": Option(Field((int,), nullable=True, minimum=1), None),
     "max_samples": Option(Field((int,), nullable=True, minimum=1), None),
     "patience": Option(Field((int,), nullable=True, minimum=1), 5),
+    "min_steps": Option(Field((int,), nullable=True, minimum=1), None),
     "min_delta": Option(Field((float, int), minimum=0), 0.0),
     "monitor": Option(Field((str,), nullable=True), None),
 }

@@ -28,7 +28,11 @@ class NoMaDPolicy(ViNTPolicy):
     train = ViNTPolicy.train.replace({"goal_mask_prob": Option(PROBABILITY, 0.5),
                                       **action_loss(alpha=1e-4, min_action_distance=3, max_action_distance=20),
                                       "ema_power": Option(NON_NEGATIVE, 0.75)},
-                                     lr=1e-4)
+                                     # the diffusion head's first validations score worse than
+                                     # standing still, rising before they fall (about 80 steps at
+                                     # lr 3e-3, more than 135 at 7e-4 on the demo's data): early
+                                     # stopping (or pruning) must not read that as a plateau
+                                     lr=1e-4, min_steps=400)
     tiny = {"model": {"image_size": [36, 48], "backbone": "test_efficientnet", "encoding_size": 64,
                       "mha_num_attention_heads": 4, "mha_num_attention_layers": 2, "down_dims": [16, 32, 64],
                       "diffusion_step_embed_dim": 32}}

@@ -9,7 +9,7 @@ from typing import Any, Sequence
 
 import lightning.pytorch as pl
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
-from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.callbacks import Callback, EarlyStopping
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from n2n import __version__
@@ -133,10 +133,19 @@ class StepBudget(Callback):
             trainer.should_stop = True
 
 
+class FlooredEarlyStopping(EarlyStopping):
+    """Lightning's EarlyStopping, watching from the Trainer's ``min_steps`` on: its patience
+    counts validations from there, so a metric that first rises (NoMaD's) is not read as a
+    plateau; the best checkpoint is still the best of every validation."""
+
+    def _should_skip_check(self, trainer: Any) -> bool:
+        return super()._should_skip_check(trainer) or trainer.global_step < (trainer.min_steps or 0)
+
+
 def budget_callbacks(stage_cfg: dict[str, Any], folder: Path, monitor: str) -> list[Callback]:
     """The stage's best-validation checkpoint, early stopping (with ``patience``), its recorder and
     a sample budget: Lightning's own ModelCheckpoint and EarlyStopping, monitored alike."""
-    from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+    from lightning.pytorch.callbacks import ModelCheckpoint
 
     from n2n.runner.recorder import StageRecorder
 
@@ -147,20 +156,23 @@ def budget_callbacks(stage_cfg: dict[str, Any], folder: Path, monitor: str) -> l
                         enable_version_counter=False),
     ]
     if stage_cfg.get("patience"):
-        callbacks.append(EarlyStopping(monitor=monitor, mode="min", patience=int(stage_cfg["patience"]),
-                                       min_delta=float(stage_cfg.get("min_delta") or 0.0),
-                                       check_on_train_epoch_end=False))
+        callbacks.append(FlooredEarlyStopping(monitor=monitor, mode="min", patience=int(stage_cfg["patience"]),
+                                              min_delta=float(stage_cfg.get("min_delta") or 0.0),
+                                              check_on_train_epoch_end=False))
     if stage_cfg.get("max_steps") or stage_cfg.get("max_samples"):
         callbacks.append(StepBudget(stage_cfg.get("max_samples"), int(stage_cfg["batch_size"])))
     return callbacks
 
 
-def stage_limits(stage_cfg: dict[str, Any]) -> dict[str, int]:
+def stage_limits(stage_cfg: dict[str, Any]) -> dict[str, int | None]:
     """Lightning's ``max_epochs``/``max_steps`` for the stage's budget: steps (or samples, turned
-    into steps at set-up) when given, else epochs."""
+    into steps at set-up) when given, else epochs. ``min_steps``: Lightning ignores early
+    stopping before it (the budget still ends the stage first when it is shorter)."""
+    floor = {"min_steps": int(stage_cfg["min_steps"])} if stage_cfg.get("min_steps") else {}
     if stage_cfg.get("max_steps") or stage_cfg.get("max_samples"):
-        return {"max_epochs": -1, "max_steps": int(stage_cfg.get("max_steps") or 1)}
-    return {"max_epochs": int(stage_cfg["epochs"]), "max_steps": -1}
+        steps = int(stage_cfg.get("max_steps") or 1)
+        return {"max_epochs": -1, "max_steps": steps, **{k: min(v, steps) for k, v in floor.items()}}
+    return {"max_epochs": int(stage_cfg["epochs"]), "max_steps": -1, **floor}
 
 
 def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list,

@@ -29,7 +29,8 @@ def _pruning_callback(trial: Any, metric: str) -> Any:
 
     class PruneOnMetric(Callback):
         """Report the metric after each validation (step = epoch, from 1); stop the stage when the
-        pruner says so."""
+        pruner says so, but not before the stage's ``min_steps``: what early stopping may not end
+        yet (NoMaD's first validations are worse than standing still), a pruner may not either."""
 
         pruned_epoch: int | None = None
 
@@ -38,7 +39,7 @@ def _pruning_callback(trial: Any, metric: str) -> Any:
                 return
             epoch, value = trainer.current_epoch + 1, float(trainer.callback_metrics[metric])
             trial.report(value, step=epoch)
-            if trial.should_prune():
+            if trainer.global_step >= (trainer.min_steps or 0) and trial.should_prune():
                 self.pruned_epoch = epoch
                 raise StagePruned(f"pruned at epoch {epoch}: {metric} {value:.4g}", epoch)
 
