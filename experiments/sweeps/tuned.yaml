@@ -5,10 +5,10 @@
 # patience 4), so no row is decided by how long it trained. NoMaD's step budget is that cap, the
 # same for every variant, not a tuned value: tuning it per variant would undo the matched budget.
 # Narrate2Nav tunes its Student's fine-tuning lr: every trial shares one Teacher and one
-# pretraining. CPU-sized like experiments/sweeps/quickstart.yaml; about an hour on 2 cores,
-# estimated from the demo's runs (NoMaD's 8 trials, ~460 s each two at a time, are half of it).
-# The epoch-budget version this replaces ran in 7 min 45 s with every row unconverged
-# (docs/results.md, "Tuned comparison").
+# pretraining. CPU-sized like experiments/sweeps/quickstart.yaml. On 2 cores shared with other
+# jobs its 40 trials took 64 min of the two slots (NoMaD's half of it) and the 10 seed runs 14 min
+# more; the outcome is in docs/results.md, "Tuned comparison". With 8 trials TPE is still in its
+# 10 seeded start-up trials: every policy is tried at the same 8 learning rates.
 #   n2n sweep experiments/sweeps/tuned.yaml --out runs/tuned
 #   n2n compare runs/tuned --out runs/tuned/report        # runs/tuned/tuning.md: budget and choices
 name: tuned
