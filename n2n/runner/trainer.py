@@ -133,13 +133,18 @@ class StepBudget(Callback):
             trainer.should_stop = True
 
 
+def before_floor(trainer: Any) -> bool:
+    """The stage has not yet run its ``min_steps``: neither early stopping nor a pruner may end it."""
+    return trainer.global_step < (trainer.min_steps or 0)
+
+
 class FlooredEarlyStopping(EarlyStopping):
     """Lightning's EarlyStopping, watching from the Trainer's ``min_steps`` on: its patience
     counts validations from there, so a metric that first rises (NoMaD's) is not read as a
     plateau; the best checkpoint is still the best of every validation."""
 
     def _should_skip_check(self, trainer: Any) -> bool:
-        return super()._should_skip_check(trainer) or trainer.global_step < (trainer.min_steps or 0)
+        return super()._should_skip_check(trainer) or before_floor(trainer)
 
 
 def budget_callbacks(stage_cfg: dict[str, Any], folder: Path, monitor: str) -> list[Callback]:
@@ -168,11 +173,14 @@ def stage_limits(stage_cfg: dict[str, Any]) -> dict[str, int | None]:
     """Lightning's ``max_epochs``/``max_steps`` for the stage's budget: steps (or samples, turned
     into steps at set-up) when given, else epochs. ``min_steps``: Lightning ignores early
     stopping before it (the budget still ends the stage first when it is shorter)."""
-    floor = {"min_steps": int(stage_cfg["min_steps"])} if stage_cfg.get("min_steps") else {}
     if stage_cfg.get("max_steps") or stage_cfg.get("max_samples"):
-        steps = int(stage_cfg.get("max_steps") or 1)
-        return {"max_epochs": -1, "max_steps": steps, **{k: min(v, steps) for k, v in floor.items()}}
-    return {"max_epochs": int(stage_cfg["epochs"]), "max_steps": -1, **floor}
+        limits = {"max_epochs": -1, "max_steps": int(stage_cfg.get("max_steps") or 1)}
+    else:
+        limits = {"max_epochs": int(stage_cfg["epochs"]), "max_steps": -1}
+    if stage_cfg.get("min_steps"):
+        steps = limits["max_steps"]
+        limits["min_steps"] = int(stage_cfg["min_steps"]) if steps < 0 else min(int(stage_cfg["min_steps"]), steps)
+    return limits
 
 
 def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list,

@@ -26,6 +26,7 @@ def _pruning_callback(trial: Any, metric: str) -> Any:
     from lightning.pytorch.callbacks import Callback
 
     from n2n.runner.pipeline import StagePruned
+    from n2n.runner.trainer import before_floor
 
     class PruneOnMetric(Callback):
         """Report the metric after each validation (step = epoch, from 1); stop the stage when the
@@ -39,7 +40,7 @@ def _pruning_callback(trial: Any, metric: str) -> Any:
                 return
             epoch, value = trainer.current_epoch + 1, float(trainer.callback_metrics[metric])
             trial.report(value, step=epoch)
-            if trainer.global_step >= (trainer.min_steps or 0) and trial.should_prune():
+            if not before_floor(trainer) and trial.should_prune():
                 self.pruned_epoch = epoch
                 raise StagePruned(f"pruned at epoch {epoch}: {metric} {value:.4g}", epoch)
 
