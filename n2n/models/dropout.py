@@ -27,7 +27,8 @@ def drop_rate(p: float) -> float:
 def keep_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.device | None = None) -> Tensor:
     """A bool mask of ``shape``, each element True with probability ``1 - drop_rate(p)``."""
     n = math.prod(shape)
-    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-2**63, 2**63 - 1)
+    # from int64's minimum with no upper bound: every 64-bit value, no modulo (a fifth faster)
+    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-2**63, None)
     uniform16 = bits.view(torch.int16)[:n].view(shape)   # each in [-32768, 32767], uniform
     return uniform16 >= round(p * _LEVELS) - _LEVELS // 2
 
