@@ -322,7 +322,6 @@ class HashedBagOfWords(TextEncoder):
         self.config = {"buckets": buckets, "out_dim": out_dim}
         self.buckets = buckets
         self._token_memo: dict[str, tuple[int, ...]] = {}
-        self._bag_memo: dict[str, tuple[tuple[int, ...], tuple[float, ...]]] = {}
         self.bag = nn.EmbeddingBag(buckets + 1, out_dim, mode="mean", padding_idx=buckets)
         self.out_dim = out_dim
         if self.weights.kind == "file":
@@ -352,29 +351,3 @@ class HashedBagOfWords(TextEncoder):
         offsets = torch.tensor([0] + [len(i) for i in ids[:-1]], device=device).cumsum(0)
         flat = torch.tensor([j for i in ids for j in i], dtype=torch.long, device=device)
         return self.bag(flat, offsets)
-
-    def bag_weights(self, text: str | None) -> tuple[tuple[int, ...], tuple[float, ...]]:
-        """A narration's word ids and each one's weight in its embedding: the mean over its
-        sentences (``sentences``) of each sentence's mean word, as one weighted sum."""
-        key = text or ""
-        got = self._bag_memo.get(key)
-        if got is None:
-            parts = split_sentences(key) if self.long_text == "sentences" else [key]
-            ids = [self.token_ids(s) for s in parts]
-            got = (tuple(j for i in ids for j in i), tuple(1.0 / (len(i) * len(ids)) for i in ids for _ in i))
-            if len(self._bag_memo) < TOKEN_MEMO_SIZE:
-                self._bag_memo[key] = got
-        return got
-
-    def forward(self, texts: list[str | None]) -> Tensor:
-        """``TextEncoder.forward`` in one weighted EmbeddingBag: a narration's sentences summed
-        with their weights, instead of a bag a sentence averaged back per narration (a third of
-        a quickstart Teacher step's text cost: no repeat_interleave, index_add or division)."""
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
-            bags = [self.bag_weights(t) for t in texts]
-            device = self.bag.weight.device
-            offsets = torch.tensor([0] + [len(i) for i, _ in bags[:-1]], device=device).cumsum(0)
-            flat = torch.tensor([j for i, _ in bags for j in i], dtype=torch.long, device=device)
-            weights = torch.tensor([w for _, ws in bags for w in ws], dtype=self.bag.weight.dtype, device=device)
-            return F.embedding_bag(flat, self.bag.weight, offsets, mode="sum", per_sample_weights=weights,
-                                   padding_idx=self.bag.padding_idx)
