@@ -178,8 +178,8 @@ def stage_limits(stage_cfg: dict[str, Any]) -> dict[str, int | None]:
     else:
         limits = {"max_epochs": int(stage_cfg["epochs"]), "max_steps": -1}
     if stage_cfg.get("min_steps"):
-        steps = limits["max_steps"]
-        limits["min_steps"] = int(stage_cfg["min_steps"]) if steps < 0 else min(int(stage_cfg["min_steps"]), steps)
+        floor, cap = int(stage_cfg["min_steps"]), limits["max_steps"]
+        limits["min_steps"] = floor if cap < 0 else min(floor, cap)
     return limits
 
 

@@ -200,9 +200,6 @@ class StudentPretrainModule(StageModule):
         self.log("train/loss", loss, batch_size=len(batch["traj"]), prog_bar=True, sync_dist=True)
         return loss
 
-    def on_validation_epoch_start(self) -> None:
-        self._val_embeddings = []
-
     def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
         self._val_embeddings.append(self._embeddings(batch))
 
