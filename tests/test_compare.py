@@ -46,20 +46,50 @@ def test_mean_std_and_best(tmp_path):
     cell = table.cell("n2n", "crowd", "aoe")
     assert cell.mean == pytest.approx(0.2) and cell.std == pytest.approx(0.1) and cell.seeds == 3 and cell.n == 30
     assert table.cell("no_text", "all", "fde").std == pytest.approx(0.1)
-    assert table.best == {("n2n", "crowd", "aoe"), ("no_text", "crowd", "ade"), ("n2n", "crowd", "fde"),
-                          ("no_text", "all", "aoe"), ("n2n", "all", "ade"), ("no_text", "all", "fde"),
-                          *((v, s, "collision") for v in ("n2n", "no_text") for s in ("crowd", "all"))}  # ties: both
+    # seed means alone support no interval (they omit the test set's variance) and so no best
+    assert table.best == set() and cell.interval is None
+    assert table.separation[("crowd", "aoe")].lowest == "n2n" and not table.separation[("crowd", "aoe")].separated
     md = markdown_table(table).splitlines()
     assert md[0].startswith("| Method | crowd ↓AOE | crowd ↓ADE")  # one name per scenario: its id
     n2n_row = next(line for line in md if line.startswith("| n2n "))
     cells = [c.strip() for c in n2n_row.strip("|").split("|")]
-    # 95% t-interval with 3 seeds: 0.2 +- t(0.975, 2) * 0.1 / sqrt(3) = 0.2 +- 4.3027 * 0.05774
-    assert cell.ci_low == pytest.approx(0.2 - 0.248414, abs=1e-5) and cell.ci_high == pytest.approx(0.448414, abs=1e-5)
-    assert cells[1] == "**0.200 ± 0.100 [-0.048, 0.448]**" and cells[2] == "0.200 ± 0.000 [0.200, 0.200]"
-    assert cells[5] == "**0.400 ± 0.100 [0.152, 0.648]**"
+    assert cells[1] == "0.200 ± 0.100" and cells[2] == "0.200 ± 0.000" and cells[5] == "0.400 ± 0.100"
     term = terminal_tables(table, ["aoe"])
-    assert re.search(r"n2n\s+0\.200 ± 0\.100 \[-0\.048, 0\.448\]•", term)
-    assert re.search(r"no_text\s+0\.300 ± 0\.000 \[0\.300, 0\.300\] ", term)
+    assert re.search(r"n2n\s+0\.200 ± 0\.100 ", term) and "•" not in term
+
+
+def _units(names, means, counts=None):
+    from n2n.analysis.table import UnitValues
+
+    return UnitValues(np.asarray(names), np.asarray(means, dtype=float),
+                      np.asarray(counts if counts is not None else [10] * len(names)))
+
+
+def test_best_only_where_separated_from_every_other_variant():
+    """Three trajectories, two seeds. a is lowest everywhere; b trails it by 0.2 on every
+    trajectory and seed up to a little noise (separated), c by 0.01 with noise of 0.05 (not)."""
+    from n2n.analysis.table import ResultRow
+
+    base = np.array([0.3, 0.5, 0.9])
+    jitter = {"0": np.array([1.0, -1.0, 0.4]), "1": np.array([-0.8, 1.2, -0.6])}
+    offsets = {"a": 0.0, "b": 0.2, "c": 0.01}
+    noise = {"a": 0.0, "b": 0.001, "c": 0.05}
+    rows, units = [], {}
+    for v, off in offsets.items():
+        for seed in ("0", "1"):
+            z = base + off + noise[v] * jitter[seed]
+            units[(v, seed, "all", "ade")] = _units(["t0", "t1", "t2"], z)
+            rows.append(ResultRow(v, seed, "all", {"ade": float(z.mean())}, 30, ""))
+    table = build_table(rows, ("ade",), units=units)
+    sep = table.separation[("all", "ade")]
+    assert sep.lowest == "a" and not sep.separated and sep.runner_up == "c" and table.best == set()
+    assert sep.pair.interval.excludes(0.0) is False
+    only_ab = build_table([r for r in rows if r.variant != "c"], ("ade",), units=units)
+    assert only_ab.best == {("a", "all", "ade")} and only_ab.separation[("all", "ade")].separated
+    # the cells' intervals come from the trajectories: a's two seeds agree exactly, yet its
+    # interval is wide, since three trajectories are a small test set
+    a = only_ab.cell("a", "all", "ade")
+    assert a.std == pytest.approx(0.0) and a.ci_high - a.ci_low > 0.5
 
 
 def test_paired_differences_against_a_reference_by_hand(tmp_path):
@@ -75,19 +105,15 @@ def test_paired_differences_against_a_reference_by_hand(tmp_path):
     rows = [ResultRow(v, seed, "all", {"ade": x}, 10, "") for v, vals in (("b", b), ("a", a), ("c", c))
             for seed, x in vals.items()]
     table = build_table(rows, ("ade",), reference="a")
-    half = 4.302653 * 0.1 / np.sqrt(3)
     pb, pc = table.pair("b", "all", "ade"), table.pair("c", "all", "ade")
     assert pb.seeds == ["0", "1", "2"] and pc.seeds == ["0", "1", "2"]
-    assert pb.summary.mean == pytest.approx(0.2) and pb.summary.std == pytest.approx(0.1)
-    assert (pb.summary.ci_low, pb.summary.ci_high) == (pytest.approx(0.2 - half, abs=1e-6), pytest.approx(0.2 + half, abs=1e-6))
-    assert pb.excludes_zero is False
-    assert pc.summary.mean == pytest.approx(-0.11) and pc.summary.std == pytest.approx(0.01)
-    assert pc.summary.ci_high == pytest.approx(-0.11 + half / 10, abs=1e-6) and pc.excludes_zero is True
+    assert pb.mean == pytest.approx(0.2) and pb.std == pytest.approx(0.1)
+    assert pc.mean == pytest.approx(-0.11) and pc.std == pytest.approx(0.01)
+    # without per-trajectory values no interval: a t-interval over three seeds would claim
+    # [-0.135, -0.085] for c while ignoring the shared test set's variance
+    assert pb.interval is None and pb.excludes_zero is None and pb.seeds_needed is None
     assert ("a", "all", "ade") not in table.paired
-    # power: the least k with sqrt(k) * 0.2 / 0.1 >= t(.975, k-1) + t(.8, k-1): k = 4 gives 4 < 3.182 + 0.978,
-    # k = 5 gives 4.472 >= 2.776 + 0.941; a resolved difference needs no such note
-    assert pb.seeds_needed == 5 and pc.seeds_needed == 2
-    assert pc.text() == "-0.110 [-0.135, -0.085] *" and pb.text() == "+0.200 [-0.048, 0.448] n≈5"
+    assert pc.text() == "-0.110 (3 seeds, no interval)"
     # the same figures in every report
     folder = tmp_path / "sweep"
     folder.mkdir()
@@ -98,16 +124,16 @@ def test_paired_differences_against_a_reference_by_hand(tmp_path):
             w.writerow([r.variant, r.seed, r.scenario, 0.1, r.metrics["ade"], 0.2, 0.0, 10])
     res = compare([folder], tmp_path / "out", reference="a", report=True)
     md = (tmp_path / "out" / "results.md").read_text()
-    assert "Paired differences against a" in md and "-0.110 [-0.135, -0.085] *" in md
+    assert "Paired differences against a" in md and "-0.110 (3 seeds, no interval)" in md
     paired_rows = list(csv.DictReader(open(tmp_path / "out" / "paired.csv")))
     row = next(r for r in paired_rows if r["variant"] == "c" and r["metric"] == "ade")
-    assert float(row["diff_mean"]) == pytest.approx(-0.11) and row["excludes_zero"] == "true" and row["seeds"] == "3"
-    assert float(row["ci95_low"]) == pytest.approx(-0.11 - half / 10, abs=1e-6)
+    assert float(row["diff_mean"]) == pytest.approx(-0.11) and row["excludes_zero"] == "" and row["seeds"] == "3"
+    assert row["ci95_low"] == "" and row["seeds_to_resolve"] == ""
     html = (tmp_path / "out" / "report.html").read_text()
-    assert "-0.110 *</span><br><small>[-0.135, -0.085]</small>" in html and "Paired differences against a" in html
+    assert "-0.110 (3 seeds, no interval)" in html and "Paired differences against a" in html
     agg = next(r for r in csv.DictReader(open(tmp_path / "out" / "results.csv"))
                if r["variant"] == "b" and r["scenario"] == "all")
-    assert float(agg["ade_ci95_low"]) == pytest.approx(res.table.cell("b", "all", "ade").ci_low)
+    assert agg["ade_ci95_low"] == "" and res.table.cell("b", "all", "ade").ci_low is None
     with pytest.raises(UserError, match="--reference nope: no such variant"):
         compare([folder], tmp_path / "out2", reference="nope")
     assert main(["compare", str(folder), "--out", str(tmp_path / "out3"), "--no-report", "--reference", "zzz"]) == 2
@@ -154,17 +180,19 @@ def test_run_folders_files_and_report(tmp_path, capsys):
     assert main(["compare", str(sweep), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     # the terminal: the headline table (scenario 'all', mean ± std), its marks, where the files are
-    assert re.search(r"n2n\s+0\.100 ± 0\.000•\s+0\.400 ± 0\.141•", printed), printed
-    assert "•: the best (lowest) mean of its column" in printed and f"wrote to {out}: results.md" in printed
+    # no predictions: no interval, so no best; the lowest is named as not separated
+    assert re.search(r"n2n\s+0\.100 ± 0\.000 \s+0\.400 ± 0\.141 ", printed), printed
+    assert "•: the lowest mean of its column, separated from every other variant" in printed
+    assert "ADE: lowest n2n, not separated from gnm (no interval" in printed and f"wrote to {out}: results.md" in printed
     assert "crowd" not in printed and "[0.300, 0.500]" not in printed  # per-scenario tables, intervals: files only
-    assert len(printed.splitlines()) <= 16  # the table, 2 marks, 3 file lines, at most 5 notes and a count
+    assert len(printed.splitlines()) <= 17  # the table, its separation line, 2 marks, 3 file lines, at most 5 notes and a count
     for name in ("results.md", "results.csv", "ade_fde.png", "curves.png", "report.html"):
         assert (out / name).is_file(), name
     md = (out / "results.md").read_text()
-    # two seeds and no per-sample predictions: the bootstrap over seeds spans the seeds' own values,
-    # where a Student-t interval would reach below zero ([-0.871, 1.671])
-    assert "**0.400 ± 0.141 [0.300, 0.500]**" in md and "radians" in md and "two-level bootstrap" in md
-    assert "min_gt_norm=0" in md and "bold: the best (lowest) mean of its column" in md
+    # two seeds and no per-sample predictions: no interval (seeds alone omit the test set's variance)
+    assert "| 0.400 ± 0.141 |" in md and "radians" in md and "seeds crossed with test trajectories" in md
+    assert "min_gt_norm=0" in md and "bold: the lowest mean of its column, separated" in md
+    assert "## Not separated" in md and "- all ADE: lowest n2n, not separated from gnm" in md
     agg = list(csv.DictReader(open(out / "results.csv")))
     row = next(r for r in agg if r["variant"] == "n2n" and r["scenario"] == "all")
     assert float(row["ade_mean"]) == pytest.approx(0.4) and float(row["ade_std"]) == pytest.approx(np.std([0.3, 0.5], ddof=1))

@@ -29,15 +29,21 @@ VARIANTS = ("narrate2nav", "no_text", "fusion_grouped", "fusion_late_xattn", "gn
 def wide_table():
     """Eight variants x six scenarios x three seeds, every variant marked † and ‡, a reference:
     the widest Table 1 the report has to lay out."""
+    from n2n.analysis.table import UnitValues
+
     rng = np.random.default_rng(0)
-    rows = []
+    rows, units = [], {}
     for v, seed, scen in itertools.product(VARIANTS, ("0", "1", "2"), SCENARIOS):
         scale = 10.0 if v == "nomad" else 1.0
-        rows.append(ResultRow(v, seed, scen, {"aoe": rng.uniform(0, 3), "ade": scale * rng.uniform(0.1, 1.2),
-                                              "fde": scale * rng.uniform(0.2, 2.4), "collision": rng.uniform(0, 1)},
-                              40, "", {"converged": False, "steps": 640, "samples": 40240, "train_seconds": 393.6,
-                                       "train_gflop": 5193.5}))
-    table = build_table(rows, reference="narrate2nav")
+        metrics = {"aoe": rng.uniform(0, 3), "ade": scale * rng.uniform(0.1, 1.2),
+                   "fde": scale * rng.uniform(0.2, 2.4), "collision": rng.uniform(0, 1)}
+        rows.append(ResultRow(v, seed, scen, metrics, 40, "", {"converged": False, "steps": 640, "samples": 40240,
+                                                                "train_seconds": 393.6, "train_gflop": 5193.5}))
+        for m, x in metrics.items():  # four test trajectories of 10 windows around the row's mean
+            spread = rng.normal(0, 0.2 * x, 4)
+            units[(v, seed, scen, m)] = UnitValues(np.array(["t0", "t1", "t2", "t3"]), x + spread - spread.mean(),
+                                                   np.full(4, 10))
+    table = build_table(rows, reference="narrate2nav", units=units)
     for v in VARIANTS:
         table.random_frozen[v] = [f"{v}-s0: model.vision"]
     return table
@@ -159,7 +165,7 @@ def test_one_name_per_scenario_and_one_meaning_per_mark(tmp_path):
     from n2n.analysis.compare import summary_text, terminal_tables
 
     best = terminal_tables(table, ["ade"])
-    assert "*" not in best and "•" in best
+    assert "*" not in best and ("•" in best) == any(m == "ade" for _, _, m in table.best)
     summary = summary_text(table)
     assert "crowd" not in summary and "ΔADE vs narrate2nav" in summary
 

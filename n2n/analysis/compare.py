@@ -5,10 +5,12 @@ collision, n``; the runner writes it) and/or run folders holding ``run.json`` (`
 "variant", "seed", "stages": {stage: relative folder}}``; the ``eval`` stage folder holds
 ``metrics.json``). A folder holding neither is searched two levels down for run folders.
 
-Cells are mean +- sample std (ddof=1) over seeds and the 95% Student-t interval of the mean; with
-one seed only the mean is shown. Lower is better for every metric; the best mean of each column is
-marked (bold in markdown and HTML, ``•`` in the terminal). ``reference``: every other variant's paired
-difference against it, per seed (``n2n.analysis.table``; ``*``: its interval excludes zero). A
+Cells are mean +- sample std (ddof=1) over seeds and the 95% interval of seeds crossed with the
+test trajectories (``n2n.analysis.intervals``, recomputed from each run's predictions); with one
+seed, or without predictions, only the mean is shown. Lower is better for every metric; a column's
+lowest mean is marked best (bold in markdown and HTML, ``•`` in the terminal) only where it is
+separated from every other variant. ``reference``: every other variant's paired difference against
+it, paired by seed and trajectory (``n2n.analysis.table``; ``*``: its interval excludes zero). A
 variant with a run whose run.json lists ``random_frozen`` encoders is marked ``†``, one stopped at
 its budget while still improving ``‡``. Scenarios are named by their ids everywhere.
 """
@@ -25,11 +27,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from n2n.analysis import report as rep
-from n2n.analysis.bootstrap import METHOD as BOOTSTRAP_METHOD, hierarchical_interval
-from n2n.analysis.stats import CONFIDENCE
+from n2n.analysis.intervals import CONFIDENCE, MEAN_METHOD
 from n2n.analysis.table import (BEST_MARK, METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES,
-                                SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Table, build_table,
-                                scenario_names_text)
+                                SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Table, UnitValues, build_table,
+                                need_text, scenario_names_text)
 from n2n.analysis.training_totals import TRAINING_COLUMNS, run_training
 from n2n.errors import UserError
 from n2n.io import atomic_write_text, read_json_file
@@ -245,16 +246,18 @@ def paired_csv(table: Table) -> str:
     """A row per (variant, scenario, metric): the paired difference against the reference."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["variant", "reference", "scenario", "metric", "seeds", "diff_mean", "diff_std", "ci95_low",
-                "ci95_high", "excludes_zero", "seeds_to_resolve"])
+    w.writerow(["variant", "reference", "scenario", "metric", "seeds", "trajectories", "diff_mean", "diff_std",
+                "ci95_low", "ci95_high", "df", "excludes_zero", "seeds_to_resolve"])
     fmt = lambda x: "" if x is None else f"{x:.12g}"
     for (v, scen, m), pc in table.paired.items():
-        s = pc.summary
-        if s is None:
+        if pc.mean is None:
             continue
-        w.writerow([v, table.reference, scen, m, s.k, fmt(s.mean), fmt(s.std), fmt(s.ci_low), fmt(s.ci_high),
-                    "" if s.excludes_zero is None else str(s.excludes_zero).lower(),
-                    "" if pc.seeds_needed is None else pc.seeds_needed])
+        iv = pc.interval
+        need = pc.seeds_needed
+        w.writerow([v, table.reference, scen, m, len(pc.seeds), "" if iv is None else iv.units, fmt(pc.mean),
+                    fmt(pc.std), fmt(pc.interval and pc.interval.low), fmt(pc.interval and pc.interval.high),
+                    fmt(iv and iv.df), "" if pc.excludes_zero is None else str(pc.excludes_zero).lower(),
+                    "" if need is None else ("inf" if math.isinf(need) else int(need))])
     return buf.getvalue()
 
 
@@ -291,7 +294,8 @@ def headline_scenario(table: Table) -> str:
 
 def marks_legend(table: Table, best: str = BEST_MARK) -> list[str]:
     """What each mark means (the marks on variants are explained by their own lines)."""
-    lines = [f"{best}: the best (lowest) mean of its column"]
+    lines = [f"{best}: the lowest mean of its column, separated from every other variant (each paired "
+             f"{CONFIDENCE:.0%} interval against it excludes zero); a lowest mean without the mark is not separated"]
     if table.reference is not None:
         lines.append(f"{SIGNIFICANT_MARK}: the paired 95% interval against {table.reference} excludes zero; "
                      "n≈K: the seeds that would resolve that difference")
@@ -314,12 +318,14 @@ def summary_text(table: Table, digits: int = 3) -> str:
             main, _ = table.cell(v, scen, m).lines(digits)
             row.append(main + (BEST_MARK if table.is_best(v, scen, m) else " "))
         if paired:
-            row.append("reference" if v == table.reference else table.pair(v, scen, "ade").lines(digits)[0])
+            row.append("reference" if v == table.reference else table.pair(v, scen, "ade").text(digits))
         body.append(row)
     seeds = sorted({len(s) for s in table.seeds.values()})
     title = (f"Scenario '{scen}', mean ± std over {'/'.join(map(str, seeds))} seed(s); lower is better. "
              "Per-scenario tables with 95% intervals are in results.md and report.html.")
-    return title + "\n" + _text_table(header, body)
+    sep = table.separation.get((scen, "ade"))
+    tail = [] if sep is None else [f"ADE: {'best ' + sep.lowest + ', separated from every other variant' if sep.separated else separation_text(sep, digits)}"]
+    return "\n".join([title, _text_table(header, body), *tail])
 
 
 def table_csv(table: Table) -> str:
@@ -349,10 +355,35 @@ def table_csv(table: Table) -> str:
 def per_sample_values(runs: Sequence[RunRecord]) -> dict[tuple[str, str], dict[str, dict[str, np.ndarray]]]:
     """(variant, seed) -> scenario (and ``all``) -> metric -> per-sample values, recomputed from
     each run's predictions file with the metrics and parameters it was evaluated with."""
+    return {key: {scen: values for scen, (values, _) in rows.items()}
+            for key, (rows, _) in _per_sample_with_trajectories(runs).items()}
+
+
+def per_unit_values(runs: Sequence[RunRecord]) -> dict[tuple[str, str, str, str], UnitValues]:
+    """(variant, seed, scenario, metric) -> the metric's mean and sample count per test trajectory,
+    recomputed from each run's predictions (``all``: every scenario's trajectories)."""
+    out: dict[tuple[str, str, str, str], UnitValues] = {}
+    for (variant, seed), (scen_rows, traj) in _per_sample_with_trajectories(runs).items():
+        for scen, (values, names) in scen_rows.items():
+            order = np.argsort(names, kind="stable")
+            units, start = np.unique(names[order], return_index=True)
+            for metric, vals in values.items():
+                v = np.asarray(vals, dtype=float)[order]
+                ok = ~np.isnan(v)
+                counts = np.add.reduceat(ok.astype(int), start) if len(v) else np.zeros(0, int)
+                sums = np.add.reduceat(np.where(ok, v, 0.0), start) if len(v) else np.zeros(0)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    means = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+                out[(variant, seed, scen, metric)] = UnitValues(units, means, counts)
+    return out
+
+
+def _per_sample_with_trajectories(runs: Sequence[RunRecord]) -> dict[tuple[str, str], tuple[dict, np.ndarray]]:
+    """(variant, seed) -> (scenario -> (metric -> per-sample values, trajectory names), all names)."""
     from n2n.analysis.evaluate import metric_plugins
     from n2n.analysis.predictions import load_predictions
 
-    out: dict[tuple[str, str], dict[str, dict[str, np.ndarray]]] = {}
+    out: dict[tuple[str, str], tuple[dict, np.ndarray]] = {}
     for run in runs:
         path = run.predictions_file()
         if path is None:
@@ -360,31 +391,39 @@ def per_sample_values(runs: Sequence[RunRecord]) -> dict[tuple[str, str], dict[s
         try:
             data = load_predictions(path)
         except UserError:
-            continue  # the interval falls back to the seeds alone
+            continue  # that run's cells get no interval
         values = {m.name: m.compute(data).values for m in metric_plugins(data)[1]}
         scen = np.asarray(data.scenario).astype(str)
-        rows = {"all": values, **{sc: {k: v[scen == sc] for k, v in values.items()} for sc in set(scen.tolist())}}
-        out[(run.variant, run.seed)] = rows
+        traj = np.asarray(data.traj).astype(str)
+        rows = {"all": (values, traj)}
+        for sc in sorted(set(scen.tolist())):
+            keep = scen == sc
+            rows[sc] = ({k: np.asarray(v)[keep] for k, v in values.items()}, traj[keep])
+        out[(run.variant, run.seed)] = (rows, traj)
     return out
 
 
-def bootstrap_intervals(table: Table, collected: Collected) -> None:
-    """Every cell's interval becomes the two-level bootstrap (n2n.analysis.bootstrap)."""
-    samples = per_sample_values(collected.runs)
-    means = {(r.variant, r.seed, r.scenario): r.metrics for r in collected.rows}
-    for (variant, scen, metric), cell in table.cells.items():
-        if cell.mean is None or cell.seeds < 2:
-            continue
-        groups = []
-        for seed in table.seeds.get(variant, []):
-            values = samples.get((variant, seed), {}).get(scen, {}).get(metric)
-            if values is None:
-                mean = (means.get((variant, seed, scen)) or {}).get(metric)
-                values = np.asarray([np.nan if mean is None else mean])
-            groups.append(values)
-        ci = hierarchical_interval(groups)
-        if ci is not None:
-            cell.ci_low, cell.ci_high = ci
+def separation_markdown(table: Table, metrics: Sequence[str], digits: int = 3) -> list[str]:
+    """A line per column whose lowest mean is not separated: from which variant, and by what."""
+    lines = []
+    for s in table.scenarios:
+        for m in metrics:
+            sep = table.separation.get((s, m))
+            if sep is None or sep.separated or sep.pair is None:
+                continue
+            lines.append(f"- {s} {_label(m)}: {separation_text(sep, digits)}")
+    return lines
+
+
+def separation_text(sep: Any, digits: int = 3) -> str:
+    """'lowest X, not separated from Y (+d [lo, hi]; n≈K)'."""
+    pc = sep.pair
+    if pc.interval is None or pc.interval.low is None:
+        return f"lowest {sep.lowest}, not separated from {sep.runner_up} (no interval: one seed or no predictions)"
+    need = need_text(pc.seeds_needed)
+    return (f"lowest {sep.lowest}, not separated from {sep.runner_up} ({sep.runner_up} − {sep.lowest} "
+            f"{pc.interval.estimate:+.{digits}f} [{pc.interval.low:.{digits}f}, {pc.interval.high:.{digits}f}]"
+            + (f"; {need} would resolve it)" if need else ")"))
 
 
 def training_markdown(table: Table) -> str:
@@ -403,7 +442,7 @@ def conventions_text(collected: Collected) -> list[str]:
     """What the numbers mean; a warning where runs disagree on a convention."""
     lines = ["ADE and FDE in metres; AOE in radians (CityWalker's arccos of the cosine similarity per "
              "waypoint vector from the current pose). Cells: mean ± sample std over seeds "
-             f"[{BOOTSTRAP_METHOD}]; lower is better."]
+             f"[{CONFIDENCE:.0%} {MEAN_METHOD}; none with one seed or without predictions]; lower is better."]
     for key in ("aoe", "collision"):
         values = sorted(collected.conventions.get(key, ()))
         if len(values) == 1:
@@ -476,8 +515,7 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     if reference is not None and reference not in variants:
         raise UserError(f"--reference {reference}: no such variant; the variants are {', '.join(variants)}")
     bar.describe("compare: intervals")
-    table = build_table(collected.rows, reference=reference)
-    bootstrap_intervals(table, collected)
+    table = build_table(collected.rows, reference=reference, units=per_unit_values(collected.runs))
     bar.advance()
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
@@ -489,6 +527,10 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
           *marks_legend(table, "bold"), "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table),
           "", "## Training (means per run; compute = 3 x forward GFLOP per sample x samples seen)", "",
           training_markdown(table)]
+    unseparated = separation_markdown(table, TABLE1_METRICS)
+    if unseparated:
+        md += ["", "## Not separated (the column's lowest mean against its closest variant, paired)", "",
+               *unseparated]
     if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
         md += ["", "## Collision rate (fraction of predictions within the radius of a pedestrian)", "",
                markdown_table(table, ("collision",))]

@@ -1,19 +1,25 @@
 """The Table 1 data model shared by ``n2n compare`` and its report: rows, cells with their seed
 statistics, and paired differences against a reference variant.
 
-Cells are mean ± sample std (ddof=1) over seeds with a 95% Student-t interval of the mean
-(``n2n.analysis.stats``). Paired differences are per seed (matched by seed name), variant minus
-reference, so a negative difference means the variant is better (lower) than the reference.
+Cells are mean ± sample std (ddof=1) over seeds. Their 95% interval treats the study as what it
+is, training seeds crossed with one shared test set whose trajectories are the units (a
+trajectory's overlapping windows are not independent): ``n2n.analysis.intervals``. Without
+per-trajectory values (a results.csv row without its predictions) a cell has no interval, since
+one over the seed means alone ignores the test set's variance. Paired differences are variant
+minus reference, paired by seed and by trajectory, so a negative difference means the variant is
+better (lower) than the reference. A column's lowest mean is marked best only when its paired
+interval against every other variant excludes zero.
 """
 from __future__ import annotations
 
-import functools
+import math
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
+import numpy as np
 
+from n2n.analysis.intervals import CONFIDENCE, Interval, crossed_mean_interval, seeds_to_resolve
 from n2n.analysis.metrics import scenario_order
-from n2n.analysis.stats import CONFIDENCE, Summary, paired, summarize
 
 METRICS = ("aoe", "ade", "fde", "collision")
 TABLE1_METRICS = ("aoe", "ade", "fde")
@@ -27,10 +33,11 @@ BEST_MARK = "•"
 SIGNIFICANT_MARK = "*"
 RANDOM_MARK = "†"
 NOT_CONVERGED_MARK = "‡"
-PAIRED_NOTE = (f"Mean of the per-seed differences (seeds matched by name) [{CONFIDENCE:.0%} Student-t interval]; "
-               f"negative: lower (better) than the reference; {SIGNIFICANT_MARK} the interval excludes zero; "
-               "n≈K: the seeds that would resolve a difference of this size at this spread "
-               "(80% power, two-sided 95%).")
+PAIRED_NOTE = (f"Mean difference over the seeds both have, paired by seed and by test trajectory "
+               f"[{CONFIDENCE:.0%} interval, seeds crossed with trajectories]; negative: lower (better) than the "
+               f"reference; {SIGNIFICANT_MARK} the interval excludes zero; otherwise not separated, and n≈K: the seeds "
+               "on this test set that would resolve a difference of this size (80% power), 'not by seeds': the test "
+               "set's own variance is too large for any number of seeds (more test trajectories would).")
 
 
 def scenario_names_text(scenarios: Sequence[str]) -> str:
@@ -54,21 +61,41 @@ def _ci_text(low: float | None, high: float | None, digits: int) -> str:
     return "" if low is None or high is None else f" [{low:.{digits}f}, {high:.{digits}f}]"
 
 
+@dataclass(frozen=True)
+class UnitValues:
+    """One run's metric on one scenario, per test trajectory: the units its interval is made of."""
+
+    units: np.ndarray   # str (J,) trajectory names
+    means: np.ndarray   # float (J,) the metric's mean over the trajectory's samples (NaN: none counted)
+    counts: np.ndarray  # int (J,) samples counted
+
+
+# (variant, seed, scenario, metric) -> that run's per-trajectory values
+UnitTable = Mapping[tuple[str, str, str, str], UnitValues]
+
+
 @dataclass
 class Cell:
     mean: float | None
     std: float | None       # None with a single seed
     seeds: int
     n: int                  # samples, summed over seeds
-    ci_low: float | None = None   # 95% t-interval of the mean; None with a single seed
-    ci_high: float | None = None
+    interval: Interval | None = None  # None: one seed, or no per-trajectory values
+
+    @property
+    def ci_low(self) -> float | None:
+        return None if self.interval is None else self.interval.low
+
+    @property
+    def ci_high(self) -> float | None:
+        return None if self.interval is None else self.interval.high
 
     def text(self, digits: int = 3) -> str:
         main, ci = self.lines(digits)
         return f"{main} {ci}" if ci else main
 
     def lines(self, digits: int = 3) -> tuple[str, str]:
-        """(mean ± std, [95% interval]): a two-line cell; the interval is "" with one seed."""
+        """(mean ± std, [95% interval]): a two-line cell; the interval is "" where there is none."""
         if self.mean is None:
             return "-", ""
         if self.std is None:
@@ -78,46 +105,52 @@ class Cell:
 
 @dataclass
 class PairedCell:
-    """``variant - reference`` over the seeds both have."""
+    """``variant - reference`` over the seeds both have (and, with per-trajectory values, the
+    trajectories both have)."""
 
-    summary: Summary | None
+    mean: float | None
+    std: float | None        # of the per-seed differences; None with one seed
     seeds: list[str]
+    interval: Interval | None = None
 
     @property
     def excludes_zero(self) -> bool | None:
-        return None if self.summary is None else self.summary.excludes_zero
+        return None if self.interval is None else self.interval.excludes(0.0)
 
-    @functools.cached_property
-    def seeds_needed(self) -> int | None:
-        """Seeds that would resolve this difference at its observed size and spread (power 0.8)."""
-        from n2n.analysis.bootstrap import seeds_to_resolve
-
-        s = self.summary
-        return None if s is None else seeds_to_resolve(s.mean, s.std)
+    @property
+    def seeds_needed(self) -> float | None:
+        """Seeds on this test set that would resolve this difference (power 0.8); inf: none would."""
+        return None if self.interval is None else seeds_to_resolve(self.interval)
 
     def text(self, digits: int = 3) -> str:
-        s = self.summary
-        if s is None:
+        if self.mean is None:
             return "-"
-        if s.ci_low is None:
-            return f"{s.mean:+.{digits}f} (1 seed)"
-        return f"{s.mean:+.{digits}f}{_ci_text(s.ci_low, s.ci_high, digits)}{self._mark()}"
+        iv = self.interval
+        if iv is None or iv.low is None:
+            return f"{self.mean:+.{digits}f} ({len(self.seeds)} seed{'s' if len(self.seeds) != 1 else ''}, no interval)"
+        return f"{self.mean:+.{digits}f}{_ci_text(iv.low, iv.high, digits)}{self._mark()}"
 
     def _mark(self) -> str:
         """`` *`` where the interval excludes zero, else `` n≈K`` (the seeds that would resolve it)."""
-        s, need = self.summary, self.seeds_needed
-        if s is None or s.ci_low is None:
+        if self.excludes_zero is None:
             return ""
-        if s.excludes_zero:
+        if self.excludes_zero:
             return f" {SIGNIFICANT_MARK}"
-        return "" if need is None else (f" n>{need - 1}" if need > 1000 else f" n≈{need}")
+        return f" {need_text(self.seeds_needed)}" if self.seeds_needed is not None else ""
 
     def lines(self, digits: int = 3) -> tuple[str, str]:
         """(difference and its mark, [95% interval]): a two-line cell."""
-        s = self.summary
-        if s is None or s.ci_low is None:
+        iv = self.interval
+        if iv is None or iv.low is None:
             return self.text(digits), ""
-        return f"{s.mean:+.{digits}f}{self._mark()}", _ci_text(s.ci_low, s.ci_high, digits).strip()
+        return f"{self.mean:+.{digits}f}{self._mark()}", _ci_text(iv.low, iv.high, digits).strip()
+
+
+def need_text(seeds: float | None) -> str:
+    """``n≈K`` seeds, or ``not by seeds`` where the test set's variance alone prevents it."""
+    if seeds is None:
+        return ""
+    return "not by seeds" if math.isinf(seeds) else f"n≈{int(seeds)}"
 
 
 @dataclass
@@ -150,6 +183,17 @@ class TrainingSummary:
                 self.converged_text()]
 
 
+@dataclass(frozen=True)
+class Separation:
+    """A column's lowest mean: the best only where every other variant's paired interval against it
+    excludes zero; else the closest variant it is not separated from, and that difference."""
+
+    lowest: str
+    separated: bool
+    runner_up: str | None = None     # the closest variant not separated from it
+    pair: PairedCell | None = None   # runner_up - lowest
+
+
 @dataclass
 class Table:
     variants: list[str]
@@ -162,6 +206,7 @@ class Table:
     paired: dict[tuple[str, str, str], PairedCell] = field(default_factory=dict)
     random_frozen: dict[str, list[str]] = field(default_factory=dict)  # variant -> "run: encoder" lines
     training: dict[str, TrainingSummary] = field(default_factory=dict)
+    separation: dict[tuple[str, str], Separation] = field(default_factory=dict)  # (scenario, metric)
 
     def cell(self, variant: str, scenario: str, metric: str) -> Cell:
         return self.cells.get((variant, scenario, metric), Cell(None, None, 0, 0))
@@ -170,7 +215,7 @@ class Table:
         return (variant, scenario, metric) in self.best
 
     def pair(self, variant: str, scenario: str, metric: str) -> PairedCell:
-        return self.paired.get((variant, scenario, metric), PairedCell(None, []))
+        return self.paired.get((variant, scenario, metric), PairedCell(None, None, []))
 
     def label(self, variant: str) -> str:
         """The variant's name, marked † when one of its runs has a frozen encoder with random
@@ -180,9 +225,72 @@ class Table:
         return f"{variant} {marks}" if marks else variant
 
 
-def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS, reference: str | None = None) -> Table:
-    """Mean, std and 95% CI over seeds per (variant, scenario, metric); the best (lowest) mean per
-    column; with ``reference``, every other variant's paired difference against it."""
+def _unit_matrix(units: UnitTable, variant: str, seeds: Sequence[str], scen: str,
+                 metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(seeds x trajectories) means, sample counts and trajectory names of ``variant``; None where
+    a seed has no per-trajectory values."""
+    got = [units.get((variant, s, scen, metric)) for s in seeds]
+    if not got or any(g is None for g in got):
+        return None
+    names = np.array(sorted({str(u) for g in got for u in g.units}))
+    z = np.full((len(seeds), len(names)), np.nan)
+    n = np.zeros((len(seeds), len(names)))
+    for i, g in enumerate(got):
+        idx = np.searchsorted(names, np.asarray(g.units).astype(str))
+        z[i, idx] = g.means
+        n[i, idx] = g.counts
+    z[n == 0] = np.nan
+    return z, n, names
+
+
+def _cell_interval(units: UnitTable | None, variant: str, seeds: Sequence[str], scen: str,
+                   metric: str) -> Interval | None:
+    got = None if units is None else _unit_matrix(units, variant, seeds, scen, metric)
+    if got is None or len(seeds) < 2:
+        return None
+    z, n, _ = got
+    try:
+        return crossed_mean_interval(z, n.mean(axis=0))
+    except ValueError:  # no trajectory has the metric for every seed
+        return None
+
+
+def _paired_cell(by_seed: Mapping[str, ResultRow], ref_by_seed: Mapping[str, ResultRow], variant: str,
+                 reference: str, scen: str, metric: str, units: UnitTable | None) -> PairedCell:
+    """``variant - reference``: per seed, and with per-trajectory values the crossed interval of the
+    differences paired by seed and trajectory."""
+    common = [s for s in by_seed if s in ref_by_seed and by_seed[s].metrics.get(metric) is not None
+              and ref_by_seed[s].metrics.get(metric) is not None]
+    if not common:
+        return PairedCell(None, None, [])
+    diffs = np.array([by_seed[s].metrics[metric] - ref_by_seed[s].metrics[metric] for s in common], dtype=float)
+    std = float(diffs.std(ddof=1)) if len(diffs) > 1 else None
+    mine = None if units is None else _unit_matrix(units, variant, common, scen, metric)
+    ref = None if units is None else _unit_matrix(units, reference, common, scen, metric)
+    if mine is None or ref is None or len(common) < 2:
+        return PairedCell(float(diffs.mean()), std, common)
+    names = np.union1d(mine[2], ref[2])
+
+    def aligned(m: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        z = np.full((len(common), len(names)), np.nan)
+        n = np.zeros_like(z)
+        idx = np.searchsorted(names, m[2])
+        z[:, idx], n[:, idx] = m[0], m[1]
+        return z, n
+
+    (zv, nv), (zr, nr) = aligned(mine), aligned(ref)
+    try:
+        iv = crossed_mean_interval(zv - zr, (nv.mean(axis=0) + nr.mean(axis=0)) / 2)
+    except ValueError:
+        return PairedCell(float(diffs.mean()), std, common)
+    return PairedCell(iv.estimate, std, common, iv)
+
+
+def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS, reference: str | None = None,
+                units: UnitTable | None = None) -> Table:
+    """Mean and std over seeds per (variant, scenario, metric), with ``units`` (per-trajectory
+    values of every run) each cell's crossed 95% interval and each column's separated best; with
+    ``reference``, every other variant's paired difference against it."""
     variants: list[str] = []
     seeds: dict[str, list[str]] = {}
     groups: dict[tuple[str, str], dict[str, ResultRow]] = {}
@@ -198,31 +306,56 @@ def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS, ref
     for (variant, scen), by_seed in groups.items():
         for m in metrics:
             n = sum(r.n for r in by_seed.values())
-            s = summarize([r.metrics.get(m) for r in by_seed.values()])
-            cells[(variant, scen, m)] = Cell(None, None, 0, n) if s is None else \
-                Cell(s.mean, s.std, s.k, n, s.ci_low, s.ci_high)
-    best: set[tuple[str, str, str]] = set()
+            have = [(s, r.metrics[m]) for s, r in by_seed.items() if r.metrics.get(m) is not None
+                    and not math.isnan(r.metrics[m])]
+            if not have:
+                cells[(variant, scen, m)] = Cell(None, None, 0, n)
+                continue
+            x = np.array([v for _, v in have], dtype=float)
+            cells[(variant, scen, m)] = Cell(float(x.mean()), float(x.std(ddof=1)) if len(x) > 1 else None, len(x), n,
+                                             _cell_interval(units, variant, [s for s, _ in have], scen, m))
+    table = Table(variants, scenarios, tuple(metrics), cells, set(), seeds, reference,
+                  training=summarise_training(rows))
     for scen in scenarios:
         for m in metrics:
-            means = {v: cells[(v, scen, m)].mean for v in variants
-                     if (v, scen, m) in cells and cells[(v, scen, m)].mean is not None}
-            if means:
-                lo = min(means.values())
-                best |= {(v, scen, m) for v, x in means.items() if x <= lo + 1e-12}
-    pairs: dict[tuple[str, str, str], PairedCell] = {}
+            sep = _separation(table, groups, scen, m, units)
+            if sep is not None:
+                table.separation[(scen, m)] = sep
+                if sep.separated:
+                    table.best.add((sep.lowest, scen, m))
     if reference is not None:
         for v in variants:
             if v == reference:
                 continue
             for scen in scenarios:
-                ref = groups.get((reference, scen), {})
-                mine = groups.get((v, scen), {})
                 for m in metrics:
-                    summary, common = paired({s: r.metrics.get(m) for s, r in mine.items()},
-                                             {s: r.metrics.get(m) for s, r in ref.items()})
-                    pairs[(v, scen, m)] = PairedCell(summary, common)
-    return Table(variants, scenarios, tuple(metrics), cells, best, seeds, reference, pairs,
-                 training=summarise_training(rows))
+                    table.paired[(v, scen, m)] = _paired_cell(groups.get((v, scen), {}), groups.get((reference, scen), {}),
+                                                              v, reference, scen, m, units)
+    return table
+
+
+def _separation(table: Table, groups: Mapping[tuple[str, str], Mapping[str, ResultRow]], scen: str, metric: str,
+                units: UnitTable | None) -> Separation | None:
+    """Whether the column's lowest mean is separated from every other variant (each paired 95%
+    interval excludes zero: an intersection-union test, valid without a multiplicity correction)."""
+    means = {v: table.cells[(v, scen, metric)].mean for v in table.variants
+             if (v, scen, metric) in table.cells and table.cells[(v, scen, metric)].mean is not None}
+    if not means:
+        return None
+    lowest = min(means, key=lambda v: means[v])
+    if len(means) == 1:
+        return None
+    close: list[tuple[float, str, PairedCell]] = []
+    for v in means:
+        if v == lowest:
+            continue
+        pc = _paired_cell(groups.get((v, scen), {}), groups.get((lowest, scen), {}), v, lowest, scen, metric, units)
+        if not pc.excludes_zero:
+            close.append((means[v] - means[lowest], v, pc))
+    if not close:
+        return Separation(lowest, True)
+    _, runner_up, pc = min(close, key=lambda c: c[0])
+    return Separation(lowest, False, runner_up, pc)
 
 
 def summarise_training(rows: Sequence[ResultRow]) -> dict[str, TrainingSummary]:

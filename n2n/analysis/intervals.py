@@ -1,0 +1,246 @@
+"""Intervals for a study of training seeds crossed with one shared test set.
+
+Every variant and seed is evaluated on the same test units: test trajectories (open loop; a
+trajectory's overlapping windows are one unit, never independent samples) or simulator episodes
+(closed loop). A per-unit value ``z[s, j]`` (seed ``s``, unit ``j``) then follows the two-way
+crossed random-effects model
+
+    z[s, j] = mu + a[s] + b[j] + c[s, j],    Var a = sa2, Var b = sb2, Var c = sc2,
+
+and a cell's estimate, the mean over seeds of each seed's unit-weighted mean (unit ``j`` weighs
+``w[j]``, its share of the test samples, so the estimate is the usual mean over samples), has
+
+    Var = sa2 / k + W2 * sb2 + W2 * sc2 / k,    W2 = sum(w**2).
+
+The variance is estimated from the ANOVA mean squares (Cornfield and Tukey's crossed design): the
+spread of the seed means estimates ``sa2 + W2 sc2``, the spread of the unit means over seeds
+``sb2 + sc2 / k`` and the two-way residual ``sc2``; the interval is Student-t with the
+Welch-Satterthwaite degrees of freedom of that linear combination. A zero spread over seeds is
+therefore never certainty while the test set is finite: the unit term remains. A paired
+difference is the same interval over ``z_variant[s, j] - z_reference[s, j]``, paired by seed and by
+unit, so the test set's shared difficulty cancels.
+
+Anchors: Bouthillier et al. 2021 ("Accounting for Variance in Machine Learning Benchmarks",
+MLSys): seeds and the data sample are both sources of variance; Owen 2007 ("The pigeonhole
+bootstrap", Ann. Appl. Stat.): resampling two crossed factors overstates the variance, and the
+seed factor has only 2-10 levels, so no bootstrap here; Agarwal et al. 2021 ("Deep RL at the Edge
+of the Statistical Precipice", NeurIPS): few runs need intervals whose coverage is checked, not
+assumed. ``benchmarks/bench_coverage.py`` measures the coverage of these intervals by simulation.
+
+Proportions (closed-loop success) use the Wilson score interval (scipy's ``binomtest``) on one
+seed, and on several the Wilson interval at the design's effective sample size ``k E / deff``
+(``deff`` = the crossed variance over the binomial one, at least 1) with the Student-t quantile
+at the Satterthwaite degrees of freedom (Korn and Graubard 1998, "Confidence intervals for
+proportions with small expected number of positive counts estimated from survey data").
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+CONFIDENCE = 0.95
+POWER = 0.8  # seeds_to_resolve: the chance a study of that many seeds separates the difference
+MOST_SEEDS = 1000
+MEAN_METHOD = ("Student-t interval over seeds crossed with test trajectories (two-way random effects, "
+               "Satterthwaite df)")
+PROPORTION_METHOD = "Wilson interval at the seeds-by-episodes design's effective sample size"
+
+
+@dataclass(frozen=True)
+class Components:
+    """Mean squares of a (seeds x units) table, the quantities its interval is made of."""
+
+    k: int              # seeds
+    units: int          # test units every seed has
+    w2: float           # sum of the squared unit weights
+    seed_var: float     # spread (ddof=1) of the seed means: estimates sa2 + W2 sc2
+    unit_var: float     # spread (ddof=1) of the unit means over seeds: estimates sb2 + sc2 / k
+    residual: float     # two-way residual mean square: estimates sc2
+
+    def variance(self, k: int | None = None) -> tuple[float, float]:
+        """(variance of the estimate, its Satterthwaite df) for a study of ``k`` seeds (default:
+        this one's) on the same test set; variance components are floored at zero."""
+        k_now, k = self.k, self.k if k is None else k
+        if k == k_now:
+            var, df = measured_variance(self.k, self.units, self.w2, self.seed_var, self.unit_var, self.residual)
+            return float(var), float(df)
+        # projected to k seeds: each component at the df it was measured with
+        sc2 = self.residual
+        sa2 = max(self.seed_var - self.w2 * sc2, 0.0)
+        sb2 = max(self.unit_var - sc2 / k_now, 0.0)
+        terms = [(sa2 / k, k_now - 1), (self.w2 * sb2, self.units - 1),
+                 (self.w2 * sc2 / k, (k_now - 1) * (self.units - 1))]
+        var = sum(t for t, _ in terms)
+        denom = sum(t * t / df for t, df in terms if t != 0)
+        return var, (var * var / denom if denom > 0 else math.inf)
+
+
+def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
+                      unit_var: np.ndarray | float, residual: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """The estimate's variance and Satterthwaite df from a study's mean squares (arrays: one per
+    study): ``seed_var / k + W2 (unit_var - residual / k)``, the trajectory part dropped where
+    it estimates a negative component."""
+    seed_term = np.asarray(seed_var, dtype=float) / k
+    unit_term = w2 * np.asarray(unit_var, dtype=float)
+    resid_term = w2 * np.asarray(residual, dtype=float) / k
+    keep = unit_term > resid_term
+    var = seed_term + np.where(keep, unit_term - resid_term, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = seed_term ** 2 / (k - 1) + np.where(keep, unit_term ** 2 / (units - 1)
+                                                    + resid_term ** 2 / ((k - 1) * (units - 1)), 0.0)
+        df = np.where(denom > 0, var * var / denom, np.inf)
+    return var, df
+
+
+def batch_mean_intervals(z: np.ndarray, weights: np.ndarray,
+                         confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+    """``crossed_mean_interval`` for many complete studies at once: ``z`` (studies, seeds, units),
+    ``weights`` (studies, units); returns each study's estimate and half-width."""
+    z = np.asarray(z, dtype=float)
+    b, k, units = z.shape
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum(axis=1, keepdims=True)
+    seed_means = np.einsum("bsj,bj->bs", z, w)
+    unit_means = z.mean(axis=1)
+    resid = z - z.mean(axis=2, keepdims=True) - unit_means[:, None, :] + z.mean(axis=(1, 2))[:, None, None]
+    var, df = measured_variance(k, units, (w * w).sum(axis=1), seed_means.var(axis=1, ddof=1),
+                                unit_means.var(axis=1, ddof=1),
+                                (resid * resid).sum(axis=(1, 2)) / ((k - 1) * (units - 1)))
+    return seed_means.mean(axis=1), stats.t.ppf((1 + confidence) / 2, df) * np.sqrt(var)
+
+
+@dataclass(frozen=True)
+class Interval:
+    """An estimate and its two-sided interval; ``low``/``high`` None where it is not estimable
+    (one seed, or one test unit)."""
+
+    estimate: float
+    low: float | None
+    high: float | None
+    seeds: int
+    units: int
+    method: str
+    df: float | None = None
+    components: Components | None = None
+
+    def excludes(self, value: float = 0.0) -> bool | None:
+        if self.low is None or self.high is None:
+            return None
+        return self.low > value or self.high < value
+
+    def text(self, digits: int = 3) -> str:
+        if self.low is None or self.high is None:
+            return f"{self.estimate:.{digits}f}"
+        return f"{self.estimate:.{digits}f} [{self.low:.{digits}f}, {self.high:.{digits}f}]"
+
+
+def _table(values: np.ndarray, weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The units every seed has (a unit missing for one seed is dropped) and their weights."""
+    z = np.asarray(values, dtype=float)
+    if z.ndim != 2:
+        raise ValueError(f"need a (seeds, units) table, got shape {z.shape}")
+    keep = ~np.isnan(z).any(axis=0)
+    w = np.ones(z.shape[1]) if weights is None else np.asarray(weights, dtype=float)
+    if w.shape != (z.shape[1],) or (w < 0).any():
+        raise ValueError(f"need {z.shape[1]} non-negative unit weights, got {w.shape}")
+    keep &= w > 0
+    z, w = z[:, keep], w[keep]
+    return z, (w / w.sum() if len(w) else w)
+
+
+def components(values: np.ndarray, weights: np.ndarray | None = None) -> Components | None:
+    """The mean squares of a (seeds, units) table; None with fewer than 2 seeds or 2 units."""
+    z, w = _table(values, weights)
+    k, units = z.shape
+    if k < 2 or units < 2:
+        return None
+    seed_means = z @ w
+    unit_means = z.mean(axis=0)
+    resid = z - z.mean(axis=1, keepdims=True) - unit_means[None, :] + z.mean()
+    return Components(k, units, float((w * w).sum()), float(seed_means.var(ddof=1)), float(unit_means.var(ddof=1)),
+                      float((resid * resid).sum() / ((k - 1) * (units - 1))))
+
+
+def crossed_mean_interval(values: np.ndarray, weights: np.ndarray | None = None,
+                          confidence: float = CONFIDENCE) -> Interval:
+    """The interval of the mean over seeds of ``values`` (seeds, units; NaN: missing) weighted by
+    ``weights`` per unit (default equal): estimate +- t_df * sqrt(Var) as in the module's model."""
+    z, w = _table(values, weights)
+    k, units = z.shape
+    if units == 0:
+        raise ValueError("no test unit is present for every seed")
+    estimate = float((z @ w).mean())
+    comp = components(z, w)
+    if comp is None:
+        return Interval(estimate, None, None, k, units, MEAN_METHOD)
+    var, df = comp.variance()
+    half = float(stats.t.ppf((1 + confidence) / 2, df)) * math.sqrt(var)
+    return Interval(estimate, estimate - half, estimate + half, k, units, MEAN_METHOD, df, comp)
+
+
+def wilson(successes: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float] | None:
+    """The Wilson score interval of ``successes`` in ``n`` trials; None for no trial."""
+    if n <= 0:
+        return None
+    ci = stats.binomtest(int(successes), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def _wilson_at(p: float, n_eff: float, q: float) -> tuple[float, float]:
+    """Wilson's score interval at a real-valued effective size ``n_eff`` and quantile ``q`` (the
+    survey form; scipy's binomtest takes integer counts only)."""
+    q2n = q * q / n_eff
+    centre = (p + q2n / 2) / (1 + q2n)
+    half = q * math.sqrt(p * (1 - p) / n_eff + q2n / (4 * n_eff)) / (1 + q2n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def proportion_interval(outcomes: np.ndarray, confidence: float = CONFIDENCE) -> Interval:
+    """The interval of a success rate from (seeds, episodes) outcomes of 0/1, the same episodes
+    for every seed (NaN: not run)."""
+    z, w = _table(outcomes, None)
+    k, units = z.shape
+    if units == 0:
+        raise ValueError("no episode is present for every seed")
+    p = float(z.mean())
+    if k == 1:
+        low, high = wilson(int(round(z.sum())), units, confidence)
+        return Interval(p, low, high, 1, units, "Wilson score interval")
+    comp = components(z, w)
+    n = k * units
+    var, df = comp.variance() if comp is not None else (0.0, math.inf)
+    binomial = p * (1 - p) / n
+    deff = max(1.0, var / binomial) if binomial > 0 else 1.0
+    q = float(stats.t.ppf((1 + confidence) / 2, df)) if math.isfinite(df) else float(stats.norm.ppf((1 + confidence) / 2))
+    low, high = _wilson_at(p, n / deff, q)
+    return Interval(p, low, high, k, units, PROPORTION_METHOD, df, comp)
+
+
+def seeds_to_resolve(interval: Interval, confidence: float = CONFIDENCE, power: float = POWER,
+                     most: int = MOST_SEEDS) -> float | None:
+    """The least number of seeds (on this test set) whose paired interval would exclude zero with
+    probability ``power`` at this difference and these variance components: the least k with
+    ``|d| / sqrt(Var(k)) >= t_{(1+c)/2, df} + t_{power, df}``. ``math.inf`` where no number of
+    seeds can (the test set's own variance is too large: more test trajectories would); None
+    where nothing is measured (one seed, no difference)."""
+    comp, effect = interval.components, interval.estimate
+    if comp is None or effect == 0 or not math.isfinite(effect):
+        return None
+
+    def resolves(k: int) -> bool:
+        var, df = comp.variance(k)
+        if var <= 0:
+            return True
+        need = stats.t.ppf((1 + confidence) / 2, df) + stats.t.ppf(power, df)
+        return abs(effect) / math.sqrt(var) >= need
+
+    if not resolves(most):
+        return math.inf
+    lo, hi = 1, most
+    while hi - lo > 1:  # monotone in k: the variance falls and the df rise with k
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if resolves(mid) else (mid, hi)
+    return float(max(hi, 2))
