@@ -478,6 +478,103 @@ def test_validation_is_carved_from_whole_training_trajectories_seeded_and_record
     assert not GNMDataset(root=str(one), context=2).has_split("val")
 
 
+BAGS = {"walk_a": 4, "walk_b": 3, "walk_c": 2, "walk_d": 1, "walk_e": 2}  # bag -> pieces (convert-bags' <bag>_<k>)
+
+
+def bag_pieces() -> dict[str, str]:
+    return {f"{bag}_{k}": bag for bag, n in BAGS.items() for k in range(n)}
+
+
+def test_the_carve_keeps_each_recording_on_one_side():
+    from n2n.data.validation import carve_validation
+
+    pieces = bag_pieces()
+    names = list(pieces)
+    split_a_bag = 0
+    for seed in range(20):
+        carve = carve_validation(names, {}, 0.3, seed, recordings=pieces)
+        val_bags = {pieces[n] for n in carve.val}
+        assert not val_bags & {pieces[n] for n in carve.train}, seed          # no bag on both sides
+        assert len(val_bags) == round(len(BAGS) * 0.3) == carve.recordings   # the fraction counts recordings
+        plain = carve_validation(names, {}, 0.3, seed)                        # by trajectory, as before
+        split_a_bag += bool({pieces[n] for n in plain.val} & {pieces[n] for n in plain.train})
+    assert split_a_bag >= 10  # without the recordings, most seeds cut a bag in two
+    assert "whole recordings (2 in val)" in carve.describe()
+    # a recording counts under its first trajectory's scenario, and moves whole
+    scen = {"walk_a_0": "crowd", "walk_a_1": "intersection", "walk_b_0": "crowd", "walk_c_0": "crowd"}
+    vals = {carve_validation(["walk_a_0", "walk_a_1", "walk_b_0", "walk_c_0"], scen, 0.3, seed,
+                             recordings={"walk_a_0": "a", "walk_a_1": "a"}).val for seed in range(10)}
+    assert vals == {("walk_a_0", "walk_a_1"), ("walk_b_0",), ("walk_c_0",)}  # crowd: 3 recordings, one to val
+    with pytest.raises(UserError, match="3 training trajectories from 1 recording: too few"):
+        carve_validation(["x_0", "x_1", "x_2"], {}, 0.3, 0, recordings={f"x_{k}": "x" for k in range(3)})
+
+
+def test_a_folder_without_recordings_carves_as_before():
+    """Trajectories no recording names are their own: the carve (so the data fingerprint and every
+    stored stage's hash) of such a folder is what it was before recordings were read."""
+    from n2n.data.validation import carve_validation
+
+    names = [f"t{i}" for i in range(10)]
+    scen = {n: ("crowd" if i < 6 else "intersection") for i, n in enumerate(names)}
+    carve = carve_validation(names, scen, 0.3, 7)
+    assert carve.val == ("t3", "t5", "t7") and carve.recordings == 0
+    assert carve_validation(names, scen, 0.3, 7, recordings={"t3": "t3"}) == carve
+    assert carve.describe().endswith("whole trajectories, per scenario)")
+
+
+def test_the_dataset_carves_by_convert_bags_records_and_recordings_json(tmp_path):
+    from dataclasses import asdict
+
+    from n2n.ingest.bags import BagResult
+    from n2n.ingest.recordings import RECORDINGS, record_path
+
+    pieces = bag_pieces()
+    names = list(pieces)
+    root = make(tmp_path / "ds", {n: random_walk(14, i) for i, n in enumerate(names)}, {"train": names})
+    record_path(root, "x").parent.mkdir()
+    for bag, n in BAGS.items():  # what convert_bag writes: its BagResult, with settings
+        result = BagResult(bag, f"/bags/{bag}.bag", [f"{bag}_{k}" for k in range(n)], 14 * n)
+        record_path(root, bag).write_text(json.dumps({**asdict(result), "settings": {}, "source_size": [640, 480]}))
+    for seed in range(6):
+        ds = GNMDataset(root=str(root), context=2, seed=seed)
+        val, fit = ds.split_names("val"), ds.split_names("train")
+        assert val and fit and not {pieces[n] for n in val} & {pieces[n] for n in fit}, seed
+    assert "whole recordings" in ds.validation_source()["text"]
+    # recordings.json groups what no bag record does, and wins over them for what it lists
+    (root / RECORDINGS).write_text(json.dumps({"walk_d_0": "day1", "walk_e_0": "day1", "walk_e_1": "day1"}))
+    for seed in range(6):
+        ds = GNMDataset(root=str(root), context=2, seed=seed)
+        val = set(ds.split_names("val"))
+        assert {"walk_d_0", "walk_e_0", "walk_e_1"} <= val or not {"walk_d_0", "walk_e_0", "walk_e_1"} & val, seed
+
+
+@pytest.mark.parametrize("content, message", [
+    ("{not json", "not valid JSON"),
+    ('["walk_a_0"]', "expected a JSON object {trajectory: recording}"),
+    ('{"walk_a_0": 3}', "trajectory 'walk_a_0' has recording 3"),
+    ('{"walk_a_0": " "}', "each value must be a non-empty string"),
+])
+def test_a_bad_recordings_file_is_a_user_error_naming_it(tmp_path, content, message):
+    from n2n.ingest.recordings import RECORDINGS
+
+    names = list(bag_pieces())[:4]
+    root = make(tmp_path / "ds", {n: random_walk(14, i) for i, n in enumerate(names)}, {"train": names})
+    (root / RECORDINGS).write_text(content)
+    with pytest.raises(UserError, match=f"{RECORDINGS}: .*{message}"):
+        GNMDataset(root=str(root), context=2).split_names("val")
+
+
+def test_a_damaged_bag_record_is_a_user_error_naming_it(tmp_path):
+    from n2n.ingest.recordings import record_path
+
+    names = list(bag_pieces())[:4]
+    root = make(tmp_path / "ds", {n: random_walk(14, i) for i, n in enumerate(names)}, {"train": names})
+    record_path(root, "walk_a").parent.mkdir()
+    record_path(root, "walk_a").write_text('{"name": "walk_a", "trajectories": "walk_a_0"}')
+    with pytest.raises(UserError, match=r"walk_a\.json: not a convert-bags record"):
+        GNMDataset(root=str(root), context=2).split_names("val")
+
+
 def test_a_trajectory_in_train_and_test_is_refused(tmp_path):
     root = small(tmp_path, n_train=3, n_test=2)
     (root / "data_splits" / "test" / "traj_names.txt").write_text("crowd_0001\ncrowd_0004\n")

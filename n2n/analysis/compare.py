@@ -30,7 +30,7 @@ from n2n.analysis.stats import CONFIDENCE
 from n2n.analysis.table import (BEST_MARK, METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES,
                                 SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Table, build_table,
                                 scenario_names_text)
-from n2n.analysis.training_totals import TRAINING_COLUMNS, run_training
+from n2n.analysis.training_totals import CONVERGED, DIVERGED, FLAGS, TRAINING_COLUMNS, UNKNOWN, run_training
 from n2n.errors import UserError
 from n2n.io import atomic_write_text, read_json_file
 from n2n.progress import NO_BAR, Bar
@@ -84,7 +84,7 @@ def read_run(path: Path) -> RunRecord:
     training = run_training(path, rec)
     return RunRecord(path.resolve(), name, str(rec.get("variant") or name), str(rec.get("seed", "0")), stages,
                      [str(x) for x in frozen] if isinstance(frozen, list) else [str(frozen)],
-                     training if training.get("converged") is not None else None,
+                     training,
                      rec["trial"] if isinstance(rec.get("trial"), int) else None)
 
 
@@ -118,12 +118,14 @@ def read_results_csv(path: Path) -> list[ResultRow]:
 
 
 def _training_columns(rec: Mapping[str, Any], where: str) -> dict[str, Any] | None:
-    """The training columns of a results.csv row (None where the sweep predates them)."""
+    """The training columns of a results.csv row (None where the sweep predates them); its
+    ``converged`` is one of FLAGS' values (n2n.analysis.training_totals)."""
     flag = str(rec.get("converged") or "").strip().lower()
-    if flag not in ("true", "false"):
+    outcome = {v: k for k, v in FLAGS.items()}.get(flag)
+    if outcome is None:
         return None
     out: dict[str, Any] = {k: _to_float(rec.get(k), where) for k in TRAINING_COLUMNS if k != "converged"}
-    return {**out, "converged": flag == "true"}
+    return {**out, "converged": {CONVERGED: True, UNKNOWN: None}.get(outcome, False), "diverged": outcome == DIVERGED}
 
 
 def rows_from_metrics(metrics: Mapping[str, Any], variant: str, seed: str | int, source: str = "",
@@ -341,7 +343,7 @@ def table_csv(table: Table) -> str:
             t = table.training.get(v)
             train = ["" if t is None or x is None else f"{x:.6g}" for x in
                      ((t.steps, t.samples, t.seconds, t.gflop) if t else (None,) * 4)]
-            flag = "" if t is None or t.converged is None else str(t.converged).lower()
+            flag = "" if t is None else t.flag()
             w.writerow(row + [";".join(table.random_frozen.get(v, [])), *train, flag])
     return buf.getvalue()
 
@@ -441,10 +443,21 @@ def random_frozen_text(table: Table) -> list[str]:
 
 
 def not_converged_text(table: Table) -> list[str]:
-    """One line per variant with a run stopped at its budget while its validation still improved."""
-    return [f"{NOT_CONVERGED_MARK} {v}: not converged: {', '.join(t.not_converged)} stopped at the budget while "
-            f"the validation metric was still improving (its figures are partly the budget's)"
-            for v, t in table.training.items() if t.not_converged]
+    """One line per variant and reason: runs stopped at their budget while their validation still
+    improved, runs that diverged, runs whose convergence is unknown."""
+    lines = []
+    for v, t in table.training.items():
+        if t.not_converged:
+            lines.append(f"{NOT_CONVERGED_MARK} {v}: not converged: {', '.join(t.not_converged)} stopped at the budget "
+                         f"while the validation metric was still improving (its figures are partly the budget's)")
+        if t.diverged:
+            lines.append(f"{NOT_CONVERGED_MARK} {v}: diverged, not converged: {', '.join(t.diverged)} stopped on a "
+                         f"validation value that was not finite (NaN or inf); its artifact is its best finite "
+                         f"validation's")
+        if t.incomplete:
+            lines.append(f"{NOT_CONVERGED_MARK} {v}: convergence unknown: {', '.join(t.incomplete)} has a training "
+                         f"stage without a training record")
+    return lines
 
 
 def tuning_text(dirs: Sequence[str | Path]) -> list[str]:

@@ -122,7 +122,8 @@ class PairedCell:
 
 @dataclass
 class TrainingSummary:
-    """A variant's training over its runs: means per run, and the runs that did not converge."""
+    """A variant's training over its runs: means per run, and the runs that did not converge
+    (stopped at the budget while improving, or diverged) or whose convergence is unknown."""
 
     runs: int
     steps: float | None
@@ -131,17 +132,38 @@ class TrainingSummary:
     gflop: float | None
     not_converged: list[str]
     unknown: int  # runs that recorded no training (older stores, results.csv without the columns)
+    diverged: list[str] = field(default_factory=list)
+    incomplete: list[str] = field(default_factory=list)  # runs with a training stage without a record
 
     @property
     def converged(self) -> bool | None:
+        """False with one run not converged or diverged; None with one unknown; else True."""
+        if self.not_converged or self.diverged:
+            return False
+        return None if self.unknown or self.incomplete else True
+
+    def flag(self) -> str:
+        """results.csv's spelling (n2n.analysis.training_totals.FLAGS); "" when nothing was recorded."""
         if self.unknown == self.runs:
-            return None
-        return not self.not_converged
+            return ""
+        return "diverged" if self.diverged else {True: "true", False: "false", None: "unknown"}[self.converged]
 
     def converged_text(self) -> str:
-        if self.converged is None:
+        if self.unknown == self.runs:
             return "not recorded"
-        return "yes" if self.converged else f"{NOT_CONVERGED_MARK} no ({', '.join(self.not_converged)})"
+        if self.converged is None:
+            if self.incomplete:
+                return f"{NOT_CONVERGED_MARK} unknown ({', '.join(self.incomplete)})"
+            return f"unknown ({self.unknown} run(s) not recorded)"
+        if self.converged:
+            return "yes"
+        why = [*self.not_converged, *(f"{r} diverged" for r in self.diverged)]
+        return f"{NOT_CONVERGED_MARK} no ({', '.join(why)})"
+
+    @property
+    def marked(self) -> bool:
+        """Marked ‡: a run that did not converge, diverged, or lacks a stage's record."""
+        return bool(self.not_converged or self.diverged or self.incomplete)
 
     def cells(self) -> list[str]:
         """runs, steps, samples, seconds, GFLOP, converged: as the training tables show them."""
@@ -174,9 +196,10 @@ class Table:
 
     def label(self, variant: str) -> str:
         """The variant's name, marked † when one of its runs has a frozen encoder with random
-        weights, ‡ when one of its runs stopped at its budget while still improving."""
+        weights, ‡ when one of its runs stopped at its budget while still improving, diverged, or
+        has a stage without a training record."""
         marks = (RANDOM_MARK if self.random_frozen.get(variant) else "") + \
-            (NOT_CONVERGED_MARK if self.training.get(variant) and self.training[variant].not_converged else "")
+            (NOT_CONVERGED_MARK if self.training.get(variant) and self.training[variant].marked else "")
         return f"{variant} {marks}" if marks else variant
 
 
@@ -238,7 +261,12 @@ def summarise_training(rows: Sequence[ResultRow]) -> dict[str, TrainingSummary]:
             vals = [float(t[key]) for t in known if t.get(key) is not None]
             return sum(vals) / len(vals) if vals else None
 
-        bad = [f"seed {seed}" for seed, t in runs.items() if t and t.get("converged") is False]
-        out[variant] = TrainingSummary(len(runs), mean("steps"), mean("samples"), mean("train_seconds"),
-                                       mean("train_gflop"), bad, len(runs) - len(known))
+        def which(keep) -> list[str]:
+            return [f"seed {seed}" for seed, t in runs.items() if t and keep(t)]
+
+        out[variant] = TrainingSummary(
+            len(runs), mean("steps"), mean("samples"), mean("train_seconds"), mean("train_gflop"),
+            which(lambda t: t.get("converged") is False and not t.get("diverged")),
+            sum(1 for t in runs.values() if not t), which(lambda t: t.get("diverged")),
+            which(lambda t: t.get("converged") is None))
     return out

@@ -22,6 +22,7 @@ from n2n.hashing import content_hash
 from n2n.ingest import gnm
 from n2n.data.frames import FRAMES_VERSION, DecodedFrames, MemmapFrames, build_frame_cache, decode_workers
 from n2n.ingest.gnm import Problem, Trajectory
+from n2n.ingest.recordings import recording_of
 from n2n.data.paths import cache_dir, cache_subdir
 from n2n.data.validation import DEFAULT_FRACTION, VAL, Carve, TooFewToCarve, carve_validation
 from n2n.io import atomic_write_json, file_lock, read_json_or_none
@@ -177,7 +178,7 @@ class GNMDataset:
             train = gnm.read_split(self.root, "train", self.split_dir)
             try:
                 self._carve = carve_validation(train, gnm.read_scenarios(self.root), self.val_fraction, self.seed,
-                                               f"dataset {self.kind} {self.root}")
+                                               f"dataset {self.kind} {self.root}", recording_of(self.root))
             except TooFewToCarve:
                 self._carve = False  # type: ignore[assignment]
         return self._carve or None

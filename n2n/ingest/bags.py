@@ -28,12 +28,12 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from n2n.ingest import gnm
+from n2n.ingest.recordings import bag_records, by_bag, record_path
 from n2n.ingest.writer import clean_stale, split_names
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write, atomic_write_json, atomic_write_text
 
 CONVERTER_VERSION = "1"
-RECORDS = ".bags"
 JPEG_QUALITY = 95
 BACKWARDS_EPS = 1e-5      # m; visualnav-transformer's threshold: a step must move forward
 
@@ -351,10 +351,6 @@ def _jpeg(frame: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def record_path(out: Path, name: str) -> Path:
-    return Path(out) / RECORDS / f"{name}.json"
-
-
 def convert_bag(job: BagJob) -> BagResult:
     """Convert one bag; a problem with it comes back as ``BagResult.error`` (never raised)."""
     out = Path(job.out)
@@ -479,12 +475,9 @@ def convert_bags(src: Path, out: Path, opts: ConvertOptions, *, workers: int = 1
 
 
 def _records(out: Path) -> Iterator[dict[str, Any]]:
-    for p in sorted((out / RECORDS).glob("*.json")):
-        try:
-            rec = json.loads(p.read_text())
-        except ValueError:
-            continue
-        if all((out / t / gnm.TRAJ_DATA).is_file() for t in rec.get("trajectories", [])):
+    """The bag records whose trajectories are all in place (a damaged one is converted again)."""
+    for _, rec in bag_records(out):
+        if rec is not None and all((out / t / gnm.TRAJ_DATA).is_file() for t in rec["trajectories"]):
             yield rec
 
 
@@ -496,12 +489,12 @@ def write_top_level(out: Path, opts: ConvertOptions, test_fraction: float) -> di
     recs = list(_records(out))
     if not recs:  # nothing converted: no splits and no dataset.yaml, so the folder is no dataset
         return {"trajectories": 0, "frames": 0, "spacing": 0.0, "train": 0, "test": 0}
-    by_bag = {r["name"]: r["trajectories"] for r in recs}
-    train_bags, test_bags = split_names({"bags": sorted(by_bag)}, test_fraction)
-    splits = {"train": [t for b in train_bags for t in by_bag[b]],
-              "test": [t for b in test_bags for t in by_bag[b]]}
+    bags = by_bag(recs)
+    train_bags, test_bags = split_names({"bags": sorted(bags)}, test_fraction)
+    splits = {"train": [t for b in train_bags for t in bags[b]],
+              "test": [t for b in test_bags for t in bags[b]]}
     steps, frames = [], 0
-    for trajs in by_bag.values():
+    for trajs in bags.values():
         for t in trajs:
             pos = load_traj_data(out / t / gnm.TRAJ_DATA)["position"]
             frames += len(pos)
@@ -519,7 +512,7 @@ def write_top_level(out: Path, opts: ConvertOptions, test_fraction: float) -> di
         "source": "rosbags", "converter_version": CONVERTER_VERSION, "preset": opts.preset,
         "image_topics": list(opts.image_topics), "odom_topics": list(opts.odom_topics),
         "image_size": list(opts.image_size), "num_bags": len(recs),
-        "num_trajectories": sum(len(v) for v in by_bag.values()), "num_frames": frames,
+        "num_trajectories": sum(len(v) for v in bags.values()), "num_frames": frames,
         "test_fraction": test_fraction, "splits_by": "bag"}
     if cams:
         # bags of one robot share a camera; with several, the first is the dataset's

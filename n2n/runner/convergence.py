@@ -5,7 +5,9 @@ The rule (docs/runner.md, "Budgets and convergence"): a stage has converged when
 ended it (``patience`` validations without improving ``monitor`` by more than ``min_delta``), or
 when it reached its budget with a flat curve: the best value of its last ``patience`` validations
 improves on the best before them by less than ``CONVERGED_TOL`` (relative). A stage stopped at the
-budget while still improving is *not converged*, and every table that shows it says so.
+budget while still improving is *not converged*, and every table that shows it says so. A stage
+whose monitored validation was not finite (NaN or inf) stopped there as *diverged*
+(n2n.runner.trainer.StopOnDivergence): its own stop reason, never converged.
 """
 from __future__ import annotations
 
@@ -31,15 +33,21 @@ def improving_at_end(values: list[float], window: int, tol: float = CONVERGED_TO
     return recent < before - tol * abs(before)
 
 
+def stop_reason(early_stopped: bool, diverged: bool) -> str:
+    """Why the stage ended: ``diverged`` wins over a plateau (Lightning's EarlyStopping also stops
+    on a non-finite value, which is no plateau)."""
+    return "diverged" if diverged else "plateau" if early_stopped else "budget"
+
+
 def training_record(recorder: StageRecorder, trainer: Any, patience: int | None, early_stopped: bool,
-                    best_path: str | None, seconds: float) -> dict[str, Any]:
+                    best_path: str | None, seconds: float, diverged: bool = False) -> dict[str, Any]:
     """The stage's training record (kept in metrics.json and stage.json)."""
     values = [p.value for p in recorder.curve]
     scored = [p for p in recorder.curve if p.value is not None]
     best = min(scored, key=lambda p: p.value) if scored else None
-    stopped = "plateau" if early_stopped else "budget"
+    stopped = stop_reason(early_stopped, diverged)
     improving = improving_at_end(values, patience or DEFAULT_PATIENCE_FOR_RULE)
-    converged = bool(scored) and (early_stopped or not improving)
+    converged = bool(scored) and not diverged and (early_stopped or not improving)
     fwd = recorder.forward_flops_per_sample
     return {
         "steps": int(trainer.global_step), "samples": int(recorder.samples), "epochs": int(trainer.current_epoch),

@@ -140,6 +140,9 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
                           f"batch per device ({plan.stage}.batch_size={cfg[plan.stage]['batch_size']}); lower it")
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     training = finish_training(trainer, module, cfg[plan.stage], time.time() - started)
+    if training["stopped"] == "diverged":
+        opts.say(f"warning: {plan.folder_name} diverged: {monitor} was not finite at step {trainer.global_step}; "
+                 f"it stopped there, not converged (its artifact is the best finite validation's)")
     metrics.update(training.pop("best_metrics"))  # the artifact's validation, not the last epoch's
     metrics.update(epochs=trainer.current_epoch, steps=trainer.global_step, seconds=training["seconds"],
                    training=training, validation=validation_source(dataset))
@@ -158,14 +161,16 @@ def finish_training(trainer: Any, module: Any, stage_cfg: dict[str, Any], second
 
     from n2n.runner.convergence import training_record
     from n2n.runner.recorder import StageRecorder
+    from n2n.runner.trainer import StopOnDivergence
 
     recorder = next(c for c in trainer.callbacks if isinstance(c, StageRecorder))
     best = next((c.best_model_path for c in trainer.callbacks if isinstance(c, ModelCheckpoint)), "")
     stopper = next((c for c in trainer.callbacks if isinstance(c, EarlyStopping)), None)
     early = stopper is not None and stopper.stopped_epoch > 0
+    diverged = any(c.diverged_step is not None for c in trainer.callbacks if isinstance(c, StopOnDivergence))
     if best and Path(best).is_file():
         module.use_checkpoint(torch.load(best, map_location="cpu", weights_only=True))
-    return training_record(recorder, trainer, stage_cfg.get("patience"), early, best, seconds)
+    return training_record(recorder, trainer, stage_cfg.get("patience"), early, best, seconds, diverged)
 
 
 def validation_source(dataset: Any) -> dict[str, Any]:

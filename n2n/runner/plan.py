@@ -17,6 +17,13 @@ from n2n.policies import Policy, policy_for
 TRAINER_PLACEMENT = ("accelerator", "devices", "strategy", "num_nodes")
 
 
+def runner_revision(stage_cfg: dict[str, Any]) -> dict[str, int]:
+    """The runner's own revisions of how a stage trains, hashed only into the stages they change
+    (so every other stage keeps its stored work). 1: ``min_steps`` holds under ``max_samples``
+    (n2n.runner.trainer.stage_limits lowered it to 1 step before)."""
+    return {"runner_revision": 1} if (stage_cfg.get("min_steps") or 0) > 1 and stage_cfg.get("max_samples") else {}
+
+
 @dataclass
 class StagePlan:
     stage: str
@@ -67,7 +74,8 @@ def plan_stages(cfg: dict[str, Any], data_fingerprint: str, policy: Policy | Non
         model = cfg["model"] if s.model_keys is None else {k: cfg["model"].get(k) for k in s.model_keys}
         upstream = tuple(u for u in (*s.needs, *s.uses) if u in stages)
         revision = {"revision": s.revision} if s.revision else {}
-        add(s.name, upstream, True, {"model": model, **{k: cfg[k] for k in (*s.hashed, s.name)}, **revision})
+        add(s.name, upstream, True, {"model": model, **{k: cfg[k] for k in (*s.hashed, s.name)}, **revision,
+                                     **runner_revision(cfg[s.name])})
     if EVAL_STAGE in stages:
         add(EVAL_STAGE, (policy.final_stage,), False, {EVAL_STAGE: cfg[EVAL_STAGE]})
     return [plans[s] for s in stages]

@@ -14,7 +14,7 @@ class ValidationPoint:
     epoch: int      # 1-based: the epoch that had just finished
     step: int       # optimiser steps so far
     samples: int    # training samples seen so far
-    value: float | None
+    value: float | None  # None: not logged, or not finite (the stage then stopped as diverged)
     metrics: dict[str, float] = field(default_factory=dict)
 
 
@@ -87,4 +87,4 @@ class StageRecorder(Callback):
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
         value = metrics.get(self.monitor)
         self.curve.append(ValidationPoint(trainer.current_epoch + 1, int(trainer.global_step), self.samples,
-                                          None if value is None or math.isnan(value) else value, metrics))
+                                          None if value is None or not math.isfinite(value) else value, metrics))

@@ -20,7 +20,7 @@ from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
 from n2n.io import read_json_or_none
-from n2n.analysis.training_totals import TRAINING_COLUMNS, run_training
+from n2n.analysis.training_totals import TRAINING_COLUMNS, converged_flag, run_training
 from n2n.runner.pipeline import stage_status
 from n2n.runner.plan import plan_stages
 
@@ -260,9 +260,8 @@ def collect_results(sweep: Sweep) -> list[dict[str, Any]]:
         metrics = read_json_or_none(run_dir / folder / "metrics.json") if folder and record.get("status") == "done" else None
         if not metrics:
             continue
-        training = run_training(run_dir, record)
-        if training["converged"] is not None:  # lowercase, as CSV readers spell booleans
-            training["converged"] = str(training["converged"]).lower()
+        totals = run_training(run_dir, record)
+        training = {**{k: totals[k] for k in TRAINING_COLUMNS}, "converged": converged_flag(totals)}
         for scenario, values in metrics.items():
             if scenario.startswith("_") or not isinstance(values, dict):
                 continue

@@ -120,16 +120,47 @@ class StepBudget(Callback):
     this budget). The step that ends the budget mid-epoch asks to stop, which makes Lightning
     validate it: the last steps are never left unscored."""
 
-    def __init__(self, max_samples: int | None, batch_size: int):
-        self.max_samples, self.batch_size = max_samples, batch_size
+    def __init__(self, max_samples: int | None, batch_size: int, min_steps: int | None = None):
+        self.max_samples, self.batch_size, self.min_steps = max_samples, batch_size, min_steps
 
     def setup(self, trainer, pl_module, stage: str) -> None:
         if self.max_samples:
             per_step = self.batch_size * max(1, trainer.world_size) * max(1, trainer.accumulate_grad_batches)
-            trainer.fit_loop.epoch_loop.max_steps = max(1, math.ceil(self.max_samples / per_step))
+            loop = trainer.fit_loop.epoch_loop
+            loop.max_steps = max(1, math.ceil(self.max_samples / per_step))
+            if self.min_steps:  # the floor, now that the cap is known (a shorter budget still ends the stage)
+                loop.min_steps = min(int(self.min_steps), loop.max_steps)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         if 0 < trainer.max_steps <= trainer.global_step:
+            trainer.should_stop = True
+
+
+class StopOnDivergence(Callback):
+    """A validation whose ``monitor`` is not finite (NaN or inf) ends the stage at once, floor or
+    not: weights that score NaN do not recover, and Lightning's EarlyStopping would otherwise
+    record that stop as a plateau. ``diverged_step`` (kept across a resume) is where it happened;
+    the stage's record says ``stopped: diverged`` and never converged (n2n.runner.convergence)."""
+
+    def __init__(self, monitor: str):
+        self.monitor = monitor
+        self.diverged_step: int | None = None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"diverged_step": self.diverged_step}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.diverged_step = state.get("diverged_step")
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        if trainer.sanity_checking:
+            return
+        value = trainer.callback_metrics.get(self.monitor)
+        bad = value is not None and not math.isfinite(float(value))
+        # every rank stops together (EarlyStopping's reduction), or DDP would wait on the stopped one
+        if trainer.strategy.reduce_boolean_decision(bad, all=False):
+            self.diverged_step = int(trainer.global_step)
+            trainer.fit_loop.epoch_loop.min_steps = None  # Lightning keeps training below min_steps otherwise
             trainer.should_stop = True
 
 
@@ -156,6 +187,7 @@ def budget_callbacks(stage_cfg: dict[str, Any], folder: Path, monitor: str) -> l
 
     callbacks: list[Callback] = [
         StageRecorder(monitor),
+        StopOnDivergence(monitor),
         ModelCheckpoint(dirpath=folder / "checkpoints", filename=BEST.removesuffix(".ckpt"), monitor=monitor,
                         mode="min", save_top_k=1, save_last=False, auto_insert_metric_name=False,
                         enable_version_counter=False),
@@ -165,21 +197,23 @@ def budget_callbacks(stage_cfg: dict[str, Any], folder: Path, monitor: str) -> l
                                               min_delta=float(stage_cfg.get("min_delta") or 0.0),
                                               check_on_train_epoch_end=False))
     if stage_cfg.get("max_steps") or stage_cfg.get("max_samples"):
-        callbacks.append(StepBudget(stage_cfg.get("max_samples"), int(stage_cfg["batch_size"])))
+        callbacks.append(StepBudget(stage_cfg.get("max_samples"), int(stage_cfg["batch_size"]), stage_cfg.get("min_steps")))
     return callbacks
 
 
 def stage_limits(stage_cfg: dict[str, Any]) -> dict[str, int | None]:
     """Lightning's ``max_epochs``/``max_steps`` for the stage's budget: steps (or samples, turned
     into steps at set-up) when given, else epochs. ``min_steps``: Lightning ignores early
-    stopping before it (the budget still ends the stage first when it is shorter)."""
+    stopping before it (the budget still ends the stage first when it is shorter). A samples
+    budget's steps are known only at set-up: its ``max_steps`` here is a placeholder, so the floor
+    is left whole and StepBudget lowers it to the real cap there."""
     if stage_cfg.get("max_steps") or stage_cfg.get("max_samples"):
         limits = {"max_epochs": -1, "max_steps": int(stage_cfg.get("max_steps") or 1)}
     else:
         limits = {"max_epochs": int(stage_cfg["epochs"]), "max_steps": -1}
     if stage_cfg.get("min_steps"):
         floor, cap = int(stage_cfg["min_steps"]), limits["max_steps"]
-        limits["min_steps"] = floor if cap < 0 else min(floor, cap)
+        limits["min_steps"] = floor if cap < 0 or stage_cfg.get("max_samples") else min(floor, cap)
     return limits
 
 
