@@ -208,6 +208,34 @@ def test_nomad_sampling_is_reproducible_with_a_seed_and_chooses_as_documented():
     torch.testing.assert_close(choose_sample(samples, "medoid"), samples[:, 2])
 
 
+@pytest.mark.parametrize("card", ["cpu/nomad.yaml", "nomad.yaml"])
+def test_nomad_evaluates_and_deploys_its_first_sample_by_default(tmp_path, monkeypatch, card):
+    """NoMaD's default choice among its diffusion samples is sample 0 (its navigate.py's), drawn
+    alone: not the mean, the medoid or another index. Built as eval and deploy build it, from the
+    experiment's config; the denoising loop is replaced by samples with known values."""
+    from fixtures import baseline_overrides
+    from n2n.policies import policy_for
+    from n2n.policies.loading import load_experiment
+
+    root = Path(__file__).resolve().parents[1] / "experiments" / "baselines"
+    cfg = load_experiment(root / card, baseline_overrides(tmp_path, "nomad")).cfg
+    cfg["model"] = {**cfg["model"], **tiny_model("nomad")}  # the card's choices, at test size
+    net = policy_for(cfg).build_net(cfg).eval()
+    values = torch.tensor([-0.9, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.9])  # sample 0 far from the others' mean and medoid
+    drawn = []
+
+    def known_samples(cond, num_samples, generator=None):
+        drawn.append(num_samples)
+        return values[:num_samples].view(1, -1, 1, 1).expand(cond.shape[0], num_samples, net.len_traj_pred, 2).clone()
+
+    monkeypatch.setattr(net, "sample", known_samples)
+    with torch.no_grad():
+        out = net.predict(Observation.from_batch(make_batch()))
+    first = net.to_units(net.unnormalise(torch.full((B, net.len_traj_pred, 2), -0.9))[:, :net.horizon])
+    torch.testing.assert_close(out, first)
+    assert drawn == [1]  # the other samples would cost denoising passes and change nothing
+
+
 def test_nomad_ema_averages_and_restores():
     net = tiny("nomad")
     ema = WeightEMA(net, power=0.75)   # NoMaD's policy's train.ema_power default
