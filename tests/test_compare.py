@@ -127,6 +127,11 @@ def _run_folder(root, name, variant, seed, metrics, logs=True, random_frozen=Non
         rec["random_frozen"] = random_frozen
     (run / "run.json").write_text(json.dumps(rec))
     (run / "eval" / "metrics.json").write_text(json.dumps(metrics))
+    (run / "finetune").mkdir()  # a finished stage's training record (without one the run's convergence is unknown)
+    (run / "finetune" / "metrics.json").write_text(json.dumps({"training": {
+        "steps": 6, "samples": 96, "seconds": 1.0, "train_gflop": 0.1, "stopped": "plateau", "converged": True,
+        "curve": [{"epoch": 1, "step": 2, "samples": 32, "value": 0.5}, {"epoch": 2, "step": 4, "samples": 64,
+                                                                         "value": 0.25}]}}))
     if logs:
         d = run / "finetune" / "logs" / "version_0"
         d.mkdir(parents=True)
