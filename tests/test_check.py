@@ -232,3 +232,20 @@ def test_bad_gnm_data_is_named_by_check_and_refused_or_skipped_by_training(tmp_p
     scalars = [v for v in metrics.values() if isinstance(v, float)]
     assert scalars and all(math.isfinite(v) for v in scalars)  # never a NaN loss
     assert any("loss" in k for k in metrics)
+
+
+def test_a_bad_or_split_straddling_recordings_file_is_a_problem(tmp_path):
+    from n2n.ingest.recordings import RECORDINGS
+
+    root = build(tmp_path / "ds")
+    (root / RECORDINGS).write_text(json.dumps({"crowd_0000": "walk1", "crowd_0001": "walk1",
+                                               "intersection_0000": "walk1"}))
+    _, lines, err = run(root)
+    text = "\n".join(lines)
+    assert err is not None and RECORDINGS in text
+    assert "recording 'walk1' has trajectories in test (intersection_0000) and train (crowd_0000)" in text
+    (root / RECORDINGS).write_text(json.dumps({"crowd_0000": "walk1", "crowd_0001": "walk1"}))
+    assert run(root)[2] is None  # one split: fine
+    (root / RECORDINGS).write_text("[1]")
+    _, lines, err = run(root)
+    assert err is not None and "expected a JSON object {trajectory: recording}" in "\n".join(lines)

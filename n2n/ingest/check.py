@@ -2,7 +2,8 @@
 
 Checks each trajectory of each split (traj_data.pkl through the restricted unpickler, finite
 poses, one decodable frame per pose), the split files (names without a folder, a trajectory in
-two splits), and the n2n extras (dataset.yaml, scenarios.json, narrations.jsonl).
+two splits, a recording in two), and the n2n extras (dataset.yaml, scenarios.json, narrations.jsonl,
+recordings.json).
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from pathlib import Path
 
 from n2n.ingest import gnm
 from n2n.ingest.gnm import Problem, Trajectory
+from n2n.ingest.recordings import RECORDINGS, recording_of
 from n2n.errors import UserError
 
 
@@ -87,6 +89,18 @@ def narration_lengths(narrations: dict[str, dict[int, str]]) -> tuple[int, int, 
     return over, counted, longest, int(tokenizer.context_length)
 
 
+def recordings_across_splits(recordings: dict[str, str], owner: dict[str, str], root: Path) -> list[Problem]:
+    """A recording with trajectories in two splits: one problem each (the pieces share a scene)."""
+    splits: dict[str, dict[str, str]] = {}
+    for traj, rec in recordings.items():
+        if traj in owner:
+            splits.setdefault(rec, {}).setdefault(owner[traj], traj)
+    return [Problem(str(root / RECORDINGS) if rec.startswith("recording:") else str(root),
+                    f"recording '{rec.split(':', 1)[1]}' has trajectories in "
+                    f"{' and '.join(f'{s} ({t})' for s, t in sorted(where.items()))} (leaks between splits)")
+            for rec, where in splits.items() if len(where) > 1]
+
+
 def _looks_like_traj(path: Path) -> bool:
     return path.is_dir() and (path / gnm.TRAJ_DATA).exists()
 
@@ -109,6 +123,7 @@ def check_dataset(root: Path | str, split_dir: str | Path | None = None, context
     meta = guarded(lambda: gnm.read_meta(root), {})
     scenarios = guarded(lambda: gnm.read_scenarios(root), {})
     narrations = guarded(lambda: gnm.read_narrations(root), {})
+    recordings = guarded(lambda: recording_of(root), {})
 
     order = {"train": 0, "val": 1, "test": 2}
     split_names = sorted(gnm.available_splits(root, split_dir), key=lambda s: (order.get(s, 3), s))
@@ -128,6 +143,7 @@ def check_dataset(root: Path | str, split_dir: str | Path | None = None, context
                                         f"trajectory '{n}' is in both '{owner[n]}' and '{s}' (leaks between splits)", n))
             else:
                 owner[n] = s
+    problems += recordings_across_splits(recordings, owner, root)
 
     names = list(owner)
     with ThreadPoolExecutor(max(1, min(8, os.cpu_count() or 1))) as pool:
