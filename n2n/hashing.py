@@ -40,3 +40,18 @@ def file_digest(path: str | Path, length: int = 16) -> str:
         while block := fh.read(CHUNK):
             h.update(block)
     return h.hexdigest()[:length]
+
+
+def damaged_artifacts(folder: Path, record: dict[str, Any]) -> list[str]:
+    """Files of a stage ``folder`` whose size or SHA-256 no longer matches its stage record's
+    ``artifacts`` (n2n.runner.pipeline.artifact_record writes them); empty: all intact."""
+    bad = []
+    for name, want in (record.get("artifacts") or {}).items():
+        path = Path(folder) / name
+        if not path.is_file():
+            bad.append(f"{name} missing")
+        elif path.stat().st_size != want.get("size"):
+            bad.append(f"{name} has {path.stat().st_size} bytes, recorded {want.get('size')}")
+        elif file_digest(path, 64) != want.get("sha256"):
+            bad.append(f"{name} checksum differs")
+    return bad

@@ -154,10 +154,13 @@ def test_run_folders_files_and_report(tmp_path, capsys):
     assert main(["compare", str(sweep), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     # the terminal: the headline table (scenario 'all', mean ± std), its marks, where the files are
-    assert re.search(r"n2n\s+0\.100 ± 0\.000•\s+0\.400 ± 0\.141•", printed), printed
+    # these runs have no predictions.npz: their rows are unverified, marked ?, one line each
+    assert re.search(r"n2n \?\s+0\.100 ± 0\.000•\s+0\.400 ± 0\.141•", printed), printed
+    assert "? " + str(sweep / "n2n_s1" / "eval" / "metrics.json") + ": n2n seed 1: run n2n_s1 has no predictions.npz" \
+        in printed
     assert "•: the best (lowest) mean of its column" in printed and f"wrote to {out}: results.md" in printed
     assert "crowd" not in printed and "[0.300, 0.500]" not in printed  # per-scenario tables, intervals: files only
-    assert len(printed.splitlines()) <= 16  # the table, 2 marks, 3 file lines, at most 5 notes and a count
+    assert len(printed.splitlines()) <= 20  # the table, 3 marks, 3 unverified runs, 3 file lines, 5 notes, a count
     for name in ("results.md", "results.csv", "ade_fde.png", "curves.png", "report.html"):
         assert (out / name).is_file(), name
     md = (out / "results.md").read_text()
@@ -184,7 +187,7 @@ def test_rows_of_runs_with_random_frozen_encoders_are_marked(tmp_path, capsys):
     assert "paper †" in printed and "ok †" not in printed
     assert "† paper: frozen encoder(s) with random weights" in printed and "teacher.vision, teacher.text" in printed
     md = (out / "results.md").read_text()
-    assert "| paper † |" in md and "| ok |" in md
+    assert "| paper †? |" in md and "| ok ? |" in md  # ?: no predictions.npz to verify them
     agg = {r["variant"]: r for r in csv.DictReader(open(out / "results.csv"))}
     assert agg["paper"]["random_frozen"] == "paper_s0: teacher.vision, teacher.text" and agg["ok"]["random_frozen"] == ""
 

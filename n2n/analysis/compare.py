@@ -31,6 +31,7 @@ from n2n.analysis.table import (BEST_MARK, METRICS, NOT_CONVERGED_MARK, PAIRED_N
                                 SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Table, build_table,
                                 scenario_names_text)
 from n2n.analysis.training_totals import TRAINING_COLUMNS, run_training
+from n2n.analysis.verify import Verification, check_rows, legend_lines, mark_table, verification_text
 from n2n.errors import UserError
 from n2n.io import atomic_write_text, read_json_file
 from n2n.progress import NO_BAR, Bar
@@ -112,7 +113,7 @@ def read_results_csv(path: Path) -> list[ResultRow]:
             rows.append(ResultRow(variant=str(rec["variant"]), seed=str(rec.get("seed") or "0"),
                                   scenario=str(rec["scenario"]),
                                   metrics={m: _to_float(rec.get(m), where) for m in METRICS},
-                                  n=int(_to_float(rec.get("n"), where) or 0), source=str(path),
+                                  n=int(_to_float(rec.get("n"), where) or 0), source=where,
                                   training=_training_columns(rec, where)))
     return rows
 
@@ -158,16 +159,20 @@ class Collected:
     runs: list[RunRecord]
     conventions: dict[str, set[str]] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    verification: Verification = field(default_factory=Verification)  # the rows against their predictions
 
 
 def collect(dirs: Sequence[str | Path]) -> Collected:
     """Rows from every results.csv and every run's metrics.json (a run already in a results.csv is
-    not counted twice), and the runs found (for curves, plots and attention maps)."""
+    not counted twice), and the runs found (for curves, plots and attention maps). Every row, and
+    every run's metrics.json, is checked against the run's predictions.npz (n2n.analysis.verify):
+    a value that differs is replaced by the recomputed one, and ``verification`` says so."""
     if not dirs:
         raise UserError("give at least one sweep folder (with results.csv) or run folder (with run.json)")
     out = Collected([], [])
     have: set[tuple[str, str]] = set()
     seen_runs: set[Path] = set()
+    to_check: list[tuple[list[ResultRow], list[RunRecord], bool]] = []  # rows, their runs, in the table
     for d in map(Path, dirs):
         if not d.is_dir():
             raise UserError(f"'{d}' is not a folder; give sweep folders (with results.csv) or run folders (with run.json)")
@@ -185,6 +190,7 @@ def collect(dirs: Sequence[str | Path]) -> Collected:
                 out.notes.append(f"{len(trials)} tuning trial runs in {d} left out of the table "
                                  f"(their table: {d / 'tuning'}/<variant>/trials.md)")
                 runs = [r for r in runs if r.trial is None]
+            to_check.append((rows, runs, True))
         for run in runs:
             if run.path in seen_runs:
                 continue
@@ -201,9 +207,17 @@ def collect(dirs: Sequence[str | Path]) -> Collected:
                 raise UserError(f"{mfile}: not valid JSON ({exc})") from None
             for k, v in (metrics.get("_conventions") or {}).items():
                 out.conventions.setdefault(k, set()).add(str(v))
-            if (run.variant, run.seed) not in have:
-                out.rows += rows_from_metrics(metrics, run.variant, run.seed, str(mfile), run.training)
+            run_rows = rows_from_metrics(metrics, run.variant, run.seed, str(mfile), run.training)
+            in_table = (run.variant, run.seed) not in have
+            to_check.append((run_rows, [run], in_table))
+            if in_table:
+                out.rows += run_rows
                 have.add((run.variant, run.seed))
+    samples = per_sample_values(out.runs) if out.runs else {}
+    for rows, runs, in_table in to_check:
+        added = check_rows(rows, runs, samples, out.verification)
+        if in_table:
+            out.rows += added
     if not out.rows:
         raise UserError(f"no results found in {', '.join(map(str, dirs))} (no results.csv rows, no eval metrics.json)")
     return out
@@ -295,7 +309,7 @@ def marks_legend(table: Table, best: str = BEST_MARK) -> list[str]:
     if table.reference is not None:
         lines.append(f"{SIGNIFICANT_MARK}: the paired 95% interval against {table.reference} excludes zero; "
                      "n≈K: the seeds that would resolve that difference")
-    return lines
+    return lines + legend_lines(table)
 
 
 def summary_text(table: Table, digits: int = 3) -> str:
@@ -327,7 +341,7 @@ def table_csv(table: Table) -> str:
     buf = io.StringIO()
     keys = ("mean", "std", "ci95_low", "ci95_high")
     cols = ["variant", "scenario", "seeds", "n"] + [f"{m}_{k}" for m in table.metrics for k in keys] + \
-        ["random_frozen", *TRAINING_COLUMNS]
+        ["random_frozen", *TRAINING_COLUMNS, "verified"]
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
     for v in table.variants:
@@ -342,7 +356,8 @@ def table_csv(table: Table) -> str:
             train = ["" if t is None or x is None else f"{x:.6g}" for x in
                      ((t.steps, t.samples, t.seconds, t.gflop) if t else (None,) * 4)]
             flag = "" if t is None or t.converged is None else str(t.converged).lower()
-            w.writerow(row + [";".join(table.random_frozen.get(v, [])), *train, flag])
+            checked = "recomputed" if table.recomputed.get(v) else "unverified" if table.unverified.get(v) else "yes"
+            w.writerow(row + [";".join(table.random_frozen.get(v, [])), *train, flag, checked])
     return buf.getvalue()
 
 
@@ -483,7 +498,9 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     files: dict[str, Path] = {}
     notes = list(collected.notes)
     mark_random_frozen(table, collected)
-    conv = conventions_text(collected) + random_frozen_text(table) + not_converged_text(table)
+    mark_table(table, collected.verification)
+    conv = conventions_text(collected) + random_frozen_text(table) + not_converged_text(table) + \
+        verification_text(table)
 
     md = ["# Results", "", *conv, "", *filter(None, [scenario_names_text(table.scenarios)]),
           *marks_legend(table, "bold"), "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table),
@@ -524,7 +541,8 @@ def compare_summary(res: CompareResult) -> str:
     """What ``n2n compare`` prints: the headline table, what its marks mean, convention warnings,
     and where the full tables and the report are."""
     table = res.table
-    lines = [summary_text(table), *marks_legend(table), *random_frozen_text(table), *not_converged_text(table)]
+    lines = [summary_text(table), *marks_legend(table), *random_frozen_text(table), *not_converged_text(table),
+             *verification_text(table, MAX_NOTES_SHOWN)]
     lines += [c for c in conventions_text(res.collected) if c.startswith("WARNING")]
     names = [p.name for p in res.files.values()]
     lines.append(f"\nwrote to {res.out}: {', '.join(names)}")

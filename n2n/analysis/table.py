@@ -27,6 +27,11 @@ BEST_MARK = "•"
 SIGNIFICANT_MARK = "*"
 RANDOM_MARK = "†"
 NOT_CONVERGED_MARK = "‡"
+# n2n.analysis.verify: a value in results.csv or metrics.json disagreed with the run's
+# predictions.npz (the tables show the value recomputed from the predictions); a row with no
+# intact predictions.npz to check it against (taken as written)
+RECOMPUTED_MARK = "≠"
+UNVERIFIED_MARK = "?"
 PAIRED_NOTE = (f"Mean of the per-seed differences (seeds matched by name) [{CONFIDENCE:.0%} Student-t interval]; "
                f"negative: lower (better) than the reference; {SIGNIFICANT_MARK} the interval excludes zero; "
                "n≈K: the seeds that would resolve a difference of this size at this spread "
@@ -162,6 +167,8 @@ class Table:
     paired: dict[tuple[str, str, str], PairedCell] = field(default_factory=dict)
     random_frozen: dict[str, list[str]] = field(default_factory=dict)  # variant -> "run: encoder" lines
     training: dict[str, TrainingSummary] = field(default_factory=dict)
+    recomputed: dict[str, list[str]] = field(default_factory=dict)  # variant -> mismatch lines (verify)
+    unverified: dict[str, list[str]] = field(default_factory=dict)  # variant -> why its rows are unchecked
 
     def cell(self, variant: str, scenario: str, metric: str) -> Cell:
         return self.cells.get((variant, scenario, metric), Cell(None, None, 0, 0))
@@ -174,9 +181,12 @@ class Table:
 
     def label(self, variant: str) -> str:
         """The variant's name, marked † when one of its runs has a frozen encoder with random
-        weights, ‡ when one of its runs stopped at its budget while still improving."""
+        weights, ‡ when one of its runs stopped at its budget while still improving, ≠ when a value
+        of its inputs differed from its predictions, ? when one of its rows could not be checked."""
         marks = (RANDOM_MARK if self.random_frozen.get(variant) else "") + \
-            (NOT_CONVERGED_MARK if self.training.get(variant) and self.training[variant].not_converged else "")
+            (NOT_CONVERGED_MARK if self.training.get(variant) and self.training[variant].not_converged else "") + \
+            (RECOMPUTED_MARK if self.recomputed.get(variant) else "") + \
+            (UNVERIFIED_MARK if self.unverified.get(variant) else "")
         return f"{variant} {marks}" if marks else variant
 
 

@@ -25,6 +25,7 @@ from n2n.errors import UserError
 from n2n.io import atomic_write_json, atomic_write_text, file_lock, read_json_or_none
 from n2n.artifacts import ARTIFACT, STAGE_RECORD, save_artifact
 from n2n.distributed import global_rank
+from n2n.hashing import damaged_artifacts  # the stage record's check; `n2n compare` reads it too
 from n2n.runner.plan import StagePlan, plan_stages
 
 if TYPE_CHECKING:
@@ -210,22 +211,6 @@ def artifact_record(folder: Path) -> dict[str, Any]:
 
     return {p.name: {"size": p.stat().st_size, "sha256": file_digest(p, 64)}
             for p in sorted(folder.glob("*")) if p.is_file() and p.name in ARTIFACT_FILES}
-
-
-def damaged_artifacts(folder: Path, record: dict[str, Any]) -> list[str]:
-    """Files whose size or checksum no longer matches the stage record (empty: all intact)."""
-    from n2n.hashing import file_digest
-
-    bad = []
-    for name, want in (record.get("artifacts") or {}).items():
-        path = folder / name
-        if not path.is_file():
-            bad.append(f"{name} missing")
-        elif path.stat().st_size != want.get("size"):
-            bad.append(f"{name} has {path.stat().st_size} bytes, recorded {want.get('size')}")
-        elif file_digest(path, 64) != want.get("sha256"):
-            bad.append(f"{name} checksum differs")
-    return bad
 
 
 def _reusable(folder: Path, plan: StagePlan, opts: RunOptions, how: str, explain: bool = True) -> bool:
