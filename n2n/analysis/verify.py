@@ -160,7 +160,8 @@ def check_rows(rows: Sequence[ResultRow], runs: Sequence[RunFiles], samples: Map
         if problem is None and (variant, seed) not in samples:
             problem = f"{run.predictions_file()} could not be read"
         if problem is not None:
-            report.unverified.append(Unverified(file, variant, seed, problem))
+            if not any((u.variant, u.seed) == (variant, seed) for u in report.unverified):  # once a run
+                report.unverified.append(Unverified(file, variant, seed, problem))
             continue
         truth = recompute(samples[(variant, seed)])
         for row in group:

@@ -112,14 +112,38 @@ def _verify(args: argparse.Namespace) -> int:
             print(f"ok       {folder.name}")
     print(f"{checked} finished stages checked, {bad} damaged" +
           ("; a rerun retrains them (or rebuilds a damaged table from its Teacher)" if bad else ""))
-    return 1 if bad else 0
+    return 1 if bad + _verify_results(Path(args.dir)) else 0
+
+
+def _verify_results(store: Path) -> int:
+    """results.csv and every run's metrics.json against its predictions.npz, as ``n2n compare``
+    checks them (n2n.analysis.verify); prints a line per problem and returns their count."""
+    from n2n.analysis.compare import collect, find_runs, read_results_csv
+    from n2n.errors import UserError
+
+    csv_path = store / "results.csv"
+    try:
+        if not (csv_path.is_file() and read_results_csv(csv_path)) and not any(r.metrics_file() for r in find_runs(store)):
+            return 0  # nothing evaluated yet
+        report = collect([store]).verification
+    except UserError as exc:  # a results.csv or metrics.json that no longer parses is damage too
+        print(f"unreadable  {exc}")
+        return 1
+    for m in report.mismatches:
+        print(f"mismatch    {m.text()}")
+    for u in report.unverified:
+        print(f"unverified  {u.text()}")
+    print(f"{report.checked} values in results.csv and metrics.json checked against predictions.npz: "
+          f"{len(report.mismatches)} differ, {len(report.unverified)} run(s) unverified")
+    return len(report.mismatches) + len(report.unverified)
 
 
 def add_commands(sub) -> None:
     runs = sub.add_parser("runs", help="inspect a run store")
     runs_sub = runs.add_subparsers(dest="action", metavar="ACTION", required=True)
     p = runs_sub.add_parser("verify", help="check every finished stage's artifacts against their recorded size and "
-                                           "checksum (exit 1 if any is damaged)")
+                                           "checksum, and results.csv and each run's metrics.json against its "
+                                           "predictions.npz (exit 1 if any is damaged or differs)")
     p.add_argument("dir", help="the store: the --out folder of n2n run or n2n sweep")
     p.add_argument("-v", "--verbose", action="store_true", help="also list the intact stages")
     p.set_defaults(func=_verify)
