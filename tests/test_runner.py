@@ -1,5 +1,6 @@
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -399,7 +400,11 @@ def _fingerprint(root: Path) -> str:
 def test_a_damaged_artifact_is_found_by_verify_and_retrained(data, tmp_path, capsys):
     args = ["run", str(QUICK), *tiny_overrides(data), "stages=[finetune,eval]", "--out", str(tmp_path)]
     assert main(args) == 0
+    capsys.readouterr()
     assert main(["runs", "verify", str(tmp_path)]) == 0
+    # the eval stage recorded its predictions' checksum; metrics.json is what they give
+    assert re.search(r"\n[1-9]\d* values in results.csv and metrics.json checked against predictions.npz: 0 differ, "
+                     r"0 run\(s\) unverified", capsys.readouterr().out)
     finetune = next((tmp_path / "stages").glob("finetune-*"))
     record = json.loads((finetune / "stage.json").read_text())
     assert record["artifacts"]["model.pt"]["size"] == (finetune / "model.pt").stat().st_size
