@@ -132,13 +132,14 @@ def test_a_deleted_results_csv_row_is_put_back_from_the_predictions(tmp_path):
 def test_the_tolerance_passes_round_off_and_catches_an_edit():
     x = 0.41999999999123456
     assert agrees(x, float(f"{x:.12g}"))          # the 12 significant digits compare's tables keep
-    assert agrees(x, x * (1 + REL_TOL / 10))       # ten times below the tolerance: round-off
-    assert not agrees(x, x * (1 + REL_TOL * 10))   # ten times above it: an edit
+    assert agrees(x, x * (1 + 1e-10))              # ten times below the 1e-9 tolerance: round-off
+    assert not agrees(x, x * (1 + 1e-8))           # ten times above it: an edit
+    assert REL_TOL == 1e-9  # the docs quote it
     assert not agrees(0.420, 0.421) and not agrees(0.42, None) and agrees(None, None)
     assert agrees(0.0, 1e-13) and not agrees(0.0, 1e-9)  # a zero rate against a rounded zero
 
 
-def test_a_12_digit_results_csv_passes_and_a_tenth_digit_edit_does_not(tmp_path):
+def test_a_12_digit_results_csv_passes_and_an_edit_in_the_8th_digit_does_not(tmp_path):
     store = make_store(tmp_path / "store")
     truth = true_value(store, "b-s0", "crowd", "fde")
     edit_csv(store / "results.csv", "b-s0", "crowd", "fde", f"{truth:.12g}")
