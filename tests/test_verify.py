@@ -209,3 +209,11 @@ def test_a_results_csv_row_with_no_run_is_unverified(tmp_path, capsys):
     assert {r["variant"]: r["verified"] for r in csv_rows(tmp_path / "out" / "results.csv")}["ghost"] == "unverified"
     assert main(["runs", "verify", str(store)]) == 1
     assert f"unverified  {u.text()}" in capsys.readouterr().out
+
+
+def test_runs_verify_counts_a_metrics_json_that_no_longer_parses_as_damage(tmp_path, capsys):
+    store = make_store(tmp_path / "store")
+    (store / "stages" / "eval-a-s0" / "metrics.json").write_text('{"all": {"ade": 0.3')
+    assert main(["runs", "verify", str(store)]) == 1  # damage (1), not a user's mistake (2)
+    out = capsys.readouterr().out
+    assert "damaged  eval-a-s0: metrics.json has" in out and "unreadable  " in out and "not valid JSON" in out
