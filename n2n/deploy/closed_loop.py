@@ -471,8 +471,9 @@ def _dataset_meta(cfg: dict[str, Any]) -> dict[str, Any]:
 
 def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0,
                 max_time: float | None = None, video: str | Path | None = None,
-                camera: CameraModel | None = None) -> EpisodeResult:
-    """One episode of `scenario` from simulator seed `seed`, driven by `driver`."""
+                camera: CameraModel | None = None, recorder: Any = None) -> EpisodeResult:
+    """One episode of `scenario` from simulator seed `seed`, driven by `driver`. `recorder`
+    (n2n.deploy.mcap_recording.EpisodeRecorder) sees every step: ``step(ep, driver, v, w)``, ``finish(ep)``."""
     ep = make_episode(scenario, seed, max_time=max_time)
     driver.reset(ep)
     poses = [ep.robot.pose]
@@ -484,6 +485,8 @@ def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0
         v, w = driver.act(ep)
         if video is not None and ep.steps % STEPS_PER_FRAME == 0:
             frames.append(_video_frame(ep, driver, cam, contact))
+        if recorder is not None:
+            recorder.step(ep, driver, v, w)
         ep.step(v, w)
         poses.append(ep.robot.pose)
         gap = ep.min_clearance()
@@ -495,6 +498,8 @@ def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0
     if video is not None:
         frames.append(_video_frame(ep, driver, cam, contact))
         write_gif(video, frames)
+    if recorder is not None:
+        recorder.finish(ep)
     traj = np.array(poses)
     success, collision = bool(ep.reached_goal and not wall), bool(contact or ep.forced_yields > 0)
     deviation = route_deviation(traj, np.asarray(ep.scene.route, dtype=float))
@@ -523,10 +528,12 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
                     episodes: int = 10, seed: int = 0, *, radius: float = 0.0, max_time: float | None = None,
                     video_dir: str | Path | None = None, name: str | None = None,
                     camera: CameraModel | None = None, params: LoopParams | None = None,
-                    progress: bool = False, bar: Bar = NO_BAR) -> ClosedLoopResults:
+                    progress: bool = False, bar: Bar = NO_BAR,
+                    record_dir: str | Path | None = None) -> ClosedLoopResults:
     """Run `episodes` episodes per scenario. `policy`: a Navigator (wrapped with Pure Pursuit at
     its training frame rate), a ready driver, or "expert". `progress`: a line per episode; `bar`
-    advances by one per episode."""
+    advances by one per episode. `record_dir`: an MCAP recording per episode
+    (n2n.deploy.mcap_recording), named as the videos."""
     names = check_scenarios(scenarios)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise UserError(f"--episodes must be an int >= 1, got {episodes!r}")
@@ -548,7 +555,14 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
             video = None
             if video_dir is not None:
                 video = Path(video_dir) / f"{_slug(policy.name)}_{scenario}_{s}.gif"
-            res = run_episode(policy, scenario, s, radius=radius, max_time=max_time, video=video, camera=camera)
+            recorder = None
+            if record_dir is not None:
+                from n2n.deploy.mcap_recording import EpisodeRecorder
+
+                recorder = EpisodeRecorder(Path(record_dir) / f"{_slug(policy.name)}_{scenario}_{s}",
+                                           camera or getattr(policy, "camera", None) or CameraModel.default())
+            res = run_episode(policy, scenario, s, radius=radius, max_time=max_time, video=video, camera=camera,
+                              recorder=recorder)
             out.append(res)
             bar.advance()
             if progress:

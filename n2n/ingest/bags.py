@@ -44,8 +44,12 @@ PRESETS: dict[str, dict[str, list[str]]] = {
                      "odom": ["/jackal_velocity_controller/odom"]},
 }
 PRESETS["scand"] = {k: PRESETS["scand-spot"][k] + PRESETS["scand-jackal"][k] for k in ("image", "odom")}
+# n2n's own MCAP recordings (n2n sim --record, n2n deploy ros --record; n2n.deploy.mcap_recording)
+PRESETS["n2n"] = {"image": ["/camera/image/compressed"], "odom": ["/odom"]}
 
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
+#: raw sensor_msgs/Image encodings decode_image reads, and their channels (n2n deploy ros reads the same)
+RAW_ENCODINGS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
 
 
@@ -178,8 +182,13 @@ def find_bags(src: Path) -> list[Path]:
         raise UserError(f"{src}: no such file or folder (give a .bag file, a ROS2 bag folder, or a "
                         f"folder of bags)")
     if src.is_file():
+        if src.suffix == ".mcap":   # the storage file of a ROS 2 bag: the bag is its folder
+            if (src.parent / "metadata.yaml").is_file():
+                return [src.parent]
+            raise UserError(f"{src}: an MCAP file without the metadata.yaml of its ROS 2 bag beside it; "
+                            f"recreate it with `ros2 bag reindex {src.parent} -s mcap`, or give the bag's folder")
         if src.suffix != ".bag":
-            raise UserError(f"{src}: not a ROS1 bag (expected a .bag file or a folder)")
+            raise UserError(f"{src}: not a ROS1 bag (expected a .bag file, a ROS 2 bag's .mcap file or a folder)")
         return [src]
     if (src / "metadata.yaml").is_file():
         return [src]
@@ -233,7 +242,7 @@ def decode_image(msg: Any, msgtype: str) -> np.ndarray:
         except (OSError, ValueError, Image.DecompressionBombError) as exc:
             raise BagProblem(f"an image does not decode ({type(exc).__name__}: {exc})") from None
     enc = str(msg.encoding).lower()
-    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}
+    channels = RAW_ENCODINGS
     if enc not in channels:
         raise BagProblem(f"raw image encoding '{msg.encoding}' is not supported "
                          f"(valid: {', '.join(channels)})")

@@ -27,10 +27,12 @@ def add_commands(data_subparsers: Any) -> None:
         description="Read image and odometry topics with rosbags (no ROS install), sample pairs at "
                     "--rate, cut at backwards motion and write <bag>_<k>/{i}.jpg + traj_data.pkl, "
                     "dataset.yaml and train/test splits by bag. Resumable: converted bags are skipped.")
-    p.add_argument("src", type=Path, help="a .bag file, a ROS2 bag folder, or a folder searched recursively")
+    p.add_argument("src", type=Path, help="a .bag file, a ROS2 bag folder (sqlite3 or MCAP storage; a .mcap file "
+                                          "inside one names its folder), or a folder searched recursively")
     p.add_argument("--out", type=Path, required=True, help="dataset folder to write (resumable)")
-    p.add_argument("--preset", choices=["scand", "scand-spot", "scand-jackal"], default=None,
-                   help="SCAND's topics (scand: whichever robot's topics a bag has)")
+    p.add_argument("--preset", choices=["scand", "scand-spot", "scand-jackal", "n2n"], default=None,
+                   help="SCAND's topics (scand: whichever robot's topics a bag has); n2n: the topics of "
+                        "n2n sim --record and n2n deploy ros --record")
     p.add_argument("--image-topic", default=None, help="image topic (CompressedImage or Image)")
     p.add_argument("--odom-topic", default=None, help="odometry topic (nav_msgs/Odometry)")
     p.add_argument("--rate", type=float, default=4.0, help="samples per second (default 4, as GNM)")
