@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 from n2n.device import resolve_device
@@ -76,7 +77,8 @@ def _sim(args: argparse.Namespace) -> int:
     rows = len(args.runs) + bool(args.oracle) + bool(args.expert)
     params = LoopParams(capture_m=args.capture)
     with progress_bar("sim", rows * len(scenarios) * args.episodes, not args.no_progress) as bar:
-        loop = dict(radius=args.radius, max_time=args.max_time, video_dir=args.video, progress=args.verbose, bar=bar)
+        loop = dict(radius=args.radius, max_time=args.max_time, video_dir=args.video, progress=args.verbose, bar=bar,
+                    record_dir=args.record)
         for run in args.runs:
             nav = Navigator.from_checkpoint(run, device=args.device)
             label = _label(run)
@@ -102,6 +104,98 @@ def _sim(args: argparse.Namespace) -> int:
     print(results.format_summary())
     if args.video:
         print(f"videos: {args.video}/")
+    if args.record:
+        print(f"MCAP recordings: {args.record}/ (one ROS 2 bag per episode)")
+    return 0
+
+
+# flags of `n2n deploy ros`: RosConfig's fields (n2n.deploy.ros_node), named without their unit (_s, _m)
+ROS_FLAGS: dict[str, tuple[type, str]] = {
+    "url": (str, "rosbridge WebSocket, ws://HOST:PORT (default ws://localhost:9090)"),
+    "camera_topic": (str, "camera topic (default /camera/image_raw/compressed)"),
+    "camera_type": (str, "sensor_msgs/CompressedImage (jpeg or png; default) or sensor_msgs/Image "
+                         "(rgb8, bgr8, rgba8, bgra8, mono8)"),
+    "odom_topic": (str, "nav_msgs/Odometry topic (default /odom)"),
+    "goal_topic": (str, "geometry_msgs/PoseStamped goal in the odometry frame (default /goal_pose)"),
+    "cmd_vel_topic": (str, "geometry_msgs/Twist commands (default /cmd_vel)"),
+    "plan_topic": (str, "nav_msgs/Path of the plan, odometry frame (default /n2n/plan)"),
+    "overlay_topic": (str, "also publish the camera frame with the plan drawn on it (CompressedImage); default: none"),
+    "odom_frame": (str, "the frame goals must be in (default: the odometry's header.frame_id)"),
+    "v_max": (float, "clamp the forward speed, m/s (default 0.5)"),
+    "w_max": (float, "clamp the turn rate, rad/s (default 1.0)"),
+    "camera_timeout_s": (float, "zero velocity when the newest frame is older than this, s (default 0.5)"),
+    "odom_timeout_s": (float, "zero velocity when the newest odometry is older than this, s (default 0.25)"),
+    "plan_timeout_s": (float, "zero velocity when the plan is older than this, s (default: two frame periods)"),
+    "control_hz": (float, "tracker and watchdog rate, Hz (default 10)"),
+    "goal_tolerance_m": (float, "stop within this distance of the goal, m (default 0.4)"),
+    "subgoal_m": (float, "a farther goal is given to the policy this far along the line, m (default: as trained)"),
+    "capture_m": (float, "final approach: within M metres Pure Pursuit drives straight to the goal (default: "
+                         "the nearest goal training gave; 0: never)"),
+    "connect_timeout_s": (float, "give up connecting at start after this long, s (default 5)"),
+    "reconnect_initial_s": (float, "first reconnection delay after a lost link, s (default 0.5; x2.7 a try)"),
+    "reconnect_max_s": (float, "longest reconnection delay, s (default 5)"),
+    "backend": (str, "the Navigator's backend: eager (default), torchscript, onnx, onnx-int8, int8, channels_last"),
+    "device": (str, "torch device for the policy (default cpu)"),
+}
+
+
+def _ros_flag(name: str) -> str:
+    return "--" + name.removesuffix("_s").removesuffix("_m").replace("_", "-")
+
+
+def _deploy_ros(args: argparse.Namespace) -> int:
+    from n2n.deploy.ros_node import RosConfig
+
+    values = RosConfig.from_yaml(args.config) if args.config else {}
+    values.update({k: getattr(args, k) for k in ROS_FLAGS if getattr(args, k) is not None})
+    if args.explore:
+        values["explore"] = True
+    cfg = RosConfig(**values).check()   # the settings first: a typo answers before anything loads
+    from n2n.errors import UserError
+
+    if args.record and Path(args.record).exists():
+        raise UserError(f"--record {args.record}: exists already; give a new path (a recording is never overwritten)")
+    from n2n.deploy.ros_bridge import require_roslibpy
+
+    require_roslibpy()
+    import logging
+    import signal
+    import threading
+
+    from n2n.deploy.navigator import Navigator
+
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s n2n.ros %(levelname)s %(message)s", stream=sys.stderr)
+    resolve_device(cfg.device, "--device")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise UserError(f"--threads must be >= 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
+    nav = Navigator.from_checkpoint(args.run, device=cfg.device, backend=cfg.backend)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):   # the loop sends a last zero Twist and closes
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    from n2n.deploy.ros_node import run_ros
+
+    summary = run_ros(nav, cfg, record=args.record, log_file=args.log, progress=args.progress, stop=stop,
+                      max_ticks=args.max_ticks)
+    out = summary.to_json()
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    plan = out["plan_ms"] or {"median": float("nan"), "p95": float("nan")}
+    print(f"n2n deploy ros: {out['ticks']} ticks, {out['plans']} plans (median {plan['median']:.1f} ms, p95 "
+          f"{plan['p95']:.1f} ms), stopped {sum(out['stopped'].values())} ticks "
+          f"({', '.join(f'{k} {v}' for k, v in out['stopped'].items()) or 'never'}), {out['errors']} failed steps, "
+          f"{out['disconnects']} disconnects")
+    if args.record:
+        print(f"recording: {args.record}/ (open the .mcap inside in Foxglove)")
     return 0
 
 
@@ -152,6 +246,8 @@ def add_commands(subparsers) -> None:
                    help="final approach: within M metres of the goal Pure Pursuit drives straight to it (default: "
                         "the nearest goal the run trained on; 0: the policy drives all the way)")
     p.add_argument("--video", metavar="DIR", help="write an animated GIF per episode into DIR")
+    p.add_argument("--record", metavar="DIR", help="write an MCAP recording per episode into DIR (ROS 2 bags: camera, "
+                                                   "odometry, cmd_vel, plan, pedestrians; open in Foxglove)")
     p.add_argument("--max-time", type=float, default=None, help="cap each episode (s); default: the scenario's limit")
     p.add_argument("--device", default="cpu", help="torch device for the policies (default cpu)")
     p.add_argument("--threads", type=int, default=None,
@@ -160,6 +256,31 @@ def add_commands(subparsers) -> None:
     p.add_argument("-v", "--verbose", action="store_true", help="a line per episode")
     add_progress_flag(p)
     p.set_defaults(func=_sim)
+
+    p = subparsers.add_parser("deploy", help="run a policy on a robot")
+    deploy = p.add_subparsers(dest="deploy_command", metavar="TARGET", required=True)
+    p = deploy.add_parser("ros", help="drive a ROS 1 or ROS 2 robot over rosbridge, behind a safety watchdog",
+                          description="Subscribe to the robot's camera, odometry and goal over rosbridge_server, plan "
+                                      "with the policy at its frame rate, track with Pure Pursuit and publish "
+                                      "cmd_vel and the plan. Zero velocity when the camera or odometry is stale, "
+                                      "on a lost link, on SIGINT/SIGTERM and on any failed step (docs/deployment.md).")
+    p.add_argument("run", help="run folder, stage folder or model.pt")
+    p.add_argument("--config", metavar="YAML", help="settings from the 'ros:' section of a YAML file (keys as the "
+                                                    "fields of n2n.deploy.ros_node.RosConfig, e.g. camera_timeout_s); flags override it")
+    for name, (kind, text) in ROS_FLAGS.items():
+        p.add_argument(_ros_flag(name), dest=name, type=kind, default=None, help=text)
+    p.add_argument("--explore", action="store_true", default=None,
+                   help="with no goal, drive in the policy's exploration mode (default: stand still until a goal)")
+    p.add_argument("--record", metavar="PATH", help="write an MCAP recording (a ROS 2 bag folder) of what the node "
+                                                    "received and sent")
+    p.add_argument("--log", metavar="FILE", help="append a JSON line per control step (state, v, w, latency, ages)")
+    p.add_argument("--progress", action="store_true", help="a one-line status on stderr, redrawn every step")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (CPU-sized Students run best on 1 when the machine is busy)")
+    p.add_argument("--max-ticks", type=int, default=None, help=argparse.SUPPRESS)   # tests: stop by itself
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.set_defaults(func=_deploy_ros)
 
     p = subparsers.add_parser("bench", help="per-step latency: streaming Navigator vs recomputing the window")
     p.add_argument("run", nargs="?", default=None,

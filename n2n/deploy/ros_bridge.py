@@ -58,6 +58,7 @@ class BridgeLink:
         self.ros: Any = None
         self._topics: dict[str, Any] = {}
         self._ready = threading.Event()
+        self._gone = threading.Event()
         self.connections = 0      # successful connections, the first included
         self.disconnects = 0
         self.on_connect: Callable[[], None] = lambda: None
@@ -93,6 +94,7 @@ class BridgeLink:
     def _connected(self, *_: Any) -> None:
         if self._ready.is_set():
             return
+        self._gone.clear()
         self._ready.set()
         self.connections += 1
         if self.connections > 1:
@@ -100,6 +102,7 @@ class BridgeLink:
         self.on_connect()
 
     def _closed(self, *_: Any) -> None:
+        self._gone.set()
         if not self._ready.is_set():
             return
         self._ready.clear()
@@ -118,9 +121,12 @@ class BridgeLink:
             return
         ros, self.ros = self.ros, None
         try:
-            for topic in self._topics.values():
-                topic.unadvertise() if topic.is_advertised else topic.unsubscribe()
-            ros.terminate()
+            if self._ready.is_set():
+                for topic in self._topics.values():
+                    topic.unadvertise() if topic.is_advertised else topic.unsubscribe()
+                ros.close()
+                self._gone.wait(1.0)   # the server's answer to the close handshake, so neither side waits
+            ros.factory.manager.terminate()
         except Exception as exc:   # shutting down: a socket already gone is no news
             LOG.debug("closing rosbridge: %s", exc)
 

@@ -132,7 +132,7 @@ def decode_camera(msg: dict[str, Any], msgtype: str) -> np.ndarray:
             raise CameraError(f"an Image message without a valid {exc} field") from None
         kind = "sensor_msgs/msg/Image"
     try:
-        return decode_image(raw, kind)
+        return np.array(decode_image(raw, kind))   # a writable copy: torch reads it without a warning
     except BagProblem as exc:
         raise CameraError(str(exc)) from None
 

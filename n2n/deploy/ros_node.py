@@ -109,7 +109,7 @@ class RosConfig:
 
 def _flag(name: str) -> str:
     """The CLI flag of a RosConfig field: camera_timeout_s -> camera-timeout."""
-    return name.removesuffix("_s").replace("_", "-")
+    return name.removesuffix("_s").removesuffix("_m").replace("_", "-")
 
 
 # ----------------------------------------------------------------------------- the inbox
@@ -264,7 +264,7 @@ class Controller:
         # the window's frames would jump over the gap: start a fresh window when data come back
         self.nav.reset()
         self.poses.clear()
-        self.waypoints, self._camera_used = None, 0
+        self.waypoints, self._camera_used, self._t_plan = None, 0, -math.inf
         return self.stop(state, **ages)
 
     def _plan(self, camera: tuple[dict[str, Any], float, int], goal_robot: np.ndarray | None, pose: np.ndarray,
