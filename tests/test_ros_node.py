@@ -206,7 +206,6 @@ def test_a_plan_older_than_its_timeout_is_not_tracked():
     assert ctl.tick(0.81).state == "no fresh plan"
 
 
-@pytest.mark.slow
 def test_a_server_restart_reconnects_and_says_zero_first():
     with FakeRosbridge(Robot(goal=(20.0, 0.0))) as srv:
         node = Background(navigator(), settings(srv), max_ticks=120)

@@ -228,9 +228,16 @@ class EpisodeRecorder:
         b.write(WALLS, "visualization_msgs/msg/MarkerArray", t, m.walls(t, ep.scene.walls))
 
     def finish(self, ep: Any) -> Path:
+        """The final pose (and frame, on a frame period), then the bag closed into place."""
+        from n2n.deploy.ros_messages import encode_jpeg
+        from n2n.sim.world import STEPS_PER_FRAME
+
         b, m = self.bag, self.bag.msgs
         t = int(round(ep.time * 1e9))
         b.write(ODOM, "nav_msgs/msg/Odometry", t, m.odometry(t, ep.robot.pose, ep.robot.v, ep.robot.w))
+        if ep.steps % STEPS_PER_FRAME == 0:
+            frame = ep.render(self.camera)
+            b.write(CAMERA, "sensor_msgs/msg/CompressedImage", t, m.compressed(t, encode_jpeg(frame, JPEG_QUALITY)))
         return self.bag.close()
 
     def abort(self) -> None:

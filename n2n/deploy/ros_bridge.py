@@ -4,8 +4,9 @@ roslibpy runs the WebSocket on its own thread (its asyncio transport: an event l
 stopped and started again in one process, unlike Twisted's reactor). The callbacks it calls only
 hand each message to ``on_message``; nothing here waits on the network for the control loop,
 except ``connect`` at start. A lost connection is retried with exponential backoff (roslibpy's
-factory: ``reconnect_initial_s``, times 2.7 each try, at most ``reconnect_max_s``), and the
-topics are subscribed and advertised again once it is back.
+factory: ``reconnect_initial_s``, times 2.7 each try, at most ``reconnect_max_s``); the
+subscriptions are queued again when the link drops and go out as soon as it is back, and a
+publisher advertises again before its first message on the new link.
 
 A message published while the link is down would be queued by roslibpy and sent on reconnect,
 late: ``publish`` drops it instead, and the node's first message after a reconnect is a zero Twist.
@@ -57,6 +58,7 @@ class BridgeLink:
         self.reconnect = (reconnect_initial_s, reconnect_max_s)
         self.ros: Any = None
         self._topics: dict[str, Any] = {}
+        self._subs: dict[str, tuple[TopicSpec, Callable[[str, dict[str, Any]], None]]] = {}
         self._ready = threading.Event()
         self._gone = threading.Event()
         self.connections = 0      # successful connections, the first included
@@ -106,7 +108,12 @@ class BridgeLink:
         if not self._ready.is_set():
             return
         self._ready.clear()
+        if self.ros is None:   # our own close()
+            return
         self.disconnects += 1
+        for spec, on_message in self._subs.values():   # sent as soon as the next connection is ready
+            self.ros.off(spec.name)
+            self._subscribe(spec, on_message)
         LOG.warning("rosbridge %s: connection lost; retrying with backoff (at most every %g s)",
                     self.url, self.reconnect[1])
         self.on_disconnect()
@@ -132,16 +139,25 @@ class BridgeLink:
 
     # ------------------------------------------------------------------ topics
     def subscribe(self, spec: TopicSpec, on_message: Callable[[str, dict[str, Any]], None]) -> None:
+        self._subs[spec.name] = (spec, on_message)
+        self._subscribe(spec, on_message)
+
+    def _subscribe(self, spec: TopicSpec, on_message: Callable[[str, dict[str, Any]], None]) -> None:
         import roslibpy
 
-        topic = roslibpy.Topic(self.ros, spec.name, spec.msgtype, queue_length=spec.queue_length)
+        # reconnect_on_close=False: roslibpy would re-send a subscription a second after the link
+        # drops, which can come after the reconnect; _closed queues it for the next connection
+        topic = roslibpy.Topic(self.ros, spec.name, spec.msgtype, queue_length=spec.queue_length,
+                               reconnect_on_close=False)
         topic.subscribe(lambda msg, name=spec.name: on_message(name, msg))
         self._topics["sub:" + spec.name] = topic
 
     def advertise(self, spec: TopicSpec) -> None:
         import roslibpy
 
-        topic = roslibpy.Topic(self.ros, spec.name, spec.msgtype, queue_size=1)
+        # without reconnect_on_close a lost link forgets the advertisement, and the first publish
+        # on the next connection advertises again before it sends (roslibpy's Topic.publish)
+        topic = roslibpy.Topic(self.ros, spec.name, spec.msgtype, queue_size=1, reconnect_on_close=False)
         topic.advertise()
         self._topics["pub:" + spec.name] = topic
 

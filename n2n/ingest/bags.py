@@ -185,8 +185,8 @@ def find_bags(src: Path) -> list[Path]:
         if src.suffix == ".mcap":   # the storage file of a ROS 2 bag: the bag is its folder
             if (src.parent / "metadata.yaml").is_file():
                 return [src.parent]
-            raise UserError(f"{src}: an MCAP file without the metadata.yaml of its ROS 2 bag beside it; "
-                            f"recreate it with `ros2 bag reindex {src.parent} -s mcap`, or give the bag's folder")
+            raise UserError(f"{src}: an MCAP file without the metadata.yaml of its ROS 2 bag beside it; put it "
+                            f"in a folder of its own and write one with `ros2 bag reindex FOLDER -s mcap`")
         if src.suffix != ".bag":
             raise UserError(f"{src}: not a ROS1 bag (expected a .bag file, a ROS 2 bag's .mcap file or a folder)")
         return [src]
