@@ -272,10 +272,25 @@ def test_a_camera_encoding_it_cannot_decode_is_one_line_and_the_robot_stops(came
 
 
 @pytest.mark.parametrize("camera_type, fmt", [("sensor_msgs/CompressedImage", "png"), ("sensor_msgs/Image", "bgr8")])
-def test_the_encodings_it_reads_drive(camera_type, fmt):
+def test_the_encodings_it_reads_drive_and_the_overlay_shows_the_plan(camera_type, fmt, capsys):
+    import base64
+    import io
+
+    from PIL import Image
+
     with FakeRosbridge(Robot(camera_type=camera_type, camera_format=fmt, goal=(9.0, 0.0))) as srv:
-        summary = run_ros(navigator(), settings(srv, camera_type=camera_type), max_ticks=12)
+        summary = run_ros(navigator(), settings(srv, camera_type=camera_type, overlay_topic="/n2n/overlay"),
+                          max_ticks=12, progress=True)
+        overlays = srv.messages("/n2n/overlay")
+        assert srv.errors == []
     assert summary.plans >= 2 and any(v > 0 for _, v, _ in srv.twists())
+    assert len(overlays) == summary.plans
+    img = np.asarray(Image.open(io.BytesIO(base64.b64decode(overlays[-1].msg["data"]))).convert("RGB")).astype(int)
+    assert img.shape == (48, 64, 3)
+    green = (img[..., 1] > 180) & (img[..., 0] < 120) & (img[..., 2] < 140)   # the fake camera has no green
+    assert green.sum() >= 10
+    status = capsys.readouterr().err
+    assert "\rconnected | camera " in status and "| driving" in status
 
 
 def test_an_unreachable_server_names_the_url_and_what_to_check(tmp_path, capsys):
