@@ -360,7 +360,6 @@ class RosNode:
         self._log = open(log_file, "a", buffering=1) if log_file else None
         self._zero_pending = threading.Event()   # a (re)connection: say zero before anything else
         self._ros2: bool | None = None
-        self._camera_frame_id = "camera"
         self._fatal: BaseException | None = None
         self._last_state = ""
 
@@ -459,6 +458,8 @@ class RosNode:
         if step.state != self._last_state:
             LOG.info("state: %s", step.state)
             self._last_state = step.state
+        LOG.debug("tick %d: %s v %.3f w %.3f, %.2f ms%s", s.ticks, step.state, step.v, step.w, s.step_ms[-1],
+                  "" if step.plan_ms is None else f" (plan {step.plan_ms:.2f} ms)")
         self._report(step, now, s.step_ms[-1])
         return step
 
@@ -478,8 +479,10 @@ class RosNode:
         if self.cfg.overlay_topic and step.frame is not None:
             from n2n.deploy.ros_overlay import draw_plan
 
+            camera = self.inbox.get(self.cfg.camera_topic)
+            frame_id = str(((camera[0] if camera else {}).get("header") or {}).get("frame_id") or "camera")
             image = draw_plan(step.frame, self.controller.waypoints, self.controller.nav)
-            self.link.publish(self.cfg.overlay_topic, rm.compressed_image_msg(image, t, self._camera_frame_id, ros2))
+            self.link.publish(self.cfg.overlay_topic, rm.compressed_image_msg(image, t, frame_id, ros2))
 
     def _record_twist(self, v: float, w: float) -> None:
         if self.recorder is not None:
