@@ -77,6 +77,7 @@ class Robot:
     camera_topic: str = "/camera/image_raw/compressed"
     camera_type: str = "sensor_msgs/CompressedImage"
     camera_format: str = "jpeg"        # CompressedImage format, or the raw Image encoding
+    corrupt: bool = False              # camera data that do not decode (a truncated transfer)
     goal: tuple[float, float] | None = (6.0, 0.0)
     goal_frame: str = "odom"
     types: dict[str, str] = field(default_factory=dict)   # what rosapi reports (defaults: TYPES)
@@ -281,7 +282,8 @@ class FakeRosbridge:
         if short(r.camera_type) == "sensor_msgs/CompressedImage":
             buf = io.BytesIO()
             Image.fromarray(rgb).save(buf, format="PNG" if r.camera_format == "png" else "JPEG")
-            return {"header": header, "format": r.camera_format, "data": base64.b64encode(buf.getvalue()).decode()}
+            data = buf.getvalue()[:40] if r.corrupt else buf.getvalue()
+            return {"header": header, "format": r.camera_format, "data": base64.b64encode(data).decode()}
         data = rgb[:, :, ::-1] if r.camera_format == "bgr8" else rgb
         return {"header": header, "height": 48, "width": 64, "encoding": r.camera_format, "is_bigendian": 0,
                 "step": 64 * 3, "data": base64.b64encode(np.ascontiguousarray(data).tobytes()).decode()}

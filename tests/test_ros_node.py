@@ -206,9 +206,13 @@ def test_a_plan_older_than_its_timeout_is_not_tracked():
     assert ctl.tick(0.81).state == "no fresh plan"
 
 
-def test_a_server_restart_reconnects_and_says_zero_first():
+@pytest.mark.parametrize("limits", [{}, {"camera_timeout_s": 5.0, "odom_timeout_s": 5.0, "plan_timeout_s": 5.0}],
+                         ids=["default", "data-still-fresh"])
+def test_a_server_restart_reconnects_and_says_zero_first(limits):
+    """With the default limits the data go stale while the link is down; with long ones they do
+    not, and only the node's own zero on every new connection makes the first command zero."""
     with FakeRosbridge(Robot(goal=(20.0, 0.0))) as srv:
-        node = Background(navigator(), settings(srv), max_ticks=120)
+        node = Background(navigator(), settings(srv, **limits), max_ticks=120)
         wait_for(lambda: any(v > 0 for _, v, _ in srv.twists()), what="the robot to drive")
         srv.restart(down_s=0.5)
         wait_for(lambda: any(r.connection == 2 and r.msg["linear"]["x"] > 0 for r in srv.messages("/cmd_vel")),
@@ -340,6 +344,16 @@ def test_a_failing_step_sends_zero_and_the_loop_goes_on(monkeypatch):
     assert summary.errors == 1 and summary.stopped["error: RuntimeError"] == 1 and len(calls) >= 3
     i = next(k for k, (_, v, _) in enumerate(twists) if v > 0)
     assert any(v == 0 for _, v, _ in twists[i:]) and twists[-2][1] > 0   # stopped once, then drove on
+
+
+def test_frames_that_do_not_decode_stop_the_robot_and_the_loop_goes_on(caplog):
+    caplog.set_level(logging.ERROR, logger="n2n.ros")
+    with FakeRosbridge(Robot(corrupt=True)) as srv:
+        summary = run_ros(navigator(), settings(srv), max_ticks=15)
+        twists = srv.twists()
+    assert summary.ticks == 15 and summary.errors >= 5 and summary.plans == 0
+    assert all(v == 0 and w == 0 for _, v, w in twists) and len(twists) >= 15
+    assert any("CameraError" in r.getMessage() and "does not decode" in r.getMessage() for r in caplog.records)
 
 
 def test_settings_from_yaml_and_their_mistakes(tmp_path):
