@@ -159,3 +159,21 @@ def test_a_recording_is_never_overwritten_and_an_aborted_one_leaves_nothing(tmp_
     (tmp_path / "r").mkdir()
     with pytest.raises(UserError, match="exists already"):
         EpisodeRecorder(tmp_path / "r", cam)
+
+
+def test_a_policys_episode_records_its_plans(tmp_path):
+    from fixtures import fake_run
+    from test_navigator import _student, tiny_cfg
+
+    cfg = tiny_cfg()
+    run = fake_run(tmp_path / "tiny-run", cfg, _student(cfg).state_dict())
+    assert main(["sim", str(run), "--scenario", "crowd", "--episodes", "1", "--max-time", "1.5", "--capture", "0",
+                 "--record", str(tmp_path / "rec"), "--no-progress", "--threads", "1"]) == 0
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([tmp_path / "rec" / "tiny-run_crowd_10000"]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        plans = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()
+                 if c.topic == "/n2n/plan"]
+    assert counts["/n2n/plan"] == 3 and counts["/camera/image/compressed"] == 4   # plans at 0, 0.5, 1.0 s
+    assert all(len(p.poses) == 5 and p.header.frame_id == "odom" for p in plans)

@@ -297,6 +297,14 @@ def test_the_encodings_it_reads_drive_and_the_overlay_shows_the_plan(camera_type
     assert "\rconnected | camera " in status and "| driving" in status
 
 
+def test_an_exported_backend_drives_the_robot_too():
+    cfg = tiny_cfg()
+    nav = Navigator(forward_student(cfg), cfg, backend="torchscript")
+    with FakeRosbridge(Robot(goal=(9.0, 0.0))) as srv:
+        summary = run_ros(nav, settings(srv), max_ticks=12)
+    assert summary.plans >= 2 and summary.errors == 0 and any(v > 0 for _, v, _ in srv.twists())
+
+
 def test_an_unreachable_server_names_the_url_and_what_to_check(tmp_path, capsys):
     cfg = tiny_cfg()
     run = fake_run(tmp_path / "run", cfg, forward_student(cfg).state_dict())
