@@ -66,6 +66,8 @@ def test_help_and_every_command_help_import_no_heavy_library():
     (["attention", "run", "--out", "fig.jpg"], "--out fig.jpg: the figure is written as PNG"),
     (["sim", "--expert", "--episodes", "0"], "--episodes must be >= 1, got 0"),
     (["sim"], "sim: give at least one RUN, or --expert"),
+    (["deploy", "ros", "RUN", "--camera-type", "sensor_msgs/LaserScan"], "the camera topic must be of type"),
+    (["deploy", "ros", "RUN", "--camera-timeout", "0"], "--camera-timeout must be a number > 0"),
 ])
 def test_a_bad_argument_exits_2_with_one_line_before_any_heavy_import(argv, says):
     seen, out, err = run_cli(argv)

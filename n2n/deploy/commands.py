@@ -109,7 +109,7 @@ def _sim(args: argparse.Namespace) -> int:
     return 0
 
 
-# flags of `n2n deploy ros`: RosConfig's fields (n2n.deploy.ros_node), named without their unit (_s, _m)
+# flags of `n2n deploy ros`: RosConfig's fields (n2n.deploy.ros_config), named without their unit (_s, _m)
 ROS_FLAGS: dict[str, tuple[type, str]] = {
     "url": (str, "rosbridge WebSocket, ws://HOST:PORT (default ws://localhost:9090)"),
     "camera_topic": (str, "camera topic (default /camera/image_raw/compressed)"),
@@ -144,7 +144,7 @@ def _ros_flag(name: str) -> str:
 
 
 def _deploy_ros(args: argparse.Namespace) -> int:
-    from n2n.deploy.ros_node import RosConfig
+    from n2n.deploy.ros_config import RosConfig
 
     values = RosConfig.from_yaml(args.config) if args.config else {}
     values.update({k: getattr(args, k) for k in ROS_FLAGS if getattr(args, k) is not None})
@@ -266,7 +266,7 @@ def add_commands(subparsers) -> None:
                                       "on a lost link, on SIGINT/SIGTERM and on any failed step (docs/deployment.md).")
     p.add_argument("run", help="run folder, stage folder or model.pt")
     p.add_argument("--config", metavar="YAML", help="settings from the 'ros:' section of a YAML file (keys as the "
-                                                    "fields of n2n.deploy.ros_node.RosConfig, e.g. camera_timeout_s); flags override it")
+                                                    "fields of n2n.deploy.ros_config.RosConfig, e.g. camera_timeout_s); flags override it")
     for name, (kind, text) in ROS_FLAGS.items():
         p.add_argument(_ros_flag(name), dest=name, type=kind, default=None, help=text)
     p.add_argument("--explore", action="store_true", default=None,

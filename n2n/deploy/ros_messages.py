@@ -19,33 +19,14 @@ import numpy as np
 
 from n2n.errors import UserError
 
-CAMERA_TYPES = ("sensor_msgs/CompressedImage", "sensor_msgs/Image")
-ODOM_TYPES = ("nav_msgs/Odometry",)
-GOAL_TYPES = ("geometry_msgs/PoseStamped",)
-TWIST_TYPE = "geometry_msgs/Twist"
-PATH_TYPE = "nav_msgs/Path"
+from n2n.deploy.ros_config import (CAMERA_TYPES, GOAL_TYPES, ODOM_TYPES, PATH_TYPE, TWIST_TYPE,  # noqa: F401
+                                   check_type, short_type)
+
 COMPRESSED_FORMATS = ("jpeg", "jpg", "png")   # what PIL decodes of image_transport's formats
 
 
 class CameraError(Exception):
     """A camera message that does not decode (truncated, corrupt): that step stops the robot."""
-
-
-def short_type(msgtype: str) -> str:
-    """``pkg/msg/Name`` (ROS 2) -> ``pkg/Name`` (ROS 1), the spelling compared here."""
-    parts = str(msgtype).strip().split("/")
-    if len(parts) == 3 and parts[1] == "msg":
-        return f"{parts[0]}/{parts[2]}"
-    return str(msgtype).strip()
-
-
-def check_type(role: str, msgtype: str, allowed: tuple[str, ...], flag: str) -> str:
-    """The type of a topic n2n reads, or one line naming the types it can read."""
-    t = short_type(msgtype)
-    if t not in allowed:
-        raise UserError(f"{flag} {msgtype!r}: the {role} topic must be of type {' or '.join(allowed)} "
-                        f"(ROS 2 spelling pkg/msg/Name works too)")
-    return t
 
 
 # ----------------------------------------------------------------------------- stamps
