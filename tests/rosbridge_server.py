@@ -39,7 +39,9 @@ def short(t: str) -> str:
     return f"{p[0]}/{p[2]}" if len(p) == 3 and p[1] == "msg" else t
 
 
-def stamp(t: float) -> dict[str, int]:
+def stamp(t: float, ros1: bool = False) -> dict[str, int]:
+    if ros1:   # ROS 1's builtin time, as rosbridge on ROS 1 sends it
+        return {"secs": int(t), "nsecs": int((t % 1) * 1e9)}
     return {"sec": int(t), "nanosec": int((t % 1) * 1e9)}
 
 
@@ -82,6 +84,7 @@ class Robot:
     goal_frame: str = "odom"
     types: dict[str, str] = field(default_factory=dict)   # what rosapi reports (defaults: TYPES)
     rosapi: bool = True
+    ros1: bool = False                 # ROS 1 stamps (secs, nsecs) instead of ROS 2's (sec, nanosec)
 
 
 class FakeRosbridge:
@@ -254,7 +257,7 @@ class FakeRosbridge:
 
     def goal_msg(self) -> dict[str, Any]:
         x, y = self.robot.goal
-        return {"header": {"stamp": stamp(time.time()), "frame_id": self.robot.goal_frame},
+        return {"header": {"stamp": stamp(time.time(), self.robot.ros1), "frame_id": self.robot.goal_frame},
                 "pose": {"position": {"x": x, "y": y, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}}
 
     async def _odometry(self) -> None:
@@ -264,7 +267,8 @@ class FakeRosbridge:
             x, y, yaw = self.pose
             self.pose = np.array([x + v * math.cos(yaw) * dt, y + v * math.sin(yaw) * dt, yaw + w * dt])
             x, y, yaw = self.pose
-            msg = {"header": {"stamp": stamp(time.time()), "frame_id": "odom"}, "child_frame_id": "base_link",
+            msg = {"header": {"stamp": stamp(time.time(), self.robot.ros1), "frame_id": "odom"},
+                   "child_frame_id": "base_link",
                    "pose": {"pose": {"position": {"x": x, "y": y, "z": 0.0},
                                      "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}},
                             "covariance": [0.0] * 36},
@@ -277,7 +281,7 @@ class FakeRosbridge:
         self._frame += 1
         rgb = np.full((48, 64, 3), 40 + self._frame % 200, np.uint8)
         rgb[:, : 8 + self._frame % 40] = (200, 30, 30)
-        header = {"stamp": stamp(time.time()), "frame_id": "camera"}
+        header = {"stamp": stamp(time.time(), self.robot.ros1), "frame_id": "camera"}
         r = self.robot
         if short(r.camera_type) == "sensor_msgs/CompressedImage":
             buf = io.BytesIO()

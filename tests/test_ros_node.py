@@ -137,6 +137,16 @@ def test_camera_at_10hz_with_a_goal_plans_at_the_policy_rate_and_commands_at_the
     assert counts["/camera/image/compressed"] >= 25   # 10 Hz over ~3 s
 
 
+def test_a_ros1_robot_gets_ros1_stamps():
+    with FakeRosbridge(Robot(ros1=True, goal=(9.0, 0.0))) as srv:
+        summary = run_ros(navigator(), settings(srv), max_ticks=8)
+        plans = srv.messages("/n2n/plan")
+    assert summary.plans >= 1 and plans
+    header = plans[-1].msg["header"]
+    assert set(header["stamp"]) == {"secs", "nsecs"} and "seq" in header and header["frame_id"] == "odom"
+    assert abs(header["stamp"]["secs"] - time.time()) < 30   # the odometry's stamp, the robot's clock
+
+
 def test_a_stale_camera_stops_the_robot_within_the_limit():
     limit = 0.3
     with FakeRosbridge(Robot(goal=(20.0, 0.0))) as srv:

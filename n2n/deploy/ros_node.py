@@ -7,7 +7,7 @@ Three parts, each on its own thread of control:
 * the control loop (``RosNode.run``, its own timer at ``control_hz``): every tick the
   ``Controller`` decides a Twist from what the inbox holds; it plans with the Navigator at the
   policy's frame period and tracks the plan with Pure Pursuit in between, as ``n2n sim`` does;
-* the recorder (``mcap_recording.McapRecorder``, its own writer thread), when asked for.
+* the recorder (``mcap_recording.NodeRecorder``, its own writer thread), when asked for.
 
 The watchdog (``Controller.tick``) commands zero velocity whenever the camera or the odometry is
 older than its limit (by the time it arrived here, so the robot's clock does not matter), there
