@@ -7,6 +7,7 @@ import math
 import sys
 from pathlib import Path
 
+from n2n.deploy.ros_config import flag_of
 from n2n.device import resolve_device
 from n2n.progress import add_progress_flag, progress_bar
 
@@ -139,10 +140,6 @@ ROS_FLAGS: dict[str, tuple[type, str]] = {
 }
 
 
-def _ros_flag(name: str) -> str:
-    return "--" + name.removesuffix("_s").removesuffix("_m").replace("_", "-")
-
-
 def _deploy_ros(args: argparse.Namespace) -> int:
     from n2n.deploy.ros_config import RosConfig
 
@@ -268,7 +265,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--config", metavar="YAML", help="settings from the 'ros:' section of a YAML file (keys as the "
                                                     "fields of n2n.deploy.ros_config.RosConfig, e.g. camera_timeout_s); flags override it")
     for name, (kind, text) in ROS_FLAGS.items():
-        p.add_argument(_ros_flag(name), dest=name, type=kind, default=None, help=text)
+        p.add_argument("--" + flag_of(name), dest=name, type=kind, default=None, help=text)
     p.add_argument("--explore", action="store_true", default=None,
                    help="with no goal, drive in the policy's exploration mode (default: stand still until a goal)")
     p.add_argument("--record", metavar="PATH", help="write an MCAP recording (a ROS 2 bag folder) of what the node "

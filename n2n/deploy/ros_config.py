@@ -73,13 +73,13 @@ class RosConfig:
         for name in ("camera_topic", "odom_topic", "goal_topic", "cmd_vel_topic", "plan_topic", "overlay_topic"):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, str) and value.startswith("/")):
-                raise UserError(f"--{_flag(name)} {value!r}: a topic name starts with '/'")
+                raise UserError(f"--{flag_of(name)} {value!r}: a topic name starts with '/'")
         positive = ("v_max", "w_max", "camera_timeout_s", "odom_timeout_s", "control_hz", "goal_tolerance_m",
                     "connect_timeout_s", "reconnect_initial_s", "reconnect_max_s", "plan_timeout_s", "subgoal_m")
         for name in positive:
             value = getattr(self, name)
             if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise UserError(f"--{_flag(name)} must be a number > 0, got {value!r}")
+                raise UserError(f"--{flag_of(name)} must be a number > 0, got {value!r}")
         if self.capture_m is not None and not (math.isfinite(self.capture_m) and self.capture_m >= 0):
             raise UserError(f"--capture must be a distance >= 0 m, got {self.capture_m!r}")
         return dataclasses.replace(self, camera_type=short_type(self.camera_type))
@@ -104,6 +104,6 @@ class RosConfig:
         return dict(values)
 
 
-def _flag(name: str) -> str:
+def flag_of(name: str) -> str:
     """The CLI flag of a RosConfig field: camera_timeout_s -> camera-timeout."""
     return name.removesuffix("_s").removesuffix("_m").replace("_", "-")
