@@ -384,7 +384,12 @@ def test_settings_from_yaml_and_their_mistakes(tmp_path):
         RosConfig.from_yaml(bad)
     with pytest.raises(UserError, match="--camera-timeout must be a number > 0"):
         RosConfig(camera_timeout_s=0).check()
-    with pytest.raises(UserError, match="ws://HOST:PORT"):
-        RosConfig(url="localhost:9090").check()
+    for url in ("localhost:9090", "ws://robot:port", "http://robot:9090", 9090):
+        with pytest.raises(UserError, match="ws://HOST:PORT"):
+            RosConfig(url=url).check()
+    with pytest.raises(UserError, match="--v-max must be a number > 0, got True"):
+        RosConfig(v_max=True).check()
+    with pytest.raises(UserError, match="explore must be true or false"):
+        RosConfig(explore="yes").check()
     with pytest.raises(UserError, match="starts with '/'"):
         RosConfig(odom_topic="odom").check()

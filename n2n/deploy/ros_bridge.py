@@ -33,8 +33,12 @@ def require_roslibpy() -> None:
 
 
 def check_url(url: str) -> str:
-    u = urlparse(url)
-    if u.scheme not in ("ws", "wss") or not u.hostname or u.port is None:
+    try:
+        u = urlparse(url) if isinstance(url, str) else None
+        port = u.port if u is not None else None
+    except ValueError:   # a port that is no number
+        u, port = None, None
+    if u is None or u.scheme not in ("ws", "wss") or not u.hostname or port is None:
         raise UserError(f"--url {url!r}: give the rosbridge WebSocket as ws://HOST:PORT (rosbridge_server's "
                         f"default port is 9090), e.g. ws://192.168.1.10:9090")
     return url

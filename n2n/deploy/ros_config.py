@@ -69,6 +69,12 @@ class RosConfig:
         from n2n.deploy.ros_bridge import check_url
 
         check_url(self.url)
+        for name in ("camera_type", "backend", "device", "odom_frame"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, str):
+                raise UserError(f"--{flag_of(name)} must be text, got {value!r}")
+        if not isinstance(self.explore, bool):
+            raise UserError(f"explore must be true or false, got {self.explore!r}")
         check_type("camera", self.camera_type, CAMERA_TYPES, "--camera-type")
         for name in ("camera_topic", "odom_topic", "goal_topic", "cmd_vel_topic", "plan_topic", "overlay_topic"):
             value = getattr(self, name)
@@ -78,9 +84,9 @@ class RosConfig:
                     "connect_timeout_s", "reconnect_initial_s", "reconnect_max_s", "plan_timeout_s", "subgoal_m")
         for name in positive:
             value = getattr(self, name)
-            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if value is not None and not (_number(value) and value > 0):
                 raise UserError(f"--{flag_of(name)} must be a number > 0, got {value!r}")
-        if self.capture_m is not None and not (math.isfinite(self.capture_m) and self.capture_m >= 0):
+        if self.capture_m is not None and not (_number(self.capture_m) and self.capture_m >= 0):
             raise UserError(f"--capture must be a distance >= 0 m, got {self.capture_m!r}")
         return dataclasses.replace(self, camera_type=short_type(self.camera_type))
 
@@ -102,6 +108,10 @@ class RosConfig:
             if key not in fields:
                 raise UserError(f"--config {p}: unknown key {section}.{key}; {did_you_mean(str(key), fields)}")
         return dict(values)
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def flag_of(name: str) -> str:
