@@ -135,6 +135,12 @@ class FakeRosbridge:
         time.sleep(down_s)
         self.start()
 
+    def freeze(self, seconds: float) -> None:
+        """The server's loop stops for ``seconds``: no data, no pong, the socket still open, as
+        when a cable comes loose (returns at once)."""
+        assert self._loop is not None
+        self._loop.call_soon_threadsafe(time.sleep, seconds)
+
     def __enter__(self) -> FakeRosbridge:
         return self.start()
 

@@ -237,6 +237,20 @@ def test_a_server_restart_reconnects_and_says_zero_first(limits):
     assert resubscribed == {"/camera/image_raw/compressed", "/odom", "/goal_pose"}
 
 
+def test_a_link_that_goes_silent_is_dropped_by_its_pings_and_reconnected():
+    with FakeRosbridge(Robot(goal=(30.0, 0.0))) as srv:
+        node = Background(navigator(), settings(srv, ping_s=0.5), max_ticks=200)
+        wait_for(lambda: any(v > 0 for _, v, _ in srv.twists()), what="the robot to drive")
+        srv.freeze(2.5)   # longer than the 1 s ping timeout
+        time.sleep(2.6)
+        wait_for(lambda: any(r.connection >= 2 and r.msg["linear"]["x"] > 0 for r in srv.messages("/cmd_vel")),
+                 timeout=15, what="driving again on a new link")
+        node.stop_event.set()
+        summary = node.join()
+    assert summary.disconnects >= 1 and summary.stopped.get("stale camera", 0) + summary.stopped.get(
+        "stale odometry", 0) >= 5   # while silent the watchdog stopped the robot
+
+
 @pytest.mark.slow
 def test_sigterm_sends_a_last_zero_twist(tmp_path):
     cfg = tiny_cfg()

@@ -135,6 +135,7 @@ ROS_FLAGS: dict[str, tuple[type, str]] = {
     "connect_timeout_s": (float, "give up connecting at start after this long, s (default 5)"),
     "reconnect_initial_s": (float, "first reconnection delay after a lost link, s (default 0.5; x2.7 a try)"),
     "reconnect_max_s": (float, "longest reconnection delay, s (default 5)"),
+    "ping_s": (float, "WebSocket ping period, s: a link silent for twice this is dropped and reconnected (default 1)"),
     "backend": (str, "the Navigator's backend: eager (default), torchscript, onnx, onnx-int8, int8, channels_last"),
     "device": (str, "torch device for the policy (default cpu)"),
 }

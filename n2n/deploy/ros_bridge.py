@@ -56,9 +56,10 @@ class BridgeLink:
     msg)``, ``publish`` to advertised topics, ``connected`` and counts of (re)connections."""
 
     def __init__(self, url: str, *, connect_timeout_s: float = 5.0, reconnect_initial_s: float = 0.5,
-                 reconnect_max_s: float = 5.0):
+                 reconnect_max_s: float = 5.0, ping_s: float = 1.0):
         self.url = check_url(url)
         self.connect_timeout_s = connect_timeout_s
+        self.ping_s = ping_s
         self.reconnect = (reconnect_initial_s, reconnect_max_s)
         self.ros: Any = None
         self._topics: dict[str, Any] = {}
@@ -80,6 +81,12 @@ class BridgeLink:
         factory = select_factory(TRANSPORT)
         factory.set_initial_delay(self.reconnect[0])
         factory.set_max_delay(self.reconnect[1])
+        # A link that goes silent without closing (a loose cable, a dead Wi-Fi) would be noticed
+        # only when TCP gives up, minutes later: WebSocket pings notice it in 2 x ping_s, and the
+        # factory reconnects. Set on the protocol class, which autobahn reads before the factory's
+        # defaults (its per-protocol configuration), so the first connection has them too.
+        factory.protocol.autoPingInterval = self.ping_s
+        factory.protocol.autoPingTimeout = 2.0 * self.ping_s
         self.ros = roslibpy.Ros(self.url, transport=TRANSPORT)
         self.ros.on("ready", self._connected)
         self.ros.on("close", self._closed)

@@ -62,6 +62,7 @@ class RosConfig:
     connect_timeout_s: float = 5.0
     reconnect_initial_s: float = 0.5
     reconnect_max_s: float = 5.0
+    ping_s: float = 1.0                   # WebSocket ping period; no answer in twice this drops the link
     backend: str = "eager"
     device: str = "cpu"
 
@@ -81,7 +82,8 @@ class RosConfig:
             if value is not None and not (isinstance(value, str) and value.startswith("/")):
                 raise UserError(f"--{flag_of(name)} {value!r}: a topic name starts with '/'")
         positive = ("v_max", "w_max", "camera_timeout_s", "odom_timeout_s", "control_hz", "goal_tolerance_m",
-                    "connect_timeout_s", "reconnect_initial_s", "reconnect_max_s", "plan_timeout_s", "subgoal_m")
+                    "connect_timeout_s", "reconnect_initial_s", "reconnect_max_s", "plan_timeout_s", "subgoal_m",
+                    "ping_s")
         for name in positive:
             value = getattr(self, name)
             if value is not None and not (_number(value) and value > 0):

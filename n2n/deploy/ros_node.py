@@ -441,7 +441,7 @@ def run_ros(navigator: Any, cfg: RosConfig, *, record: str | Path | None = None,
         raise UserError("n2n deploy ros gives the policy a goal pose; this policy reads a goal image "
                         "(image-goal navigation), which the node has no topic for: use a pose-goal policy")
     link = BridgeLink(cfg.url, connect_timeout_s=cfg.connect_timeout_s, reconnect_initial_s=cfg.reconnect_initial_s,
-                      reconnect_max_s=cfg.reconnect_max_s)
+                      reconnect_max_s=cfg.reconnect_max_s, ping_s=cfg.ping_s)
     recorder = None
     try:
         link.connect()
