@@ -348,7 +348,7 @@ def test_an_unreachable_server_names_the_url_and_what_to_check(tmp_path, capsys)
 def test_a_goal_in_a_frame_it_does_not_know_is_one_line_and_the_loop_goes_on(caplog):
     caplog.set_level(logging.WARNING, logger="n2n.ros")
     with FakeRosbridge(Robot(goal=(5.0, 0.0), goal_frame="map")) as srv:
-        node = Background(navigator(), settings(srv), max_ticks=40)
+        node = Background(navigator(), settings(srv), max_ticks=30)
         wait_for(lambda: len(srv.twists()) >= 10, what="ten Twists")
         assert all(v == 0 for _, v, _ in srv.twists())
         srv.publish_goal(5.0, 0.0, frame="odom")
@@ -356,7 +356,7 @@ def test_a_goal_in_a_frame_it_does_not_know_is_one_line_and_the_loop_goes_on(cap
         summary = node.join()
     warned = [r.getMessage() for r in caplog.records if "frame 'map'" in r.getMessage()]
     assert len(warned) == 1 and "odometry frame 'odom'" in warned[0]
-    assert summary.errors == 0 and summary.stopped["waiting for goal"] >= 5 and summary.ticks == 40
+    assert summary.errors == 0 and summary.stopped["waiting for goal"] >= 5 and summary.ticks == 30
 
 
 def test_a_failing_step_sends_zero_and_the_loop_goes_on(monkeypatch):
