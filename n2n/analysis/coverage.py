@@ -217,17 +217,81 @@ class BinaryShape:
 
 
 def binary_coverage(shape: BinaryShape, k: int, episodes: int, studies: int, seed: int = 0) -> Coverage:
-    """Coverage of ``proportion_interval`` over simulated (seeds, episodes) outcome tables."""
+    """Coverage of ``proportion_interval`` over simulated (seeds, episodes) outcome tables. With
+    several seeds the truth is the policy's rate over training seeds and episodes; with one seed
+    it is that trained model's own rate over episodes (all one seed can speak for)."""
     rng = np.random.default_rng(seed)
     truth = shape.true_rate()
     hits = made = 0
     for _ in range(studies):
-        logit = (shape.logit_mean + rng.normal(0, shape.seed_sd, k)[:, None]
-                 + rng.normal(0, shape.episode_sd, episodes)[None, :])
+        a = rng.normal(0, shape.seed_sd, k)
+        logit = shape.logit_mean + a[:, None] + rng.normal(0, shape.episode_sd, episodes)[None, :]
         y = (rng.random((k, episodes)) < 1 / (1 + np.exp(-logit))).astype(float)
         iv = proportion_interval(y)
         if iv.low is None:
             continue
+        if k == 1:
+            b = rng.normal(0, shape.episode_sd, 20_000)
+            truth = float(np.mean(1 / (1 + np.exp(-(shape.logit_mean + a[0] + b)))))
         made += 1
         hits += iv.low <= truth <= iv.high
     return Coverage(hits, made)
+
+
+# ----------------------------------------------------------------------------- shapes of a finished sweep
+
+def run_windows(runs: Sequence, metric: str, scenario: str = "all") -> dict[tuple[str, str], dict[str, np.ndarray]]:
+    """(variant, seed) -> trajectory -> the metric's per-window values in frame order, from each
+    run's predictions (``runs``: n2n.analysis.compare.RunRecord)."""
+    from n2n.analysis.evaluate import metric_plugins
+    from n2n.analysis.predictions import load_predictions
+
+    out: dict[tuple[str, str], dict[str, np.ndarray]] = {}
+    for run in runs:
+        path = run.predictions_file()
+        if path is None:
+            continue
+        data = load_predictions(path)
+        values = next((m.compute(data).values for m in metric_plugins(data)[1] if m.name == metric), None)
+        if values is None:
+            continue
+        keep = np.ones(len(data), bool) if scenario == "all" else np.asarray(data.scenario).astype(str) == scenario
+        traj = np.asarray(data.traj).astype(str)[keep]
+        frame = np.asarray(data.frame)[keep]
+        vals = np.asarray(values, dtype=float)[keep]
+        out[(run.variant, run.seed)] = {t: vals[traj == t][np.argsort(frame[traj == t], kind="stable")]
+                                        for t in sorted(set(traj.tolist()))}
+    return out
+
+
+def sweep_shapes(windows: dict[tuple[str, str], dict[str, np.ndarray]], reference: str | None = None
+                 ) -> tuple[list[StudyShape], list[StudyShape]]:
+    """The study shape of every variant's cells, and of every variant's paired difference against
+    ``reference`` (windows paired by seed, trajectory and position)."""
+    by_variant: dict[str, dict[str, dict[str, np.ndarray]]] = {}
+    for (variant, seed), trajs in windows.items():
+        by_variant.setdefault(variant, {})[seed] = trajs
+
+    def shape(per_seed: dict[str, dict[str, np.ndarray]], label: str) -> StudyShape | None:
+        seeds = sorted(per_seed)
+        names = sorted(set.intersection(*(set(per_seed[s]) for s in seeds))) if seeds else []
+        if len(seeds) < 2 or len(names) < 2:
+            return None
+        z = np.array([[np.nanmean(per_seed[s][t]) if np.isfinite(per_seed[s][t]).any() else np.nan for t in names]
+                      for s in seeds])
+        keep = ~np.isnan(z).any(axis=0)
+        return estimate_shape(z[:, keep], [[per_seed[s][t] for t, k in zip(names, keep) if k] for s in seeds], label)
+
+    cells = [s for v, per_seed in by_variant.items() if (s := shape(per_seed, v)) is not None]
+    pairs = []
+    if reference is not None and reference in by_variant:
+        ref = by_variant[reference]
+        for v, per_seed in by_variant.items():
+            if v == reference:
+                continue
+            diff = {s: {t: per_seed[s][t] - ref[s][t] for t in per_seed[s] if t in ref[s]
+                        and len(ref[s][t]) == len(per_seed[s][t])} for s in per_seed if s in ref}
+            got = shape(diff, f"{v} − {reference}")
+            if got is not None:
+                pairs.append(got)
+    return cells, pairs

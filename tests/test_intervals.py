@@ -1,0 +1,140 @@
+"""Intervals for seeds crossed with one test set: the formula by hand, what must not narrow them,
+their coverage in a small simulation (which the interval n2n printed before fails), proportions."""
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from n2n.analysis.coverage import (BinaryShape, StudyShape, binary_coverage, coverage, crossed_method,
+                                   seed_t_method, unit_coverage, window_bootstrap_method)
+from n2n.analysis.intervals import (Components, Interval, crossed_mean_interval, proportion_interval,
+                                    seeds_to_resolve, wilson)
+
+
+def anova_by_hand(z):
+    """Balanced two-way ANOVA from sums of squares: Var = (MS_s + MS_t - MS_e) / (kJ), with
+    Satterthwaite's df for that combination (the trajectory part dropped when MS_t < MS_e)."""
+    k, j = z.shape
+    g = z.mean()
+    ss_s = j * ((z.mean(axis=1) - g) ** 2).sum()
+    ss_t = k * ((z.mean(axis=0) - g) ** 2).sum()
+    ss_e = ((z - g) ** 2).sum() - ss_s - ss_t
+    ms_s, ms_t, ms_e = ss_s / (k - 1), ss_t / (j - 1), ss_e / ((k - 1) * (j - 1))
+    terms = [(ms_s, k - 1)] + ([(ms_t, j - 1), (-ms_e, (k - 1) * (j - 1))] if ms_t > ms_e else [])
+    var = sum(t for t, _ in terms) / (k * j)
+    df = sum(t for t, _ in terms) ** 2 / sum(t * t / d for t, d in terms)
+    return g, var, df
+
+
+@pytest.mark.parametrize("k,j,seed", [(2, 15, 0), (3, 4, 1), (5, 60, 2)])
+def test_the_interval_is_the_crossed_anova_formula(k, j, seed):
+    rng = np.random.default_rng(seed)
+    z = rng.normal(0, 0.05, (k, 1)) + rng.normal(0, 0.1, (1, j)) + rng.normal(0, 0.03, (k, j))
+    g, var, df = anova_by_hand(z)
+    iv = crossed_mean_interval(z)
+    half = stats.t.ppf(0.975, df) * math.sqrt(var)
+    assert iv.estimate == pytest.approx(g) and iv.df == pytest.approx(df)
+    assert (iv.low, iv.high) == (pytest.approx(g - half, rel=1e-12), pytest.approx(g + half, rel=1e-12))
+
+
+def test_weights_make_the_estimate_each_seeds_sample_mean():
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(3, 5))
+    n = np.array([10, 40, 20, 5, 25])
+    assert crossed_mean_interval(z, n).estimate == pytest.approx(np.mean(z @ n / n.sum()))
+
+
+def test_a_zero_seed_spread_is_not_certainty():
+    """Two seeds identical to the last digit: the test set's own variance remains, a t-interval
+    over the trajectories."""
+    units = np.array([0.2, 0.5, 0.3, 0.9, 0.4])
+    iv = crossed_mean_interval(np.stack([units, units]))
+    half = stats.t.ppf(0.975, 4) * units.std(ddof=1) / math.sqrt(5)
+    assert iv.high - iv.low == pytest.approx(2 * half) and iv.high - iv.low > 0.3
+
+
+def test_windows_duplicated_inside_a_trajectory_do_not_narrow_the_interval():
+    """Every window counted twice (as overlapping windows nearly are): the trajectories' means are
+    the same, so the interval is too; a bootstrap of windows would have narrowed by sqrt(2)."""
+    from n2n.analysis.compare import unit_values
+
+    rng = np.random.default_rng(4)
+    traj = np.repeat([f"t{i}" for i in range(6)], 8)
+    loaded = {}
+    for dup in (1, 2):
+        for seed in ("0", "1", "2"):
+            v = rng.normal(0.5, 0.1, len(traj)) if dup == 1 else loaded[("a1", seed)]["all"][0]["ade"]
+            values, names = (v, traj) if dup == 1 else (np.repeat(v, 2), np.repeat(traj, 2))
+            loaded[(f"a{dup}", seed)] = {"all": ({"ade": values}, names)}
+    units = unit_values(loaded)
+    ivs = []
+    for name in ("a1", "a2"):
+        z = np.stack([units[(name, s, "all", "ade")].means for s in ("0", "1", "2")])
+        n = units[(name, "0", "all", "ade")].counts
+        ivs.append(crossed_mean_interval(z, n))
+    assert ivs[1].low == pytest.approx(ivs[0].low) and ivs[1].high == pytest.approx(ivs[0].high)
+    assert list(units[("a2", "0", "all", "ade")].counts) == [16] * 6
+
+
+def test_pairing_by_trajectory_cancels_the_shared_difficulty():
+    """b is a plus 0.05 on every trajectory (plus a little noise); the trajectories differ by far
+    more. The cells overlap, and the paired difference is separated."""
+    rng = np.random.default_rng(5)
+    difficulty = rng.normal(0, 0.3, 15)
+    a = 0.5 + difficulty + rng.normal(0, 0.01, (3, 15))
+    b = a + 0.05 + rng.normal(0, 0.005, (3, 15))
+    ca, cb, d = crossed_mean_interval(a), crossed_mean_interval(b), crossed_mean_interval(b - a)
+    assert ca.high > cb.low  # overlapping cells
+    assert d.excludes(0.0) and d.low > 0.03
+
+
+DEMO_LIKE = StudyShape(seed_sd=0.015, unit_sd=0.09, interaction_sd=0.02, window_sd=0.1, window_rho=0.9, windows=40)
+
+
+def calibrated(cov) -> bool:
+    """Within the band a correct 95% interval lands in, over this few studies (binomial sd ~1.1%)."""
+    return 0.915 <= cov.rate <= 0.985
+
+
+def test_small_coverage_simulation_passes_the_crossed_interval_and_fails_the_old_ones():
+    for k, j in ((2, 15), (3, 15), (5, 60)):
+        assert calibrated(unit_coverage(DEMO_LIKE, k, j, 400, seed=k)), (k, j)
+    # the same studies with their windows: n2n's interval, then what it printed before
+    assert calibrated(coverage(DEMO_LIKE, 3, 15, 120, crossed_method, seed=1))
+    old = coverage(DEMO_LIKE, 3, 15, 120, window_bootstrap_method, seed=1)
+    assert not calibrated(old) and old.rate < 0.8
+    seeds_only = coverage(DEMO_LIKE, 5, 15, 120, seed_t_method, seed=2)
+    assert not calibrated(seeds_only) and seeds_only.rate < 0.85
+
+
+def test_one_seed_is_wilsons_interval_and_several_widen_by_the_design_effect():
+    low, high = wilson(3, 10)   # textbook: 3/10 -> [0.108, 0.603]
+    assert (round(low, 3), round(high, 3)) == (0.108, 0.603) and wilson(0, 0) is None
+    one = proportion_interval(np.array([[1, 1, 1, 0, 0, 0, 0, 0, 0, 0]], float))
+    assert (one.low, one.high) == (low, high) and one.method == "Wilson score interval"
+    # two seeds that disagree completely on the same ten episodes: far wider than 10/20 pooled
+    split = proportion_interval(np.array([[1] * 10, [0] * 10], float))
+    pooled = wilson(10, 20)
+    assert split.estimate == 0.5 and split.low < pooled[0] - 0.2 and split.high > pooled[1] + 0.2
+    # every episode a success: still not certainty
+    full = proportion_interval(np.ones((2, 10)))
+    assert full.high == 1.0 and full.low < 0.9
+
+
+def test_proportion_coverage_small():
+    shape = BinaryShape(1.0, 0.5, 1.0)
+    assert 0.90 <= binary_coverage(shape, 5, 50, 300).rate <= 0.99
+    assert 0.90 <= binary_coverage(shape, 1, 50, 300).rate <= 0.99
+
+
+def test_seeds_to_resolve_by_hand():
+    """Seed-only components (sa2 = 0.01 measured on 2 seeds, df 1): a difference of 0.5 needs the
+    least k with 0.5 / sqrt(0.01 / k) >= t(.975, 1) + t(.8, 1) = 14.082: k >= 7.93, so 8."""
+    comp = Components(k=2, units=15, w2=1 / 15, seed_var=0.01, unit_var=0.0, residual=0.0)
+    iv = Interval(0.5, -1.0, 2.0, 2, 15, "", 1.0, comp)
+    assert seeds_to_resolve(iv) == 8
+    assert seeds_to_resolve(Interval(0.0, -1.0, 1.0, 2, 15, "", 1.0, comp)) is None
+    # the test set's variance alone exceeds what the difference can beat: no number of seeds
+    shared = Components(k=2, units=15, w2=1 / 15, seed_var=0.0001, unit_var=0.5, residual=0.0)
+    assert math.isinf(seeds_to_resolve(Interval(0.05, -1.0, 1.0, 2, 15, "", 14.0, shared)))
