@@ -271,5 +271,6 @@ def test_every_shipped_sweep_and_its_variants_validate(sweep):
     assert "narrate2nav" in policies
     if sweep.stem in ("paper", "science", "science_gpu"):
         assert {"gnm", "vint", "nomad"} <= policies
-    if sweep.stem == "quickstart":  # the demo holds what converges within its 15 minutes
-        assert {"gnm", "nomad"} <= policies
+    if sweep.stem == "quickstart":  # the demo is the paper's whole comparison: all five policies, 2 seeds
+        assert {"gnm", "vint", "nomad", "citywalker"} <= policies and len(loaded.jobs) >= 12
+        assert {job.load().cfg["policy"].get("name") for job in loaded.jobs if job.variant == "no_text"} == {"narrate2nav"}
