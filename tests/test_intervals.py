@@ -24,7 +24,7 @@ def anova_by_hand(z):
     terms = [(ms_s, k - 1)] + ([(ms_t, j - 1), (-ms_e, (k - 1) * (j - 1))] if ms_t > ms_e else [])
     var = sum(t for t, _ in terms) / (k * j)
     df = sum(t for t, _ in terms) ** 2 / sum(t * t / d for t, d in terms)
-    return g, var, df
+    return g, var, max(df, min(k - 1, j - 1))
 
 
 @pytest.mark.parametrize("k,j,seed", [(2, 15, 0), (3, 4, 1), (5, 60, 2)])
@@ -36,6 +36,19 @@ def test_the_interval_is_the_crossed_anova_formula(k, j, seed):
     half = stats.t.ppf(0.975, df) * math.sqrt(var)
     assert iv.estimate == pytest.approx(g) and iv.df == pytest.approx(df)
     assert (iv.low, iv.high) == (pytest.approx(g - half, rel=1e-12), pytest.approx(g + half, rel=1e-12))
+
+
+def test_the_df_never_fall_below_the_least_measured_terms():
+    """Trajectory spread barely above the residual: the subtracted term nearly cancels the added
+    one, and unfloored Satterthwaite gives df ~ 0.07 (an interval of +-1e18)."""
+    z = np.array([[1.0, 2.0, 3.0, 4.0, 5.0], [1.0, 2.0, 3.0, 4.0, 5.0]]) * 1e-6
+    z += np.array([[0.0, 0.0, 0.0, 0.0, 0.0], [10.0, 0.0, 0.0, 0.0, -10.0]]) * 1e-7
+    comp_df = crossed_mean_interval(z).df
+    assert comp_df >= 1.0
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        iv = crossed_mean_interval(rng.normal(size=(2, 5)) * rng.uniform(0, 1, (1, 5)))
+        assert iv.df >= 1.0 and iv.high - iv.low < 1e3
 
 
 def test_weights_make_the_estimate_each_seeds_sample_mean():

@@ -92,7 +92,9 @@ def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.n
         denom = seed_term ** 2 / (k - 1) + np.where(keep, unit_term ** 2 / (units - 1)
                                                     + resid_term ** 2 / ((k - 1) * (units - 1)), 0.0)
         df = np.where(denom > 0, var * var / denom, np.inf)
-    return var, df
+    # the subtracted residual can pull Satterthwaite's df below every term's own (towards 0 where
+    # the trajectory part nearly cancels); no combination has fewer df than its least-measured term
+    return var, np.maximum(df, min(k - 1, units - 1))
 
 
 def batch_mean_intervals(z: np.ndarray, weights: np.ndarray,
