@@ -75,21 +75,22 @@ def test_evaluation_seeds_are_not_training_seeds():
         episode_seed(10**6, 0)
 
 
-def _result(policy, scenario, success, collision):
-    return EpisodeResult(policy, scenario, 0, success, collision, False, int(collision), False, 1.0, 10.0, 45.0,
-                         5.0, 1.0, np.zeros((1, 3)))
+def _result(policy, scenario, success, collision, seed=0, train_seed="0"):
+    return EpisodeResult(policy, scenario, seed, success, collision, False, int(collision), False, 1.0, 10.0, 45.0,
+                         5.0, 1.0, np.zeros((1, 3)), train_seed=train_seed,
+                         metrics={"success": float(success), "collision": float(collision)})
 
 
 def test_table_has_the_paper_layout():
-    eps = [_result("n2n", "frontal_approach", True, k == 0) for k in range(4)]
-    eps += [_result("n2n", "intersection", k < 2, False) for k in range(4)]
-    eps += [_result("expert", s, True, False) for s in ("intersection", "frontal_approach") for _ in range(4)]
+    eps = [_result("n2n", "frontal_approach", True, k == 0, k) for k in range(4)]
+    eps += [_result("n2n", "intersection", k < 2, False, k) for k in range(4)]
+    eps += [_result("expert", s, True, False, k) for s in ("intersection", "frontal_approach") for k in range(4)]
     res = ClosedLoopResults(eps)
     text = res.format_table()
     head, _, n2n, expert = text.splitlines()
     assert head.index("Intersection") < head.index("Frontal Approach") < head.index("All")
     cells = [c.strip() for c in n2n.strip("|").split("|")]
-    assert cells == ["n2n", "0/4", "2/4", "1/4", "4/4", "0.50/4", "3/4"]
+    assert cells == ["n2n", "0", "0/4", "2/4", "1/4", "4/4", "0.50/4", "3/4"]   # capture 0 m: none
     assert res.table()["expert"]["all"] == {"collision": 0.0, "success": 4.0, "trials": 4}
 
 
@@ -215,17 +216,13 @@ def test_failed_episodes_are_classified():
     assert route_deviation(np.array([[5.0, 1.0, 0], [10.5, 5.0, 0]]), route) == pytest.approx(1.0)
 
 
-def test_success_and_collisions_come_with_wilson_intervals(capsys):
-    from n2n.deploy.closed_loop import wilson_interval
-
-    low, high = wilson_interval(3, 10)   # textbook value: 3/10 -> [0.108, 0.603]
-    assert (low, high) == (pytest.approx(0.1078, abs=1e-3), pytest.approx(0.6032, abs=1e-3))
-    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
-    assert wilson_interval(0, 0) is None
-    eps = [_result("n2n", "intersection", k < 3, k == 0) for k in range(10)]
+def test_one_seed_gets_the_wilson_interval_through_proportion_interval(capsys):
+    eps = [_result("n2n", "intersection", k < 3, k == 0, k) for k in range(10)]
     res = ClosedLoopResults(eps)
     pooled = res.pooled("n2n")
-    assert pooled["success"] == 3 and pooled["success_ci95"] == (pytest.approx(low), pytest.approx(high))
+    low, high = pooled["success_ci95"]   # textbook Wilson: 3/10 -> [0.108, 0.603]
+    assert (low, high) == (pytest.approx(0.1078, abs=1e-3), pytest.approx(0.6032, abs=1e-3))
+    assert pooled["success"] == 3 and pooled["capture_m"] == [0.0]
     assert "3/10 [0.11, 0.60]" in res.format_summary() and "fail: stuck" in res.format_summary()
 
 

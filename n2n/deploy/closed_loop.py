@@ -31,10 +31,13 @@ from typing import Any, Protocol, Sequence
 
 import numpy as np
 
+from n2n.analysis.closed_loop_study import BY_COLUMN, Study, build_study, cell_interval, study_json
+from n2n.analysis.intervals import Interval
 from n2n.config.context import context_of
 from n2n.sim.camera import CameraModel
 from n2n.sim.expert import expert_action
 from n2n.sim.scenarios import make_episode
+from n2n.sim.social_metrics import EpisodeTrace, definitions, evaluate
 from n2n.sim.world import DT, SCENARIOS, STEPS_PER_FRAME, Episode
 from n2n.sim.geometry import point_on_polyline, point_segment_gap, to_robot_frame, to_world_frame
 from n2n.deploy.gif import draw_frame, write_gif
@@ -136,6 +139,8 @@ class NavigatorDriver:
         # the waypoints are one training frame period apart (2 Hz unless the data's stride says otherwise)
         self.tracker = PurePursuit(dataclasses.replace(self.params.tracker, waypoint_dt=period))
         self.replan_every = max(1, int(round(period / DT)))
+        self.capture_event: dict[str, float] | None = None   # where the final approach took over
+        self.capture_steps = 0
         self.waypoints: np.ndarray | None = None     # robot frame at the planning pose
         self.frame: np.ndarray | None = None
         self.goal: np.ndarray | None = None
@@ -147,6 +152,7 @@ class NavigatorDriver:
         self.nav.reset()
         self.poses.clear()
         self.waypoints, self.frame, self.goal, self.step_ms = None, None, None, []
+        self.capture_event, self.capture_steps = None, 0
 
     def subgoal_pose(self, ep: Episode) -> np.ndarray:
         """(x, y, yaw) of the sub-goal in the world: on the route, facing along it.
@@ -195,6 +201,10 @@ class NavigatorDriver:
         straight line to the final goal, its n points one frame period apart, so the robot slows as
         the goal nears. The policy is trained on goals no closer than ``capture_m``; asked about a
         nearer one it would be outside its training distribution."""
+        if self.capture_event is None:   # the first step the capture drives: recorded in the episode's result
+            self.capture_event = {"step": int(ep.steps), "time": float(ep.time), "x": float(ep.robot.x),
+                                  "y": float(ep.robot.y), "distance_to_goal": float(ep.distance_to_goal())}
+        self.capture_steps += 1
         goal = to_robot_frame(np.asarray(ep.goal, dtype=float), ep.robot.pose)
         n = self.horizon
         line = goal[None, :] * (np.arange(1, n + 1, dtype=float)[:, None] / n)
@@ -312,16 +322,6 @@ def classify_failure(success: bool, wall: bool, deviation: float, collision: boo
     return "stuck" if moved < STUCK_DISTANCE else "timeout"
 
 
-def wilson_interval(k: float, n: int, z: float = 1.959963984540054) -> tuple[float, float] | None:
-    """The 95% Wilson score interval of a binomial proportion k/n (None for n = 0)."""
-    if n <= 0:
-        return None
-    p = k / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
-
 @dataclass
 class EpisodeResult:
     policy: str
@@ -329,7 +329,7 @@ class EpisodeResult:
     seed: int
     success: bool
     collision: bool
-    contact: bool             # a centre distance <= radius + radii
+    contact: bool             # a gap to a person <= radius (surface to surface)
     forced_yields: int        # people who had to yield (simulator)
     wall_contact: bool        # the episode ended against a wall
     min_clearance: float      # m, smallest robot-person gap seen
@@ -341,11 +341,25 @@ class EpisodeResult:
     video: str | None = None
     route_deviation: float = 0.0   # m, the farthest the robot got from the reference route
     failure: str | None = None     # a failed episode's class (FAILURES); None on success
+    variant: str | None = None     # the study's row (a run's variant); None: the policy's name
+    train_seed: str = "0"          # the training seed of the run that drove it
+    run: str | None = None         # the run's folder name
+    capture_m: float = 0.0         # the final approach's distance (0: none; the policy drove to the end)
+    capture: dict[str, float] | None = None   # where the capture took over: step, time, x, y, distance_to_goal
+    capture_steps: int = 0         # steps the capture drove
+    # under the policy, the robot came within capture_m of the goal (None without a capture)
+    reached_capture_zone: bool | None = None
+    # the same episode with the capture off: {"success", "failure", "time", "source"} (source "rerun",
+    # or "identical": the capture never took over, so the capture-off episode is this one step for step)
+    without_capture: dict[str, Any] | None = None
+    metrics: dict[str, float] = field(default_factory=dict)   # n2n.sim.social_metrics, by name
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d.pop("trajectory")
+        d["variant"] = self.variant or self.policy
         d["min_clearance"] = None if math.isinf(self.min_clearance) else self.min_clearance
+        d["metrics"] = {k: (None if not math.isfinite(v) else v) for k, v in self.metrics.items()}
         return d
 
 
@@ -359,6 +373,10 @@ class ClosedLoopResults:
     @property
     def policies(self) -> list[str]:
         return list(dict.fromkeys(e.policy for e in self.episodes))
+
+    @property
+    def variants(self) -> list[str]:
+        return list(dict.fromkeys(e.variant or e.policy for e in self.episodes))
 
     @property
     def scenarios(self) -> list[str]:
@@ -384,52 +402,85 @@ class ClosedLoopResults:
     def table(self) -> dict[str, dict[str, dict[str, float]]]:
         return {p: {s: self.counts(p, s) for s in [*self.scenarios, "all"]} for p in self.policies}
 
+    def records(self) -> list[dict[str, Any]]:
+        return [e.to_json() for e in self.episodes]
+
+    def study(self) -> Study:
+        """Each variant over its training seeds and the shared episodes (n2n.analysis.closed_loop_study)."""
+        return build_study(self.records())
+
     def pooled(self, policy: str) -> dict[str, Any]:
-        """Every scenario's episodes together: counts, 95% Wilson intervals, and failure classes."""
+        """Every scenario's episodes of one policy (row) together: counts, 95% intervals over its
+        seeds and episodes (``proportion_interval``; Wilson for one seed), failure classes, and the
+        final approach: its distance, success without it, and how often the policy reached its zone."""
         eps = [e for e in self.episodes if e.policy == policy]
         n = len(eps)
-        success, collision = sum(e.success for e in eps), sum(e.collision for e in eps)
-        return {"trials": n, "success": success, "collision": collision,
-                "success_ci95": wilson_interval(success, n), "collision_ci95": wilson_interval(collision, n),
+        mine = [e.to_json() | {"variant": policy} for e in eps]
+        ci = lambda col: _pair(cell_interval(mine, BY_COLUMN[col]))  # noqa: E731
+        without = [e.without_capture for e in eps if e.without_capture is not None]
+        zone = [e.reached_capture_zone for e in eps if e.reached_capture_zone is not None]
+        return {"trials": n, "success": sum(e.success for e in eps), "collision": sum(e.collision for e in eps),
+                "success_ci95": ci("success"), "collision_ci95": ci("collision"),
+                "capture_m": sorted({e.capture_m for e in eps}),
+                "success_without_capture": sum(bool(w["success"]) for w in without) if len(without) == n else None,
+                "success_without_capture_ci95": ci("success_without_capture") if len(without) == n else None,
+                "reached_capture_zone": sum(zone) if len(zone) == n else None,
+                "captured": sum(e.capture is not None for e in eps),
                 "failures": {f: sum(e.failure == f for e in eps) for f in FAILURES}}
 
     def to_json(self) -> dict[str, Any]:
+        """The Table 2 counts, the pooled rows, the study (intervals over seeds and episodes), the
+        metric definitions, and every episode."""
         return {"table": self.table(), "pooled": {p: self.pooled(p) for p in self.policies},
-                "episodes": [e.to_json() for e in self.episodes]}
+                "capture_m": {p: sorted({e.capture_m for e in self.episodes if e.policy == p}) for p in self.policies},
+                "metrics": definitions(), "study": study_json(self.study()),
+                "episodes": self.records()}
 
     def format_summary(self) -> str:
-        """Per policy over all scenarios: success and collisions with 95% Wilson intervals, and why
-        the failed episodes failed."""
-        head = ["Method", "↑Success [95% Wilson]", "↓Collision [95% Wilson]", *(f"fail: {f}" for f in FAILURES)]
+        """Per policy over all scenarios: success with and without the final approach, collisions
+        (95% intervals: Wilson for one seed), the capture distance, and why failed episodes failed."""
+        head = ["Method", "capture (m)", "↑Success [95%]", "↑Success w/o capture [95%]", "↑Reached capture zone",
+                "↓Collision [95%]", *(f"fail: {f}" for f in FAILURES)]
         rows = []
         for p in self.policies:
             c = self.pooled(p)
-            rows.append([p, _interval_text(c["success"], c["trials"]), _interval_text(c["collision"], c["trials"]),
+            n = c["trials"]
+            rows.append([p, ", ".join(f"{m:g}" for m in c["capture_m"]), _interval_text(c["success"], n, c["success_ci95"]),
+                         _interval_text(c["success_without_capture"], n, c["success_without_capture_ci95"]),
+                         "-" if c["reached_capture_zone"] is None else f"{c['reached_capture_zone']}/{n}",
+                         _interval_text(c["collision"], n, c["collision_ci95"]),
                          *(str(c["failures"][f]) for f in FAILURES)])
-        widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
-        line = lambda r: "| " + " | ".join(v.ljust(w) for v, w in zip(r, widths)) + " |"  # noqa: E731
-        return "\n".join([line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)])
+        return _markdown(head, rows)
 
     def format_table(self) -> str:
         """Markdown in the layout of the paper's Table 2: per scenario and All, collisions and
-        successes per N trials, one row per policy."""
+        successes per N trials, one row per policy, and the capture distance it ran with."""
         cols = [*self.scenarios, "all"]
-        head = ["Method"] + [f"{TITLES.get(s, s)} {k}" for s in cols for k in ("↓Collision", "↑Success")]
+        head = ["Method", "capture (m)"] + [f"{TITLES.get(s, s)} {k}" for s in cols for k in ("↓Collision", "↑Success")]
         rows = []
         for p in self.policies:
-            cells = [p]
+            cells = [p, ", ".join(f"{m:g}" for m in sorted({e.capture_m for e in self.episodes if e.policy == p}))]
             for s in cols:
                 c = self.counts(p, s)
                 cells += [_frac(c["collision"], c["trials"]), _frac(c["success"], c["trials"])]
             rows.append(cells)
-        widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
-        line = lambda r: "| " + " | ".join(v.ljust(w) for v, w in zip(r, widths)) + " |"  # noqa: E731
-        return "\n".join([line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)])
+        return _markdown(head, rows)
 
 
-def _interval_text(k: float, n: int) -> str:
-    ci = wilson_interval(k, n)
-    return "-" if ci is None else f"{int(k)}/{n} [{ci[0]:.2f}, {ci[1]:.2f}]"
+def _markdown(head: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    line = lambda r: "| " + " | ".join(v.ljust(w) for v, w in zip(r, widths)) + " |"  # noqa: E731
+    return "\n".join([line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)])
+
+
+def _pair(iv: Interval | None) -> tuple[float, float] | None:
+    return None if iv is None or iv.low is None or iv.high is None else (float(iv.low), float(iv.high))
+
+
+def _interval_text(k: float | None, n: int, ci: tuple[float, float] | None) -> str:
+    if k is None or n == 0:
+        return "-"
+    return f"{int(k)}/{n}" + ("" if ci is None else f" [{ci[0]:.2f}, {ci[1]:.2f}]")
 
 
 def _frac(k: float, n: int) -> str:
@@ -469,44 +520,74 @@ def _dataset_meta(cfg: dict[str, Any]) -> dict[str, Any]:
         return {}
 
 
+def _people(ep: Episode) -> np.ndarray:
+    """(P, 2) every person's centre now; NaN for those not (or no longer) in the scene."""
+    pos = np.array(ep.crowd.pos, dtype=float, copy=True).reshape(-1, 2)
+    pos[~ep.crowd.active] = np.nan
+    return pos
+
+
 def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0,
                 max_time: float | None = None, video: str | Path | None = None,
                 camera: CameraModel | None = None) -> EpisodeResult:
-    """One episode of `scenario` from simulator seed `seed`, driven by `driver`."""
+    """One episode of `scenario` from simulator seed `seed`, driven by `driver`: its outcome, the
+    social metrics of its trace (n2n.sim.social_metrics) and where a final approach took over."""
     ep = make_episode(scenario, seed, max_time=max_time)
     driver.reset(ep)
-    poses = [ep.robot.pose]
-    contact, wall = False, False
-    min_gap = ep.min_clearance()
+    poses, people = [ep.robot.pose], [_people(ep)]
+    wall = False
     frames: list[np.ndarray] = []
     cam = camera or getattr(driver, "camera", None) or CameraModel.default()
     while not ep.done:
         v, w = driver.act(ep)
         if video is not None and ep.steps % STEPS_PER_FRAME == 0:
-            frames.append(_video_frame(ep, driver, cam, contact))
+            frames.append(_video_frame(ep, driver, cam, ep.min_clearance_seen <= radius))
         ep.step(v, w)
         poses.append(ep.robot.pose)
-        gap = ep.min_clearance()
-        min_gap = min(min_gap, gap)
-        contact |= gap <= radius
+        people.append(_people(ep))
         if ep.wall_clearance() < 0.0:
             wall = True
             break
     if video is not None:
-        frames.append(_video_frame(ep, driver, cam, contact))
+        frames.append(_video_frame(ep, driver, cam, ep.min_clearance_seen <= radius))
         write_gif(video, frames)
     traj = np.array(poses)
-    success, collision = bool(ep.reached_goal and not wall), bool(contact or ep.forced_yields > 0)
+    trace = EpisodeTrace(dt=DT, poses=traj, people=np.stack(people),
+                         people_radius=np.asarray(ep.crowd.radius, dtype=float), robot_radius=float(ep.robot.radius),
+                         goal=np.asarray(ep.goal, dtype=float), route=np.asarray(ep.scene.route, dtype=float),
+                         route_progress=float(ep.route_progress), reached_goal=bool(ep.reached_goal),
+                         wall_contact=wall, forced_yields=int(ep.forced_yields), contact_radius=float(radius))
+    metrics = evaluate(trace)
+    success, collision = bool(metrics["success"]), bool(metrics["collision"])
     deviation = route_deviation(traj, np.asarray(ep.scene.route, dtype=float))
+    capture_m = float(getattr(driver, "capture_m", 0.0) or 0.0)
+    event = getattr(driver, "capture_event", None)
+    min_gap = float(trace.gaps.min())
     return EpisodeResult(
         policy=driver.name, scenario=scenario, seed=int(seed),
         success=success, collision=collision,
         route_deviation=deviation, failure=classify_failure(success, wall, deviation, collision, traj),
-        contact=bool(contact), forced_yields=int(ep.forced_yields), wall_contact=wall,
-        min_clearance=float(min_gap), time=float(ep.time), time_limit=float(ep.scene.max_time),
-        path_length=float(np.linalg.norm(np.diff(traj[:, :2], axis=0), axis=1).sum()),
+        contact=bool(metrics["contact"]), forced_yields=int(ep.forced_yields), wall_contact=wall,
+        min_clearance=min_gap, time=float(ep.time), time_limit=float(ep.scene.max_time),
+        path_length=float(metrics["path_length"]),
         policy_ms=float(np.median(driver.step_ms)) if getattr(driver, "step_ms", None) else 0.0,
-        trajectory=traj, video=str(video) if video is not None else None)
+        trajectory=traj, video=str(video) if video is not None else None,
+        capture_m=capture_m, capture=dict(event) if event else None,
+        capture_steps=int(getattr(driver, "capture_steps", 0)),
+        reached_capture_zone=(event is not None) if capture_m > 0 else None, metrics=metrics)
+
+
+def without_capture_driver(driver: Driver) -> NavigatorDriver | None:
+    """The same policy and loop with the final approach off (``capture_m = 0``); None for a driver
+    without one (the expert plans to the goal itself)."""
+    if not isinstance(driver, NavigatorDriver) or driver.capture_m <= 0:
+        return None
+    params = dataclasses.replace(driver.params, capture_m=0.0)
+    return type(driver)(driver.nav, driver.camera, driver.name, params)
+
+
+def _outcome(res: EpisodeResult, source: str) -> dict[str, Any]:
+    return {"success": res.success, "failure": res.failure, "time": res.time, "source": source}
 
 
 def check_scenarios(scenarios: Sequence[str] | str | None) -> list[str]:
@@ -523,10 +604,17 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
                     episodes: int = 10, seed: int = 0, *, radius: float = 0.0, max_time: float | None = None,
                     video_dir: str | Path | None = None, name: str | None = None,
                     camera: CameraModel | None = None, params: LoopParams | None = None,
-                    progress: bool = False, bar: Bar = NO_BAR) -> ClosedLoopResults:
+                    progress: bool = False, bar: Bar = NO_BAR, variant: str | None = None,
+                    train_seed: str | int = 0, run: str | None = None) -> ClosedLoopResults:
     """Run `episodes` episodes per scenario. `policy`: a Navigator (wrapped with Pure Pursuit at
     its training frame rate), a ready driver, or "expert". `progress`: a line per episode; `bar`
-    advances by one per episode."""
+    advances by one per episode. `variant`, `train_seed`, `run`: the study's row, the run's
+    training seed and folder name, recorded with every episode.
+
+    With a final approach (``capture_m > 0``) every episode also gets its outcome with the capture
+    off (``without_capture``): an episode where the capture took over is driven again with
+    ``capture_m = 0``; one where it never took over is that episode itself, exactly (the two loops
+    act identically until the first capture step, and the policies are deterministic)."""
     names = check_scenarios(scenarios)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise UserError(f"--episodes must be an int >= 1, got {episodes!r}")
@@ -541,6 +629,7 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
     elif name is not None:
         policy.name = name
     out: list[EpisodeResult] = []
+    free = without_capture_driver(policy)
     bar.describe(f"sim {policy.name}")
     for scenario in names:
         for i in range(episodes):
@@ -549,11 +638,19 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
             if video_dir is not None:
                 video = Path(video_dir) / f"{_slug(policy.name)}_{scenario}_{s}.gif"
             res = run_episode(policy, scenario, s, radius=radius, max_time=max_time, video=video, camera=camera)
+            if res.capture is not None and free is not None:
+                res.without_capture = _outcome(run_episode(free, scenario, s, radius=radius, max_time=max_time,
+                                                           camera=camera), "rerun")
+            else:
+                res.without_capture = _outcome(res, "identical")
+            res.variant, res.train_seed, res.run = variant or policy.name, str(train_seed), run
             out.append(res)
             bar.advance()
             if progress:
+                took = "" if res.capture is None else f", capture at {res.capture['distance_to_goal']:.2f} m"
+                alone = "" if free is None else f", without capture {'success' if res.without_capture['success'] else 'fail'}"
                 print(f"  {policy.name} {scenario} seed {s}: {'success' if res.success else 'fail'}"
-                      f"{', collision' if res.collision else ''} ({res.time:.1f} s)", flush=True)
+                      f"{', collision' if res.collision else ''} ({res.time:.1f} s{took}{alone})", flush=True)
     return ClosedLoopResults(out)
 
 

@@ -1,0 +1,172 @@
+"""The closed loop as a study: each variant over all its training seeds, on the same episodes.
+
+Input: episode records (the dicts ``n2n sim`` writes under ``episodes`` in ``closed_loop.json``),
+each with ``variant``, ``train_seed``, ``scenario``, ``seed`` (the simulator seed), the social
+metrics (``metrics``, n2n.sim.social_metrics) and the final approach's record (``capture_m``,
+``capture``, ``reached_capture_zone``, ``without_capture``).
+
+**Crossed design.** Every training seed of a variant drives the same simulator episodes, so a
+cell is a (training seeds x episodes) matrix: ``proportion_interval`` for the 0/1 outcomes,
+``crossed_mean_interval`` for the quantities (n2n.analysis.intervals); both account for the
+episodes being shared by the seeds. A variant whose seeds drove different episodes is refused.
+Column ``all`` takes every scenario's episodes as units; each scenario has the same number, so
+it is the mean over scenarios, as the paper's "All".
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from n2n.analysis.intervals import Interval, crossed_mean_interval, proportion_interval
+from n2n.errors import UserError
+from n2n.sim.social_metrics import BY_NAME, METRICS
+from n2n.sim.world import SCENARIOS
+
+PAPER_ORDER = ("intersection", "frontal_approach", "human_following", "narrow_passageway", "crowd")
+Record = Mapping[str, Any]
+
+
+def _metric(name: str) -> Callable[[Record], float | None]:
+    return lambda e: (e.get("metrics") or {}).get(name)
+
+
+def _without_capture(e: Record) -> float | None:
+    w = e.get("without_capture")
+    return None if not isinstance(w, Mapping) else float(bool(w.get("success")))
+
+
+def _zone(e: Record) -> float | None:
+    z = e.get("reached_capture_zone")
+    return None if z is None else float(bool(z))
+
+
+@dataclass(frozen=True)
+class Column:
+    """A column of the study: a value per episode, a proportion or a mean."""
+
+    name: str
+    title: str
+    unit: str
+    direction: str
+    kind: str
+    value: Callable[[Record], float | None]
+
+
+# the success split comes first: with the capture, under the policy alone, and how far the policy got
+OUTCOMES: tuple[Column, ...] = (
+    Column("success", "Success (goal, capture on)", "rate", "higher", "rate", _metric("success")),
+    Column("success_without_capture", "Success without capture (policy alone to the goal)", "rate", "higher", "rate",
+           _without_capture),
+    Column("reached_capture_zone", "Reached the capture zone under the policy", "rate", "higher", "rate", _zone),
+)
+COLUMNS: tuple[Column, ...] = OUTCOMES + tuple(
+    Column(m.name, m.title, m.unit, m.direction, m.kind, _metric(m.name)) for m in METRICS if m.name != "success")
+BY_COLUMN = {c.name: c for c in COLUMNS}
+assert set(BY_NAME) <= set(BY_COLUMN)
+
+
+def scenario_order(records: Sequence[Record]) -> list[str]:
+    seen = {str(e["scenario"]) for e in records}
+    return [s for s in dict.fromkeys((*PAPER_ORDER, *SCENARIOS)) if s in seen] + sorted(seen - set(SCENARIOS))
+
+
+def seed_matrix(records: Sequence[Record], column: Column) -> tuple[np.ndarray, list[str]]:
+    """(training seeds, episodes) of one variant's records: row = seed (sorted), column = (scenario,
+    simulator seed), the same episodes for every seed; NaN where the value is undefined."""
+    seeds = sorted({str(e.get("train_seed")) for e in records}, key=_seed_key)
+    units = sorted({(str(e["scenario"]), int(e["seed"])) for e in records})
+    where: dict[tuple[str, str, int], Record] = {}
+    for e in records:
+        key = (str(e.get("train_seed")), str(e["scenario"]), int(e["seed"]))
+        if key in where:
+            raise UserError(f"closed loop: variant {e.get('variant')!r} seed {key[0]} drove episode {key[1]}/{key[2]} "
+                            "twice; give each run once")
+        where[key] = e
+    for s in seeds:
+        missing = [u for u in units if (s, *u) not in where]
+        if missing:
+            variant = records[0].get("variant")
+            raise UserError(f"closed loop: variant {variant!r} seed {s} did not drive episode(s) "
+                            f"{', '.join(f'{a}/{b}' for a, b in missing[:3])}; every training seed of a variant must "
+                            "drive the same simulator episodes (run them with the same --episodes and --seed)")
+    out = np.full((len(seeds), len(units)), np.nan)
+    for i, s in enumerate(seeds):
+        for j, u in enumerate(units):
+            v = column.value(where[(s, *u)])
+            out[i, j] = np.nan if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
+    return out, seeds
+
+
+def _seed_key(seed: str) -> tuple[int, float | str]:
+    try:
+        return (0, float(seed))
+    except ValueError:
+        return (1, seed)
+
+
+def cell_interval(records: Sequence[Record], column: Column) -> Interval | None:
+    """The column's interval over one variant's seeds and episodes; None when no episode defines it."""
+    values, _ = seed_matrix(records, column)
+    if not np.isfinite(values).any():
+        return None
+    if column.kind == "rate":
+        if np.isnan(values).any():   # a rate is defined for every episode or for none of a variant's
+            return None
+        return proportion_interval(values)
+    return crossed_mean_interval(values)
+
+
+@dataclass
+class Study:
+    """Per variant and scenario (and ``all``), an interval per column; the runs and capture distances."""
+
+    variants: list[str]
+    scenarios: list[str]                                    # then "all"
+    cells: dict[tuple[str, str, str], Interval | None]      # (variant, scenario, column)
+    seeds: dict[str, list[str]]
+    capture_m: dict[str, list[float]]                       # the distinct capture distances of a variant's runs
+    episodes: dict[str, int]                                # per variant: episodes per scenario
+
+    def cell(self, variant: str, scenario: str, column: str) -> Interval | None:
+        return self.cells.get((variant, scenario, column))
+
+
+def build_study(records: Sequence[Record]) -> Study:
+    """Every variant's intervals from its episode records (crossed seeds x episodes)."""
+    if not records:
+        raise UserError("closed loop: no episodes to tabulate")
+    variants = list(dict.fromkeys(str(e["variant"]) for e in records))
+    scenarios = scenario_order(records)
+    cells: dict[tuple[str, str, str], Interval | None] = {}
+    seeds: dict[str, list[str]] = {}
+    capture: dict[str, list[float]] = {}
+    episodes: dict[str, int] = {}
+    for v in variants:
+        mine = [e for e in records if str(e["variant"]) == v]
+        seeds[v] = seed_matrix(mine, COLUMNS[0])[1]
+        capture[v] = sorted({float(e.get("capture_m") or 0.0) for e in mine})
+        per = [len({int(e["seed"]) for e in mine if e["scenario"] == s}) for s in scenarios]
+        episodes[v] = max(per)
+        for s in [*scenarios, "all"]:
+            subset = mine if s == "all" else [e for e in mine if e["scenario"] == s]
+            for c in COLUMNS:
+                cells[(v, s, c.name)] = cell_interval(subset, c) if subset else None
+    return Study(variants, scenarios, cells, seeds, capture, episodes)
+
+
+def interval_json(iv: Interval | None) -> dict[str, Any] | None:
+    if iv is None:
+        return None
+    return {"estimate": iv.estimate, "low": iv.low, "high": iv.high, "seeds": iv.seeds, "units": iv.units,
+            "method": iv.method}
+
+
+def study_json(study: Study) -> dict[str, Any]:
+    """The study's intervals as JSON: variant -> scenario -> column -> interval."""
+    return {v: {"seeds": study.seeds[v], "capture_m": study.capture_m[v], "episodes_per_scenario": study.episodes[v],
+                "cells": {s: {c.name: interval_json(study.cell(v, s, c.name)) for c in COLUMNS}
+                          for s in [*study.scenarios, "all"]}}
+            for v in study.variants}
