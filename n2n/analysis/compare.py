@@ -25,6 +25,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from n2n.analysis import report as rep
+from n2n.analysis.closed_loop_table import SimResults, closed_loop_html, closed_loop_markdown, read_sim_results
 from n2n.analysis.bootstrap import METHOD as BOOTSTRAP_METHOD, hierarchical_interval
 from n2n.analysis.stats import CONFIDENCE
 from n2n.analysis.table import (BEST_MARK, METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES,
@@ -426,6 +427,7 @@ class CompareResult:
     out: Path
     files: dict[str, Path]
     notes: list[str]
+    sim: SimResults | None = None   # the sweep's closed loop (n2n.analysis.closed_loop_table)
 
 
 def mark_random_frozen(table: Table, collected: Collected) -> None:
@@ -497,6 +499,8 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
                PAIRED_NOTE, "", paired_markdown(table)]
     md += ["", "Seeds per variant: " + "; ".join(f"{v}: {len(s)}" for v, s in table.seeds.items())]
     md += tuning_text(dirs)
+    sim = read_sim_results(dirs)   # `n2n sim SWEEP_DIR`'s closed loop, where the sweep has one
+    md += closed_loop_markdown(sim) if sim is not None else []
     files["results.md"] = atomic_write_text(out / "results.md", "\n".join(md) + "\n")
     files["results.csv"] = atomic_write_text(out / "results.csv", table_csv(table))
     if reference is not None:
@@ -512,9 +516,10 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     files.update(images)
     if report:
         files["report.html"] = rep.write_report(table, out, images, notes, conv,
-                                                marks_legend(table, "bold"), dirs)
+                                                marks_legend(table, "bold"), dirs,
+                                                closed_loop_html(sim) if sim is not None else ())
         bar.advance()
-    return CompareResult(table, collected, out, files, notes)
+    return CompareResult(table, collected, out, files, notes, sim)
 
 
 MAX_NOTES_SHOWN = 5

@@ -432,9 +432,11 @@ def tuning_html(dirs: Sequence[str | Path]) -> list[str]:
 
 
 def write_report(table: Any, out: Path, images: Mapping[str, Path], notes: list[str],
-                 conventions: Sequence[str], legend: Sequence[str] = (), dirs: Sequence[str | Path] = ()) -> Path:
+                 conventions: Sequence[str], legend: Sequence[str] = (), dirs: Sequence[str | Path] = (),
+                 closed_loop: Sequence[str] = ()) -> Path:
     """``out/report.html``: tables, conventions, marks, plots, trajectories and attention, all
-    embedded; ``images`` by file name (``FIGURE_CAPTIONS``)."""
+    embedded; ``images`` by file name (``FIGURE_CAPTIONS``); ``closed_loop``: the closed-loop
+    section's HTML (n2n.analysis.closed_loop_table.closed_loop_html), after the paired differences."""
     from n2n.analysis.plots import variant_colours
     from n2n.analysis.table import scenario_names_text
 
@@ -453,6 +455,7 @@ def write_report(table: Any, out: Path, images: Mapping[str, Path], notes: list[
         parts += [f"<h2>Paired differences against {html.escape(table.reference)}</h2>",
                   f"<p class=small>{html.escape(PAIRED_NOTE)}</p>",
                   *metric_tables(table, metrics, paired=True, colours=colours)]
+    parts += list(closed_loop)
     parts.append("<p class=small>Seeds: " + html.escape("; ".join(f"{v}: {', '.join(s)}" for v, s in table.seeds.items()))
                  + "</p>")
     parts += tuning_html(dirs)

@@ -34,75 +34,89 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _label(path: str) -> str:
-    """A row name for a run: the run folder's name (a model.pt names its stage's run)."""
-    p = Path(path.rstrip("/"))
-    if p.suffix == ".pt":
-        p = p.parent
-    if not (p / "run.json").is_file() and (p.parent / "run.json").is_file():
-        p = p.parent
-    return p.name or str(path)
-
-
 def _sim(args: argparse.Namespace) -> int:
     from n2n.errors import UserError
 
     if not args.runs and not args.expert:
-        raise UserError("sim: give at least one RUN, or --expert for the simulator's expert alone")
+        raise UserError("sim: give at least one RUN or sweep folder, or --expert for the simulator's expert alone")
     if args.oracle and not args.runs:
         raise UserError("sim --oracle: give a RUN; the oracle drives through that run's loop (its sub-goal "
                         "schedule, plan rate and horizon) with the expert's future waypoints")
     if args.threads is not None and args.threads < 1:
         raise UserError(f"--threads must be >= 1, got {args.threads}")
+    if args.parallel < 1:
+        raise UserError(f"--parallel must be >= 1, got {args.parallel}")
     if args.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     if args.capture is not None and not (math.isfinite(args.capture) and args.capture >= 0):
         raise UserError(f"--capture must be a distance >= 0 m (0: the policy drives to the goal), got {args.capture}")
     # the checks above need no torch: they answer at once
-    from n2n.deploy.closed_loop import (ClosedLoopResults, LoopParams, OracleDriver, camera_for, check_scenarios,
-                                        episode_seed, run_closed_loop)
-    from n2n.deploy.navigator import Navigator
+    from n2n.analysis.closed_loop_table import SIM_RESULTS, SimResults, metrics_markdown
+    from n2n.deploy.closed_loop import ClosedLoopResults, check_scenarios, episode_seed, run_closed_loop
+    from n2n.deploy.sim_sweep import SimJob, expand_runs, run_job, write_results
+    from n2n.parallel import run_jobs
 
-    if args.threads is not None:
-        import torch
-
-        torch.set_num_threads(args.threads)
     scenarios = check_scenarios(args.scenario)
     episode_seed(args.seed, args.episodes - 1)   # validates the range before any work
     resolve_device(args.device, "--device")  # before any work: a missing GPU is one line
+    runs, sweeps = expand_runs(args.runs)
+    out = Path(args.out) if args.out else (sweeps[0] / SIM_RESULTS if len(sweeps) == 1 else None)
+    if out is None and len(sweeps) > 1:
+        raise UserError(f"sim: {len(sweeps)} sweep folders given; name the one result file with --out FILE")
+    loop = dict(radius=args.radius, max_time=args.max_time, video_dir=args.video, progress=args.verbose)
+    common = dict(scenarios=tuple(scenarios), episodes=args.episodes, seed=args.seed, loop=loop,
+                  capture_m=args.capture, device=args.device, threads=args.threads)
+    jobs = [SimJob(path, variant, seed, name, **common) for path, variant, seed, name in runs]
+    if args.oracle:
+        path, _, seed, name = runs[0]
+        jobs.append(SimJob(path, "oracle", seed, name, oracle=True, **common))
     results = ClosedLoopResults([])
-    camera = None
-    labels: list[str] = []
-    rows = len(args.runs) + bool(args.oracle) + bool(args.expert)
-    params = LoopParams(capture_m=args.capture)
-    with progress_bar("sim", rows * len(scenarios) * args.episodes, not args.no_progress) as bar:
-        loop = dict(radius=args.radius, max_time=args.max_time, video_dir=args.video, progress=args.verbose, bar=bar)
-        for run in args.runs:
-            nav = Navigator.from_checkpoint(run, device=args.device)
-            label = _label(run)
-            while label in labels:   # two runs with the same folder name
-                label += "'"
-            labels.append(label)
-            camera = camera or camera_for(nav, nav.cfg)
-            results += run_closed_loop(nav, scenarios, args.episodes, args.seed, name=label, params=params, **loop)
-        if args.oracle:
-            nav = Navigator.from_checkpoint(args.runs[0], device=args.device)
-            oracle = OracleDriver(nav, camera or camera_for(nav, nav.cfg), params=params)
-            results += run_closed_loop(oracle, scenarios, args.episodes, args.seed, **loop)
+    per_job = len(scenarios) * args.episodes
+    if args.parallel == 1 or len(jobs) <= 1:
+        with progress_bar("sim", (len(jobs) + bool(args.expert)) * per_job, not args.no_progress) as bar:
+            for job in jobs:
+                results += ClosedLoopResults(run_job(job, bar))
+            if args.expert:
+                results += run_closed_loop("expert", scenarios, args.episodes, args.seed, bar=bar, **loop)
+    else:
+        done = dict(run_jobs(_indexed_job, list(enumerate(jobs)), args.parallel, not args.no_progress, "sim"))
+        for i in range(len(jobs)):   # in the order given, whichever finished first
+            results += ClosedLoopResults(done[i])
         if args.expert:
-            results += run_closed_loop("expert", scenarios, args.episodes, args.seed, camera=camera, **loop)
+            results += run_closed_loop("expert", scenarios, args.episodes, args.seed, **loop)
+    first, last = episode_seed(args.seed, 0), episode_seed(args.seed, args.episodes - 1)
+    conditions = {"episodes_per_scenario": args.episodes, "eval_seed": args.seed, "first_seed": first,
+                  "last_seed": last, "scenarios": scenarios, "radius": args.radius, "max_time": args.max_time,
+                  "capture_m_option": args.capture, "runs": [{"path": p, "variant": v, "train_seed": s, "run": n}
+                                                             for p, v, s, n in runs]}
+    written = write_results(results, out, conditions) if out is not None else None
     if args.json:
         print(json.dumps(results.to_json()))
         return 0
-    first, last = episode_seed(args.seed, 0), episode_seed(args.seed, args.episodes - 1)
-    print(f"closed loop: {args.episodes} episode(s) per scenario, simulator seeds {first}..{last}, "
-          f"contact radius +{args.radius:g} m")
+    captures = "; ".join(f"{p} {', '.join(f'{m:g}' for m in c)} m" for p, c in results.to_json()["capture_m"].items())
+    print(f"closed loop: {args.episodes} episode(s) per scenario, simulator seeds {first}..{last} (the same for "
+          f"every training seed), contact radius +{args.radius:g} m")
+    print(f"final approach (capture): within this distance of the goal Pure Pursuit drives straight to it, the "
+          f"policy is no longer asked (0: none): {captures}")
     print(results.format_table())
     print()
     print(results.format_summary())
+    print()
+    print("All scenarios, estimate [95% interval] over training seeds x episodes:")
+    print(metrics_markdown(SimResults(results.records()).study()))
     if args.video:
         print(f"videos: {args.video}/")
+    if written is not None:
+        print(f"wrote {written} (n2n compare {sweeps[0] if sweeps else '<folder>'} tabulates it)")
     return 0
+
+
+def _indexed_job(item: tuple[int, object]) -> tuple[int, list]:
+    """A pool job: (its index, its episodes), so the rows keep the order given."""
+    from n2n.deploy.sim_sweep import run_job
+
+    index, job = item
+    return index, run_job(job)  # type: ignore[arg-type]
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -137,7 +151,9 @@ def add_commands(subparsers) -> None:
     p.set_defaults(func=_export)
 
     p = subparsers.add_parser("sim", help="closed-loop evaluation among simulated pedestrians (paper Table 2)")
-    p.add_argument("runs", nargs="*", metavar="RUN", help="run folders, stage folders or model.pt files")
+    p.add_argument("runs", nargs="*", metavar="RUN",
+                   help="sweep folders (every seed run of every variant, written to SWEEP/sim/closed_loop.json), "
+                        "run folders, stage folders or model.pt files; a variant's seed runs form one row")
     p.add_argument("--scenario", default="all", help="comma-separated scenarios, or 'all' (default)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per scenario (default 10, as the paper)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed; episodes use simulator seeds "
@@ -157,6 +173,10 @@ def add_commands(subparsers) -> None:
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (CPU-sized Students run best on 1 when the machine is busy)")
     p.add_argument("--json", action="store_true", help="print the table and every episode as JSON")
+    p.add_argument("--out", metavar="FILE", default=None,
+                   help="write the study (conditions, intervals, every episode) as JSON; default for one sweep "
+                        "folder: SWEEP/sim/closed_loop.json, which n2n compare reads")
+    p.add_argument("--parallel", type=int, default=1, help="runs driven at once, one process each (default 1)")
     p.add_argument("-v", "--verbose", action="store_true", help="a line per episode")
     add_progress_flag(p)
     p.set_defaults(func=_sim)

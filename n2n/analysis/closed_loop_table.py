@@ -1,0 +1,176 @@
+"""The closed-loop table of a sweep: the paper's Table 2 layout over training seeds, with the social metrics.
+
+``n2n sim SWEEP_DIR`` writes ``SWEEP_DIR/sim/closed_loop.json`` (``SIM_RESULTS``): the run
+conditions (episodes, simulator seeds, contact radius, each row's capture distance), the metric
+definitions and every episode record. ``n2n compare`` reads that file from each input folder and
+adds this module's tables to results.md, report.html and the wandb dashboard; a sweep without it
+gets none. The intervals come from n2n.analysis.closed_loop_study (seeds x episodes, crossed).
+"""
+from __future__ import annotations
+
+import html
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+from n2n.analysis.closed_loop_study import COLUMNS, OUTCOMES, Study, build_study
+from n2n.analysis.intervals import Interval
+from n2n.errors import UserError
+from n2n.sim.social_metrics import INTIMATE_M, PERSONAL_M
+
+SIM_RESULTS = Path("sim") / "closed_loop.json"
+SCHEMA = "n2n-closed-loop/1"
+TITLES = {"crowd": "Crowd", "frontal_approach": "Frontal Approach", "human_following": "Human Following",
+          "narrow_passageway": "Narrow Passageway", "intersection": "Intersection", "all": "All"}
+TABLE2_COLUMNS = ("collision", "success", "success_without_capture")
+SHORT = {"collision": "↓Coll.", "success": "↑Success", "success_without_capture": "↑Success w/o capture"}
+DISTANCES = (f"Distances to people are surface to surface (the gap between the robot's and the person's discs; "
+             f"0 = touching); intimate space < {INTIMATE_M} m, personal space < {PERSONAL_M} m (intimate included).")
+
+
+@dataclass
+class SimResults:
+    """The closed-loop episodes of one or more sweeps and the conditions they ran under."""
+
+    records: list[dict[str, Any]]
+    conditions: list[dict[str, Any]] = field(default_factory=list)
+    sources: list[Path] = field(default_factory=list)
+
+    def study(self) -> Study:
+        return build_study(self.records)
+
+
+def read_sim_results(dirs: Sequence[str | Path]) -> SimResults | None:
+    """Every input folder's ``sim/closed_loop.json`` together; None when none has one."""
+    out = SimResults([])
+    for d in map(Path, dirs):
+        path = d / SIM_RESULTS
+        if not path.is_file():
+            continue
+        try:
+            data = json.loads(path.read_text())
+        except ValueError as exc:
+            raise UserError(f"{path}: not valid JSON ({exc}); run `n2n sim {d}` again") from None
+        if not isinstance(data, dict) or data.get("schema") != SCHEMA or not isinstance(data.get("episodes"), list):
+            raise UserError(f"{path}: not a closed-loop result of this n2n (schema {SCHEMA!r} with 'episodes'); "
+                            f"run `n2n sim {d}` again")
+        out.records += data["episodes"]
+        out.conditions.append(data.get("conditions") or {})
+        out.sources.append(path)
+    return out if out.records else None
+
+
+def _text(iv: Interval | None, digits: int = 2) -> str:
+    return "-" if iv is None else iv.text(digits)
+
+
+def _capture(study: Study, v: str) -> str:
+    return ", ".join(f"{m:g}" for m in study.capture_m[v]) or "0"
+
+
+def conditions_text(res: SimResults, study: Study) -> list[str]:
+    """What the closed-loop numbers mean: the episodes, the seeds, the capture, the distances."""
+    lines = []
+    for c in res.conditions:
+        if c:
+            lines.append(f"{c.get('episodes_per_scenario')} episode(s) per scenario, simulator seeds "
+                         f"{c.get('first_seed')}..{c.get('last_seed')} (the same for every training seed), "
+                         f"contact radius +{c.get('radius', 0):g} m.")
+    reruns = sum(1 for e in res.records if (e.get("without_capture") or {}).get("source") == "rerun")
+    captured = sum(1 for e in res.records if e.get("capture"))
+    lines += ["Final approach (capture): within the row's capture distance of the goal, Pure Pursuit drives straight "
+              "to it and the policy is no longer asked; 0 m: none. Capture distance per row: "
+              + "; ".join(f"{v}: {_capture(study, v)} m" for v in study.variants) + ".",
+              f"Success w/o capture: the same episodes with the capture off; the {reruns} episode(s) where the capture "
+              f"took over ({captured} in all) were driven again, the others are identical step for step (the loop acts "
+              "the same until the first capture step) and keep their outcome.",
+              "Cells: estimate [95% interval] over training seeds x episodes (crossed: every seed drives the same "
+              "episodes); one seed: Wilson for rates.", DISTANCES]
+    return lines
+
+
+def table2_markdown(study: Study) -> str:
+    """The paper's Table 2 layout: a row per variant; per scenario and All, collision, success and
+    success without the capture, each with its interval."""
+    cols = [*study.scenarios, "all"]
+    head = ["Method", "seeds", "capture (m)"] + [f"{TITLES.get(s, s)} {SHORT[c]}" for s in cols for c in TABLE2_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for v in study.variants:
+        cells = [_text(study.cell(v, s, c)) for s in cols for c in TABLE2_COLUMNS]
+        lines.append("| " + " | ".join([v, str(len(study.seeds[v])), _capture(study, v), *cells]) + " |")
+    return "\n".join(lines)
+
+
+def _arrow(direction: str) -> str:
+    return "↑" if direction == "higher" else "↓"
+
+
+def metrics_markdown(study: Study) -> str:
+    """All scenarios: a row per variant, a column per metric (the success split first)."""
+    head = ["Method", "seeds", "episodes"] + [f"{_arrow(c.direction)}{c.name} ({c.unit})" for c in COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for v in study.variants:
+        cells = [_text(study.cell(v, "all", c.name)) for c in COLUMNS]
+        total = study.episodes[v] * len(study.scenarios)
+        lines.append("| " + " | ".join([v, str(len(study.seeds[v])), str(total), *cells]) + " |")
+    return "\n".join(lines)
+
+
+def definitions_lines(res: SimResults) -> list[str]:
+    """One line per column: its title, unit, definition and source (from the JSON that ran them)."""
+    from n2n.sim.social_metrics import definitions
+
+    defs = definitions()
+    out = [f"- `{c.name}` ({c.unit}): {c.title}." for c in OUTCOMES if c.name != "success"]
+    for name, d in defs.items():
+        out.append(f"- `{name}` ({d['unit']}, {'higher' if d['direction'] == 'higher' else 'lower'} is better): "
+                   f"{d['definition']} Source: {d['source']}.")
+    return out
+
+
+def closed_loop_markdown(res: SimResults) -> list[str]:
+    """The closed-loop section of results.md."""
+    study = res.study()
+    return ["", "## Closed loop (n2n sim; the paper's Table 2 layout, over training seeds)", "",
+            *conditions_text(res, study), "", table2_markdown(study), "",
+            "### All scenarios: success split and social metrics", "", metrics_markdown(study), "",
+            "Metric definitions:", *definitions_lines(res)]
+
+
+def _html_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    th = "".join(f"<th>{html.escape(h)}</th>" for h in head)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><tr>{th}</tr>{body}</table>"
+
+
+def closed_loop_html(res: SimResults) -> list[str]:
+    """The closed-loop section of report.html: the same two tables and notes as results.md."""
+    study = res.study()
+    cols = [*study.scenarios, "all"]
+    head2 = ["Method", "seeds", "capture (m)"] + [f"{TITLES.get(s, s)} {SHORT[c]}" for s in cols for c in TABLE2_COLUMNS]
+    rows2 = [[v, str(len(study.seeds[v])), _capture(study, v),
+              *(_text(study.cell(v, s, c)) for s in cols for c in TABLE2_COLUMNS)] for v in study.variants]
+    headm = ["Method"] + [f"{_arrow(c.direction)}{c.title} ({c.unit})" for c in COLUMNS]
+    rowsm = [[v, *(_text(study.cell(v, "all", c.name)) for c in COLUMNS)] for v in study.variants]
+    notes = "".join(f"<p class=small>{html.escape(t)}</p>" for t in conditions_text(res, study))
+    defs = "".join(f"<li class=small>{html.escape(t[2:])}</li>" for t in definitions_lines(res))
+    return ["<h2>Closed loop (Table 2 layout, over training seeds)</h2>", notes, _html_table(head2, rows2),
+            "<h3>All scenarios: success split and social metrics</h3>", _html_table(headm, rowsm),
+            f"<ul>{defs}</ul>"]
+
+
+def closed_loop_rows(res: SimResults) -> tuple[list[str], list[list[Any]]]:
+    """A row per (variant, scenario) with every column's estimate, low and high: for dashboards."""
+    study = res.study()
+    cols = ["variant", "scenario", "seeds", "capture_m"] + [f"{c.name}_{k}" for c in COLUMNS
+                                                            for k in ("estimate", "low", "high")]
+    rows = []
+    for v in study.variants:
+        for s in [*study.scenarios, "all"]:
+            row: list[Any] = [v, s, len(study.seeds[v]), _capture(study, v)]
+            for c in COLUMNS:
+                iv = study.cell(v, s, c.name)
+                row += [None, None, None] if iv is None else [iv.estimate, iv.low, iv.high]
+            rows.append(row)
+    return cols, rows
