@@ -479,4 +479,6 @@ def test_a_policy_from_another_package_runs_evals_and_sims(data, tmp_path):
     assert set(state) == {"scale"} and state["scale"].item() != 0.5  # its one parameter learnt
     assert "ade" in json.loads((tmp_path / "eval" / "metrics.json").read_text())["all"]
     sim = json.loads(proc.stdout[proc.stdout.index('{"table"'):].splitlines()[0])
-    assert sim["table"]["cv-s0"]["all"]["trials"] == 1 and len(sim["episodes"]) == 1
+    # a row is a variant (its seed runs together): the run cv-s0 is variant cv, training seed 0
+    assert sim["table"]["cv"]["all"]["trials"] == 1 and len(sim["episodes"]) == 1
+    assert sim["episodes"][0]["train_seed"] == "0" and sim["episodes"][0]["run"] == "cv-s0"

@@ -38,7 +38,8 @@ def _sim(args: argparse.Namespace) -> int:
     from n2n.errors import UserError
 
     if not args.runs and not args.expert:
-        raise UserError("sim: give at least one RUN or sweep folder, or --expert for the simulator's expert alone")
+        raise UserError("sim: give at least one RUN, or --expert for the simulator's expert alone "
+                        "(a RUN: a sweep folder, run folder, stage folder or model.pt)")
     if args.oracle and not args.runs:
         raise UserError("sim --oracle: give a RUN; the oracle drives through that run's loop (its sub-goal "
                         "schedule, plan rate and horizon) with the expert's future waypoints")
