@@ -1,0 +1,65 @@
+"""What one closed-loop episode costs per policy: the figure that sizes `make demo`'s `n2n sim` line.
+
+Each demo variant's network (experiments/sweeps/quickstart.yaml: narrate2nav, no_text, GNM, NoMaD)
+is built at its CPU size with random weights (the cost of a step does not depend on the weights),
+then driven for one episode of every scenario at one torch thread, the policy planning to the end
+(``--capture 0``) and with the time limit of each scenario, which a failing policy runs out. The
+wall time of an episode is then an upper bound of a trained policy's, whose successful episodes
+end early. Interleaved round-robin (policy by policy per scenario), so machine load hits all alike;
+the load average is printed with the figures.
+
+    python benchmarks/bench_closed_loop.py [--scenarios all] [--max-time S]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = {"narrate2nav": "experiments/narrate2nav.yaml", "no_text": "experiments/ablations/no_text.yaml",
+        "gnm": "experiments/baselines/cpu/gnm.yaml", "nomad": "experiments/baselines/cpu/nomad.yaml"}
+
+
+def main() -> None:
+    from n2n.deploy.bench_policies import experiment_net
+    from n2n.deploy.closed_loop import LoopParams, NavigatorDriver, camera_for, check_scenarios, episode_seed, run_episode
+    from n2n.deploy.navigator import Navigator
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenarios", default="all")
+    ap.add_argument("--max-time", type=float, default=None, help="cap each episode (s); default: the scenario's limit")
+    args = ap.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    torch.set_num_threads(1)
+    drivers = {}
+    for name, path in DEMO.items():
+        made = experiment_net(ROOT / path, None)
+        nav = Navigator(made.net, made.cfg)
+        drivers[name] = NavigatorDriver(nav, camera_for(nav), name, LoopParams(capture_m=0.0))
+    wall = {n: 0.0 for n in drivers}
+    cpu = {n: 0.0 for n in drivers}   # this process's CPU time: less sensitive to other processes' load
+    sim = {n: 0.0 for n in drivers}
+    scenarios = check_scenarios(args.scenarios)
+    for scenario in scenarios:
+        for name, driver in drivers.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            res = run_episode(driver, scenario, episode_seed(0, 0), max_time=args.max_time)
+            wall[name] += time.perf_counter() - t0
+            cpu[name] += time.process_time() - c0
+            sim[name] += res.time
+    load = open("/proc/loadavg").read().split()[:3]
+    print(f"one episode of each of {len(scenarios)} scenarios per policy, 1 torch thread, load average {' '.join(load)}")
+    print("| policy | wall s / episode | CPU s / episode | simulated s / episode | CPU ms / simulated s |")
+    print("|---|---:|---:|---:|---:|")
+    for name in drivers:
+        k = len(scenarios)
+        print(f"| {name} | {wall[name] / k:.2f} | {cpu[name] / k:.2f} | {sim[name] / k:.1f} | "
+              f"{1e3 * cpu[name] / max(sim[name], 1e-9):.0f} |")
+
+
+if __name__ == "__main__":
+    main()
