@@ -108,9 +108,11 @@ def _seed_key(seed: str) -> tuple[int, float | str]:
 
 
 def cell_interval(records: Sequence[Record], column: Column) -> Interval | None:
-    """The column's interval over one variant's seeds and episodes; None when no episode defines it."""
+    """The column's interval over one variant's seeds and episodes; None when no episode defines it
+    for every seed. A quantity undefined for some seed on an episode (time to goal where one seed
+    failed) is averaged over the episodes every seed defines (the paired units of the crossed design)."""
     values, _ = seed_matrix(records, column)
-    if not np.isfinite(values).any():
+    if not np.isfinite(values).all(axis=0).any():   # no episode defines it for every seed
         return None
     if column.kind == "rate":
         if np.isnan(values).any():   # a rate is defined for every episode or for none of a variant's
