@@ -36,7 +36,7 @@ mutation: install
 
 demo: install
 	$(VENV)/bin/n2n sweep experiments/sweeps/quickstart.yaml --out runs/demo
-	$(VENV)/bin/n2n sim runs/demo --episodes 3 --expert --parallel 2 --threads 1
+	$(VENV)/bin/n2n sim runs/demo --episodes 2 --expert --parallel 2 --threads 1
 	$(VENV)/bin/n2n compare runs/demo --reference narrate2nav --out runs/demo/report
 
 bench: install
