@@ -187,7 +187,8 @@ def test_the_oracle_drives_the_policies_own_loop_and_reaches_the_experts_success
     oracle = OracleDriver(nav, camera_for(nav))
     real_plan = oracle.plan
     oracle.plan = lambda *a: calls.append(a) or real_plan(*a)
-    res = run_closed_loop(oracle, ["frontal_approach", "intersection"], episodes=1, seed=0)
+    res = run_closed_loop(oracle, ["frontal_approach", "intersection"], episodes=1, seed=0, without_capture=False)
+    assert all(e.capture is not None and e.without_capture is None for e in res.episodes)
     expert = run_closed_loop("expert", ["frontal_approach", "intersection"], episodes=1, seed=0)
     assert [e.success for e in res.episodes] == [e.success for e in expert.episodes] == [True, True]
     assert res.episodes[0].policy == "oracle" and res.episodes[0].failure is None

@@ -118,6 +118,10 @@ def test_sim_on_a_sweep_folder_drives_every_seed_on_the_same_episodes(tmp_path, 
     assert data["study"]["tiny"]["seeds"] == ["0", "1"] and data["study"]["tiny"]["capture_m"] == [3.0]
     assert data["conditions"]["first_seed"] == episode_seed(0, 0) and "min_distance" in data["metrics"]
     assert all("capture" in e and "without_capture" in e and "intimate_time" in e["metrics"] for e in eps)
+    # two run folders of one variant, given one by one: one row over both seeds, written where --out says
+    runs = [str(sweep / "runs" / f"tiny-s{s}") for s in (0, 1)]
+    assert main(["sim", *runs, *args[2:], "--out", str(tmp_path / "two.json")]) == 0
+    assert json.loads((tmp_path / "two.json").read_text())["study"]["tiny"]["seeds"] == ["0", "1"]
     assert main(["sim", str(tmp_path / "nothing-here")]) == 2
     assert main(["sim", "--expert", "--parallel", "0"]) == 2
 
@@ -145,6 +149,15 @@ def test_compare_adds_the_closed_loop_table_only_when_the_sweep_has_sim_results(
     assert "↑success_without_capture (rate)" in md and "↓intimate_time (s)" in md and "surface to surface" in md
     html = res.files["report.html"].read_text()
     assert "Closed loop (Table 2 layout" in html and "Reached the capture zone under the policy" in html
+    from n2n.analysis.closed_loop_table import closed_loop_rows
+
+    cols, rows = closed_loop_rows(res.sim)                 # what --wandb logs as the table closed_loop
+    row = next(r for r in rows if r[:2] == ["n2n", "all"])
+    assert row[cols.index("success_estimate")] == pytest.approx(res.sim.study().cell("n2n", "all", "success").estimate)
+    assert row[cols.index("capture_m")] == "3"
+    (sweep / "sim" / "closed_loop.json").write_text(json.dumps({"schema": "something-else", "episodes": []}))
+    with pytest.raises(UserError, match="schema"):
+        compare([sweep], tmp_path / "bad", report=False)
     (sweep / "sim" / "closed_loop.json").write_text("{not json")
     with pytest.raises(UserError, match="closed_loop.json"):
         compare([sweep], tmp_path / "bad", report=False)

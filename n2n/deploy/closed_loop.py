@@ -605,7 +605,8 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
                     video_dir: str | Path | None = None, name: str | None = None,
                     camera: CameraModel | None = None, params: LoopParams | None = None,
                     progress: bool = False, bar: Bar = NO_BAR, variant: str | None = None,
-                    train_seed: str | int = 0, run: str | None = None) -> ClosedLoopResults:
+                    train_seed: str | int = 0, run: str | None = None,
+                    without_capture: bool = True) -> ClosedLoopResults:
     """Run `episodes` episodes per scenario. `policy`: a Navigator (wrapped with Pure Pursuit at
     its training frame rate), a ready driver, or "expert". `progress`: a line per episode; `bar`
     advances by one per episode. `variant`, `train_seed`, `run`: the study's row, the run's
@@ -614,7 +615,8 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
     With a final approach (``capture_m > 0``) every episode also gets its outcome with the capture
     off (``without_capture``): an episode where the capture took over is driven again with
     ``capture_m = 0``; one where it never took over is that episode itself, exactly (the two loops
-    act identically until the first capture step, and the policies are deterministic)."""
+    act identically until the first capture step, and the policies are deterministic).
+    ``without_capture=False`` skips the reruns (``without_capture`` stays None)."""
     names = check_scenarios(scenarios)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise UserError(f"--episodes must be an int >= 1, got {episodes!r}")
@@ -629,7 +631,7 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
     elif name is not None:
         policy.name = name
     out: list[EpisodeResult] = []
-    free = without_capture_driver(policy)
+    free = without_capture_driver(policy) if without_capture else None
     bar.describe(f"sim {policy.name}")
     for scenario in names:
         for i in range(episodes):
@@ -641,14 +643,15 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
             if res.capture is not None and free is not None:
                 res.without_capture = _outcome(run_episode(free, scenario, s, radius=radius, max_time=max_time,
                                                            camera=camera), "rerun")
-            else:
+            elif res.capture is None:
                 res.without_capture = _outcome(res, "identical")
             res.variant, res.train_seed, res.run = variant or policy.name, str(train_seed), run
             out.append(res)
             bar.advance()
             if progress:
                 took = "" if res.capture is None else f", capture at {res.capture['distance_to_goal']:.2f} m"
-                alone = "" if free is None else f", without capture {'success' if res.without_capture['success'] else 'fail'}"
+                alone = "" if free is None or res.without_capture is None else \
+                    f", without capture {'success' if res.without_capture['success'] else 'fail'}"
                 print(f"  {policy.name} {scenario} seed {s}: {'success' if res.success else 'fail'}"
                       f"{', collision' if res.collision else ''} ({res.time:.1f} s{took}{alone})", flush=True)
     return ClosedLoopResults(out)
