@@ -535,6 +535,8 @@ def compare_summary(res: CompareResult) -> str:
     lines.append(f"\nwrote to {res.out}: {', '.join(names)}")
     lines.append("  results.md: every scenario, 95% intervals, training and convergence"
                  + (", paired differences" if table.reference else "") + " (results.csv: the same as numbers)")
+    if res.sim is not None:
+        lines.append(f"  closed loop (n2n sim, {', '.join(map(str, res.sim.sources))}): in results.md and report.html")
     if "report.html" in res.files:
         lines.append(f"  open {res.files['report.html']} for the tables, plots, trajectories and attention maps")
     shown = res.notes[:MAX_NOTES_SHOWN] if "report.html" in res.files else res.notes  # the report lists all
