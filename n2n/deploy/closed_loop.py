@@ -17,6 +17,12 @@ Outcome of an episode (the paper's Table 2 definitions, as the simulator exposes
   social force on a person exceeded ``SocialForceParams.yield_force`` while the robot drove
   towards them), or a contact: some centre distance <= ``radius`` + robot radius + person radius.
   A collision does not end the episode (reaching the goal may still be possible).
+
+Both, and the social metrics (time to goal, SPL, minimum distance, time in intimate and personal
+space, path irregularity, jerk, ...), are computed once, by n2n.sim.social_metrics, from the trace
+``run_episode`` records at every step. A driver with a final approach (``NavigatorDriver.capture_m``)
+records where its capture took over (``EpisodeResult.capture``); ``run_closed_loop`` adds each
+episode's outcome with the capture off (``without_capture``).
 """
 from __future__ import annotations
 
