@@ -92,7 +92,7 @@ class SocialMetric:
     def definition(self) -> dict[str, str]:
         """What JSON files and tables state about the metric."""
         return {"unit": self.unit, "direction": self.direction, "kind": self.kind, "title": self.title,
-                "source": self.source, "definition": (self.compute.__doc__ or "").strip()}
+                "source": self.source, "definition": " ".join((self.compute.__doc__ or "").split())}
 
 
 def _success(t: EpisodeTrace) -> float:
