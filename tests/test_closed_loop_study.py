@@ -10,6 +10,7 @@ from n2n.cli import main
 from n2n.deploy.closed_loop import (ClosedLoopResults, EpisodeResult, LoopParams, NavigatorDriver,
                                     camera_for, episode_seed, run_closed_loop, run_episode)
 from n2n.errors import UserError
+from n2n.sim.world import SCENARIOS
 from fixtures import fake_run
 from test_navigator import _student, tiny_cfg
 
@@ -140,7 +141,7 @@ def test_compare_adds_the_closed_loop_table_only_when_the_sweep_has_sim_results(
     res = compare([sweep], tmp_path / "plain", report=False)
     assert "Closed loop" not in res.files["results.md"].read_text() and res.sim is None
     eps = [_record(v, s, scen, episode_seed(0, i), (i + s) % 2 == 0) for v in ("n2n", "no_text") for s in (0, 1)
-           for scen in ("crowd", "intersection") for i in range(3)]
+           for scen in SCENARIOS for i in range(3)]
     write_results(ClosedLoopResults(eps), sweep / "sim" / "closed_loop.json",
                   {"episodes_per_scenario": 3, "first_seed": 10000, "last_seed": 10002, "radius": 0.0})
     res = compare([sweep], tmp_path / "with", report=True, attention_samples=0, topdown_samples=0)
@@ -149,6 +150,15 @@ def test_compare_adds_the_closed_loop_table_only_when_the_sweep_has_sim_results(
     assert "↑success_without_capture (rate)" in md and "↓intimate_time (s)" in md and "surface to surface" in md
     html = res.files["report.html"].read_text()
     assert "Closed loop (Table 2 layout" in html and "Reached the capture zone under the policy" in html
+    from n2n.analysis import report as rep
+    from test_report import parse_tables, table_width_px
+
+    body_px = rep.PAGE_WIDTH_PX - 2 * rep.BODY_MARGIN_PX - 17     # as Table 1's: a 1400 px window
+    mine = parse_tables(html[html.index("Closed loop (Table 2 layout"):])
+    assert len(mine) == 3 + 2                                      # collision, success, w/o capture; 2 x all
+    for rows in mine:
+        assert table_width_px(rows) <= body_px, [c.lines for c in rows[0]]
+        assert all(len(c.lines) <= 2 and len(c.breaks) <= 2 for row in rows for c in row)
     from n2n.analysis.closed_loop_table import closed_loop_rows
 
     cols, rows = closed_loop_rows(res.sim)                 # what --wandb logs as the table closed_loop

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from n2n.analysis.closed_loop_study import COLUMNS, OUTCOMES, Study, build_study
+from n2n.analysis.closed_loop_study import BY_COLUMN, COLUMNS, OUTCOMES, Study, build_study
 from n2n.analysis.intervals import Interval
 from n2n.errors import UserError
 from n2n.sim.social_metrics import INTIMATE_M, PERSONAL_M
@@ -138,26 +138,42 @@ def closed_loop_markdown(res: SimResults) -> list[str]:
             "Metric definitions:", *definitions_lines(res)]
 
 
-def _html_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+def _cell_html(iv: Interval | None, digits: int = 2) -> str:
+    """Two lines at most, as Table 1's cells: the estimate, and the interval smaller below it."""
+    if iv is None:
+        return "<td>-</td>"
+    second = "" if iv.low is None or iv.high is None else f"<br><small>[{iv.low:.{digits}f}, {iv.high:.{digits}f}]</small>"
+    return f"<td><span class=m>{iv.estimate:.{digits}f}</span>{second}</td>"
+
+
+def _html_table(head: Sequence[str], rows: Sequence[tuple[Sequence[str], Sequence[Interval | None]]]) -> str:
     th = "".join(f"<th>{html.escape(h)}</th>" for h in head)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><tr>{th}</tr>{body}</table>"
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in text) + "".join(map(_cell_html, ivs))
+                   + "</tr>" for text, ivs in rows)
+    return f"<table class=metric><tr>{th}</tr>{body}</table>"
 
 
 def closed_loop_html(res: SimResults) -> list[str]:
-    """The closed-loop section of report.html: the same two tables and notes as results.md."""
+    """The closed-loop section of report.html: the notes, then a table per Table 2 column (a row per
+    variant, a column per scenario and All) and the all-scenario metrics in two tables, so that each
+    fits a 1400 px window as Table 1's do."""
     study = res.study()
     cols = [*study.scenarios, "all"]
-    head2 = ["Method", "seeds", "capture (m)"] + [f"{TITLES.get(s, s)} {SHORT[c]}" for s in cols for c in TABLE2_COLUMNS]
-    rows2 = [[v, str(len(study.seeds[v])), _capture(study, v),
-              *(_text(study.cell(v, s, c)) for s in cols for c in TABLE2_COLUMNS)] for v in study.variants]
-    headm = ["Method"] + [f"{_arrow(c.direction)}{c.title} ({c.unit})" for c in COLUMNS]
-    rowsm = [[v, *(_text(study.cell(v, "all", c.name)) for c in COLUMNS)] for v in study.variants]
-    notes = "".join(f"<p class=small>{html.escape(t)}</p>" for t in conditions_text(res, study))
-    defs = "".join(f"<li class=small>{html.escape(t[2:])}</li>" for t in definitions_lines(res))
-    return ["<h2>Closed loop (Table 2 layout, over training seeds)</h2>", notes, _html_table(head2, rows2),
-            "<h3>All scenarios: success split and social metrics</h3>", _html_table(headm, rowsm),
-            f"<ul>{defs}</ul>"]
+    parts = ["<h2>Closed loop (Table 2 layout, over training seeds)</h2>",
+             "".join(f"<p class=small>{html.escape(t)}</p>" for t in conditions_text(res, study))]
+    for c in TABLE2_COLUMNS:
+        head = ["Method", "seeds", "capture (m)", *(TITLES.get(s, s) for s in cols)]
+        rows = [([v, str(len(study.seeds[v])), _capture(study, v)], [study.cell(v, s, c) for s in cols])
+                for v in study.variants]
+        parts += [f"<h3>{html.escape(SHORT[c])} ({html.escape(BY_COLUMN[c].title)})</h3>", _html_table(head, rows)]
+    parts.append("<h3>All scenarios: success split and social metrics</h3>")
+    for group in ([c for c in COLUMNS if c.kind == "rate"], [c for c in COLUMNS if c.kind != "rate"]):
+        head = ["Method", *(f"{_arrow(c.direction)}{c.name} ({c.unit})" for c in group)]
+        rows = [([v], [study.cell(v, "all", c.name) for c in group]) for v in study.variants]
+        parts.append(_html_table(head, rows))
+    parts.append("<ul>" + "".join(f"<li class=small>{html.escape(t[2:])}</li>" for t in definitions_lines(res))
+                 + "</ul>")
+    return parts
 
 
 def closed_loop_rows(res: SimResults) -> tuple[list[str], list[list[Any]]]:
