@@ -33,6 +33,11 @@ BEST_MARK = "•"
 SIGNIFICANT_MARK = "*"
 RANDOM_MARK = "†"
 NOT_CONVERGED_MARK = "‡"
+# n2n.analysis.verify: a value in results.csv or metrics.json disagreed with the run's
+# predictions.npz (the tables show the value recomputed from the predictions); a row with no
+# intact predictions.npz to check it against (taken as written)
+RECOMPUTED_MARK = "≠"
+UNVERIFIED_MARK = "?"
 PAIRED_NOTE = (f"Mean difference over the seeds both have, paired by seed and by test trajectory "
                f"[{CONFIDENCE:.0%} interval, seeds crossed with trajectories]; negative: lower (better) than the "
                f"reference; {SIGNIFICANT_MARK} the interval excludes zero; otherwise not separated, and n≈K: the seeds "
@@ -229,6 +234,8 @@ class Table:
     random_frozen: dict[str, list[str]] = field(default_factory=dict)  # variant -> "run: encoder" lines
     training: dict[str, TrainingSummary] = field(default_factory=dict)
     separation: dict[tuple[str, str], Separation] = field(default_factory=dict)  # (scenario, metric)
+    recomputed: dict[str, list[str]] = field(default_factory=dict)  # variant -> mismatch lines (verify)
+    unverified: dict[str, list[str]] = field(default_factory=dict)  # variant -> why its rows are unchecked
 
     def cell(self, variant: str, scenario: str, metric: str) -> Cell:
         return self.cells.get((variant, scenario, metric), Cell(None, None, 0, 0))
@@ -242,9 +249,12 @@ class Table:
     def label(self, variant: str) -> str:
         """The variant's name, marked † when one of its runs has a frozen encoder with random
         weights, ‡ when one of its runs stopped at its budget while still improving, diverged, or
-        has a stage without a training record."""
+        has a stage without a training record, ≠ when a value of its inputs differed from its
+        predictions, ? when one of its rows could not be checked."""
         marks = (RANDOM_MARK if self.random_frozen.get(variant) else "") + \
-            (NOT_CONVERGED_MARK if self.training.get(variant) and self.training[variant].marked else "")
+            (NOT_CONVERGED_MARK if self.training.get(variant) and self.training[variant].marked else "") + \
+            (RECOMPUTED_MARK if self.recomputed.get(variant) else "") + \
+            (UNVERIFIED_MARK if self.unverified.get(variant) else "")
         return f"{variant} {marks}" if marks else variant
 
 

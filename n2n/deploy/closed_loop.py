@@ -535,9 +535,11 @@ def _people(ep: Episode) -> np.ndarray:
 
 def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0,
                 max_time: float | None = None, video: str | Path | None = None,
-                camera: CameraModel | None = None) -> EpisodeResult:
+                camera: CameraModel | None = None, recorder: Any = None) -> EpisodeResult:
     """One episode of `scenario` from simulator seed `seed`, driven by `driver`: its outcome, the
-    social metrics of its trace (n2n.sim.social_metrics) and where a final approach took over."""
+    social metrics of its trace (n2n.sim.social_metrics) and where a final approach took over.
+    `recorder` (n2n.deploy.mcap_recording.EpisodeRecorder) sees every step: ``step(ep, driver, v, w)``,
+    ``finish(ep)``."""
     ep = make_episode(scenario, seed, max_time=max_time)
     driver.reset(ep)
     poses, people = [ep.robot.pose], [_people(ep)]
@@ -548,6 +550,8 @@ def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0
         v, w = driver.act(ep)
         if video is not None and ep.steps % STEPS_PER_FRAME == 0:
             frames.append(_video_frame(ep, driver, cam, ep.min_clearance_seen <= radius))
+        if recorder is not None:
+            recorder.step(ep, driver, v, w)
         ep.step(v, w)
         poses.append(ep.robot.pose)
         people.append(_people(ep))
@@ -557,6 +561,8 @@ def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0
     if video is not None:
         frames.append(_video_frame(ep, driver, cam, ep.min_clearance_seen <= radius))
         write_gif(video, frames)
+    if recorder is not None:
+        recorder.finish(ep)
     traj = np.array(poses)
     trace = EpisodeTrace(dt=DT, poses=traj, people=np.stack(people),
                          people_radius=np.asarray(ep.crowd.radius, dtype=float), robot_radius=float(ep.robot.radius),
@@ -612,11 +618,12 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
                     camera: CameraModel | None = None, params: LoopParams | None = None,
                     progress: bool = False, bar: Bar = NO_BAR, variant: str | None = None,
                     train_seed: str | int = 0, run: str | None = None,
-                    without_capture: bool = True) -> ClosedLoopResults:
+                    without_capture: bool = True, record_dir: str | Path | None = None) -> ClosedLoopResults:
     """Run `episodes` episodes per scenario. `policy`: a Navigator (wrapped with Pure Pursuit at
     its training frame rate), a ready driver, or "expert". `progress`: a line per episode; `bar`
     advances by one per episode. `variant`, `train_seed`, `run`: the study's row, the run's
-    training seed and folder name, recorded with every episode.
+    training seed and folder name, recorded with every episode. `record_dir`: an MCAP recording
+    per episode (n2n.deploy.mcap_recording), named as the videos (by `run`, else the policy's name).
 
     With a final approach (``capture_m > 0``) every episode also gets its outcome with the capture
     off (``without_capture``): an episode where the capture took over is driven again with
@@ -638,15 +645,23 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
         policy.name = name
     out: list[EpisodeResult] = []
     free = without_capture_driver(policy) if without_capture else None
+    label = run or policy.name   # files per run: a variant's seeds drive the same episodes
     bar.describe(f"sim {policy.name}")
     for scenario in names:
         for i in range(episodes):
             s = episode_seed(seed, i)
             video = None
             if video_dir is not None:
-                video = Path(video_dir) / f"{_slug(policy.name)}_{scenario}_{s}.gif"
-            res = run_episode(policy, scenario, s, radius=radius, max_time=max_time, video=video, camera=camera)
-            if res.capture is not None and free is not None:
+                video = Path(video_dir) / f"{_slug(label)}_{scenario}_{s}.gif"
+            recorder = None
+            if record_dir is not None:
+                from n2n.deploy.mcap_recording import EpisodeRecorder
+
+                recorder = EpisodeRecorder(Path(record_dir) / f"{_slug(label)}_{scenario}_{s}",
+                                           camera or getattr(policy, "camera", None) or CameraModel.default())
+            res = run_episode(policy, scenario, s, radius=radius, max_time=max_time, video=video, camera=camera,
+                              recorder=recorder)
+            if res.capture is not None and free is not None:   # the rerun is neither filmed nor recorded
                 res.without_capture = _outcome(run_episode(free, scenario, s, radius=radius, max_time=max_time,
                                                            camera=camera), "rerun")
             elif res.capture is None:
