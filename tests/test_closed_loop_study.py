@@ -119,6 +119,15 @@ def test_sim_on_a_sweep_folder_drives_every_seed_on_the_same_episodes(tmp_path, 
     assert data["study"]["tiny"]["seeds"] == ["0", "1"] and data["study"]["tiny"]["capture_m"] == [3.0]
     assert data["conditions"]["first_seed"] == episode_seed(0, 0) and "min_distance" in data["metrics"]
     assert all("capture" in e and "without_capture" in e and "intimate_time" in e["metrics"] for e in eps)
+    from n2n.analysis.closed_loop_table import read_sim_results
+
+    assert all(len(r["digest"]) == 16 for r in data["conditions"]["runs"])
+    assert read_sim_results([sweep]).warnings == []
+    record = (sweep / "runs" / "tiny-s1" / "run.json").read_text()
+    fake_run(sweep / "runs" / "tiny-s1", cfg, _student(cfg).state_dict())   # trained again: other weights
+    (sweep / "runs" / "tiny-s1" / "run.json").write_text(record)
+    (warning,) = read_sim_results([sweep]).warnings
+    assert "tiny-s1 was trained again after its closed loop" in warning
     # two run folders of one variant, given one by one: one row over both seeds, written where --out says
     runs = [str(sweep / "runs" / f"tiny-s{s}") for s in (0, 1)]
     assert main(["sim", *runs, *args[2:], "--out", str(tmp_path / "two.json")]) == 0

@@ -36,6 +36,7 @@ class SimResults:
     records: list[dict[str, Any]]
     conditions: list[dict[str, Any]] = field(default_factory=list)
     sources: list[Path] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)   # runs trained again since their episodes (stale_runs)
 
     def study(self) -> Study:
         return build_study(self.records)
@@ -58,7 +59,27 @@ def read_sim_results(dirs: Sequence[str | Path]) -> SimResults | None:
         out.records += data["episodes"]
         out.conditions.append(data.get("conditions") or {})
         out.sources.append(path)
+        out.warnings += stale_runs(path, data.get("conditions") or {})
     return out if out.records else None
+
+
+def stale_runs(path: Path, conditions: dict[str, Any]) -> list[str]:
+    """One line per run whose checkpoint is gone or differs from the one its episodes were driven
+    with (its digest in ``conditions.runs``): those rows are no longer that run's."""
+    from n2n.hashing import file_digest
+
+    out = []
+    for run in conditions.get("runs") or []:
+        ckpt, digest = run.get("checkpoint"), run.get("digest")
+        if not ckpt or not digest:
+            continue
+        if not Path(ckpt).is_file():
+            out.append(f"WARNING: {path}: run {run.get('run')}'s checkpoint {ckpt} is gone; its closed-loop rows are "
+                       "of a model no longer there (run n2n sim again)")
+        elif file_digest(ckpt) != digest:
+            out.append(f"WARNING: {path}: run {run.get('run')} was trained again after its closed loop (checkpoint "
+                       f"{ckpt}: digest {file_digest(ckpt)}, driven with {digest}); run n2n sim again")
+    return out
 
 
 def _text(iv: Interval | None, digits: int = 2) -> str:
@@ -71,7 +92,7 @@ def _capture(study: Study, v: str) -> str:
 
 def conditions_text(res: SimResults, study: Study) -> list[str]:
     """What the closed-loop numbers mean: the episodes, the seeds, the capture, the distances."""
-    lines = []
+    lines = list(res.warnings)
     for c in res.conditions:
         if c:
             lines.append(f"{c.get('episodes_per_scenario')} episode(s) per scenario, simulator seeds "

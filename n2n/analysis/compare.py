@@ -578,6 +578,7 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     md += ["", "Seeds per variant: " + "; ".join(f"{v}: {len(s)}" for v, s in table.seeds.items())]
     md += tuning_text(dirs)
     sim = read_sim_results(dirs)   # `n2n sim SWEEP_DIR`'s closed loop, where the sweep has one
+    notes += sim.warnings if sim is not None else []
     md += closed_loop_markdown(sim) if sim is not None else []
     files["results.md"] = atomic_write_text(out / "results.md", "\n".join(md) + "\n")
     files["results.csv"] = atomic_write_text(out / "results.csv", table_csv(table))

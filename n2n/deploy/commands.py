@@ -56,7 +56,7 @@ def _sim(args: argparse.Namespace) -> int:
     # the checks above need no torch: they answer at once
     from n2n.analysis.closed_loop_table import SIM_RESULTS, SimResults, metrics_markdown
     from n2n.deploy.closed_loop import ClosedLoopResults, check_scenarios, episode_seed, run_closed_loop
-    from n2n.deploy.sim_sweep import SimJob, expand_runs, run_job, write_results
+    from n2n.deploy.sim_sweep import SimJob, checkpoint_record, expand_runs, run_job, write_results
     from n2n.parallel import run_jobs
 
     scenarios = check_scenarios(args.scenario)
@@ -91,8 +91,9 @@ def _sim(args: argparse.Namespace) -> int:
     first, last = episode_seed(args.seed, 0), episode_seed(args.seed, args.episodes - 1)
     conditions = {"episodes_per_scenario": args.episodes, "eval_seed": args.seed, "first_seed": first,
                   "last_seed": last, "scenarios": scenarios, "radius": args.radius, "max_time": args.max_time,
-                  "capture_m_option": args.capture, "runs": [{"path": p, "variant": v, "train_seed": s, "run": n}
-                                                             for p, v, s, n in runs]}
+                  "capture_m_option": args.capture,
+                  "runs": [{"path": p, "variant": v, "train_seed": s, "run": n, **checkpoint_record(p)}
+                           for p, v, s, n in runs]}
     written = write_results(results, out, conditions) if out is not None else None
     if args.json:
         print(json.dumps(results.to_json()))

@@ -100,6 +100,16 @@ def run_job(job: SimJob, bar: Bar = NO_BAR) -> list[Any]:
     return res.episodes
 
 
+def checkpoint_record(path: str) -> dict[str, str]:
+    """The checkpoint a run's episodes were driven with and its digest, so `n2n compare` can tell
+    when the run has been trained again since (n2n.analysis.closed_loop_table.stale_runs)."""
+    from n2n.artifacts import resolve_artifact
+    from n2n.hashing import file_digest
+
+    file = resolve_artifact(path)
+    return {"checkpoint": str(Path(file).resolve()), "digest": file_digest(file)}
+
+
 def write_results(results: Any, path: Path, conditions: dict[str, Any]) -> Path:
     """``closed_loop.json``: the schema, the conditions, results.to_json() (the study, the metric
     definitions, every episode)."""
