@@ -23,14 +23,15 @@ def _nav():
 
 
 class StopsBeforeTheGoal(NavigatorDriver):
-    """A carrot on the route: waypoints 0.5 m apart towards the sub-goal, until 2.5 m from the goal,
-    then standing still. It reaches the capture zone (3 m) under the policy, never the goal alone."""
+    """A carrot on the route: waypoints 0.5 m apart towards the sub-goal (and a little of the
+    network's plan), until 2.5 m from the goal, then standing still. It reaches the capture zone (3 m) under the policy, never the goal alone."""
 
     def plan(self, ep, frame, goal, goal_image, past):
         if ep.distance_to_goal() < 2.5:
             return np.zeros((self.horizon, 2))
         unit = goal / max(float(np.linalg.norm(goal)), 1e-9)
-        return unit[None, :] * 0.5 * np.arange(1, self.horizon + 1)[:, None]
+        carrot = unit[None, :] * 0.5 * np.arange(1, self.horizon + 1)[:, None]
+        return carrot + 0.05 * super().plan(ep, frame, goal, goal_image, past)   # the network's state matters
 
 
 def test_the_capture_is_recorded_and_success_without_it_is_the_policy_alone():
@@ -48,12 +49,35 @@ def test_the_capture_is_recorded_and_success_without_it_is_the_policy_alone():
     assert step == int(np.argmax(dist < 3.0))
     assert (e.capture["x"], e.capture["y"]) == (pytest.approx(e.trajectory[step, 0]), pytest.approx(e.trajectory[step, 1]))
     assert 2.8 < e.capture["distance_to_goal"] < 3.0 and e.capture_steps == len(e.trajectory) - 1 - step
-    assert e.without_capture["source"] == "rerun" and e.without_capture["success"] is False
+    assert e.without_capture["source"] == "shared prefix" and e.without_capture["success"] is False
     assert e.without_capture["time"] == pytest.approx(30.0)   # stood 2.5 m short until the time ran out
     pooled = res.pooled("stopper")
     assert (pooled["success"], pooled["success_without_capture"], pooled["reached_capture_zone"]) == (1, 0, 1)
     assert pooled["capture_m"] == [pytest.approx(3.0)]
     assert res.to_json()["episodes"][0]["capture"]["step"] == step
+
+
+def test_the_forked_pair_is_exactly_the_two_episodes_driven_apart(tmp_path):
+    """run_closed_loop drives the capture-off episode and forks the capture at its first step; each
+    branch must be what a whole episode of its own gives, step for step (with --video, the pair is
+    not forked: the capture-off episode is driven again, source "rerun")."""
+    from n2n.deploy.closed_loop import run_episode_pair, without_capture_driver
+
+    nav = _nav()
+    driver = StopsBeforeTheGoal(nav, camera_for(nav), name="stopper")
+    free = without_capture_driver(driver)
+    seed = episode_seed(0, 0)
+    pair = run_episode_pair(driver, free, "frontal_approach", seed, max_time=30.0)
+    on = run_episode(driver, "frontal_approach", seed, max_time=30.0)
+    off = run_episode(free, "frontal_approach", seed, max_time=30.0)
+    np.testing.assert_array_equal(pair.trajectory, on.trajectory)
+    assert pair.capture == on.capture and pair.metrics == on.metrics and pair.capture_steps == on.capture_steps
+    assert pair.without_capture == {"success": off.success, "failure": off.failure, "time": off.time,
+                                    "source": "shared prefix"}
+    filmed = run_closed_loop(driver, ["frontal_approach"], episodes=1, seed=0, max_time=30.0,
+                             video_dir=tmp_path / "vid").episodes[0]
+    assert filmed.without_capture == pair.without_capture | {"source": "rerun"}
+    np.testing.assert_array_equal(filmed.trajectory, on.trajectory)
 
 
 def test_without_a_capture_step_the_capture_off_episode_is_the_same_episode():

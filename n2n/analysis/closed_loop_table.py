@@ -98,14 +98,14 @@ def conditions_text(res: SimResults, study: Study) -> list[str]:
             lines.append(f"{c.get('episodes_per_scenario')} episode(s) per scenario, simulator seeds "
                          f"{c.get('first_seed')}..{c.get('last_seed')} (the same for every training seed), "
                          f"contact radius +{c.get('radius', 0):g} m.")
-    reruns = sum(1 for e in res.records if (e.get("without_capture") or {}).get("source") == "rerun")
+    driven = sum(1 for e in res.records if (e.get("without_capture") or {}).get("source") in ("rerun", "shared prefix"))
     captured = sum(1 for e in res.records if e.get("capture"))
     lines += ["Final approach (capture): within the row's capture distance of the goal, Pure Pursuit drives straight "
               "to it and the policy is no longer asked; 0 m: none. Capture distance per row: "
               + "; ".join(f"{v}: {_capture(study, v)} m" for v in study.variants) + ".",
-              f"Success w/o capture: the same episodes with the capture off; the {reruns} episode(s) where the capture "
-              f"took over ({captured} in all) were driven again, the others are identical step for step (the loop acts "
-              "the same until the first capture step) and keep their outcome.",
+              f"Success w/o capture: the same episodes with the capture off; the {driven} episode(s) where the capture "
+              f"took over ({captured} in all) were driven on with it off from the step it took over (the loop acts the "
+              "same until then), the others are the same episode either way.",
               "Cells: estimate [95% interval] over training seeds x episodes (crossed: every seed drives the same "
               "episodes); one seed: Wilson for rates.", DISTANCES]
     return lines

@@ -33,7 +33,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -355,8 +355,9 @@ class EpisodeResult:
     capture_steps: int = 0         # steps the capture drove
     # under the policy, the robot came within capture_m of the goal (None without a capture)
     reached_capture_zone: bool | None = None
-    # the same episode with the capture off: {"success", "failure", "time", "source"} (source "rerun",
-    # or "identical": the capture never took over, so the capture-off episode is this one step for step)
+    # the same episode with the capture off: {"success", "failure", "time", "source"}; source "shared
+    # prefix" (forked where the capture took over), "rerun" (driven whole again: with a video or a
+    # recording) or "identical" (the capture never took over: the same episode either way)
     without_capture: dict[str, Any] | None = None
     metrics: dict[str, float] = field(default_factory=dict)   # n2n.sim.social_metrics, by name
 
@@ -533,38 +534,56 @@ def _people(ep: Episode) -> np.ndarray:
     return pos
 
 
-def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0,
-                max_time: float | None = None, video: str | Path | None = None,
-                camera: CameraModel | None = None, recorder: Any = None) -> EpisodeResult:
-    """One episode of `scenario` from simulator seed `seed`, driven by `driver`: its outcome, the
-    social metrics of its trace (n2n.sim.social_metrics) and where a final approach took over.
-    `recorder` (n2n.deploy.mcap_recording.EpisodeRecorder) sees every step: ``step(ep, driver, v, w)``,
-    ``finish(ep)``."""
+@dataclass
+class _Rollout:
+    """An episode being driven, and what it has recorded so far (copied whole to fork it)."""
+
+    ep: Episode
+    poses: list[np.ndarray]
+    people: list[np.ndarray]
+    wall: bool = False
+    frames: list[np.ndarray] = field(default_factory=list)
+
+
+def _begin(driver: Driver, scenario: str, seed: int, max_time: float | None) -> _Rollout:
     ep = make_episode(scenario, seed, max_time=max_time)
     driver.reset(ep)
-    poses, people = [ep.robot.pose], [_people(ep)]
-    wall = False
-    frames: list[np.ndarray] = []
-    cam = camera or getattr(driver, "camera", None) or CameraModel.default()
+    return _Rollout(ep, [ep.robot.pose], [_people(ep)])
+
+
+def _drive(r: _Rollout, driver: Driver, *, radius: float = 0.0, video: str | Path | None = None,
+           cam: CameraModel | None = None, recorder: Any = None,
+           until: Callable[[Episode], bool] | None = None) -> bool:
+    """Step ``r`` until the episode ends (time, goal, a wall), or until ``until(ep)`` holds before a
+    step: then True, the rollout as it stands (nothing acted on that step yet)."""
+    ep = r.ep
     while not ep.done:
+        if until is not None and until(ep):
+            return True
         v, w = driver.act(ep)
         if video is not None and ep.steps % STEPS_PER_FRAME == 0:
-            frames.append(_video_frame(ep, driver, cam, ep.min_clearance_seen <= radius))
+            r.frames.append(_video_frame(ep, driver, cam, ep.min_clearance_seen <= radius))
         if recorder is not None:
             recorder.step(ep, driver, v, w)
         ep.step(v, w)
-        poses.append(ep.robot.pose)
-        people.append(_people(ep))
+        r.poses.append(ep.robot.pose)
+        r.people.append(_people(ep))
         if ep.wall_clearance() < 0.0:
-            wall = True
+            r.wall = True
             break
+    return False
+
+
+def _finish(r: _Rollout, driver: Driver, scenario: str, seed: int, *, radius: float = 0.0,
+            video: str | Path | None = None, cam: CameraModel | None = None, recorder: Any = None) -> EpisodeResult:
+    ep, wall = r.ep, r.wall
     if video is not None:
-        frames.append(_video_frame(ep, driver, cam, ep.min_clearance_seen <= radius))
-        write_gif(video, frames)
+        r.frames.append(_video_frame(ep, driver, cam, ep.min_clearance_seen <= radius))
+        write_gif(video, r.frames)
     if recorder is not None:
         recorder.finish(ep)
-    traj = np.array(poses)
-    trace = EpisodeTrace(dt=DT, poses=traj, people=np.stack(people),
+    traj = np.array(r.poses)
+    trace = EpisodeTrace(dt=DT, poses=traj, people=np.stack(r.people),
                          people_radius=np.asarray(ep.crowd.radius, dtype=float), robot_radius=float(ep.robot.radius),
                          goal=np.asarray(ep.goal, dtype=float), route=np.asarray(ep.scene.route, dtype=float),
                          route_progress=float(ep.route_progress), reached_goal=bool(ep.reached_goal),
@@ -587,6 +606,47 @@ def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0
         capture_m=capture_m, capture=dict(event) if event else None,
         capture_steps=int(getattr(driver, "capture_steps", 0)),
         reached_capture_zone=(event is not None) if capture_m > 0 else None, metrics=metrics)
+
+
+def run_episode(driver: Driver, scenario: str, seed: int, *, radius: float = 0.0,
+                max_time: float | None = None, video: str | Path | None = None,
+                camera: CameraModel | None = None, recorder: Any = None) -> EpisodeResult:
+    """One episode of `scenario` from simulator seed `seed`, driven by `driver`: its outcome, the
+    social metrics of its trace (n2n.sim.social_metrics) and where a final approach took over.
+    `recorder` (n2n.deploy.mcap_recording.EpisodeRecorder) sees every step: ``step(ep, driver, v, w)``,
+    ``finish(ep)``."""
+    cam = camera or getattr(driver, "camera", None) or CameraModel.default()
+    r = _begin(driver, scenario, seed, max_time)
+    _drive(r, driver, radius=radius, video=video, cam=cam, recorder=recorder)
+    return _finish(r, driver, scenario, seed, radius=radius, video=video, cam=cam, recorder=recorder)
+
+
+def run_episode_pair(driver: NavigatorDriver, free: NavigatorDriver, scenario: str, seed: int, *,
+                     radius: float = 0.0, max_time: float | None = None) -> EpisodeResult:
+    """The episode with ``driver``'s final approach, and (as ``without_capture``) with it off, each
+    exactly what ``run_episode`` gives, sharing their common prefix: ``free`` (the same loop with
+    ``capture_m = 0``) drives until the robot first comes within ``driver.capture_m`` of the goal;
+    there the rollout and the driver (its Navigator's frame buffer included) are copied, the copy
+    finishes with the capture on, ``free`` without it. Where the robot never comes that close, the
+    two are the same episode."""
+    import copy
+
+    r = _begin(free, scenario, seed, max_time)
+    zone = driver.capture_m
+    entered = _drive(r, free, radius=radius, until=lambda ep: ep.distance_to_goal() < zone)
+    if not entered:
+        res = _finish(r, free, scenario, seed, radius=radius)
+        res.capture_m, res.reached_capture_zone = zone, False
+        res.without_capture = _outcome(res, "identical")
+        return res
+    on_r, on = copy.deepcopy((r, free))
+    on.capture_m = zone
+    _drive(r, free, radius=radius)
+    off = _finish(r, free, scenario, seed, radius=radius)
+    _drive(on_r, on, radius=radius)
+    res = _finish(on_r, on, scenario, seed, radius=radius)
+    res.without_capture = _outcome(off, "shared prefix")
+    return res
 
 
 def without_capture_driver(driver: Driver) -> NavigatorDriver | None:
@@ -626,9 +686,9 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
     per episode (n2n.deploy.mcap_recording), named as the videos (by `run`, else the policy's name).
 
     With a final approach (``capture_m > 0``) every episode also gets its outcome with the capture
-    off (``without_capture``): an episode where the capture took over is driven again with
-    ``capture_m = 0``; one where it never took over is that episode itself, exactly (the two loops
-    act identically until the first capture step, and the policies are deterministic).
+    off (``without_capture``), exactly (the two loops act identically until the first capture step,
+    and the policies are deterministic): ``run_episode_pair`` forks the capture off the capture-off
+    episode at that step; with a video or a recording the episode is driven whole twice instead.
     ``without_capture=False`` skips the reruns (``without_capture`` stays None)."""
     names = check_scenarios(scenarios)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
@@ -659,13 +719,16 @@ def run_closed_loop(policy: Navigator | ExpertDriver | NavigatorDriver | str, sc
 
                 recorder = EpisodeRecorder(Path(record_dir) / f"{_slug(label)}_{scenario}_{s}",
                                            camera or getattr(policy, "camera", None) or CameraModel.default())
-            res = run_episode(policy, scenario, s, radius=radius, max_time=max_time, video=video, camera=camera,
-                              recorder=recorder)
-            if res.capture is not None and free is not None:   # the rerun is neither filmed nor recorded
-                res.without_capture = _outcome(run_episode(free, scenario, s, radius=radius, max_time=max_time,
-                                                           camera=camera), "rerun")
-            elif res.capture is None:
-                res.without_capture = _outcome(res, "identical")
+            if free is not None and video is None and recorder is None:   # both outcomes, one prefix
+                res = run_episode_pair(policy, free, scenario, s, radius=radius, max_time=max_time)
+            else:
+                res = run_episode(policy, scenario, s, radius=radius, max_time=max_time, video=video, camera=camera,
+                                  recorder=recorder)
+                if res.capture is not None and free is not None:   # the rerun is neither filmed nor recorded
+                    res.without_capture = _outcome(run_episode(free, scenario, s, radius=radius, max_time=max_time,
+                                                               camera=camera), "rerun")
+                elif res.capture is None:
+                    res.without_capture = _outcome(res, "identical")
             res.variant, res.train_seed, res.run = variant or policy.name, str(train_seed), run
             out.append(res)
             bar.advance()
