@@ -8,7 +8,12 @@ wall time of an episode is then an upper bound of a trained policy's, whose succ
 end early. Interleaved round-robin (policy by policy per scenario), so machine load hits all alike;
 the load average is printed with the figures.
 
-    python benchmarks/bench_closed_loop.py [--scenarios all] [--max-time S]
+    python benchmarks/bench_closed_loop.py [--scenarios all] [--max-time S] [--fork]
+
+``--fork``: what success without the capture costs. The oracle (the expert's future through a
+tiny Student's loop, which reaches every goal) drives each scenario's episode as a pair that shares
+its prefix (``run_episode_pair``) and as two whole episodes (capture on, capture off), CPU seconds
+of each, and checks that both give the same trajectory and outcome.
 """
 from __future__ import annotations
 
@@ -32,7 +37,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", default="all")
     ap.add_argument("--max-time", type=float, default=None, help="cap each episode (s); default: the scenario's limit")
+    ap.add_argument("--fork", action="store_true", help="time the shared-prefix pair against two whole episodes")
     args = ap.parse_args()
+    if args.fork:
+        return fork(check_scenarios(args.scenarios))
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     torch.set_num_threads(1)
     drivers = {}
@@ -59,6 +67,35 @@ def main() -> None:
         k = len(scenarios)
         print(f"| {name} | {wall[name] / k:.2f} | {cpu[name] / k:.2f} | {sim[name] / k:.1f} | "
               f"{1e3 * cpu[name] / max(sim[name], 1e-9):.0f} |")
+
+
+def fork(scenarios: list[str]) -> None:
+    import sys
+
+    sys.path.insert(0, str(ROOT / "tests"))
+    from n2n.deploy.closed_loop import (OracleDriver, camera_for, episode_seed, run_episode, run_episode_pair,
+                                        without_capture_driver)
+    from n2n.deploy.navigator import Navigator
+    from test_navigator import _student, tiny_cfg
+
+    torch.set_num_threads(1)
+    cfg = tiny_cfg()
+    nav = Navigator(_student(cfg), cfg)
+    on = OracleDriver(nav, camera_for(nav))
+    off = without_capture_driver(on)
+    pair_s = twice_s = 0.0
+    for scenario in scenarios:
+        seed = episode_seed(0, 0)
+        c0 = time.process_time()
+        pair = run_episode_pair(on, off, scenario, seed)
+        c1 = time.process_time()
+        a, b = run_episode(on, scenario, seed), run_episode(off, scenario, seed)
+        twice_s += time.process_time() - c1
+        pair_s += c1 - c0
+        assert (pair.trajectory == a.trajectory).all() and pair.without_capture["success"] == b.success, scenario
+    load = " ".join(open("/proc/loadavg").read().split()[:3])
+    print(f"oracle, {len(scenarios)} scenarios, CPU s: shared prefix {pair_s:.1f}, two whole episodes {twice_s:.1f} "
+          f"(load average {load}); the same trajectories and outcomes")
 
 
 if __name__ == "__main__":
