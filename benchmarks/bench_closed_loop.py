@@ -1,6 +1,6 @@
 """What one closed-loop episode costs per policy: the figure that sizes `make demo`'s `n2n sim` line.
 
-Each demo variant's network (experiments/sweeps/quickstart.yaml: narrate2nav, no_text, GNM, NoMaD)
+Each demo variant's network (every variant of experiments/sweeps/quickstart.yaml)
 is built at its CPU size with random weights (the cost of a step does not depend on the weights),
 then driven for one episode of every scenario at one torch thread, the policy planning to the end
 (``--capture 0``) and with the time limit of each scenario, which a failing policy runs out. The
@@ -25,8 +25,16 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-DEMO = {"narrate2nav": "experiments/narrate2nav.yaml", "no_text": "experiments/ablations/no_text.yaml",
-        "gnm": "experiments/baselines/cpu/gnm.yaml", "nomad": "experiments/baselines/cpu/nomad.yaml"}
+SWEEP = ROOT / "experiments" / "sweeps" / "quickstart.yaml"   # make demo's sweep
+
+
+def demo_variants() -> dict[str, Path]:
+    """Variant -> experiment file of the demo's sweep (the file's own ``experiment:`` entries)."""
+    import yaml
+
+    variants = yaml.safe_load(SWEEP.read_text())["variants"]
+    return {name: (SWEEP.parent / spec["experiment"]).resolve() for name, spec in variants.items()
+            if isinstance(spec, dict) and spec.get("experiment")}
 
 
 def main() -> None:
@@ -44,8 +52,8 @@ def main() -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     torch.set_num_threads(1)
     drivers = {}
-    for name, path in DEMO.items():
-        made = experiment_net(ROOT / path, None)
+    for name, path in demo_variants().items():
+        made = experiment_net(path, None)
         nav = Navigator(made.net, made.cfg)
         drivers[name] = NavigatorDriver(nav, camera_for(nav), name, LoopParams(capture_m=0.0))
     wall = {n: 0.0 for n in drivers}
