@@ -27,6 +27,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from n2n.analysis import report as rep
+from n2n.analysis.closed_loop_table import SimResults, closed_loop_html, closed_loop_markdown, read_sim_results
 from n2n.analysis.intervals import CONFIDENCE, MEAN_METHOD
 from n2n.analysis.table import (BEST_MARK, METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES,
                                 SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Table, UnitValues, build_table,
@@ -488,6 +489,7 @@ class CompareResult:
     out: Path
     files: dict[str, Path]
     notes: list[str]
+    sim: SimResults | None = None   # the sweep's closed loop (n2n.analysis.closed_loop_table)
 
 
 def mark_random_frozen(table: Table, collected: Collected) -> None:
@@ -575,6 +577,9 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
                PAIRED_NOTE, "", paired_markdown(table)]
     md += ["", "Seeds per variant: " + "; ".join(f"{v}: {len(s)}" for v, s in table.seeds.items())]
     md += tuning_text(dirs)
+    sim = read_sim_results(dirs)   # `n2n sim SWEEP_DIR`'s closed loop, where the sweep has one
+    notes += sim.warnings if sim is not None else []
+    md += closed_loop_markdown(sim) if sim is not None else []
     files["results.md"] = atomic_write_text(out / "results.md", "\n".join(md) + "\n")
     files["results.csv"] = atomic_write_text(out / "results.csv", table_csv(table))
     if reference is not None:
@@ -590,9 +595,10 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     files.update(images)
     if report:
         files["report.html"] = rep.write_report(table, out, images, notes, conv,
-                                                marks_legend(table, "bold"), dirs)
+                                                marks_legend(table, "bold"), dirs,
+                                                closed_loop_html(sim) if sim is not None else ())
         bar.advance()
-    return CompareResult(table, collected, out, files, notes)
+    return CompareResult(table, collected, out, files, notes, sim)
 
 
 MAX_NOTES_SHOWN = 5
@@ -609,6 +615,8 @@ def compare_summary(res: CompareResult) -> str:
     lines.append(f"\nwrote to {res.out}: {', '.join(names)}")
     lines.append("  results.md: every scenario, 95% intervals, training and convergence"
                  + (", paired differences" if table.reference else "") + " (results.csv: the same as numbers)")
+    if res.sim is not None:
+        lines.append(f"  closed loop (n2n sim, {', '.join(map(str, res.sim.sources))}): in results.md and report.html")
     if "report.html" in res.files:
         lines.append(f"  open {res.files['report.html']} for the tables, plots, trajectories and attention maps")
     shown = res.notes[:MAX_NOTES_SHOWN] if "report.html" in res.files else res.notes  # the report lists all
