@@ -1,3 +1,4 @@
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -274,3 +275,34 @@ def test_every_shipped_sweep_and_its_variants_validate(sweep):
     if sweep.stem == "quickstart":  # the demo is the paper's whole comparison: all five policies, 2 seeds
         assert {"gnm", "vint", "nomad", "citywalker"} <= policies and len(loaded.jobs) >= 12
         assert {job.load().cfg["policy"].get("name") for job in loaded.jobs if job.variant == "no_text"} == {"narrate2nav"}
+
+
+def test_a_sweep_extends_another_and_replaces_the_keys_it_names(tmp_path):
+    """study.yaml is the demo with a third seed: its runs are the demo's runs (the same stage
+    hashes) plus seed 2's; a sweep extending one in another folder keeps the parent's paths."""
+    from n2n.runner.sweep import load_sweep
+
+    demo = load_sweep(ROOT / "experiments" / "sweeps" / "quickstart.yaml", out=tmp_path)
+    study = load_sweep(ROOT / "experiments" / "sweeps" / "study.yaml", out=tmp_path)
+    assert study.name == "study" and {j.seed for j in study.jobs} == {0, 1, 2}
+    same = {j.run_name: j.overrides for j in demo.jobs}
+    assert all(same[j.run_name] == j.overrides for j in study.jobs if j.seed in (0, 1))
+    assert len(study.jobs) == 3 * len(demo.jobs) // 2
+    child = tmp_path / "elsewhere" / "child.yaml"
+    child.parent.mkdir()
+    child.write_text(f"extends: {ROOT / 'experiments' / 'sweeps' / 'quickstart.yaml'}\nseeds: [5]\n")
+    assert {j.run_name for j in load_sweep(child, out=tmp_path).jobs} == {f"{j.variant}-s5" for j in demo.jobs}
+
+
+@pytest.mark.parametrize("text,message", [
+    ("extends: nope.yaml\n", "extends: file 'nope.yaml' not found"),
+    ("extends: [a]\n", "extends: expected the path of a sweep file"),
+    ("extends: self.yaml\n", "extends: 'self.yaml' extends this file again (a cycle)"),
+])
+def test_a_bad_extends_is_one_line(tmp_path, text, message):
+    from n2n.runner.sweep import load_sweep
+
+    path = tmp_path / "self.yaml"
+    path.write_text(text)
+    with pytest.raises(UserError, match=re.escape(message)):
+        load_sweep(path)

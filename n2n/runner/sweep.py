@@ -24,8 +24,8 @@ from n2n.analysis.training_totals import TRAINING_COLUMNS, converged_flag, run_t
 from n2n.runner.pipeline import stage_status
 from n2n.runner.plan import plan_stages
 
-SWEEP_KEYS = ("name", "description", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger", "budget",
-              "tune")
+SWEEP_KEYS = ("name", "description", "extends", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger",
+              "budget", "tune")
 BUDGET_KEYS = ("steps", "samples", "patience")
 RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n", "run", *TRAINING_COLUMNS)
 
@@ -126,10 +126,34 @@ def apply_budget(jobs: list[RunJob], budget: list[str]) -> None:
         job.overrides = [*job.overrides, *(f"{stage}.{b}" for stage in stages_of[key] for b in budget)]
 
 
+def read_sweep(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A sweep file's keys over those of the sweep it ``extends`` (each key replaced whole), with the
+    parent's file paths made absolute, so they stay relative to the file that wrote them."""
+    raw = read_yaml(path)
+    parent = raw.pop("extends", None)
+    if parent is None:
+        return raw
+    if not isinstance(parent, str):
+        raise UserError(f"{path}: extends: expected the path of a sweep file, got {parent!r}")
+    parent_path = (path.parent / parent).resolve()
+    if parent_path in chain or parent_path == path.resolve():
+        raise UserError(f"{path}: extends: '{parent}' extends this file again (a cycle)")
+    if not parent_path.is_file():
+        raise UserError(f"{path}: extends: file '{parent}' not found (relative to {path.parent})")
+    base = read_sweep(parent_path, (*chain, path.resolve()))
+    if isinstance(base.get("base"), str):
+        base["base"] = str((parent_path.parent / base["base"]).resolve())
+    if isinstance(base.get("variants"), dict):
+        base["variants"] = {name: ({**spec, "experiment": str((parent_path.parent / spec["experiment"]).resolve())}
+                                   if isinstance(spec, dict) and isinstance(spec.get("experiment"), str) else spec)
+                            for name, spec in base["variants"].items()}
+    return {**base, **raw}
+
+
 def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path = "runs",
                force: bool = False, launcher: str | None = None) -> Sweep:
     path = Path(path)
-    raw = read_yaml(path)
+    raw = read_sweep(path)
     for key in raw:
         if key not in SWEEP_KEYS:
             hint = nearest(key, SWEEP_KEYS)
