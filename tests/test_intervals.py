@@ -13,16 +13,19 @@ from n2n.analysis.intervals import (Components, Interval, crossed_mean_interval,
 
 
 def anova_by_hand(z):
-    """Balanced two-way ANOVA from sums of squares: Var = (MS_s + MS_t - MS_e) / (kJ), with
-    Satterthwaite's df for that combination (the trajectory part dropped when MS_t < MS_e)."""
+    """Balanced two-way ANOVA from sums of squares: Var = (MS_s + MS_t - MS_e) / (kJ), at least
+    half the seed term MS_s / (kJ); Satterthwaite's df for it with the seed term at its
+    median-unbiased size (k - 1) / chi2.ppf(0.5, k - 1) (the trajectory part dropped from the df
+    when MS_t < MS_e), and never fewer df than min(k - 1, J - 1)."""
     k, j = z.shape
     g = z.mean()
     ss_s = j * ((z.mean(axis=1) - g) ** 2).sum()
     ss_t = k * ((z.mean(axis=0) - g) ** 2).sum()
     ss_e = ((z - g) ** 2).sum() - ss_s - ss_t
     ms_s, ms_t, ms_e = ss_s / (k - 1), ss_t / (j - 1), ss_e / ((k - 1) * (j - 1))
-    terms = [(ms_s, k - 1)] + ([(ms_t, j - 1), (-ms_e, (k - 1) * (j - 1))] if ms_t > ms_e else [])
-    var = sum(t for t, _ in terms) / (k * j)
+    var = max(ms_s + ms_t - ms_e, ms_s / 2) / (k * j)
+    terms = [(ms_s * (k - 1) / stats.chi2.ppf(0.5, k - 1), k - 1)]
+    terms += [(ms_t, j - 1), (-ms_e, (k - 1) * (j - 1))] if ms_t > ms_e else []
     df = sum(t for t, _ in terms) ** 2 / sum(t * t / d for t, d in terms)
     return g, var, max(df, min(k - 1, j - 1))
 

@@ -15,7 +15,8 @@ and a cell's estimate, the mean over seeds of each seed's unit-weighted mean (un
 The variance is estimated from the ANOVA mean squares (Cornfield and Tukey's crossed design): the
 spread of the seed means estimates ``sa2 + W2 sc2``, the spread of the unit means over seeds
 ``sb2 + sc2 / k`` and the two-way residual ``sc2``; the interval is Student-t with the
-Welch-Satterthwaite degrees of freedom of that linear combination. A zero spread over seeds is
+Welch-Satterthwaite degrees of freedom of that linear combination, with two small-sample
+corrections (``measured_variance``). A zero spread over seeds is
 therefore never certainty while the test set is finite: the unit term remains. A paired
 difference is the same interval over ``z_variant[s, j] - z_reference[s, j]``, paired by seed and by
 unit, so the test set's shared difficulty cancels.
@@ -80,20 +81,27 @@ class Components:
 
 def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
                       unit_var: np.ndarray | float, residual: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-    """The estimate's variance and Satterthwaite df from a study's mean squares (arrays: one per
-    study): ``seed_var / k + W2 (unit_var - residual / k)``, the trajectory part dropped where
-    it estimates a negative component."""
+    """The estimate's variance and degrees of freedom from a study's mean squares (arrays: one per
+    study): ``seed_var / k + W2 (unit_var - residual / k)``, never below half its seed term, with
+    Satterthwaite's df. Two small-sample corrections, each chosen by bench_coverage's simulation:
+    the trajectory part may be negative (truncating it at zero biases the variance up where the
+    test set adds little), and the df see the seed term at its median-unbiased size
+    ``(k - 1) / chi2.ppf(0.5, k - 1)`` times its estimate (2.2 with two seeds): a one-df mean
+    square falls below half its mean half the time, and plain Satterthwaite then takes the seed
+    term as negligible and the df as large exactly when it is underestimated."""
     seed_term = np.asarray(seed_var, dtype=float) / k
     unit_term = w2 * np.asarray(unit_var, dtype=float)
     resid_term = w2 * np.asarray(residual, dtype=float) / k
+    var = np.maximum(seed_term + unit_term - resid_term, seed_term / 2)
+    seed_df_term = seed_term * (k - 1) / stats.chi2.ppf(0.5, k - 1)
     keep = unit_term > resid_term
-    var = seed_term + np.where(keep, unit_term - resid_term, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        denom = seed_term ** 2 / (k - 1) + np.where(keep, unit_term ** 2 / (units - 1)
-                                                    + resid_term ** 2 / ((k - 1) * (units - 1)), 0.0)
-        df = np.where(denom > 0, var * var / denom, np.inf)
-    # the subtracted residual can pull Satterthwaite's df below every term's own (towards 0 where
-    # the trajectory part nearly cancels); no combination has fewer df than its least-measured term
+        denom = seed_df_term ** 2 / (k - 1) + np.where(keep, unit_term ** 2 / (units - 1)
+                                                       + resid_term ** 2 / ((k - 1) * (units - 1)), 0.0)
+        total = seed_df_term + np.where(keep, unit_term - resid_term, 0.0)
+        df = np.where(denom > 0, total * total / denom, np.inf)
+    # no combination has fewer df than its least-measured term (the subtracted residual could
+    # otherwise drive them towards 0 where the trajectory part nearly cancels)
     return var, np.maximum(df, min(k - 1, units - 1))
 
 
