@@ -54,3 +54,43 @@ def test_the_paper_student_is_built_for_timing_without_its_published_weights(cap
     line = [ln for ln in format_report(out).splitlines() if ln.startswith("random init")]
     assert line == ["random init for quickstart: timing does not depend on weight values "
                     "(published weights not loaded: none asked for)"]
+
+
+def test_onnx_sessions_do_not_spin(tmp_path):
+    """ORT's spinning threads slowed every PyTorch case timed after an ONNX one 3-5x."""
+    import torch
+
+    from n2n.deploy.export import NO_SPINNING, _ort_session
+
+    path = tmp_path / "lin.onnx"
+    torch.onnx.export(torch.nn.Linear(4, 2), (torch.zeros(1, 4),), str(path), dynamo=False, opset_version=17)
+    opts = _ort_session(path).get_session_options()
+    assert NO_SPINNING == {"session.intra_op.allow_spinning": "0", "session.inter_op.allow_spinning": "0"}
+    for key, value in NO_SPINNING.items():
+        assert opts.get_session_config_entry(key) == value
+
+
+def test_rounds_are_shuffled_not_rotated():
+    from n2n.deploy.bench_policies import round_orders
+
+    orders = round_orders(5, 20)
+    assert all(sorted(o) == list(range(5)) for o in orders)   # every case once a round
+    assert orders == round_orders(5, 20)                      # seeded: a run repeats
+    # no case always follows the same one (a rotation would keep each case's predecessor)
+    before = {j: {o[o.index(j) - 1] for o in orders if o.index(j) > 0} for j in range(5)}
+    assert all(len(prev) > 1 for prev in before.values())
+
+
+def test_bench_times_in_the_shuffled_order(monkeypatch):
+    import n2n.deploy.bench_policies as bp
+
+    seen = []
+    real = bp.round_orders
+
+    def spy(cases, rounds, seed=0):
+        seen.append((cases, rounds))
+        return real(cases, rounds, seed)
+
+    monkeypatch.setattr(bp, "round_orders", spy)
+    bp.run_policies("gnm,vint", image_size=[32, 32], steps=2, warmup=0, threads=1)
+    assert seen == [(2, 2)]

@@ -3,8 +3,10 @@
 Each registered policy names the networks it is timed as (``Policy.bench_cases``: its published
 size, random weights); an experiment file given instead of a key is timed as its config builds
 it. Batch 1, one ``Navigator.step`` (streaming where the network streams, the whole window where
-it stacks frames), on one or more backends, interleaved round-robin so that load from other
-processes hits all alike; GFLOPs per step and a matmul roof from the same run.
+it stacks frames), on one or more backends, interleaved: every round times each case once, in a
+fresh random order, so that load from other processes hits all alike and no case's figure
+depends on which ran before it (ONNX Runtime's sessions do not spin between runs: export.py);
+GFLOPs per step and a matmul roof from the same run.
 """
 from __future__ import annotations
 
@@ -143,6 +145,14 @@ def step_gflops(nav: Navigator, case: PolicyCase) -> float:
     return counter.get_total_flops() / 1e9
 
 
+def round_orders(cases: int, rounds: int, seed: int = 0) -> list[list[int]]:
+    """The order of the cases in each timed round: a fresh permutation per round (seeded, so a
+    run repeats), so that no case always follows the same one and inherits what it leaves behind
+    (a busy thread pool, a cold cache)."""
+    rng = np.random.default_rng(seed)
+    return [[int(j) for j in rng.permutation(cases)] for _ in range(rounds)]
+
+
 def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[Any] | None = None,
                  backends: Sequence[str] | str | None = None, steps: int = 20, warmup: int = 3,
                  threads: int | None = 2, bar: Bar = NO_BAR) -> dict[str, Any]:
@@ -181,8 +191,8 @@ def run_policies(names: Sequence[str] | str | None = None, image_size: Sequence[
     times: dict[tuple[str, str], list[float]] = {(c.name, b): [] for c, b in runs}
     cpu = torch.device("cpu")
     bar.describe("bench: timed rounds")
-    for i in range(steps):   # round-robin, starting one further each round
-        for case, backend in runs[i % len(runs):] + runs[: i % len(runs)]:
+    for order in round_orders(len(runs), steps):
+        for case, backend in (runs[j] for j in order):
             times[(case.name, backend)].append(clock(lambda: step(case, backend), cpu))
         bar.advance()
     roof = matmul_roof(cpu)

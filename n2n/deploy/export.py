@@ -254,6 +254,10 @@ def _export_onnx(name: str, graph: nn.Module, inputs: tuple[Tensor, ...], ins: l
         os.replace(staged, path)
 
 
+#: ONNX Runtime session options that stop its intra- and inter-op threads spin-waiting between runs
+NO_SPINNING = {"session.intra_op.allow_spinning": "0", "session.inter_op.allow_spinning": "0"}
+
+
 def _ort_session(path: Path):
     import onnxruntime as ort
 
@@ -261,6 +265,10 @@ def _ort_session(path: Path):
     opts.log_severity_level = 3
     opts.intra_op_num_threads = torch.get_num_threads()   # as many threads as PyTorch is given: a fair comparison
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # ORT's thread pools spin-wait after a run and hold the cores meanwhile: a PyTorch step that
+    # follows (another backend, another policy, the robot's own code) ran 3-5x slower in `n2n bench`
+    for key, value in NO_SPINNING.items():
+        opts.add_session_config_entry(key, value)
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
