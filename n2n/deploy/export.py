@@ -336,7 +336,8 @@ def check_backend(name: str) -> str:
 
 
 def prepare_eager(net: NavigationNet, backend: str) -> NavigationNet:
-    """The PyTorch network for an eager backend (``eager``, ``int8``, ``channels_last``)."""
+    """The PyTorch network for an eager backend (``eager``, ``int8``, ``channels_last``): the
+    network's own fast inference copy (``NavigationNet.for_inference``) for the float ones."""
     if backend == "int8":
         from torch.ao.quantization import quantize_dynamic
 
@@ -352,8 +353,9 @@ def prepare_eager(net: NavigationNet, backend: str) -> NavigationNet:
     if backend == "channels_last":   # a copy: Module.to converts in place, and the eager one stays NCHW
         import copy
 
-        return copy.deepcopy(net).to(memory_format=torch.channels_last)
-    return net
+        fast = net.for_inference()
+        return (copy.deepcopy(fast) if fast is net else fast).to(memory_format=torch.channels_last)
+    return net.for_inference()
 
 
 class GraphBackend:

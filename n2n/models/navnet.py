@@ -103,6 +103,12 @@ class NavigationNet(nn.Module):
         frames = obs.frames[:, -(self.context + 1):]
         return self.decode(self.frame_features(frames), obs)
 
+    def for_inference(self) -> NavigationNet:
+        """The network a deployed step runs (the Navigator's ``eager`` backend): the same outputs
+        to float rounding, faster where a subclass knows how (GNM folds its BatchNorms into the
+        convolutions). A copy where it differs, so this network keeps training unchanged."""
+        return self
+
     def frame_features(self, frames: Tensor) -> Tensor:
         """(B, T, 3, H, W) -> (B, T, d): each frame encoded on its own (streaming networks)."""
         raise NotImplementedError(f"{type(self).__name__} has no per-frame encoder")

@@ -73,6 +73,48 @@ def group_norm_(model: nn.Module, channels_per_group: int = 16) -> nn.Module:
     return model
 
 
+def _conv_norm_pairs() -> dict[type, tuple[tuple[str, str], ...]]:
+    """timm's EfficientNet family (MobileNetV2 included): per module class, each convolution
+    with the norm its forward applies right after it, in forward order."""
+    from timm.models._efficientnet_blocks import ConvBnAct, DepthwiseSeparableConv, EdgeResidual, InvertedResidual
+    from timm.models.efficientnet import EfficientNet
+
+    s2d = ("conv_s2d", "bn_s2d")
+    return {EfficientNet: (("conv_stem", "bn1"), ("conv_head", "bn2")), ConvBnAct: (("conv", "bn1"),),
+            DepthwiseSeparableConv: (s2d, ("conv_dw", "bn1"), ("conv_pw", "bn2")),
+            InvertedResidual: (s2d, ("conv_pw", "bn1"), ("conv_dw", "bn2"), ("conv_pwl", "bn3")),
+            EdgeResidual: (("conv_exp", "bn1"), ("conv_pwl", "bn2"))}
+
+
+def fold_batch_norms(model: nn.Module) -> nn.Module:
+    """An eval copy of a timm EfficientNet / MobileNetV2 with every BatchNorm folded into the
+    convolution before it (``torch.nn.utils.fusion.fuse_conv_bn_eval``): one pass over the
+    activations less per layer, the same outputs to float rounding. timm's BatchNormAct2d keeps
+    its activation (and drop) in place of the norm. Raises ValueError where a BatchNorm is left
+    (a block this table does not know), rather than fold some and miss others silently."""
+    import copy
+
+    from timm.layers import BatchNormAct2d
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    folded = copy.deepcopy(model).eval()
+    pairs = _conv_norm_pairs()
+    for module in list(folded.modules()):
+        for cls, names in pairs.items():
+            if type(module) is not cls:
+                continue
+            for conv_name, norm_name in names:
+                conv, norm = getattr(module, conv_name, None), getattr(module, norm_name, None)
+                if isinstance(conv, nn.Conv2d) and isinstance(norm, nn.BatchNorm2d):  # Conv2dSame too
+                    setattr(module, conv_name, fuse_conv_bn_eval(conv, norm))
+                    rest = nn.Sequential(norm.drop, norm.act) if isinstance(norm, BatchNormAct2d) else nn.Identity()
+                    setattr(module, norm_name, rest)
+    left = [name for name, m in folded.named_modules() if isinstance(m, nn.BatchNorm2d)]
+    if left:
+        raise ValueError(f"fold_batch_norms: {type(model).__name__} keeps BatchNorms it cannot fold: {', '.join(left[:3])}")
+    return folded
+
+
 def mlp(sizes: Sequence[int], final_relu: bool) -> nn.Sequential:
     """Linear layers with ReLU between them (and after the last when ``final_relu``)."""
     layers: list[nn.Module] = []
@@ -98,6 +140,21 @@ class ScaledActionsNet(NavigationNet):
         self.horizon = int(horizon)
         self.policy = policy
         self.register_buffer("action_scale", torch.tensor(1.0))
+
+    #: the timm encoders whose BatchNorms a deployed step folds into their convolutions
+    folded_encoders: tuple[str, ...] = ()
+    #: whether a deployed step runs NHWC (faster for MobileNetV2's depthwise convolutions here)
+    inference_channels_last: bool = False
+
+    def for_inference(self) -> NavigationNet:
+        if not self.folded_encoders and not self.inference_channels_last:
+            return self
+        import copy
+
+        fast = copy.deepcopy(self).eval()
+        for name in self.folded_encoders:
+            setattr(fast, name, fold_batch_norms(getattr(fast, name)))
+        return fast.to(memory_format=torch.channels_last) if self.inference_channels_last else fast
 
     def to_units(self, normalised: Tensor) -> Tensor:
         return normalised * self.action_scale

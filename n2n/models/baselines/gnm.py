@@ -21,6 +21,9 @@ class GNMNet(ScaledActionsNet):
 
     streaming = False
     needs = ("goal_image",)
+    # the deployed step: BatchNorms folded, NHWC (benchmarks/bench_published.py: 0.66x the unfolded NCHW step)
+    folded_encoders = ("obs_encoder", "goal_encoder")
+    inference_channels_last = True
 
     def __init__(self, context_size: int = 5, len_traj_pred: int = 5, learn_angle: bool = True,
                  obs_encoding_size: int = 1024, goal_encoding_size: int = 1024,
