@@ -40,3 +40,20 @@ def file_digest(path: str | Path, length: int = 16) -> str:
         while block := fh.read(CHUNK):
             h.update(block)
     return h.hexdigest()[:length]
+
+
+def file_record(path: str | Path) -> dict[str, Any]:
+    """What a writer keeps of a file to check it on reuse: its size and SHA-256."""
+    return {"size": Path(path).stat().st_size, "sha256": file_digest(path, 64)}
+
+
+def file_record_problem(path: str | Path, record: Any) -> str | None:
+    """Why the file at ``path`` does not match ``record`` (``file_record``'s), or None when it does."""
+    if not isinstance(record, dict) or "sha256" not in record:
+        return "no checksum record"
+    size = Path(path).stat().st_size
+    if size != record.get("size"):
+        return f"{size} bytes, recorded {record.get('size')}"
+    if file_digest(path, 64) != record.get("sha256"):
+        return "checksum differs from its record"
+    return None

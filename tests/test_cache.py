@@ -244,3 +244,43 @@ def test_datamodule_attaches_features(root):
     assert dm_bad.split_dataset("train")[0]["future_feats"].shape == (2, 8)
     with pytest.raises(ValueError, match="rows but split 'test'"):
         dm_bad.split_dataset("test")
+
+
+def test_a_damaged_table_is_rebuilt_with_a_line_saying_why(root, tmp_path, caplog):
+    """The sidecar keeps the table's size and SHA-256: the same-size corruption a shape check
+    cannot see is caught on reuse."""
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
+    enc = cnn()
+    first = frozen_features(enc, plugin, "train", dtype="float32")
+    want = first[np.arange(18)].clone()
+    meta = json.loads((tmp_path / "cache" / "features" / f"{first.key}.json").read_text())
+    assert meta["file"]["size"] == first.path.stat().st_size and len(meta["file"]["sha256"]) == 64
+    raw = bytearray(first.path.read_bytes())
+    raw[-4:] = b"\x00\x00\xc0\x7f"    # a NaN in the last row, the file's size unchanged
+    first.path.write_bytes(bytes(raw))
+    counter = Counting(enc)
+    with caplog.at_level("WARNING", logger="n2n.data"):
+        again = frozen_features(enc, plugin, "train", dtype="float32")
+    assert counter.calls > 0 and "checksum differs" in caplog.text
+    torch.testing.assert_close(again[np.arange(18)], want)
+    caplog.clear()
+    counter.calls = 0
+    frozen_features(enc, plugin, "train", dtype="float32")   # intact now: reused, nothing said
+    assert counter.calls == 0 and "rebuilding" not in caplog.text
+
+
+def test_other_ranks_read_rank_zeros_table_and_never_compute(root, monkeypatch):
+    plugin = GNMDataset(val_fraction=0, root=str(root), context=2)
+    enc = cnn()
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("N2N_RANK0_WAIT_S", "0.3")
+    counter = Counting(enc)
+    with pytest.raises(TimeoutError, match="rank 0"):   # nothing written yet: rank 1 waits, computes nothing
+        frozen_features(enc, plugin, "train")
+    assert counter.calls == 0
+    monkeypatch.setenv("RANK", "0")
+    built = frozen_features(enc, plugin, "train")
+    monkeypatch.setenv("RANK", "1")
+    counter.calls = 0
+    read = frozen_features(enc, plugin, "train")
+    assert counter.calls == 0 and read.key == built.key and len(read) == 18

@@ -5,7 +5,13 @@ frame ids of the split). Tables live in ``cache_dir()/features/<key>.npy`` (floa
 with a ``<key>.json`` sidecar, written atomically, so later calls and other processes reuse them.
 The key covers the split's content (frames; narrations for text), the loaded image size, the
 encoder's ``cache_identity()`` (class, config, weights digest) and the storage dtype. Random-init
-weights have no digest worth the name, so their parameters are hashed instead.
+weights have no digest worth the name, so their parameters are hashed instead (as they are for an
+identity whose ``weights`` is None: a network's own frozen encoder, CityWalker's).
+
+The sidecar records the table's size and SHA-256 (``n2n.hashing.file_record``, as the runner's
+derived tables are recorded): every reuse checks the file against it and rebuilds a damaged one,
+with one line saying why. Under DDP rank 0 alone computes a table; the other ranks wait until
+its file matches its sidecar.
 """
 from __future__ import annotations
 
@@ -20,7 +26,8 @@ from torch import nn
 
 from n2n.data.paths import cache_subdir
 from n2n.device import resolve_device
-from n2n.hashing import content_hash
+from n2n.distributed import global_rank, wait_for_rank_zero
+from n2n.hashing import content_hash, file_record, file_record_problem
 from n2n.io import atomic_file, atomic_write_json, file_lock, read_json_or_none
 
 log = logging.getLogger("n2n.data")
@@ -76,9 +83,10 @@ def _param_digest(encoder: nn.Module) -> str:
 
 
 def encoder_identity(encoder: nn.Module) -> dict[str, Any]:
-    """``cache_identity()``, plus a digest of the parameters when the weights are a random init."""
+    """``cache_identity()``, plus a digest of the parameters when the weights are a random init
+    or the identity names none (``weights: None``)."""
     ident = dict(encoder.cache_identity())
-    if str(ident.get("weights", "")).startswith("random"):
+    if ident.get("weights") is None or str(ident["weights"]).startswith("random"):
         ident["params_digest"] = _param_digest(encoder)
     return ident
 
@@ -140,7 +148,10 @@ def frozen_features(encoder: nn.Module, dataset_plugin: Any, split: str, modalit
     key = content_hash(ident, 24)
     folder = cache_subdir("features")
     npy, sidecar = folder / f"{key}.npy", folder / f"{key}.json"
-    table = _load(npy, sidecar, key, split, modality)
+    if global_rank() != 0:   # rank 0 computes; the others read its table once it checks out
+        wait_for_rank_zero(sidecar, lambda _: _load(npy, sidecar, key, split, modality, quiet=True) is not None)
+        return _load(npy, sidecar, key, split, modality)  # type: ignore[return-value]
+    table = _load(npy, sidecar, key, split, modality, quiet=True)
     if table is None:
         with file_lock(folder / f"{key}.lock"):
             table = _load(npy, sidecar, key, split, modality)  # built by another process meanwhile?
@@ -150,15 +161,23 @@ def frozen_features(encoder: nn.Module, dataset_plugin: Any, split: str, modalit
     return table
 
 
-def _load(npy: Path, sidecar: Path, key: str, split: str, modality: str) -> FeatureTable | None:
+def _load(npy: Path, sidecar: Path, key: str, split: str, modality: str, quiet: bool = False) -> FeatureTable | None:
+    """The table when its file matches its sidecar (key, checksum, shape), else None; unless
+    ``quiet``, one line says why a table on disk is not reused."""
     meta = read_json_or_none(sidecar)
     if not meta or meta.get("key") != key or not npy.is_file():
         return None
-    try:
-        arr = np.load(npy, mmap_mode="r")
-    except (OSError, ValueError):
-        return None
-    if list(arr.shape) != list(meta.get("shape", [])):
+    problem = file_record_problem(npy, meta.get("file"))
+    if problem is None:
+        try:
+            arr = np.load(npy, mmap_mode="r")
+            if list(arr.shape) != list(meta.get("shape", [])):
+                problem = f"shape {list(arr.shape)}, recorded {meta.get('shape')}"
+        except (OSError, ValueError) as exc:
+            problem = f"not a numpy table ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+    if problem:
+        if not quiet:
+            log.warning("rebuilding feature table %s: %s", npy, problem)
         return None
     return FeatureTable(npy, key, split, modality, meta)
 
@@ -193,7 +212,8 @@ def _compute(encoder: nn.Module, plugin: Any, split: str, modality: str, batch_s
             del out  # close the memmap before the file is moved into place
     finally:
         encoder.to(home).train(was_training)
-    meta = {"key": key, "shape": shape, "dtype": dtype, "identity": ident, "split": split, "modality": modality}
+    meta = {"key": key, "shape": shape, "dtype": dtype, "identity": ident, "split": split, "modality": modality,
+            "file": file_record(npy)}
     atomic_write_json(sidecar, meta)  # written last: a sidecar means the table is complete
     return FeatureTable(npy, key, split, modality, meta)
 

@@ -48,15 +48,13 @@ class TableDataModule(N2NDataModule):
 def table_problem(path: Path, record: Mapping[str, Any] | None) -> str | None:
     """Why the table at ``path`` cannot be trusted (no record, size, checksum, not a float
     table), or None when it matches ``record`` (size and SHA-256 its writer kept)."""
-    from n2n.hashing import file_digest
+    from n2n.hashing import file_record_problem
 
     if not isinstance(record, Mapping):
         return "no checksum record in stage.json"
-    size = path.stat().st_size
-    if size != record.get("size"):
-        return f"{size} bytes, recorded {record.get('size')}"
-    if file_digest(path, 64) != record.get("sha256"):
-        return "checksum differs from its record"
+    problem = file_record_problem(path, dict(record))
+    if problem:
+        return problem
     try:
         table = np.load(path, mmap_mode="r")
     except (ValueError, OSError) as exc:

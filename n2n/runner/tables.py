@@ -66,11 +66,10 @@ def ensure_table(folder: Path, table: DerivedTable, split: str, say: Callable[[s
 def record_table(folder: Path, path: Path, rows: np.ndarray) -> None:
     """The table's size and SHA-256 (of the bytes on disk) into stage.json, after the table: a
     crash between the two leaves a table without a record, which the next use rebuilds."""
-    from n2n.hashing import file_digest
+    from n2n.hashing import file_record
 
     record = read_json_or_none(folder / STAGE_RECORD) or {}
-    record.setdefault(TABLES, {})[path.name] = {"size": path.stat().st_size, "sha256": file_digest(path, 64),
-                                                "shape": list(rows.shape), "dtype": str(rows.dtype)}
+    record.setdefault(TABLES, {})[path.name] = {**file_record(path), "shape": list(rows.shape), "dtype": str(rows.dtype)}
     atomic_write_json(folder / STAGE_RECORD, record)
 
 
