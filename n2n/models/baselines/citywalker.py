@@ -93,9 +93,8 @@ class CityWalkerNet(ScaledActionsNet):
         return self.d
 
     def frame_features(self, frames: Tensor) -> Tensor:
-        b, t = frames.shape[:2]
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
-            return self.encoder(self.images(frames).flatten(0, 1)).view(b, t, self.d)
+            return encode_frames(self.images, self.encoder, frames)
 
     def positions(self, obs: Observation) -> Tensor:
         """(B, frames_read + 1, 2) normalised: the frames' positions (the current one at 0) and the target."""
@@ -125,6 +124,41 @@ class CityWalkerNet(ScaledActionsNet):
                                   "the paper shows no attention map for it either")
 
 
+def encode_frames(images: ImageInput, encoder: nn.Module, frames: Tensor) -> Tensor:
+    """(B, T, 3, H, W) frames -> (B, T, d): resized and normalised, each through the encoder."""
+    b, t = frames.shape[:2]
+    return encoder(images(frames).flatten(0, 1)).view(b, t, -1)
+
+
+class FrozenFrames(nn.Module):
+    """A CityWalker net's frozen per-frame path (resize + normalise + encoder) as the frozen-
+    feature cache (n2n/data/cache.py) reads an encoder: ``(B, T, 3, H, W) -> (B, T, d)``.
+
+    It shares the net's modules without being registered in the net (its state_dict stays the
+    net's own). Its cache identity names no weights digest, so the cache hashes the encoder's
+    parameters: a table is keyed by the weights themselves, whatever file they came from.
+    """
+
+    modality = "vision"
+
+    def __init__(self, net: CityWalkerNet):
+        super().__init__()
+        if not net.frozen:
+            raise ValueError("citywalker: the encoder is trained (freeze_encoder false); its features cannot be cached")
+        self.images, self.encoder, self.frozen = net.images, net.encoder, True
+
+    def train(self, mode: bool = True):  # the cache restores this mode: the shared encoder stays in eval
+        return super().train(False)
+
+    def cache_identity(self) -> dict:
+        cfg = getattr(self.encoder, "pretrained_cfg", None) or {}
+        return {"class": "CityWalkerNet.frame_features", "encoder": cfg.get("architecture", type(self.encoder).__name__),
+                "encoder_image_size": list(self.images.size), "weights": None}
+
+    def forward(self, frames: Tensor) -> Tensor:
+        return encode_frames(self.images, self.encoder, frames)
+
+
 class CityWalkerLoss(nn.Module):
     """``L1(waypoints) + BCE(arrived) + 5 (1 - cos) + 0.1 MSE(predicted, future frame features)``.
 
@@ -134,7 +168,9 @@ class CityWalkerLoss(nn.Module):
     section: training only.
     """
 
-    batch_needs = ("future_frames",)  # the feature loss predicts the future frames' features
+    #: the feature loss predicts the future frames' features: from the frames, or from the frozen-
+    #: feature cache (``train.feature_cache``: ``past_feats`` / ``future_feats`` rows instead of frames)
+    batch_needs: tuple[str, ...] = ("future_frames",)
 
     def __init__(self, direction_loss_weight: float, feature_loss_weight: float, arrived_threshold: int,
                  input_noise: float):
@@ -144,7 +180,8 @@ class CityWalkerLoss(nn.Module):
 
     def forward(self, net: CityWalkerNet, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
         obs = Observation.from_batch(batch)
-        feats = net.frame_features(obs.frames[:, -net.frames_read:])
+        cached = batch.get("past_feats")   # the frozen encoder's features of the same frames, from the cache
+        feats = net.frame_features(obs.frames[:, -net.frames_read:]) if cached is None else cached[:, -net.frames_read:]
         coords = net.positions(obs)
         if self.input_noise > 0 and net.context > 0:
             noise = torch.zeros_like(coords)
@@ -161,11 +198,13 @@ class CityWalkerLoss(nn.Module):
         terms = {"waypoints_loss": wp_loss.detach(), "arrived_loss": arrived_loss.detach(),
                  "direction_loss": direction_loss.detach()}
         if self.feature_loss_weight > 0:
-            future = batch.get("future_frames")
+            cached = batch.get("future_feats")
+            future = batch.get("future_frames") if cached is None else cached
             if future is None or future.shape[1] < net.frames_read:
                 have = "none" if future is None else future.shape[1]
                 raise ValueError(f"citywalker's feature loss needs {net.frames_read} future frames; the batch has {have}")
-            target = net.frame_features(future[:, : net.frames_read]).detach()
+            future = future[:, : net.frames_read]
+            target = (net.frame_features(future) if cached is None else future).detach()
             feature_loss = F.mse_loss(predicted, target)
             loss = loss + self.feature_loss_weight * feature_loss
             terms["feature_loss"] = feature_loss.detach()
