@@ -52,8 +52,15 @@ ON_CPU = ["trainer.accelerator=cpu", "trainer.devices=1", "trainer.strategy=auto
 PUBLISHED_SIZES = ["model={}", "data.image_size=[96, 96]"]
 PHASES = ("load", "forward", "backward", "optimizer")
 # the stages stage_batches runs with and without their cache (Narrate2Nav's Teacher reads frozen
-# encoder features, its pretraining the Teacher's ctx table): stage names, no policy's
+# encoder features, its pretraining the Teacher's ctx table): stage names, no policy's; besides
+# these, every stage whose section has a `feature_cache` option (CityWalker's train)
 CACHED_STAGES = ("teacher", "pretrain")
+
+
+def has_cache(policy: str, stage: str) -> bool:
+    from n2n.policies import get_policy
+
+    return stage in CACHED_STAGES or "feature_cache" in (get_policy(policy).defaults().get(stage) or {})
 
 
 def case_keys() -> dict[str, tuple[str, str]]:
@@ -149,8 +156,8 @@ def stage_batches(cfg: dict[str, Any], stage: str, cache: bool, dataset: Any) ->
     build_teacher = getattr(policy, "build_teacher", None)
     teacher = build_teacher(cfg).state_dict() if build_teacher else None
     upstream = {"teacher": SimpleNamespace(state_dict=teacher)} if stage == "pretrain" else {}
-    if stage == "teacher":
-        cfg = {**cfg, "teacher": {**cfg["teacher"], "feature_cache": cache}}
+    if "feature_cache" in cfg.get(stage, {}):   # the Teacher's, CityWalker's
+        cfg = {**cfg, stage: {**cfg[stage], "feature_cache": cache}}
     module = policy.module(stage, cfg, upstream).train()
     extra: Callable[[dict], dict] = lambda b: {}  # noqa: E731
     if stage == "pretrain":
@@ -404,7 +411,7 @@ def cases(sizes: list[str], keys: list[str]) -> Iterator[tuple[str, str, str, bo
     for size in sizes:
         for key in keys:
             policy, stage = known[key]
-            for cache in ((True, False) if stage in CACHED_STAGES else (True,)):
+            for cache in ((True, False) if has_cache(policy, stage) else (True,)):
                 yield size, policy, stage, cache
 
 
@@ -517,7 +524,7 @@ def markdown(out: dict[str, Any]) -> str:
         if "train_gflop" not in d:
             continue
         name = f"{r['policy']} {r['stage']}"
-        cache = ("on" if r["cache"] else "off") if r["stage"] in CACHED_STAGES else "—"
+        cache = ("on" if r["cache"] else "off") if has_cache(r["policy"], r["stage"]) else "—"
         light = f"{d['lightning']['step_ms']:.0f} ms ({d['lightning']['vs_bare']:.2f}x)" if "lightning" in d else "—"
         lines.append(f"| {name} | {cache} | {d['step_ms']:.0f} | {d['samples_per_s']:.0f} | {d['train_gflop']:.2f} | "
                      f"{d['gflop_per_s']:.1f} | {d['gflop_per_s'] / roof:.0%} | "
@@ -528,7 +535,7 @@ def markdown(out: dict[str, Any]) -> str:
         d = r["default"]
         ph = d["phases_ms"]
         top = ", ".join(f"{t['op'].removeprefix('aten::')} {t['self_ms']:.1f}" for t in d.get("top", [])[:5])
-        cache = ("on" if r["cache"] else "off") if r["stage"] in CACHED_STAGES else "—"
+        cache = ("on" if r["cache"] else "off") if has_cache(r["policy"], r["stage"]) else "—"
         lines.append(f"| {r['policy']} {r['stage']} | {cache} | {ph['load']:.1f} | {ph['forward']:.1f} | "
                      f"{ph['backward']:.1f} | {ph['optimizer']:.1f} | {top} |")
     return "\n".join(lines)

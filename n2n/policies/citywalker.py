@@ -41,7 +41,7 @@ class CityWalkerPolicy(BaselinePolicy):
 
     def caches_features(self, cfg: dict[str, Any], stage: str = STAGE) -> bool:
         """The stage reads the frozen encoder's features from the cache (a trained encoder: never)."""
-        return bool(cfg[stage].get("feature_cache")) and bool(cfg["model"].get("freeze_encoder", True))
+        return bool(cfg[stage].get("feature_cache")) and bool((cfg.get("model") or {}).get("freeze_encoder", True))
 
     def build_loss(self, cfg: dict[str, Any], stage: str = STAGE) -> nn.Module:
         loss = super().build_loss(cfg, stage)
