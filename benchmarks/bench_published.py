@@ -195,40 +195,42 @@ def main(argv: list[str] | None = None) -> int:
         pairs.append((pub, ours))
     cases = [c for pair in pairs for c in pair]
     time_interleaved(cases, args.rounds)
-
-    students: list[tuple[str, list[Case]]] = []
-    if not args.no_student:
-        for size in ((96, 96), (224, 224)):
-            row = []
-            for backend in (b.strip() for b in args.student_backends.split(",")):
-                case, (nav, pc) = n2n_case("narrate2nav", size, backend)
-                case.gflop = step_gflops(eager_navigator(nav), pc)
-                row.append(case)
-            time_interleaved(row, max(5, args.rounds // 2))
-            students.append((f"{size[0]}x{size[1]}", row))
     roof.append(matmul_roof(args.threads))
-    roof_mean = statistics.mean(roof)
 
-    def share(c: Case) -> str:
-        return f"{c.gflop / (c.median / 1e3) / roof_mean:6.1%}"
+    def share(c: Case, roofs: list[float]) -> str:   # of the mean of the roofs measured around it
+        return f"{c.gflop / (c.median / 1e3) / statistics.mean(roofs):6.1%}"
 
     print(f"batch 1, random weights, {args.threads} threads, {args.rounds} interleaved rounds; "
-          f"CPU {cpu_model()}; load average {load0:.2f} at the start, {load_average()[0]:.2f} at the end; "
-          f"fp32 matmul roof {roof[0]:.0f} / {roof[1]:.0f} GFLOP/s (before / after)")
+          f"CPU {cpu_model()}; load average {load0:.2f} at the start, {load_average()[0]:.2f} after the baselines; "
+          f"fp32 matmul roof {roof[0]:.0f} / {roof[1]:.0f} GFLOP/s (before / after)", flush=True)
     print(f"{'policy':<16} {'params pub / n2n':>18} {'GFLOP pub / n2n':>16} {'published ms':>13} {'n2n ms':>8} "
           f"{'n2n/pub':>8} {'roof pub':>9} {'roof n2n':>9}")
     for pub, ours in pairs:
         print(f"{pub.name:<16} {pub.params / 1e6:8.2f}M/{ours.params / 1e6:6.2f}M {pub.gflop:7.3f}/{ours.gflop:7.3f} "
-              f"{pub.median:13.2f} {ours.median:8.2f} {ours.median / pub.median:8.2f} {share(pub):>9} {share(ours):>9}")
-    for size, row in students:
+              f"{pub.median:13.2f} {ours.median:8.2f} {ours.median / pub.median:8.2f} {share(pub, roof):>9} "
+              f"{share(ours, roof):>9}", flush=True)
+    if any(p.name == "nomad" for p, _ in pairs):
+        print("  nomad: navigate.py denoises 8 samples and steers by the first; n2n's NoMaD (sample_choice "
+              "'first') denoises only the one it uses")
+    if args.no_student:
+        return 0
+    for size in ((96, 96), (224, 224)):
+        row = []
+        for backend in (b.strip() for b in args.student_backends.split(",")):
+            case, (nav, pc) = n2n_case("narrate2nav", size, backend)
+            case.gflop = step_gflops(eager_navigator(nav), pc)
+            row.append(case)
+        before = matmul_roof(args.threads)
+        time_interleaved(row, max(5, args.rounds // 2))
+        roofs = [before, matmul_roof(args.threads)]
         best = min(row, key=lambda c: c.median)
-        others = ", ".join(f"{c.name.split('(')[-1].rstrip(')') if '(' in c.name else 'eager'} {c.median:.1f} ms"
-                           for c in row)
-        line = (f"paper Student, streaming, {size}: best {best.name} {best.median:.2f} ms ({others}), "
-                f"{best.gflop:.2f} GFLOP, {share(best).strip()} of roof")
-        print(line)
-        print("  beside: " + "; ".join(f"{ours.name} {ours.median:.2f} ms (Student / it {best.median / ours.median:.2f})"
-                                       for _, ours in pairs))
+        timed = ", ".join(f"{c.name.removeprefix('n2n narrate2nav').strip(' ()') or 'eager'} {c.median:.1f} ms" for c in row)
+        print(f"paper Student, streaming, {size[0]}x{size[1]}: best {best.name} {best.median:.2f} ms ({timed}), "
+              f"{best.gflop:.2f} GFLOP, {share(best, roofs).strip()} of roof ({roofs[0]:.0f} / {roofs[1]:.0f} GFLOP/s); "
+              f"load average {load_average()[0]:.2f}")
+        print("  beside the baselines above: " + "; ".join(
+            f"{ours.name.removeprefix('n2n ')} {ours.median:.2f} ms (Student / it {best.median / ours.median:.2f})"
+            for _, ours in pairs), flush=True)
     return 0
 
 
