@@ -1,7 +1,7 @@
 """n2n's deployed step of each baseline beside the published code's, side by side in one process.
 
     .venv/bin/python benchmarks/bench_published.py VISUALNAV_TRANSFORMER [--diffusion-policy DIR]
-        [--rounds 30] [--threads 2] [--student-backends eager,onnx] [--no-student]
+        [--rounds 30] [--threads 2] [--student-backends eager,onnx] [--no-student] [--gnm-variants]
 
 VISUALNAV_TRANSFORMER is a checkout of github.com/robodhruv/visualnav-transformer (its
 ``train/`` goes on ``sys.path``); NoMaD's noise network is ``diffusion_policy``'s
@@ -24,7 +24,8 @@ Every round times each case once in a fresh random order (``round_orders``, as `
 It prints medians, n2n / published (below 1: n2n faster) and each step's share of the fp32
 matmul roof (benchmarks/bench_train.py's ``matmul_roof``, before and after). Then Narrate2Nav's
 paper Student at 96x96 and 224x224, streaming, on its best of ``--student-backends``, beside the
-baselines. It asserts nothing about time.
+baselines. ``--gnm-variants`` instead times GNM's net variant by variant beside the published
+forward (where the step goes). It asserts nothing about time.
 """
 from __future__ import annotations
 
@@ -138,6 +139,31 @@ def n2n_case(name: str, size: tuple[int, int] | None, backend: str = "eager") ->
                 params=int(count_parameters(net)["total"])), (nav, pc)
 
 
+def gnm_variants(published: Case) -> list[Case]:
+    """Where n2n's GNM step goes against the published forward: the net alone on the same window
+    (NCHW, unfolded: the network as it trains), with its BatchNorms folded, NHWC, both (the
+    deployed copy), and the whole Navigator step (preprocessing, window stacking, goal image)."""
+    import copy
+
+    import torch
+
+    from n2n.models.baselines.common import fold_batch_norms
+    from n2n.models.navnet import Observation
+
+    ours, (nav, pc) = n2n_case("gnm", None)
+    net = pc.net.eval()
+    g = torch.Generator().manual_seed(0)
+    obs = Observation(frames=torch.randint(0, 256, (1, 6, 3, 64, 85), generator=g, dtype=torch.uint8),
+                      goal_image=torch.randint(0, 256, (1, 3, 64, 85), generator=g, dtype=torch.uint8))
+    folded = copy.deepcopy(net)
+    folded.obs_encoder, folded.goal_encoder = fold_batch_norms(net.obs_encoder), fold_batch_norms(net.goal_encoder)
+    nhwc = copy.deepcopy(net).to(memory_format=torch.channels_last)
+    both = nav.net   # the Navigator's eager network: net.for_inference()
+    return [published, Case("net as trained (NCHW)", lambda: net.heads(obs)),
+            Case("BatchNorms folded", lambda: folded.heads(obs)), Case("NHWC", lambda: nhwc.heads(obs)),
+            Case("folded + NHWC (deployed)", lambda: both.heads(obs)), Case("Navigator.step (deployed)", ours.run)]
+
+
 def flops_of(fn: Callable[[], Any]) -> float:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
@@ -179,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--student-backends", default="eager,onnx")
     p.add_argument("--no-student", action="store_true")
+    p.add_argument("--gnm-variants", action="store_true", help="only GNM: where its step goes, variant by variant")
     args = p.parse_args(argv)
     if not (args.repo / "train" / "vint_train" / "models").is_dir():
         print(f"bench_published: {args.repo} is not a visualnav-transformer checkout (no train/vint_train/models)",
@@ -188,6 +215,14 @@ def main(argv: list[str] | None = None) -> int:
     load0 = load_average()[0]
     roof = [matmul_roof(args.threads)]
     published = published_models(args.repo, args.diffusion_policy, [8, 1])
+    if args.gnm_variants:
+        variants = gnm_variants(published["gnm"])
+        time_interleaved(variants, args.rounds)
+        print(f"GNM at 64x85, batch 1, {args.threads} threads, {args.rounds} interleaved rounds; CPU {cpu_model()}; "
+              f"load average {load0:.2f} at the start, {load_average()[0]:.2f} at the end")
+        for c in variants:
+            print(f"  {c.name:<28} {c.median:8.2f} ms   {c.median / variants[0].median:5.2f}x published")
+        return 0
     pairs: list[tuple[Case, Case]] = []
     for name, pub in published.items():
         ours, (nav, pc) = n2n_case(name, None)
