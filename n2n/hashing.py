@@ -42,16 +42,30 @@ def file_digest(path: str | Path, length: int = 16) -> str:
     return h.hexdigest()[:length]
 
 
+def file_record(path: str | Path) -> dict[str, Any]:
+    """What a writer keeps of a file to check it on reuse: its size and SHA-256."""
+    return {"size": Path(path).stat().st_size, "sha256": file_digest(path, 64)}
+
+
+def file_record_problem(path: str | Path, record: Any) -> str | None:
+    """Why the file at ``path`` does not match ``record`` (``file_record``'s), or None when it does."""
+    if not isinstance(record, dict) or "sha256" not in record:
+        return "no checksum record"
+    size = Path(path).stat().st_size
+    if size != record.get("size"):
+        return f"has {size} bytes, recorded {record.get('size')}"
+    if file_digest(path, 64) != record.get("sha256"):
+        return "checksum differs from its record"
+    return None
+
+
 def damaged_artifacts(folder: Path, record: dict[str, Any]) -> list[str]:
     """Files of a stage ``folder`` whose size or SHA-256 no longer matches its stage record's
     ``artifacts`` (n2n.runner.pipeline.artifact_record writes them); empty: all intact."""
     bad = []
     for name, want in (record.get("artifacts") or {}).items():
         path = Path(folder) / name
-        if not path.is_file():
-            bad.append(f"{name} missing")
-        elif path.stat().st_size != want.get("size"):
-            bad.append(f"{name} has {path.stat().st_size} bytes, recorded {want.get('size')}")
-        elif file_digest(path, 64) != want.get("sha256"):
-            bad.append(f"{name} checksum differs")
+        problem = "missing" if not path.is_file() else file_record_problem(path, want)
+        if problem is not None:
+            bad.append(f"{name} {problem.replace(' from its record', '')}")
     return bad

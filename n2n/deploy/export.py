@@ -254,6 +254,10 @@ def _export_onnx(name: str, graph: nn.Module, inputs: tuple[Tensor, ...], ins: l
         os.replace(staged, path)
 
 
+#: ONNX Runtime session options that stop its intra- and inter-op threads spin-waiting between runs
+NO_SPINNING = {"session.intra_op.allow_spinning": "0", "session.inter_op.allow_spinning": "0"}
+
+
 def _ort_session(path: Path):
     import onnxruntime as ort
 
@@ -261,6 +265,10 @@ def _ort_session(path: Path):
     opts.log_severity_level = 3
     opts.intra_op_num_threads = torch.get_num_threads()   # as many threads as PyTorch is given: a fair comparison
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # ORT's thread pools spin-wait after a run and hold the cores meanwhile: a PyTorch step that
+    # follows (another backend, another policy, the robot's own code) ran 3-5x slower in `n2n bench`
+    for key, value in NO_SPINNING.items():
+        opts.add_session_config_entry(key, value)
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
@@ -328,7 +336,8 @@ def check_backend(name: str) -> str:
 
 
 def prepare_eager(net: NavigationNet, backend: str) -> NavigationNet:
-    """The PyTorch network for an eager backend (``eager``, ``int8``, ``channels_last``)."""
+    """The PyTorch network for an eager backend (``eager``, ``int8``, ``channels_last``): the
+    network's own fast inference copy (``NavigationNet.for_inference``) for the float ones."""
     if backend == "int8":
         from torch.ao.quantization import quantize_dynamic
 
@@ -344,8 +353,9 @@ def prepare_eager(net: NavigationNet, backend: str) -> NavigationNet:
     if backend == "channels_last":   # a copy: Module.to converts in place, and the eager one stays NCHW
         import copy
 
-        return copy.deepcopy(net).to(memory_format=torch.channels_last)
-    return net
+        fast = net.for_inference()
+        return (copy.deepcopy(fast) if fast is net else fast).to(memory_format=torch.channels_last)
+    return net.for_inference()
 
 
 class GraphBackend:
