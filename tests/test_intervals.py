@@ -154,3 +154,9 @@ def test_seeds_to_resolve_by_hand():
     # the test set's variance alone exceeds what the difference can beat: no number of seeds
     shared = Components(k=2, units=15, w2=1 / 15, seed_var=0.0001, unit_var=0.5, residual=0.0)
     assert math.isinf(seeds_to_resolve(Interval(0.05, -1.0, 1.0, 2, 15, "", 14.0, shared)))
+
+
+def test_bounds_cut_an_interval_to_the_quantitys_range_only():
+    z = np.array([[0.01, 0.02, 0.9], [0.03, 0.0, 0.8]])
+    free, cut = crossed_mean_interval(z), crossed_mean_interval(z, bounds=(0.0, 1.0))
+    assert free.low < 0 and cut.low == 0.0 and cut.high == min(free.high, 1.0) and cut.estimate == free.estimate

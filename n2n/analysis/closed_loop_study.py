@@ -118,7 +118,8 @@ def cell_interval(records: Sequence[Record], column: Column) -> Interval | None:
         if np.isnan(values).any():   # a rate is defined for every episode or for none of a variant's
             return None
         return proportion_interval(values)
-    return crossed_mean_interval(values)
+    # every social quantity is non-negative, a ratio (SPL) at most 1
+    return crossed_mean_interval(values, bounds=(0.0, 1.0 if column.unit == "ratio" else math.inf))
 
 
 @dataclass

@@ -175,9 +175,11 @@ def components(values: np.ndarray, weights: np.ndarray | None = None) -> Compone
 
 
 def crossed_mean_interval(values: np.ndarray, weights: np.ndarray | None = None,
-                          confidence: float = CONFIDENCE) -> Interval:
+                          confidence: float = CONFIDENCE, bounds: tuple[float, float] | None = None) -> Interval:
     """The interval of the mean over seeds of ``values`` (seeds, units; NaN: missing) weighted by
-    ``weights`` per unit (default equal): estimate +- t_df * sqrt(Var) as in the module's model."""
+    ``weights`` per unit (default equal): estimate +- t_df * sqrt(Var) as in the module's model,
+    cut to ``bounds``, the quantity's possible range (which holds the truth, so cutting there
+    leaves the coverage as it is: an SPL interval never passes 1, a distance's never 0)."""
     z, w = _table(values, weights)
     k, units = z.shape
     if units == 0:
@@ -188,7 +190,10 @@ def crossed_mean_interval(values: np.ndarray, weights: np.ndarray | None = None,
         return Interval(estimate, None, None, k, units, MEAN_METHOD)
     var, df = comp.variance()
     half = float(stats.t.ppf((1 + confidence) / 2, df)) * math.sqrt(var)
-    return Interval(estimate, estimate - half, estimate + half, k, units, MEAN_METHOD, df, comp)
+    low, high = estimate - half, estimate + half
+    if bounds is not None:
+        low, high = max(low, bounds[0]), min(high, bounds[1])
+    return Interval(estimate, low, high, k, units, MEAN_METHOD, df, comp)
 
 
 def wilson(successes: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float] | None:

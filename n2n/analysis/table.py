@@ -282,8 +282,8 @@ def _cell_interval(units: UnitTable | None, variant: str, seeds: Sequence[str], 
     if got is None or len(seeds) < 2:
         return None
     z, n, _ = got
-    try:
-        return crossed_mean_interval(z, n.mean(axis=0))
+    try:  # n2n's own metrics are errors and rates: never below zero (a plugin's may be)
+        return crossed_mean_interval(z, n.mean(axis=0), bounds=(0.0, math.inf) if metric in METRICS else None)
     except ValueError:  # no trajectory has the metric for every seed
         return None
 
