@@ -447,7 +447,8 @@ def separation_text(sep: Any, digits: int = 3) -> str:
     need = need_text(pc.seeds_needed)
     return (f"lowest {sep.lowest}, not separated from {sep.runner_up} ({sep.runner_up} − {sep.lowest} "
             f"{pc.interval.estimate:+.{digits}f} [{pc.interval.low:.{digits}f}, {pc.interval.high:.{digits}f}]"
-            + (f"; {need} would resolve it)" if need else ")"))
+            + (")" if not need else "; no number of seeds would resolve it on this test set)"
+               if math.isinf(pc.seeds_needed) else f"; {need} seeds would resolve it)"))
 
 
 def training_markdown(table: Table) -> str:
