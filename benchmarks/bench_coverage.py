@@ -51,8 +51,8 @@ def main() -> None:
     cells, pairs = sweep_shapes(run_windows(runs, args.metric), args.reference)
     if not cells:
         raise SystemExit(f"{args.sweep}: no variant with 2 seeds and predictions; run `make demo` first")
-    print(f"# Coverage of n2n's 95% intervals ({args.metric}, scenario all), {args.studies} simulated studies a cell")
-    print(f"# shapes from {args.sweep}; {platform.processor() or platform.machine()}, load {os.getloadavg()[0]:.1f}")
+    print(f"Coverage of n2n's 95% intervals ({args.metric}, scenario all), {args.studies} simulated studies a cell")
+    print(f"Shapes from {args.sweep}; {platform.processor() or platform.machine()}, load {os.getloadavg()[0]:.1f}")
     print()
     print("| shape | seed sd | trajectory sd | seed×traj sd | window sd | window ρ | windows |")
     print("|---|---:|---:|---:|---:|---:|---:|")
@@ -79,7 +79,7 @@ def main() -> None:
     print(f"{len(outside)} of {len(head) * (len(cells) + len(pairs))} outside [93%, 97%]" +
           (": " + "; ".join(outside) if outside else ""))
     print()
-    print(f"# The same studies at the demo's structure (J=15, windows simulated), {args.old_studies} studies a cell:")
+    print(f"The same studies at the demo's structure (J=15, windows simulated), {args.old_studies} studies a cell:")
     print("| shape | k | crossed (n2n) | seeds × windows bootstrap (before) | Student-t over seed means |")
     print("|---|---:|---:|---:|---:|")
     for s in cells[:2] + pairs[:1]:
@@ -88,8 +88,8 @@ def main() -> None:
                     for method in (crossed_method, window_bootstrap_method, seed_t_method)]
             print(f"| {s.label} | {k} | " + " | ".join(figs) + " |")
     print()
-    print(f"# Closed-loop success rates (seeds × episodes, one episode set), {args.studies // 2} studies a cell;")
-    print("# k=1: the Wilson interval, covering that one trained model's own rate")
+    print(f"Closed-loop success rates (seeds × episodes, one episode set), {args.studies // 2} studies a cell;")
+    print("k=1: the Wilson interval, covering that one trained model's own rate")
     kb = (1, 2, 3, 5, 10)
     print("| success | " + " | ".join(f"k={k}, E={e}" for k in kb for e in (10, 50)) + " |")
     print("|---|" + "---:|" * (2 * len(kb)))
