@@ -125,6 +125,7 @@ def test_paired_differences_against_a_reference_by_hand(tmp_path):
     res = compare([folder], tmp_path / "out", reference="a", report=True)
     md = (tmp_path / "out" / "results.md").read_text()
     assert "Paired differences against a" in md and "-0.110 (3 seeds, no interval)" in md
+    assert "Two seeds" not in md  # three and four seeds: no two-seed caveat
     paired_rows = list(csv.DictReader(open(tmp_path / "out" / "paired.csv")))
     row = next(r for r in paired_rows if r["variant"] == "c" and r["metric"] == "ade")
     assert float(row["diff_mean"]) == pytest.approx(-0.11) and row["excludes_zero"] == "" and row["seeds"] == "3"
@@ -201,6 +202,7 @@ def test_run_folders_files_and_report(tmp_path, capsys):
     assert "| 0.400 ± 0.141 |" in md and "radians" in md and "seeds crossed with test trajectories" in md
     assert "min_gt_norm=0" in md and "bold: the lowest mean of its column, separated" in md
     assert "## Not separated" in md and "- all ADE: lowest n2n, not separated from gnm" in md
+    assert "Two seeds (n2n): a seed term with one degree of freedom" in md  # gnm has one seed: no caveat for it
     agg = list(csv.DictReader(open(out / "results.csv")))
     row = next(r for r in agg if r["variant"] == "n2n" and r["scenario"] == "all")
     assert float(row["ade_mean"]) == pytest.approx(0.4) and float(row["ade_std"]) == pytest.approx(np.std([0.3, 0.5], ddof=1))

@@ -505,6 +505,16 @@ def random_frozen_text(table: Table) -> list[str]:
             for v, lines in table.random_frozen.items()]
 
 
+def two_seed_text(table: Table) -> list[str]:
+    """The caveat of rows with two seeds: their intervals' coverage is only approximately 95%."""
+    two = [v for v, seeds in table.seeds.items() if len(seeds) == 2]
+    if not two:
+        return []
+    return [f"Two seeds ({', '.join(two)}): a seed term with one degree of freedom; at the demo's and the study's "
+            "variance components these 95% intervals covered 90-98% in simulation (from 3 seeds 93-97.5%; "
+            "benchmarks/bench_coverage.py). Read them as approximate, and separation as provisional."]
+
+
 def not_converged_text(table: Table) -> list[str]:
     """One line per variant and reason: runs stopped at their budget while their validation still
     improved, runs that diverged, runs whose convergence is unknown."""
@@ -560,7 +570,7 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     mark_random_frozen(table, collected)
     mark_table(table, collected.verification)
     conv = conventions_text(collected) + random_frozen_text(table) + not_converged_text(table) + \
-        verification_text(table)
+        verification_text(table) + two_seed_text(table)
 
     md = ["# Results", "", *conv, "", *filter(None, [scenario_names_text(table.scenarios)]),
           *marks_legend(table, "bold"), "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table),
