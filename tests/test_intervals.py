@@ -82,7 +82,7 @@ def test_windows_duplicated_inside_a_trajectory_do_not_narrow_the_interval():
         for seed in ("0", "1", "2"):
             v = rng.normal(0.5, 0.1, len(traj)) if dup == 1 else loaded[("a1", seed)]["all"][0]["ade"]
             values, names = (v, traj) if dup == 1 else (np.repeat(v, 2), np.repeat(traj, 2))
-            loaded[(f"a{dup}", seed)] = {"all": ({"ade": values}, names)}
+            loaded[(f"a{dup}", seed)] = {"all": ({"ade": values}, names, np.arange(len(names)))}
     units = unit_values(loaded)
     ivs = []
     for name in ("a1", "a2"):

@@ -30,7 +30,7 @@ from n2n.analysis import report as rep
 from n2n.analysis.closed_loop_table import SimResults, closed_loop_html, closed_loop_markdown, read_sim_results
 from n2n.analysis.intervals import CONFIDENCE, MEAN_METHOD
 from n2n.analysis.table import (BEST_MARK, METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES,
-                                SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Table, UnitValues, build_table,
+                                SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Separation, Table, UnitValues, build_table,
                                 need_text, scenario_names_text)
 from n2n.analysis.training_totals import CONVERGED, DIVERGED, FLAGS, TRAINING_COLUMNS, UNKNOWN, run_training
 from n2n.analysis.verify import Verification, check_rows, legend_lines, mark_table, verification_text
@@ -218,8 +218,8 @@ def collect(dirs: Sequence[str | Path]) -> Collected:
             if in_table:
                 out.rows += run_rows
                 have.add((run.variant, run.seed))
-    loaded = _per_sample_with_trajectories(out.runs) if out.runs else {}
-    samples = {key: {scen: values for scen, (values, _) in rows.items()} for key, rows in loaded.items()}
+    loaded = load_run_samples(out.runs) if out.runs else {}
+    samples = {key: {scen: values for scen, (values, _, _) in rows.items()} for key, rows in loaded.items()}
     for rows, runs, in_table in to_check:
         added = check_rows(rows, runs, samples, out.verification)
         if in_table:
@@ -276,8 +276,7 @@ def paired_csv(table: Table) -> str:
         iv = pc.interval
         need = pc.seeds_needed
         w.writerow([v, table.reference, scen, m, len(pc.seeds), "" if iv is None else iv.units, fmt(pc.mean),
-                    fmt(pc.std), fmt(pc.interval and pc.interval.low), fmt(pc.interval and pc.interval.high),
-                    fmt(iv and iv.df), "" if pc.excludes_zero is None else str(pc.excludes_zero).lower(),
+                    fmt(pc.std), fmt(iv and iv.low), fmt(iv and iv.high), fmt(iv and iv.df), "" if pc.excludes_zero is None else str(pc.excludes_zero).lower(),
                     "" if need is None else ("inf" if math.isinf(need) else int(need))])
     return buf.getvalue()
 
@@ -374,20 +373,13 @@ def table_csv(table: Table) -> str:
     return buf.getvalue()
 
 
-def per_sample_values(runs: Sequence[RunRecord]) -> dict[tuple[str, str], dict[str, dict[str, np.ndarray]]]:
-    """(variant, seed) -> scenario (and ``all``) -> metric -> per-sample values, recomputed from
-    each run's predictions file with the metrics and parameters it was evaluated with."""
-    return {key: {scen: values for scen, (values, _) in rows.items()}
-            for key, rows in _per_sample_with_trajectories(runs).items()}
-
-
 def unit_values(loaded: Mapping[tuple[str, str], Mapping[str, tuple[Mapping[str, np.ndarray], np.ndarray]]]
                 ) -> dict[tuple[str, str, str, str], UnitValues]:
     """(variant, seed, scenario, metric) -> the metric's mean and counted samples per test
-    trajectory (``all``: every scenario's trajectories), from ``_per_sample_with_trajectories``."""
+    trajectory (``all``: every scenario's trajectories), from ``load_run_samples``."""
     out: dict[tuple[str, str, str, str], UnitValues] = {}
     for (variant, seed), scen_rows in loaded.items():
-        for scen, (values, names) in scen_rows.items():
+        for scen, (values, names, _) in scen_rows.items():
             order = np.argsort(names, kind="stable")
             units, start = np.unique(names[order], return_index=True)
             for metric, vals in values.items():
@@ -400,14 +392,17 @@ def unit_values(loaded: Mapping[tuple[str, str], Mapping[str, tuple[Mapping[str,
     return out
 
 
-def _per_sample_with_trajectories(runs: Sequence[RunRecord]
-                                  ) -> dict[tuple[str, str], dict[str, tuple[dict[str, np.ndarray], np.ndarray]]]:
-    """(variant, seed) -> scenario (and ``all``) -> (metric -> per-sample values, trajectory of
-    each sample), each run's predictions file read once."""
+RunSamples = dict[str, tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]]  # scenario -> (values, traj, frame)
+
+
+def load_run_samples(runs: Sequence[RunRecord]) -> dict[tuple[str, str], RunSamples]:
+    """(variant, seed) -> scenario (and ``all``) -> (metric -> per-sample values, each sample's
+    trajectory and frame), recomputed from each run's predictions file (read once) with the
+    metrics and parameters it was evaluated with."""
     from n2n.analysis.evaluate import metric_plugins
     from n2n.analysis.predictions import load_predictions
 
-    out: dict[tuple[str, str], dict[str, tuple[dict[str, np.ndarray], np.ndarray]]] = {}
+    out: dict[tuple[str, str], RunSamples] = {}
     for run in runs:
         path = run.predictions_file()
         if path is None:
@@ -419,10 +414,11 @@ def _per_sample_with_trajectories(runs: Sequence[RunRecord]
         values = {m.name: m.compute(data).values for m in metric_plugins(data)[1]}
         scen = np.asarray(data.scenario).astype(str)
         traj = np.asarray(data.traj).astype(str)
-        rows = {"all": (values, traj)}
+        frame = np.asarray(data.frame)
+        rows: RunSamples = {"all": (values, traj, frame)}
         for sc in sorted(set(scen.tolist())):
             keep = scen == sc
-            rows[sc] = ({k: np.asarray(v)[keep] for k, v in values.items()}, traj[keep])
+            rows[sc] = ({k: np.asarray(v)[keep] for k, v in values.items()}, traj[keep], frame[keep])
         out[(run.variant, run.seed)] = rows
     return out
 
@@ -439,7 +435,7 @@ def separation_markdown(table: Table, metrics: Sequence[str], digits: int = 3) -
     return lines
 
 
-def separation_text(sep: Any, digits: int = 3) -> str:
+def separation_text(sep: Separation, digits: int = 3) -> str:
     """'lowest X, not separated from Y (+d [lo, hi]; n≈K)'."""
     pc = sep.pair
     if pc.interval is None or pc.interval.low is None:

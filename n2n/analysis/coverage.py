@@ -20,7 +20,7 @@ import numpy as np
 from n2n.analysis.intervals import (CONFIDENCE, batch_mean_intervals, components, crossed_mean_interval,
                                     proportion_interval)
 
-# A method: (per-window values per seed, trajectory index per window, weights) -> (low, high) or None
+# A method: (per-window values per seed, trajectory index per window) -> (low, high), or None
 Method = Callable[[list[np.ndarray], np.ndarray], "tuple[float, float] | None"]
 
 
@@ -243,24 +243,15 @@ def binary_coverage(shape: BinaryShape, k: int, episodes: int, studies: int, see
 def run_windows(runs: Sequence, metric: str, scenario: str = "all") -> dict[tuple[str, str], dict[str, np.ndarray]]:
     """(variant, seed) -> trajectory -> the metric's per-window values in frame order, from each
     run's predictions (``runs``: n2n.analysis.compare.RunRecord)."""
-    from n2n.analysis.evaluate import metric_plugins
-    from n2n.analysis.predictions import load_predictions
+    from n2n.analysis.compare import load_run_samples
 
     out: dict[tuple[str, str], dict[str, np.ndarray]] = {}
-    for run in runs:
-        path = run.predictions_file()
-        if path is None:
+    for key, rows in load_run_samples(runs).items():
+        if scenario not in rows or metric not in rows[scenario][0]:
             continue
-        data = load_predictions(path)
-        values = next((m.compute(data).values for m in metric_plugins(data)[1] if m.name == metric), None)
-        if values is None:
-            continue
-        keep = np.ones(len(data), bool) if scenario == "all" else np.asarray(data.scenario).astype(str) == scenario
-        traj = np.asarray(data.traj).astype(str)[keep]
-        frame = np.asarray(data.frame)[keep]
-        vals = np.asarray(values, dtype=float)[keep]
-        out[(run.variant, run.seed)] = {t: vals[traj == t][np.argsort(frame[traj == t], kind="stable")]
-                                        for t in sorted(set(traj.tolist()))}
+        values, traj, frame = rows[scenario]
+        vals = np.asarray(values[metric], dtype=float)
+        out[key] = {t: vals[traj == t][np.argsort(frame[traj == t], kind="stable")] for t in sorted(set(traj.tolist()))}
     return out
 
 

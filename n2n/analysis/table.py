@@ -258,14 +258,16 @@ class Table:
         return f"{variant} {marks}" if marks else variant
 
 
-def _unit_matrix(units: UnitTable, variant: str, seeds: Sequence[str], scen: str,
-                 metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(seeds x trajectories) means, sample counts and trajectory names of ``variant``; None where
-    a seed has no per-trajectory values."""
+def _unit_matrix(units: UnitTable, variant: str, seeds: Sequence[str], scen: str, metric: str,
+                 names: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(seeds x trajectories) means, sample counts and trajectory names of ``variant``, laid on
+    ``names`` (sorted; default: every trajectory its seeds have; NaN and count 0 where one has
+    none); None where a seed has no per-trajectory values."""
     got = [units.get((variant, s, scen, metric)) for s in seeds]
     if not got or any(g is None for g in got):
         return None
-    names = np.array(sorted({str(u) for g in got for u in g.units}))
+    if names is None:
+        names = np.array(sorted({str(u) for g in got for u in g.units}))
     z = np.full((len(seeds), len(names)), np.nan)
     n = np.zeros((len(seeds), len(names)))
     for i, g in enumerate(got):
@@ -298,20 +300,12 @@ def _paired_cell(by_seed: Mapping[str, ResultRow], ref_by_seed: Mapping[str, Res
         return PairedCell(None, None, [])
     diffs = np.array([by_seed[s].metrics[metric] - ref_by_seed[s].metrics[metric] for s in common], dtype=float)
     std = float(diffs.std(ddof=1)) if len(diffs) > 1 else None
-    mine = None if units is None else _unit_matrix(units, variant, common, scen, metric)
-    ref = None if units is None else _unit_matrix(units, reference, common, scen, metric)
-    if mine is None or ref is None or len(common) < 2:
+    got = [None if units is None else units.get((v, s, scen, metric)) for v in (variant, reference) for s in common]
+    if len(common) < 2 or any(g is None for g in got):
         return PairedCell(float(diffs.mean()), std, common)
-    names = np.union1d(mine[2], ref[2])
-
-    def aligned(m: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        z = np.full((len(common), len(names)), np.nan)
-        n = np.zeros_like(z)
-        idx = np.searchsorted(names, m[2])
-        z[:, idx], n[:, idx] = m[0], m[1]
-        return z, n
-
-    (zv, nv), (zr, nr) = aligned(mine), aligned(ref)
+    names = np.array(sorted({str(u) for g in got for u in g.units}))
+    zv, nv, _ = _unit_matrix(units, variant, common, scen, metric, names)
+    zr, nr, _ = _unit_matrix(units, reference, common, scen, metric, names)
     try:
         iv = crossed_mean_interval(zv - zr, (nv.mean(axis=0) + nr.mean(axis=0)) / 2)
     except ValueError:

@@ -4,7 +4,7 @@ against the run's eval ``predictions.npz``, for ``n2n compare`` and ``n2n runs v
 The source of truth is a run's ``predictions.npz`` while its size and SHA-256 still match the
 record its eval stage wrote into ``stage.json`` when it finished (n2n.runner.pipeline's
 ``artifact_record``). From it every metric is recomputed per scenario and for ``all`` with the
-metric plugins and parameters it was evaluated with (``compare.per_sample_values``) and averaged
+metric plugins and parameters it was evaluated with (``compare.load_run_samples``) and averaged
 as evaluation averages them (``metrics._mean``). A value that differs by more than ``REL_TOL`` is
 a mismatch: one line naming the file, the run, the metric and both values; the recomputed value
 replaces it, and the tables mark the variant ``≠``. A row without intact predictions to check it
