@@ -30,7 +30,7 @@ def anova_by_hand(z):
     return g, var, max(df, min(k - 1, j - 1))
 
 
-@pytest.mark.parametrize("k,j,seed", [(2, 15, 0), (3, 4, 1), (5, 60, 2)])
+@pytest.mark.parametrize("k,j,seed", [(3, 15, 0), (3, 4, 1), (5, 60, 2)])
 def test_the_interval_is_the_crossed_anova_formula(k, j, seed):
     rng = np.random.default_rng(seed)
     z = rng.normal(0, 0.05, (k, 1)) + rng.normal(0, 0.1, (1, j)) + rng.normal(0, 0.03, (k, j))
@@ -41,17 +41,64 @@ def test_the_interval_is_the_crossed_anova_formula(k, j, seed):
     assert (iv.low, iv.high) == (pytest.approx(g - half, rel=1e-12), pytest.approx(g + half, rel=1e-12))
 
 
+def fiducial_half_by_hand(z, draws=400_000, seed=11):
+    """The generalized pivot drawn afresh: |Z| sqrt(MS_s/chi2_1 + (MS_t (J-1)/chi2_{J-1} -
+    MS_e (J-1)/chi2_{J-1}) ...) / (kJ), floored at half its seed part; its 95% quantile."""
+    k, j = z.shape
+    g = z.mean()
+    ss_s = j * ((z.mean(axis=1) - g) ** 2).sum()
+    ss_t = k * ((z.mean(axis=0) - g) ** 2).sum()
+    ss_e = ((z - g) ** 2).sum() - ss_s - ss_t
+    rng = np.random.default_rng(seed)
+    seed_part = ss_s / rng.chisquare(k - 1, draws)
+    v = seed_part + ss_t / rng.chisquare(j - 1, draws) - ss_e / rng.chisquare((k - 1) * (j - 1), draws)
+    v = np.maximum(v, seed_part / 2) / (k * j)
+    return np.quantile(np.abs(rng.normal(size=draws)) * np.sqrt(v), 0.95)
+
+
+@pytest.mark.parametrize("seed_sd,seed", [(0.05, 0), (0.0, 1), (0.5, 2)])
+def test_two_seeds_take_the_fiducial_interval(seed_sd, seed):
+    rng = np.random.default_rng(seed)
+    z = rng.normal(0, seed_sd, (2, 1)) + rng.normal(0, 0.1, (1, 15)) + rng.normal(0, 0.03, (2, 15))
+    iv = crossed_mean_interval(z)
+    assert (iv.high - iv.low) / 2 == pytest.approx(fiducial_half_by_hand(z), rel=0.015)
+    g, var, _ = anova_by_hand(z)
+    assert iv.estimate == pytest.approx(g)
+    if seed_sd == 0.5:  # the seed term is all there is: Student-t on one df, exactly
+        assert iv.df == pytest.approx(1.0, rel=0.02)
+
+
+def test_two_seeds_are_not_liberal_where_the_seed_term_dominates():
+    """The shape where Satterthwaite's df (even corrected) covered 90%: two seeds far apart, 60
+    trajectories. The fiducial interval covers 95%."""
+    from n2n.analysis.coverage import simulate_units
+    from n2n.analysis.intervals import measured_variance
+
+    shape = StudyShape(seed_sd=0.1, unit_sd=0.1, interaction_sd=0.0, window_sd=0.2, window_rho=0.7, windows=40)
+    assert unit_coverage(shape, 2, 60, 2000, seed=3).rate >= 0.93
+    z, counts = simulate_units(shape, 2, 60, np.random.default_rng(3), 2000)
+    w = counts / counts.sum(axis=1, keepdims=True)
+    seed_means, unit_means = np.einsum("bsj,bj->bs", z, w), z.mean(axis=1)
+    resid = z - z.mean(axis=2, keepdims=True) - unit_means[:, None, :] + z.mean(axis=(1, 2))[:, None, None]
+    var, df = measured_variance(2, 60, (w * w).sum(axis=1), seed_means.var(axis=1, ddof=1),
+                                unit_means.var(axis=1, ddof=1), (resid * resid).sum(axis=(1, 2)) / 59)
+    satterthwaite = np.mean(np.abs(seed_means.mean(axis=1)) <= stats.t.ppf(0.975, df) * np.sqrt(var))
+    assert satterthwaite < 0.915
+
+
 def test_the_df_never_fall_below_the_least_measured_terms():
     """Trajectory spread barely above the residual: the subtracted term nearly cancels the added
     one, and unfloored Satterthwaite gives df ~ 0.07 (an interval of +-1e18)."""
     z = np.array([[1.0, 2.0, 3.0, 4.0, 5.0], [1.0, 2.0, 3.0, 4.0, 5.0]]) * 1e-6
     z += np.array([[0.0, 0.0, 0.0, 0.0, 0.0], [10.0, 0.0, 0.0, 0.0, -10.0]]) * 1e-7
-    comp_df = crossed_mean_interval(z).df
-    assert comp_df >= 1.0
+    iv = crossed_mean_interval(z)
+    assert iv.components.variance(fiducial=False)[1] >= 1.0 and iv.high - iv.low < 1e-4
     rng = np.random.default_rng(7)
     for _ in range(200):
         iv = crossed_mean_interval(rng.normal(size=(2, 5)) * rng.uniform(0, 1, (1, 5)))
-        assert iv.df >= 1.0 and iv.high - iv.low < 1e3
+        assert iv.components.variance(fiducial=False)[1] >= 1.0 and iv.high - iv.low < 1e3
+        # the two-seed fiducial interval is never narrower than t on one df over the seed term
+        assert (iv.high - iv.low) / 2 >= stats.t.ppf(0.975, 1) * math.sqrt(iv.components.seed_var / 4) * 0.999
 
 
 def test_weights_make_the_estimate_each_seeds_sample_mean():
@@ -63,11 +110,11 @@ def test_weights_make_the_estimate_each_seeds_sample_mean():
 
 def test_a_zero_seed_spread_is_not_certainty():
     """Two seeds identical to the last digit: the test set's own variance remains, a t-interval
-    over the trajectories."""
+    over the trajectories (the fiducial pivot reduces to it; its quadrature is exact to ~1e-3)."""
     units = np.array([0.2, 0.5, 0.3, 0.9, 0.4])
     iv = crossed_mean_interval(np.stack([units, units]))
     half = stats.t.ppf(0.975, 4) * units.std(ddof=1) / math.sqrt(5)
-    assert iv.high - iv.low == pytest.approx(2 * half) and iv.high - iv.low > 0.3
+    assert iv.high - iv.low == pytest.approx(2 * half, rel=3e-3) and iv.high - iv.low > 0.3
 
 
 def test_windows_duplicated_inside_a_trajectory_do_not_narrow_the_interval():
@@ -114,8 +161,10 @@ def calibrated(cov) -> bool:
 
 
 def test_small_coverage_simulation_passes_the_crossed_interval_and_fails_the_old_ones():
-    for k, j in ((2, 15), (3, 15), (5, 60)):
+    for k, j in ((3, 15), (5, 60)):
         assert calibrated(unit_coverage(DEMO_LIKE, k, j, 400, seed=k)), (k, j)
+    # two seeds: never liberal, conservative where the seed term is small (as here)
+    assert 0.95 <= unit_coverage(DEMO_LIKE, 2, 15, 400, seed=2).rate <= 0.995
     # the same studies with their windows: n2n's interval, then what it printed before
     assert calibrated(coverage(DEMO_LIKE, 3, 15, 120, crossed_method, seed=1))
     old = coverage(DEMO_LIKE, 3, 15, 120, window_bootstrap_method, seed=1)

@@ -36,11 +36,12 @@ proportions with small expected number of positive counts estimated from survey 
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+from scipy import special, stats
 
 CONFIDENCE = 0.95
 POWER = 0.8  # seeds_to_resolve: the chance a study of that many seeds separates the difference
@@ -61,13 +62,16 @@ class Components:
     unit_var: float     # spread (ddof=1) of the unit means over seeds: estimates sb2 + sc2 / k
     residual: float     # two-way residual mean square: estimates sc2
 
-    def variance(self, k: int | None = None) -> tuple[float, float]:
-        """(variance of the estimate, its Satterthwaite df) for a study of ``k`` seeds (default:
-        this one's) on the same test set; variance components are floored at zero."""
+    def variance(self, k: int | None = None, fiducial: bool = True) -> tuple[float, float]:
+        """(variance of the estimate, its df) for a study of ``k`` seeds (default: this one's) on
+        the same test set: this study's own as its mean's interval uses them (``mean_variance``;
+        ``fiducial=False``: Satterthwaite's df throughout, as the proportions use), or projected
+        to another ``k`` with the variance components floored at zero."""
         k_now, k = self.k, self.k if k is None else k
         if k == k_now:
-            var, df = measured_variance(self.k, self.units, self.w2, self.seed_var, self.unit_var, self.residual)
-            return float(var), float(df)
+            pick = mean_variance if fiducial else measured_variance
+            var, df = pick(self.k, self.units, self.w2, self.seed_var, self.unit_var, self.residual)
+            return float(np.squeeze(var)), float(np.squeeze(df))
         # projected to k seeds: each component at the df it was measured with
         sc2 = self.residual
         sa2 = max(self.seed_var - self.w2 * sc2, 0.0)
@@ -105,8 +109,79 @@ def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.n
     return var, np.maximum(df, min(k - 1, units - 1))
 
 
-def batch_mean_intervals(z: np.ndarray, weights: np.ndarray,
-                         confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+FIDUCIAL_SEEDS = 2   # studies of at most this many seeds get the fiducial interval
+FIDUCIAL_DRAWS = 2000
+
+
+@functools.lru_cache(maxsize=64)
+def _pivot_draws(k: int, units: int, draws: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each mean square's ``df / chi2_df`` at the midpoints of ``draws`` equal-probability strata
+    (a quadrature over the seed term's chi-square, whose one df gives the pivot its heavy tail),
+    the other two in a fixed shuffled order (PCG64 from a fixed seed is the same on every
+    machine, so a printed interval is too)."""
+    rng = np.random.default_rng(20_230_611)
+    mid = (np.arange(draws) + 0.5) / draws
+    dfs = (k - 1, units - 1, (k - 1) * (units - 1))
+    return tuple(df / stats.chi2.ppf(mid if i == 0 else rng.permutation(mid), df) for i, df in enumerate(dfs))
+
+
+def fiducial_df(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
+                unit_var: np.ndarray | float, residual: np.ndarray | float, var: np.ndarray,
+                confidence: float = CONFIDENCE, draws: int = FIDUCIAL_DRAWS) -> np.ndarray:
+    """The df whose t quantile times ``sqrt(var)`` is the generalized (fiducial) interval's
+    half-width (Weerahandi 1993; Hannig, Iyer and Patterson 2006): the ``confidence`` quantile
+    of ``|Z| sqrt(V*)``, ``V* = seed_term S1 + unit_term S2 - resid_term S3`` with each
+    ``S = df / chi2_df``, floored at half its seed part as ``measured_variance`` is; ``Z`` is
+    integrated out exactly. With two seeds the seed mean square has one df; the fiducial
+    interval integrates over its chi-square instead of judging its size from the one draw, so it
+    is not liberal where the seed term dominates (Satterthwaite's df, even corrected, covered 90%
+    there), at the price of being conservative where it is small (up to 99%, measured by
+    bench_coverage)."""
+    s1, s2, s3 = _pivot_draws(k, units, draws)
+    seed_term = np.atleast_1d(np.asarray(seed_var, dtype=float) / k)[:, None]
+    unit_term = np.atleast_1d(w2 * np.asarray(unit_var, dtype=float))[:, None]
+    resid_term = np.atleast_1d(w2 * np.asarray(residual, dtype=float) / k)[:, None]
+    seed_part = seed_term * s1
+    v_star = np.maximum(seed_part + unit_term * s2 - resid_term * s3, seed_part / 2)
+    scale = np.sqrt(np.atleast_1d(np.asarray(var, dtype=float)))[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = scale / np.sqrt(v_star)   # P(|Z| sqrt(V*) <= q sqrt(var)) = mean(2 Phi(q ratio) - 1)
+    lo, hi = np.full(len(scale), math.log(1e-3)), np.full(len(scale), math.log(1e4))
+    for _ in range(45):   # bisection on log q
+        mid = (lo + hi) / 2
+        covered = np.mean(2 * special.ndtr(np.exp(mid)[:, None] * ratio) - 1, axis=1) >= confidence
+        lo, hi = np.where(covered, lo, mid), np.where(covered, mid, hi)
+    q = np.exp((lo + hi) / 2)
+    return _df_of_quantile(np.where(scale[:, 0] > 0, q, np.nan), confidence)
+
+
+def _df_of_quantile(q: np.ndarray, confidence: float) -> np.ndarray:
+    """The df at which the two-sided t quantile is ``q`` (bisection on log df; inf where ``q`` is
+    at or below the normal quantile)."""
+    p = (1 + confidence) / 2
+    lo, hi = np.full(q.shape, math.log(0.05)), np.full(q.shape, math.log(1e7))
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        above = stats.t.ppf(p, np.exp(mid)) > q
+        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+    df = np.exp((lo + hi) / 2)
+    return np.where(q <= stats.norm.ppf(p), np.inf, np.where(np.isfinite(q), df, np.nan))
+
+
+def mean_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
+                  unit_var: np.ndarray | float, residual: np.ndarray | float,
+                  confidence: float = CONFIDENCE, fiducial: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The variance and df a mean's interval uses: ``measured_variance``, with the df of the
+    fiducial interval for studies of at most ``FIDUCIAL_SEEDS`` seeds (``fiducial=False``:
+    Satterthwaite's df throughout, what bench_coverage compares it with)."""
+    var, df = measured_variance(k, units, w2, seed_var, unit_var, residual)
+    if fiducial and k <= FIDUCIAL_SEEDS:
+        df = fiducial_df(k, units, w2, seed_var, unit_var, residual, var, confidence).reshape(np.shape(var))
+    return var, df
+
+
+def batch_mean_intervals(z: np.ndarray, weights: np.ndarray, confidence: float = CONFIDENCE,
+                         fiducial: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """``crossed_mean_interval`` for many complete studies at once: ``z`` (studies, seeds, units),
     ``weights`` (studies, units); returns each study's estimate and half-width."""
     z = np.asarray(z, dtype=float)
@@ -116,9 +191,9 @@ def batch_mean_intervals(z: np.ndarray, weights: np.ndarray,
     seed_means = np.einsum("bsj,bj->bs", z, w)
     unit_means = z.mean(axis=1)
     resid = z - z.mean(axis=2, keepdims=True) - unit_means[:, None, :] + z.mean(axis=(1, 2))[:, None, None]
-    var, df = measured_variance(k, units, (w * w).sum(axis=1), seed_means.var(axis=1, ddof=1),
-                                unit_means.var(axis=1, ddof=1),
-                                (resid * resid).sum(axis=(1, 2)) / ((k - 1) * (units - 1)))
+    var, df = mean_variance(k, units, (w * w).sum(axis=1), seed_means.var(axis=1, ddof=1),
+                            unit_means.var(axis=1, ddof=1),
+                            (resid * resid).sum(axis=(1, 2)) / ((k - 1) * (units - 1)), confidence, fiducial)
     return seed_means.mean(axis=1), stats.t.ppf((1 + confidence) / 2, df) * np.sqrt(var)
 
 
@@ -226,7 +301,7 @@ def proportion_interval(outcomes: np.ndarray, confidence: float = CONFIDENCE) ->
         return Interval(p, low, high, 1, units, "Wilson score interval")
     comp = components(z, w)
     n = k * units
-    var, df = comp.variance() if comp is not None else (0.0, math.inf)
+    var, df = comp.variance(fiducial=False) if comp is not None else (0.0, math.inf)
     binomial = p * (1 - p) / n
     deff = max(1.0, var / binomial) if binomial > 0 else 1.0
     q = float(stats.t.ppf((1 + confidence) / 2, df)) if math.isfinite(df) else float(stats.norm.ppf((1 + confidence) / 2))
