@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
 import yaml
 
+from n2n import contracts
 from n2n.errors import UserError, did_you_mean
 
 if TYPE_CHECKING:
@@ -118,7 +119,8 @@ def register(kind: str, name: str | None = None, *, card: dict | str | Path | No
     """Register a class or factory under ``kind``/``name``.
 
     Registering the same object again (a re-import, a notebook cell run twice) replaces the old
-    entry silently; a different object under a taken name is an error naming both.
+    entry silently; a different object under a taken name is an error naming both. The object must
+    satisfy its kind's contract (``n2n.contracts``): a one-line UserError names what it lacks.
     """
     if kind not in _ENTRIES:
         raise ValueError(f"unknown plugin kind '{kind}'; {did_you_mean(kind, KINDS)}")
@@ -132,6 +134,7 @@ def register(kind: str, name: str | None = None, *, card: dict | str | Path | No
             raise ValueError(
                 f"{kind} '{key}' is already registered by {old.qualname}; "
                 f"refusing to register {_qualname(obj)} under the same name")
+        contracts.check(kind, key, obj)
         _ENTRIES[kind][key] = Entry(kind, key, obj, load_card(kind, key, card))
         return obj
 

@@ -80,11 +80,12 @@ def test_unknown_name_suggests_nearest():
 def test_duplicate_name_names_both_objects():
     @registry.register("loss", "test_dup_loss")
     class A(torch.nn.Module):
-        pass
+        def forward(self, a, b):
+            return (a - b).abs().mean()
 
     with pytest.raises(ValueError, match=r"A.*B|already registered by .*A.*B"):
         @registry.register("loss", "test_dup_loss")
-        class B(torch.nn.Module):
+        class B(A):
             pass
 
 
@@ -94,7 +95,8 @@ def test_reregistering_same_object_is_harmless():
         from n2n.registry import register
         @register("loss", "test_notebook_loss")
         class NotebookLoss(torch.nn.Module):
-            pass
+            def forward(self, a, b):
+                return (a - b).abs().mean()
     """)
     namespace = {"__name__": "notebook_cell"}
     exec(compile(src, "<cell>", "exec"), namespace)
@@ -113,6 +115,12 @@ def test_entry_point_discovery(tmp_path):
         class SumFusion(torch.nn.Module):
             def __init__(self, d_model: int, has_actions: bool = True):
                 super().__init__()
+
+            def num_tokens(self, n_states):
+                return n_states
+
+            def forward(self, obs, act):
+                return obs if act is None else obs + act
     """))
     dist = tmp_path / "n2n_thirdparty_demo-0.1.dist-info"
     dist.mkdir()

@@ -18,11 +18,15 @@ reports degrees and takes the max over waypoints; n2n reports radians and the me
 from __future__ import annotations
 
 import math
+from abc import abstractmethod
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from n2n import registry
+from n2n.config.loader import DEFAULTS, read_yaml
+from n2n.contracts import AGGREGATIONS, MetricDirection, plugin_class
 from n2n.errors import UserError
 from n2n.registry import register
 
@@ -35,7 +39,9 @@ if TYPE_CHECKING:  # torch is optional for the numpy path
 ZERO_NORM = 1e-6
 # CityWalker's exclusion threshold (metres): samples whose final true waypoint is not farther are dropped
 AOE_MIN_GT_NORM = 1.0
-DEFAULT_METRICS = ("ade", "fde", "aoe", "collision")
+# what an evaluation computes when neither the experiment nor the command names metrics: the
+# config's default (eval.metrics), its one home
+DEFAULT_METRICS = tuple(read_yaml(DEFAULTS)["eval"]["metrics"])
 # the paper's column order (Table 1); other labels follow alphabetically, "all" last
 SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
 
@@ -151,11 +157,24 @@ class MetricResult:
 
 
 class Metric:
-    """A metric plugin: ``compute(predictions) -> MetricResult``; lower is better."""
+    """A metric plugin (``n2n.contracts.MetricPlugin``): ``compute(predictions) -> MetricResult``
+    and what the tables, plots and dashboards show of it. A subclass states ``unit``, ``symbol``,
+    ``label``, ``title`` and ``direction``; the registry refuses it without them."""
 
-    name = ""
-    unit = ""
+    name = ""                 # the registry name when empty
+    unit = ""                 # in words
+    symbol: str               # short unit in headers: "m", "rad", "rate"
+    label: str                # the short column label: "ADE"
+    title: str                # a heading: "ADE (m)"
+    direction: MetricDirection
+    aggregation = AGGREGATIONS[0]   # a cell is the mean over the counted (non-NaN) samples
+    table1 = True             # a column of Table 1 (else a table of its own after it)
+    order = 100               # where its column goes among the metrics (ties by name)
+    minimum: float | None = None    # no value is below it (its intervals are clipped there)
+    figure: str | None = None       # the bar figure drawing it: its own (None), a shared one, "" none
+    caption = ""              # a phrase after its title where it has a section of its own
 
+    @abstractmethod  # the mark the registry's contract check reads (n2n.contracts)
     def compute(self, data: "Predictions") -> MetricResult:
         raise NotImplementedError
 
@@ -170,7 +189,8 @@ class Metric:
 class ADE(Metric):
     """Mean over waypoints of the Euclidean error, metres."""
 
-    name, unit = "ade", "metres"
+    name, unit, symbol, label, title, direction = "ade", "metres", "m", "ADE", "ADE (m)", "lower"
+    order, minimum, figure = 1, 0.0, "ade_fde"
 
     def compute(self, data: "Predictions") -> MetricResult:
         return MetricResult(ade(data.pred, data.gt), {})
@@ -183,7 +203,8 @@ class ADE(Metric):
 class FDE(Metric):
     """Euclidean error of the last waypoint, metres."""
 
-    name, unit = "fde", "metres"
+    name, unit, symbol, label, title, direction = "fde", "metres", "m", "FDE", "FDE (m)", "lower"
+    order, minimum, figure = 2, 0.0, "ade_fde"
 
     def compute(self, data: "Predictions") -> MetricResult:
         return MetricResult(fde(data.pred, data.gt), {})
@@ -196,7 +217,8 @@ class FDE(Metric):
 class AOE(Metric):
     """CityWalker's orientation error, radians (see the module docstring)."""
 
-    name, unit = "aoe", "radians"
+    name, unit, symbol, label, title, direction = "aoe", "radians", "rad", "AOE", "AOE (rad)", "lower"
+    order, minimum, figure = 0, 0.0, ""   # the paper's Table 1 leads with AOE; no bar figure
 
     def __init__(self, min_gt_norm: float = AOE_MIN_GT_NORM, reduce: str = "mean"):
         if isinstance(min_gt_norm, bool) or not isinstance(min_gt_norm, (int, float)) or min_gt_norm < 0:
@@ -222,7 +244,9 @@ class AOE(Metric):
 class Collision(Metric):
     """Fraction of predictions passing within ``radius`` of a pedestrian's true future position."""
 
-    name, unit = "collision", "fraction"
+    name, unit, symbol, label, title, direction = "collision", "fraction", "rate", "Coll.", "Collision rate", "lower"
+    order, minimum, figure, table1 = 3, 0.0, "", False
+    caption = "fraction of predictions within the radius of a pedestrian"
 
     def __init__(self, radius: float = 0.5):
         if isinstance(radius, bool) or not isinstance(radius, (int, float)) or radius <= 0:
@@ -240,6 +264,58 @@ class Collision(Metric):
 
     def params(self) -> dict[str, Any]:
         return {"radius": self.radius}
+
+
+# ----------------------------------------------------------------------------- what consumers show
+
+@dataclass(frozen=True)
+class MetricInfo:
+    """What a table, plot or dashboard shows of a metric: its class's contract attributes."""
+
+    name: str
+    unit: str
+    symbol: str
+    label: str
+    title: str
+    direction: str
+    table1: bool
+    order: int
+    minimum: float | None
+    figure: str | None
+    caption: str
+
+    @property
+    def arrow(self) -> str:
+        """The header's sign of which way is better."""
+        return "↓" if self.direction == "lower" else "↑"
+
+    @property
+    def lower_is_better(self) -> bool:
+        return self.direction == "lower"
+
+
+def metric_info(name: str) -> MetricInfo:
+    """The registered metric's metadata, read off its class (nothing is built); a column whose
+    metric is not installed is shown by its name, lower taken as better."""
+    if name not in registry.names("metric"):
+        return MetricInfo(name, "", "-", name.upper(), name.upper(), "lower", True, 100, None, None, "")
+    cls = plugin_class("metric", name, registry.get("metric", name))
+    return MetricInfo(name, str(cls.unit), str(cls.symbol), str(cls.label), str(cls.title), str(cls.direction),
+                      bool(getattr(cls, "table1", True)), int(getattr(cls, "order", 100)),
+                      getattr(cls, "minimum", None), getattr(cls, "figure", None), str(getattr(cls, "caption", "")))
+
+
+def metric_names(names: Iterable[str] | None = None) -> list[str]:
+    """The registered metrics among ``names`` (a CSV's columns, a metrics.json row's keys; default
+    every registered metric), in table order: ``order``, then name."""
+    known = registry.names("metric")
+    wanted = known if names is None else [n for n in dict.fromkeys(names) if n in known]
+    return sorted(wanted, key=lambda n: (metric_info(n).order, n))
+
+
+def table1_metrics(names: Iterable[str]) -> list[str]:
+    """Those of ``names`` that are columns of Table 1, in order."""
+    return [n for n in names if metric_info(n).table1]
 
 
 # ----------------------------------------------------------------------------- aggregation

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import os
 import zlib
+from abc import abstractmethod
 from typing import Mapping, Sequence
 
 import torch
@@ -55,6 +56,7 @@ class VisionEncoder(nn.Module):
     """Common input handling: dtype, resize, normalisation, (B, T) flattening, freezing."""
 
     out_dim: int
+    frozen: bool
     modality = "vision"
 
     def __init__(self, image_size: Sequence[int] | int | None, frozen: bool, weights: WeightSource):
@@ -87,9 +89,11 @@ class VisionEncoder(nn.Module):
             x = F.interpolate(x, size=self.image_size, mode="bilinear", align_corners=False, antialias=True)
         return (x - self.mean) / self.std
 
+    @abstractmethod  # the mark the registry's contract check reads (n2n.contracts)
     def embed(self, x: Tensor) -> Tensor:
         raise NotImplementedError
 
+    @abstractmethod
     def feature_map(self, images: Tensor) -> Tensor:
         raise NotImplementedError
 
@@ -217,6 +221,7 @@ class TextEncoder(nn.Module):
     encodes the whole text (CLIP cuts it at its context, with a warning counting the cut ones)."""
 
     out_dim: int
+    frozen: bool
     modality = "text"
     long_text = "sentences"
 

@@ -7,6 +7,8 @@ differ for the Student only through f_s.
 """
 from __future__ import annotations
 
+from abc import abstractmethod
+
 import torch
 from torch import Tensor, nn
 
@@ -19,9 +21,11 @@ class Fusion(nn.Module):
         self.d_model = d_model
         self.has_actions = has_actions
 
+    @abstractmethod  # the mark the registry's contract check reads (n2n.contracts)
     def num_tokens(self, n_states: int) -> int:
         raise NotImplementedError
 
+    @abstractmethod
     def forward(self, obs: Tensor, act: Tensor | None) -> Tensor:
         raise NotImplementedError
 

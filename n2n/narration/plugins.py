@@ -35,6 +35,8 @@ class NarrationFailed(Exception):
 class TemplateNarrator:
     """What a VLM would say, written from the simulator's ground truth (embedded data only)."""
 
+    signature: str  # names its output: "template", or with its noise and seed
+
     def __init__(self, noise: float = 0.0, seed: int = 0):
         if not 0.0 <= float(noise) <= 1.0:
             raise UserError(f"narrator template: noise is a probability in [0, 1], got {noise}")

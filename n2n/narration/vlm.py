@@ -76,6 +76,8 @@ def prompt_text(tpl: string.Template, frame: Frame) -> str:
 class OpenAINarrator:
     """Narrations from a VLM speaking the OpenAI chat-completions API."""
 
+    signature: str  # names its output: the model and the prompt's hash
+
     def __init__(self, base_url: str = "http://127.0.0.1:8000/v1", model: str = "Qwen/Qwen2-VL-72B-Instruct",
                  api_key_env: str = "OPENAI_API_KEY",
                  prompt: str = "social_llava.prompt.txt", timeout: float = 60.0, retries: int = 4,

@@ -17,6 +17,7 @@ model family): its stages and config, its CPU-size overrides (``tiny``), the net
 """
 from __future__ import annotations
 
+from abc import abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence, TypeVar
@@ -122,11 +123,13 @@ class Policy:
     experiments: Mapping[str, str] = {}
 
     # ------------------------------------------------------------------ config
+    @abstractmethod  # the mark the registry's contract check reads (n2n.contracts)
     def schema(self) -> dict[str, Any]:
         """The config sections this policy owns (``model`` and one per stage), in n2n's schema
         language (n2n/config/schema.py)."""
         raise NotImplementedError
 
+    @abstractmethod
     def defaults(self) -> dict[str, Any]:
         """Default values of those sections."""
         raise NotImplementedError
@@ -160,6 +163,7 @@ class Policy:
         return out
 
     # ------------------------------------------------------------------ networks
+    @abstractmethod
     def build_net(self, cfg: dict[str, Any]) -> NavigationNet:
         """The deployable network (random init); a deployable artifact's state loads into it."""
         raise NotImplementedError
@@ -173,6 +177,7 @@ class Policy:
         return str(cfg["policy"]["name"])
 
     # ------------------------------------------------------------------ training
+    @abstractmethod
     def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:
         """The LightningModule training ``stage``: the policy builds its networks (upstream
         weights loaded) and hands them to it."""
@@ -186,6 +191,7 @@ class Policy:
         """The per-sample tables the stage derives from its upstream stages (the runner keeps them)."""
         return ()
 
+    @abstractmethod
     def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any,
                    upstream: Mapping[str, Artifact]) -> Any:
         """The LightningDataModule feeding ``stage``; it only builds data. ``upstream``: the same
