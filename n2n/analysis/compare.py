@@ -1,15 +1,16 @@
 """``n2n compare``: results of runs and sweeps in the layout of the paper's Table 1.
 
-Inputs are sweep folders holding ``results.csv`` (``variant, seed, scenario, aoe, ade, fde,
-collision, n``; the runner writes it) and/or run folders holding ``run.json`` (``{"name",
+Inputs are sweep folders holding ``results.csv`` (``variant, seed, scenario``, a column per
+metric, ``n``; the runner writes it) and/or run folders holding ``run.json`` (``{"name",
 "variant", "seed", "stages": {stage: relative folder}}``; the ``eval`` stage folder holds
 ``metrics.json``). A folder holding neither is searched two levels down for run folders.
 
 Cells are mean +- sample std (ddof=1) over seeds and the 95% interval of seeds crossed with the
 test trajectories (``n2n.analysis.intervals``, recomputed from each run's predictions); with one
-seed, or without predictions, only the mean is shown. Lower is better for every metric; a column's
-lowest mean is marked best (bold in markdown and HTML, ``•`` in the terminal) only where it is
-separated from every other variant. ``reference``: every other variant's paired difference against
+seed, or without predictions, only the mean is shown. The metrics are the registered ones the
+inputs hold (a plugin's too), each shown with its label, unit and direction
+(``n2n.analysis.metrics.metric_info``); a column's best mean is marked (bold in markdown and HTML,
+``•`` in the terminal) only where it is separated from every other variant. ``reference``: every other variant's paired difference against
 it, paired by seed and trajectory (``n2n.analysis.table``; ``*``: its interval excludes zero). A
 variant with a run whose run.json lists ``random_frozen`` encoders is marked ``†``, one stopped at
 its budget while still improving ``‡``. Scenarios are named by their ids everywhere.
@@ -29,8 +30,9 @@ import numpy as np
 from n2n.analysis import report as rep
 from n2n.analysis.closed_loop_table import SimResults, closed_loop_html, closed_loop_markdown, read_sim_results
 from n2n.analysis.intervals import CONFIDENCE, MEAN_METHOD
-from n2n.analysis.table import (BEST_MARK, METRICS, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES,
-                                SIGNIFICANT_MARK, TABLE1_METRICS, Cell, ResultRow, Separation, Table, UnitValues, build_table,
+from n2n.analysis.metrics import metric_info, metric_names, table1_metrics
+from n2n.analysis.table import (BEST_MARK, NOT_CONVERGED_MARK, PAIRED_NOTE, RANDOM_MARK, SCENARIO_TITLES,
+                                SIGNIFICANT_MARK, Cell, ResultRow, Separation, Table, UnitValues, build_table,
                                 need_text, scenario_names_text)
 from n2n.analysis.training_totals import CONVERGED, DIVERGED, FLAGS, TRAINING_COLUMNS, UNKNOWN, run_training
 from n2n.analysis.verify import Verification, check_rows, legend_lines, mark_table, verification_text
@@ -38,11 +40,14 @@ from n2n.errors import UserError
 from n2n.io import atomic_write_text, read_json_file
 from n2n.progress import NO_BAR, Bar
 
-__all__ = ["Cell", "METRICS", "ResultRow", "SCENARIO_TITLES", "TABLE1_METRICS", "Table", "build_table", "collect",
+__all__ = ["Cell", "ResultRow", "SCENARIO_TITLES", "Table", "build_table", "collect",
            "compare", "markdown_table", "paired_markdown", "read_results_csv", "results_csv_rows", "table_csv",
            "terminal_tables"]
 
-RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n")
+ID_COLUMNS = ("variant", "seed", "scenario")  # then a column per metric, and n
+# the metric the terminal summary pairs against the reference and reports the separation of: the
+# field's headline number where the table has it, else the first Table 1 metric
+HEADLINE_METRIC = "ade"
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -108,13 +113,13 @@ def read_results_csv(path: Path) -> list[ResultRow]:
         cols = reader.fieldnames or []
         missing = [c for c in ("variant", "scenario") if c not in cols]
         if missing:
-            raise UserError(f"{path}: missing column(s) {', '.join(missing)}; expected {', '.join(RESULT_COLUMNS)}")
+            raise UserError(f"{path}: missing column(s) {', '.join(missing)}; expected {', '.join(ID_COLUMNS)}, a column per metric, n")
         rows = []
         for lineno, rec in enumerate(reader, 2):
             where = f"{path}:{lineno}"
             rows.append(ResultRow(variant=str(rec["variant"]), seed=str(rec.get("seed") or "0"),
                                   scenario=str(rec["scenario"]),
-                                  metrics={m: _to_float(rec.get(m), where) for m in METRICS},
+                                  metrics={m: _to_float(rec.get(m), where) for m in metric_names(cols)},
                                   n=int(_to_float(rec.get("n"), where) or 0), source=where,
                                   training=_training_columns(rec, where)))
     return rows
@@ -134,7 +139,7 @@ def _training_columns(rec: Mapping[str, Any], where: str) -> dict[str, Any] | No
 def rows_from_metrics(metrics: Mapping[str, Any], variant: str, seed: str | int, source: str = "",
                       training: dict[str, Any] | None = None) -> list[ResultRow]:
     """Table rows of one metrics.json (``evaluate``'s result): a row per scenario and ``all``."""
-    return [ResultRow(variant, str(seed), scen, {m: row.get(m) for m in METRICS}, int(row.get("n", 0)), source,
+    return [ResultRow(variant, str(seed), scen, {m: row.get(m) for m in metric_names(row)}, int(row.get("n", 0)), source,
                       training)
             for scen, row in metrics.items() if not scen.startswith("_") and isinstance(row, Mapping)]
 
@@ -234,12 +239,14 @@ def collect(dirs: Sequence[str | Path]) -> Collected:
 # ----------------------------------------------------------------------------- the table
 
 def _label(metric: str) -> str:
-    return {"collision": "Coll."}.get(metric, metric.upper())
+    return metric_info(metric).label
 
 
-def markdown_table(table: Table, metrics: Sequence[str] = TABLE1_METRICS, digits: int = 3) -> str:
-    """Variants x (scenario, metric) columns, best marked bold; scenario order as in Table 1."""
-    head = ["Method"] + [f"{s} ↓{_label(m)}" for s in table.scenarios for m in metrics]
+def markdown_table(table: Table, metrics: Sequence[str] | None = None, digits: int = 3) -> str:
+    """Variants x (scenario, metric) columns, best marked bold; scenario order as in Table 1.
+    ``metrics``: by default the table's Table 1 metrics."""
+    metrics = table1_metrics(table.metrics) if metrics is None else metrics
+    head = ["Method"] + [f"{s} {metric_info(m).arrow}{_label(m)}" for s in table.scenarios for m in metrics]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
     for v in table.variants:
         cells = []
@@ -251,8 +258,9 @@ def markdown_table(table: Table, metrics: Sequence[str] = TABLE1_METRICS, digits
     return "\n".join(lines)
 
 
-def paired_markdown(table: Table, metrics: Sequence[str] = TABLE1_METRICS, digits: int = 3) -> str:
+def paired_markdown(table: Table, metrics: Sequence[str] | None = None, digits: int = 3) -> str:
     """Each variant minus the reference, per seed: mean [95% CI], ``*`` where the CI excludes zero."""
+    metrics = table1_metrics(table.metrics) if metrics is None else metrics
     head = ["Method"] + [f"{s} Δ{_label(m)}" for s in table.scenarios for m in metrics]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
     for v in table.variants:
@@ -304,9 +312,6 @@ def terminal_tables(table: Table, metrics: Sequence[str] | None = None, digits: 
     return "\n\n".join(blocks)
 
 
-UNITS = {"aoe": "rad", "ade": "m", "fde": "m", "collision": "rate"}
-
-
 def headline_scenario(table: Table) -> str:
     """The column the summary shows: ``all`` (every test sample), else the last scenario."""
     return "all" if "all" in table.scenarios else table.scenarios[-1]
@@ -327,10 +332,12 @@ def summary_text(table: Table, digits: int = 3) -> str:
     std per metric, and with a reference the paired ADE difference; the full tables go to files."""
     scen = headline_scenario(table)
     metrics = [m for m in table.metrics if _has(table, m, [scen])]
-    header = ["Method", *(f"{_label(m)} ({UNITS.get(m, '-')})" for m in metrics)]
-    paired = table.reference is not None and "ade" in metrics
+    header = ["Method", *(f"{_label(m)} ({metric_info(m).symbol})" for m in metrics)]
+    first = table1_metrics(metrics)
+    headline = HEADLINE_METRIC if HEADLINE_METRIC in metrics else (first[0] if first else None)
+    paired = table.reference is not None and headline is not None
     if paired:
-        header.append(f"ΔADE vs {table.reference}")
+        header.append(f"Δ{_label(headline)} vs {table.reference}")
     body = []
     for v in table.variants:
         row = [table.label(v)]
@@ -338,13 +345,13 @@ def summary_text(table: Table, digits: int = 3) -> str:
             main, _ = table.cell(v, scen, m).lines(digits)
             row.append(main + (BEST_MARK if table.is_best(v, scen, m) else " "))
         if paired:
-            row.append("reference" if v == table.reference else table.pair(v, scen, "ade").text(digits))
+            row.append("reference" if v == table.reference else table.pair(v, scen, headline).text(digits))
         body.append(row)
     seeds = sorted({len(s) for s in table.seeds.values()})
-    title = (f"Scenario '{scen}', mean ± std over {'/'.join(map(str, seeds))} seed(s); lower is better. "
+    title = (f"Scenario '{scen}', mean ± std over {'/'.join(map(str, seeds))} seed(s); {_better_text(metrics)} "
              "Per-scenario tables with 95% intervals are in results.md and report.html.")
-    sep = table.separation.get((scen, "ade"))
-    tail = [] if sep is None else [f"ADE: {'best ' + sep.lowest + ', separated from every other variant' if sep.separated else separation_text(sep, digits)}"]
+    sep = None if headline is None else table.separation.get((scen, headline))
+    tail = [] if sep is None else [f"{_label(headline)}: {'best ' + sep.lowest + ', separated from every other variant' if sep.separated else separation_text(sep, digits)}"]
     return "\n".join([title, _text_table(header, body), *tail])
 
 
@@ -459,12 +466,20 @@ def training_markdown(table: Table) -> str:
     return "\n".join(lines)
 
 
-def conventions_text(collected: Collected) -> list[str]:
-    """What the numbers mean; a warning where runs disagree on a convention."""
+# the metrics the first line of conventions_text explains in full: no line of their own
+LEAD_EXPLAINS = ("ade", "fde")
+
+
+def conventions_text(collected: Collected, metrics: Sequence[str] | None = None) -> list[str]:
+    """What the numbers mean, a line per metric whose runs recorded its convention (``metrics``:
+    default every registered one); a warning where runs disagree on a convention."""
     lines = ["ADE and FDE in metres; AOE in radians (CityWalker's arccos of the cosine similarity per "
              "waypoint vector from the current pose). Cells: mean ± sample std over seeds "
-             f"[{CONFIDENCE:.0%} {MEAN_METHOD}; none with one seed or without predictions]; lower is better."]
-    for key in ("aoe", "collision"):
+             f"[{CONFIDENCE:.0%} {MEAN_METHOD}; none with one seed or without predictions]; "
+             + _better_text(metric_names(metrics))]
+    for key in metric_names(metrics):
+        if key in LEAD_EXPLAINS:
+            continue
         values = sorted(collected.conventions.get(key, ()))
         if len(values) == 1:
             lines.append(f"{key.upper()}: {values[0]}.")
@@ -474,6 +489,12 @@ def conventions_text(collected: Collected) -> list[str]:
         lines.append("AOE convention not recorded (rows from results.csv only); n2n's default is the mean over "
                      "waypoints, excluding samples whose final true waypoint is <= 1 m (min_gt_norm=1, CityWalker).")
     return lines
+
+
+def _better_text(metrics: Sequence[str]) -> str:
+    """'lower is better.', naming the metrics where it is not so for every one."""
+    higher = [metric_info(m).label for m in metrics if not metric_info(m).lower_is_better]
+    return "lower is better." if not higher else f"lower is better, except {', '.join(higher)} (higher is better)."
 
 
 # ----------------------------------------------------------------------------- the command
@@ -487,6 +508,11 @@ class CompareResult:
     files: dict[str, Path]
     notes: list[str]
     sim: SimResults | None = None   # the sweep's closed loop (n2n.analysis.closed_loop_table)
+
+
+def own_sections(table: Table) -> list[str]:
+    """The table's metrics outside Table 1 that have a value: each gets a section of its own."""
+    return [m for m in table.metrics if not metric_info(m).table1 and _has(table, m)]
 
 
 def mark_random_frozen(table: Table, collected: Collected) -> None:
@@ -565,20 +591,23 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     notes = list(collected.notes)
     mark_random_frozen(table, collected)
     mark_table(table, collected.verification)
-    conv = conventions_text(collected) + random_frozen_text(table) + not_converged_text(table) + \
+    conv = conventions_text(collected, table.metrics) + random_frozen_text(table) + not_converged_text(table) + \
         verification_text(table) + two_seed_text(table)
 
+    first = table1_metrics(table.metrics)
+    layout = ", ".join(f"{_label(m)} {metric_info(m).symbol}" for m in first)
     md = ["# Results", "", *conv, "", *filter(None, [scenario_names_text(table.scenarios)]),
-          *marks_legend(table, "bold"), "", "## Table 1 layout (AOE rad, ADE m, FDE m)", "", markdown_table(table),
+          *marks_legend(table, "bold"), "", f"## Table 1 layout ({layout})", "", markdown_table(table),
           "", "## Training (means per run; compute = 3 x forward GFLOP per sample x samples seen)", "",
           training_markdown(table)]
-    unseparated = separation_markdown(table, TABLE1_METRICS)
+    unseparated = separation_markdown(table, first)
     if unseparated:
         md += ["", "## Not separated (the column's lowest mean against its closest variant, paired)", "",
                *unseparated]
-    if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
-        md += ["", "## Collision rate (fraction of predictions within the radius of a pedestrian)", "",
-               markdown_table(table, ("collision",))]
+    for m in own_sections(table):   # the metrics outside Table 1, a table each
+        info = metric_info(m)
+        md += ["", f"## {info.title}" + (f" ({info.caption})" if info.caption else ""), "",
+               markdown_table(table, (m,))]
     if reference is not None:
         md += ["", f"## Paired differences against {reference} (variant − {reference}, per seed)", "",
                PAIRED_NOTE, "", paired_markdown(table)]

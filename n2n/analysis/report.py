@@ -16,6 +16,7 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from n2n.analysis.metrics import metric_info, table1_metrics
 from n2n.analysis.table import PAIRED_NOTE, Table
 from n2n.errors import UserError
 from n2n.io import atomic_write_text
@@ -106,17 +107,31 @@ def distance_units(runs: Sequence[Any]) -> dict[str, str]:
 STAGE_ORDER = ("teacher", "pretrain", "finetune", "train")
 
 
+def _has(table: Any, metric: str) -> bool:
+    return any(table.cell(v, s, metric).mean is not None for v in table.variants for s in table.scenarios)
+
+
+def bar_figures(table: Any) -> dict[str, list[str]]:
+    """``{file name: metrics}``: the bar figures of the table's metrics with a value, each metric in
+    the figure its ``figure`` names (``ade_fde``: ADE and FDE; a plugin's own by default)."""
+    out: dict[str, list[str]] = {}
+    for m in table.metrics:
+        figure = metric_info(m).figure
+        figure = m if figure is None else figure
+        if figure and _has(table, m):
+            out.setdefault(f"{figure}.png", []).append(m)
+    return out
+
+
 def make_plots(table: Any, collected: Any, out: Path, notes: list[str]) -> dict[str, Path]:
-    """``ade_fde.png`` (per-scenario bars per variant) and ``curves.png`` (training curves), each
-    variant in its colour of ``variant_colours(table.variants)``."""
+    """The bar figures (``bar_figures``: per-scenario bars per variant) and ``curves.png``
+    (training curves), each variant in its colour of ``variant_colours(table.variants)``."""
     from n2n.analysis.plots import (legend_outside, legend_width, metric_bars, new_figure, save_figure,
                                     training_curves_figure, variant_colours)
 
     colours = variant_colours(table.variants)
     files: dict[str, Path] = {}
-    metrics = [m for m in ("ade", "fde") if any(table.cell(v, s, m).mean is not None
-                                                for v in table.variants for s in table.scenarios)]
-    if metrics:
+    for name, metrics in bar_figures(table).items():
         legend_in = legend_width(table.variants)
         fig = new_figure(max(6.0, 1.3 * len(table.scenarios) * max(1, len(table.variants)) ** 0.5) + legend_in,
                          3.2 * len(metrics))
@@ -125,14 +140,14 @@ def make_plots(table: Any, collected: Any, out: Path, notes: list[str]) -> dict[
             ax = fig.add_subplot(len(metrics), 1, k + 1)
             means = {v: {s: table.cell(v, s, m).mean for s in table.scenarios} for v in table.variants}
             stds = {v: {s: table.cell(v, s, m).std for s in table.scenarios} for v in table.variants}
-            cut = metric_bars(means, stds, table.scenarios, m, ax, colours, unit="m")
+            cut = metric_bars(means, stds, table.scenarios, m, ax, colours, unit=metric_info(m).symbol)
             if cut:
-                notes.append(f"ade_fde.png: {m.upper()} of {', '.join(cut)} is cut at the axis top (hatched, "
+                notes.append(f"{name}: {m.upper()} of {', '.join(cut)} is cut at the axis top (hatched, "
                              f"labelled with its value) so the other variants stay readable")
             for h, label in zip(*ax.get_legend_handles_labels()):
                 handles.setdefault(label, h)
         legend_outside(fig, list(handles.values()), list(handles), legend_in)
-        files["ade_fde.png"] = save_figure(fig, out / "ade_fde.png")
+        files[name] = save_figure(fig, out / name)
     logs, styles = curve_logs(collected.runs, colours)
     order = [s for s in STAGE_ORDER if s in logs] + sorted(set(logs) - set(STAGE_ORDER))
     fig = training_curves_figure({s: logs[s] for s in order}, styles=styles,
@@ -349,14 +364,10 @@ def html_table(table: Table, metric: str, paired: bool = False, colours: Mapping
     return f"<table class=metric>{head}{''.join(body)}</table>"
 
 
-METRIC_TITLES = {"aoe": "AOE (rad)", "ade": "ADE (m)", "fde": "FDE (m)", "collision": "Collision rate"}
-
-
 def metric_tables(table: Table, metrics: Sequence[str], paired: bool = False,
                   colours: Mapping[str, str] | None = None) -> list[str]:
     """A heading and a table per metric (one wide Table 1 would not fit a window)."""
-    sign = "Δ" if paired else "↓"
-    return [part for m in metrics for part in (f"<h3>{sign}{METRIC_TITLES.get(m, m.upper())}</h3>",
+    return [part for m in metrics for part in (f"<h3>{'Δ' if paired else metric_info(m).arrow}{html.escape(metric_info(m).title)}</h3>",
                                                html_table(table, m, paired, colours))]
 
 
@@ -392,6 +403,24 @@ FIGURE_CAPTIONS = {
                       "encoder (Jet, red = highest); white dashed: ground truth, magenta: prediction; titles in the "
                       "variant's colour."),
 }
+
+
+BARS_CAPTION = FIGURE_CAPTIONS["ade_fde.png"][1]
+
+
+def figure_captions(images: Mapping[str, Any], table: Any) -> list[tuple[str, str, str]]:
+    """(file name, title, caption) of each image the report shows, in order: every bar figure
+    where ``ade_fde.png`` stands, then the others of ``FIGURE_CAPTIONS``."""
+    bars = bar_figures(table)
+    out = []
+    for name, (title, caption) in FIGURE_CAPTIONS.items():
+        if name == "ade_fde.png":
+            out += [(n, FIGURE_CAPTIONS[n][0] if n in FIGURE_CAPTIONS else
+                     " and ".join(metric_info(m).title for m in ms) + " per scenario", BARS_CAPTION)
+                    for n, ms in bars.items() if n in images]
+        elif name in images:
+            out.append((name, title, caption))
+    return out
 
 
 def report_figures(table: Any, collected: Any, out: Path, notes: list[str], device: str = "cpu",
@@ -441,16 +470,17 @@ def write_report(table: Any, out: Path, images: Mapping[str, Path], notes: list[
     from n2n.analysis.table import scenario_names_text
 
     colours = variant_colours(table.variants)
-    metrics = [m for m in ("aoe", "ade", "fde") if any(table.cell(v, s, m).mean is not None
-                                                        for v in table.variants for s in table.scenarios)]
+    metrics = [m for m in table1_metrics(table.metrics) if _has(table, m)]
     parts = ["<!doctype html><html><head><meta charset='utf-8'><title>n2n comparison</title>",
              f"<style>{CSS}</style></head><body><h1>n2n comparison</h1>",
              "".join(f"<p class=small>{html.escape(c)}</p>" for c in
                      [*conventions, scenario_names_text(table.scenarios), *legend] if c),
-             "<h2>AOE / ADE / FDE per scenario (Table 1)</h2>", *metric_tables(table, metrics, colours=colours)]
+             f"<h2>{html.escape(' / '.join(metric_info(m).label for m in metrics))} per scenario (Table 1)</h2>",
+             *metric_tables(table, metrics, colours=colours)]
     parts += ["<h2>Training</h2>", training_html(table, colours)]
-    if any(table.cell(v, s, "collision").mean is not None for v in table.variants for s in table.scenarios):
-        parts += ["<h2>Collision rate</h2>", html_table(table, "collision", colours=colours)]
+    for m in table.metrics:   # the metrics outside Table 1, a table each
+        if not metric_info(m).table1 and _has(table, m):
+            parts += [f"<h2>{html.escape(metric_info(m).title)}</h2>", html_table(table, m, colours=colours)]
     if table.reference is not None:
         parts += [f"<h2>Paired differences against {html.escape(table.reference)}</h2>",
                   f"<p class=small>{html.escape(PAIRED_NOTE)}</p>",
@@ -459,10 +489,9 @@ def write_report(table: Any, out: Path, images: Mapping[str, Path], notes: list[
     parts.append("<p class=small>Seeds: " + html.escape("; ".join(f"{v}: {', '.join(s)}" for v, s in table.seeds.items()))
                  + "</p>")
     parts += tuning_html(dirs)
-    for name, (title, caption) in FIGURE_CAPTIONS.items():
-        if name in images:
-            parts += [f"<h2>{html.escape(title)}</h2>", _img(Path(images[name]).read_bytes(), title),
-                      f"<p class=small>{html.escape(caption)}</p>"]
+    for name, title, caption in figure_captions(images, table):
+        parts += [f"<h2>{html.escape(title)}</h2>", _img(Path(images[name]).read_bytes(), title),
+                  f"<p class=small>{html.escape(caption)}</p>"]
     if notes:
         parts += ["<h2>Notes</h2><ul>", *(f"<li class=note>{html.escape(n)}</li>" for n in notes), "</ul>"]
     parts.append("</body></html>")

@@ -1,5 +1,6 @@
 """The Table 1 data model shared by ``n2n compare`` and its report: rows, cells with their seed
-statistics, and paired differences against a reference variant.
+statistics, and paired differences against a reference variant. The metrics are the ones the rows hold (``n2n.analysis.metrics.metric_names``:
+the registered metrics, each with its title, unit and direction), never a fixed list.
 
 Cells are mean ± sample std (ddof=1) over seeds. Their 95% interval treats the study as what it
 is, training seeds crossed with one shared test set whose trajectories are the units (a
@@ -7,7 +8,8 @@ trajectory's overlapping windows are not independent): ``n2n.analysis.intervals`
 per-trajectory values (a results.csv row without its predictions) a cell has no interval, since
 one over the seed means alone ignores the test set's variance. Paired differences are variant
 minus reference, paired by seed and by trajectory, so a negative difference means the variant is
-better (lower) than the reference. A column's lowest mean is marked best only when its paired
+better (lower) than the reference for a lower-is-better metric. A column's best mean (lowest, or
+highest for a metric whose ``direction`` is ``higher``) is marked best only when its paired
 interval against every other variant excludes zero.
 """
 from __future__ import annotations
@@ -19,10 +21,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from n2n.analysis.intervals import CONFIDENCE, Interval, crossed_mean_interval, seeds_to_resolve
-from n2n.analysis.metrics import scenario_order
+from n2n.analysis.metrics import metric_info, metric_names, scenario_order
 
-METRICS = ("aoe", "ade", "fde", "collision")
-TABLE1_METRICS = ("aoe", "ade", "fde")
 # The paper's names of the scenario ids. Every table, plot and line shows the id (the name the
 # data, metrics.json and the CSVs use); this map is printed once beside them, to match the paper.
 SCENARIO_TITLES = {"crowd": "Navigation in Crowds", "frontal_approach": "Frontal Approach",
@@ -284,8 +284,9 @@ def _cell_interval(units: UnitTable | None, variant: str, seeds: Sequence[str], 
     if got is None or len(seeds) < 2:
         return None
     z, n, _ = got
-    try:  # n2n's own metrics are errors and rates: never below zero (a plugin's may be)
-        return crossed_mean_interval(z, n.mean(axis=0), bounds=(0.0, math.inf) if metric in METRICS else None)
+    floor = metric_info(metric).minimum  # errors and rates are never below zero (a plugin's may be)
+    try:
+        return crossed_mean_interval(z, n.mean(axis=0), bounds=None if floor is None else (floor, math.inf))
     except ValueError:  # no trajectory has the metric for every seed
         return None
 
@@ -313,11 +314,14 @@ def _paired_cell(by_seed: Mapping[str, ResultRow], ref_by_seed: Mapping[str, Res
     return PairedCell(iv.estimate, std, common, iv)
 
 
-def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS, reference: str | None = None,
+def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] | None = None, reference: str | None = None,
                 units: UnitTable | None = None) -> Table:
     """Mean and std over seeds per (variant, scenario, metric), with ``units`` (per-trajectory
     values of every run) each cell's crossed 95% interval and each column's separated best; with
-    ``reference``, every other variant's paired difference against it."""
+    ``reference``, every other variant's paired difference against it. ``metrics``: by default
+    every registered metric the rows hold, in table order."""
+    if metrics is None:
+        metrics = metric_names(m for r in rows for m in r.metrics)
     variants: list[str] = []
     seeds: dict[str, list[str]] = {}
     groups: dict[tuple[str, str], dict[str, ResultRow]] = {}
@@ -363,13 +367,15 @@ def build_table(rows: Sequence[ResultRow], metrics: Sequence[str] = METRICS, ref
 
 def _separation(table: Table, groups: Mapping[tuple[str, str], Mapping[str, ResultRow]], scen: str, metric: str,
                 units: UnitTable | None) -> Separation | None:
-    """Whether the column's lowest mean is separated from every other variant (each paired 95%
-    interval excludes zero: an intersection-union test, valid without a multiplicity correction)."""
+    """Whether the column's best mean (the lowest, or the highest where higher is better) is
+    separated from every other variant (each paired 95% interval excludes zero: an
+    intersection-union test, valid without a multiplicity correction)."""
     means = {v: table.cells[(v, scen, metric)].mean for v in table.variants
              if (v, scen, metric) in table.cells and table.cells[(v, scen, metric)].mean is not None}
     if not means:
         return None
-    lowest = min(means, key=lambda v: means[v])
+    sign = 1.0 if metric_info(metric).lower_is_better else -1.0  # distances from the best are positive
+    lowest = min(means, key=lambda v: sign * means[v])
     if len(means) == 1:
         return None
     close: list[tuple[float, str, PairedCell]] = []
@@ -378,7 +384,7 @@ def _separation(table: Table, groups: Mapping[tuple[str, str], Mapping[str, Resu
             continue
         pc = _paired_cell(groups.get((v, scen), {}), groups.get((lowest, scen), {}), v, lowest, scen, metric, units)
         if not pc.excludes_zero:
-            close.append((means[v] - means[lowest], v, pc))
+            close.append((sign * (means[v] - means[lowest]), v, pc))
     if not close:
         return Separation(lowest, True)
     _, runner_up, pc = min(close, key=lambda c: c[0])

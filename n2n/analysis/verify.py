@@ -21,7 +21,8 @@ from typing import Mapping, Protocol, Sequence
 import numpy as np
 
 from n2n.analysis.metrics import _mean as counted_mean  # evaluation's average: NaN (excluded) samples skipped
-from n2n.analysis.table import METRICS, RECOMPUTED_MARK, UNVERIFIED_MARK, ResultRow, Table
+from n2n.analysis.metrics import metric_names
+from n2n.analysis.table import RECOMPUTED_MARK, UNVERIFIED_MARK, ResultRow, Table
 from n2n.io import read_json_or_none
 
 # results.csv is written with Python's shortest round-trip repr and compare's tables with 12
@@ -29,7 +30,6 @@ from n2n.io import read_json_or_none
 # numpy build differs by ~1e-16. An edit by hand (0.420 -> 0.421 is 2.4e-3) is far above 1e-9.
 REL_TOL = 1e-9
 ABS_TOL = 1e-12  # a value of zero (no collision) against a rounded zero
-CHECKED = (*METRICS, "n")
 PREDICTIONS = "predictions.npz"
 
 SampleValues = Mapping[str, Mapping[str, np.ndarray]]  # scenario (and "all") -> metric -> per-sample values
@@ -169,14 +169,16 @@ def check_rows(rows: Sequence[ResultRow], runs: Sequence[RunFiles], samples: Map
         for scen in sorted(set(truth) - {r.scenario for r in group}):
             values = truth[scen]
             report.mismatches.append(Mismatch(file, run.name, variant, "n", scen, None, values.get("n"), missing=True))
-            added.append(ResultRow(variant, seed, scen, {m: values.get(m) for m in METRICS}, int(values.get("n") or 0),
+            added.append(ResultRow(variant, seed, scen, {m: values.get(m) for m in metric_names(values)},
+                                   int(values.get("n") or 0),
                                    str(run.predictions_file()), group[0].training))
     return added
 
 
 def _check_row(row: ResultRow, truth: Mapping[str, float | None] | None, run: RunFiles, report: Verification) -> None:
     truth = truth or {"n": 0}  # a scenario the predictions have no sample of
-    for metric in CHECKED:
+    # every metric the row or its predictions have (a plugin's too), then the sample count
+    for metric in (*metric_names([*row.metrics, *truth]), "n"):
         said = float(row.n) if metric == "n" else row.metrics.get(metric)
         value = truth.get(metric)
         report.checked += 1

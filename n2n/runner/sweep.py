@@ -27,7 +27,9 @@ from n2n.runner.plan import plan_stages
 SWEEP_KEYS = ("name", "description", "extends", "base", "seeds", "overrides", "variants", "grid", "launcher", "logger",
               "budget", "tune")
 BUDGET_KEYS = ("steps", "samples", "patience")
-RESULT_COLUMNS = ("variant", "seed", "scenario", "aoe", "ade", "fde", "collision", "n", "run", *TRAINING_COLUMNS)
+# results.csv: these, a column per metric the runs evaluated (n2n.analysis.metrics.metric_names), then the rest
+ID_COLUMNS = ("variant", "seed", "scenario")
+TAIL_COLUMNS = ("n", "run", *TRAINING_COLUMNS)
 
 
 @dataclass
@@ -275,7 +277,10 @@ def format_plan(sweep: Sweep) -> str:
 
 
 def collect_results(sweep: Sweep) -> list[dict[str, Any]]:
-    """One row per (variant, seed, scenario) from each finished run's eval metrics."""
+    """One row per (variant, seed, scenario) from each finished run's eval metrics: every
+    registered metric its metrics.json holds (a plugin's too)."""
+    from n2n.analysis.metrics import metric_names
+
     rows = []
     for job in sweep.jobs:
         run_dir = Path(job.out) / "runs" / job.run_name
@@ -290,14 +295,21 @@ def collect_results(sweep: Sweep) -> list[dict[str, Any]]:
             if scenario.startswith("_") or not isinstance(values, dict):
                 continue
             rows.append({"variant": job.variant, "seed": job.seed, "scenario": scenario,
-                         **{k: values.get(k) for k in ("aoe", "ade", "fde", "collision", "n")}, "run": job.run_name,
+                         **{k: values.get(k) for k in metric_names(values)}, "n": values.get("n"), "run": job.run_name,
                          **training})
     return rows
 
 
+def result_columns(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """results.csv's header: the ids, a column per metric any row holds (in table order), the rest."""
+    from n2n.analysis.metrics import metric_names
+
+    return [*ID_COLUMNS, *metric_names(k for row in rows for k in row), *TAIL_COLUMNS]
+
+
 def write_results(rows: list[dict[str, Any]], path: Path) -> Path:
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=RESULT_COLUMNS)
+    writer = csv.DictWriter(buffer, fieldnames=result_columns(rows))
     writer.writeheader()
     writer.writerows(rows)
     return atomic_write_text(path, buffer.getvalue())
