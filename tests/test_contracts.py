@@ -182,3 +182,47 @@ def test_every_kind_has_a_contract_and_the_docs_state_it():
             section = doc.split(f"`{protocol.__name__}`", 1)[1].split("\n#", 1)[0]
             for piece in [*attrs, *methods]:
                 assert f"`{piece}" in section, (protocol.__name__, piece)
+
+
+def test_the_worked_examples_of_docs_plugins_register_and_work(tmp_path):
+    """Each kind's example in docs/plugins.md ("The contract of each kind") satisfies its contract
+    and does what its text says."""
+    import re
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+    from torch import nn
+
+    from n2n.analysis.metrics import Metric, MetricResult
+    from n2n.data.dataset import GNMDataset
+    from n2n.models.encoders import VisionEncoder
+    from n2n.models.weights import resolve_weights
+    from n2n.registry import register
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "plugins.md").read_text()
+    section = doc.split("## The contract of each kind", 1)[1].split("The registry follows timm's shape", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, re.S)
+    ns = {"np": np, "torch": torch, "nn": nn, "Metric": Metric, "MetricResult": MetricResult, "register": register,
+          "GNMDataset": GNMDataset, "VisionEncoder": VisionEncoder, "resolve_weights": resolve_weights}
+    names = {"encoder": "flat", "positional": "none", "decoder": "linear", "loss": "l1", "dataset": "my_lab",
+             "metric": "goal_cosine", "logger": "stdout", "launcher": "serial", "narrator": "silent"}
+    try:
+        for block in blocks:
+            exec(compile(block, "docs/plugins.md", "exec"), ns)  # noqa: S102 - the repository's own docs
+        for kind, name in names.items():
+            assert name in registry.names(kind), (kind, name)
+        x = torch.rand(2, 4, 8)
+        assert torch.equal(registry.build("positional", "none", d_model=8)(x), x)
+        assert registry.build("decoder", "linear", d_model=8, horizon=5)(x[:, 0]).shape == (2, 5, 2)
+        assert float(registry.build("loss", "l1")(torch.ones(3), torch.zeros(3))) == 1.0
+        assert registry.build("encoder", "flat")(torch.rand(2, 3, 3, 8, 8)).shape == (2, 3, 3)
+        assert registry.build("launcher", "serial").launch([]) == []
+        assert registry.build("narrator", "silent").signature == "silent"
+        assert registry.build("dataset", "my_lab", root=str(tmp_path)).root == tmp_path
+        gt = np.array([[[1.0, 0.0]], [[0.0, 1.0]]])
+        data = type("P", (), {"pred": np.array([[[2.0, 0.0]], [[1.0, 0.0]]]), "gt": gt})()
+        assert np.allclose(registry.build("metric", "goal_cosine").compute(data).values, [1.0, 0.0])
+    finally:
+        for kind, name in names.items():
+            registry._ENTRIES[kind].pop(name, None)
