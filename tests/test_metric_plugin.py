@@ -127,6 +127,12 @@ def test_higher_is_better_marks_the_highest_mean_best(goal_cosine):
     assert table.metrics == ("ade", goal_cosine)
     assert table.separation[("all", goal_cosine)].lowest == "high"   # the best of the column
     assert table.separation[("all", "ade")].lowest == "high"
+    from n2n.analysis.compare import markdown_table, separation_markdown
+
+    assert separation_markdown(table, [goal_cosine, "ade"]) == [
+        "- all GoalCos: highest high, not separated from low (no interval: one seed or no predictions)",
+        "- all ADE: lowest high, not separated from low (no interval: one seed or no predictions)"]
+    assert markdown_table(table).splitlines()[0] == "| Method | all ↓ADE | all ↑GoalCos |"
 
 
 def test_a_plugin_metric_value_edited_in_results_csv_is_caught(goal_cosine, tmp_path):

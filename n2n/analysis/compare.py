@@ -351,7 +351,7 @@ def summary_text(table: Table, digits: int = 3) -> str:
     title = (f"Scenario '{scen}', mean ± std over {'/'.join(map(str, seeds))} seed(s); {_better_text(metrics)} "
              "Per-scenario tables with 95% intervals are in results.md and report.html.")
     sep = None if headline is None else table.separation.get((scen, headline))
-    tail = [] if sep is None else [f"{_label(headline)}: {'best ' + sep.lowest + ', separated from every other variant' if sep.separated else separation_text(sep, digits)}"]
+    tail = [] if sep is None else [f"{_label(headline)}: {'best ' + sep.lowest + ', separated from every other variant' if sep.separated else separation_text(sep, digits, headline)}"]
     return "\n".join([title, _text_table(header, body), *tail])
 
 
@@ -438,17 +438,18 @@ def separation_markdown(table: Table, metrics: Sequence[str], digits: int = 3) -
             sep = table.separation.get((s, m))
             if sep is None or sep.separated or sep.pair is None:
                 continue
-            lines.append(f"- {s} {_label(m)}: {separation_text(sep, digits)}")
+            lines.append(f"- {s} {_label(m)}: {separation_text(sep, digits, m)}")
     return lines
 
 
-def separation_text(sep: Separation, digits: int = 3) -> str:
-    """'lowest X, not separated from Y (+d [lo, hi]; n≈K)'."""
+def separation_text(sep: Separation, digits: int = 3, metric: str | None = None) -> str:
+    """'lowest X, not separated from Y (+d [lo, hi]; n≈K)'; 'highest' where higher is better."""
     pc = sep.pair
+    best = "lowest" if metric is None or metric_info(metric).lower_is_better else "highest"
     if pc.interval is None or pc.interval.low is None:
-        return f"lowest {sep.lowest}, not separated from {sep.runner_up} (no interval: one seed or no predictions)"
+        return f"{best} {sep.lowest}, not separated from {sep.runner_up} (no interval: one seed or no predictions)"
     need = need_text(pc.seeds_needed)
-    return (f"lowest {sep.lowest}, not separated from {sep.runner_up} ({sep.runner_up} − {sep.lowest} "
+    return (f"{best} {sep.lowest}, not separated from {sep.runner_up} ({sep.runner_up} − {sep.lowest} "
             f"{pc.interval.estimate:+.{digits}f} [{pc.interval.low:.{digits}f}, {pc.interval.high:.{digits}f}]"
             + (")" if not need else "; no number of seeds would resolve it on this test set)"
                if math.isinf(pc.seeds_needed) else f"; {need} seeds would resolve it)"))

@@ -16,7 +16,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from n2n.analysis.metrics import DEFAULT_METRICS, aggregate, build_metrics, conventions, scenario_order
+from n2n.analysis.metrics import DEFAULT_METRICS, aggregate, build_metrics, conventions, metric_names, scenario_order
 from n2n.analysis.predictions import Predictions, load_predictions, save_predictions_npz
 from n2n.device import resolve_device
 from n2n.errors import UserError
@@ -286,9 +286,12 @@ def evaluate(net: Any, cfg: Mapping[str, Any], dataset: Any, split: str = "test"
 
 # ----------------------------------------------------------------------------- printing
 
-def format_metrics_table(metrics: Mapping[str, Any], columns: Sequence[str] = DEFAULT_METRICS) -> str:
-    """A plain-text table: one row per scenario (``all`` last), the metric columns and n."""
+def format_metrics_table(metrics: Mapping[str, Any], columns: Sequence[str] | None = None) -> str:
+    """A plain-text table: one row per scenario (``all`` last), the metric columns (by default every
+    registered metric the rows hold, in table order) and n."""
     rows = scenario_order([k for k in metrics if not k.startswith("_")])
+    if columns is None:
+        columns = metric_names(k for r in rows for k in metrics[r])
     cols = [c for c in columns if any(c in metrics[r] for r in rows)]
     header = ["scenario", *cols, "n"]
     body = []
