@@ -242,8 +242,8 @@ def problems(kind: str, name: str, obj: Any) -> list[str]:
     out = [f"attribute '{a}'" for a in attrs if not _declared(cls, a)]
     out += [f"method '{m}'" for m in methods if not callable(getattr(cls, m, None)) or _placeholder(getattr(cls, m))]
     injected = INJECTED.get(kind, ())
-    if injected:
-        params = inspect.signature(cls).parameters
+    if injected:  # a factory takes them itself
+        params = inspect.signature(obj).parameters
         if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
             out += [f"constructor parameter '{p}'" for p in injected if p not in params]
     out += _values(kind, name, cls)
@@ -267,7 +267,10 @@ def _values(kind: str, name: str, cls: type) -> list[str]:
             out.append(f"'aggregation' one of {', '.join(AGGREGATIONS)} (it has {getattr(cls, 'aggregation', None)!r})")
         if _declared(cls, "table1") and not isinstance(getattr(cls, "table1", None), bool):
             out.append(f"'table1' a bool (it has {getattr(cls, 'table1', None)!r})")
-    if kind == "encoder" and getattr(cls, "modality", None) not in ENCODERS:
+        order = getattr(cls, "order", None)
+        if _declared(cls, "order") and (isinstance(order, bool) or not isinstance(order, int)):
+            out.append(f"'order' an int (it has {order!r})")
+    if kind == "encoder" and _declared(cls, "modality") and getattr(cls, "modality", None) not in ENCODERS:
         out.append(f"'modality' one of {', '.join(ENCODERS)} (it has {getattr(cls, 'modality', None)!r})")
     return out
 

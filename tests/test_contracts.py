@@ -109,6 +109,8 @@ def test_a_constructor_taking_kwargs_takes_the_injected_parameters():
     ("unit", None, "a non-empty 'unit' (it has None)"),
     ("symbol", 3, "a non-empty 'symbol' (it has 3)"),
     ("table1", "yes", "'table1' a bool (it has 'yes')"),
+    ("order", 1.5, "'order' an int (it has 1.5)"),
+    ("order", True, "'order' an int (it has True)"),
     ("name", "other", "'name' equal to its registered name 'mine' (it says 'other')"),
 ])
 def test_a_metric_states_valid_values(attr, value, says):
@@ -141,6 +143,20 @@ def test_an_encoder_states_a_known_modality():
     ns["modality"] = "audio"
     with pytest.raises(UserError, match="'modality' one of vision, text"):
         contracts.check("encoder", "mic", type("Mic", (), ns))
+
+
+def test_a_factory_takes_the_injected_parameters_itself():
+    cls = type("Dec", (), {"forward": _method})   # built by the factory, not from YAML
+
+    def linear(d_model: int, horizon: int) -> cls:  # type: ignore[valid-type]
+        return cls()
+
+    def no_horizon(d_model: int) -> cls:  # type: ignore[valid-type]
+        return cls()
+
+    contracts.check("decoder", "f", linear)
+    with pytest.raises(UserError, match="lacks constructor parameter 'horizon'$"):
+        contracts.check("decoder", "f", no_horizon)
 
 
 def test_a_factory_is_checked_through_its_return_annotation():
@@ -226,3 +242,11 @@ def test_the_worked_examples_of_docs_plugins_register_and_work(tmp_path):
     finally:
         for kind, name in names.items():
             registry._ENTRIES[kind].pop(name, None)
+
+
+def test_an_encoder_without_a_modality_is_told_so_once():
+    ns = valid_namespace("encoder", "vision")
+    del ns["modality"]
+    with pytest.raises(UserError) as err:
+        contracts.check("encoder", "anon", type("Anon", (), ns))
+    assert str(err.value).endswith("it lacks attribute 'modality'")
