@@ -167,3 +167,12 @@ def test_a_tiny_sweep_then_compare_shows_the_plugin_metric(goal_cosine, tmp_path
                  "--reference", "a"]) == 0
     md = (tmp_path / "cmp" / "results.md").read_text()
     assert "↑GoalCos" in md and "ΔGoalCos" in md
+
+
+def test_a_training_curve_of_a_metric_in_metres_is_labelled_in_the_stage_unit(goal_cosine):
+    from n2n.analysis.plots import curve_ylabel
+
+    assert curve_ylabel("val/ade", "waypoint spacings") == "val ADE (waypoint spacings)"
+    assert curve_ylabel("val/fde") == "val FDE (m)"
+    assert curve_ylabel("val/goal_cosine") == "val/goal_cosine"   # not a distance
+    assert curve_ylabel("train/loss") == "train loss (a.u.)"

@@ -335,12 +335,15 @@ LINESTYLES = ("-", "--", ":", "-.")
 
 
 def curve_ylabel(metric: str, distance_unit: str = "m") -> str:
-    """The y label of a training curve, with its unit: displacement errors in ``distance_unit``,
-    losses in arbitrary units (each stage's loss has its own scale)."""
+    """The y label of a training curve, with its unit: a metric in metres (ADE, FDE) in
+    ``distance_unit``, losses in arbitrary units (each stage's loss has its own scale)."""
+    from n2n.analysis.metrics import metric_info
+
     name = metric.split("/")[-1]
     split = metric.split("/")[0] if "/" in metric else ""
-    if name in ("ade", "fde"):
-        return f"{split} {name.upper()} ({distance_unit})".strip()
+    info = metric_info(name)
+    if info.unit == "metres":
+        return f"{split} {info.label} ({distance_unit})".strip()
     if name == "loss":
         return f"{split} loss (a.u.)".strip()
     return metric
