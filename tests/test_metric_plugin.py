@@ -176,3 +176,31 @@ def test_a_training_curve_of_a_metric_in_metres_is_labelled_in_the_stage_unit(go
     assert curve_ylabel("val/fde") == "val FDE (m)"
     assert curve_ylabel("val/goal_cosine") == "val/goal_cosine"   # not a distance
     assert curve_ylabel("train/loss") == "train loss (a.u.)"
+
+
+def test_an_entry_point_plugin_breaking_its_contract_stops_discovery_in_one_line(tmp_path, monkeypatch):
+    site = tmp_path / "site"
+    (site / "n2n_badmetric").mkdir(parents=True)
+    (site / "n2n_badmetric" / "__init__.py").write_text(PLUGIN.replace('direction, minimum = "higher"',
+                                                                       'direction, minimum = "up"'))
+    dist = site / "n2n_badmetric-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: n2n-badmetric\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[n2n.plugins]\nbad = n2n_badmetric\n")
+    monkeypatch.syspath_prepend(str(site))
+    importlib.invalidate_caches()
+    from n2n.errors import UserError
+
+    try:
+        with pytest.raises(UserError) as err:
+            registry.rediscover()
+        msg = str(err.value)
+        assert "\n" not in msg and msg.startswith("plugin entry point 'bad' (n2n_badmetric) failed to import: ")
+        assert "metric 'goal_cosine' (n2n_badmetric.GoalCosine) does not satisfy the metric contract" in msg
+        assert "'direction' one of lower, higher (it has 'up')" in msg
+        assert "goal_cosine" not in registry._ENTRIES["metric"]
+    finally:
+        sys.modules.pop("n2n_badmetric", None)
+        monkeypatch.undo()
+        importlib.invalidate_caches()
+        registry.rediscover()   # the registry as it was, for the tests after this one
