@@ -81,8 +81,8 @@ def test_a_four_trial_study_shares_stages_writes_its_table_and_best_yaml(data, t
 
 
 def test_a_failed_trial_is_recorded_with_its_reason_and_the_study_goes_on(data, tmp_path, capsys):
-    from n2n.runner.tune import TuneSpec, prepare, storage_url
-    from n2n.runner.tune_space import parse_space
+    from n2n.runner.tune.study import TuneSpec, prepare, storage_url
+    from n2n.runner.tune.space import parse_space
 
     out = tmp_path / "out"
     space = {"pretrain.batch_size": {"type": "categorical", "choices": [16, 500]}}

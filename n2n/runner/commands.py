@@ -67,9 +67,9 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    from n2n.runner.tune_worker import run_tune
-    from n2n.runner.tune_args import spec_from_args
-    from n2n.runner.tune_report import write_reports
+    from n2n.runner.tune.worker import run_tune
+    from n2n.runner.tune.args import spec_from_args
+    from n2n.runner.tune.report import write_reports
 
     spec, launcher, params = spec_from_args(args)
     started = time.time()
@@ -168,7 +168,7 @@ def add_commands(sub) -> None:
     p.add_argument("--force", action="store_true", help="retrain every stage once")
     p.set_defaults(func=_sweep)
 
-    from n2n.runner.tune_args import add_tune_arguments
+    from n2n.runner.tune.args import add_tune_arguments
 
     p = sub.add_parser("tune", help="hyper-parameter search with Optuna; every trial is a run in the store")
     add_tune_arguments(p)

@@ -36,7 +36,7 @@ class Sweep:
     jobs: list[RunJob]
     launcher: dict[str, Any]
     source: Path
-    tuning: dict[str, Any] = field(default_factory=dict)  # variant label -> TuneSpec (n2n.runner.sweep_tune)
+    tuning: dict[str, Any] = field(default_factory=dict)  # variant label -> TuneSpec (n2n.runner.tune.variants)
 
 
 def _override_list(raw: Any, where: str) -> list[str]:
@@ -206,7 +206,7 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
                                                 "launcher")
     sweep = Sweep(name, jobs, {"name": lname, **params}, path)
     if labels:
-        from n2n.runner.sweep_tune import tune_specs
+        from n2n.runner.tune.variants import tune_specs
 
         sweep.tuning = tune_specs(sweep, labels)
     return sweep
@@ -216,7 +216,7 @@ def _tune_settings(raw: dict[str, Any], path: Path, variants: dict[str, Any]) ->
     """variant name -> its ``tune:`` settings (the sweep-wide ones, merged with the variant's own)."""
     if "tune" not in raw and not any(isinstance(v, dict) and "tune" in v for v in (raw.get("variants") or {}).values()):
         return {}
-    from n2n.runner.sweep_tune import check_tune_keys, parse_tune
+    from n2n.runner.tune.variants import check_tune_keys, parse_tune
 
     top = None if raw.get("tune") is None else check_tune_keys(raw["tune"], f"{path}: tune")
     out = {}
@@ -267,7 +267,7 @@ def format_plan(sweep: Sweep) -> str:
     lines += ["", f"finished: {status.get('done', 0)}; will train or evaluate: {len(todo)} "
                   f"({status.get('partial', 0)} resume from a checkpoint, {status.get('failed', 0)} retry after failure)"]
     if sweep.tuning:
-        from n2n.runner.sweep_tune import check_tuning, format_tuning
+        from n2n.runner.tune.variants import check_tuning, format_tuning
 
         check_tuning(sweep.tuning)
         lines += format_tuning(sweep.tuning)
@@ -318,8 +318,8 @@ def run_sweep(sweep: Sweep) -> tuple[list[dict[str, Any]], Path]:
 def _tune_first(sweep: Sweep, out: Path) -> tuple[list[RunJob], list[dict[str, Any]]]:
     """Tune each tuned variant, then give its seed runs the best values; a variant whose study
     finished no trial fails its runs."""
-    from n2n.runner.sweep_tune import check_tuning, tune_variants, write_summary
-    from n2n.runner.tune_space import overrides_for
+    from n2n.runner.tune.variants import check_tuning, tune_variants, write_summary
+    from n2n.runner.tune.space import overrides_for
 
     check_tuning(sweep.tuning)
     chosen = tune_variants(sweep, sweep.tuning)

@@ -16,9 +16,9 @@ from typing import Any, Callable
 
 from n2n.errors import UserError
 from n2n.io import atomic_write_json, file_lock, read_json_or_none
-from n2n.runner.tune import (TrialFailed, TuneSpec, budget_used, load, lock_path, make_pruner, make_sampler, one_line,
+from n2n.runner.tune.study import (TrialFailed, TuneSpec, budget_used, load, lock_path, make_pruner, make_sampler, one_line,
                              prepare, recover_interrupted)
-from n2n.runner.tune_space import Param, overrides_for
+from n2n.runner.tune.space import Param, overrides_for
 
 
 # ------------------------------------------------------------------ one trial
@@ -152,7 +152,7 @@ def _local_workers(spec: TuneSpec, slots: list[dict[str, str]]) -> list[dict[str
         log = folder / f"{spec.study}-worker{k}.log"
         print(f"started tune worker {k} (log: {log})", flush=True)
         with open(log, "w") as fh:
-            procs.append(subprocess.Popen([sys.executable, "-m", "n2n.runner.tune_worker", "--worker", str(spec_file)],
+            procs.append(subprocess.Popen([sys.executable, "-m", "n2n.runner.tune.worker", "--worker", str(spec_file)],
                                           env={**os.environ, **env}, stdout=fh, stderr=subprocess.STDOUT))
     results = []
     for k, proc in enumerate(procs):
@@ -199,9 +199,9 @@ def run_tune(spec: TuneSpec, launcher: str = "local", parallel: int | None = Non
 
 
 def main(argv: list[str]) -> int:
-    """``python -m n2n.runner.tune_worker --worker SPEC.json``: one worker of a local parallel study."""
+    """``python -m n2n.runner.tune.worker --worker SPEC.json``: one worker of a local parallel study."""
     if len(argv) != 2 or argv[0] != "--worker":
-        print("usage: python -m n2n.runner.tune_worker --worker SPEC.json", file=sys.stderr)
+        print("usage: python -m n2n.runner.tune.worker --worker SPEC.json", file=sys.stderr)
         return 2
     raw = json.loads(Path(argv[1]).read_text())
     raw["space"] = [Param(**{**p, "choices": tuple(p["choices"])}) for p in raw["space"]]

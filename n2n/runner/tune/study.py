@@ -1,6 +1,6 @@
 """``n2n tune``: hyper-parameter search with Optuna, each trial an ordinary n2n run in the stage store.
 This module is the study: its spec, storage, samplers and pruners, budget and recovery
-(``tune_worker`` runs the trials).
+(``worker`` runs the trials).
 
 The study lives in a database (SQLite at ``DIR/study.db`` by default), so it survives a kill and is
 shared by every worker: ``n2n tune`` processes, local worker processes or SLURM array tasks on the
@@ -21,7 +21,7 @@ from typing import Any
 
 from n2n.errors import UserError
 from n2n.io import file_lock
-from n2n.runner.tune_space import Param, check_space
+from n2n.runner.tune.space import Param, check_space
 
 SAMPLERS = ("tpe", "random")
 PRUNERS = ("median", "hyperband", "none")

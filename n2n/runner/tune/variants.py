@@ -10,8 +10,8 @@ from typing import Any
 
 from n2n.errors import UserError, did_you_mean
 from n2n.io import atomic_write_json, atomic_write_text
-from n2n.runner.tune import DIRECTIONS, PRUNERS, SAMPLERS, TuneSpec, storage_url
-from n2n.runner.tune_space import load_space, parse_space
+from n2n.runner.tune.study import DIRECTIONS, PRUNERS, SAMPLERS, TuneSpec, storage_url
+from n2n.runner.tune.space import load_space, parse_space
 
 TUNE_KEYS = ("space", "trials", "metric", "direction", "sampler", "pruner", "seed")
 
@@ -70,7 +70,7 @@ def tune_specs(sweep: Any, settings: dict[str, dict[str, Any]]) -> dict[str, Tun
 
 def check_tuning(specs: dict[str, TuneSpec]) -> None:
     """Every space through its variant's schema before anything trains."""
-    from n2n.runner.tune_space import check_space
+    from n2n.runner.tune.space import check_space
 
     for label, spec in specs.items():
         check_space(spec.space, spec.experiment, spec.overrides, f"tune of {label}")
@@ -88,8 +88,8 @@ def format_tuning(specs: dict[str, TuneSpec]) -> list[str]:
 
 def tune_variants(sweep: Any, specs: dict[str, TuneSpec]) -> dict[str, dict[str, Any]]:
     """Run each variant's study with the sweep's launcher; returns label -> chosen values."""
-    from n2n.runner.tune_worker import run_tune
-    from n2n.runner.tune_report import best_trial, write_reports
+    from n2n.runner.tune.worker import run_tune
+    from n2n.runner.tune.report import best_trial, write_reports
 
     params = {k: v for k, v in sweep.launcher.items() if k != "name"}
     name = sweep.launcher["name"]

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from n2n.errors import UserError
-from n2n.runner.tune import DIRECTIONS, PRUNERS, SAMPLERS, TuneSpec, storage_url
+from n2n.runner.tune.study import DIRECTIONS, PRUNERS, SAMPLERS, TuneSpec, storage_url
 
 
 def add_tune_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,7 +44,7 @@ def spec_from_args(args: argparse.Namespace) -> tuple[TuneSpec, dict[str, Any], 
     """The study's spec, checked before anything runs: experiment, space, names, trial count."""
     from n2n.policies.loading import load_experiment
     from n2n.runner.pipeline import check_run_name
-    from n2n.runner.tune_space import load_space
+    from n2n.runner.tune.space import load_space
 
     if args.trials < 1:
         raise UserError(f"--trials: expected at least 1, got {args.trials}")

@@ -11,8 +11,8 @@ import yaml
 
 from n2n.config.loader import apply_overrides
 from n2n.io import atomic_file, atomic_write_text
-from n2n.runner.tune import TuneSpec
-from n2n.runner.tune_space import overrides_for
+from n2n.runner.tune.study import TuneSpec
+from n2n.runner.tune.space import overrides_for
 
 EXTRA_COLUMNS = ("duration_s", "pruned_epoch", "run", "error")
 
