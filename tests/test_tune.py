@@ -156,7 +156,8 @@ def test_local_parallel_workers_share_a_journal_file(data, tmp_path, capsys):
 
     study = optuna.load_study(study_name="quickstart", storage=JournalStorage(JournalFileBackend(str(journal))))
     assert [t.state.name for t in study.get_trials()] == ["COMPLETE"] * 3
-    ran = [json.loads(log.read_text().strip().splitlines()[-1])["trials"] for log in logs]
+    # each worker's log ends with the trials it ran: "tune worker K done: {...}"
+    ran = [json.loads(log.read_text().strip().splitlines()[-1].split(" done: ", 1)[1])["trials"] for log in logs]
     assert sorted(n for r in ran for n in r) == [0, 1, 2]
     assert not (out / "study.db").exists() and len(list(csv.DictReader((out / "trials.csv").open()))) == 3
 

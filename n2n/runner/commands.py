@@ -71,10 +71,9 @@ def _tune(args: argparse.Namespace) -> int:
     from n2n.runner.tune.args import spec_from_args
     from n2n.runner.tune.report import write_reports
 
-    spec, launcher, params = spec_from_args(args)
+    spec, launcher = spec_from_args(args)
     started = time.time()
-    parallel = args.parallel if args.parallel is not None or launcher["name"] != "local" else params.get("parallel")
-    study = run_tune(spec, launcher["name"], parallel, {} if launcher["name"] == "local" else params)
+    study = run_tune(spec, launcher, args.parallel)
     report = write_reports(study, spec)
     print(report["table"], end="")
     best = report["best"]
@@ -139,6 +138,8 @@ def _verify_results(store: Path) -> int:
 
 
 def add_commands(sub) -> None:
+    from n2n.runner.launchers import launcher_names
+
     runs = sub.add_parser("runs", help="inspect a run store")
     runs_sub = runs.add_subparsers(dest="action", metavar="ACTION", required=True)
     p = runs_sub.add_parser("verify", help="check every finished stage's artifacts against their recorded size and "
@@ -164,7 +165,7 @@ def add_commands(sub) -> None:
     p.add_argument("overrides", nargs="*", help="dotlist overrides applied to every run")
     p.add_argument("--out", default="runs", help="stage store, run records and results.csv (default: runs)")
     p.add_argument("--dry-run", action="store_true", help="print the runs and stages; train nothing")
-    p.add_argument("--launcher", choices=["local", "submitit"], help="override the sweep file's launcher")
+    p.add_argument("--launcher", choices=launcher_names(), help="override the sweep file's launcher")
     p.add_argument("--force", action="store_true", help="retrain every stage once")
     p.set_defaults(func=_sweep)
 

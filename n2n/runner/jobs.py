@@ -1,13 +1,35 @@
-"""A run as a picklable job, executed in-process, in a worker subprocess or on a SLURM node."""
+"""What a launcher runs: a job, picklable, executed in-process, in a worker subprocess or on a
+SLURM node. A sweep's jobs are its runs (``RunJob``); ``n2n tune``'s are its workers
+(``n2n.runner.tune.worker.TuneWorker``), so both commands launch through one contract."""
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import sys
 import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
+
+
+@runtime_checkable
+class Job(Protocol):
+    """One unit a launcher runs (docs/plugins.md, "launcher"). ``execute`` returns a result
+    ``{"run": run_name, "status": ..., "error": ...}`` and, for a run, never raises: one failed
+    run must not end a sweep."""
+
+    run_name: str
+    out: str                        # the stage store every job of a launch shares
+
+    @property
+    def log(self) -> Path: ...      # where a worker process sends this job's output
+
+    def load(self) -> Any: ...      # the experiment it trains (a launcher reads its trainer.devices)
+
+    def execute(self, forced: set[str]) -> dict[str, Any]: ...
+
+    def to_json(self) -> dict[str, Any]: ...
 
 
 @dataclass
@@ -27,9 +49,28 @@ class RunJob:
 
         return load_experiment(self.experiment, [*self.overrides, f"seed={self.seed}"])
 
+    @property
+    def log(self) -> Path:
+        return Path(self.out) / "runs" / f"{self.run_name}.log"
 
-def execute_job(job: RunJob, forced: set[str] | None = None) -> dict[str, Any]:
-    """Run one job; a failure is returned as data, never raised, so other runs go on."""
+    def execute(self, forced: set[str]) -> dict[str, Any]:
+        return execute_run(self, forced)
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, raw: dict[str, Any]) -> RunJob:
+        return cls(**raw)
+
+
+def execute_job(job: Job, forced: set[str] | None = None) -> dict[str, Any]:
+    """Run one job of any kind (a top-level function: submitit pickles it for its array)."""
+    return job.execute(forced if forced is not None else set())
+
+
+def execute_run(job: RunJob, forced: set[str] | None = None) -> dict[str, Any]:
+    """Run one run; a failure is returned as data, never raised, so other runs go on."""
     from n2n.errors import UserError
     from n2n.runner.pipeline import RunOptions, run_experiment
 
@@ -69,7 +110,7 @@ def serve() -> int:
     forced: set[str] = set()
     for line in sys.stdin:
         request = json.loads(line)
-        job = RunJob(**json.loads(Path(request["job"]).read_text()))
+        job = load_job(Path(request["job"]))
         with open(request["log"], "w") as log:
             os.dup2(log.fileno(), 1)
             os.dup2(log.fileno(), 2)
@@ -96,9 +137,20 @@ def main(argv: list[str]) -> int:
     return serve()
 
 
-def dump(job: RunJob, path: Path) -> Path:
-    path.write_text(json.dumps(asdict(job)))
+def dump(job: Job, path: Path) -> Path:
+    """``job`` as JSON, with its class, for a worker process (``load_job``)."""
+    kind = type(job)
+    path.write_text(json.dumps({"type": f"{kind.__module__}:{kind.__qualname__}", "job": job.to_json()}))
     return path
+
+
+def load_job(path: Path) -> Job:
+    """The job ``dump`` wrote: only n2n's own job classes, which a launcher of n2n writes."""
+    raw = json.loads(path.read_text())
+    module, _, name = raw["type"].partition(":")
+    if module.split(".")[0] != "n2n":
+        raise ValueError(f"{path}: not an n2n job class: {raw['type']}")
+    return getattr(importlib.import_module(module), name).from_json(raw["job"])
 
 
 if __name__ == "__main__":

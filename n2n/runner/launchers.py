@@ -1,8 +1,11 @@
-"""Launcher plugins: how a sweep's runs are executed.
+"""Launcher plugins: how a sweep's runs and ``n2n tune``'s workers are executed.
 
-``local`` runs sequentially in this process on CPU, or one run per visible GPU in parallel.
-``submitit`` submits a SLURM job array (submitit's local executor when there is no SLURM).
-Concurrent runs that need the same stage wait on its lock instead of training it twice.
+A launcher is built from ``{name, **params}`` (a sweep's ``launcher:`` section, or ``n2n tune
+--launcher NAME --launcher-param K=V``) and has one method, ``launch(jobs)`` (``Launcher``): the
+jobs are a sweep's runs or a study's workers (``n2n.runner.jobs.Job``), so a launcher plugin
+serves both commands. ``local`` runs sequentially in this process on CPU, or one job per visible
+GPU in parallel. ``submitit`` submits a SLURM job array (submitit's local executor when there is
+no SLURM). Concurrent runs that need the same stage wait on its lock instead of training it twice.
 """
 from __future__ import annotations
 
@@ -13,11 +16,39 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Literal, Mapping, Protocol, Sequence, runtime_checkable
 
+from n2n import registry
 from n2n.errors import UserError
 from n2n.registry import register
-from n2n.runner.jobs import RunJob, dump, execute_job
+from n2n.runner.jobs import Job, dump, execute_job
+
+
+@runtime_checkable
+class Launcher(Protocol):
+    """A ``launcher`` plugin. ``launch`` runs every job (``job.execute(forced)``, in this process
+    or another; ``execute_job`` is the picklable entry) and returns their results in order, a
+    failed job's as ``{"run", "status": "failed", "error"}``: it never raises for one job.
+    Optional: ``slots``, how many jobs it runs at once (``n2n tune`` starts that many workers;
+    without it, ``--parallel`` of them, default min(trials, 4)); and a constructor parameter
+    ``parallel``, which ``n2n tune --parallel K`` sets too."""
+
+    def launch(self, jobs: Sequence[Job]) -> list[dict[str, Any]]: ...
+
+
+def launcher_names() -> list[str]:
+    """Every registered launcher, a plugin's included: what ``n2n sweep`` and ``n2n tune`` offer.
+    Read from the cards while nothing but n2n is installed (no import of torch for ``--help``)."""
+    return list(registry.catalogue("launcher")["launcher"])
+
+
+def build_launcher(settings: Mapping[str, Any]) -> Launcher:
+    """The launcher ``{name, **params}`` describes (params already checked against its signature)."""
+    launcher = registry.build("launcher", settings["name"], **{k: v for k, v in settings.items() if k != "name"})
+    if not isinstance(launcher, Launcher):
+        raise UserError(f"launcher {settings['name']}: {type(launcher).__qualname__} has no launch(jobs) method "
+                        f"(docs/plugins.md, 'launcher')")
+    return launcher
 
 
 def visible_gpus() -> list[str]:
@@ -58,7 +89,7 @@ def requested_devices(trainer: dict[str, Any]) -> int:
     return int(devices) if isinstance(devices, int) and devices > 1 else 1
 
 
-def refuse_multi_device_runs(jobs: Sequence[RunJob], gpus: int) -> None:
+def refuse_multi_device_runs(jobs: Sequence[Job], gpus: int) -> None:
     """A local GPU worker sees one GPU, and Lightning's DDP launcher cannot re-run a worker: a
     run asking for several devices would fail in every worker, so the sweep stops first."""
     multi = [f"{job.run_name} ({n})" for job in jobs if (n := requested_devices(job.load().cfg["trainer"])) > 1]
@@ -91,7 +122,12 @@ class LocalLauncher:
     def __init__(self, parallel: int | None = None):
         self.parallel = parallel
 
-    def launch(self, jobs: Sequence[RunJob]) -> list[dict[str, Any]]:
+    @property
+    def slots(self) -> int:
+        """Jobs at once: one per visible GPU (``parallel`` caps it), else ``parallel`` (or 1)."""
+        return len(local_slots(self.parallel))
+
+    def launch(self, jobs: Sequence[Job]) -> list[dict[str, Any]]:
         slots = local_slots(self.parallel)
         if len(slots) > 1:
             if "CUDA_VISIBLE_DEVICES" in slots[0]:  # one GPU a worker; the CPU cores (data loading) shared
@@ -100,9 +136,10 @@ class LocalLauncher:
         forced: set[str] = set()
         return [execute_job(job, forced) for job in jobs]
 
-    def _parallel(self, jobs: list[RunJob], slots: list[dict[str, str]]) -> list[dict[str, Any]]:
+    def _parallel(self, jobs: list[Job], slots: list[dict[str, str]]) -> list[dict[str, Any]]:
         """One persistent worker process per slot (``n2n.runner.jobs --serve``), each taking the next
-        pending run; every run's output goes to ``runs/<run>.log`` and progress lines come here."""
+        pending job; every job's output goes to its log (a run's: ``runs/<run>.log``) and progress
+        lines come here."""
         import threading
         import time
 
@@ -123,7 +160,7 @@ class LocalLauncher:
                     proc = subprocess.Popen([sys.executable, "-m", "n2n.runner.jobs", "--serve"],
                                             env={**os.environ, **slot_env}, stdin=subprocess.PIPE,
                                             stdout=subprocess.PIPE, text=True)
-                log = Path(job.out) / "runs" / f"{job.run_name}.log"  # a file, not a pipe: it never fills up
+                log = job.log  # a file, not a pipe: it never fills up
                 log.parent.mkdir(parents=True, exist_ok=True)
                 print(f"started {job.run_name} (log: {log})", flush=True)
                 started = time.monotonic()
@@ -182,7 +219,7 @@ class SubmititLauncher:
         ex.update_parameters(**params)
         return ex
 
-    def launch(self, jobs: Sequence[RunJob]) -> list[dict[str, Any]]:
+    def launch(self, jobs: Sequence[Job]) -> list[dict[str, Any]]:
         if not jobs:
             return []
         try:
@@ -195,5 +232,7 @@ class SubmititLauncher:
             try:
                 results.append(handle.result())
             except Exception as exc:  # a job killed by SLURM, or a crash in the worker
-                results.append({"run": job.run_name, "status": "failed", "error": str(exc).splitlines()[-1][:300]})
+                lines = str(exc).strip().splitlines()
+                results.append({"run": job.run_name, "status": "failed",
+                                "error": (lines[-1] if lines else type(exc).__name__)[:300]})
         return results

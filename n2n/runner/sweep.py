@@ -19,6 +19,7 @@ from n2n.config.schema import Validator
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
+from n2n.runner.launchers import build_launcher
 from n2n.io import read_json_or_none
 from n2n.analysis.training_totals import TRAINING_COLUMNS, converged_flag, run_training
 from n2n.runner.pipeline import stage_status
@@ -309,8 +310,7 @@ def run_sweep(sweep: Sweep) -> tuple[list[dict[str, Any]], Path]:
     jobs, untuned = list(sweep.jobs), []
     if sweep.tuning:
         jobs, untuned = _tune_first(sweep, out)
-    launcher = registry.build("launcher", sweep.launcher["name"], **{k: v for k, v in sweep.launcher.items() if k != "name"})
-    results = [*launcher.launch(jobs), *untuned]
+    results = [*build_launcher(sweep.launcher).launch(jobs), *untuned]
     csv_path = write_results(collect_results(sweep), out / "results.csv")
     return results, csv_path
 

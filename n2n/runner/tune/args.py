@@ -10,6 +10,8 @@ from n2n.runner.tune.study import DIRECTIONS, PRUNERS, SAMPLERS, TuneSpec, stora
 
 
 def add_tune_arguments(p: argparse.ArgumentParser) -> None:
+    from n2n.runner.launchers import launcher_names
+
     p.add_argument("experiment", help="experiment YAML file")
     p.add_argument("overrides", nargs="*", help="dotlist overrides applied to every trial")
     p.add_argument("--space", required=True, help="search space YAML: dotted key -> {type: float|int|categorical, "
@@ -25,9 +27,11 @@ def add_tune_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--storage", help="Optuna storage: an RDB URL (sqlite:///F, postgresql://...) or a journal "
                                      "file (journal:PATH); default sqlite:///OUT/study.db")
     p.add_argument("--study", help="study name (default: the experiment's name)")
-    p.add_argument("--launcher", choices=["local", "submitit"], default="local")
-    p.add_argument("--parallel", type=int, help="workers at once (local: default one per GPU, else 1; "
-                                                "submitit: array tasks, default min(trials, 4))")
+    p.add_argument("--launcher", choices=launcher_names(), default="local",
+                   help="any registered launcher, as n2n sweep's (default: local)")
+    p.add_argument("--parallel", type=int, help="workers (local: at once, default one per GPU, else 1; "
+                                                "submitit: array tasks; default min(trials, 4) for a launcher "
+                                                "that does not say how many jobs it runs at once)")
     p.add_argument("--launcher-param", action="append", default=[], metavar="KEY=VALUE",
                    help="a launcher parameter, e.g. partition=gpu or cluster=local (repeatable)")
 
@@ -40,8 +44,21 @@ def launcher_params(name: str, items: list[str]) -> dict[str, Any]:
     return Validator("--launcher-param").plugin_params("launcher", name, raw, "launcher")
 
 
-def spec_from_args(args: argparse.Namespace) -> tuple[TuneSpec, dict[str, Any], dict[str, Any]]:
-    """The study's spec, checked before anything runs: experiment, space, names, trial count."""
+def launcher_settings(name: str, items: list[str], parallel: int | None) -> dict[str, Any]:
+    """``{name, **params}`` as a sweep's ``launcher:`` section; ``--parallel`` also sets a launcher's
+    own ``parallel`` parameter where it has one (local: the worker processes at once)."""
+    from n2n import registry
+
+    params = launcher_params(name, items)
+    if parallel is not None and "parallel" in registry.signature_params("launcher", name) \
+            and params.get("parallel") is None:  # --launcher-param parallel=K, given, wins
+        params["parallel"] = parallel
+    return {"name": name, **params}
+
+
+def spec_from_args(args: argparse.Namespace) -> tuple[TuneSpec, dict[str, Any]]:
+    """The study's spec and its launcher, checked before anything runs: experiment, space, names,
+    trial count, the launcher's parameters."""
     from n2n.policies.loading import load_experiment
     from n2n.runner.pipeline import check_run_name
     from n2n.runner.tune.space import load_space
@@ -59,4 +76,4 @@ def spec_from_args(args: argparse.Namespace) -> tuple[TuneSpec, dict[str, Any], 
                     space=load_space(args.space), trials=args.trials, out=str(out),
                     storage=storage_url(out, args.storage), study=study, metric=args.metric,
                     direction=args.direction, sampler=args.sampler, pruner=args.pruner, seed=args.seed)
-    return spec, {"name": args.launcher}, launcher_params(args.launcher, args.launcher_param)
+    return spec, launcher_settings(args.launcher, args.launcher_param, args.parallel)

@@ -91,13 +91,10 @@ def tune_variants(sweep: Any, specs: dict[str, TuneSpec]) -> dict[str, dict[str,
     from n2n.runner.tune.worker import run_tune
     from n2n.runner.tune.report import best_trial, write_reports
 
-    params = {k: v for k, v in sweep.launcher.items() if k != "name"}
-    name = sweep.launcher["name"]
     chosen = {}
     for label, spec in specs.items():
         print(f"tuning {label}: {spec.trials} trials ({spec.direction} {spec.metric})", flush=True)
-        parallel = params.get("parallel") if name == "local" else None
-        study = run_tune(spec, name, parallel, {} if name == "local" else params)
+        study = run_tune(spec, sweep.launcher)
         report_dir = Path(spec.out) / "tuning" / label
         write_reports(study, spec, report_dir)
         best = best_trial(study)

@@ -1,6 +1,7 @@
 """``n2n tune``'s workers: one trial as an n2n run (pruned through a Lightning callback), the
-worker loop that takes trials from the study's global budget, and the launchers that start
-workers: in this process, ``--parallel`` local processes, or a submitit (SLURM) array.
+worker loop that takes trials from the study's global budget, and the worker as a job
+(``TuneWorker``) that any launcher plugin starts, as it starts a sweep's runs (n2n.runner.launchers):
+in this process, ``--parallel`` local processes, or a submitit (SLURM) array.
 """
 from __future__ import annotations
 
@@ -8,16 +9,15 @@ import contextlib
 import json
 import os
 import socket
-import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from n2n.errors import UserError
-from n2n.io import atomic_write_json, file_lock, read_json_or_none
-from n2n.runner.tune.study import (TrialFailed, TuneSpec, budget_used, load, lock_path, make_pruner, make_sampler, one_line,
-                             prepare, recover_interrupted)
+from n2n.io import file_lock, read_json_or_none
+from n2n.runner.tune.study import (TrialFailed, TuneSpec, budget_used, load, lock_path, make_pruner, make_sampler,
+                                   one_line, prepare, recover_interrupted)
 from n2n.runner.tune.space import Param, overrides_for
 
 
@@ -139,75 +139,60 @@ def run_worker(spec: TuneSpec) -> dict[str, Any]:
     return {"worker": os.getpid(), "host": socket.gethostname(), "trials": ran}
 
 
-def _local_workers(spec: TuneSpec, slots: list[dict[str, str]]) -> list[dict[str, Any]]:
-    """One worker process per slot on this machine, each with its slot's GPU or share of the cores."""
-    import subprocess
+@dataclass
+class TuneWorker:
+    """One worker of a study as a launcher's job (n2n.runner.jobs.Job): it takes trials until the
+    study's budget is spent, in this process, a local worker process or a SLURM array task."""
 
-    folder = Path(spec.out) / "tune"
-    folder.mkdir(parents=True, exist_ok=True)
-    spec_file = folder / f"{spec.study}.json"
-    atomic_write_json(spec_file, asdict(spec))
-    procs = []
-    for k, env in enumerate(slots):
-        log = folder / f"{spec.study}-worker{k}.log"
-        print(f"started tune worker {k} (log: {log})", flush=True)
-        with open(log, "w") as fh:
-            procs.append(subprocess.Popen([sys.executable, "-m", "n2n.runner.tune.worker", "--worker", str(spec_file)],
-                                          env={**os.environ, **env}, stdout=fh, stderr=subprocess.STDOUT))
-    results = []
-    for k, proc in enumerate(procs):
-        code = proc.wait()
-        results.append({"worker": proc.pid, "code": code})
-        if code:
-            print(f"tune worker {k} exited with code {code} (see {folder / f'{spec.study}-worker{k}.log'})", flush=True)
-    return results
+    spec: TuneSpec
+    index: int = 0
+
+    @property
+    def run_name(self) -> str:
+        return f"{self.spec.study}-worker{self.index}"
+
+    @property
+    def out(self) -> str:
+        return self.spec.out
+
+    @property
+    def log(self) -> Path:
+        return Path(self.spec.out) / "tune" / f"{self.run_name}.log"
+
+    def load(self) -> Any:
+        from n2n.policies.loading import load_experiment
+
+        return load_experiment(self.spec.experiment, self.spec.overrides)
+
+    def execute(self, forced: set[str]) -> dict[str, Any]:
+        """A trial's failure is the study's record, not the worker's; a mistake every trial would
+        repeat (``--metric``) raises, and stops the study."""
+        ran = run_worker(self.spec)
+        print(f"tune worker {self.index} done: {json.dumps(ran)}", flush=True)  # its log's last line
+        return {"run": self.run_name, "status": "done", "error": None, **ran}
+
+    def to_json(self) -> dict[str, Any]:
+        return {"spec": asdict(self.spec), "index": self.index}
+
+    @classmethod
+    def from_json(cls, raw: dict[str, Any]) -> TuneWorker:
+        spec = dict(raw["spec"])
+        spec["space"] = [Param(**{**p, "choices": tuple(p["choices"])}) for p in spec["space"]]
+        return cls(TuneSpec(**spec), int(raw["index"]))
 
 
-def _submitit_workers(spec: TuneSpec, parallel: int, params: dict[str, Any]) -> list[dict[str, Any]]:
-    """A SLURM array of ``parallel`` workers on the shared storage (submitit's local executor without SLURM)."""
-    from n2n.runner.launchers import SubmititLauncher
-
-    try:
-        ex = SubmititLauncher(**params).executor(Path(spec.out))
-    except ModuleNotFoundError:
-        raise UserError("launcher submitit: the submitit package is not installed (pip install submitit)") from None
-    handles = ex.map_array(run_worker, [spec] * parallel)
-    results = []
-    for handle in handles:
-        try:
-            results.append(handle.result())
-        except Exception as exc:  # a task killed by SLURM: its trial is retried by the next worker
-            results.append({"error": one_line(str(exc).strip().splitlines()[-1] if str(exc).strip() else exc)})
-    return results
-
-
-def run_tune(spec: TuneSpec, launcher: str = "local", parallel: int | None = None,
-             launcher_params: dict[str, Any] | None = None) -> Any:
-    """Validate, run the workers, and return the study (the caller writes the reports)."""
-    from n2n.runner.launchers import local_slots
+def run_tune(spec: TuneSpec, launcher: Mapping[str, Any], workers: int | None = None) -> Any:
+    """Validate, run the workers through ``launcher`` (``{name, **params}``, as a sweep's
+    ``launcher:`` section), and return the study (the caller writes the reports). As many workers
+    as the launcher runs jobs at once where it says (``slots``: local's one per GPU, or its
+    ``parallel``), else ``workers`` (``--parallel``), else min(trials, 4)."""
+    from n2n.runner.launchers import build_launcher
 
     prepare(spec)
-    if launcher == "submitit":
-        _submitit_workers(spec, parallel or min(spec.trials, 4), launcher_params or {})
-    else:
-        slots = local_slots(parallel)
-        if len(slots) > 1:
-            _local_workers(spec, slots)
-        else:
-            run_worker(spec)
+    built = build_launcher(launcher)
+    count = getattr(built, "slots", None) or workers or min(spec.trials, 4)
+    results = built.launch([TuneWorker(spec, k) for k in range(count)])
+    for k, result in enumerate(results):
+        if result.get("status") != "done":  # a task killed by SLURM: its trial is retried by the next worker
+            print(f"tune worker {k} {result.get('status')}: {result.get('error')} (see its log)", flush=True)
     return load(spec)
-
-
-def main(argv: list[str]) -> int:
-    """``python -m n2n.runner.tune.worker --worker SPEC.json``: one worker of a local parallel study."""
-    if len(argv) != 2 or argv[0] != "--worker":
-        print("usage: python -m n2n.runner.tune.worker --worker SPEC.json", file=sys.stderr)
-        return 2
-    raw = json.loads(Path(argv[1]).read_text())
-    raw["space"] = [Param(**{**p, "choices": tuple(p["choices"])}) for p in raw["space"]]
-    print(json.dumps(run_worker(TuneSpec(**raw))), flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
