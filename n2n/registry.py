@@ -27,8 +27,11 @@ from n2n.errors import UserError, did_you_mean
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
-KINDS = ("policy", "encoder", "fusion", "positional", "loss", "decoder", "dataset", "metric", "logger", "launcher",
-         "narrator")
+# ``loss``: an objective between two tensors, ``loss(a, b) -> scalar`` (a slot of a config);
+# ``criterion``: a policy's training objective over a batch, ``criterion(net, batch) -> (loss,
+# terms)``, built from its stage's options (docs/plugins.md, "Losses and criteria").
+KINDS = ("policy", "encoder", "fusion", "positional", "loss", "criterion", "decoder", "dataset", "metric", "logger",
+         "launcher", "narrator")
 ENTRY_POINT_GROUP = "n2n.plugins"
 CARDS_PACKAGE = "n2n.cards"  # pyproject maps the repository's registry/ folder to this package
 # Built-in modules whose import registers n2n's own plugins.
@@ -37,6 +40,9 @@ BUILTIN_MODULES = (
     "n2n.models.fusion",
     "n2n.models.positional",
     "n2n.models.losses",
+    "n2n.models.baselines.gnm",       # the baselines' criteria, each beside its network
+    "n2n.models.baselines.nomad",
+    "n2n.models.baselines.citywalker",
     "n2n.models.decoders",
     "n2n.data.dataset",
     "n2n.analysis.metrics",

@@ -38,6 +38,7 @@ def goalline(tmp_path_factory):
     registry.register("policy", "goalline", card=root / "goalline.yaml")(module.GoalLinePolicy)
     yield module
     registry._ENTRIES["policy"].pop("goalline", None)
+    registry._ENTRIES["criterion"].pop("goalline", None)
     sys.modules.pop(spec.name, None)
 
 

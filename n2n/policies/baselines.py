@@ -38,9 +38,10 @@ class BaselinePolicy(Policy):
     """One network, one training stage with the network's published loss and optimiser."""
 
     net_class: type[NavigationNet]
-    #: the training criterion: ``loss_class(**its options from the train section)(net, batch)``
-    #: -> (loss, terms); its constructor's parameters are ``train`` options the policy states
-    loss_class: type[nn.Module]
+    #: the training criterion's name in the registry (kind ``criterion``, docs/plugins.md):
+    #: ``criterion(**its options from the train section)(net, batch) -> (loss, terms)``; its
+    #: constructor's parameters are ``train`` options the policy states
+    criterion: str
     stages = (StageSpec(STAGE, holds="net"),)
     #: the ``train`` section: each baseline states the optimiser, learning rate, batch size and
     #: epochs its authors published, and its loss's options with their published values
@@ -75,6 +76,13 @@ class BaselinePolicy(Policy):
 
     def build_net(self, cfg: dict[str, Any]) -> NavigationNet:
         return self.net_class(**cfg["model"], horizon=context_of(cfg))
+
+    @property
+    def loss_class(self) -> type[nn.Module]:
+        """The registered criterion's class."""
+        from n2n import registry
+
+        return registry.get("criterion", self.criterion)
 
     def loss_options(self) -> tuple[str, ...]:
         """The ``train`` options the loss takes: its constructor's parameters."""

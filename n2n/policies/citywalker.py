@@ -11,7 +11,7 @@ from n2n.artifacts import Artifact
 
 from n2n.config.schema import BOOL, NON_NEGATIVE, NON_NEGATIVE_INT
 from n2n.config.stages import Option
-from n2n.models.baselines.citywalker import CityWalkerLoss, CityWalkerNet, FrozenFrames
+from n2n.models.baselines.citywalker import CityWalkerNet, FrozenFrames
 from n2n.policies.base import BenchCase, Published, register_policy
 from n2n.policies.baselines import STAGE, BaselinePolicy, transformer_template
 
@@ -25,7 +25,7 @@ class CityWalkerPolicy(BaselinePolicy):
 
     name = "citywalker"
     net_class = CityWalkerNet
-    loss_class = CityWalkerLoss
+    criterion = "citywalker"
     #: config/citywalk_2000hr.yaml's optimisation and loss (arrived_threshold: steps past the
     #: last waypoint; input_noise: normalised units on the past positions). feature_cache (n2n's):
     #: the frozen encoder's features of every frame computed once (n2n/data/cache.py) and read

@@ -2,7 +2,7 @@
 encoders, distance and action heads (n2n/models/baselines/gnm.py), one ``train`` stage."""
 from __future__ import annotations
 
-from n2n.models.baselines.gnm import GNMNet, VNTLoss
+from n2n.models.baselines.gnm import GNMNet
 from n2n.policies.base import Published, register_policy
 from n2n.policies.baselines import BaselinePolicy, action_loss
 
@@ -13,7 +13,7 @@ class GNMPolicy(BaselinePolicy):
 
     name = "gnm"
     net_class = GNMNet
-    loss_class = VNTLoss
+    criterion = "vnt"
     #: train/config/gnm.yaml's optimisation and loss
     train = BaselinePolicy.train.replace(action_loss(alpha=0.5, min_action_distance=2, max_action_distance=10),
                                          optimizer="adam", lr=7e-4, betas=[0.9, 0.98], batch_size=400, epochs=30)

@@ -10,7 +10,7 @@ from torch import nn
 from n2n.config.schema import NON_NEGATIVE, PROBABILITY
 from n2n.config.stages import Option
 from n2n.models.baselines.common import WeightEMA
-from n2n.models.baselines.nomad import NoMaDLoss, NoMaDNet
+from n2n.models.baselines.nomad import NoMaDNet
 from n2n.policies.base import BenchCase, Published, register_policy
 from n2n.policies.baselines import action_loss
 from n2n.policies.vint import ViNTPolicy
@@ -22,7 +22,7 @@ class NoMaDPolicy(ViNTPolicy):
 
     name = "nomad"
     net_class = NoMaDNet
-    loss_class = NoMaDLoss
+    criterion = "nomad"
     #: train/config/nomad.yaml's optimisation: ViNT's, at a lower learning rate; its own loss
     #: and the EMA of its weights it evaluates and deploys (diffusers' EMAModel(power=0.75))
     train = ViNTPolicy.train.replace({"goal_mask_prob": Option(PROBABILITY, 0.5),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from torch import nn
 
-from n2n.models.baselines.gnm import VNTLoss
 from n2n.models.baselines.vint import ViNTNet
 from n2n.policies.base import Published, register_policy
 from n2n.policies.baselines import BaselinePolicy, action_loss, transformer_template
@@ -19,7 +18,7 @@ class ViNTPolicy(BaselinePolicy):
 
     name = "vint"
     net_class = ViNTNet
-    loss_class = VNTLoss  # GNM's
+    criterion = "vnt"  # GNM's
     #: train/config/vint.yaml's optimisation and loss
     train = BaselinePolicy.train.replace(action_loss(alpha=0.5, min_action_distance=0, max_action_distance=10),
                                          lr=5e-4, scheduler="cosine", warmup_epochs=4, batch_size=256, epochs=100)

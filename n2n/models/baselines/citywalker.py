@@ -21,6 +21,7 @@ from n2n.models.encoders import _timm_create, freeze_
 from n2n.models.navnet import Observation
 from n2n.models.positional import SinusoidalPositional
 from n2n.models.weights import resolve_weights
+from n2n.registry import register
 
 
 class PolarFourier(nn.Module):
@@ -159,6 +160,7 @@ class FrozenFrames(nn.Module):
         return encode_frames(self.images, self.encoder, frames)
 
 
+@register("criterion", "citywalker")
 class CityWalkerLoss(nn.Module):
     """``L1(waypoints) + BCE(arrived) + 5 (1 - cos) + 0.1 MSE(predicted, future frame features)``.
 

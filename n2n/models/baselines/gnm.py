@@ -14,6 +14,7 @@ from torch import Tensor, nn
 from n2n.models.baselines.common import (ImageInput, ScaledActionsNet, goal_action_mask, masked_mean, mlp,
                                          path_headings, size_hw, timm_backbone, waypoint_cosines)
 from n2n.models.navnet import Observation
+from n2n.registry import register
 
 
 class GNMNet(ScaledActionsNet):
@@ -68,6 +69,7 @@ def actions_from(raw: Tensor, steps: int, learn_angle: bool) -> Tensor:
     return torch.cat(parts, dim=-1)
 
 
+@register("criterion", "vnt")
 class VNTLoss(nn.Module):
     """visualnav-transformer's GNM / ViNT loss: ``alpha 1e-2 MSE(dist) + (1 - alpha) masked MSE(actions)``.
 

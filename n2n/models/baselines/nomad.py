@@ -21,6 +21,7 @@ from n2n.models.baselines.common import (FrameTokens, ImageInput, ScaledActionsN
 from n2n.models.baselines.vint import efficientnet, encoder_layers
 from n2n.models.navnet import Observation
 from n2n.models.positional import SinusoidalPositional
+from n2n.registry import register
 
 SAMPLE_CHOICES = ("first", "mean", "medoid")
 
@@ -281,6 +282,7 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
         return self.obs_encoder.bn2  # the head conv's GroupNorm + SiLU: (B*T, 1280, h, w)
 
 
+@register("criterion", "nomad")
 class NoMaDLoss(nn.Module):
     """``alpha MSE(dist on goal-conditioned samples) + (1 - alpha) masked MSE(eps_hat, eps)``.
 
