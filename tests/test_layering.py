@@ -9,7 +9,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "n2n"
 # lowest first; a module may import from its own layer or any below it
 LAYERS = [
     ("n2n.errors", "n2n.io", "n2n.progress", "n2n.parallel", "n2n.hashing", "n2n.device", "n2n.distributed",
-     "n2n.registry", "n2n.artifacts", "n2n.wandb_mode", "n2n.cards"),
+     "n2n.registry", "n2n.artifacts", "n2n.wandb_mode", "n2n.cards", "n2n.compat"),
     ("n2n.config",),
     ("n2n.ingest", "n2n.models"),        # the GNM format; `n2n data check` counts tokens with models.text
     ("n2n.sim",),                        # writes its episodes in the GNM format

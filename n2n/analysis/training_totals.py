@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from n2n.compat import ends_unscored
 from n2n.config.schema import EVAL_STAGE
 from n2n.io import read_json_or_none
 
@@ -28,16 +29,9 @@ def stage_outcome(training: Mapping[str, Any] | None) -> str:
     """One training stage's outcome from its record (None: it has none)."""
     if not isinstance(training, Mapping):
         return UNKNOWN
-    if training.get("stopped") == "diverged" or _ends_unscored(training):
+    if training.get("stopped") == "diverged" or ends_unscored(training):
         return DIVERGED
     return CONVERGED if training.get("converged") is True else NOT_CONVERGED
-
-
-def _ends_unscored(training: Mapping[str, Any]) -> bool:
-    """A record from before the ``diverged`` stop: its last validation has no value (a NaN is kept
-    as null) after scored ones. That was Lightning's stop on a non-finite value, read as a plateau."""
-    values = [p.get("value") for p in training.get("curve") or [] if isinstance(p, Mapping)]
-    return bool(values) and values[-1] is None and any(v is not None for v in values)
 
 
 def run_outcome(stages: Iterable[str]) -> str:

@@ -5,10 +5,11 @@ import copy
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 import yaml
 
+from n2n.compat import refuse_moved
 from n2n.config.hashing import config_hash
 from n2n.errors import UserError
 
@@ -273,21 +274,6 @@ def resolve_experiment(draft: Draft, policy: Any) -> Experiment:
     cfg = policy_defaults(read_yaml(DEFAULTS), policy)
     cfg = resolve_interpolations(deep_merge(cfg, draft.user), draft.source)
     return Experiment(validate(cfg, draft.source, policy), draft.path, list(draft.overrides))
-
-
-_ABSENT = object()
-
-
-def refuse_moved(user: dict[str, Any], source: str, moved: Mapping[str, str]) -> None:
-    """A key the policy moved (old dotted path -> new), set where it was, is one line naming
-    where it went: validation alone would call it unknown and leave the reader to find it."""
-    for old, new in moved.items():
-        node: Any = user
-        for part in old.split("."):
-            node = node.get(part, _ABSENT) if isinstance(node, dict) else _ABSENT
-        if node is not _ABSENT:
-            raise UserError(f"{source}: {old}: moved to {new} (a training option, not the network's); "
-                            f"set {new}: {node!r} instead")
 
 
 def policy_defaults(common: dict[str, Any], policy: Any) -> dict[str, Any]:

@@ -6,6 +6,7 @@ from typing import Any
 from torch import nn
 
 from n2n import registry
+from n2n.compat import student_fusion
 from n2n.config.context import context_of
 from n2n.errors import UserError
 from n2n.models.networks import Student, Teacher
@@ -56,8 +57,7 @@ def build_student(cfg: dict[str, Any]) -> Student:
     m, n = cfg["model"], context_of(cfg)
     d = m["d_model"]
     vision = build_slot("encoder", m["student_vision"], "model.student_vision")
-    # The Student's own observation path; configs from before it existed used model.fusion.
-    slot, path = (m["student_fusion"], "model.student_fusion") if m.get("student_fusion") else (m["fusion"], "model.fusion")
+    slot, path = student_fusion(m)  # the Student's own observation path (older configs: model.fusion)
     fusion = build_slot("fusion", slot, path, d_model=d, has_actions=False)
     transformer, positional = _transformer_and_positional(cfg, fusion.num_tokens(n + 1), True, "student")
     decoder = build_slot("decoder", m["decoder"], "model.decoder", d_model=d, horizon=n)

@@ -8,9 +8,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Mapping
 
+from n2n.compat import UNNAMED_POLICY
 from n2n.policies.base import LoadedPolicy, Policy, StageSpec
 
-DEFAULT_POLICY = "narrate2nav"  # experiments written before policies were plugins
+DEFAULT_POLICY = UNNAMED_POLICY  # what a config naming none runs (n2n.compat)
 
 
 def policy_name(cfg: Mapping[str, Any]) -> str:

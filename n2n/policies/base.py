@@ -140,24 +140,11 @@ class Policy:
     moved: Mapping[str, str] = {}
 
     def upgrade(self, cfg: dict[str, Any]) -> dict[str, Any]:
-        """A config a run stored before keys moved, with them at their new paths (a copy)."""
-        import copy
+        """A config a run stored before keys moved, with them at their new paths (a copy;
+        n2n.compat.move_keys)."""
+        from n2n.compat import move_keys
 
-        out = copy.deepcopy(cfg)
-        for old, new in self.moved.items():
-            *parents, key = old.split(".")
-            node = out
-            for part in parents:
-                node = node.get(part) if isinstance(node, dict) else None
-            if not isinstance(node, dict) or key not in node:
-                continue
-            value = node.pop(key)
-            *new_parents, new_key = new.split(".")
-            target = out
-            for part in new_parents:
-                target = target.setdefault(part, {})
-            target.setdefault(new_key, value)
-        return out
+        return move_keys(cfg, self.moved)
 
     # ------------------------------------------------------------------ networks
     def build_net(self, cfg: dict[str, Any]) -> NavigationNet:

@@ -316,8 +316,7 @@ class NetModule(StageModule):
             self.net.load_state_dict(averaged)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        # A checkpoint from before the EMA's averages were buffers kept diffusers' EMAModel state
-        # under "ema"; it becomes the module state Lightning loads next, so such a run resumes too.
-        state = checkpoint.get("state_dict", {})
-        if self.ema is not None and "ema" in checkpoint and not any(k.startswith("ema.") for k in state):
-            state.update({f"ema.{k}": v for k, v in self.ema.load_diffusers_state(checkpoint.pop("ema")).items()})
+        if self.ema is not None:  # a checkpoint with diffusers' EMAModel state (n2n.compat)
+            from n2n.compat import ema_from_diffusers
+
+            ema_from_diffusers(checkpoint, self.ema.names, self.ema._key)

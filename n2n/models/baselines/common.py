@@ -304,13 +304,3 @@ class WeightEMA(nn.Module):
             with torch.no_grad():
                 for p, saved in zip(params, own):
                     p.copy_(saved)
-
-    def load_diffusers_state(self, state: dict) -> dict[str, Tensor]:
-        """This module's ``state_dict`` from diffusers' ``EMAModel.state_dict()`` (what NoMaD's
-        checkpoints held before this class owned its buffers)."""
-        shadow = list(state["shadow_params"])
-        if len(shadow) != len(self.names):
-            raise ValueError(f"EMA state has {len(shadow)} averages for {len(self.names)} parameters")
-        out = {self._key(name): t for name, t in zip(self.names, shadow)}
-        out["updates"] = torch.tensor(int(state.get("optimization_step", 0)), dtype=torch.long)
-        return out
