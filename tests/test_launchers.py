@@ -51,20 +51,28 @@ def recording():
     registry._ENTRIES["launcher"].pop("recording", None)
 
 
-def launcher_choices(command: str) -> list[str]:
-    parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
-    return list(next(a for a in sub._actions if "--launcher" in a.option_strings).choices)
+def parsed_launcher(argv: list[str]) -> str:
+    """What the command line makes of ``--launcher`` (argparse exits 2 on a name it refuses)."""
+    return build_parser().parse_args(argv).launcher
 
 
 def student_only(data: Path) -> list[str]:
     return [*tiny_overrides(data), "stages=[finetune,eval]"]
 
 
-def test_both_command_lines_offer_every_registered_launcher(recording):
-    assert launcher_choices("sweep") == launcher_choices("tune") == ["local", "recording", "submitit"]
+def test_both_command_lines_offer_every_registered_launcher(recording, capsys):
+    sweep = ["sweep", "s.yaml", "--launcher"]
+    tune = ["tune", "e.yaml", "--space", "s.yaml", "--trials", "1", "--out", "o", "--launcher"]
+    for argv in (sweep, tune):
+        assert [parsed_launcher([*argv, name]) for name in ("local", "recording", "submitit")] == \
+            ["local", "recording", "submitit"]
     registry._ENTRIES["launcher"].pop("recording")
-    assert launcher_choices("tune") == ["local", "submitit"]   # listed from the registry, not a list
+    for argv in (sweep, tune):   # from the registry, not a list: gone once unregistered
+        with pytest.raises(SystemExit) as stop:
+            parsed_launcher([*argv, "recording"])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and err.count("\n") == 1
+        assert "argument --launcher: unknown launcher 'recording'" in err and "valid: local, submitit" in err
 
 
 def test_a_registered_launcher_runs_a_sweeps_runs_and_a_studys_workers(recording, data, tmp_path, capsys):
@@ -146,13 +154,14 @@ def test_an_unknown_launcher_exits_2_in_both_commands(data, tmp_path, capsys):
     space.write_text(yaml.safe_dump(LR))
     sweep = tmp_path / "sweep.yaml"
     sweep.write_text(yaml.safe_dump({"base": str(QUICK), "overrides": student_only(data)}))
-    for argv in (["sweep", str(sweep), "--launcher", "slurmm"],
+    for argv in (["sweep", str(sweep), "--launcher", "submitt"],
                  ["tune", str(QUICK), "--space", str(space), "--trials", "1", "--out", str(tmp_path / "o"),
-                  "--launcher", "slurmm"]):
-        with pytest.raises(SystemExit) as stop:   # argparse's choices: before anything loads
+                  "--launcher", "submitt"]):
+        with pytest.raises(SystemExit) as stop:   # argparse's one line, before anything loads
             main(argv)
         err = capsys.readouterr().err
-        assert stop.value.code == 2 and "--launcher: invalid choice: 'slurmm'" in err and err.count("\n") == 1
+        assert stop.value.code == 2 and err.count("\n") == 1
+        assert "--launcher: unknown launcher 'submitt'; did you mean 'submitit'?" in err
 
 
 def test_tune_parallel_is_the_local_launchers_own_parallel_unless_a_launcher_param_says():

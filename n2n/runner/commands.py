@@ -138,7 +138,7 @@ def _verify_results(store: Path) -> int:
 
 
 def add_commands(sub) -> None:
-    from n2n.runner.launchers import launcher_names
+    from n2n.runner.launchers import LAUNCHER_HELP, launcher_name
 
     runs = sub.add_parser("runs", help="inspect a run store")
     runs_sub = runs.add_subparsers(dest="action", metavar="ACTION", required=True)
@@ -165,7 +165,8 @@ def add_commands(sub) -> None:
     p.add_argument("overrides", nargs="*", help="dotlist overrides applied to every run")
     p.add_argument("--out", default="runs", help="stage store, run records and results.csv (default: runs)")
     p.add_argument("--dry-run", action="store_true", help="print the runs and stages; train nothing")
-    p.add_argument("--launcher", choices=launcher_names(), help="override the sweep file's launcher")
+    p.add_argument("--launcher", type=launcher_name, metavar="NAME",
+                   help=f"override the sweep file's launcher: {LAUNCHER_HELP}")
     p.add_argument("--force", action="store_true", help="retrain every stage once")
     p.set_defaults(func=_sweep)
 

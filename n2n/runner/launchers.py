@@ -36,10 +36,25 @@ class Launcher(Protocol):
     def launch(self, jobs: Sequence[Job]) -> list[dict[str, Any]]: ...
 
 
-def launcher_names() -> list[str]:
-    """Every registered launcher, a plugin's included: what ``n2n sweep`` and ``n2n tune`` offer.
-    Read from the cards while nothing but n2n is installed (no import of torch for ``--help``)."""
-    return list(registry.catalogue("launcher")["launcher"])
+DEFAULT_LAUNCHER = "local"  # a sweep file without `launcher:`, `n2n tune` without --launcher
+LAUNCHER_HELP = "any registered launcher, a plugin's included (n2n registry list --kind launcher)"
+
+
+def launcher_name(value: str) -> str:
+    """argparse's ``type`` for ``--launcher`` of ``n2n sweep`` and ``n2n tune``: any registered
+    launcher, a plugin's included. The registry is asked only when the option is given, so
+    ``--help`` imports no plugin module; a wrong name is argparse's one line (exit 2)."""
+    import argparse
+
+    from n2n.errors import did_you_mean
+
+    try:
+        names = registry.names("launcher")
+    except UserError as exc:  # a third-party plugin that fails to import
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if value not in names:
+        raise argparse.ArgumentTypeError(f"unknown launcher '{value}'; {did_you_mean(value, names)}")
+    return value
 
 
 def build_launcher(settings: Mapping[str, Any]) -> Launcher:

@@ -19,7 +19,7 @@ from n2n.config.schema import Validator
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
-from n2n.runner.launchers import build_launcher
+from n2n.runner.launchers import DEFAULT_LAUNCHER, build_launcher
 from n2n.io import read_json_or_none
 from n2n.analysis.training_totals import TRAINING_COLUMNS, converged_flag, run_training
 from n2n.runner.pipeline import stage_status
@@ -192,7 +192,7 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     for job in jobs:  # a grid's labels and the seed make names too: check them before anything runs
         check_name(job.run_name, f"{path}: run name of variant '{job.variant}'")
     apply_budget(jobs, _budget(raw.get("budget"), path))
-    launch = raw.get("launcher") or {"name": "local"}
+    launch = raw.get("launcher") or {"name": DEFAULT_LAUNCHER}
     if isinstance(launch, str):  # shorthand: `launcher: submitit`
         launch = {"name": launch}
     if not isinstance(launch, dict):
@@ -200,7 +200,7 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     launch = dict(launch)
     if launcher:
         launch = {"name": launcher} if launch.get("name") != launcher else launch
-    lname = launch.get("name", "local")
+    lname = launch.get("name", DEFAULT_LAUNCHER)
     if lname not in registry.names("launcher"):
         raise UserError(f"{path}: launcher.name: unknown launcher '{lname}'; {did_you_mean(lname, registry.names('launcher'))}")
     params = Validator(str(path)).plugin_params("launcher", lname, {k: v for k, v in launch.items() if k != "name"},

@@ -10,7 +10,7 @@ from n2n.runner.tune.study import DIRECTIONS, PRUNERS, SAMPLERS, TuneSpec, stora
 
 
 def add_tune_arguments(p: argparse.ArgumentParser) -> None:
-    from n2n.runner.launchers import launcher_names
+    from n2n.runner.launchers import DEFAULT_LAUNCHER, LAUNCHER_HELP, launcher_name
 
     p.add_argument("experiment", help="experiment YAML file")
     p.add_argument("overrides", nargs="*", help="dotlist overrides applied to every trial")
@@ -27,8 +27,8 @@ def add_tune_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--storage", help="Optuna storage: an RDB URL (sqlite:///F, postgresql://...) or a journal "
                                      "file (journal:PATH); default sqlite:///OUT/study.db")
     p.add_argument("--study", help="study name (default: the experiment's name)")
-    p.add_argument("--launcher", choices=launcher_names(), default="local",
-                   help="any registered launcher, as n2n sweep's (default: local)")
+    p.add_argument("--launcher", type=launcher_name, metavar="NAME",
+                   help=f"{LAUNCHER_HELP}, as n2n sweep's (default: {DEFAULT_LAUNCHER})")
     p.add_argument("--parallel", type=int, help="workers (local: at once, default one per GPU, else 1; "
                                                 "submitit: array tasks; default min(trials, 4) for a launcher "
                                                 "that does not say how many jobs it runs at once)")
@@ -76,4 +76,6 @@ def spec_from_args(args: argparse.Namespace) -> tuple[TuneSpec, dict[str, Any]]:
                     space=load_space(args.space), trials=args.trials, out=str(out),
                     storage=storage_url(out, args.storage), study=study, metric=args.metric,
                     direction=args.direction, sampler=args.sampler, pruner=args.pruner, seed=args.seed)
-    return spec, launcher_settings(args.launcher, args.launcher_param, args.parallel)
+    from n2n.runner.launchers import DEFAULT_LAUNCHER
+
+    return spec, launcher_settings(args.launcher or DEFAULT_LAUNCHER, args.launcher_param, args.parallel)
