@@ -81,8 +81,8 @@ def test_a_four_trial_study_shares_stages_writes_its_table_and_best_yaml(data, t
 
 
 def test_a_failed_trial_is_recorded_with_its_reason_and_the_study_goes_on(data, tmp_path, capsys):
-    from n2n.runner.tune import TuneSpec, prepare, storage_url
-    from n2n.runner.tune_space import parse_space
+    from n2n.runner.tune.study import TuneSpec, prepare, storage_url
+    from n2n.runner.tune.space import parse_space
 
     out = tmp_path / "out"
     space = {"pretrain.batch_size": {"type": "categorical", "choices": [16, 500]}}
@@ -156,7 +156,8 @@ def test_local_parallel_workers_share_a_journal_file(data, tmp_path, capsys):
 
     study = optuna.load_study(study_name="quickstart", storage=JournalStorage(JournalFileBackend(str(journal))))
     assert [t.state.name for t in study.get_trials()] == ["COMPLETE"] * 3
-    ran = [json.loads(log.read_text().strip().splitlines()[-1])["trials"] for log in logs]
+    # each worker's log ends with the trials it ran: "tune worker K done: {...}"
+    ran = [json.loads(log.read_text().strip().splitlines()[-1].split(" done: ", 1)[1])["trials"] for log in logs]
     assert sorted(n for r in ran for n in r) == [0, 1, 2]
     assert not (out / "study.db").exists() and len(list(csv.DictReader((out / "trials.csv").open()))) == 3
 

@@ -19,6 +19,7 @@ from n2n.config.schema import Validator
 from n2n.errors import UserError, did_you_mean, nearest
 from n2n.io import atomic_write_text
 from n2n.runner.jobs import RunJob
+from n2n.runner.launchers import DEFAULT_LAUNCHER, build_launcher
 from n2n.io import read_json_or_none
 from n2n.analysis.training_totals import TRAINING_COLUMNS, converged_flag, run_training
 from n2n.runner.pipeline import stage_status
@@ -38,7 +39,7 @@ class Sweep:
     jobs: list[RunJob]
     launcher: dict[str, Any]
     source: Path
-    tuning: dict[str, Any] = field(default_factory=dict)  # variant label -> TuneSpec (n2n.runner.sweep_tune)
+    tuning: dict[str, Any] = field(default_factory=dict)  # variant label -> TuneSpec (n2n.runner.tune.variants)
 
 
 def _override_list(raw: Any, where: str) -> list[str]:
@@ -193,7 +194,7 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     for job in jobs:  # a grid's labels and the seed make names too: check them before anything runs
         check_name(job.run_name, f"{path}: run name of variant '{job.variant}'")
     apply_budget(jobs, _budget(raw.get("budget"), path))
-    launch = raw.get("launcher") or {"name": "local"}
+    launch = raw.get("launcher") or {"name": DEFAULT_LAUNCHER}
     if isinstance(launch, str):  # shorthand: `launcher: submitit`
         launch = {"name": launch}
     if not isinstance(launch, dict):
@@ -201,14 +202,14 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = (), out: str | Path 
     launch = dict(launch)
     if launcher:
         launch = {"name": launcher} if launch.get("name") != launcher else launch
-    lname = launch.get("name", "local")
+    lname = launch.get("name", DEFAULT_LAUNCHER)
     if lname not in registry.names("launcher"):
         raise UserError(f"{path}: launcher.name: unknown launcher '{lname}'; {did_you_mean(lname, registry.names('launcher'))}")
     params = Validator(str(path)).plugin_params("launcher", lname, {k: v for k, v in launch.items() if k != "name"},
                                                 "launcher")
     sweep = Sweep(name, jobs, {"name": lname, **params}, path)
     if labels:
-        from n2n.runner.sweep_tune import tune_specs
+        from n2n.runner.tune.variants import tune_specs
 
         sweep.tuning = tune_specs(sweep, labels)
     return sweep
@@ -218,7 +219,7 @@ def _tune_settings(raw: dict[str, Any], path: Path, variants: dict[str, Any]) ->
     """variant name -> its ``tune:`` settings (the sweep-wide ones, merged with the variant's own)."""
     if "tune" not in raw and not any(isinstance(v, dict) and "tune" in v for v in (raw.get("variants") or {}).values()):
         return {}
-    from n2n.runner.sweep_tune import check_tune_keys, parse_tune
+    from n2n.runner.tune.variants import check_tune_keys, parse_tune
 
     top = None if raw.get("tune") is None else check_tune_keys(raw["tune"], f"{path}: tune")
     out = {}
@@ -269,7 +270,7 @@ def format_plan(sweep: Sweep) -> str:
     lines += ["", f"finished: {status.get('done', 0)}; will train or evaluate: {len(todo)} "
                   f"({status.get('partial', 0)} resume from a checkpoint, {status.get('failed', 0)} retry after failure)"]
     if sweep.tuning:
-        from n2n.runner.sweep_tune import check_tuning, format_tuning
+        from n2n.runner.tune.variants import check_tuning, format_tuning
 
         check_tuning(sweep.tuning)
         lines += format_tuning(sweep.tuning)
@@ -321,8 +322,7 @@ def run_sweep(sweep: Sweep) -> tuple[list[dict[str, Any]], Path]:
     jobs, untuned = list(sweep.jobs), []
     if sweep.tuning:
         jobs, untuned = _tune_first(sweep, out)
-    launcher = registry.build("launcher", sweep.launcher["name"], **{k: v for k, v in sweep.launcher.items() if k != "name"})
-    results = [*launcher.launch(jobs), *untuned]
+    results = [*build_launcher(sweep.launcher).launch(jobs), *untuned]
     csv_path = write_results(collect_results(sweep), out / "results.csv")
     return results, csv_path
 
@@ -330,8 +330,8 @@ def run_sweep(sweep: Sweep) -> tuple[list[dict[str, Any]], Path]:
 def _tune_first(sweep: Sweep, out: Path) -> tuple[list[RunJob], list[dict[str, Any]]]:
     """Tune each tuned variant, then give its seed runs the best values; a variant whose study
     finished no trial fails its runs."""
-    from n2n.runner.sweep_tune import check_tuning, tune_variants, write_summary
-    from n2n.runner.tune_space import overrides_for
+    from n2n.runner.tune.variants import check_tuning, tune_variants, write_summary
+    from n2n.runner.tune.space import overrides_for
 
     check_tuning(sweep.tuning)
     chosen = tune_variants(sweep, sweep.tuning)
