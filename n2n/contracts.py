@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import inspect
 import typing
-from typing import TYPE_CHECKING, Any, Literal, Mapping, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Literal, Mapping, Protocol, Sequence, runtime_checkable
 
 from n2n.errors import UserError
 
@@ -83,6 +83,14 @@ class LossPlugin(Protocol):
     def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor: ...
 
 
+class CriterionPlugin(Protocol):
+    """``criterion``: a policy's training objective over a batch, ``(net, batch) -> (loss,
+    terms)``, the scalar to minimise and the named terms it logs (docs/plugins.md, "Losses and
+    criteria"); built from the policy's ``train`` options."""
+
+    def forward(self, net: Any, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]: ...
+
+
 class DatasetPlugin(Protocol):
     """``dataset``: a folder of trajectories and its splits (docs/data_format.md)."""
 
@@ -133,8 +141,15 @@ class LoggerPlugin(Protocol):
     def log_eval(self, ctx: Any, record: Any) -> None: ...         # LogContext, EvalLog
 
 
+@runtime_checkable
 class LauncherPlugin(Protocol):
-    """``launcher``: runs a sweep's jobs; a status dict per run, never raising for one failed run."""
+    """``launcher``: runs jobs, a sweep's runs or ``n2n tune``'s workers (n2n.runner.jobs.Job:
+    ``job.execute(forced)``, in this process or another; ``n2n.runner.jobs.execute_job`` is the
+    picklable entry), and returns their results in order, a failed job's as ``{"run", "status":
+    "failed", "error"}``: it never raises for one job. Optional: ``slots``, how many jobs it runs
+    at once (``n2n tune`` starts that many workers; without it, ``--parallel`` of them, default
+    min(trials, 4)), and a constructor parameter ``parallel``, which ``n2n tune --parallel K``
+    sets too."""
 
     def launch(self, jobs: Sequence[Any]) -> list[dict[str, Any]]: ...
 
@@ -168,6 +183,7 @@ class PolicyPlugin(Protocol):
 CONTRACTS: dict[str, type] = {
     "encoder": VisionEncoderPlugin,   # or TextEncoderPlugin, by its modality (``protocol_for``)
     "fusion": FusionPlugin, "positional": PositionalPlugin, "decoder": DecoderPlugin, "loss": LossPlugin,
+    "criterion": CriterionPlugin,
     "dataset": DatasetPlugin, "metric": MetricPlugin, "logger": LoggerPlugin, "launcher": LauncherPlugin,
     "narrator": NarratorPlugin, "policy": PolicyPlugin,
 }

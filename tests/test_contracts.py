@@ -221,7 +221,7 @@ def test_the_worked_examples_of_docs_plugins_register_and_work(tmp_path):
     blocks = re.findall(r"```python\n(.*?)```", section, re.S)
     ns = {"np": np, "torch": torch, "nn": nn, "Metric": Metric, "MetricResult": MetricResult, "register": register,
           "GNMDataset": GNMDataset, "VisionEncoder": VisionEncoder, "resolve_weights": resolve_weights}
-    names = {"encoder": "flat", "positional": "none", "decoder": "linear", "loss": "l1", "dataset": "my_lab",
+    names = {"encoder": "flat", "positional": "none", "decoder": "linear", "loss": "l1", "criterion": "waypoints_l1", "dataset": "my_lab",
              "metric": "goal_cosine", "logger": "stdout", "launcher": "serial", "narrator": "silent"}
     try:
         for block in blocks:
@@ -232,6 +232,9 @@ def test_the_worked_examples_of_docs_plugins_register_and_work(tmp_path):
         assert torch.equal(registry.build("positional", "none", d_model=8)(x), x)
         assert registry.build("decoder", "linear", d_model=8, horizon=5)(x[:, 0]).shape == (2, 5, 2)
         assert float(registry.build("loss", "l1")(torch.ones(3), torch.zeros(3))) == 1.0
+        loss, terms = registry.build("criterion", "waypoints_l1")(lambda b: torch.zeros(2, 5, 2),
+                                                                  {"actions": torch.ones(2, 5, 4)})
+        assert float(loss) == 1.0 and set(terms) == {"l1"}
         assert registry.build("encoder", "flat")(torch.rand(2, 3, 3, 8, 8)).shape == (2, 3, 3)
         assert registry.build("launcher", "serial").launch([]) == []
         assert registry.build("narrator", "silent").signature == "silent"

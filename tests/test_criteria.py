@@ -42,6 +42,9 @@ def test_a_baseline_uses_the_criterion_it_names(monkeypatch):
             super().__init__()
             self.alpha = alpha / 2
 
+        def forward(self, net, batch):
+            raise AssertionError("built, not run")
+
     registry.register("criterion", "halved", card={"description": "half alpha", "params": {
         "alpha": "a", "min_action_distance": "b", "max_action_distance": "c"}})(Halved)
     try:

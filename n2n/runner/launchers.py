@@ -16,24 +16,16 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any, Literal, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Literal, Mapping, Sequence
 
 from n2n import registry
+from n2n.contracts import LauncherPlugin
 from n2n.errors import UserError
 from n2n.registry import register
 from n2n.runner.jobs import Job, dump, execute_job
 
 
-@runtime_checkable
-class Launcher(Protocol):
-    """A ``launcher`` plugin. ``launch`` runs every job (``job.execute(forced)``, in this process
-    or another; ``execute_job`` is the picklable entry) and returns their results in order, a
-    failed job's as ``{"run", "status": "failed", "error"}``: it never raises for one job.
-    Optional: ``slots``, how many jobs it runs at once (``n2n tune`` starts that many workers;
-    without it, ``--parallel`` of them, default min(trials, 4)); and a constructor parameter
-    ``parallel``, which ``n2n tune --parallel K`` sets too."""
-
-    def launch(self, jobs: Sequence[Job]) -> list[dict[str, Any]]: ...
+Launcher = LauncherPlugin   # the contract, stated once in n2n.contracts
 
 
 DEFAULT_LAUNCHER = "local"  # a sweep file without `launcher:`, `n2n tune` without --launcher
