@@ -1,8 +1,8 @@
-# What every CPU-sized experiment shares: the embedded dataset at small frames, CPU training.
+# What every CPU-sized experiment shares: its policy's `tiny` size (the policy's own `tiny`
+# sections over n2n/config/sizes.yaml: 36x48 frames, CPU training) on the embedded dataset. Any
+# experiment becomes its CPU variant the same way: `n2n run EXP size=tiny`.
+size: tiny
 data:
   name: synthetic
   episodes_per_scenario: 8
-  image_size: [36, 48]        # small frames keep CPU training in minutes
   context: 5
-trainer:
-  accelerator: cpu

@@ -13,6 +13,8 @@ from n2n.config.hashing import config_hash
 from n2n.errors import UserError
 
 DEFAULTS = Path(__file__).with_name("defaults.yaml")
+SIZES = Path(__file__).with_name("sizes.yaml")  # what `size: tiny` selects for every policy
+SIZE_KEY = "size"  # read like `extends`: it selects layers, and the resolved config holds their values
 
 
 class YamlLoader(yaml.SafeLoader):
@@ -207,11 +209,13 @@ def resolve_interpolations(cfg: dict[str, Any], source: str) -> dict[str, Any]:
 
 @dataclass
 class Experiment:
-    """A fully resolved, validated experiment."""
+    """A fully resolved, validated experiment, with the policy it was resolved for (the one
+    lookup of ``policy.name``, n2n.policies.loading): the runner hands both down."""
 
     cfg: dict[str, Any]
     source: Path | None = None
     overrides: list[str] = field(default_factory=list)
+    policy: Any = field(default=None, repr=False, compare=False)  # an n2n.policies.Policy
 
     @property
     def hash(self) -> str:
@@ -270,9 +274,26 @@ def resolve_experiment(draft: Draft, policy: Any) -> Experiment:
     from n2n.config.schema import validate
 
     refuse_moved(draft.user, draft.source, getattr(policy, "moved", {}))
+    user = dict(draft.user)
     cfg = policy_defaults(read_yaml(DEFAULTS), policy)
-    cfg = resolve_interpolations(deep_merge(cfg, draft.user), draft.source)
-    return Experiment(validate(cfg, draft.source, policy), draft.path, list(draft.overrides))
+    cfg = deep_merge(cfg, size_layer(user.pop(SIZE_KEY, None), policy, draft.source))
+    cfg = resolve_interpolations(deep_merge(cfg, user), draft.source)
+    return Experiment(validate(cfg, draft.source, policy), draft.path, list(draft.overrides), policy)
+
+
+def size_layer(size: Any, policy: Any, source: str) -> dict[str, Any]:
+    """What ``size: NAME`` overlays on the defaults: sizes.yaml's layer for every policy, then the
+    policy's own sections for that size (``policy.sizes[NAME]``, e.g. ``Policy.tiny``); None:
+    nothing (the policy's defaults, its published size)."""
+    if size is None:
+        return {}
+    common = read_yaml(SIZES)
+    own = getattr(policy, "sizes", {})
+    valid = sorted(set(common) | set(own))
+    if not isinstance(size, str) or size not in valid:
+        raise UserError(f"{source}: size: unknown size {size!r}; valid: {', '.join(valid)} "
+                        f"(or null: the policy's defaults)")
+    return deep_merge(common.get(size) or {}, dict(own.get(size) or {}))
 
 
 _ABSENT = object()

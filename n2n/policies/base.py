@@ -110,7 +110,9 @@ class Policy:
     stages: tuple[StageSpec, ...] = ()
     #: a one-line note shown by `n2n registry list` and kept in reports (e.g. horizon caveats)
     note: str = ""
-    #: config sections overlaid on the defaults for a CPU run (small backbones, small images)
+    #: config sections overlaid on the defaults for a CPU run (small backbones): what `size: tiny`
+    #: selects, over n2n/config/sizes.yaml's small frames and CPU training; a CPU experiment is
+    #: its experiment with `size: tiny` (experiments/cpu.yaml), never these values written again
     tiny: Mapping[str, Any] = {}
     #: its published parameter count, when a paper gives one
     published: Published | None = None
@@ -122,6 +124,11 @@ class Policy:
     experiments: Mapping[str, str] = {}
 
     # ------------------------------------------------------------------ config
+    @property
+    def sizes(self) -> dict[str, Mapping[str, Any]]:
+        """The sections each ``size:`` an experiment may select overlays (n2n.config.loader.size_layer)."""
+        return {"tiny": self.tiny}
+
     def schema(self) -> dict[str, Any]:
         """The config sections this policy owns (``model`` and one per stage), in n2n's schema
         language (n2n/config/schema.py)."""
@@ -206,13 +213,14 @@ class Policy:
         ``published.params_m`` counts them."""
         return 0
 
-    def config(self, *layers: Mapping[str, Any], overrides: Sequence[str] = ()) -> dict[str, Any]:
-        """This policy's validated config from its defaults, ``layers`` (e.g. ``self.tiny``) and
-        dotlist ``overrides``, without an experiment file."""
+    def config(self, *layers: Mapping[str, Any], overrides: Sequence[str] = (), size: str | None = None
+               ) -> dict[str, Any]:
+        """This policy's validated config from its defaults, the ``size`` it names (``"tiny"``),
+        ``layers`` and dotlist ``overrides``, without an experiment file."""
         from n2n.config import read_experiment, resolve_experiment
-        from n2n.config.loader import deep_merge
+        from n2n.config.loader import SIZE_KEY, deep_merge
 
-        base: dict[str, Any] = {"policy": {"name": self.name}}
+        base: dict[str, Any] = {"policy": {"name": self.name}, SIZE_KEY: size}
         for layer in layers:
             base = deep_merge(base, dict(layer))
         return resolve_experiment(read_experiment(None, list(overrides), base=base), self).cfg

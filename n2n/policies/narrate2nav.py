@@ -39,10 +39,9 @@ class Narrate2Nav(Policy):
     keeps ``model.student_fusion`` (early fusion of its observation tokens) unless set."""
 
     name = "narrate2nav"
-    #: experiments/quickstart.yaml's sizes: tiny encoders, a 2-layer transformer, 36x48 frames
-    tiny = {"data": {"image_size": [36, 48]},
-            "model": {"d_model": 64, "vision": {"name": "tiny_cnn", "channels": [16, 32, 32, 64], "out_dim": 64,
-                                                "frozen": True},
+    #: experiments/quickstart.yaml's sizes (`size: tiny`): tiny encoders, a 2-layer transformer
+    tiny = {"model": {"d_model": 64,
+                      "vision": {"name": "tiny_cnn", "channels": [16, 32, 32, 64], "out_dim": 64, "frozen": True},
                       "text": {"name": "tiny_text", "out_dim": 64},
                       "student_vision": {"name": "tiny_cnn", "channels": [16, 32, 32, 64], "out_dim": 64},
                       "transformer": {"layers": 2, "heads": 4, "ff_mult": 2, "dropout": 0.1},

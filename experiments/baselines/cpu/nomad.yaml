@@ -1,4 +1,4 @@
-# NoMaD at CPU size on the embedded data: 8 denoised waypoints (scored on the first 5), 10 DDPM steps.
+# NoMaD at CPU size (NoMaDPolicy.tiny) on the embedded data: 8 denoised waypoints (scored on the first 5), 10 DDPM steps.
 # lr 3e-3 (the published 1e-4 is for batches of 256 and many more steps): on the demo data, with
 # batches of 64, validation ADE reached 0.47 m in 600 steps at 3e-3 against 0.57 m at 1e-3.
 # Validation samples one path a sample (10 denoising steps) every epoch, as every other policy validates.
@@ -6,6 +6,5 @@ extends: ../../cpu.yaml
 name: nomad
 policy: {name: nomad}
 data: {action_horizon: 8}
-model: {backbone: test_efficientnet, encoding_size: 64, mha_num_attention_heads: 4, mha_num_attention_layers: 2,
-        down_dims: [16, 32, 64], diffusion_step_embed_dim: 32, image_size: [36, 48], sample_seed: 0}
+model: {sample_seed: 0}
 train: {epochs: 40, batch_size: 64, lr: 3.0e-3, warmup_epochs: 1}
