@@ -33,9 +33,6 @@ class Artifact:
     n2n_version: str
     path: Path
     extra: dict[str, Any] = field(default_factory=dict)  # e.g. data_info: fps, spacing, camera
-    #: per-sample tables the runner derived from this stage for a downstream one, by name and split
-    #: (n2n/runner/tables.py): e.g. ``tables["teacher_ctx"]["train"]``
-    tables: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def folder(self) -> Path:

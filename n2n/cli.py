@@ -50,12 +50,11 @@ def _summary(args: argparse.Namespace) -> int:
     from n2n.policies.loading import load_experiment
     from n2n.models.networks import count_parameters, on_meta_device
     from n2n.models.weights import without_pretrained
-    from n2n.policies import policy_for
     from n2n.runner.plan import stages_to_run
 
     exp = load_experiment(args.experiment, args.overrides)
     cfg, unloaded = without_pretrained(exp.cfg)   # counts do not depend on weight values
-    policy = policy_for(cfg)
+    policy = exp.policy
     stages = tuple(stages_to_run(cfg, policy))
     try:
         with on_meta_device():

@@ -100,7 +100,7 @@ def _backend_case(name):
 
     registry.discover()
     policy = get_policy(name)
-    cfg = policy.config(policy.tiny, {"data": {"name": "synthetic", "context": N}})
+    cfg = policy.config({"data": {"name": "synthetic", "context": N}}, size="tiny")
     return with_bn_statistics(policy.build_net(cfg).eval()), cfg
 
 

@@ -32,11 +32,16 @@ class WithSampleRows(WithRows):
 
 
 class TableDataModule(N2NDataModule):
-    """A datamodule whose splits carry a precomputed per-sample table under ``key``."""
+    """A datamodule whose splits carry a precomputed per-sample table under ``key``: the tables by
+    split, or ``split -> rows`` (``Upstream.table``), read here for the training and validation
+    splits, so a table computed once is computed before Lightning moves the modules."""
 
-    def __init__(self, dataset: Any, key: str, tables: Mapping[str, np.ndarray], **kwargs: Any):
+    def __init__(self, dataset: Any, key: str, tables: Mapping[str, np.ndarray] | Callable[[str], np.ndarray],
+                 **kwargs: Any):
         super().__init__(dataset, **kwargs)
-        self.key, self.tables = key, dict(tables)
+        self.key = key
+        self.tables: dict[str, np.ndarray] = dict(tables) if isinstance(tables, Mapping) else \
+            {split: tables(split) for split in ("train", self.val_split)}
 
     def split_dataset(self, name: str) -> Dataset:
         if name not in self._splits:

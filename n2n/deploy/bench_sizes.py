@@ -191,7 +191,7 @@ def builders(run: str | Path | None, names: Sequence[str] = SIZES, policy_name: 
     cases = policy.bench_cases()
     if not cases and any(n != "quickstart" for n in names):
         raise UserError(f"--sizes: policy '{policy.name}' has no published size to bench (Policy.bench_cases)")
-    tiny = policy.config(policy.tiny) if "quickstart" in names and run is None else None
+    tiny = policy.config(size="tiny") if "quickstart" in names and run is None else None
     if "paper" in names or "paper96" in names:
         encoders._timm()   # timm's import is hundreds of MB of RSS: not the model's
 

@@ -27,16 +27,17 @@ def policy_for(cfg: Mapping[str, Any]) -> Policy:
     return get_policy(policy_name(cfg))
 
 
-def load_policy(path: str | Path, stage: str | None = None) -> LoadedPolicy:
+def load_policy(path: str | Path, stage: str | None = None, policy: Policy | None = None) -> LoadedPolicy:
     """The deployable network of a run (its final stage), a stage folder or a checkpoint file, in
-    eval mode, with its config and artifact."""
+    eval mode, with its config and artifact. ``policy``: the one the caller already holds (the
+    runner's eval stage: the run's); None: the one the stored config names."""
     from n2n.artifacts import load_artifact
     from n2n.errors import UserError
 
     art = load_artifact(path, stage)
     cfg = dict(art.config)
     cfg.setdefault("policy", {"name": DEFAULT_POLICY})
-    policy = policy_for(cfg)
+    policy = policy if policy is not None else policy_for(cfg)
     cfg = policy.upgrade(cfg)  # a run stored before keys moved (a baseline's loss options)
     try:
         spec = policy.stage(art.stage)

@@ -59,13 +59,34 @@ class StageSpec:
 class DerivedTable:
     """A per-sample table a stage computes from an upstream stage's artifact once, and every
     stage sharing that artifact reuses (Narrate2Nav: the frozen Teacher's ctx for each sample).
-    The runner keeps it in the upstream folder, checksummed in its stage.json (n2n/runner/tables.py),
-    and attaches it to the upstream artifact: ``upstream[upstream].tables[name][split]``."""
+    A policy asks for it in ``datamodule`` with ``upstream.table(...)``; the runner keeps it in the
+    upstream folder, checksummed in its stage.json (n2n/runner/tables.py)."""
 
     name: str                            # the file stem (``<name>_<split>.npy``) and the batch key
     upstream: str                        # the stage whose folder keeps it
-    splits: tuple[str, ...]
     compute: Callable[[str], Any]        # split -> float32 rows, row i for split sample i
+
+
+#: how a caller keeps a derived table: (table, split) -> its rows (the runner: a checksummed file)
+TableKeeper = Callable[[DerivedTable, str], Any]
+
+
+class Upstream(dict):
+    """The upstream stages' artifacts by stage name (a ``dict[str, Artifact]``), as a stage's
+    ``module`` and ``datamodule`` get them, and the one way a policy asks for a table derived
+    from one of them: ``upstream.table(DerivedTable(...))`` is ``split -> rows``, kept by the
+    caller's ``keep`` (the runner: in the upstream folder, checksummed in its stage.json), or
+    computed in memory when there is none (a caller outside the runner)."""
+
+    def __init__(self, artifacts: Mapping[str, Artifact] | None = None, keep: TableKeeper | None = None):
+        super().__init__(artifacts or {})
+        self._keep = keep
+
+    def table(self, table: DerivedTable) -> Callable[[str], Any]:
+        if table.upstream not in self:
+            raise KeyError(f"table {table.name}: stage {table.upstream} is not upstream ({', '.join(self) or 'none'})")
+        keep = self._keep
+        return (lambda split: keep(table, split)) if keep is not None else table.compute
 
 
 @dataclass(frozen=True)
@@ -180,23 +201,19 @@ class Policy:
         return str(cfg["policy"]["name"])
 
     # ------------------------------------------------------------------ training
-    def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:
+    def module(self, stage: str, cfg: dict[str, Any], upstream: Upstream) -> Any:
         """The LightningModule training ``stage``: the policy builds its networks (upstream
         weights loaded) and hands them to it."""
         raise NotImplementedError
 
     def prepare(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> None:
         """Set what the stage's networks take from the data before training (a baseline's action
-        scale); saved with their weights. Runs after ``module``, before ``tables``."""
+        scale); saved with their weights. Runs after ``module``, before ``datamodule``."""
 
-    def tables(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> tuple[DerivedTable, ...]:
-        """The per-sample tables the stage derives from its upstream stages (the runner keeps them)."""
-        return ()
-
-    def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any,
-                   upstream: Mapping[str, Artifact]) -> Any:
+    def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any, upstream: Upstream) -> Any:
         """The LightningDataModule feeding ``stage``; it only builds data. ``upstream``: the same
-        artifacts ``module`` had, with the tables ``tables`` asked for attached."""
+        artifacts ``module`` had; a per-sample table derived from one of them is
+        ``upstream.table(DerivedTable(...))`` (computed once, kept by the runner)."""
         raise NotImplementedError
 
     def frozen_encoders(self, module: Any) -> dict[str, nn.Module]:

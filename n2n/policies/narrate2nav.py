@@ -2,16 +2,15 @@
 on the ctx token) -> Student fine-tuning (waypoint loss). The Student is the deployable network."""
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any
 
 from torch import nn
 
-from n2n.artifacts import Artifact
 from n2n.config.schema import BOOL, LIST, POSITIVE_INT, PROBABILITY, Slot
 from n2n.config.stages import Option, StageConfig
 from n2n.errors import UserError
 from n2n.models.navnet import NavigationNet
-from n2n.policies.base import BenchCase, BenchNet, DerivedTable, Policy, StageSpec, register_policy
+from n2n.policies.base import BenchCase, BenchNet, DerivedTable, Policy, StageSpec, Upstream, register_policy
 
 TEACHER_CTX = "teacher_ctx"  # the derived table's name: teacher_ctx_<split>.npy in the Teacher's folder
 TEACHER_MODEL = ("d_model", "vision", "text", "fusion", "positional", "transformer", "decoder")
@@ -141,7 +140,7 @@ class Narrate2Nav(Policy):
         return BenchNet(self.build_net(cfg).eval(), cfg, tuple(unloaded))
 
     # ------------------------------------------------------------------ training
-    def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:
+    def module(self, stage: str, cfg: dict[str, Any], upstream: Upstream) -> Any:
         """The stage's networks built here (in the order that draws their initial weights) and
         handed to its LightningModule, upstream weights loaded."""
         from n2n.models.build import build_projector, build_slot
@@ -161,19 +160,7 @@ class Narrate2Nav(Policy):
             student.load_state_dict(pre.state_dict)
         return StudentFinetuneModule(cfg, student, build_slot("loss", cfg["loss"], "loss"))
 
-    def tables(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> tuple[DerivedTable, ...]:
-        """Pretraining reads the frozen Teacher's ctx from a table per split, computed once per
-        Teacher: every Student variant sharing the Teacher reuses it."""
-        if stage != "pretrain":
-            return ()
-        from n2n.data.datamodule import N2NDataModule
-
-        splits = ("train", N2NDataModule(dataset).val_split)
-        return (DerivedTable(TEACHER_CTX, "teacher", splits,
-                             lambda split: teacher_ctx_rows(module.teacher, cfg, dataset, split)),)
-
-    def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any,
-                   upstream: Mapping[str, Artifact]) -> Any:
+    def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any, upstream: Upstream) -> Any:
         from n2n.data.datamodule import N2NDataModule
         from n2n.data.tables import TableDataModule
 
@@ -183,9 +170,9 @@ class Narrate2Nav(Policy):
         if stage == "teacher":
             features, load_frames = teacher_feature_sources(module.teacher, dataset, stage_cfg["feature_cache"])
             return N2NDataModule(dataset, features=features, load_frames=load_frames, **common)
-        if stage == "pretrain":
-            return TableDataModule(dataset, TEACHER_CTX, upstream["teacher"].tables[TEACHER_CTX], load_frames="past",
-                                   **common)
+        if stage == "pretrain":  # the frozen Teacher's ctx, a table per split computed once per Teacher
+            ctx = DerivedTable(TEACHER_CTX, "teacher", lambda split: teacher_ctx_rows(module.teacher, cfg, dataset, split))
+            return TableDataModule(dataset, TEACHER_CTX, upstream.table(ctx), load_frames="past", **common)
         return N2NDataModule(dataset, load_frames="past", **common)
 
     def frozen_encoders(self, module: Any) -> dict[str, nn.Module]:

@@ -19,7 +19,7 @@ def _run(args: argparse.Namespace) -> int:
         print(format_run_plan(exp, name, Path(args.out), only))
         return 0
     started = time.time()
-    record = run_experiment(exp.cfg, RunOptions(out=Path(args.out), run_name=name, variant=exp.name, force=args.force),
+    record = run_experiment(exp, RunOptions(out=Path(args.out), run_name=name, variant=exp.name, force=args.force),
                             only=only)
     if record.status != "done":
         sys.stderr.write(f"n2n: run {name} failed: {record.error}\n")
@@ -35,7 +35,7 @@ def format_run_plan(exp, name: str, out: Path, only: list[str] | None) -> str:
     from n2n.runner.stages import plan_fingerprint
 
     fingerprint, note = plan_fingerprint(exp.cfg)
-    plans = select_stages(plan_stages(exp.cfg, fingerprint), only)
+    plans = select_stages(plan_stages(exp.cfg, fingerprint, exp.policy), only)
     verdict = {"done": "reuse (finished)", "partial": "resume from its checkpoint", "failed": "retry (failed before)",
                "running": "train (another run may hold it)", "new": "train"}
     lines = [f"run {name}: policy {exp.cfg['policy']['name']}, {len(plans)} stages, store {out}"]

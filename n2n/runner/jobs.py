@@ -36,7 +36,7 @@ def execute_job(job: RunJob, forced: set[str] | None = None) -> dict[str, Any]:
     opts = RunOptions(out=Path(job.out), run_name=job.run_name, variant=job.variant, group=job.group,
                       tags=list(job.tags), force=job.force, forced=forced if forced is not None else set())
     try:
-        record = run_experiment(job.load().cfg, opts)
+        record = run_experiment(job.load(), opts)
         return {"run": job.run_name, "status": record.status, "error": record.error}
     except UserError as exc:
         error = str(exc)

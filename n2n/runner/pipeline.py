@@ -29,6 +29,7 @@ from n2n.hashing import damaged_artifacts  # the stage record's check; `n2n comp
 from n2n.runner.plan import StagePlan, plan_stages
 
 if TYPE_CHECKING:
+    from n2n.config import Experiment
     from n2n.policies import Policy
 
 ARTIFACT_FILES = (ARTIFACT, "metrics.json", "predictions.npz")  # checksummed in stage.json
@@ -95,16 +96,17 @@ def _resume_point(last: Path) -> tuple[int, int]:
 def stage_inputs(policy: Policy, stage: str, cfg: dict[str, Any], dataset: Any, upstream: Sequence[str],
                  folders: Mapping[str, Path], say: Callable[[str], None] = print) -> tuple[Any, Any]:
     """(LightningModule, LightningDataModule) of a stage as the runner trains it: the upstream
-    stages' artifacts loaded, the module built and prepared from the data, the tables it derives
-    from upstream kept (or rebuilt) in their folders and attached to their artifacts."""
+    stages' artifacts loaded, the module built and prepared from the data, then its data, which
+    keeps each table it derives from upstream (``upstream.table``) in that stage's folder."""
     from n2n.artifacts import load_artifact
-    from n2n.runner.tables import attach_tables
+    from n2n.policies.base import Upstream
+    from n2n.runner.tables import table_keeper
 
     artifacts = {u: load_artifact(folders[u] / ARTIFACT) for u in upstream}
-    module = policy.module(stage, cfg, artifacts)
+    inputs = Upstream(artifacts, keep=table_keeper(artifacts, say))
+    module = policy.module(stage, cfg, inputs)
     policy.prepare(stage, cfg, module, dataset)
-    attach_tables(policy.tables(stage, cfg, module, dataset), artifacts, say)
-    return module, policy.datamodule(stage, cfg, module, dataset, artifacts)
+    return module, policy.datamodule(stage, cfg, module, dataset, inputs)
 
 
 def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str, Path], opts: RunOptions,
@@ -188,12 +190,12 @@ def log_context(plan: StagePlan, cfg: dict[str, Any], folder: Path, opts: RunOpt
 
 
 def _evaluate(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path], opts: RunOptions,
-              dataset: Any) -> dict[str, Any]:
+              dataset: Any, policy: Policy) -> dict[str, Any]:
     from n2n.runner.loggers import log_eval_metrics
     from n2n.runner.stages import evaluate_stage
 
     folder = folders[plan.stage]
-    metrics = evaluate_stage(cfg, dataset, folders[plan.upstream[0]], folder)
+    metrics = evaluate_stage(cfg, dataset, folders[plan.upstream[0]], folder, policy)
     log_eval_metrics(cfg["logger"], log_context(plan, cfg, folder, opts), metrics)
     return metrics
 
@@ -212,10 +214,9 @@ def report_random_frozen(policy: Any, module: Any, opts: RunOptions) -> list[str
 
 def artifact_record(folder: Path) -> dict[str, Any]:
     """Size and SHA-256 of each artifact file, so reuse can tell a damaged one."""
-    from n2n.hashing import file_digest
+    from n2n.hashing import file_record
 
-    return {p.name: {"size": p.stat().st_size, "sha256": file_digest(p, 64)}
-            for p in sorted(folder.glob("*")) if p.is_file() and p.name in ARTIFACT_FILES}
+    return {p.name: file_record(p) for p in sorted(folder.glob("*")) if p.is_file() and p.name in ARTIFACT_FILES}
 
 
 def _reusable(folder: Path, plan: StagePlan, opts: RunOptions, how: str, explain: bool = True) -> bool:
@@ -235,12 +236,9 @@ def _reusable(folder: Path, plan: StagePlan, opts: RunOptions, how: str, explain
 
 
 def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path], opts: RunOptions,
-                  dataset: Any, policy: Policy | None = None) -> None:
-    """Reuse, or train (or evaluate) one stage; ``policy``: the run's, looked up once by the caller."""
-    if policy is None:
-        from n2n.policies import policy_for
-
-        policy = policy_for(cfg)
+                  dataset: Any, policy: Policy) -> None:
+    """Reuse, or train (or evaluate) one stage; ``policy``: the run's, looked up once when its
+    experiment was loaded."""
     folder = folders[plan.stage]
     rank0 = global_rank() == 0
     if rank0 and _reusable(folder, plan, opts, "finished", explain=False):
@@ -265,7 +263,7 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path]
         opts.say(f"{'training' if plan.trains else 'evaluating'} {plan.folder_name}")
         try:
             metrics = _train(plan, cfg, folder, folders, opts, dataset, policy) if plan.trains else \
-                _evaluate(plan, cfg, folders, opts, dataset)
+                _evaluate(plan, cfg, folders, opts, dataset, policy)
         except KeyboardInterrupt:
             atomic_write_json(folder / STAGE_RECORD, {**base, "status": "interrupted"})
             raise
@@ -289,7 +287,10 @@ def execute_stage(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path]
 
 
 @dataclass
-class RunRecord:
+class RunOutcome:
+    """How one ``run_experiment`` ended (its run.json holds the rest); analysis reads a finished
+    run's folder as n2n.analysis.compare.RunRecord."""
+
     name: str
     status: str
     stages: dict[str, str]
@@ -335,13 +336,13 @@ def select_stages(plans: list[StagePlan], only: list[str] | None) -> list[StageP
     return plans[:last + 1]
 
 
-def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = None,
-                   only: list[str] | None = None) -> RunRecord:
-    """Run (or reuse) the stages of one experiment; never raises for a failed stage."""
-    from n2n.policies import policy_for
+def run_experiment(exp: Experiment, opts: RunOptions, dataset: Any | None = None,
+                   only: list[str] | None = None) -> RunOutcome:
+    """Run (or reuse) the stages of one experiment; never raises for a failed stage. Its policy
+    is the one its loading looked up (``exp.policy``), handed down to every stage."""
     from n2n.runner.stages import build_dataset
 
-    policy = policy_for(cfg)  # once per run, handed down to every stage
+    cfg, policy = exp.cfg, exp.policy
     dataset = dataset if dataset is not None else build_dataset(cfg)
     plans = select_stages(plan_stages(cfg, data_fingerprint(dataset), policy), only)
     store = opts.out / "stages"
@@ -371,9 +372,9 @@ def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = 
         raise
     except StageFailed as exc:
         finish("failed", str(exc))
-        return RunRecord(opts.run_name, "failed", stages, str(exc), run_dir)
+        return RunOutcome(opts.run_name, "failed", stages, str(exc), run_dir)
     except StagePruned as exc:
         finish("pruned", str(exc))
-        return RunRecord(opts.run_name, "pruned", stages, str(exc), run_dir)
+        return RunOutcome(opts.run_name, "pruned", stages, str(exc), run_dir)
     finish("done")
-    return RunRecord(opts.run_name, "done", stages, None, run_dir)
+    return RunOutcome(opts.run_name, "done", stages, None, run_dir)

@@ -27,12 +27,13 @@ def plan_fingerprint(cfg: dict[str, Any]) -> tuple[str, str | None]:
                          f"first, and the stage hashes below are provisional (from the generator's parameters)")
 
 
-def evaluate_stage(cfg: dict[str, Any], dataset: Any, upstream: Path, folder: Path) -> dict[str, Any]:
+def evaluate_stage(cfg: dict[str, Any], dataset: Any, upstream: Path, folder: Path, policy: Any) -> dict[str, Any]:
+    """The run's policy's deployable network (``upstream``'s artifact) scored on the eval split."""
     from n2n.analysis.evaluate import evaluate
     from n2n.device import device_for_accelerator
     from n2n.policies import load_policy
 
-    loaded = load_policy(upstream)
+    loaded = load_policy(upstream, policy=policy)
     device = device_for_accelerator(cfg["trainer"].get("accelerator"))
     return evaluate(loaded.net, cfg, dataset, split=cfg["eval"]["split"], metrics=tuple(cfg["eval"]["metrics"]),
                     batch_size=cfg["eval"]["batch_size"], device=device,

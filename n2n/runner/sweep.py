@@ -114,15 +114,13 @@ def _budget(raw: Any, path: Path) -> list[str]:
 
 def apply_budget(jobs: list[RunJob], budget: list[str]) -> None:
     """Give every training stage of every job the sweep's budget (last, so it wins)."""
-    from n2n.policies import policy_for
-
     if not budget:
         return
     stages_of: dict[tuple[str | None, tuple[str, ...]], list[str]] = {}  # a variant's seeds share its policy
     for job in jobs:
         key = (job.experiment, tuple(job.overrides))
         if key not in stages_of:
-            stages_of[key] = [s.name for s in policy_for(job.load().cfg).stages]
+            stages_of[key] = [s.name for s in job.load().policy.stages]
         job.overrides = [*job.overrides, *(f"{stage}.{b}" for stage in stages_of[key] for b in budget)]
 
 
@@ -236,13 +234,14 @@ def plan_table(sweep: Sweep, notes: list[str] | None = None) -> tuple[list[tuple
     fingerprints: dict[str, str] = {}
     out = Path(sweep.jobs[0].out) if sweep.jobs else Path("runs")
     for job in sweep.jobs:
-        cfg = job.load().cfg
+        exp = job.load()
+        cfg = exp.cfg
         key = repr(sorted(cfg["data"].items()))
         if key not in fingerprints:
             fingerprints[key], note = plan_fingerprint(cfg)
             if note and notes is not None:
                 notes.append(note)
-        plans = plan_stages(cfg, fingerprints[key])
+        plans = plan_stages(cfg, fingerprints[key], exp.policy)
         runs.append((job, plans))
         for p in plans:
             entry = stages.setdefault(p.folder_name, {"stage": p.stage, "runs": [],

@@ -11,7 +11,7 @@ ranks wait until the file matches its record.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -19,7 +19,7 @@ from n2n.artifacts import STAGE_RECORD, Artifact
 from n2n.data.tables import table_problem
 from n2n.distributed import global_rank, wait_for_rank_zero
 from n2n.io import atomic_write, atomic_write_json, file_lock, read_json_or_none
-from n2n.policies.base import DerivedTable
+from n2n.policies.base import DerivedTable, TableKeeper
 
 TABLES = "tables"  # the stage.json key of a stage's derived tables
 
@@ -33,13 +33,10 @@ def recorded(folder: Path, file: str) -> dict[str, Any] | None:
     return ((read_json_or_none(folder / STAGE_RECORD) or {}).get(TABLES) or {}).get(file)
 
 
-def attach_tables(tables: Sequence[DerivedTable], upstream: Mapping[str, Artifact],
-                  say: Callable[[str], None] = print) -> None:
-    """Each table, per split, read from (or written to) its upstream stage's folder and attached
-    to that stage's artifact (``artifact.tables[name][split]``)."""
-    for table in tables:
-        art = upstream[table.upstream]
-        art.tables[table.name] = {split: ensure_table(art.folder, table, split, say) for split in table.splits}
+def table_keeper(upstream: Mapping[str, Artifact], say: Callable[[str], None] = print) -> TableKeeper:
+    """How a stage keeps the tables its policy derives (``Upstream.table``): each split read from
+    (or written to) its upstream stage's folder."""
+    return lambda table, split: ensure_table(upstream[table.upstream].folder, table, split, say)
 
 
 def ensure_table(folder: Path, table: DerivedTable, split: str, say: Callable[[str], None] = print) -> np.ndarray:

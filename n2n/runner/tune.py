@@ -52,10 +52,9 @@ class TuneSpec:
     @property
     def final_epochs(self) -> int:
         from n2n.policies.loading import load_experiment
-        from n2n.policies import policy_for
 
-        cfg = load_experiment(self.experiment, self.overrides).cfg
-        return int(cfg[policy_for(cfg).final_stage]["epochs"])
+        exp = load_experiment(self.experiment, self.overrides)
+        return int(exp.cfg[exp.policy.final_stage]["epochs"])
 
 
 class TrialFailed(RuntimeError):

@@ -59,7 +59,6 @@ def objective(trial: Any, spec: TuneSpec, unlock: Callable[[], None]) -> float:
     import optuna
 
     from n2n.policies.loading import load_experiment
-    from n2n.policies import policy_for
     from n2n.runner.pipeline import RunOptions, run_experiment
 
     run_name = f"{spec.study}-t{trial.number:03d}"
@@ -73,12 +72,12 @@ def objective(trial: Any, spec: TuneSpec, unlock: Callable[[], None]) -> float:
     try:
         exp = load_experiment(spec.experiment, [*spec.overrides, *overrides_for(params)])
         trial.set_user_attr("config_hash", exp.hash)
-        final = policy_for(exp.cfg).final_stage
+        final = exp.policy.final_stage
         pruning = _pruning_callback(trial, spec.metric)
         opts = RunOptions(out=Path(spec.out), run_name=run_name, variant=spec.study, group=spec.group or spec.study,
                           tags=[*spec.tags, f"trial{trial.number}"], callbacks={final: [pruning]},
                           trial=trial.number)
-        record = run_experiment(exp.cfg, opts)
+        record = run_experiment(exp, opts)
         if record.status == "pruned":
             trial.set_user_attr("pruned_epoch", pruning.pruned_epoch)
             print(f"trial {trial.number} pruned: {record.error}", flush=True)
