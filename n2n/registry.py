@@ -18,7 +18,7 @@ import pkgutil
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Mapping, TypeVar
 
 import yaml
 
@@ -245,6 +245,12 @@ def signature_params(kind: str, name: str) -> dict[str, inspect.Parameter]:
 def build(kind: str, name: str, **params: Any) -> Any:
     """Build a plugin: its signature's defaults, overridden by ``params``."""
     return get(kind, name)(**params)
+
+
+def build_slot(kind: str, slot: Mapping[str, Any], **injected: Any) -> Any:
+    """Build the plugin a config slot ``{name: ..., param: value, ...}`` names, with its params
+    and the ``injected`` ones (a slot never holds those)."""
+    return build(kind, slot["name"], **{k: v for k, v in slot.items() if k != "name"}, **injected)
 
 
 def _check_kind(kind: str) -> None:

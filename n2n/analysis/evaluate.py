@@ -350,8 +350,7 @@ def dataset_for_run(cfg: Mapping[str, Any], data_dir: str | Path | None = None) 
     if data_dir is None:
         if "name" not in data_cfg:
             raise UserError("the checkpoint's config has no data.name; pass --data DIR")
-        name = data_cfg.pop("name")
-        return registry.build("dataset", name, **data_cfg)
+        return registry.build_slot("dataset", data_cfg)
     root = Path(data_dir).expanduser()
     if not root.is_dir():
         raise UserError(f"--data {data_dir}: no such folder (give a dataset folder in the GNM layout)")

@@ -25,6 +25,7 @@ import numpy as np
 
 from n2n.errors import UserError
 from n2n.registry import register
+from n2n.sim.world import SCENARIOS
 
 if TYPE_CHECKING:  # torch is optional for the numpy path
     import torch
@@ -36,8 +37,8 @@ ZERO_NORM = 1e-6
 # CityWalker's exclusion threshold (metres): samples whose final true waypoint is not farther are dropped
 AOE_MIN_GT_NORM = 1.0
 DEFAULT_METRICS = ("ade", "fde", "aoe", "collision")
-# the paper's column order (Table 1); other labels follow alphabetically, "all" last
-SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
+# the paper's column order (Table 1): the simulator's; other labels follow alphabetically, "all" last
+SCENARIO_ORDER = SCENARIOS
 
 
 def _is_torch(x: Any) -> bool:

@@ -142,8 +142,7 @@ class N2NDataModule(pl.LightningDataModule):
         if isinstance(dataset, Mapping):
             from n2n import registry
 
-            params = dict(dataset)
-            dataset = registry.build("dataset", params.pop("name"), **params)
+            dataset = registry.build_slot("dataset", dataset)
         if load_frames not in LOAD_FRAMES:
             raise ValueError(f"load_frames must be one of {LOAD_FRAMES}, got {load_frames!r}")
         self.dataset = dataset

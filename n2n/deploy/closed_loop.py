@@ -519,8 +519,7 @@ def _dataset_meta(cfg: dict[str, Any]) -> dict[str, Any]:
         from n2n.ingest import gnm
 
         data = dict(cfg.get("data") or {})
-        name = data.pop("name")
-        ds = registry.build("dataset", name, **data)
+        ds = registry.build_slot("dataset", data)
         root = ds.target() if hasattr(ds, "target") else Path(str(data.get("root") or ""))
         return gnm.read_meta(root) if (Path(root) / gnm.META).is_file() else {}
     except Exception:  # best effort: the default camera is what the generator uses

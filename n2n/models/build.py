@@ -14,9 +14,8 @@ from n2n.models.transformer import CrossModalTransformer
 
 def build_slot(kind: str, slot: dict[str, Any], path: str, **injected: Any) -> Any:
     """Build the plugin a config slot names; user errors get the slot's key path."""
-    params = {k: v for k, v in slot.items() if k != "name"}
     try:
-        return registry.build(kind, slot["name"], **params, **injected)
+        return registry.build_slot(kind, slot, **injected)
     except UserError as exc:
         msg = str(exc)
         raise UserError(f"{path}.{msg}" if msg.startswith("pretrained:") else f"{path}: {msg}") from None

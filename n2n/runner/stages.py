@@ -8,8 +8,7 @@ from n2n import registry
 
 
 def build_dataset(cfg: dict[str, Any]) -> Any:
-    params = {k: v for k, v in cfg["data"].items() if k != "name"}
-    return registry.build("dataset", cfg["data"]["name"], **params)
+    return registry.build_slot("dataset", cfg["data"])
 
 
 def plan_fingerprint(cfg: dict[str, Any]) -> tuple[str, str | None]:

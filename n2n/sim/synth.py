@@ -25,6 +25,7 @@ from n2n.ingest.safe_pickle import load_traj_data
 from n2n.ingest.writer import clean_stale, split_names
 from n2n.errors import UserError
 from n2n.io import atomic_write_bytes
+from n2n.sim.world import SCENARIOS
 
 if TYPE_CHECKING:
     from n2n.sim.recording import EpisodeRecord
@@ -32,7 +33,7 @@ if TYPE_CHECKING:
 GENERATOR_VERSION = "1.2"   # 1.2: narrations fit CLIP's 77 tokens
 MIN_FRAMES = 11
 JPEG_QUALITY = 95
-_SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
+_SCENARIO_ORDER = SCENARIOS  # a scenario's index seeds its episodes: the order is part of the data
 
 
 @dataclass(frozen=True)
