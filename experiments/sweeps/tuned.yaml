@@ -11,11 +11,9 @@
 # 10 seeded start-up trials: every policy is tried at the same 8 learning rates.
 #   n2n sweep experiments/sweeps/tuned.yaml --out runs/tuned
 #   n2n compare runs/tuned --out runs/tuned/report        # runs/tuned/tuning.md: budget and choices
+extends: matched.yaml   # the demo's data and matched budget, for every trial and run
 name: tuned
-base: ../narrate2nav.yaml
 seeds: [0, 1]
-overrides: [data.episodes_per_scenario=12]   # the demo's data
-budget: {steps: 1280, patience: 4}   # the demo's matched budget, for every trial and run
 tune: {trials: 8, metric: val/ade, direction: minimize, sampler: tpe, pruner: median, seed: 0}
 variants:
   narrate2nav:
@@ -27,4 +25,4 @@ variants:
   vint: {experiment: ../baselines/cpu/vint.yaml, tune: {space: *lr}}
   nomad: {experiment: ../baselines/cpu/nomad.yaml, tune: {space: *lr}}
   citywalker: {experiment: ../baselines/cpu/citywalker.yaml, tune: {space: *lr}}
-launcher: {name: local, parallel: 2}   # two trials (then two runs) at a time share the 2 cores
+# matched.yaml's launcher: two trials (then two runs) at a time share the 2 cores
