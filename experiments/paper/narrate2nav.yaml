@@ -13,9 +13,7 @@ model:
   student_vision: {name: resnet50, image_size: 224, pretrained: a1_in1k}
   transformer: {layers: 6, heads: 8, ff_mult: 4, dropout: 0.1}
   projector: [1024, 1024, 1024]
-teacher: {epochs: 267, batch_size: 64, lr: 2.0e-4}
-pretrain: {epochs: 300, batch_size: 64, lr: 2.0e-4}
-finetune: {epochs: 447, batch_size: 64, lr: 2.0e-4}
+# the stages train at the paper's epochs, batch and lr: Narrate2Nav's defaults (n2n/policies/narrate2nav.py)
 trainer:
   accelerator: gpu
   devices: 8

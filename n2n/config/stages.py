@@ -29,11 +29,13 @@ class Option:
     default: Any
 
 
+DEFAULT_PATIENCE = 5  # validations without improvement that stop a stage (and the convergence rule's window)
+
 #: the options every training stage has, in the order configs print them
 COMMON: dict[str, Option] = {
     "epochs": Option(POSITIVE_INT, 30),
     "batch_size": Option(POSITIVE_INT, 64),
-    "lr": Option(Field((float, int), minimum=1e-12), 2.0e-4),
+    "lr": Option(Field((float, int), minimum=1e-12), 2.0e-4),   # the paper's (AdamW, every stage)
     "weight_decay": Option(NON_NEGATIVE, 0.0),
     "scheduler": Option(Field((str,), choices=("cosine", "none")), "none"),
     "warmup_epochs": Option(NON_NEGATIVE_INT, 0),
@@ -41,7 +43,7 @@ COMMON: dict[str, Option] = {
     "val_every": Option(POSITIVE_INT, 1),
     "max_steps": Option(Field((int,), nullable=True, minimum=1), None),
     "max_samples": Option(Field((int,), nullable=True, minimum=1), None),
-    "patience": Option(Field((int,), nullable=True, minimum=1), 5),
+    "patience": Option(Field((int,), nullable=True, minimum=1), DEFAULT_PATIENCE),
     "min_steps": Option(Field((int,), nullable=True, minimum=1), None),
     "min_delta": Option(Field((float, int), minimum=0), 0.0),
     "monitor": Option(Field((str,), nullable=True), None),

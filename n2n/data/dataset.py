@@ -30,6 +30,7 @@ from n2n.data.windows import (GOALS, LOAD_FRAMES, DatasetInfo, Sampling, SplitIn
                               stride_for_fps, window_starts)
 from n2n.errors import UserError
 from n2n.registry import register
+from n2n.sim.defaults import EPISODES_PER_SCENARIO, IMAGE_SIZE
 
 __all__ = ["DataWarning", "DatasetInfo", "GNMDataset", "GOALS", "LOAD_FRAMES", "SplitIndex", "SyntheticDataset",
            "WindowDataset"]
@@ -350,7 +351,8 @@ class SyntheticDataset(GNMDataset):
 
     kind = "synthetic"
 
-    def __init__(self, episodes_per_scenario: int = 8, seed: int = 0, image_size: Sequence[int] = (72, 96),
+    def __init__(self, episodes_per_scenario: int = EPISODES_PER_SCENARIO, seed: int = 0,
+                 image_size: Sequence[int] = IMAGE_SIZE,
                  noise: float = 0.0, root: str | None = None, context: int = 5, stride: int | None = None,
                  normalize: bool = False, goal: Literal["beyond", "horizon", "random"] = "beyond",
                  goal_max_offset: int | None = None, action_horizon: int | None = None, strict: bool = False,

@@ -35,7 +35,7 @@ class CityWalkerPolicy(BaselinePolicy):
         {"direction_loss_weight": Option(NON_NEGATIVE, 5.0), "feature_loss_weight": Option(NON_NEGATIVE, 0.1),
          "arrived_threshold": Option(NON_NEGATIVE_INT, 5), "input_noise": Option(NON_NEGATIVE, 0.1),
          "feature_cache": Option(BOOL, True)},
-        lr=2e-4, scheduler="cosine", batch_size=32, epochs=10)
+        lr=2e-4, scheduler="cosine", batch_size=32, epochs=10)   # its published lr (n2n's default by chance)
     tiny = {"model": {"encoder": "test_vit", "encoder_image_size": [64, 64], "num_heads": 4, "num_layers": 2}}
     published = Published(params_m=208.42, ours=201_329_739)
 

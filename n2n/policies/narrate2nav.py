@@ -18,8 +18,9 @@ STUDENT_MODEL = ("d_model", "student_vision", "student_fusion", "positional", "t
                  "goal_mask_prob")
 
 
-# The paper's optimiser (AdamW, lr 2e-4) for every stage; 267 Teacher epochs, 747 Student ones.
-PAPER_STAGE = StageConfig(batch_size=64, lr=2.0e-4, weight_decay=0.01, scheduler="cosine")
+# The paper's optimiser (AdamW at every stage's default lr, n2n.config.stages) for every stage;
+# 267 Teacher epochs, 747 Student ones.
+PAPER_STAGE = StageConfig(batch_size=64, weight_decay=0.01, scheduler="cosine")
 TEACHER = PAPER_STAGE.replace({"feature_cache": Option(BOOL, True), "waypoint_dropout": Option(PROBABILITY, 0.0)},
                               epochs=267)
 PRETRAIN = PAPER_STAGE.replace({"loss": Option(Slot("loss"), {"name": "barlow_twins"})}, epochs=300)

@@ -13,11 +13,14 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from n2n.config.stages import DEFAULT_PATIENCE
+
 if TYPE_CHECKING:
     from n2n.runner.recorder import StageRecorder
 
 CONVERGED_TOL = 0.01
-DEFAULT_PATIENCE_FOR_RULE = 5   # the window of the rule when a stage trains without early stopping
+# the window of the rule when a stage trains without early stopping: the stages' default patience
+DEFAULT_PATIENCE_FOR_RULE = DEFAULT_PATIENCE
 
 
 def improving_at_end(values: list[float], window: int, tol: float = CONVERGED_TOL) -> bool:

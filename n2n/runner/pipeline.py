@@ -115,13 +115,14 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
 
     from n2n.runner.loggers import create_loggers, finish_loggers
     from n2n.runner.trainer import make_trainer
+    from n2n.training.modules import VAL_LOSS
 
     spec = policy.stage(plan.stage)
     pl.seed_everything(cfg["seed"], workers=True, verbose=False)
     module, dm = stage_inputs(policy, plan.stage, cfg, dataset, plan.upstream, folders)
     opts.stage_random_frozen[plan.folder_name] = report_random_frozen(policy, module, opts)
     ctx = log_context(plan, cfg, folder, opts)
-    monitor = cfg[plan.stage].get("monitor") or getattr(module, "monitor", "val/loss")
+    monitor = cfg[plan.stage].get("monitor") or getattr(module, "monitor", VAL_LOSS)
     trainer = make_trainer(cfg, plan.stage, plan.hash, folder, create_loggers(cfg["logger"], ctx),
                            stamp={"holds": spec.holds, "data_info": data_info(dataset)}, monitor=monitor,
                            extra_callbacks=opts.callbacks.get(plan.stage, ()))

@@ -14,6 +14,7 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from n2n import __version__
 from n2n.io import atomic_torch_save
+from n2n.training.modules import VAL_LOSS
 
 LAST = "last.ckpt"
 BEST = "best.ckpt"
@@ -218,7 +219,7 @@ def stage_limits(stage_cfg: dict[str, Any]) -> dict[str, int | None]:
 
 
 def make_trainer(cfg: dict[str, Any], stage: str, stage_hash: str, folder: Path, loggers: list,
-                 stamp: dict[str, Any] | None = None, monitor: str = "val/loss",
+                 stamp: dict[str, Any] | None = None, monitor: str = VAL_LOSS,
                  extra_callbacks: Sequence[Callback] = ()) -> Trainer:
     """``stamp``: more of the stage's record for its checkpoints (which module attribute holds the
     network, the data's fps and camera), so a ``last.ckpt`` loads like a ``model.pt``. ``monitor``:

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from n2n.progress import add_progress_flag
+from n2n.sim.defaults import EPISODES_PER_SCENARIO, IMAGE_SIZE
 
 
 def add_commands(data_subparsers: Any) -> None:
@@ -15,9 +16,9 @@ def add_commands(data_subparsers: Any) -> None:
         description="Simulate the five social scenarios with a socially aware expert and write "
                     "a GNM-format dataset with per-frame narrations.")
     p.add_argument("--out", type=Path, required=True, help="output directory (resumable)")
-    p.add_argument("--episodes-per-scenario", type=int, default=8, metavar="N")
+    p.add_argument("--episodes-per-scenario", type=int, default=EPISODES_PER_SCENARIO, metavar="N")
     p.add_argument("--seed", type=int, default=0, metavar="S")
-    p.add_argument("--image-size", type=int, nargs=2, default=[72, 96], metavar=("H", "W"))
+    p.add_argument("--image-size", type=int, nargs=2, default=list(IMAGE_SIZE), metavar=("H", "W"))
     p.add_argument("--workers", type=int, default=1, metavar="K")
     p.add_argument("--noise", type=float, default=0.0, metavar="P",
                    help="narration error rate (left/right swaps, distances, dropped sentences)")

@@ -25,6 +25,7 @@ from n2n.ingest.safe_pickle import load_traj_data
 from n2n.ingest.writer import clean_stale, split_names
 from n2n.errors import UserError
 from n2n.io import atomic_write_bytes
+from n2n.sim.defaults import EPISODES_PER_SCENARIO, IMAGE_SIZE
 from n2n.sim.world import SCENARIOS
 
 if TYPE_CHECKING:
@@ -219,8 +220,8 @@ def _validate(episodes_per_scenario: int, image_size: Iterable[int], workers: in
     return size[0], size[1]
 
 
-def synthesize(out: Path, episodes_per_scenario: int = 8, seed: int = 0,
-               image_size: tuple[int, int] = (72, 96), workers: int = 1, noise: float = 0.0,
+def synthesize(out: Path, episodes_per_scenario: int = EPISODES_PER_SCENARIO, seed: int = 0,
+               image_size: tuple[int, int] = IMAGE_SIZE, workers: int = 1, noise: float = 0.0,
                test_fraction: float = 0.25, progress: bool = True, *,
                max_seconds: float | None = None,
                scenarios: Iterable[str] = _SCENARIO_ORDER) -> SynthSummary:

@@ -21,12 +21,17 @@ def displacement_errors(pred: Tensor, gt: Tensor) -> tuple[Tensor, Tensor]:
     return dist.mean(), dist[:, -1].mean()
 
 
+#: the validation loss every stage logs, and what picks its best checkpoint and stops it early
+#: unless the module's ``monitor`` or ``<stage>.monitor`` says otherwise
+VAL_LOSS = "val/loss"
+
+
 class StageModule(pl.LightningModule):
     """Shared optimiser/schedule set-up and the NaN guard."""
 
     stage = ""
     #: the validation metric that picks the best checkpoint and stops early (``<stage>.monitor`` overrides)
-    monitor = "val/loss"
+    monitor = VAL_LOSS
 
     def __init__(self, cfg: dict[str, Any]):
         super().__init__()
@@ -137,7 +142,7 @@ class WaypointModule(StageModule):
     def validation_step(self, batch: dict[str, Any], _idx: int) -> None:
         pred = self.predict_waypoints(batch)  # eval mode: the Student's goal is never masked
         bs = pred.shape[0]
-        self.log("val/loss", self.loss_fn(pred, batch["future_waypoints"]), batch_size=bs, sync_dist=True)
+        self.log(VAL_LOSS, self.loss_fn(pred, batch["future_waypoints"]), batch_size=bs, sync_dist=True)
         self.log_errors("val", pred, batch["future_waypoints"], bs)
 
 
@@ -211,7 +216,7 @@ class StudentPretrainModule(StageModule):
         parts, self._val_embeddings = self._val_embeddings, []
         if sum(len(z) for z, _ in parts) > 1:
             z_student, z_teacher = (torch.cat(side) for side in zip(*parts))
-            self.log("val/loss", self.loss_fn(z_student, z_teacher), batch_size=len(z_student), sync_dist=True)
+            self.log(VAL_LOSS, self.loss_fn(z_student, z_teacher), batch_size=len(z_student), sync_dist=True)
 
 
 class StudentFinetuneModule(WaypointModule):
@@ -292,7 +297,7 @@ class NetModule(StageModule):
             loss, _ = self.loss_fn(self.net, batch)
             pred = self.net.predict(Observation.from_batch(batch))
         gt = batch["future_waypoints"][:, : pred.shape[1]]
-        self.log("val/loss", loss, batch_size=bs, sync_dist=True)
+        self.log(VAL_LOSS, loss, batch_size=bs, sync_dist=True)
         self.log_errors("val", pred, gt, bs)
 
     def _averaged(self):
