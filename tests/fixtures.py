@@ -135,24 +135,19 @@ def tiny_loss(name: str, **options):
 def published_counts(name: str) -> tuple[int, int, int]:
     """(total, trainable, published total) of a policy's network at its published defaults; the
     published total adds what the published code holds and ours does not."""
-    import torch
-
-    from n2n.models.networks import count_parameters
     from n2n.policies import get_policy
+    from n2n.policies.published import published_counts as counts
 
-    policy = get_policy(name)
-    with torch.device("meta"):  # count only: no memory, no init time
-        net = policy.net_class()
-    ours = count_parameters(net)
-    return ours["total"], ours["trainable"], ours["total"] + policy.unpublished_params(net)
+    c = counts(get_policy(name))
+    return c.total, c.trainable, c.published_code
 
 
 def published_row(name: str) -> str:
     """The row docs/baselines.md's table holds for a policy: our counts and the published one."""
     from n2n.policies import get_policy
+    from n2n.policies.published import counts_row
 
-    total, trainable, published = published_counts(name)
-    return f"| {name} | {total:,} | {trainable:,} | {published:,} | {get_policy(name).published.params_m:.2f}M |"
+    return counts_row(get_policy(name))
 
 
 def policy_card(name: str) -> Path:
