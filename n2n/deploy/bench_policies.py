@@ -87,11 +87,11 @@ def experiment_net(path: Path, image_size: tuple[int, int] | None) -> BenchNet:
     """An experiment's deployable network, random init (its published weights left out)."""
     from n2n.policies.loading import load_experiment
     from n2n.models.weights import without_pretrained
-    from n2n.policies import policy_for
 
     over = [] if image_size is None else [f"data.image_size=[{image_size[0]}, {image_size[1]}]"]
-    cfg, unloaded = without_pretrained(load_experiment(path, over).cfg)
-    return BenchNet(policy_for(cfg).build_net(cfg).eval(), cfg, tuple(unloaded))
+    exp = load_experiment(path, over)
+    cfg, unloaded = without_pretrained(exp.cfg)
+    return BenchNet(exp.policy.build_net(cfg).eval(), cfg, tuple(unloaded))
 
 
 def parse_backends(text: str | Sequence[str] | None) -> list[str]:
