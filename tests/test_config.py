@@ -50,7 +50,7 @@ def test_relative_extends(tmp_path):
 def test_hash_is_stable_under_key_order_and_location(tmp_path):
     data = load_yaml_tree(QUICK)  # its extends chain merged in, so the copies stand alone
     reordered = dict(reversed(list(data.items())))
-    reordered["model"] = dict(reversed(list(data["model"].items())))
+    reordered["teacher"] = dict(reversed(list(data["teacher"].items())))
     (tmp_path / "elsewhere").mkdir()
     a = load_experiment(write(tmp_path / "a.yaml", data))
     b = load_experiment(write(tmp_path / "elsewhere" / "b.yaml", reordered))
