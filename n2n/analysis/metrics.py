@@ -29,6 +29,7 @@ from n2n.config.loader import DEFAULTS, read_yaml
 from n2n.contracts import AGGREGATIONS, MetricDirection, plugin_class
 from n2n.errors import UserError
 from n2n.registry import register
+from n2n.sim.world import SCENARIOS
 
 if TYPE_CHECKING:  # torch is optional for the numpy path
     import torch
@@ -42,8 +43,8 @@ AOE_MIN_GT_NORM = 1.0
 # what an evaluation computes when neither the experiment nor the command names metrics: the
 # config's default (eval.metrics), its one home
 DEFAULT_METRICS = tuple(read_yaml(DEFAULTS)["eval"]["metrics"])
-# the paper's column order (Table 1); other labels follow alphabetically, "all" last
-SCENARIO_ORDER = ("crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection")
+# the paper's column order (Table 1): the simulator's; other labels follow alphabetically, "all" last
+SCENARIO_ORDER = SCENARIOS
 
 
 def _is_torch(x: Any) -> bool:

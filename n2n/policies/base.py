@@ -60,13 +60,34 @@ class StageSpec:
 class DerivedTable:
     """A per-sample table a stage computes from an upstream stage's artifact once, and every
     stage sharing that artifact reuses (Narrate2Nav: the frozen Teacher's ctx for each sample).
-    The runner keeps it in the upstream folder, checksummed in its stage.json (n2n/runner/tables.py),
-    and attaches it to the upstream artifact: ``upstream[upstream].tables[name][split]``."""
+    A policy asks for it in ``datamodule`` with ``upstream.table(...)``; the runner keeps it in the
+    upstream folder, checksummed in its stage.json (n2n/runner/tables.py)."""
 
     name: str                            # the file stem (``<name>_<split>.npy``) and the batch key
     upstream: str                        # the stage whose folder keeps it
-    splits: tuple[str, ...]
     compute: Callable[[str], Any]        # split -> float32 rows, row i for split sample i
+
+
+#: how a caller keeps a derived table: (table, split) -> its rows (the runner: a checksummed file)
+TableKeeper = Callable[[DerivedTable, str], Any]
+
+
+class Upstream(dict):
+    """The upstream stages' artifacts by stage name (a ``dict[str, Artifact]``), as a stage's
+    ``module`` and ``datamodule`` get them, and the one way a policy asks for a table derived
+    from one of them: ``upstream.table(DerivedTable(...))`` is ``split -> rows``, kept by the
+    caller's ``keep`` (the runner: in the upstream folder, checksummed in its stage.json), or
+    computed in memory when there is none (a caller outside the runner)."""
+
+    def __init__(self, artifacts: Mapping[str, Artifact] | None = None, keep: TableKeeper | None = None):
+        super().__init__(artifacts or {})
+        self._keep = keep
+
+    def table(self, table: DerivedTable) -> Callable[[str], Any]:
+        if table.upstream not in self:
+            raise KeyError(f"table {table.name}: stage {table.upstream} is not upstream ({', '.join(self) or 'none'})")
+        keep = self._keep
+        return (lambda split: keep(table, split)) if keep is not None else table.compute
 
 
 @dataclass(frozen=True)
@@ -111,7 +132,9 @@ class Policy:
     stages: tuple[StageSpec, ...] = ()
     #: a one-line note shown by `n2n registry list` and kept in reports (e.g. horizon caveats)
     note: str = ""
-    #: config sections overlaid on the defaults for a CPU run (small backbones, small images)
+    #: config sections overlaid on the defaults for a CPU run (small backbones): what `size: tiny`
+    #: selects, over n2n/config/sizes.yaml's small frames and CPU training; a CPU experiment is
+    #: its experiment with `size: tiny` (experiments/cpu.yaml), never these values written again
     tiny: Mapping[str, Any] = {}
     #: its published parameter count, when a paper gives one
     published: Published | None = None
@@ -123,6 +146,11 @@ class Policy:
     experiments: Mapping[str, str] = {}
 
     # ------------------------------------------------------------------ config
+    @property
+    def sizes(self) -> dict[str, Mapping[str, Any]]:
+        """The sections each ``size:`` an experiment may select overlays (n2n.config.loader.size_layer)."""
+        return {"tiny": self.tiny}
+
     @abstractmethod  # the mark the registry's contract check reads (n2n.contracts)
     def schema(self) -> dict[str, Any]:
         """The config sections this policy owns (``model`` and one per stage), in n2n's schema
@@ -165,24 +193,20 @@ class Policy:
 
     # ------------------------------------------------------------------ training
     @abstractmethod
-    def module(self, stage: str, cfg: dict[str, Any], upstream: Mapping[str, Artifact]) -> Any:
+    def module(self, stage: str, cfg: dict[str, Any], upstream: Upstream) -> Any:
         """The LightningModule training ``stage``: the policy builds its networks (upstream
         weights loaded) and hands them to it."""
         raise NotImplementedError
 
     def prepare(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> None:
         """Set what the stage's networks take from the data before training (a baseline's action
-        scale); saved with their weights. Runs after ``module``, before ``tables``."""
-
-    def tables(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any) -> tuple[DerivedTable, ...]:
-        """The per-sample tables the stage derives from its upstream stages (the runner keeps them)."""
-        return ()
+        scale); saved with their weights. Runs after ``module``, before ``datamodule``."""
 
     @abstractmethod
-    def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any,
-                   upstream: Mapping[str, Artifact]) -> Any:
+    def datamodule(self, stage: str, cfg: dict[str, Any], module: Any, dataset: Any, upstream: Upstream) -> Any:
         """The LightningDataModule feeding ``stage``; it only builds data. ``upstream``: the same
-        artifacts ``module`` had, with the tables ``tables`` asked for attached."""
+        artifacts ``module`` had; a per-sample table derived from one of them is
+        ``upstream.table(DerivedTable(...))`` (computed once, kept by the runner)."""
         raise NotImplementedError
 
     def frozen_encoders(self, module: Any) -> dict[str, nn.Module]:
@@ -199,13 +223,14 @@ class Policy:
         ``published.params_m`` counts them."""
         return 0
 
-    def config(self, *layers: Mapping[str, Any], overrides: Sequence[str] = ()) -> dict[str, Any]:
-        """This policy's validated config from its defaults, ``layers`` (e.g. ``self.tiny``) and
-        dotlist ``overrides``, without an experiment file."""
+    def config(self, *layers: Mapping[str, Any], overrides: Sequence[str] = (), size: str | None = None
+               ) -> dict[str, Any]:
+        """This policy's validated config from its defaults, the ``size`` it names (``"tiny"``),
+        ``layers`` and dotlist ``overrides``, without an experiment file."""
         from n2n.config import read_experiment, resolve_experiment
-        from n2n.config.loader import deep_merge
+        from n2n.config.loader import SIZE_KEY, deep_merge
 
-        base: dict[str, Any] = {"policy": {"name": self.name}}
+        base: dict[str, Any] = {"policy": {"name": self.name}, SIZE_KEY: size}
         for layer in layers:
             base = deep_merge(base, dict(layer))
         return resolve_experiment(read_experiment(None, list(overrides), base=base), self).cfg
