@@ -533,9 +533,10 @@ def two_seed_text(table: Table) -> list[str]:
     two = [v for v, seeds in table.seeds.items() if len(seeds) == 2]
     if not two:
         return []
-    return [f"Two seeds ({', '.join(two)}): a seed term with one degree of freedom; at the demo's and the study's "
-            "variance components these 95% intervals covered 90-98% in simulation (from 3 seeds 93-97.5%; "
-            "benchmarks/bench_coverage.py). Read them as approximate, and separation as provisional."]
+    return [f"Two seeds ({', '.join(two)}): a seed term with one degree of freedom, so these rows' 95% intervals "
+            "are the fiducial interval, wide by design: at the demo's and the study's variance components it covered "
+            "95-99% in simulation, conservative where the seed term is small (from 3 seeds 93-97.5%; "
+            "benchmarks/bench_coverage.py). A third seed narrows them most."]
 
 
 def not_converged_text(table: Table) -> list[str]:

@@ -147,7 +147,7 @@ def fiducial_df(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = scale / np.sqrt(v_star)   # P(|Z| sqrt(V*) <= q sqrt(var)) = mean(2 Phi(q ratio) - 1)
     lo, hi = np.full(len(scale), math.log(1e-3)), np.full(len(scale), math.log(1e4))
-    for _ in range(45):   # bisection on log q
+    for _ in range(32):   # bisection on log q (to 1e-8 relative)
         mid = (lo + hi) / 2
         covered = np.mean(2 * special.ndtr(np.exp(mid)[:, None] * ratio) - 1, axis=1) >= confidence
         lo, hi = np.where(covered, lo, mid), np.where(covered, mid, hi)
