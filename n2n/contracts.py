@@ -102,6 +102,8 @@ class DatasetPlugin(Protocol):
 
     def fingerprint(self) -> str: ...                              # changes when the data changes
 
+    def scenes(self) -> Any: ...   # n2n.data.scenes.FolderScenes-like: poses(traj), pedestrians(traj), where(traj)
+
     def split(self, name: str, load_frames: str = "both") -> Any: ...  # a torch Dataset of sample dicts
 
 

@@ -114,8 +114,9 @@ def test_attention_user_errors(data_root, tmp_path, capsys):
 
 
 def test_samples_with_a_person_near_the_path_come_first(data_root):
-    samples = split_samples(dataset_of(tiny_cfg(data_root)), "test")
-    cands = score_candidates(samples, data_root)
+    dataset = dataset_of(tiny_cfg(data_root))
+    samples = split_samples(dataset, "test")
+    cands = score_candidates(samples, dataset.scenes())
     assert len(cands) == len(samples)
     assert all(math.isinf(c.score) for c in cands if c.traj == "walk_0000")  # no pedestrians.npz
     ahead = [c for c in cands if c.traj == "crowd_0000" and c.frame <= 6]  # pedestrian 0 >= 0.5 m ahead

@@ -228,3 +228,24 @@ def test_evaluate_counts_its_samples_on_the_bar(data_root):
     bar = Counting()
     result = evaluate(build_student(cfg), cfg, dataset_of(cfg), metrics=["ade"], batch_size=4, bar=bar)
     assert bar.total == bar.done == result["all"]["n"]
+
+
+def test_eval_reaches_scenes_through_the_dataset_not_its_files(data_root, tmp_path):
+    """A dataset whose scenes() answers from memory: evaluation scores collisions against what it
+    says (every person moved onto the robot's path), not against the folder's pedestrians.npz."""
+    from n2n.data.scenes import FolderScenes, Pedestrians
+
+    cfg = tiny_cfg(data_root)
+    student = build_student(cfg).eval()
+    files = evaluate(student, cfg, dataset_of(cfg), "test", batch_size=4, metrics=["collision"])
+
+    class OnThePath(FolderScenes):
+        def pedestrians(self, traj):
+            position, _ = self.poses(traj)
+            return Pedestrians(np.asarray(position, dtype=np.float64)[:, None, :], np.array([50.0]))
+
+    dataset = dataset_of(cfg)
+    dataset.scenes = lambda: OnThePath(data_root)
+    memory = evaluate(student, cfg, dataset, "test", batch_size=4, metrics=["collision"])
+    assert files["all"]["collision_no_ped_data"] > 0 and memory["all"]["collision_no_ped_data"] == 0
+    assert memory["all"]["collision"] == 1.0 > files["all"]["collision"]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -61,11 +60,12 @@ def person_path_distance(path: np.ndarray, people: np.ndarray, now: np.ndarray) 
     return float(np.nanmin(d)) if np.isfinite(d).any() else math.inf
 
 
-def score_candidates(samples: Any, root: str | Path) -> list[Candidate]:
-    """How close a person in view at t comes to the robot's true path over t..t+n, per sample."""
+def score_candidates(samples: Any, scenes: Any) -> list[Candidate]:
+    """How close a person in view at t comes to the robot's true path over t..t+n, per sample;
+    ``scenes``: the dataset's scene source (``dataset.scenes()``)."""
     from n2n.analysis.evaluate import SceneData, robot_frame
 
-    scene = SceneData(root)
+    scene = SceneData(scenes)
     offsets = future_offsets(samples)
     out = []
     for i, traj, t, scen in windows_of(samples):

@@ -100,7 +100,7 @@ def _attention(args: argparse.Namespace) -> int:
             check_sample(first, args.traj, args.frame)
             keys = [(args.traj, int(args.frame))]
         else:
-            picks = choose_samples(score_candidates(first, runs[0].dataset.root), args.samples)
+            picks = choose_samples(score_candidates(first, runs[0].dataset.scenes()), args.samples)
             keys = [(c.traj, c.frame) for c in picks]
         bar.advance()
         fig = attention_figure(runs, keys, args.method, args.split, args.device, args.panel_px, bar=bar)

@@ -9,7 +9,6 @@ file alone.
 from __future__ import annotations
 
 import json
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -23,10 +22,6 @@ from n2n.errors import UserError
 from n2n.io import atomic_write_json
 from n2n.progress import NO_BAR, Bar
 
-PEDESTRIANS = "pedestrians.npz"
-TRAJ_DATA = "traj_data.pkl"
-
-
 # ----------------------------------------------------------------------------- scene data
 
 def robot_frame(points: np.ndarray, position: np.ndarray, yaw: float) -> np.ndarray:
@@ -36,51 +31,18 @@ def robot_frame(points: np.ndarray, position: np.ndarray, yaw: float) -> np.ndar
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
 
 
-@dataclass
-class Pedestrians:
-    positions: np.ndarray   # float (T, P, 2) world frame, NaN where absent
-    radius: np.ndarray      # float (P,)
-
-
-def load_pedestrians(root: str | Path, traj: str) -> Pedestrians | None:
-    """``<root>/<traj>/pedestrians.npz`` or None when the trajectory has none."""
-    path = Path(root) / traj / PEDESTRIANS
-    if not path.is_file():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            pos = np.asarray(npz["positions"], dtype=np.float64)
-            radius = np.asarray(npz["radius"], dtype=np.float64) if "radius" in npz.files \
-                else np.full(pos.shape[1] if pos.ndim == 3 else 0, 0.3)
-    except KeyError:
-        raise UserError(f"{path}: no 'positions' array (expected positions (T, P, 2), velocities, radius (P,))") from None
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise UserError(f"{path}: not a readable .npz ({exc})") from None
-    if pos.ndim != 3 or pos.shape[-1] != 2 or radius.shape != (pos.shape[1],):
-        raise UserError(f"{path}: positions must be (T, P, 2) and radius (P,); got {pos.shape} and {radius.shape}")
-    return Pedestrians(pos, radius)
-
-
 class SceneData:
-    """Per-trajectory poses and pedestrians of a dataset folder, read once each."""
+    """The people around each window of a dataset, from its scene source (the dataset contract's
+    ``scenes()``: poses and pedestrians per trajectory), in the robot frame."""
 
-    def __init__(self, root: str | Path):
-        self.root = Path(root)
-        self._poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        self._peds: dict[str, Pedestrians | None] = {}
+    def __init__(self, scenes: Any):
+        self.scenes = scenes
 
     def poses(self, traj: str) -> tuple[np.ndarray, np.ndarray]:
-        if traj not in self._poses:
-            from n2n.ingest.safe_pickle import load_traj_data
+        return self.scenes.poses(traj)
 
-            data = load_traj_data(self.root / traj / TRAJ_DATA)
-            self._poses[traj] = (data["position"], data["yaw"])
-        return self._poses[traj]
-
-    def pedestrians(self, traj: str) -> Pedestrians | None:
-        if traj not in self._peds:
-            self._peds[traj] = load_pedestrians(self.root, traj)
-        return self._peds[traj]
+    def pedestrians(self, traj: str) -> Any:
+        return self.scenes.pedestrians(traj)
 
     def people_around(self, traj: str, t: int, future: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -94,7 +56,7 @@ class SceneData:
         position, yaw = self.poses(traj)
         T = len(peds.positions)
         if T != len(position):
-            raise UserError(f"{self.root / traj / PEDESTRIANS}: {T} time steps but traj_data.pkl has {len(position)}")
+            raise UserError(f"{self.scenes.where(traj)}: {T} time steps but the trajectory's poses have {len(position)}")
         steps = np.concatenate([[t], np.asarray(future, dtype=np.int64)])
         pts = robot_frame(peds.positions[steps], position[t], float(yaw[t]))  # NaN stays NaN
         return pts[0].astype(np.float32), pts[1:].astype(np.float32), peds.radius.astype(np.float32)
@@ -215,7 +177,7 @@ def collect_predictions(net: Any, dataset: Any, cfg: Mapping[str, Any], split: s
     device = resolve_device(device)
     samples = split_samples(dataset, split)
     unit = metres_per_unit(samples, dataset, cfg)
-    scene = SceneData(dataset.root)
+    scene = SceneData(dataset.scenes())
     first = next(iter(net.parameters()), None)
     old_device = first.device if first is not None else torch.device("cpu")
     was_training = net.training

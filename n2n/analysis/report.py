@@ -257,7 +257,7 @@ def topdown_png(reps: Sequence[Any], count: int, notes: list[str], device: str =
                      "nor a checkpoint with its dataset on disk")
         return None
     first = split_samples(loaded[0].dataset, "test")
-    keys = [(c.traj, c.frame) for c in choose_samples(score_candidates(first, loaded[0].dataset.root), count)]
+    keys = [(c.traj, c.frame) for c in choose_samples(score_candidates(first, loaded[0].dataset.scenes()), count)]
     for run in loaded:
         samples = split_samples(run.dataset, "test")
         lookup = sample_key_lookup(samples)
@@ -285,7 +285,7 @@ def attention_png(reps: Sequence[Any], count: int, notes: list[str], device: str
         return None
     try:
         first = split_samples(loaded[0].dataset, "test")
-        picks = choose_samples(score_candidates(first, loaded[0].dataset.root), count)
+        picks = choose_samples(score_candidates(first, loaded[0].dataset.scenes()), count)
         panel_px = max(320, min(MAX_PANEL_PX, ATTENTION_WIDTH_PX // len(loaded)))
         fig = attention_figure(loaded, [(c.traj, c.frame) for c in picks], "gradcam", "test", device, panel_px,
                                dict(colours or {}))

@@ -24,6 +24,7 @@ from n2n.data.frames import FRAMES_VERSION, DecodedFrames, MemmapFrames, build_f
 from n2n.ingest.gnm import Problem, Trajectory
 from n2n.ingest.recordings import recording_of
 from n2n.data.paths import cache_dir, cache_subdir
+from n2n.data.scenes import FolderScenes
 from n2n.data.validation import DEFAULT_FRACTION, VAL, Carve, TooFewToCarve, carve_validation
 from n2n.io import atomic_write_json, file_lock, read_json_or_none
 from n2n.data.windows import (GOALS, LOAD_FRAMES, DatasetInfo, Sampling, SplitIndex, WindowDataset, check_goal,
@@ -128,6 +129,13 @@ class GNMDataset:
                 "metric_waypoint_spacing": self.metric_waypoint_spacing, "seed": self.seed,
                 "split_dir": str(self.split_dir) if self.split_dir is not None else None,
                 "val_fraction": self.val_fraction}
+
+    def scenes(self) -> FolderScenes:
+        """Each trajectory's poses and pedestrians (what evaluation scores collisions with), read
+        from the folder once each."""
+        if getattr(self, "_scenes", None) is None or self._scenes.root != self.root:
+            self._scenes = FolderScenes(self.root)
+        return self._scenes
 
     def fingerprint(self) -> str:
         """Content identity (split files, traj_data bytes, every frame's name/size/mtime, the extras)
