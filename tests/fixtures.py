@@ -203,3 +203,19 @@ for argv in json.loads(sys.argv[1]):
     except SystemExit as exc:
         codes.append(exc.code)
 """
+
+
+def install_entry_point(site: Path, package: str, source: str | None = None, entry: str | None = None) -> Path:
+    """``site/<package>/__init__.py`` (``source``, when given) and the dist-info folder ``pip
+    install`` leaves beside it, declaring the package in the ``n2n.plugins`` entry-point group:
+    what the registry's discovery finds once ``site`` is on ``sys.path``. Returns the package."""
+    pkg = site / package
+    pkg.mkdir(parents=True, exist_ok=True)
+    if source is not None:
+        (pkg / "__init__.py").write_text(source)
+    dist_name = package.replace("_", "-")
+    dist = site / f"{package}-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist_name}\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text(f"[n2n.plugins]\n{entry or package} = {package}\n")
+    return pkg

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from fixtures import install_entry_point
 from n2n import registry
 
 PLUGIN = textwrap.dedent('''
@@ -39,12 +40,7 @@ def goal_cosine(tmp_path, monkeypatch):
     """The package ``n2n_goalcos`` installed as a distribution with an ``n2n.plugins`` entry point
     (a dist-info folder on sys.path, as pip leaves one), found by the registry's discovery."""
     site = tmp_path / "site"
-    (site / "n2n_goalcos").mkdir(parents=True)
-    (site / "n2n_goalcos" / "__init__.py").write_text(PLUGIN)
-    dist = site / "n2n_goalcos-0.1.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: n2n-goalcos\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text("[n2n.plugins]\ngoalcos = n2n_goalcos\n")
+    install_entry_point(site, "n2n_goalcos", PLUGIN, "goalcos")
     monkeypatch.syspath_prepend(str(site))
     importlib.invalidate_caches()
     assert "goal_cosine" not in registry._ENTRIES["metric"]
@@ -180,13 +176,8 @@ def test_a_training_curve_of_a_metric_in_metres_is_labelled_in_the_stage_unit(go
 
 def test_an_entry_point_plugin_breaking_its_contract_stops_discovery_in_one_line(tmp_path, monkeypatch):
     site = tmp_path / "site"
-    (site / "n2n_badmetric").mkdir(parents=True)
-    (site / "n2n_badmetric" / "__init__.py").write_text(PLUGIN.replace('direction, minimum = "higher"',
-                                                                       'direction, minimum = "up"'))
-    dist = site / "n2n_badmetric-0.1.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: n2n-badmetric\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text("[n2n.plugins]\nbad = n2n_badmetric\n")
+    install_entry_point(site, "n2n_badmetric", PLUGIN.replace('direction, minimum = "higher"', 'direction, minimum = "up"'),
+                        "bad")
     monkeypatch.syspath_prepend(str(site))
     importlib.invalidate_caches()
     from n2n.errors import UserError

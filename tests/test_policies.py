@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from fixtures import CLI_EACH, baseline_names, baseline_overrides, make_gnm
+from fixtures import CLI_EACH, baseline_names, baseline_overrides, install_entry_point, make_gnm
 from n2n.cli import main
 from n2n.models.navnet import Observation
 from n2n.policies import get_policy
@@ -449,12 +449,7 @@ DRIVER = CLI_EACH + 'print("EXIT CODES " + json.dumps(codes))\n'
 
 
 def test_a_policy_from_another_package_runs_evals_and_sims(data, tmp_path):
-    (tmp_path / "n2n_constvel").mkdir()
-    (tmp_path / "n2n_constvel" / "__init__.py").write_text(CONSTVEL)
-    dist = tmp_path / "n2n_constvel-0.1.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: n2n-constvel\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text("[n2n.plugins]\nconstvel = n2n_constvel\n")
+    install_entry_point(tmp_path, "n2n_constvel", CONSTVEL, "constvel")
     exp = tmp_path / "cv.yaml"
     exp.write_text(textwrap.dedent(f"""
         name: cv

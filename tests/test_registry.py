@@ -7,6 +7,7 @@ import textwrap
 import pytest
 import torch
 
+from fixtures import install_entry_point
 from n2n import registry
 from n2n.errors import UserError
 
@@ -122,10 +123,7 @@ def test_entry_point_discovery(tmp_path):
             def forward(self, obs, act):
                 return obs if act is None else obs + act
     """))
-    dist = tmp_path / "n2n_thirdparty_demo-0.1.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: n2n-thirdparty-demo\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text("[n2n.plugins]\ndemo = n2n_thirdparty_demo\n")
+    install_entry_point(tmp_path, "n2n_thirdparty_demo", entry="demo")
     code = "from n2n import registry, cli; import json; print(json.dumps(registry.names('fusion')))"
     env_path = f"{tmp_path}"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

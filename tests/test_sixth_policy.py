@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from fixtures import CLI_EACH, make_gnm
+from fixtures import CLI_EACH, install_entry_point, make_gnm
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs" / "plugins.md"
@@ -45,10 +45,7 @@ def sixth(tmp_path_factory):
     package.mkdir(parents=True)
     for name, (marker, language) in PACKAGE.items():
         (package / name).write_text(from_docs(marker, language))
-    dist = root / "site" / "n2n_goalline-0.1.dist-info"   # what `pip install` of its pyproject.toml writes
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: n2n-goalline\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text("[n2n.plugins]\ngoalline = n2n_goalline\n")
+    install_entry_point(root / "site", "n2n_goalline", entry="goalline")   # what `pip install` of its pyproject.toml writes
     data = make_gnm(root / "gnm")
     sweep = root / "sixth.yaml"
     sweep.write_text(textwrap.dedent(f"""
