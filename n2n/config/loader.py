@@ -294,4 +294,4 @@ def policy_defaults(common: dict[str, Any], policy: Any) -> dict[str, Any]:
     """n2n's defaults with ``policy``'s: its stages (and the runner's eval) and its sections."""
     from n2n.config.schema import EVAL_STAGE
 
-    return deep_merge(common, {"stages": [*(s.name for s in policy.stages), EVAL_STAGE], **policy.defaults()})
+    return deep_merge(common, {"stages": [*(s.name for s in policy.stages if not getattr(s, "optional", False)), EVAL_STAGE], **policy.defaults()})

@@ -87,3 +87,22 @@ class StageConfig:
     def replace(self, own: Mapping[str, Option] | None = None, **changes: Any) -> StageConfig:
         """This stage with more changes (and options): stages sharing defaults state them once."""
         return StageConfig({**self.own, **(own or {})}, **{**self.changes, **changes})
+
+
+#: the ``dagger`` stage a policy may add after its last training stage (n2n.policies.base.dagger_stage):
+#: ``iterations`` rounds, each driving ``episodes`` rollouts per scenario mixed with the expert at
+#: β = ``beta * beta_decay ** round``, then ``max_steps`` optimiser steps on the aggregate; early
+#: stopping (``patience`` rounds without the closed-loop score rising by more than ``min_delta``)
+#: reads ``val_episodes`` validation episodes per scenario. Docs: docs/dagger.md.
+DAGGER = StageConfig({
+    "iterations": Option(POSITIVE_INT, 3),
+    "episodes": Option(POSITIVE_INT, 2),
+    "scenarios": Option(LIST, ["crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection"]),
+    "beta": Option(Field((float, int), minimum=0, maximum=1), 0.5),
+    "beta_decay": Option(Field((float, int), minimum=0, maximum=1), 0.5),
+    "val_episodes": Option(POSITIVE_INT, 2),
+    "collision_weight": Option(NON_NEGATIVE, 0.5),
+    "max_time": Option(Field((float, int), nullable=True, minimum=1e-9), None),
+    "workers": Option(POSITIVE_INT, 2),
+    "noise": Option(Field((float, int), minimum=0, maximum=1), 0.0),
+}, lr=1.0e-4, max_steps=100, patience=2, epochs=1)

@@ -42,6 +42,7 @@ from n2n.analysis.intervals import Interval
 from n2n.config.context import context_of
 from n2n.sim.camera import CameraModel
 from n2n.sim.expert import expert_action
+from n2n.sim.labels import expert_future
 from n2n.sim.scenarios import make_episode
 from n2n.sim.social_metrics import EpisodeTrace, definitions, evaluate
 from n2n.sim.world import DT, SCENARIOS, STEPS_PER_FRAME, Episode
@@ -184,19 +185,38 @@ class NavigatorDriver:
         return to_robot_frame(self.subgoal_pose(ep)[:2], ep.robot.pose)
 
     def act(self, ep: Episode) -> tuple[float, float]:
-        pose = ep.robot.pose
         if self.capture_m > 0 and ep.distance_to_goal() < self.capture_m:
             return self.final_approach(ep)
-        if self.waypoints is None or ep.steps % self.replan_every == 0:
-            self.frame = ep.render(self.camera)
-            sub = self.subgoal_pose(ep)
-            self.goal = to_robot_frame(sub[:2], ep.robot.pose)
-            goal_image = ep.render(self.camera, sub) if self.wants_goal_image else None
-            past = self.past_positions(ep)
+        if self.replans(ep):
+            seen = self.observe(ep)
             t0 = time.perf_counter()
-            self.waypoints = self.plan(ep, self.frame, self.goal, goal_image, past)
+            waypoints = self.plan(ep, *seen)
             self.step_ms.append((time.perf_counter() - t0) * 1e3)
-            self._pose0, self._t0 = pose.copy(), ep.time
+            self.set_plan(ep, waypoints)
+        return self.track(ep)
+
+    # act's parts, for a loop that plans many episodes' states in one batch (n2n.deploy.dagger_rollout)
+    def replans(self, ep: Episode) -> bool:
+        """This step makes a new plan (the frame period has come round, or there is none yet)."""
+        return self.waypoints is None or ep.steps % self.replan_every == 0
+
+    def observe(self, ep: Episode) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+        """What the policy is given now: the frame, the sub-goal (robot frame), the view at the
+        sub-goal (for policies that read one) and the past positions (odometry)."""
+        self.frame = ep.render(self.camera)
+        sub = self.subgoal_pose(ep)
+        self.goal = to_robot_frame(sub[:2], ep.robot.pose)
+        goal_image = ep.render(self.camera, sub) if self.wants_goal_image else None
+        return self.frame, self.goal, goal_image, self.past_positions(ep)
+
+    def set_plan(self, ep: Episode, waypoints: np.ndarray) -> None:
+        """Take ``waypoints`` (robot frame now) as the plan Pure Pursuit tracks until the next."""
+        self.waypoints = waypoints
+        self._pose0, self._t0 = ep.robot.pose.copy(), ep.time
+
+    def track(self, ep: Episode) -> tuple[float, float]:
+        """Pure Pursuit's command for the current plan, from where the robot is now."""
+        pose = ep.robot.pose
         # the plan was made in the frame of pose0; the robot has moved since
         current = to_robot_frame(to_world_frame(self.waypoints, self._pose0), pose)
         origin = to_robot_frame(self._pose0[:2], pose)
@@ -253,19 +273,7 @@ class OracleDriver(NavigatorDriver):
 
     def plan(self, ep: Episode, frame: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None,
              past: np.ndarray) -> np.ndarray:
-        import copy
-
-        future = copy.deepcopy(ep)
-        pose = ep.robot.pose.copy()
-        points = []
-        for _ in range(self.horizon):
-            for _ in range(self.replan_every):
-                if future.time >= future.scene.max_time - 1e-9:
-                    break
-                # on through the goal tolerance: the expert's own approach to the goal, not a halt at its edge
-                future.step(*expert_action(future))
-            points.append(future.robot.position.copy())
-        return to_robot_frame(np.array(points), pose)
+        return to_robot_frame(expert_future(ep, self.horizon, self.replan_every).positions, ep.robot.pose)
 
 
 def _goal_offsets(cfg: dict[str, Any], data_info: dict[str, Any] | None) -> tuple[int, int, float]:

@@ -167,9 +167,19 @@ class Navigator:
 
         ``past_waypoints`` (n, 2), metres: the robot's positions at the window's past frames,
         oldest first, in the frame of the newest (odometry), for policies that read them."""
+        self.push(image, goal_image, past_waypoints)
+        return self._decode(goal)
+
+    @torch.inference_mode()
+    def push(self, image: np.ndarray | Tensor, goal_image: np.ndarray | Tensor | None = None,
+             past_waypoints: Sequence[Sequence[float]] | np.ndarray | None = None, encode: bool = True) -> None:
+        """``step`` without the prediction: the frame joins the window (``predict_batch`` then
+        predicts for many Navigators at once). ``encode=False`` leaves a streaming network's
+        feature of the frame unset: for a window only ever predicted from whole (``recompute``,
+        ``predict_batch``)."""
         frame = prepare_image(image, self.spec.image_size).to(self.device)
         feat = None
-        if self.streaming:
+        if self.streaming and encode:
             feat = self._graphs.encode(frame) if self._graphs is not None else self.net.frame_features(frame[None, None])[0, 0]
         self._push(frame, feat)
         if goal_image is not None:
@@ -177,7 +187,6 @@ class Navigator:
         if past_waypoints is not None:
             past = np.asarray(past_waypoints, dtype=np.float32).reshape(-1, 2) / self.spec.metres_per_unit
             self._past = torch.from_numpy(past).to(self.device)[None]
-        return self._decode(goal)
 
     @torch.inference_mode()
     def replan(self, goal: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
@@ -227,3 +236,25 @@ class Navigator:
             out = self.net.predict(self.observation(goal))[0]
         self.last_waypoints = (out * self.spec.metres_per_unit).float().cpu().numpy()
         return self.last_waypoints
+
+
+@torch.inference_mode()
+def predict_batch(navigators: Sequence[Navigator], goals: Sequence[Sequence[float] | np.ndarray]) -> list[np.ndarray]:
+    """Each Navigator's waypoints (n, 2) metres for its current window and goal, in one forward
+    of the network they share (``net.predict`` on the whole windows, as ``recompute``): the batch
+    across episodes that a loop driving many episodes at once runs."""
+    if not navigators:
+        return []
+    net = navigators[0].net
+    if any(nav.net is not net or nav._graphs is not None for nav in navigators):
+        raise ValueError("predict_batch: the Navigators must share one eager (PyTorch) network")
+    obs = [nav.observation(goal) for nav, goal in zip(navigators, goals)]
+
+    def cat(name: str) -> Tensor | None:
+        parts = [getattr(o, name) for o in obs]
+        return None if any(p is None for p in parts) else torch.cat(parts)
+
+    batch = Observation(frames=cat("frames"), goal=cat("goal"), past_waypoints=cat("past_waypoints"),
+                        goal_image=cat("goal_image"))
+    out = (net.predict(batch) * navigators[0].spec.metres_per_unit).float().cpu().numpy()
+    return list(out)

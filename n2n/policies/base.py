@@ -53,6 +53,30 @@ class StageSpec:
     model_keys: tuple[str, ...] | None = None
     deployable: bool = True
     revision: int = 0
+    #: ``optional``: left out of the default pipeline; a config lists it in ``stages`` to run it
+    #: (and ``eval`` then evaluates it when it is the last deployable stage listed)
+    optional: bool = False
+    #: how the runner trains it: ``fit`` (Lightning on the dataset) or ``dagger`` (n2n.runner.dagger)
+    trainer: str = "fit"
+
+
+DAGGER_STAGE = "dagger"
+
+
+def dagger_stage(after: StageSpec) -> StageSpec:
+    """The DAgger stage a policy adds after its last training stage ``after``: it continues
+    training ``after``'s network (the same ``holds``, model slice and loss sections) on the
+    aggregate of the expert's labels of the states that network visits in the simulator.
+    Optional: an experiment lists ``dagger`` in ``stages`` to run it (docs/dagger.md)."""
+    return StageSpec(DAGGER_STAGE, holds=after.holds, needs=(after.name,), hashed=after.hashed,
+                     model_keys=after.model_keys, deployable=True, optional=True, trainer="dagger")
+
+
+def dagger_sections() -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``dagger`` section's (schema, defaults), for a policy that adds the stage."""
+    from n2n.config.stages import DAGGER
+
+    return {DAGGER_STAGE: DAGGER.schema()}, {DAGGER_STAGE: DAGGER.defaults()}
 
 
 @dataclass(frozen=True)
@@ -226,8 +250,20 @@ class Policy:
 
     @property
     def final_stage(self) -> str:
-        """The last deployable stage: its artifact is what eval, sim and export load."""
-        return [s.name for s in self.stages if s.deployable][-1]
+        """The last deployable stage of the default pipeline (optional stages left out): its
+        artifact is what eval, sim and export load unless a config adds an optional one."""
+        return [s.name for s in self.stages if s.deployable and not s.optional][-1]
+
+    def deployed_stage(self, stages: Sequence[str]) -> str:
+        """The stage whose network a pipeline of ``stages`` deploys: the last deployable one
+        listed, else ``final_stage``."""
+        listed = [s.name for s in self.stages if s.deployable and s.name in stages]
+        return listed[-1] if listed else self.final_stage
+
+    @property
+    def default_stages(self) -> list[str]:
+        """The stages a config runs unless it says otherwise (optional ones left out)."""
+        return [s.name for s in self.stages if not s.optional]
 
 
 def register_policy(cls: P | None = None, *, card: dict | str | Path | None = None) -> Any:

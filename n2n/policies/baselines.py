@@ -27,9 +27,10 @@ from n2n.config.schema import NON_NEGATIVE_INT, PROBABILITY, Signature
 from n2n.config.stages import OPTIMIZER, Option, StageConfig
 from n2n.errors import UserError
 from n2n.models.navnet import NavigationNet
-from n2n.policies.base import BenchCase, BenchNet, Policy, StageSpec
+from n2n.policies.base import BenchCase, BenchNet, Policy, StageSpec, dagger_sections, dagger_stage
 
 STAGE = "train"
+TRAIN_STAGE = StageSpec(STAGE, holds="net")
 #: the horizon every baseline is benched at (the paper's 5 waypoints)
 BENCH_HORIZON = 5
 
@@ -41,7 +42,7 @@ class BaselinePolicy(Policy):
     #: the training criterion: ``loss_class(**its options from the train section)(net, batch)``
     #: -> (loss, terms); its constructor's parameters are ``train`` options the policy states
     loss_class: type[nn.Module]
-    stages = (StageSpec(STAGE, holds="net"),)
+    stages = (TRAIN_STAGE, dagger_stage(TRAIN_STAGE))
     #: the ``train`` section: each baseline states the optimiser, learning rate, batch size and
     #: epochs its authors published, and its loss's options with their published values
     train: StageConfig = StageConfig(OPTIMIZER)
@@ -53,10 +54,10 @@ class BaselinePolicy(Policy):
 
     def schema(self) -> dict[str, Any]:
         return {"model": Signature(self.net_class, f"{self.name} network", injected=("horizon",)),
-                STAGE: self.train.schema()}
+                STAGE: self.train.schema(), **dagger_sections()[0]}
 
     def defaults(self) -> dict[str, Any]:
-        return {"model": {}, STAGE: self.train.defaults()}
+        return {"model": {}, STAGE: self.train.defaults(), **dagger_sections()[1]}
 
     def check(self, cfg: dict[str, Any], source: str) -> None:
         horizon = context_of(cfg)

@@ -11,7 +11,8 @@ from n2n.config.schema import BOOL, LIST, POSITIVE_INT, PROBABILITY, Slot
 from n2n.config.stages import Option, StageConfig
 from n2n.errors import UserError
 from n2n.models.navnet import NavigationNet
-from n2n.policies.base import BenchCase, BenchNet, DerivedTable, Policy, StageSpec, register_policy
+from n2n.policies.base import (BenchCase, BenchNet, DerivedTable, Policy, StageSpec, dagger_sections,
+                              dagger_stage, register_policy)
 
 TEACHER_CTX = "teacher_ctx"  # the derived table's name: teacher_ctx_<split>.npy in the Teacher's folder
 TEACHER_MODEL = ("d_model", "vision", "text", "fusion", "positional", "transformer", "decoder")
@@ -31,6 +32,9 @@ FINETUNE = PAPER_STAGE.replace({"freeze_encoder": Option(BOOL, False)}, epochs=4
 #: paper's architecture): the size `n2n bench` times (experiments/paper/narrate2nav.yaml trains it)
 PAPER_STUDENT = {"data": {"image_size": [224, 224]},
                  "model": {"student_vision": {"name": "resnet50", "image_size": 224, "pretrained": "a1_in1k"}}}
+
+
+FINETUNE_STAGE = StageSpec("finetune", holds="student", uses=("pretrain",), hashed=("loss",), model_keys=STUDENT_MODEL)
 
 
 @register_policy
@@ -55,7 +59,9 @@ class Narrate2Nav(Policy):
         # revision 1: validates on one Barlow Twins loss over the whole split (it stops on that)
         StageSpec("pretrain", holds="student", needs=("teacher",), model_keys=(*STUDENT_MODEL, "projector"),
                   revision=1),
-        StageSpec("finetune", holds="student", uses=("pretrain",), hashed=("loss",), model_keys=STUDENT_MODEL),
+        FINETUNE_STAGE,
+        # the Student alone learns from the new states: see docs/dagger.md ("the Teacher")
+        dagger_stage(FINETUNE_STAGE),
     )
 
     def schema(self) -> dict[str, Any]:
@@ -78,6 +84,7 @@ class Narrate2Nav(Policy):
             "teacher": TEACHER.schema(),
             "pretrain": PRETRAIN.schema(),
             "finetune": FINETUNE.schema(),
+            **dagger_sections()[0],
         }
 
     def defaults(self) -> dict[str, Any]:
@@ -99,6 +106,7 @@ class Narrate2Nav(Policy):
             "teacher": TEACHER.defaults(),
             "pretrain": PRETRAIN.defaults(),
             "finetune": FINETUNE.defaults(),
+            **dagger_sections()[1],
         }
 
     def check(self, cfg: dict[str, Any], source: str) -> None:

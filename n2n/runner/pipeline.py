@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from n2n.policies import Policy
 
 ARTIFACT_FILES = (ARTIFACT, "metrics.json", "predictions.npz")  # checksummed in stage.json
+ARTIFACT_DIRS = ("aggregate",)  # every file under these too (the dagger stage's aggregate dataset)
 
 
 class StageFailed(RuntimeError):
@@ -116,6 +117,10 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
 
     spec = policy.stage(plan.stage)
     pl.seed_everything(cfg["seed"], workers=True, verbose=False)
+    if spec.trainer == "dagger":   # rounds of rollouts, labels and training (n2n.runner.dagger)
+        from n2n.runner.dagger import train_dagger
+
+        return train_dagger(plan, cfg, folder, folders, opts, dataset, policy)
     module, dm = stage_inputs(policy, plan.stage, cfg, dataset, plan.upstream, folders)
     opts.stage_random_frozen[plan.folder_name] = report_random_frozen(policy, module, opts)
     ctx = log_context(plan, cfg, folder, opts)
@@ -214,8 +219,10 @@ def artifact_record(folder: Path) -> dict[str, Any]:
     """Size and SHA-256 of each artifact file, so reuse can tell a damaged one."""
     from n2n.hashing import file_digest
 
-    return {p.name: {"size": p.stat().st_size, "sha256": file_digest(p, 64)}
-            for p in sorted(folder.glob("*")) if p.is_file() and p.name in ARTIFACT_FILES}
+    files = [p for p in sorted(folder.glob("*")) if p.is_file() and p.name in ARTIFACT_FILES]
+    files += [p for d in ARTIFACT_DIRS for p in sorted((folder / d).rglob("*")) if p.is_file()]
+    return {p.relative_to(folder).as_posix(): {"size": p.stat().st_size, "sha256": file_digest(p, 64)}
+            for p in files}
 
 
 def _reusable(folder: Path, plan: StagePlan, opts: RunOptions, how: str, explain: bool = True) -> bool:
@@ -348,7 +355,7 @@ def run_experiment(cfg: dict[str, Any], opts: RunOptions, dataset: Any | None = 
     run_dir = opts.out / "runs" / opts.run_name
     stages = {p.stage: os.path.relpath(store / p.folder_name, run_dir) for p in plans}
     record = {"name": opts.run_name, "variant": opts.variant, "seed": cfg["seed"], "group": opts.group,
-              "policy": cfg["policy"]["name"], "final": policy.final_stage,
+              "policy": cfg["policy"]["name"], "final": policy.deployed_stage(cfg["stages"]),
               "stages": stages, "n2n_version": __version__,
               **({"trial": opts.trial} if opts.trial is not None else {})}
     rank0 = global_rank() == 0

@@ -49,7 +49,7 @@ def stages_to_run(cfg: dict[str, Any], policy: Policy | None = None) -> list[str
     if not wanted:
         raise UserError(f"stages: empty; name some of {', '.join(stage_order(policy))}")
     if EVAL_STAGE in wanted:
-        wanted.add(policy.final_stage)
+        wanted.add(policy.deployed_stage(cfg["stages"]))
     for spec in reversed(policy.stages):  # needs point upstream: one pass from the end closes the set
         if spec.name in wanted:
             wanted.update(spec.needs)
@@ -77,5 +77,5 @@ def plan_stages(cfg: dict[str, Any], data_fingerprint: str, policy: Policy | Non
         add(s.name, upstream, True, {"model": model, **{k: cfg[k] for k in (*s.hashed, s.name)}, **revision,
                                      **runner_revision(cfg[s.name])})
     if EVAL_STAGE in stages:
-        add(EVAL_STAGE, (policy.final_stage,), False, {EVAL_STAGE: cfg[EVAL_STAGE]})
+        add(EVAL_STAGE, (policy.deployed_stage(stages),), False, {EVAL_STAGE: cfg[EVAL_STAGE]})
     return [plans[s] for s in stages]

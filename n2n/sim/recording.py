@@ -52,6 +52,49 @@ class EpisodeRecord:
         return np.concatenate([self.position, self.yaw[:, None]], axis=1)
 
 
+@dataclass(frozen=True)
+class FrameState:
+    """What a record keeps of one frame: the robot, the people, the last command and the
+    driving policy's mode (the expert's; "" for others)."""
+
+    pose: np.ndarray             # (3,) x, y, yaw
+    cmd: tuple[float, float]     # (v, w) the robot is moving with
+    ped_pos: np.ndarray          # (P, 2), NaN while absent
+    ped_vel: np.ndarray          # (P, 2), NaN while absent
+    mode: str = ""
+    leader: int = -1
+
+
+def snapshot(ep: Episode, mode: str = "", leader: int = -1) -> FrameState:
+    """The frame ``ep`` is at now (a copy: stepping ``ep`` on leaves it as it was)."""
+    c = ep.crowd
+    act = c.active[:, None]
+    return FrameState(ep.robot.pose, (float(ep.robot.v), float(ep.robot.w)), np.where(act, c.pos, np.nan),
+                      np.where(act, c.vel, np.nan), mode, int(leader))
+
+
+def record_of(ep: Episode, states: list[FrameState]) -> EpisodeRecord:
+    """An EpisodeRecord of frames ``states`` of episode ``ep`` (its scene and its people; the
+    outcome fields as ``ep`` stands)."""
+    s = ep.scene
+    poses = np.array([f.pose for f in states])
+    return EpisodeRecord(
+        scenario=s.scenario, seed=s.seed, place=s.place, corridor_width=s.corridor_width,
+        walls=s.walls.copy(), goal=s.goal.copy(), route=s.route.copy(),
+        bottlenecks=[{"center": b.center.tolist(), "axis": b.axis.tolist(),
+                      "half_length": b.half_length, "half_width": b.half_width}
+                     for b in s.bottlenecks],
+        position=poses[:, :2].copy(), yaw=poses[:, 2].copy(),
+        v=np.array([f.cmd[0] for f in states]), w=np.array([f.cmd[1] for f in states]),
+        ped_pos=np.array([f.ped_pos for f in states]).reshape(len(states), -1, 2),
+        ped_vel=np.array([f.ped_vel for f in states]).reshape(len(states), -1, 2),
+        radius=ep.crowd.radius.copy(), height=ep.appearance.height.copy(),
+        intention=list(ep.crowd.intention), group=ep.crowd.group.copy(), mode=[f.mode for f in states],
+        leader=np.array([f.leader for f in states], int), reached_goal=ep.reached_goal,
+        min_clearance=float(ep.min_clearance_seen), forced_yields=ep.forced_yields,
+        duration=float(ep.time))
+
+
 def record_episode(ep: Episode, camera: CameraModel | None = None, policy: Policy | None = None,
                    *, max_time: float | None = None, min_frames: int = 11
                    ) -> tuple[EpisodeRecord, list[np.ndarray]]:
@@ -60,7 +103,8 @@ def record_episode(ep: Episode, camera: CameraModel | None = None, policy: Polic
     without a camera). At least `min_frames` frames are recorded: after the goal the robot
     holds still."""
     policy = policy or expert_decision
-    poses, cmds, ppos, pvel, modes, leaders, frames = [], [], [], [], [], [], []
+    states: list[FrameState] = []
+    frames: list[np.ndarray] = []
     while True:
         if ep.done:
             v, w, mode, leader = 0.0, 0.0, "arrived" if ep.reached_goal else "timeout", -1
@@ -72,35 +116,11 @@ def record_episode(ep: Episode, camera: CameraModel | None = None, policy: Polic
             else:
                 (v, w), mode, leader = out, "", -1
         if ep.steps % STEPS_PER_FRAME == 0:
-            c = ep.crowd
-            act = c.active[:, None]
-            poses.append(ep.robot.pose)
-            cmds.append((ep.robot.v, ep.robot.w))
-            ppos.append(np.where(act, c.pos, np.nan))
-            pvel.append(np.where(act, c.vel, np.nan))
-            modes.append(mode)
-            leaders.append(leader)
+            states.append(snapshot(ep, mode, leader))
             if camera is not None:
                 frames.append(ep.render(camera))
             over = ep.done or (max_time is not None and ep.time >= max_time - 1e-9)
-            if over and len(poses) >= min_frames:
+            if over and len(states) >= min_frames:
                 break
         ep.step(v, w)
-    s = ep.scene
-    poses_a = np.array(poses)
-    rec = EpisodeRecord(
-        scenario=s.scenario, seed=s.seed, place=s.place, corridor_width=s.corridor_width,
-        walls=s.walls.copy(), goal=s.goal.copy(), route=s.route.copy(),
-        bottlenecks=[{"center": b.center.tolist(), "axis": b.axis.tolist(),
-                      "half_length": b.half_length, "half_width": b.half_width}
-                     for b in s.bottlenecks],
-        position=poses_a[:, :2].copy(), yaw=poses_a[:, 2].copy(),
-        v=np.array([c[0] for c in cmds]), w=np.array([c[1] for c in cmds]),
-        ped_pos=np.array(ppos).reshape(len(poses), -1, 2),
-        ped_vel=np.array(pvel).reshape(len(poses), -1, 2),
-        radius=ep.crowd.radius.copy(), height=ep.appearance.height.copy(),
-        intention=list(ep.crowd.intention), group=ep.crowd.group.copy(), mode=modes,
-        leader=np.array(leaders, int), reached_goal=ep.reached_goal,
-        min_clearance=float(ep.min_clearance_seen), forced_yields=ep.forced_yields,
-        duration=float(ep.time))
-    return rec, frames
+    return record_of(ep, states), frames
