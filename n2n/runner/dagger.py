@@ -68,15 +68,6 @@ def _check(policy: Policy, after: str, cfg: dict[str, Any], module: Any, dataset
     if policy.tables(after, cfg, module, dataset):
         raise UserError(f"dagger: policy {policy.name}'s stage {after} trains on tables derived from the data, "
                         f"which the aggregate has none of; add the dagger stage after a stage that reads the data")
-    unknown = [s for s in cfg["dagger"]["scenarios"] if s not in _scenarios()]
-    if unknown or not cfg["dagger"]["scenarios"]:
-        raise UserError(f"dagger.scenarios: {unknown or 'empty'}; valid: {', '.join(_scenarios())}")
-
-
-def _scenarios() -> tuple[str, ...]:
-    from n2n.sim.world import SCENARIOS
-
-    return SCENARIOS
 
 
 def train_dagger(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str, Path], opts: RunOptions,

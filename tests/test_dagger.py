@@ -1,0 +1,221 @@
+"""DAgger in the embedded simulator: β's schedule, the seed ranges, the expert's labels, the
+rollouts and the aggregate they write, and the stage run end to end (n2n/runner/dagger.py)."""
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from fixtures import REPO, TINY_OVERRIDES, make_gnm
+
+from n2n.errors import UserError
+
+
+def tiny_n2n_cfg(root=None, *extra: str) -> dict:
+    from n2n.policies import get_policy
+
+    data = ["data.name=gnm", f"data.root={root}"] if root is not None else []
+    policy = get_policy("narrate2nav")
+    return policy.config(policy.tiny, overrides=[*data, "data.image_size=[36,48]", *TINY_OVERRIDES, *extra])
+
+
+def tiny_job(cfg, out=None, **kw):
+    import torch
+
+    from n2n.deploy.dagger_rollout import RolloutJob
+    from n2n.policies import policy_for
+
+    torch.manual_seed(0)
+    net = policy_for(cfg).build_net(cfg)
+    return RolloutJob(cfg=cfg, state_dict=net.state_dict(), data_info={}, out=None if out is None else str(out), **kw)
+
+
+# ----------------------------------------------------------------------------- schedule and seeds
+
+def test_beta_decays_geometrically_from_its_start():
+    from n2n.deploy.dagger_rollout import beta_at
+
+    assert [beta_at(0.5, 0.5, i) for i in range(4)] == [0.5, 0.25, 0.125, 0.0625]
+    assert beta_at(1.0, 1.0, 7) == 1.0 and beta_at(0.0, 0.5, 0) == 0.0
+    assert beta_at(0.8, 0.9, 2) == pytest.approx(0.648)
+
+
+def test_rollout_validation_and_test_seeds_never_meet():
+    from n2n.deploy.closed_loop import EVAL_SEED_OFFSET, MAX_EPISODES, episode_seed
+    from n2n.deploy.dagger_rollout import VAL_SEED_OFFSET, rollout_seed, validation_seed
+    from n2n.sim.synth import TRAIN_SEED_MIN
+
+    rollouts = {rollout_seed(s, r, e) for s in range(3) for r in range(4) for e in range(50)}
+    assert len(rollouts) == 3 * 4 * 50 and min(rollouts) >= TRAIN_SEED_MIN
+    val = [validation_seed(e) for e in range(EVAL_SEED_OFFSET - VAL_SEED_OFFSET)]
+    assert (min(val), max(val)) == (1_000, 9_999)
+    assert max(val) < episode_seed(0, 0) == EVAL_SEED_OFFSET        # the lowest test seed
+    limit = (TRAIN_SEED_MIN - EVAL_SEED_OFFSET) // MAX_EPISODES
+    assert episode_seed(limit - 1, MAX_EPISODES - 1) < TRAIN_SEED_MIN  # the highest test seed
+    with pytest.raises(UserError, match="val_episodes"):
+        validation_seed(EVAL_SEED_OFFSET - VAL_SEED_OFFSET)
+    with pytest.raises(UserError, match="val_episodes"):
+        validation_seed(-1)
+
+
+def test_dagger_defaults_list_every_simulator_scenario():
+    from n2n.config.stages import DAGGER
+    from n2n.sim.world import SCENARIOS
+
+    assert DAGGER.defaults()["scenarios"] == list(SCENARIOS)
+
+
+@pytest.mark.parametrize("bad, match", [("[crowd, nope]", r"scenarios\[1\]: unknown scenario 'nope'"),
+                                        ("[]", "scenarios: empty")])
+def test_bad_dagger_scenarios_are_user_errors(bad, match):
+    with pytest.raises(UserError, match=match):
+        tiny_n2n_cfg(None, "stages=[finetune,dagger,eval]", f"dagger.scenarios={bad}")
+
+
+def test_dagger_is_optional_and_eval_deploys_it_when_listed():
+    from n2n.policies import get_policy
+    from n2n.runner.plan import plan_stages
+
+    cfg = tiny_n2n_cfg(None)
+    assert "dagger" not in cfg["stages"]
+    assert [p.stage for p in plan_stages(cfg, "fp")] == ["teacher", "pretrain", "finetune", "eval"]
+    plans = plan_stages(tiny_n2n_cfg(None, "stages=[teacher,pretrain,finetune,dagger,eval]"), "fp")
+    assert [p.stage for p in plans] == ["teacher", "pretrain", "finetune", "dagger", "eval"]
+    assert plans[-1].upstream == ("dagger",) and plans[3].upstream == ("finetune",)
+    # the stages before dagger keep their hashes: a finished pipeline's stages are reused
+    assert [p.hash for p in plans[:3]] == [p.hash for p in plan_stages(cfg, "fp")[:3]]
+    for name in ("gnm", "vint", "nomad", "citywalker", "narrate2nav"):
+        policy = get_policy(name)
+        assert policy.stages[-1].name == "dagger" and policy.stages[-1].needs == (policy.final_stage,)
+
+
+# ----------------------------------------------------------------------------- labels
+
+def test_expert_label_is_its_rollout_in_a_copy_and_leaves_the_world_alone():
+    from n2n.sim.camera import CameraModel
+    from n2n.sim.expert import expert_action
+    from n2n.sim.labels import expert_future
+    from n2n.sim.scenarios import make_episode
+
+    ep = make_episode("frontal_approach", 2**24 + 7)
+    for _ in range(12):   # off the expert's path: a state the expert did not drive into
+        ep.step(0.6, 0.3)
+    before = copy.deepcopy(ep)
+    label = expert_future(ep, 6, 5, camera=CameraModel.default((24, 32)))
+    mine = copy.deepcopy(before)
+    points = []
+    for _ in range(6):
+        for _ in range(5):
+            mine.step(*expert_action(mine))
+        points.append(mine.robot.pose)
+    np.testing.assert_array_equal(label.poses, np.array(points))
+    assert len(label.frames) == 6 and label.frames[0].shape == (24, 32, 3) and label.steps == 30
+    # the world the learner drives is as it was: the same state, and it steps on identically
+    assert (ep.time, ep.steps) == (before.time, before.steps)
+    np.testing.assert_array_equal(ep.robot.pose, before.robot.pose)
+    np.testing.assert_array_equal(ep.crowd.pos, before.crowd.pos)
+    for _ in range(5):
+        ep.step(0.5, 0.0)
+        before.step(0.5, 0.0)
+    np.testing.assert_array_equal(ep.crowd.pos, before.crowd.pos)
+
+
+def test_beta_one_drives_the_experts_states_through_the_loop(tmp_path):
+    """β = 1 is behaviour cloning's data: every executed plan is the expert's, so the episode is
+    the oracle's (the expert's waypoints through the same loop), whatever the network."""
+    from n2n.deploy.closed_loop import LoopParams, OracleDriver, camera_for, run_episode
+    from n2n.deploy.dagger_rollout import run_rollouts
+    from n2n.deploy.navigator import Navigator
+    from n2n.policies import policy_for
+
+    cfg = tiny_n2n_cfg(None)
+    job = tiny_job(cfg, tmp_path, episodes=(("frontal_approach", 2**24 + 3),), beta=1.0, max_time=4.0)
+    out = run_rollouts(job)
+    assert out.states and not any(s.learner_drove for s in out.states)
+    net = policy_for(cfg).build_net(cfg)
+    net.load_state_dict(job.state_dict)
+    nav = Navigator(net.eval(), cfg)
+    oracle = run_episode(OracleDriver(nav, camera_for(nav, cfg), params=LoopParams(capture_m=0.0)),
+                         "frontal_approach", 2**24 + 3, max_time=4.0)
+    np.testing.assert_allclose(out.episodes[0].trajectory, oracle.trajectory, atol=1e-9)
+
+
+def test_batched_rollouts_equal_one_episode_at_a_time(tmp_path):
+    """The lockstep batch across episodes drives each episode as it would alone."""
+    from n2n.deploy.dagger_rollout import run_rollouts
+
+    cfg = tiny_n2n_cfg(None)
+    eps = (("frontal_approach", 2**24 + 3), ("crowd", 2**24 + 4))
+    both = run_rollouts(tiny_job(cfg, episodes=eps, max_time=3.0))
+    for k, ep in enumerate(eps):
+        alone = run_rollouts(tiny_job(cfg, episodes=(ep,), max_time=3.0))
+        np.testing.assert_allclose(both.episodes[k].trajectory, alone.episodes[0].trajectory, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- the aggregate
+
+def test_the_aggregate_grows_by_the_visited_states_and_the_loader_reads_it(tmp_path):
+    from n2n.data.dataset import GNMDataset
+    from n2n.deploy.dagger_rollout import run_rollouts
+    from n2n.ingest import gnm
+    from n2n.sim.aggregate import append_states, start_aggregate
+
+    src = make_gnm(tmp_path / "data", T=16, size=(36, 48))
+    params = dict(context=5, image_size=[36, 48], cache_frames=False)
+    source = GNMDataset(str(src), **params)
+    start_aggregate(tmp_path / "agg", src, {"train": source.split_names("train"), "val": source.split_names("val")})
+    before = len(GNMDataset(str(tmp_path / "agg"), **params).split("train"))
+    assert before == len(source.split("train"))
+    cfg = tiny_n2n_cfg(src)
+    out = run_rollouts(tiny_job(cfg, tmp_path / "agg", episodes=(("frontal_approach", 2**24 + 3),), beta=0.5,
+                                max_time=4.0))
+    plans = -(-out.sim_steps // 5)   # one plan per frame period of the episode
+    assert len(out.states) == plans == 8
+    assert 0 < sum(s.learner_drove for s in out.states) < plans   # β = 0.5 mixes both
+    append_states(tmp_path / "agg", out.states)
+    agg = GNMDataset(str(tmp_path / "agg"), **params)
+    train = agg.split("train")
+    assert len(train) == before + plans                            # exactly one sample per visited state
+    names = set(gnm.read_split(tmp_path / "agg", "train"))
+    assert {s.name for s in out.states} <= names
+    k = next(i for i in range(len(train)) if train.index.trajectories[train.index.windows[i, 0]].name.startswith("dagger"))
+    sample = train[k]
+    traj = train.index.trajectories[train.index.windows[k, 0]]
+    assert len(traj) == 5 + 1 + 6 and sample["frame"] == 5 and sample["text"]   # n past, the state, n + 1 ahead
+    assert sample["future_frames"].shape == (5, 3, 36, 48) and int(sample["goal_offset"]) == 6
+    # appending the same states again adds nothing
+    append_states(tmp_path / "agg", out.states)
+    assert len(GNMDataset(str(tmp_path / "agg"), **params).split("train")) == before + plans
+
+
+# ----------------------------------------------------------------------------- the stage
+
+@pytest.mark.slow
+def test_the_stage_runs_a_round_end_to_end_and_is_reused_by_hash(tmp_path, capsys):
+    from n2n.hashing import damaged_artifacts
+    from n2n.io import read_json_or_none
+    from n2n.policies import load_policy
+    from n2n.runner.pipeline import RunOptions, run_experiment
+
+    src = make_gnm(tmp_path / "data", T=16, size=(36, 48))
+    cfg = tiny_n2n_cfg(src, "stages=[finetune,dagger,eval]", "finetune.epochs=1", "dagger.iterations=1",
+                       "dagger.episodes=1", "dagger.scenarios=[frontal_approach]", "dagger.val_episodes=1",
+                       "dagger.max_time=3", "dagger.max_steps=2", "dagger.batch_size=8", "dagger.workers=1")
+    rec = run_experiment(cfg, RunOptions(out=tmp_path / "out", run_name="a"))
+    assert rec.status == "done", rec.error
+    folder = (rec.folder / rec.stages["dagger"]).resolve()
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert [r["round"] for r in metrics["rounds"]] == [0, 1]
+    assert metrics["rounds"][1]["states"] == 6 and metrics["rounds"][1]["optimizer_steps"] == 2
+    assert metrics["aggregate"]["train"] == 4 + 6
+    record = read_json_or_none(folder / "stage.json")
+    assert any(k.startswith("aggregate/dagger_r01_") for k in record["artifacts"])
+    assert load_policy(rec.folder).artifact.stage == "dagger"
+    capsys.readouterr()
+    again = run_experiment(cfg, RunOptions(out=tmp_path / "out", run_name="b"))
+    assert again.status == "done" and f"reusing {folder.name}" in capsys.readouterr().out
+    jpg = next(folder.glob("aggregate/dagger_r01_*/0.jpg"))
+    jpg.write_bytes(jpg.read_bytes()[:-10])
+    assert damaged_artifacts(folder, record)
