@@ -80,7 +80,7 @@ def test_card_builds_the_net_and_a_few_steps_on_a_dataset_batch_lower_its_loss(n
 
     cfg = config(name, data)
     policy = policy_for(cfg)
-    assert [s.name for s in policy.stages] == ["train"] and policy.final_stage == "train"
+    assert policy.default_stages == ["train"] and policy.final_stage == "train"
     module = policy.module("train", cfg, {})
     assert type(module.net) is type(policy.build_net(cfg))
     dataset = build_dataset(cfg)

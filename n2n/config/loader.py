@@ -272,7 +272,11 @@ def resolve_experiment(draft: Draft, policy: Any) -> Experiment:
     refuse_moved(draft.user, draft.source, getattr(policy, "moved", {}))
     cfg = policy_defaults(read_yaml(DEFAULTS), policy)
     cfg = resolve_interpolations(deep_merge(cfg, draft.user), draft.source)
-    return Experiment(validate(cfg, draft.source, policy), draft.path, list(draft.overrides))
+    from n2n.config.stages import check_dagger_stages
+
+    out = validate(cfg, draft.source, policy)
+    check_dagger_stages(out, draft.source, policy.stages)
+    return Experiment(out, draft.path, list(draft.overrides))
 
 
 _ABSENT = object()

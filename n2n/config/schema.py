@@ -372,8 +372,6 @@ def validate(cfg: dict[str, Any], source: str, policy: ConfigOwner) -> dict[str,
                             f"{did_you_mean(stage, valid)}")
     for spec in policy.stages:
         section = out.get(spec.name) or {}
-        if getattr(spec, "trainer", "fit") == "dagger" and spec.name in out["stages"]:
-            check_dagger(section, f"{source}: {spec.name}")
         if section.get("max_steps") and section.get("max_samples"):
             raise UserError(f"{source}: {spec.name}.max_samples: set either max_steps or max_samples, not both "
                             f"(max_steps={section['max_steps']}, max_samples={section['max_samples']})")
@@ -381,15 +379,3 @@ def validate(cfg: dict[str, Any], source: str, policy: ConfigOwner) -> dict[str,
     return out
 
 
-
-def check_dagger(section: dict[str, Any], where: str) -> None:
-    """A dagger section's scenarios are the simulator's (the default lists them all), at least one."""
-    from n2n.config.stages import DAGGER
-
-    valid = DAGGER.defaults()["scenarios"]
-    names = section.get("scenarios") or []
-    if not names:
-        raise UserError(f"{where}.scenarios: empty; give some of {', '.join(valid)}")
-    for i, name in enumerate(names):
-        if name not in valid:
-            raise UserError(f"{where}.scenarios[{i}]: unknown scenario {name!r}; {did_you_mean(str(name), valid)}")

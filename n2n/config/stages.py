@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 from n2n.config.schema import LIST, NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE_INT, Field
+from n2n.errors import UserError, did_you_mean
 
 
 @dataclass(frozen=True)
@@ -106,3 +107,19 @@ DAGGER = StageConfig({
     "workers": Option(POSITIVE_INT, 2),
     "noise": Option(Field((float, int), minimum=0, maximum=1), 0.0),
 }, lr=1.0e-4, max_steps=100, patience=2, epochs=1)
+
+
+def check_dagger_stages(cfg: dict[str, Any], source: str, stages: Any) -> None:
+    """Each dagger stage an experiment runs names the simulator's scenarios (the default lists
+    them all), at least one. ``stages``: the policy's StageSpecs."""
+    valid = DAGGER.defaults()["scenarios"]
+    for spec in stages:
+        if getattr(spec, "trainer", "fit") != "dagger" or spec.name not in cfg["stages"]:
+            continue
+        names = (cfg.get(spec.name) or {}).get("scenarios") or []
+        where = f"{source}: {spec.name}.scenarios"
+        if not names:
+            raise UserError(f"{where}: empty; give some of {', '.join(valid)}")
+        for i, name in enumerate(names):
+            if name not in valid:
+                raise UserError(f"{where}[{i}]: unknown scenario {name!r}; {did_you_mean(str(name), valid)}")

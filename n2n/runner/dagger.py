@@ -26,7 +26,6 @@ from n2n.errors import UserError
 
 if TYPE_CHECKING:
     from n2n.policies import Policy
-    from n2n.runner.pipeline import RunOptions
     from n2n.runner.plan import StagePlan
 
 AGGREGATE = "aggregate"
@@ -70,11 +69,11 @@ def _check(policy: Policy, after: str, cfg: dict[str, Any], module: Any, dataset
                         f"which the aggregate has none of; add the dagger stage after a stage that reads the data")
 
 
-def train_dagger(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str, Path], opts: RunOptions,
-                 dataset: Any, policy: Policy) -> dict[str, Any]:
+def train_dagger(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str, Path], opts: Any,
+                 dataset: Any, policy: Policy, info: dict[str, Any]) -> dict[str, Any]:
+    """Run the stage in ``folder``; its metrics. ``info``: the data's record for the artifact (data_info)."""
     from n2n.artifacts import ARTIFACT, load_artifact, save_artifact
     from n2n.deploy.dagger_rollout import RolloutJob, beta_at, rollout_seed, rollouts, summarize, validation_seed
-    from n2n.runner.pipeline import data_info
     from n2n.sim.aggregate import append_states, start_aggregate
 
     spec = policy.stage(plan.stage)
@@ -86,7 +85,6 @@ def train_dagger(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: di
     policy.prepare(after, rcfg, module, dataset)
     net = getattr(module, spec.holds)
     net.load_state_dict(load_artifact(folders[after] / ARTIFACT).state_dict)
-    info = data_info(dataset)
     root = folder / AGGREGATE
     start_aggregate(root, Path(dataset.root), source_splits(dataset))
 

@@ -120,7 +120,7 @@ def _train(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str
     if spec.trainer == "dagger":   # rounds of rollouts, labels and training (n2n.runner.dagger)
         from n2n.runner.dagger import train_dagger
 
-        return train_dagger(plan, cfg, folder, folders, opts, dataset, policy)
+        return train_dagger(plan, cfg, folder, folders, opts, dataset, policy, data_info(dataset))
     module, dm = stage_inputs(policy, plan.stage, cfg, dataset, plan.upstream, folders)
     opts.stage_random_frozen[plan.folder_name] = report_random_frozen(policy, module, opts)
     ctx = log_context(plan, cfg, folder, opts)
