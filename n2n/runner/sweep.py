@@ -113,7 +113,9 @@ def _budget(raw: Any, path: Path) -> list[str]:
 
 
 def apply_budget(jobs: list[RunJob], budget: list[str]) -> None:
-    """Give every training stage of every job the sweep's budget (last, so it wins)."""
+    """Give every training stage of every job the sweep's budget (last, so it wins). A dagger
+    stage keeps its own (optimiser steps per round, rounds without a closed-loop gain): its budget
+    is counted in rounds, and the sweep's would make each round as long as a whole stage."""
     from n2n.policies import policy_for
 
     if not budget:
@@ -122,7 +124,7 @@ def apply_budget(jobs: list[RunJob], budget: list[str]) -> None:
     for job in jobs:
         key = (job.experiment, tuple(job.overrides))
         if key not in stages_of:
-            stages_of[key] = [s.name for s in policy_for(job.load().cfg).stages]
+            stages_of[key] = [s.name for s in policy_for(job.load().cfg).stages if s.trainer == "fit"]
         job.overrides = [*job.overrides, *(f"{stage}.{b}" for stage in stages_of[key] for b in budget)]
 
 
