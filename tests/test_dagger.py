@@ -219,3 +219,23 @@ def test_the_stage_runs_a_round_end_to_end_and_is_reused_by_hash(tmp_path, capsy
     jpg = next(folder.glob("aggregate/dagger_r01_*/0.jpg"))
     jpg.write_bytes(jpg.read_bytes()[:-10])
     assert damaged_artifacts(folder, record)
+
+
+@pytest.mark.slow   # loads 45 configs
+def test_the_dagger_sweep_matches_its_arms_and_leaves_the_dagger_budget_alone(tmp_path):
+    """experiments/sweeps/dagger.yaml: every policy three ways over 3 seeds; the sweep's stage budget
+    reaches the training stages, not the dagger stage (whose budget is per round); the β = 1 arm
+    differs from DAgger in β alone (the same rounds, episodes and optimiser steps)."""
+    from n2n.runner.sweep import load_sweep
+
+    jobs = load_sweep(REPO / "experiments/sweeps/dagger.yaml", out=tmp_path).jobs
+    assert len(jobs) == 5 * 3 * 3
+    cfgs = {(j.variant, j.seed): j.load().cfg for j in jobs if j.variant.startswith(("gnm", "narrate2nav"))}
+    dag, bc, plain = cfgs[("gnm_dagger", 0)], cfgs[("gnm_bc", 0)], cfgs[("gnm", 0)]
+    assert dag["train"]["max_steps"] == plain["train"]["max_steps"] == 1280
+    assert dag["dagger"]["max_steps"] == 100 and dag["dagger"]["patience"] == 2
+    assert (bc["dagger"]["beta"], bc["dagger"]["beta_decay"]) == (1.0, 1.0)
+    assert {k: v for k, v in bc["dagger"].items() if not k.startswith("beta")} == \
+        {k: v for k, v in dag["dagger"].items() if not k.startswith("beta")}
+    assert "dagger" in dag["stages"] and "dagger" not in plain["stages"]
+    assert cfgs[("narrate2nav_dagger", 1)]["stages"] == ["teacher", "pretrain", "finetune", "dagger", "eval"]
