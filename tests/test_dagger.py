@@ -210,6 +210,7 @@ def test_the_stage_runs_a_round_end_to_end_and_is_reused_by_hash(tmp_path, capsy
     assert [r["round"] for r in metrics["rounds"]] == [0, 1]
     assert metrics["rounds"][1]["states"] == 6 and metrics["rounds"][1]["optimizer_steps"] == 2
     assert metrics["aggregate"]["train"] == 4 + 6
+    assert metrics["training"]["steps"] == 2 and metrics["training"]["samples"] == 16
     record = read_json_or_none(folder / "stage.json")
     assert any(k.startswith("aggregate/dagger_r01_") for k in record["artifacts"])
     assert load_policy(rec.folder).artifact.stage == "dagger"

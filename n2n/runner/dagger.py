@@ -142,10 +142,15 @@ def train_dagger(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: di
     save_artifact(folder / ARTIFACT, stage=plan.stage, stage_hash=plan.hash, config=cfg, state_dict=best_state,
                   extra={"data_info": info})
     last = rounds[best_round]["val"]
+    steps = sum(r.get("optimizer_steps", 0) for r in rounds)
+    # the runner's record of a stage's training (n2n.analysis.training_totals sums it into a run's):
+    # converged when the closed-loop score stopped rising before the rounds ran out
+    training = {"steps": steps, "samples": steps * int(d["batch_size"]), "stopped": stopped,
+                "seconds": round(sum(r["seconds"].get("training", 0.0) for r in rounds), 2),
+                "converged": stopped == "early" or best_round < len(rounds) - 1}
     return {**{f"val/closed_loop/{k}": v for k, v in last.items()}, "best_round": best_round, "stopped": stopped,
-            "rounds": rounds, "sim_steps": sum(r.get("sim_steps", 0) for r in rounds),
-            "optimizer_steps": sum(r.get("optimizer_steps", 0) for r in rounds),
-            "aggregate": {"root": AGGREGATE, "train": rounds[-1].get("aggregate_train")}}
+            "rounds": rounds, "sim_steps": sum(r.get("sim_steps", 0) for r in rounds), "optimizer_steps": steps,
+            "training": training, "aggregate": {"root": AGGREGATE, "train": rounds[-1].get("aggregate_train")}}
 
 
 def _train_round(policy: Policy, after: str, rcfg: dict[str, Any], module: Any, root: Path, dataset: Any,
