@@ -240,3 +240,19 @@ def test_the_dagger_sweep_matches_its_arms_and_leaves_the_dagger_budget_alone(tm
         {k: v for k, v in dag["dagger"].items() if not k.startswith("beta")}
     assert "dagger" in dag["stages"] and "dagger" not in plain["stages"]
     assert cfgs[("narrate2nav_dagger", 1)]["stages"] == ["teacher", "pretrain", "finetune", "dagger", "eval"]
+
+
+@pytest.mark.slow   # a spawn pool starts torch twice
+def test_rollouts_over_two_processes_equal_one(tmp_path):
+    """How a round's episodes are split over processes changes nothing: each episode's β draws are
+    its own stream, and the merged output keeps the episodes' order."""
+    from n2n.deploy.dagger_rollout import rollouts
+
+    cfg = tiny_n2n_cfg(None)
+    eps = (("frontal_approach", 2**24 + 3), ("crowd", 2**24 + 4))
+    one = rollouts(tiny_job(cfg, tmp_path / "a", episodes=eps, beta=0.5, max_time=2.0, mix_seed=3), workers=1)
+    two = rollouts(tiny_job(cfg, tmp_path / "b", episodes=eps, beta=0.5, max_time=2.0, mix_seed=3), workers=2)
+    assert [(e.scenario, e.seed) for e in two.episodes] == list(eps)
+    assert [(s.name, s.learner_drove) for s in one.states] == [(s.name, s.learner_drove) for s in two.states]
+    for a, b in zip(one.episodes, two.episodes):
+        np.testing.assert_allclose(a.trajectory, b.trajectory, atol=1e-4)

@@ -93,6 +93,7 @@ class _Lane:
     driver: NavigatorDriver
     run: Any                                   # closed_loop._Rollout
     window: deque = field(default_factory=deque)   # (FrameState, frame) of the last n + 1 plans
+    rng: Any = None                                # its β draws: its own stream, however episodes are split
 
 
 def _navigator_net(cfg: dict[str, Any], state_dict: dict[str, Any]) -> Any:
@@ -113,14 +114,13 @@ def run_rollouts(job: RolloutJob) -> RolloutOutput:
     cfg, n = job.cfg, context_of(job.cfg)
     ahead = future_frames(n, str(cfg["data"].get("goal", "beyond")))
     net = _navigator_net(cfg, job.state_dict)
-    rng = np.random.default_rng(job.mix_seed)
     lanes = []
     for scenario, seed in job.episodes:
         nav = Navigator(net, cfg, data_info=job.data_info)
         # no final approach: the policy is asked (and labelled) all the way to the goal
         driver = NavigatorDriver(nav, camera_for(nav, cfg), "dagger", LoopParams(capture_m=0.0))
         lanes.append(_Lane(scenario, seed, driver, _begin(driver, scenario, seed, job.max_time),
-                           deque(maxlen=n + 1)))
+                           deque(maxlen=n + 1), np.random.default_rng([int(job.mix_seed), int(seed)])))
     out = RolloutOutput([], seconds={"policy": 0.0, "labelling": 0.0, "writing": 0.0})
     root = Path(job.out) if job.out is not None else None
     while True:
@@ -143,7 +143,7 @@ def run_rollouts(job: RolloutJob) -> RolloutOutput:
             future = expert_future(ep, ahead, driver.replan_every, camera=driver.camera)
             out.label_steps += future.steps
             t1 = time.perf_counter()
-            expert = rng.random() < job.beta
+            expert = lane.rng.random() < job.beta
             name = f"{job.prefix}_{lane.scenario}_{lane.seed}_{ep.steps:04d}"
             record = record_of(ep, [s for s, _ in lane.window] + future.states)
             out.states.append(write_state(root, name, list(lane.window), list(zip(future.states, future.frames)),
@@ -180,8 +180,7 @@ def rollouts(job: RolloutJob, workers: int = 1) -> RolloutOutput:
     from n2n.parallel import run_jobs
 
     k = max(1, min(int(workers), len(job.episodes)))
-    parts = [replace(job, episodes=job.episodes[i::k], mix_seed=job.mix_seed * 1000 + i,
-                     threads=1 if k > 1 else job.threads) for i in range(k)]
+    parts = [replace(job, episodes=job.episodes[i::k], threads=1 if k > 1 else job.threads) for i in range(k)]
     merged = RolloutOutput([], seconds={})
     for part in run_jobs(run_rollouts, parts, k, False, "dagger rollouts"):
         merged.episodes += part.episodes
