@@ -256,3 +256,14 @@ def test_rollouts_over_two_processes_equal_one(tmp_path):
     assert [(s.name, s.learner_drove) for s in one.states] == [(s.name, s.learner_drove) for s in two.states]
     for a, b in zip(one.episodes, two.episodes):
         np.testing.assert_allclose(a.trajectory, b.trajectory, atol=1e-4)
+
+
+def test_a_round_trains_the_stage_it_follows_under_the_dagger_budget_on_one_device():
+    from n2n.runner.dagger import round_config
+
+    cfg = tiny_n2n_cfg(None, "stages=[finetune,dagger,eval]", "dagger.max_steps=7", "dagger.lr=0.003",
+                       "finetune.patience=3", "finetune.freeze_encoder=true", "trainer.devices=2")
+    r = round_config(cfg, "finetune", "dagger")
+    assert (r["finetune"]["max_steps"], r["finetune"]["lr"], r["finetune"]["patience"]) == (7, 0.003, None)
+    assert r["finetune"]["freeze_encoder"] is True          # the stage's own options stay
+    assert r["trainer"]["devices"] == 1 and cfg["trainer"]["devices"] == 2

@@ -36,9 +36,13 @@ TRAINING_KEYS = ("batch_size", "lr", "weight_decay", "scheduler", "warmup_epochs
 
 def round_config(cfg: dict[str, Any], after: str, stage: str) -> dict[str, Any]:
     """``cfg`` with the stage ``after``'s section trained as a round: its optimiser and loss
-    options, the dagger section's budget and optimiser settings, no open-loop early stopping."""
+    options, the dagger section's budget and optimiser settings, no open-loop early stopping, on
+    one device."""
     out = copy.deepcopy(cfg)
     out[after] = {**cfg[after], **{k: cfg[stage][k] for k in TRAINING_KEYS}, "patience": None, "min_steps": None}
+    # one process: the rounds alternate with rollouts in this process, which DDP's ranks would each repeat
+    out["trainer"] = {**out["trainer"], "devices": 1, "num_nodes": 1}
+    out["trainer"].pop("strategy", None)
     return out
 
 
