@@ -279,7 +279,11 @@ def resolve_experiment(draft: Draft, policy: Any) -> Experiment:
     cfg = policy_defaults(read_yaml(DEFAULTS), policy)
     cfg = deep_merge(cfg, size_layer(user.pop(SIZE_KEY, None), policy, draft.source))
     cfg = resolve_interpolations(deep_merge(cfg, user), draft.source)
-    return Experiment(validate(cfg, draft.source, policy), draft.path, list(draft.overrides), policy)
+    from n2n.config.stages import check_dagger_stages
+
+    out = validate(cfg, draft.source, policy)
+    check_dagger_stages(out, draft.source, policy.stages)
+    return Experiment(out, draft.path, list(draft.overrides), policy)
 
 
 def size_layer(size: Any, policy: Any, source: str) -> dict[str, Any]:
@@ -301,4 +305,4 @@ def policy_defaults(common: dict[str, Any], policy: Any) -> dict[str, Any]:
     """n2n's defaults with ``policy``'s: its stages (and the runner's eval) and its sections."""
     from n2n.config.schema import EVAL_STAGE
 
-    return deep_merge(common, {"stages": [*(s.name for s in policy.stages), EVAL_STAGE], **policy.defaults()})
+    return deep_merge(common, {"stages": [*(s.name for s in policy.stages if not getattr(s, "optional", False)), EVAL_STAGE], **policy.defaults()})

@@ -378,3 +378,4 @@ def validate(cfg: dict[str, Any], source: str, policy: ConfigOwner) -> dict[str,
     policy.check(out, source)
     return out
 
+

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 from n2n.config.schema import LIST, NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE_INT, Field
+from n2n.errors import UserError, did_you_mean
 
 
 @dataclass(frozen=True)
@@ -89,3 +90,38 @@ class StageConfig:
     def replace(self, own: Mapping[str, Option] | None = None, **changes: Any) -> StageConfig:
         """This stage with more changes (and options): stages sharing defaults state them once."""
         return StageConfig({**self.own, **(own or {})}, **{**self.changes, **changes})
+
+
+#: the ``dagger`` stage a policy may add after its last training stage (n2n.policies.base.dagger_stage):
+#: ``iterations`` rounds, each driving ``episodes`` rollouts per scenario mixed with the expert at
+#: β = ``beta * beta_decay ** round``, then ``max_steps`` optimiser steps on the aggregate; early
+#: stopping (``patience`` rounds without the closed-loop score rising by more than ``min_delta``)
+#: reads ``val_episodes`` validation episodes per scenario. Docs: docs/dagger.md.
+DAGGER = StageConfig({
+    "iterations": Option(POSITIVE_INT, 3),
+    "episodes": Option(POSITIVE_INT, 2),
+    "scenarios": Option(LIST, ["crowd", "frontal_approach", "human_following", "narrow_passageway", "intersection"]),
+    "beta": Option(Field((float, int), minimum=0, maximum=1), 0.5),
+    "beta_decay": Option(Field((float, int), minimum=0, maximum=1), 0.5),
+    "val_episodes": Option(POSITIVE_INT, 2),
+    "collision_weight": Option(NON_NEGATIVE, 0.5),
+    "max_time": Option(Field((float, int), nullable=True, minimum=1e-9), None),
+    "workers": Option(POSITIVE_INT, 2),
+    "noise": Option(Field((float, int), minimum=0, maximum=1), 0.0),
+}, lr=1.0e-4, max_steps=100, patience=2, epochs=1)
+
+
+def check_dagger_stages(cfg: dict[str, Any], source: str, stages: Any) -> None:
+    """Each dagger stage an experiment runs names the simulator's scenarios (the default lists
+    them all), at least one. ``stages``: the policy's StageSpecs."""
+    valid = DAGGER.defaults()["scenarios"]
+    for spec in stages:
+        if getattr(spec, "trainer", "fit") != "dagger" or spec.name not in cfg["stages"]:
+            continue
+        names = (cfg.get(spec.name) or {}).get("scenarios") or []
+        where = f"{source}: {spec.name}.scenarios"
+        if not names:
+            raise UserError(f"{where}: empty; give some of {', '.join(valid)}")
+        for i, name in enumerate(names):
+            if name not in valid:
+                raise UserError(f"{where}[{i}]: unknown scenario {name!r}; {did_you_mean(str(name), valid)}")
