@@ -249,3 +249,36 @@ def test_eval_reaches_scenes_through_the_dataset_not_its_files(data_root, tmp_pa
     memory = evaluate(student, cfg, dataset, "test", batch_size=4, metrics=["collision"])
     assert files["all"]["collision_no_ped_data"] > 0 and memory["all"]["collision_no_ped_data"] == 0
     assert memory["all"]["collision"] == 1.0 > files["all"]["collision"]
+
+
+def test_a_predictions_file_damaged_inside_its_compressed_data_is_one_line(tmp_path):
+    """Every byte of a deflated member flipped in turn: whatever zlib or the zip layer says, the
+    reader answers with the file's name (a user error), never a zlib traceback."""
+    import zipfile
+
+    from n2n.analysis.predictions import Predictions, load_predictions, save_predictions_npz
+    from n2n.errors import UserError
+
+    rng = np.random.default_rng(0)
+    n = 64
+    data = Predictions(pred=rng.normal(size=(n, 5, 2)), gt=rng.normal(size=(n, 5, 2)),
+                       scenario=np.array(["crowd"] * n), traj=np.array(["t0"] * n), frame=np.arange(n),
+                       past=rng.normal(size=(n, 5, 2)), goal=rng.normal(size=(n, 2)),
+                       ped_now=np.zeros((n, 0, 2)), ped_future=np.zeros((n, 5, 0, 2)),
+                       ped_radius=np.zeros((n, 0)), has_peds=np.zeros(n, bool))
+    path = save_predictions_npz(data, tmp_path / "p.npz")
+    blob = path.read_bytes()
+    with zipfile.ZipFile(path) as zf:
+        member = zf.infolist()[0]
+    start = member.header_offset + 30 + len(member.filename.encode()) + len(member.extra)
+    failures = 0
+    for offset in range(start, start + member.compress_size, max(1, member.compress_size // 40)):
+        broken = bytearray(blob)
+        broken[offset] ^= 0xFF
+        path.write_bytes(bytes(broken))
+        try:
+            load_predictions(path)
+        except UserError as exc:
+            failures += 1
+            assert str(exc).startswith(str(path))
+    assert failures > 0

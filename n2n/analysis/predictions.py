@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Sequence
@@ -81,6 +82,6 @@ def load_predictions(path: str | Path) -> Predictions:
             info = json.loads(str(npz["info"]))
     except FileNotFoundError:
         raise UserError(f"predictions file '{path}' not found") from None
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:   # zlib: a damaged member
         raise UserError(f"{path}: not a readable .npz ({exc})") from None
     return Predictions(**arrays, info=info)

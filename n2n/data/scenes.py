@@ -5,6 +5,7 @@ folder's come from ``<traj>/traj_data.pkl`` and ``<traj>/pedestrians.npz``."""
 from __future__ import annotations
 
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,7 +36,7 @@ def load_pedestrians(root: str | Path, traj: str) -> Pedestrians | None:
                 else np.full(pos.shape[1] if pos.ndim == 3 else 0, DEFAULT_RADIUS)
     except KeyError:
         raise UserError(f"{path}: no 'positions' array (expected positions (T, P, 2), velocities, radius (P,))") from None
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:   # zlib: a damaged member
         raise UserError(f"{path}: not a readable .npz ({exc})") from None
     if pos.ndim != 3 or pos.shape[-1] != 2 or radius.shape != (pos.shape[1],):
         raise UserError(f"{path}: positions must be (T, P, 2) and radius (P,); got {pos.shape} and {radius.shape}")
