@@ -535,7 +535,7 @@ def two_seed_text(table: Table) -> list[str]:
         return []
     return [f"Two seeds ({', '.join(two)}): a seed term with one degree of freedom, so these rows' 95% intervals "
             "are the fiducial interval, wide by design: at the demo's and the study's variance components it covered "
-            "95-99% in simulation, conservative where the seed term is small (from 3 seeds 93-97.5%; "
+            "94-99% in simulation, conservative where the seed term is small (from 3 seeds 93-97.5%; "
             "benchmarks/bench_coverage.py). A third seed narrows them most."]
 
 
