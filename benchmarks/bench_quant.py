@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from n2n.data.datamodule import N2NDataModule
     from n2n.deploy import Navigator
     from n2n.policies import load_policy
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     torch.set_num_threads(args.threads)
     tmp = tempfile.TemporaryDirectory(prefix="n2n-quant-")

@@ -61,7 +61,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="n2n-bench-sweep-"))
     # the dataset is generated once, outside the timings
     from n2n.policies.loading import load_experiment
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     build_dataset(load_experiment(BASE, SMALL).cfg).split("train", load_frames="none")
     single, _ = run(sweep_file(tmp, 1), tmp / "single")

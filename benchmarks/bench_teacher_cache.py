@@ -45,7 +45,7 @@ def main() -> None:
     from n2n.policies.loading import load_experiment
     from n2n.data.cache import feature_provider
     from n2n.data.datamodule import N2NDataModule
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
     from n2n.policies import policy_for
 
     cases = {

@@ -447,7 +447,7 @@ def run(sizes: list[str], stages: list[str], steps: int, batch_paper: int, devic
     import torch
 
     from n2n import registry
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     registry.discover()
     out: dict[str, Any] = {"rows": [], "device": device, "threads": torch.get_num_threads(),

@@ -38,7 +38,10 @@ import torch
 torch.set_num_threads(int(threads))
 import bench_train as bt
 from n2n import registry
-from n2n.runner.stages import build_dataset
+try:
+    from n2n.runner.eval_stage import build_dataset
+except ImportError:  # a tree from before the eval stage module had its own name
+    from n2n.runner.stages import build_dataset
 registry.discover()
 case = json.loads(case)
 cfg = bt.stage_config(Path(tree) / "experiments" / case["file"], case["overrides"], [], None)

@@ -19,7 +19,7 @@ def _cache(tmp_path, monkeypatch):
 def _setup(tmp_path, *over: str):
     from n2n.policies import get_policy
     from n2n.policies.loading import load_experiment
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     root = make_gnm(tmp_path / "ds", n_train=3, n_test=1, T=12)
     cfg = load_experiment(str(policy_card("citywalker")), [*baseline_overrides(root, "citywalker", batch_size=4), *over]).cfg

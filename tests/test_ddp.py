@@ -112,7 +112,7 @@ def test_ddp_two_cpu_processes(tmp_path):
 @pytest.mark.parametrize("name", BASELINES)
 def test_ddp_trains_each_baseline_on_two_processes(name, tmp_path):
     from n2n.policies.loading import load_experiment
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     run, steps, procs = run_ddp(tmp_path, name)
     cfg = load_experiment(policy_card(name), policy_overrides(name, tmp_path / "gnm", epochs=2, batch_size=4)).cfg

@@ -132,7 +132,7 @@ def test_every_component_follows_the_module_to_another_device(extra, data, tmp_p
 
 def check_stages(name: str, overrides: list[str], tmp_path: Path) -> None:
     from n2n.policies.loading import load_experiment
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     cfg = load_experiment(policy_card(name), overrides).cfg
     dataset = build_dataset(cfg)

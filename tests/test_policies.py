@@ -76,7 +76,7 @@ def data(tmp_path_factory) -> Path:
 @pytest.mark.parametrize("name", BASELINES)
 def test_card_builds_the_net_and_a_few_steps_on_a_dataset_batch_lower_its_loss(name, data):
     from n2n.policies import policy_for
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     cfg = config(name, data)
     policy = policy_for(cfg)
@@ -126,7 +126,7 @@ def test_eval_scores_the_trained_artifact_in_data_units(name, runs, data):
     from n2n.analysis.predictions import load_predictions
     from n2n.data.datamodule import collate_samples
     from n2n.policies import policy_for
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     art = artifact(runs, name)
     assert art["stage"] == "train"
@@ -230,7 +230,7 @@ def untrained_ade(cfg: dict[str, Any], split: str) -> float:
     from n2n.data.datamodule import collate_samples
     from n2n.policies import policy_for
     from n2n.policies.baselines import set_action_scale
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     pl.seed_everything(cfg["seed"], verbose=False)
     net = policy_for(cfg).build_net(cfg)

@@ -392,7 +392,7 @@ def test_dry_run_on_data_not_yet_generated_generates_nothing(tmp_path, monkeypat
 
 
 def _fingerprint(root: Path) -> str:
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     return build_dataset(load_experiment(QUICK, tiny_overrides(root)).cfg).fingerprint()
 

@@ -86,7 +86,7 @@ def same_state(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
 
 def test_pretraining_starts_from_the_teachers_artifact_and_sample_i_gets_ctx_row_i(pipeline, data):
     from n2n.policies.loading import load_experiment
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     teacher_folder = stage_folder(pipeline, "teacher")
     teacher_art = artifact(teacher_folder)
@@ -118,7 +118,7 @@ def _same_shape_garbage(blob: bytes) -> bytes:
 ])
 def test_a_damaged_teacher_table_is_found_by_verify_and_rebuilt_from_the_teacher(pipeline, data, capsys, damage):
     from n2n.policies.loading import load_experiment
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     teacher_folder = stage_folder(pipeline, "teacher")
     table = teacher_folder / "teacher_ctx_train.npy"
@@ -147,7 +147,7 @@ def test_a_missing_table_or_a_forged_record_is_found_by_verify_and_rebuilt(pipel
     """The table's checksum lives in the Teacher's stage.json: removing the table, or changing
     its record, is caught by `n2n runs verify` (exit 1) and by the next use, which rebuilds it."""
     from n2n.policies.loading import load_experiment
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     teacher_folder = stage_folder(pipeline, "teacher")
     table, record_file = teacher_folder / "teacher_ctx_val.npy", teacher_folder / "stage.json"
@@ -189,7 +189,7 @@ def test_eval_scores_the_finetuned_student(pipeline, data):
     student = build_net(artifact(stage_folder(pipeline, "finetune")))
     pred = load_predictions(stage_folder(pipeline, "eval") / "predictions.npz")
     from n2n.policies.loading import load_experiment
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     test = build_dataset(load_experiment(QUICK, tiny_overrides(data)).cfg).split("test")
     sample = test[0]

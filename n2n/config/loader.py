@@ -10,7 +10,7 @@ from typing import Any, Sequence
 import yaml
 
 from n2n.compat import refuse_moved
-from n2n.config.hashing import config_hash
+from n2n.config.config_hash import config_hash
 from n2n.errors import UserError
 
 DEFAULTS = Path(__file__).with_name("defaults.yaml")

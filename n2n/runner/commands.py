@@ -32,7 +32,7 @@ def format_run_plan(exp, name: str, out: Path, only: list[str] | None) -> str:
     """The stages `n2n run` would run, with their hashes and whether each is reused or trained."""
     from n2n.runner.pipeline import select_stages, stage_status
     from n2n.runner.plan import plan_stages
-    from n2n.runner.stages import plan_fingerprint
+    from n2n.runner.eval_stage import plan_fingerprint
 
     fingerprint, note = plan_fingerprint(exp.cfg)
     plans = select_stages(plan_stages(exp.cfg, fingerprint, exp.policy), only)

@@ -198,7 +198,7 @@ def log_context(plan: StagePlan, cfg: dict[str, Any], folder: Path, opts: RunOpt
 def _evaluate(plan: StagePlan, cfg: dict[str, Any], folders: dict[str, Path], opts: RunOptions,
               dataset: Any, policy: Policy) -> dict[str, Any]:
     from n2n.runner.loggers import log_eval_metrics
-    from n2n.runner.stages import evaluate_stage
+    from n2n.runner.eval_stage import evaluate_stage
 
     folder = folders[plan.stage]
     metrics = evaluate_stage(cfg, dataset, folders[plan.upstream[0]], folder, policy)
@@ -348,7 +348,7 @@ def run_experiment(exp: Experiment, opts: RunOptions, dataset: Any | None = None
                    only: list[str] | None = None) -> RunOutcome:
     """Run (or reuse) the stages of one experiment; never raises for a failed stage. Its policy
     is the one its loading looked up (``exp.policy``), handed down to every stage."""
-    from n2n.runner.stages import build_dataset
+    from n2n.runner.eval_stage import build_dataset
 
     cfg, policy = exp.cfg, exp.policy
     dataset = dataset if dataset is not None else build_dataset(cfg)

@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from n2n.config.hashing import config_hash
+from n2n.config.config_hash import config_hash
 from n2n.config.schema import EVAL_STAGE
 from n2n.errors import UserError
 from n2n.policies import Policy, policy_for

@@ -233,7 +233,7 @@ def _tune_settings(raw: dict[str, Any], path: Path, variants: dict[str, Any]) ->
 def plan_table(sweep: Sweep, notes: list[str] | None = None) -> tuple[list[tuple[RunJob, list]], dict[str, dict[str, Any]]]:
     """Every run's stage plans (validating every run's config first) and the distinct stages,
     generating no data (``notes`` collects a line for each dataset not generated yet)."""
-    from n2n.runner.stages import plan_fingerprint
+    from n2n.runner.eval_stage import plan_fingerprint
 
     runs, stages = [], {}
     fingerprints: dict[str, str] = {}
