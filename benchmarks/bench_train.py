@@ -71,7 +71,7 @@ def case_keys() -> dict[str, tuple[str, str]]:
 
     keys: dict[str, tuple[str, str]] = {}
     for name in registry.names("policy"):
-        stages = [s.name for s in get_policy(name).stages]
+        stages = [s.name for s in get_policy(name).stages if not s.optional]   # not the dagger stage
         for key, stage in ([(name, stages[0])] if len(stages) == 1 else [(s, s) for s in stages]):
             if key in keys:
                 raise ValueError(f"bench_train: key '{key}' names a stage of {keys[key][0]} and of {name}")
