@@ -93,6 +93,7 @@ def half_steps(train_samples: int, batch_size: int, epochs: int = 2, drop_last: 
     return epochs * (half // batch_size if drop_last else -(-half // batch_size))
 
 
+@pytest.mark.slow  # two processes train through gloo: ~30 s on 2 cores
 def test_ddp_two_cpu_processes(tmp_path):
     run, steps, procs = run_ddp(tmp_path, "narrate2nav")
     out = tmp_path / "out"

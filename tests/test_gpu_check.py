@@ -42,6 +42,7 @@ def test_dry_mode_writes_every_key(tmp_path):
     assert rep["ddp_quickstart"]["ran"] is False
 
 
+@pytest.mark.slow  # runs the whole GPU check script's CPU path
 def test_a_failed_part_is_recorded_and_the_json_still_written(tmp_path):
     wrapper = tmp_path / "python"  # the training benchmark crashes; everything else runs
     wrapper.write_text(f'#!/bin/sh\ncase "$1" in *bench_train.py) exit 3;; esac\nexec {sys.executable} "$@"\n')

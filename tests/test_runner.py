@@ -247,6 +247,7 @@ def test_sigterm_marks_interrupted_saves_a_checkpoint_and_resumes(data, tmp_path
     assert sorted(validated) == list(range(40)), validated
 
 
+@pytest.mark.slow  # submitit's local executor starts a job process per run
 def test_submitit_local_executor(data, tmp_path):
     sweep = write_sweep(tmp_path, data, {"scratch": ["stages=[finetune,eval]", "finetune.epochs=1"]},
                         launcher={"name": "submitit", "cluster": "local", "timeout_min": 10})

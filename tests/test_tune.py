@@ -100,6 +100,7 @@ def test_a_failed_trial_is_recorded_with_its_reason_and_the_study_goes_on(data, 
     assert "trial 0 failed: " in capsys.readouterr().out
 
 
+@pytest.mark.slow  # kills a worker process mid-trial and resumes the study
 def test_a_killed_study_resumes_and_retries_the_interrupted_trial(data, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(tune_args(data, tmp_path, out, 2)) == 0
