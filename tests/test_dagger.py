@@ -196,14 +196,16 @@ def test_the_aggregate_grows_by_the_visited_states_and_the_loader_reads_it(tmp_p
 def test_the_stage_runs_a_round_end_to_end_and_is_reused_by_hash(tmp_path, capsys):
     from n2n.hashing import damaged_artifacts
     from n2n.io import read_json_or_none
-    from n2n.policies import load_policy
+    from n2n.config.loader import Experiment
+    from n2n.policies import load_policy, policy_for
     from n2n.runner.pipeline import RunOptions, run_experiment
 
     src = make_gnm(tmp_path / "data", T=16, size=(36, 48))
     cfg = tiny_n2n_cfg(src, "stages=[finetune,dagger,eval]", "finetune.epochs=1", "dagger.iterations=1",
                        "dagger.episodes=1", "dagger.scenarios=[frontal_approach]", "dagger.val_episodes=1",
                        "dagger.max_time=3", "dagger.max_steps=2", "dagger.batch_size=8", "dagger.workers=1")
-    rec = run_experiment(cfg, RunOptions(out=tmp_path / "out", run_name="a"))
+    exp = Experiment(cfg, policy=policy_for(cfg))
+    rec = run_experiment(exp, RunOptions(out=tmp_path / "out", run_name="a"))
     assert rec.status == "done", rec.error
     folder = (rec.folder / rec.stages["dagger"]).resolve()
     metrics = json.loads((folder / "metrics.json").read_text())
@@ -215,7 +217,7 @@ def test_the_stage_runs_a_round_end_to_end_and_is_reused_by_hash(tmp_path, capsy
     assert any(k.startswith("aggregate/dagger_r01_") for k in record["artifacts"])
     assert load_policy(rec.folder).artifact.stage == "dagger"
     capsys.readouterr()
-    again = run_experiment(cfg, RunOptions(out=tmp_path / "out", run_name="b"))
+    again = run_experiment(exp, RunOptions(out=tmp_path / "out", run_name="b"))
     assert again.status == "done" and f"reusing {folder.name}" in capsys.readouterr().out
     jpg = next(folder.glob("aggregate/dagger_r01_*/0.jpg"))
     jpg.write_bytes(jpg.read_bytes()[:-10])
@@ -267,3 +269,17 @@ def test_a_round_trains_the_stage_it_follows_under_the_dagger_budget_on_one_devi
     assert (r["finetune"]["max_steps"], r["finetune"]["lr"], r["finetune"]["patience"]) == (7, 0.003, None)
     assert r["finetune"]["freeze_encoder"] is True          # the stage's own options stay
     assert r["trainer"]["devices"] == 1 and cfg["trainer"]["devices"] == 2
+
+
+def test_a_dagger_stage_after_a_stage_reading_a_derived_table_is_refused(tmp_path):
+    """The aggregate holds frames and labels, not an upstream stage's derived tables: after
+    pretraining (the Teacher's ctx table) the stage is a user error; after fine-tuning it is not."""
+    from n2n.policies import get_policy
+    from n2n.runner.dagger import _check
+    from n2n.runner.eval_stage import build_dataset
+
+    cfg = tiny_n2n_cfg(make_gnm(tmp_path / "data", T=16, size=(36, 48)))
+    dataset, policy = build_dataset(cfg), get_policy("narrate2nav")
+    _check(policy, "finetune", cfg, None, dataset)
+    with pytest.raises(UserError, match="pretrain trains on tables derived from an upstream stage"):
+        _check(policy, "pretrain", cfg, None, dataset)

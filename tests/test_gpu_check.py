@@ -35,7 +35,8 @@ def test_dry_mode_writes_every_key(tmp_path):
     assert rep["dry_run"] is True and rep["device"] == "cpu" and rep["errors"] == []
     assert {"train_steps_per_s", "ddp_quickstart", "streaming", "peak_mem_mb"} <= set(rep)
     stages = {(r["policy"], r["stage"]) for r in rep["train_steps_per_s"]}
-    assert stages == {(name, s.name) for name in registry.names("policy") for s in get_policy(name).stages}
+    assert stages == {(name, s.name) for name in registry.names("policy") for s in get_policy(name).stages
+                      if not s.optional}   # bench_train times the default pipeline, not the dagger stage
     for row in rep["train_steps_per_s"]:
         assert row["fp32"]["steps_per_s"] > 0 and row["bf16"]["steps_per_s"] > 0, row
     assert rep["streaming"]["policies"]["narrate2nav"]["step_ms"]["median"] > 0

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from n2n.errors import UserError
+from n2n.policies.base import Upstream
 
 if TYPE_CHECKING:
     from n2n.policies import Policy
@@ -68,9 +69,12 @@ def _check(policy: Policy, after: str, cfg: dict[str, Any], module: Any, dataset
     if int(dataset.stride) != 1:
         raise UserError(f"dagger: the data's stride is {dataset.stride}; DAgger writes its states at the data's "
                         f"sample rate and needs data recorded at it (stride 1, as the embedded simulator's)")
-    if policy.tables(after, cfg, module, dataset):
-        raise UserError(f"dagger: policy {policy.name}'s stage {after} trains on tables derived from the data, "
-                        f"which the aggregate has none of; add the dagger stage after a stage that reads the data")
+    try:   # a stage that reads a table derived from an upstream stage asks this Upstream for it
+        policy.datamodule(after, cfg, module, dataset, Upstream())
+    except KeyError:
+        raise UserError(f"dagger: policy {policy.name}'s stage {after} trains on tables derived from an upstream "
+                        f"stage, which the aggregate has none of; add the dagger stage after a stage that reads "
+                        f"the data") from None
 
 
 def train_dagger(plan: StagePlan, cfg: dict[str, Any], folder: Path, folders: dict[str, Path], opts: Any,
@@ -163,7 +167,7 @@ def _train_round(policy: Policy, after: str, rcfg: dict[str, Any], module: Any, 
     from n2n.runner.trainer import make_trainer
 
     agg = aggregate_dataset(root, dataset)
-    dm = policy.datamodule(after, rcfg, module, agg, {})
+    dm = policy.datamodule(after, rcfg, module, agg, Upstream())
     monitor = rcfg[after].get("monitor") or getattr(module, "monitor", "val/loss")
     trainer = make_trainer(rcfg, after, plan.hash, folder, [], stamp={"holds": spec.holds, "data_info": info},
                            monitor=monitor)
