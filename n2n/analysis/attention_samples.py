@@ -63,16 +63,15 @@ def person_path_distance(path: np.ndarray, people: np.ndarray, now: np.ndarray) 
 def score_candidates(samples: Any, scenes: Any) -> list[Candidate]:
     """How close a person in view at t comes to the robot's true path over t..t+n, per sample;
     ``scenes``: the dataset's scene source (``dataset.scenes()``)."""
-    from n2n.analysis.evaluate import SceneData, robot_frame
+    from n2n.analysis.evaluate import robot_frame
 
-    scene = SceneData(scenes)
     offsets = future_offsets(samples)
     out = []
     for i, traj, t, scen in windows_of(samples):
         score = math.inf
-        peds = scene.pedestrians(traj)
+        peds = scenes.pedestrians(traj)
         if peds is not None:
-            pos, yaw = scene.poses(traj)
+            pos, yaw = scenes.poses(traj)
             steps = t + np.concatenate([[0], offsets])
             steps = steps[steps < len(pos)]
             to_robot = lambda q: robot_frame(q, pos[t], float(yaw[t]))

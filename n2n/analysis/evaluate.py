@@ -38,22 +38,16 @@ class SceneData:
     def __init__(self, scenes: Any):
         self.scenes = scenes
 
-    def poses(self, traj: str) -> tuple[np.ndarray, np.ndarray]:
-        return self.scenes.poses(traj)
-
-    def pedestrians(self, traj: str) -> Any:
-        return self.scenes.pedestrians(traj)
-
     def people_around(self, traj: str, t: int, future: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(now (P, 2), future (n, P, 2), radius (P,)) in the robot frame at t; None without data.
 
         ``future`` holds the local frame indices of the future steps (t + stride * k).
         """
-        peds = self.pedestrians(traj)
+        peds = self.scenes.pedestrians(traj)
         if peds is None:
             return None
-        position, yaw = self.poses(traj)
+        position, yaw = self.scenes.poses(traj)
         T = len(peds.positions)
         if T != len(position):
             raise UserError(f"{self.scenes.where(traj)}: {T} time steps but the trajectory's poses have {len(position)}")
