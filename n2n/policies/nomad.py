@@ -7,7 +7,7 @@ from typing import Any
 
 from torch import nn
 
-from n2n.config.schema import NON_NEGATIVE, PROBABILITY
+from n2n.config.schema import NON_NEGATIVE, POSITIVE_INT, PROBABILITY
 from n2n.config.stages import Option
 from n2n.models.baselines.common import WeightEMA
 from n2n.models.baselines.nomad import NoMaDNet
@@ -27,7 +27,8 @@ class NoMaDPolicy(ViNTPolicy):
     #: and the EMA of its weights it evaluates and deploys (diffusers' EMAModel(power=0.75))
     train = ViNTPolicy.train.replace({"goal_mask_prob": Option(PROBABILITY, 0.5),
                                       **action_loss(alpha=1e-4, min_action_distance=3, max_action_distance=20),
-                                      "ema_power": Option(NON_NEGATIVE, 0.75)},
+                                      "ema_power": Option(NON_NEGATIVE, 0.75),
+                                      "noise_samples": Option(POSITIVE_INT, 1)},
                                      # the diffusion head's first validations score worse than
                                      # standing still, rising before they fall (about 80 steps at
                                      # lr 3e-3, more than 135 at 7e-4 on the demo's data): early

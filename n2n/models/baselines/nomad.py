@@ -288,14 +288,19 @@ class NoMaDLoss(nn.Module):
 
     Each sample's goal is masked with probability ``goal_mask_prob`` (the exploration mode it
     learns); samples whose goal is too close or too far carry no diffusion loss, as in
-    visualnav-transformer. Its options are the policy's ``train`` section: training only.
+    visualnav-transformer. ``noise_samples`` draws that many (noise, timestep) pairs for each
+    sample's one encoding (1: the published loss, draw for draw): the encoders are most of a
+    step, the U-Net little, so more draws lower the diffusion gradient's variance at little cost.
+    Its options are the policy's ``train`` section: training only.
     """
 
-    def __init__(self, goal_mask_prob: float, alpha: float, min_action_distance: int, max_action_distance: int):
+    def __init__(self, goal_mask_prob: float, alpha: float, min_action_distance: int, max_action_distance: int,
+                 noise_samples: int = 1):
         super().__init__()
         self.goal_mask_prob = float(goal_mask_prob)
         self.alpha = float(alpha)
         self.action_range = (int(min_action_distance), int(max_action_distance))
+        self.noise_samples = int(noise_samples)
 
     def forward(self, net: NoMaDNet, batch: dict) -> tuple[Tensor, dict[str, Tensor]]:
         obs = Observation.from_batch(batch)
@@ -307,12 +312,14 @@ class NoMaDLoss(nn.Module):
         dist = net.dist_head(cond).squeeze(-1)
         dist_loss = (F.mse_loss(dist, batch["goal_offset"].float(), reduction="none") * goal_kept).mean() \
             / (goal_kept.mean() + 1e-2)
-        clean = net.normalise(net.future_labels(batch, net.len_traj_pred))
+        draws = self.noise_samples   # each sample's draws sit together: (b * draws, ...)
+        clean = net.normalise(net.future_labels(batch, net.len_traj_pred)).repeat_interleave(draws, dim=0)
         noise = torch.randn_like(clean)
-        t = torch.randint(0, net.scheduler.train_steps, (b,), device=device)
+        t = torch.randint(0, net.scheduler.train_steps, (b * draws,), device=device)
         noisy = net.scheduler.ddpm.add_noise(clean, noise, t)
-        mask = goal_action_mask(batch["goal_offset"], *self.action_range)
-        diffusion_loss = masked_mean(F.mse_loss(net.noise_net(noisy, t, cond), noise, reduction="none"), mask)
+        mask = goal_action_mask(batch["goal_offset"], *self.action_range).repeat_interleave(draws, dim=0)
+        eps = net.noise_net(noisy, t, cond.repeat_interleave(draws, dim=0))
+        diffusion_loss = masked_mean(F.mse_loss(eps, noise, reduction="none"), mask)
         loss = self.alpha * dist_loss + (1 - self.alpha) * diffusion_loss
         return loss, {"dist_loss": dist_loss.detach(), "diffusion_loss": diffusion_loss.detach(),
                       "goal_mask_rate": explore.float().mean()}
