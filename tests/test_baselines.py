@@ -236,6 +236,31 @@ def test_nomad_evaluates_and_deploys_its_first_sample_by_default(tmp_path, monke
     assert drawn == [1]  # the other samples would cost denoising passes and change nothing
 
 
+def test_nomad_noise_samples_reuse_one_encoding_and_lower_the_losss_variance():
+    net = tiny("nomad")
+    batch = make_batch()
+    seen = {"encoder": [], "noise_net": []}
+    net.obs_encoder.register_forward_hook(lambda m, i, o: seen["encoder"].append(i[0].shape[0]))
+    net.noise_net.register_forward_hook(lambda m, i, o: seen["noise_net"].append(i[0].shape[0]))
+
+    def diffusion_losses(draws: int) -> torch.Tensor:
+        loss_fn = tiny_loss("nomad", goal_mask_prob=0.0, noise_samples=draws)
+        out = []
+        for seed in range(12):
+            torch.manual_seed(seed)
+            with torch.no_grad():
+                out.append(loss_fn(net, batch)[1]["diffusion_loss"])
+        return torch.stack(out)
+
+    one, eight = diffusion_losses(1), diffusion_losses(8)
+    # one encoding a sample (frames of the context and the current one) whatever the draws; the U-Net sees each draw
+    assert set(seen["encoder"]) == {B * (net.context + 1)}
+    assert seen["noise_net"] == [B] * 12 + [8 * B] * 12
+    # the same objective, estimated from 8 draws a sample: its spread over the RNG falls (1/sqrt(8) in the limit)
+    assert eight.std() < 0.6 * one.std()
+    assert abs(eight.mean() - one.mean()) < 3 * one.std() / 12 ** 0.5
+
+
 def test_nomad_ema_averages_and_restores():
     net = tiny("nomad")
     ema = WeightEMA(net, power=0.75)   # NoMaD's policy's train.ema_power default

@@ -35,12 +35,14 @@ def one_line_error(capsys) -> str:
 
 #: training-only options that moved beside the loss's: NoMaD's EMA power
 TRAINING_ONLY = {"nomad": ("ema_power",)}
+#: loss options added in `train` after the move: no `model.` key ever held them
+ADDED = {"nomad": ("noise_samples",)}
 
 
 def test_each_baseline_moves_exactly_its_loss_options():
     for name, keys in MOVED.items():
         policy = get_policy(name)
-        assert set(policy.loss_options()) == set(keys)
+        assert set(policy.loss_options()) == set(keys) | set(ADDED.get(name, ()))
         every = (*keys, *TRAINING_ONLY.get(name, ()))
         assert policy.moved == {f"model.{k}": f"train.{k}" for k in every}
         assert not set(every) & set(tiny_config(name)["model"])
@@ -58,6 +60,7 @@ def test_an_old_model_key_is_one_line_naming_its_train_key(name, key, capsys):
     ("gnm", "train.alpha=-0.5", "train.alpha: must be at least 0, got -0.5"),
     ("vint", "train.min_action_distance=1.5", "train.min_action_distance: expected int, got float 1.5"),
     ("nomad", "train.max_action_distance=-1", "train.max_action_distance: must be at least 0, got -1"),
+    ("nomad", "train.noise_samples=0", "train.noise_samples: must be at least 1, got 0"),
     ("citywalker", "train.input_noise=-0.1", "train.input_noise: must be at least 0, got -0.1"),
     ("citywalker", "train.arrived_threshold=abc", "train.arrived_threshold: expected int, got str 'abc'"),
     ("citywalker", "train.feature_loss_weight=-1", "train.feature_loss_weight: must be at least 0, got -1"),

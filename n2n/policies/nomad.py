@@ -41,8 +41,11 @@ class NoMaDPolicy(ViNTPolicy):
 
     @property
     def moved(self) -> dict[str, str]:  # type: ignore[override]
-        # the EMA power was the net's before it moved to `train`, with the loss's options
-        return {**super().moved, "model.ema_power": "train.ema_power"}
+        # the EMA power was the net's before it moved to `train`, with the loss's options;
+        # noise_samples came later, in `train`, and never lived under `model`
+        moved = {**super().moved, "model.ema_power": "train.ema_power"}
+        moved.pop("model.noise_samples")
+        return moved
 
     def build_ema(self, cfg: dict[str, Any], stage: str, net: nn.Module) -> nn.Module:
         return WeightEMA(net, power=float(cfg[stage]["ema_power"]))
