@@ -148,7 +148,7 @@ def test_docs_baselines_md_lists_each_loss_option_at_its_default():
         row = next(line for line in text.splitlines() if line.startswith(f"| {name} | `"))
         documented = {k: float(v) for k, v in re.findall(r"`(\w+)` ([-+.\de]+)", row)}
         defaults = get_policy(name).train.defaults()
-        assert documented == {k: float(defaults[k]) for k in keys}, name
+        assert documented == {k: float(defaults[k]) for k in (*keys, *ADDED.get(name, ()))}, name
 
 
 def test_a_loss_option_the_train_section_lacks_is_named():

@@ -4,3 +4,4 @@ params:
   alpha: weight of the temporal-distance loss against the diffusion loss
   min_action_distance: goal offsets at or below it carry no diffusion loss
   max_action_distance: goal offsets at or above it carry no diffusion loss
+  noise_samples: (noise, timestep) draws per encoded sample, each denoised by the U-Net (1 is the published loss)
