@@ -12,7 +12,8 @@ seeds, the fiducial interval n2n prints beside Satterthwaite's df (what it print
 at the demo's own structure, the intervals n2n printed before (a bootstrap of seeds and windows,
 and a Student-t over seed means) on the same simulated studies. Then the closed loop's success
 rates: seeds crossed with episodes, Bernoulli with logit-normal seed and episode effects, over a
-grid that spans the demo's and the study's policies. Prints figures; asserts nothing.
+grid that spans the demo's and the study's policies, and the closed loop's paired differences of
+success rates between two such policies on shared episodes. Prints figures; asserts nothing.
 """
 from __future__ import annotations
 
@@ -30,7 +31,10 @@ TRAJECTORIES = (15, 60)
 # success rate p, seed and episode sd on the logit scale: CityWalker-like seeds (1, 46, 17 of 50)
 # need a seed sd near 2
 BINARY = ((0.0, 1.5, 1.0, "p≈0.50, seeds vary widely"), (2.5, 0.3, 1.0, "p≈0.89, seeds agree"),
-          (1.0, 0.5, 1.0, "p≈0.69"), (0.0, 2.0, 0.5, "CityWalker-like"))
+          (1.0, 0.5, 1.0, "p≈0.69"), (0.0, 2.0, 0.5, "CityWalker-like"), (-2.0, 0.5, 1.0, "p≈0.15"),
+          (-3.0, 0.5, 1.0, "p≈0.06"))
+# the closed loop's paired differences (indices into BINARY): apart, level, rare events
+PAIRS = ((0, 2), (1, 2), (3, 0), (4, 5), (2, 2))
 
 
 def main() -> None:
@@ -43,7 +47,8 @@ def main() -> None:
     args = ap.parse_args()
 
     from n2n.analysis.compare import find_runs
-    from n2n.analysis.coverage import (BinaryShape, binary_coverage, coverage, crossed_method, run_windows,
+    from n2n.analysis.coverage import (BinaryShape, binary_coverage, coverage, crossed_method, paired_binary_coverage,
+                                       run_windows,
                                        seed_t_method,
                                        sweep_shapes, unit_coverage, window_bootstrap_method)
 
@@ -112,6 +117,17 @@ def main() -> None:
         shape = BinaryShape(m, sa, sb, label)
         figs = [binary_coverage(shape, k, e, args.studies // 2, seed=k * 10 + e).text() for k in kb for e in (10, 50)]
         print(f"| {label} (p={shape.true_rate():.2f}) | " + " | ".join(figs) + " |")
+    print()
+    print(f"Closed-loop paired differences of success rates (variant − reference, seeds paired by label, the same "
+          f"episodes), {args.studies // 2} studies a cell; shared: one episode effect for both policies")
+    kp = (2, 3, 5)
+    print("| pair (Δ) | " + " | ".join(f"k={k}, E={e}" for k in kp for e in (20, 50)) + " |")
+    print("|---|" + "---:|" * (2 * len(kp)))
+    for a, b in PAIRS:
+        va, vb = BinaryShape(*BINARY[a]), BinaryShape(*BINARY[b])
+        figs = [paired_binary_coverage(va, vb, k, e, args.studies // 2, seed=k * 100 + e).text() for k in kp
+                for e in (20, 50)]
+        print(f"| {va.label} − {vb.label} ({va.true_rate() - vb.true_rate():+.2f}) | " + " | ".join(figs) + " |")
     print(f"\n{time.time() - t0:.0f} s")
 
 

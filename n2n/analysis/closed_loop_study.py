@@ -122,6 +122,64 @@ def cell_interval(records: Sequence[Record], column: Column) -> Interval | None:
     return crossed_mean_interval(values, bounds=(0.0, 1.0 if column.unit == "ratio" else math.inf))
 
 
+def paired_rate_interval(differences: np.ndarray) -> Interval:
+    """The interval of a rate difference from (seeds, episodes) differences of 0/1 outcomes: two
+    variants, their seeds paired by label, on the same episodes. The crossed interval of the
+    mean difference (seeds crossed with episodes, as ``crossed_mean_interval``) with the fiducial
+    df at every number of seeds, cut to [-1, 1]; its coverage is bench_coverage's paired
+    closed-loop figure. Tables that differ nowhere give no interval: the episodes then say
+    nothing about a difference either way."""
+    from scipy import stats
+
+    from n2n.analysis.intervals import CONFIDENCE, components, fiducial_df, measured_variance
+
+    d = np.asarray(differences, dtype=float)
+    d = d[:, np.isfinite(d).all(axis=0)]
+    k, units = d.shape
+    comp = components(d)
+    if comp is None or not np.any(d != 0):
+        return Interval(float(d.mean()) if d.size else 0.0, None, None, k, units, PAIRED_METHOD)
+    args = (comp.k, comp.units, comp.w2, comp.seed_var, comp.unit_var, comp.residual)
+    # two seeds of 0/1 outcomes often tie on their mean difference, and the crossed estimate is then
+    # zero where the episodes' term falls below the residual's; a zero seed spread is no certainty
+    # while the episodes are finite, so such a study gets the episodes' own term (flooring every
+    # study there covered 93-99%, too wide where the seeds agree)
+    var = float(measured_variance(*args)[0])
+    var = var if var > 0 else comp.w2 * comp.unit_var
+    # the fiducial df at every k: Satterthwaite's, from three seeds on, covered 91.8-93.3% on 0/1
+    # differences over 20 episodes (bench_coverage), the fiducial 92.5-97.5%
+    df = float(fiducial_df(*args, np.array([var]))[0])
+    half = float(stats.t.ppf((1 + CONFIDENCE) / 2, df)) * math.sqrt(float(var))
+    est = float(d.mean())
+    return Interval(est, max(est - half, -1.0), min(est + half, 1.0), k, units, PAIRED_METHOD, df, comp)
+
+
+PAIRED_METHOD = "the crossed interval of the paired difference (seeds by label x the same episodes)"
+PAIRED_COLUMNS = ("success", "success_without_capture", "collision", "forced_yields")
+
+
+def paired_interval(records: Sequence[Record], reference: Sequence[Record], column: Column) -> Interval | None:
+    """``records`` minus ``reference`` on one column over the seeds both have and the episodes both
+    drove: a rate through ``paired_rate_interval``, a quantity through the crossed interval of the
+    differences. None when they share no seed or no episode."""
+    mine, seeds = seed_matrix(records, column)
+    theirs, ref_seeds = seed_matrix(reference, column)
+    units = sorted({(str(e["scenario"]), int(e["seed"])) for e in records})
+    ref_units = sorted({(str(e["scenario"]), int(e["seed"])) for e in reference})
+    common = [s for s in seeds if s in ref_seeds]
+    shared = [u for u in units if u in ref_units]
+    if not common or not shared:
+        return None
+    rows = lambda m, labels: m[[labels.index(s) for s in common]]   # noqa: E731
+    cols_mine, cols_ref = [units.index(u) for u in shared], [ref_units.index(u) for u in shared]
+    d = rows(mine, seeds)[:, cols_mine] - rows(theirs, ref_seeds)[:, cols_ref]
+    if not np.isfinite(d).all(axis=0).any():
+        return None
+    if column.kind == "rate":
+        return paired_rate_interval(d)
+    return crossed_mean_interval(d)
+
+
 @dataclass
 class Study:
     """Per variant and scenario (and ``all``), an interval per column; the runs and capture distances."""

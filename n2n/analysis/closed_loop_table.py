@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from n2n.analysis.closed_loop_study import BY_COLUMN, COLUMNS, OUTCOMES, Study, build_study
+from n2n.analysis.closed_loop_study import (BY_COLUMN, COLUMNS, OUTCOMES, PAIRED_COLUMNS, Study, build_study,
+                                           paired_interval)
 from n2n.analysis.intervals import Interval
 from n2n.errors import UserError
 from n2n.sim.social_metrics import INTIMATE_M, PERSONAL_M
@@ -150,12 +151,50 @@ def definitions_lines(res: SimResults) -> list[str]:
     return out
 
 
-def closed_loop_markdown(res: SimResults) -> list[str]:
-    """The closed-loop section of results.md."""
+PAIRED_NOTE = ("Each variant minus {ref} over the training seeds both have (paired by seed) and the episodes both "
+               "drove, all scenarios [95% interval: seeds crossed with episodes, the fiducial df at every number of "
+               "seeds; a rate's coverage is benchmarks/bench_coverage.py's paired closed-loop figure]; * the interval "
+               "excludes zero; '-': the two never differ. A row that shares no training seed with it (the expert) is left out.")
+
+
+def paired_rows(res: SimResults, reference: str) -> list[tuple[str, list[Interval | None]]]:
+    """(variant, [interval per PAIRED_COLUMNS]) for every variant but ``reference``, all scenarios."""
+    by_variant: dict[str, list[dict[str, Any]]] = {}
+    for e in res.records:
+        by_variant.setdefault(str(e["variant"]), []).append(e)
+    if reference not in by_variant:
+        return []
+    ref = by_variant[reference]
+    rows = [(v, [paired_interval(mine, ref, BY_COLUMN[c]) for c in PAIRED_COLUMNS])
+            for v, mine in by_variant.items() if v != reference]
+    return [(v, ivs) for v, ivs in rows if any(iv is not None for iv in ivs)]   # the expert shares no seed
+
+
+def _paired_text(iv: Interval | None) -> str:
+    if iv is None or iv.low is None or iv.high is None:
+        return "-"
+    return f"{iv.estimate:+.2f} [{iv.low:+.2f}, {iv.high:+.2f}]" + (" *" if iv.excludes(0.0) else "")
+
+
+def paired_markdown(res: SimResults, reference: str) -> list[str]:
+    """The closed-loop paired differences against ``reference`` (empty when it drove no episode)."""
+    rows = paired_rows(res, reference)
+    if not rows:
+        return []
+    head = ["Method", *(f"Δ{c} ({BY_COLUMN[c].unit})" for c in PAIRED_COLUMNS)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
+    lines += ["| " + " | ".join([v, *map(_paired_text, ivs)]) + " |" for v, ivs in rows]
+    return ["", f"### Paired against {reference} (variant − {reference}, all scenarios)", "",
+            PAIRED_NOTE.format(ref=reference), "", *lines]
+
+
+def closed_loop_markdown(res: SimResults, reference: str | None = None) -> list[str]:
+    """The closed-loop section of results.md (with ``reference``: its paired differences too)."""
     study = res.study()
     return ["", "## Closed loop (n2n sim; the paper's Table 2 layout, over training seeds)", "",
             *conditions_text(res, study), "", table2_markdown(study), "",
             "### All scenarios: success split and social metrics", "", metrics_markdown(study), "",
+            *(paired_markdown(res, reference) if reference is not None else []), "",
             "Metric definitions:", *definitions_lines(res)]
 
 
@@ -174,7 +213,7 @@ def _html_table(head: Sequence[str], rows: Sequence[tuple[Sequence[str], Sequenc
     return f"<table class=metric><tr>{th}</tr>{body}</table>"
 
 
-def closed_loop_html(res: SimResults) -> list[str]:
+def closed_loop_html(res: SimResults, reference: str | None = None) -> list[str]:
     """The closed-loop section of report.html: the notes, then a table per Table 2 column (a row per
     variant, a column per scenario and All) and the all-scenario metrics in two tables, so that each
     fits a 1400 px window as Table 1's do."""
@@ -192,6 +231,14 @@ def closed_loop_html(res: SimResults) -> list[str]:
         head = ["Method", *(f"{_arrow(c.direction)}{c.name} ({c.unit})" for c in group)]
         rows = [([v], [study.cell(v, "all", c.name) for c in group]) for v in study.variants]
         parts.append(_html_table(head, rows))
+    rows = paired_rows(res, reference) if reference is not None else []
+    if rows:
+        parts += [f"<h3>Paired against {html.escape(reference or '')} (all scenarios)</h3>",
+                  f"<p class=small>{html.escape(PAIRED_NOTE.format(ref=reference))}</p>",
+                  "<table class=metric><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in
+                                                       ["Method", *(f"Δ{c}" for c in PAIRED_COLUMNS)]) + "</tr>"
+                  + "".join("<tr>" + "".join(f"<td>{html.escape(t)}</td>" for t in [v, *map(_paired_text, ivs)])
+                            + "</tr>" for v, ivs in rows) + "</table>"]
     parts.append("<ul>" + "".join(f"<li class=small>{html.escape(t[2:])}</li>" for t in definitions_lines(res))
                  + "</ul>")
     return parts

@@ -617,7 +617,7 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     md += tuning_text(dirs)
     sim = read_sim_results(dirs)   # `n2n sim SWEEP_DIR`'s closed loop, where the sweep has one
     notes += sim.warnings if sim is not None else []
-    md += closed_loop_markdown(sim) if sim is not None else []
+    md += closed_loop_markdown(sim, reference) if sim is not None else []
     files["results.md"] = atomic_write_text(out / "results.md", "\n".join(md) + "\n")
     files["results.csv"] = atomic_write_text(out / "results.csv", table_csv(table))
     if reference is not None:
@@ -634,7 +634,7 @@ def compare(dirs: Sequence[str | Path], out: str | Path, report: bool = True, de
     if report:
         files["report.html"] = rep.write_report(table, out, images, notes, conv,
                                                 marks_legend(table, "bold"), dirs,
-                                                closed_loop_html(sim) if sim is not None else ())
+                                                closed_loop_html(sim, reference) if sim is not None else ())
         bar.advance()
     return CompareResult(table, collected, out, files, notes, sim)
 
