@@ -57,7 +57,7 @@ def test_the_paired_rate_interval_covers_in_simulation():
 def test_results_md_gets_the_paired_table_without_the_expert():
     recs = (_records("n2n", {"0": [1, 1, 1, 1, 0, 1, 1, 1], "1": [1, 1, 0, 1, 1, 1, 1, 1]})
             + _records("gnm", {"0": [0, 0, 0, 0, 0, 0, 0, 1], "1": [0, 0, 0, 0, 0, 1, 0, 0]}))
-    expert = _records("expert", {"None": [1] * 8})
+    expert = _records("expert", {"0": [1] * 8})   # one run: it pairs with seed 0 alone, which gives no interval
     lines = paired_markdown(SimResults(recs + expert), "n2n")
     text = "\n".join(lines)
     assert "### Paired against n2n" in text and "| gnm | -0.75 [" in text and "expert" not in text.split("|", 1)[1]

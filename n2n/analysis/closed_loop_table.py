@@ -167,7 +167,8 @@ def paired_rows(res: SimResults, reference: str) -> list[tuple[str, list[Interva
     ref = by_variant[reference]
     rows = [(v, [paired_interval(mine, ref, BY_COLUMN[c]) for c in PAIRED_COLUMNS])
             for v, mine in by_variant.items() if v != reference]
-    return [(v, ivs) for v, ivs in rows if any(iv is not None for iv in ivs)]   # the expert shares no seed
+    # the expert, one run beside every variant's seeds, pairs with nothing it could be compared with
+    return [(v, ivs) for v, ivs in rows if any(iv is not None and iv.low is not None for iv in ivs)]
 
 
 def _paired_text(iv: Interval | None) -> str:
