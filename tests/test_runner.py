@@ -186,6 +186,7 @@ def test_resume_after_kill(data, tmp_path, capsys):
     assert done["steps"] == epochs * per_epoch and after[-1] == (epochs - 1, epochs * per_epoch - 1)
 
 
+@pytest.mark.slow   # a process-level test (subprocesses, a signal): CI's slow run has it
 def test_concurrent_runs_on_one_store_wait_then_reuse(data, tmp_path, capsys):
     args = ["run", str(QUICK), *tiny_overrides(data), "teacher.epochs=40", "teacher.patience=null", "--stages", "teacher",
             "--out", str(tmp_path)]
@@ -210,6 +211,7 @@ def test_concurrent_runs_on_one_store_wait_then_reuse(data, tmp_path, capsys):
     assert json.loads((folder / "stage.json").read_text())["status"] == "done"
 
 
+@pytest.mark.slow   # a process-level test (subprocesses, a signal): CI's slow run has it
 def test_sigterm_marks_interrupted_saves_a_checkpoint_and_resumes(data, tmp_path, capsys):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     args = ["run", str(QUICK), *tiny_overrides(data), "teacher.epochs=40",
@@ -458,6 +460,7 @@ def test_lightning_checkpoints_load_like_model_files(data, tmp_path, capsys):
     assert "ade" in capsys.readouterr().out and (tmp_path / "eval" / "metrics.json").is_file()
 
 
+@pytest.mark.slow   # a process-level test (subprocesses, a signal): CI's slow run has it
 def test_parallel_cpu_workers_share_stages_and_split_the_cores(data, tmp_path, monkeypatch, capsys):
     """launcher.parallel on CPU: one persistent worker per slot, each with cores/parallel threads,
     serving runs in turn (imports paid once a slot); one lock per stage; progress on the console."""
