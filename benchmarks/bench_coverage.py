@@ -48,9 +48,8 @@ def main() -> None:
 
     from n2n.analysis.compare import find_runs
     from n2n.analysis.coverage import (BinaryShape, binary_coverage, coverage, crossed_method, paired_binary_coverage,
-                                       run_windows,
-                                       seed_t_method,
-                                       sweep_shapes, unit_coverage, window_bootstrap_method)
+                                       run_windows, seed_t_method, sweep_shapes, unit_coverage,
+                                       window_bootstrap_method)
 
     t0 = time.time()
     runs = [r for r in find_runs(Path(args.sweep)) if r.trial is None]

@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in order:
             step = Step(*stage_batches(cfgs[r], "train", False, dataset))
             times[r].append(time_steps(step, args.steps)["step_ms"])
-    load = open("/proc/loadavg").read().split()[:3]
+    load = Path("/proc/loadavg").read_text().split()[:3]
     print(f"{machine()}, {args.threads} thread(s); load average {' '.join(load)} at the end; "
           f"{args.rounds} rounds x {args.steps} steps, median over rounds")
     print("| recipe (batch x draws) | ms a step | samples/s | vs first, a step | run's steps | run's work vs first |")

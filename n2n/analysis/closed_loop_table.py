@@ -236,10 +236,8 @@ def closed_loop_html(res: SimResults, reference: str | None = None) -> list[str]
     if rows:
         parts += [f"<h3>Paired against {html.escape(reference or '')} (all scenarios)</h3>",
                   f"<p class=small>{html.escape(PAIRED_NOTE.format(ref=reference))}</p>",
-                  "<table class=metric><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in
-                                                       ["Method", *(f"Δ{c}" for c in PAIRED_COLUMNS)]) + "</tr>"
-                  + "".join("<tr>" + "".join(f"<td>{html.escape(t)}</td>" for t in [v, *map(_paired_text, ivs)])
-                            + "</tr>" for v, ivs in rows) + "</table>"]
+                  _html_table(["Method", *(f"Δ{c}" for c in PAIRED_COLUMNS)],
+                              [([v, *map(_paired_text, ivs)], []) for v, ivs in rows])]
     parts.append("<ul>" + "".join(f"<li class=small>{html.escape(t[2:])}</li>" for t in definitions_lines(res))
                  + "</ul>")
     return parts

@@ -240,11 +240,10 @@ def binary_coverage(shape: BinaryShape, k: int, episodes: int, studies: int, see
 
 
 def paired_binary_coverage(variant: BinaryShape, reference: BinaryShape, k: int, episodes: int, studies: int,
-                           seed: int = 0, shared_episodes: bool = True) -> Coverage:
+                           seed: int = 0) -> Coverage:
     """Coverage of ``paired_rate_interval`` (n2n.analysis.closed_loop_study) over simulated pairs
     of (seeds, episodes) outcome tables: each variant its own seed effects, the same episodes for
-    both (``shared_episodes``: one episode effect for both, the same scene being as hard for
-    either; else independent ones). The truth is the difference of the two policies' rates over
+    both with one episode effect for both (the same scene is as hard for either). The truth is the difference of the two policies' rates over
     training seeds and episodes. A study whose tables do not differ anywhere has no interval."""
     from n2n.analysis.closed_loop_study import paired_rate_interval
 
@@ -255,8 +254,7 @@ def paired_binary_coverage(variant: BinaryShape, reference: BinaryShape, k: int,
         b = rng.normal(0, 1, episodes)
         tables = []
         for shape in (variant, reference):
-            e = b if shared_episodes else rng.normal(0, 1, episodes)
-            logit = shape.logit_mean + rng.normal(0, shape.seed_sd, k)[:, None] + shape.episode_sd * e[None, :]
+            logit = shape.logit_mean + rng.normal(0, shape.seed_sd, k)[:, None] + shape.episode_sd * b[None, :]
             tables.append((rng.random((k, episodes)) < 1 / (1 + np.exp(-logit))).astype(float))
         iv = paired_rate_interval(tables[0] - tables[1])
         if iv.low is None:
