@@ -64,3 +64,43 @@ def test_results_md_gets_the_paired_table_without_the_expert():
     row = next(line for line in lines if line.startswith("| gnm |"))
     assert row.split("|")[2].strip().endswith("*")          # success: separated
     assert paired_markdown(SimResults(recs), "absent") == []
+
+
+# two seeds of a difference that tie on their mean (each -1 of 20), which float arithmetic puts
+# ~1e-34 apart; the episodes' term is below the residual's, so only the floor gives a width
+TIED = np.array([[1, 1, -1, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 1, 0, 1, 0, -1, 0, -1],
+                 [-1, 0, 1, 0, 0, 0, -1, 1, -1, 1, 1, 0, 0, 1, -1, 0, 0, -1, 0, -1]], float)
+
+
+def test_seeds_tying_within_rounding_get_the_episodes_term():
+    comp = components(TIED)
+    assert comp.seed_var == 0.0 and comp.w2 * comp.unit_var < comp.w2 * comp.residual / 2
+    iv = paired_rate_interval(TIED)
+    floor = np.sqrt(comp.w2 * comp.unit_var)
+    assert iv.high - iv.low >= 2 * 1.95 * floor          # t at any df is at least the normal quantile
+    assert iv.low < 0 < iv.high                           # -0.05 on 2 x 20 tied episodes is no separation
+    var, df = measured_variance(comp.k, comp.units, comp.w2, 1e-34, comp.unit_var, comp.residual)
+    assert float(var) == pytest.approx(comp.w2 * comp.unit_var) and float(df) == comp.units - 1
+
+
+def test_a_difference_on_every_episode_gets_the_wilson_square_and_add_interval():
+    from n2n.analysis.intervals import wilson
+
+    for sign in (1.0, -1.0):
+        iv = paired_rate_interval(sign * np.ones((3, 20)))
+        reach = np.hypot(1 - wilson(20, 20)[0], wilson(0, 20)[1])   # over the 20 episodes, not 60
+        assert iv.estimate == sign and np.isfinite([iv.low, iv.high]).all()
+        assert (iv.low, iv.high) == pytest.approx((1 - reach, 1.0) if sign > 0 else (-1.0, -1 + reach))
+        assert 0.70 < abs(iv.low if sign > 0 else iv.high) < 0.80
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_a_constant_table_has_no_interval_rather_than_a_point_or_nan(k):
+    from n2n.analysis.intervals import crossed_mean_interval
+
+    iv = crossed_mean_interval(np.full((k, 10), 0.3))
+    assert iv.low is None and iv.high is None and iv.estimate == pytest.approx(0.3)
+    # the units' means agree but the seeds cross them: the residual's term is the floor
+    crossed = np.array([[1.0, 0.0] * 5, [0.0, 1.0] * 5])
+    iv = crossed_mean_interval(crossed)
+    assert iv.low < 0.5 < iv.high

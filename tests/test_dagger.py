@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from fixtures import REPO, TINY_OVERRIDES, make_gnm
+from fixtures import REPO, TINY_OVERRIDES, baseline_names, make_gnm, policy_card
 
 from n2n.errors import UserError
 
@@ -152,6 +152,41 @@ def test_batched_rollouts_equal_one_episode_at_a_time(tmp_path):
     for k, ep in enumerate(eps):
         alone = run_rollouts(tiny_job(cfg, episodes=(ep,), max_time=3.0))
         np.testing.assert_allclose(both.episodes[k].trajectory, alone.episodes[0].trajectory, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", baseline_names())
+def test_every_baselines_navigators_share_one_inference_network_for_the_batch(name):
+    """The rollouts batch every lane through one network: a baseline whose deployed step is a
+    folded copy (GNM, ViNT) must give every Navigator the same copy, not one each."""
+    import torch
+
+    from n2n.deploy.navigator import Navigator, predict_batch
+    from n2n.policies import get_policy, policy_for
+
+    policy = get_policy(name)
+    cfg = policy.config(policy.tiny, overrides=["data.image_size=[36,48]", *horizon_of(name)])
+    torch.manual_seed(0)
+    net = policy_for(cfg).build_net(cfg).eval().for_inference()
+    assert net.for_inference() is net
+    navs = [Navigator(net, cfg) for _ in range(2)]
+    assert navs[0].net is navs[1].net
+    rng = np.random.default_rng(0)
+    for nav in navs:
+        for _ in range(nav.context + 1):
+            frame = rng.integers(0, 255, (36, 48, 3), dtype=np.uint8)
+            nav.push(frame, goal_image=frame if "goal_image" in net.needs else None, encode=False,
+                     past_waypoints=np.zeros((nav.context, 2)) if "past_waypoints" in net.needs else None)
+    plans = predict_batch(navs, [(2.0, 0.5), (3.0, -1.0)])
+    assert len(plans) == 2 and plans[0].shape == plans[1].shape and plans[0].shape[1] == 2
+    assert np.isfinite(plans).all()
+
+
+def horizon_of(name: str) -> list[str]:
+    """The card's ``data.action_horizon`` (NoMaD's 8), which the policy's own check requires."""
+    from n2n.config import load_yaml_tree
+
+    actions = (load_yaml_tree(policy_card(name)).get("data") or {}).get("action_horizon")
+    return [f"data.action_horizon={actions}"] if actions else []
 
 
 # ----------------------------------------------------------------------------- the aggregate

@@ -92,11 +92,11 @@ def test_the_df_never_fall_below_the_least_measured_terms():
     z = np.array([[1.0, 2.0, 3.0, 4.0, 5.0], [1.0, 2.0, 3.0, 4.0, 5.0]]) * 1e-6
     z += np.array([[0.0, 0.0, 0.0, 0.0, 0.0], [10.0, 0.0, 0.0, 0.0, -10.0]]) * 1e-7
     iv = crossed_mean_interval(z)
-    assert iv.components.variance(fiducial=False)[1] >= 1.0 and iv.high - iv.low < 1e-4
+    assert iv.components.variance(fiducial_seeds=0)[1] >= 1.0 and iv.high - iv.low < 1e-4
     rng = np.random.default_rng(7)
     for _ in range(200):
         iv = crossed_mean_interval(rng.normal(size=(2, 5)) * rng.uniform(0, 1, (1, 5)))
-        assert iv.components.variance(fiducial=False)[1] >= 1.0 and iv.high - iv.low < 1e3
+        assert iv.components.variance(fiducial_seeds=0)[1] >= 1.0 and iv.high - iv.low < 1e3
         # the two-seed fiducial interval is never narrower than t on one df over the seed term
         assert (iv.high - iv.low) / 2 >= stats.t.ppf(0.975, 1) * math.sqrt(iv.components.seed_var / 4) * 0.999
 

@@ -125,33 +125,32 @@ def cell_interval(records: Sequence[Record], column: Column) -> Interval | None:
 def paired_rate_interval(differences: np.ndarray) -> Interval:
     """The interval of a rate difference from (seeds, episodes) differences of 0/1 outcomes: two
     variants, their seeds paired by label, on the same episodes. The crossed interval of the
-    mean difference (seeds crossed with episodes, as ``crossed_mean_interval``) with the fiducial
-    df at every number of seeds, cut to [-1, 1]; its coverage is bench_coverage's paired
-    closed-loop figure. Tables that differ nowhere give no interval: the episodes then say
-    nothing about a difference either way."""
-    from scipy import stats
-
-    from n2n.analysis.intervals import CONFIDENCE, components, fiducial_df, measured_variance
+    mean difference (``crossed_mean_interval``, its floor at the episodes' term where the seeds
+    tie included) with the fiducial df at every number of seeds, cut to [-1, 1]; its coverage is
+    bench_coverage's paired closed-loop figure. Tables that differ nowhere give no interval: the
+    episodes then say nothing about a difference either way. Where one variant succeeds on every
+    episode and the other on none, the table has no spread at all; its interval is the two
+    rates' Wilson intervals over the episodes alone combined (Newcombe's square-and-add), as if
+    the seeds told nothing apart."""
+    from n2n.analysis.intervals import crossed_mean_interval, wilson
 
     d = np.asarray(differences, dtype=float)
     d = d[:, np.isfinite(d).all(axis=0)]
     k, units = d.shape
-    comp = components(d)
-    if comp is None or not np.any(d != 0):
+    if not np.any(d != 0):
         return Interval(float(d.mean()) if d.size else 0.0, None, None, k, units, PAIRED_METHOD)
-    args = (comp.k, comp.units, comp.w2, comp.seed_var, comp.unit_var, comp.residual)
-    # two seeds of 0/1 outcomes often tie on their mean difference, and the crossed estimate is then
-    # zero where the episodes' term falls below the residual's; a zero seed spread is no certainty
-    # while the episodes are finite, so such a study gets the episodes' own term (flooring every
-    # study there covered 93-99%, too wide where the seeds agree)
-    var = float(measured_variance(*args)[0])
-    var = var if var > 0 else comp.w2 * comp.unit_var
     # the fiducial df at every k: Satterthwaite's, from three seeds on, covered 91.8-93.3% on 0/1
     # differences over 20 episodes (bench_coverage), the fiducial 92.5-97.5%
-    df = float(fiducial_df(*args, np.array([var]))[0])
-    half = float(stats.t.ppf((1 + CONFIDENCE) / 2, df)) * math.sqrt(float(var))
-    est = float(d.mean())
-    return Interval(est, max(est - half, -1.0), min(est + half, 1.0), k, units, PAIRED_METHOD, df, comp)
+    iv = crossed_mean_interval(d, bounds=(-1.0, 1.0), fiducial_seeds=k, method=PAIRED_METHOD)
+    if iv.low is not None or iv.components is None or np.ptp(d) > 0:
+        return iv
+    sign = float(np.sign(d.flat[0]))   # every difference +1 (or -1): all of one side, none of the other
+    low_all, _ = wilson(units, units)
+    _, high_none = wilson(0, units)
+    reach = math.hypot(1.0 - low_all, high_none)
+    low, high = (1.0 - reach, 1.0) if sign > 0 else (-1.0, -1.0 + reach)
+    return Interval(sign, low, high, k, units, PAIRED_METHOD + "; no spread: Wilson square-and-add over the episodes",
+                    None, iv.components)
 
 
 PAIRED_METHOD = "the crossed interval of the paired difference (seeds by label x the same episodes)"

@@ -45,6 +45,7 @@ from scipy import special, stats
 
 CONFIDENCE = 0.95
 POWER = 0.8  # seeds_to_resolve: the chance a study of that many seeds separates the difference
+FIDUCIAL_SEEDS = 2   # studies of at most this many seeds get the fiducial interval
 MOST_SEEDS = 1000
 MEAN_METHOD = ("Student-t interval over seeds crossed with test trajectories (two-way random effects, "
                "Satterthwaite df)")
@@ -62,15 +63,16 @@ class Components:
     unit_var: float     # spread (ddof=1) of the unit means over seeds: estimates sb2 + sc2 / k
     residual: float     # two-way residual mean square: estimates sc2
 
-    def variance(self, k: int | None = None, fiducial: bool = True) -> tuple[float, float]:
+    def variance(self, k: int | None = None, fiducial_seeds: int = FIDUCIAL_SEEDS) -> tuple[float, float]:
         """(variance of the estimate, its df) for a study of ``k`` seeds (default: this one's) on
-        the same test set: this study's own as its mean's interval uses them (``mean_variance``;
-        ``fiducial=False``: Satterthwaite's df throughout, as the proportions use), or projected
-        to another ``k`` with the variance components floored at zero."""
+        the same test set: this study's own as its mean's interval uses them (``mean_variance``:
+        the fiducial df up to ``fiducial_seeds`` seeds; 0: Satterthwaite's df throughout, as the
+        proportions use), or projected to another ``k`` with the variance components floored at
+        zero."""
         k_now, k = self.k, self.k if k is None else k
         if k == k_now:
-            pick = mean_variance if fiducial else measured_variance
-            var, df = pick(self.k, self.units, self.w2, self.seed_var, self.unit_var, self.residual)
+            var, df = mean_variance(self.k, self.units, self.w2, self.seed_var, self.unit_var, self.residual,
+                                    fiducial_seeds=fiducial_seeds)
             return float(np.squeeze(var)), float(np.squeeze(df))
         # projected to k seeds: each component at the df it was measured with
         sc2 = self.residual
@@ -93,7 +95,7 @@ def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.n
     ``(k - 1) / chi2.ppf(0.5, k - 1)`` times its estimate (2.2 with two seeds): a one-df mean
     square falls below half its mean half the time, and plain Satterthwaite then takes the seed
     term as negligible and the df as large exactly when it is underestimated."""
-    seed_term = np.asarray(seed_var, dtype=float) / k
+    seed_term = _seed_mean_square(seed_var, unit_var, residual) / k
     unit_term = w2 * np.asarray(unit_var, dtype=float)
     resid_term = w2 * np.asarray(residual, dtype=float) / k
     var = np.maximum(seed_term + unit_term - resid_term, seed_term / 2)
@@ -106,10 +108,28 @@ def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.n
         df = np.where(denom > 0, total * total / denom, np.inf)
     # no combination has fewer df than its least-measured term (the subtracted residual could
     # otherwise drive them towards 0 where the trajectory part nearly cancels)
-    return var, np.maximum(df, min(k - 1, units - 1))
+    df = np.maximum(df, min(k - 1, units - 1))
+    # seeds that tie on their means (common with 0/1 or count outcomes) leave no seed term, and the
+    # estimate is zero where the units' term falls below the residual's; a zero seed spread is no
+    # certainty while the test set is finite, so such a study gets the units' own term, at its df
+    # (the residual's where the units' means agree too; zero only for a constant table)
+    zero = var <= ROUNDING * (seed_term + unit_term + resid_term)
+    floor = np.where(unit_term > 0, unit_term, resid_term)
+    return np.where(zero, floor, var), np.where(zero, np.where(unit_term > 0, units - 1, (k - 1) * (units - 1)), df)
 
 
-FIDUCIAL_SEEDS = 2   # studies of at most this many seeds get the fiducial interval
+ROUNDING = 1e-12   # a mean square this small beside the others is zero, not a measured spread
+
+
+def _seed_mean_square(seed_var: np.ndarray | float, unit_var: np.ndarray | float,
+                      residual: np.ndarray | float) -> np.ndarray:
+    """The seed means' mean square with float noise taken for what it is: seeds tying on their
+    means come out ~1e-33 apart, not zero, and would otherwise count as a measured seed term."""
+    seed_var = np.asarray(seed_var, dtype=float)
+    scale = np.asarray(unit_var, dtype=float) + np.asarray(residual, dtype=float)
+    return np.where(seed_var <= ROUNDING * scale, 0.0, seed_var)
+
+
 FIDUCIAL_DRAWS = 2000
 
 
@@ -138,7 +158,7 @@ def fiducial_df(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray
     there), at the price of being conservative where it is small (up to 99%, measured by
     bench_coverage)."""
     s1, s2, s3 = _pivot_draws(k, units, draws)
-    seed_term = np.atleast_1d(np.asarray(seed_var, dtype=float) / k)[:, None]
+    seed_term = np.atleast_1d(_seed_mean_square(seed_var, unit_var, residual) / k)[:, None]
     unit_term = np.atleast_1d(w2 * np.asarray(unit_var, dtype=float))[:, None]
     resid_term = np.atleast_1d(w2 * np.asarray(residual, dtype=float) / k)[:, None]
     seed_part = seed_term * s1
@@ -170,13 +190,15 @@ def _df_of_quantile(q: np.ndarray, confidence: float) -> np.ndarray:
 
 def mean_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
                   unit_var: np.ndarray | float, residual: np.ndarray | float,
-                  confidence: float = CONFIDENCE, fiducial: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                  confidence: float = CONFIDENCE, fiducial_seeds: int = FIDUCIAL_SEEDS) -> tuple[np.ndarray, np.ndarray]:
     """The variance and df a mean's interval uses: ``measured_variance``, with the df of the
-    fiducial interval for studies of at most ``FIDUCIAL_SEEDS`` seeds (``fiducial=False``:
-    Satterthwaite's df throughout, what bench_coverage compares it with)."""
+    fiducial interval for studies of at most ``fiducial_seeds`` seeds (0: Satterthwaite's df
+    throughout, what bench_coverage compares it with; the paired rate differences use it at
+    every k). A zero variance (a constant table) keeps its df: no interval is made of it."""
     var, df = measured_variance(k, units, w2, seed_var, unit_var, residual)
-    if fiducial and k <= FIDUCIAL_SEEDS:
-        df = fiducial_df(k, units, w2, seed_var, unit_var, residual, var, confidence).reshape(np.shape(var))
+    if k <= fiducial_seeds:
+        fid = fiducial_df(k, units, w2, seed_var, unit_var, residual, var, confidence).reshape(np.shape(var))
+        df = np.where(np.asarray(var) > 0, fid, df)
     return var, df
 
 
@@ -193,7 +215,8 @@ def batch_mean_intervals(z: np.ndarray, weights: np.ndarray, confidence: float =
     resid = z - z.mean(axis=2, keepdims=True) - unit_means[:, None, :] + z.mean(axis=(1, 2))[:, None, None]
     var, df = mean_variance(k, units, (w * w).sum(axis=1), seed_means.var(axis=1, ddof=1),
                             unit_means.var(axis=1, ddof=1),
-                            (resid * resid).sum(axis=(1, 2)) / ((k - 1) * (units - 1)), confidence, fiducial)
+                            (resid * resid).sum(axis=(1, 2)) / ((k - 1) * (units - 1)), confidence,
+                            FIDUCIAL_SEEDS if fiducial else 0)
     return seed_means.mean(axis=1), stats.t.ppf((1 + confidence) / 2, df) * np.sqrt(var)
 
 
@@ -245,16 +268,21 @@ def components(values: np.ndarray, weights: np.ndarray | None = None) -> Compone
     seed_means = z @ w
     unit_means = z.mean(axis=0)
     resid = z - z.mean(axis=1, keepdims=True) - unit_means[None, :] + z.mean()
-    return Components(k, units, float((w * w).sum()), float(seed_means.var(ddof=1)), float(unit_means.var(ddof=1)),
-                      float((resid * resid).sum() / ((k - 1) * (units - 1))))
+    # equal means come out a few ulps apart: a mean square within rounding of the values is zero
+    noise = (ROUNDING * float(np.abs(z).max())) ** 2
+    squares = (seed_means.var(ddof=1), unit_means.var(ddof=1), (resid * resid).sum() / ((k - 1) * (units - 1)))
+    return Components(k, units, float((w * w).sum()), *(float(m) if m > noise else 0.0 for m in squares))
 
 
 def crossed_mean_interval(values: np.ndarray, weights: np.ndarray | None = None,
-                          confidence: float = CONFIDENCE, bounds: tuple[float, float] | None = None) -> Interval:
+                          confidence: float = CONFIDENCE, bounds: tuple[float, float] | None = None,
+                          fiducial_seeds: int = FIDUCIAL_SEEDS, method: str = MEAN_METHOD) -> Interval:
     """The interval of the mean over seeds of ``values`` (seeds, units; NaN: missing) weighted by
-    ``weights`` per unit (default equal): estimate +- t_df * sqrt(Var) as in the module's model,
-    cut to ``bounds``, the quantity's possible range (which holds the truth, so cutting there
-    leaves the coverage as it is: an SPL interval never passes 1, a distance's never 0)."""
+    ``weights`` per unit (default equal): estimate +- t_df * sqrt(Var) as in the module's model
+    (the fiducial df up to ``fiducial_seeds`` seeds), cut to ``bounds``, the quantity's possible
+    range (which holds the truth, so cutting there leaves the coverage as it is: an SPL interval
+    never passes 1, a distance's never 0). A table with one value throughout has no interval: it
+    measures no spread of any kind."""
     z, w = _table(values, weights)
     k, units = z.shape
     if units == 0:
@@ -262,13 +290,15 @@ def crossed_mean_interval(values: np.ndarray, weights: np.ndarray | None = None,
     estimate = float((z @ w).mean())
     comp = components(z, w)
     if comp is None:
-        return Interval(estimate, None, None, k, units, MEAN_METHOD)
-    var, df = comp.variance()
+        return Interval(estimate, None, None, k, units, method)
+    var, df = comp.variance(fiducial_seeds=fiducial_seeds)
+    if not var > 0:
+        return Interval(estimate, None, None, k, units, method, None, comp)
     half = float(stats.t.ppf((1 + confidence) / 2, df)) * math.sqrt(var)
     low, high = estimate - half, estimate + half
     if bounds is not None:
         low, high = max(low, bounds[0]), min(high, bounds[1])
-    return Interval(estimate, low, high, k, units, MEAN_METHOD, df, comp)
+    return Interval(estimate, low, high, k, units, method, df, comp)
 
 
 def wilson(successes: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float] | None:
@@ -301,7 +331,7 @@ def proportion_interval(outcomes: np.ndarray, confidence: float = CONFIDENCE) ->
         return Interval(p, low, high, 1, units, "Wilson score interval")
     comp = components(z, w)
     n = k * units
-    var, df = comp.variance(fiducial=False) if comp is not None else (0.0, math.inf)
+    var, df = comp.variance(fiducial_seeds=0) if comp is not None else (0.0, math.inf)
     binomial = p * (1 - p) / n
     deff = max(1.0, var / binomial) if binomial > 0 else 1.0
     q = float(stats.t.ppf((1 + confidence) / 2, df)) if math.isfinite(df) else float(stats.norm.ppf((1 + confidence) / 2))

@@ -113,7 +113,7 @@ def run_rollouts(job: RolloutJob) -> RolloutOutput:
     started = time.perf_counter()
     cfg, n = job.cfg, context_of(job.cfg)
     ahead = future_frames(n, str(cfg["data"].get("goal", "beyond")))
-    net = _navigator_net(cfg, job.state_dict)
+    net = _navigator_net(cfg, job.state_dict).for_inference()   # one network every lane's Navigator shares
     lanes = []
     for scenario, seed in job.episodes:
         nav = Navigator(net, cfg, data_info=job.data_info)

@@ -146,14 +146,19 @@ class ScaledActionsNet(NavigationNet):
     #: whether a deployed step runs NHWC (faster for MobileNetV2's depthwise convolutions here)
     inference_channels_last: bool = False
 
+    #: set on the copy ``for_inference`` makes: it is its own inference network, so the Navigators
+    #: built on it share it (one batch across episodes) instead of folding a copy each
+    inference_copy: bool = False
+
     def for_inference(self) -> NavigationNet:
-        if not self.folded_encoders and not self.inference_channels_last:
+        if self.inference_copy or (not self.folded_encoders and not self.inference_channels_last):
             return self
         import copy
 
         fast = copy.deepcopy(self).eval()
         for name in self.folded_encoders:
             setattr(fast, name, fold_batch_norms(getattr(fast, name)))
+        fast.inference_copy = True
         return fast.to(memory_format=torch.channels_last) if self.inference_channels_last else fast
 
     def to_units(self, normalised: Tensor) -> Tensor:
