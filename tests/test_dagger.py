@@ -318,3 +318,82 @@ def test_a_dagger_stage_after_a_stage_reading_a_derived_table_is_refused(tmp_pat
     _check(policy, "finetune", cfg, None, dataset)
     with pytest.raises(UserError, match="pretrain trains on tables derived from an upstream stage"):
         _check(policy, "pretrain", cfg, None, dataset)
+
+
+# ----------------------------------------------------------------------------- the scripted drift
+
+DRIFT_YAW = 0.6   # rad: the deployed robot starts this far off the route's heading, either side
+
+
+def _drift_episode(offset: dict):
+    """A scripted scenario: a straight 10 m route across an empty plaza. The demonstrations start on
+    it facing along it (``offset["yaw"] = 0``), the deployed robot DRIFT_YAW off to one side (the
+    side from the simulator seed's parity)."""
+    from n2n.sim.crowd import Crowd
+    from n2n.sim.world import Appearance, Episode, RobotState, Scene
+
+    def make(scenario, seed, *, max_time=None, params=None):
+        yaw = offset["yaw"] * (1.0 if seed % 2 else -1.0)
+        route = np.stack([np.linspace(0.0, 10.0, 11), np.zeros(11)], axis=1)
+        scene = Scene(scenario=scenario, seed=int(seed), walls=np.zeros((0, 4)), goal=route[-1].copy(), route=route,
+                      max_time=25.0 if max_time is None else float(max_time), cruise_speed=1.0,
+                      place="an open plaza", corridor_width=None)
+        nobody = np.zeros((0, 3), np.uint8)
+        return Episode(scene=scene, robot=RobotState(0.0, 0.0, yaw, v=0.5), crowd=Crowd([]),
+                       appearance=Appearance(nobody, nobody, nobody, np.zeros(0)))
+    return make
+
+
+@pytest.mark.slow
+def test_a_dagger_round_recovers_where_behaviour_cloning_provably_drifts(tmp_path, monkeypatch):
+    """Behaviour cloning on demonstrations that never leave the route cannot learn to return to it:
+    every demonstrated state has the goal dead ahead, so nothing in the data says which way to
+    turn (the goal's lateral input never varies, and its weights never move from their random
+    start). Started 0.6 rad off the route, the cloned policy fails on both sides; DAgger's rounds,
+    whose expert labels the states the learner visits, bring it to the goal on both. (The
+    goal is never masked here: with it masked a state says nothing of which side it is on.)"""
+    import pickle
+
+    import n2n.deploy.closed_loop as closed_loop
+    import n2n.sim.scenarios as scenarios
+    from n2n.config.loader import Experiment
+    from n2n.deploy.closed_loop import ExpertDriver, LoopParams, NavigatorDriver, camera_for, run_episode
+    from n2n.deploy.navigator import Navigator
+    from n2n.policies import policy_for
+    from n2n.runner.pipeline import RunOptions, run_experiment
+    from n2n.sim.synth import synthesize
+
+    offset = {"yaw": 0.0}
+    make = _drift_episode(offset)
+    monkeypatch.setattr(scenarios, "make_episode", make)
+    monkeypatch.setattr(closed_loop, "make_episode", make)
+    data = tmp_path / "data"
+    synthesize(data, episodes_per_scenario=4, image_size=(36, 48), workers=1, progress=False,
+               scenarios=["frontal_approach"])
+    for traj in data.glob("frontal_approach_*"):   # the premise: not one demonstrated state off the route
+        poses = pickle.loads((traj / "traj_data.pkl").read_bytes())
+        assert not np.abs(poses["yaw"]).any() and not np.abs(poses["position"][:, 1]).any()
+
+    offset["yaw"] = DRIFT_YAW
+    assert all(run_episode(ExpertDriver(), "frontal_approach", s).success for s in (0, 1))   # the expert recovers
+    cfg = tiny_n2n_cfg(data, "stages=[finetune,dagger,eval]", "finetune.epochs=30", "model.goal_mask_prob=0.0",
+                       "dagger.scenarios=[frontal_approach]", "dagger.iterations=2", "dagger.episodes=4",
+                       "dagger.val_episodes=2", "dagger.max_steps=300", "dagger.lr=1e-3", "dagger.workers=1")
+    rec = run_experiment(Experiment(cfg, policy=policy_for(cfg)), RunOptions(out=tmp_path / "out", run_name="drift"))
+    assert rec.status == "done", rec.error
+
+    def outcomes(stage: str) -> list[tuple[bool, str | None]]:
+        nav = Navigator.from_checkpoint((rec.folder / rec.stages[stage]).resolve())
+        out = []
+        for seed in (10**6, 10**6 + 1):   # one start on each side
+            nav.reset()
+            driver = NavigatorDriver(nav, camera_for(nav, nav.cfg), stage, LoopParams(capture_m=0.0))
+            r = run_episode(driver, "frontal_approach", seed)
+            out.append((r.success, r.failure))
+        return out
+
+    assert not any(success for success, _ in outcomes("finetune"))
+    assert outcomes("dagger") == [(True, None)] * 2
+    metrics = json.loads(((rec.folder / rec.stages["dagger"]).resolve() / "metrics.json").read_text())
+    assert metrics["best_round"] >= 1 and metrics["rounds"][0]["val"]["success"] == 0.0
+    assert all(r["learner_states"] > 0 for r in metrics["rounds"][1:])
