@@ -63,16 +63,17 @@ class Components:
     unit_var: float     # spread (ddof=1) of the unit means over seeds: estimates sb2 + sc2 / k
     residual: float     # two-way residual mean square: estimates sc2
 
-    def variance(self, k: int | None = None, fiducial_seeds: int = FIDUCIAL_SEEDS) -> tuple[float, float]:
+    def variance(self, k: int | None = None, fiducial_seeds: int = FIDUCIAL_SEEDS,
+                 floor: bool = True) -> tuple[float, float]:
         """(variance of the estimate, its df) for a study of ``k`` seeds (default: this one's) on
         the same test set: this study's own as its mean's interval uses them (``mean_variance``:
         the fiducial df up to ``fiducial_seeds`` seeds; 0: Satterthwaite's df throughout, as the
-        proportions use), or projected to another ``k`` with the variance components floored at
-        zero."""
+        proportions use, with ``floor=False``: their Wilson interval is never zero-wide), or
+        projected to another ``k`` with the variance components floored at zero."""
         k_now, k = self.k, self.k if k is None else k
         if k == k_now:
             var, df = mean_variance(self.k, self.units, self.w2, self.seed_var, self.unit_var, self.residual,
-                                    fiducial_seeds=fiducial_seeds)
+                                    fiducial_seeds=fiducial_seeds, floor=floor)
             return float(np.squeeze(var)), float(np.squeeze(df))
         # projected to k seeds: each component at the df it was measured with
         sc2 = self.residual
@@ -86,7 +87,8 @@ class Components:
 
 
 def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
-                      unit_var: np.ndarray | float, residual: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+                      unit_var: np.ndarray | float, residual: np.ndarray | float,
+                      floor: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The estimate's variance and degrees of freedom from a study's mean squares (arrays: one per
     study): ``seed_var / k + W2 (unit_var - residual / k)``, never below half its seed term, with
     Satterthwaite's df. Two small-sample corrections, each chosen by bench_coverage's simulation:
@@ -94,7 +96,9 @@ def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.n
     test set adds little), and the df see the seed term at its median-unbiased size
     ``(k - 1) / chi2.ppf(0.5, k - 1)`` times its estimate (2.2 with two seeds): a one-df mean
     square falls below half its mean half the time, and plain Satterthwaite then takes the seed
-    term as negligible and the df as large exactly when it is underestimated."""
+    term as negligible and the df as large exactly when it is underestimated. ``floor``: a
+    variance that comes out zero takes the units' term (below); off for the proportions, whose
+    Wilson interval has a width of its own."""
     seed_term = _seed_mean_square(seed_var, unit_var, residual) / k
     unit_term = w2 * np.asarray(unit_var, dtype=float)
     resid_term = w2 * np.asarray(residual, dtype=float) / k
@@ -109,13 +113,16 @@ def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.n
     # no combination has fewer df than its least-measured term (the subtracted residual could
     # otherwise drive them towards 0 where the trajectory part nearly cancels)
     df = np.maximum(df, min(k - 1, units - 1))
+    if not floor:
+        return var, df
     # seeds that tie on their means (common with 0/1 or count outcomes) leave no seed term, and the
     # estimate is zero where the units' term falls below the residual's; a zero seed spread is no
     # certainty while the test set is finite, so such a study gets the units' own term, at its df
-    # (the residual's where the units' means agree too; zero only for a constant table)
-    zero = var <= ROUNDING * (seed_term + unit_term + resid_term)
-    floor = np.where(unit_term > 0, unit_term, resid_term)
-    return np.where(zero, floor, var), np.where(zero, np.where(unit_term > 0, units - 1, (k - 1) * (units - 1)), df)
+    # (the residual's where the units' means agree too; nothing for a constant table)
+    lowest = np.where(unit_term > 0, unit_term, resid_term)
+    zero = (var <= ROUNDING * (seed_term + unit_term + resid_term)) & (lowest > 0)
+    return (np.where(zero, lowest, var),
+            np.where(zero, np.where(unit_term > 0, units - 1, (k - 1) * (units - 1)), df))
 
 
 ROUNDING = 1e-12   # a mean square this small beside the others is zero, not a measured spread
@@ -190,12 +197,13 @@ def _df_of_quantile(q: np.ndarray, confidence: float) -> np.ndarray:
 
 def mean_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
                   unit_var: np.ndarray | float, residual: np.ndarray | float,
-                  confidence: float = CONFIDENCE, fiducial_seeds: int = FIDUCIAL_SEEDS) -> tuple[np.ndarray, np.ndarray]:
+                  confidence: float = CONFIDENCE, fiducial_seeds: int = FIDUCIAL_SEEDS,
+                  floor: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The variance and df a mean's interval uses: ``measured_variance``, with the df of the
     fiducial interval for studies of at most ``fiducial_seeds`` seeds (0: Satterthwaite's df
     throughout, what bench_coverage compares it with; the paired rate differences use it at
     every k). A zero variance (a constant table) keeps its df: no interval is made of it."""
-    var, df = measured_variance(k, units, w2, seed_var, unit_var, residual)
+    var, df = measured_variance(k, units, w2, seed_var, unit_var, residual, floor)
     if k <= fiducial_seeds:
         fid = fiducial_df(k, units, w2, seed_var, unit_var, residual, var, confidence).reshape(np.shape(var))
         df = np.where(np.asarray(var) > 0, fid, df)
@@ -331,7 +339,7 @@ def proportion_interval(outcomes: np.ndarray, confidence: float = CONFIDENCE) ->
         return Interval(p, low, high, 1, units, "Wilson score interval")
     comp = components(z, w)
     n = k * units
-    var, df = comp.variance(fiducial_seeds=0) if comp is not None else (0.0, math.inf)
+    var, df = comp.variance(fiducial_seeds=0, floor=False) if comp is not None else (0.0, math.inf)
     binomial = p * (1 - p) / n
     deff = max(1.0, var / binomial) if binomial > 0 else 1.0
     q = float(stats.t.ppf((1 + confidence) / 2, df)) if math.isfinite(df) else float(stats.norm.ppf((1 + confidence) / 2))
