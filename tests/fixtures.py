@@ -96,12 +96,17 @@ def fake_run(folder: Path, cfg: dict, state_dict: dict) -> Path:
 def baseline_overrides(root: Path, name: str, epochs: int = 2, batch_size: int = 16) -> list[str]:
     """A baseline's CPU card on a tiny GNM folder: its own data slot, with the card's
     ``data.action_horizon`` set again (NoMaD's 8 actions), its ``train`` stage short."""
+    return ["data.name=gnm", f"data.root={root}", "data.image_size=null", *card_horizon(name),
+            f"train.epochs={epochs}", f"train.batch_size={batch_size}", "eval.batch_size=32"]
+
+
+def card_horizon(name: str) -> list[str]:
+    """The override setting a baseline's CPU card's ``data.action_horizon`` again (NoMaD's 8, which
+    the policy's own check requires); none where the card leaves it alone."""
     from n2n.config import load_yaml_tree
 
     actions = (load_yaml_tree(policy_card(name)).get("data") or {}).get("action_horizon")
-    return ["data.name=gnm", f"data.root={root}", "data.image_size=null",
-            *([f"data.action_horizon={actions}"] if actions else []),
-            f"train.epochs={epochs}", f"train.batch_size={batch_size}", "eval.batch_size=32"]
+    return [f"data.action_horizon={actions}"] if actions else []
 
 
 REPO = Path(__file__).resolve().parents[1]

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from fixtures import REPO, TINY_OVERRIDES, baseline_names, make_gnm, policy_card
+from fixtures import REPO, TINY_OVERRIDES, baseline_names, card_horizon, make_gnm
 
 from n2n.errors import UserError
 
@@ -164,7 +164,7 @@ def test_every_baselines_navigators_share_one_inference_network_for_the_batch(na
     from n2n.policies import get_policy, policy_for
 
     policy = get_policy(name)
-    cfg = policy.config(policy.tiny, overrides=["data.image_size=[36,48]", *horizon_of(name)])
+    cfg = policy.config(policy.tiny, overrides=["data.image_size=[36,48]", *card_horizon(name)])
     torch.manual_seed(0)
     net = policy_for(cfg).build_net(cfg).eval().for_inference()
     assert net.for_inference() is net
@@ -179,14 +179,6 @@ def test_every_baselines_navigators_share_one_inference_network_for_the_batch(na
     plans = predict_batch(navs, [(2.0, 0.5), (3.0, -1.0)])
     assert len(plans) == 2 and plans[0].shape == plans[1].shape and plans[0].shape[1] == 2
     assert np.isfinite(plans).all()
-
-
-def horizon_of(name: str) -> list[str]:
-    """The card's ``data.action_horizon`` (NoMaD's 8), which the policy's own check requires."""
-    from n2n.config import load_yaml_tree
-
-    actions = (load_yaml_tree(policy_card(name)).get("data") or {}).get("action_horizon")
-    return [f"data.action_horizon={actions}"] if actions else []
 
 
 # ----------------------------------------------------------------------------- the aggregate

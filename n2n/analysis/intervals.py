@@ -99,7 +99,7 @@ def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.n
     term as negligible and the df as large exactly when it is underestimated. ``floor``: a
     variance that comes out zero takes the units' term (below); off for the proportions, whose
     Wilson interval has a width of its own."""
-    seed_term = _seed_mean_square(seed_var, unit_var, residual) / k
+    seed_term = np.asarray(seed_var, dtype=float) / k
     unit_term = w2 * np.asarray(unit_var, dtype=float)
     resid_term = w2 * np.asarray(residual, dtype=float) / k
     var = np.maximum(seed_term + unit_term - resid_term, seed_term / 2)
@@ -116,25 +116,17 @@ def measured_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.n
     if not floor:
         return var, df
     # seeds that tie on their means (common with 0/1 or count outcomes) leave no seed term, and the
-    # estimate is zero where the units' term falls below the residual's; a zero seed spread is no
-    # certainty while the test set is finite, so such a study gets the units' own term, at its df
-    # (the residual's where the units' means agree too; nothing for a constant table)
-    lowest = np.where(unit_term > 0, unit_term, resid_term)
+    # estimate is zero (within rounding: tied means come out ~1e-34 apart) where the units' term
+    # falls below the residual's; a zero seed spread is no certainty while the test set is finite,
+    # so such a study gets the units' own term, at its df (the residual's where the units' means
+    # agree too; nothing for a constant table)
+    by_units = unit_term > 0
+    lowest = np.where(by_units, unit_term, resid_term)
     zero = (var <= ROUNDING * (seed_term + unit_term + resid_term)) & (lowest > 0)
-    return (np.where(zero, lowest, var),
-            np.where(zero, np.where(unit_term > 0, units - 1, (k - 1) * (units - 1)), df))
+    return np.where(zero, lowest, var), np.where(zero, np.where(by_units, units - 1, (k - 1) * (units - 1)), df)
 
 
 ROUNDING = 1e-12   # a mean square this small beside the others is zero, not a measured spread
-
-
-def _seed_mean_square(seed_var: np.ndarray | float, unit_var: np.ndarray | float,
-                      residual: np.ndarray | float) -> np.ndarray:
-    """The seed means' mean square with float noise taken for what it is: seeds tying on their
-    means come out ~1e-33 apart, not zero, and would otherwise count as a measured seed term."""
-    seed_var = np.asarray(seed_var, dtype=float)
-    scale = np.asarray(unit_var, dtype=float) + np.asarray(residual, dtype=float)
-    return np.where(seed_var <= ROUNDING * scale, 0.0, seed_var)
 
 
 FIDUCIAL_DRAWS = 2000
@@ -165,7 +157,7 @@ def fiducial_df(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray
     there), at the price of being conservative where it is small (up to 99%, measured by
     bench_coverage)."""
     s1, s2, s3 = _pivot_draws(k, units, draws)
-    seed_term = np.atleast_1d(_seed_mean_square(seed_var, unit_var, residual) / k)[:, None]
+    seed_term = np.atleast_1d(np.asarray(seed_var, dtype=float) / k)[:, None]
     unit_term = np.atleast_1d(w2 * np.asarray(unit_var, dtype=float))[:, None]
     resid_term = np.atleast_1d(w2 * np.asarray(residual, dtype=float) / k)[:, None]
     seed_part = seed_term * s1
