@@ -7,8 +7,9 @@ every variant's cells (training seeds, test trajectories, their interaction, and
 own noise and correlation along a trajectory) and of every variant's paired difference against
 the reference are estimated (n2n.analysis.coverage). For each, studies of k = 2, 3, 5, 10 seeds
 on 15 and 60 test trajectories are simulated with that shape and a known mean, and the share
-whose interval covers it is printed; the target is every figure within [93%, 97%]. For two
-seeds, the fiducial interval n2n prints beside Satterthwaite's df (what it printed before). Beside them,
+whose interval covers it is printed; the target is every figure within [93%, 97%]. For two and
+three seeds, n2n's calibrated fiducial interval beside the fiducial at its nominal level and
+Satterthwaite's df (what it printed before). Beside them,
 at the demo's own structure, the intervals n2n printed before (a bootstrap of seeds and windows,
 and a Student-t over seed means) on the same simulated studies. Then the closed loop's success
 rates: seeds crossed with episodes, Bernoulli with logit-normal seed and episode effects, over a
@@ -84,19 +85,25 @@ def main() -> None:
     print(f"{len(outside)} of {len(head) * (len(cells) + len(pairs))} outside [93%, 97%]" +
           (": " + "; ".join(outside) if outside else ""))
     print()
-    print("Two seeds, the fiducial interval n2n prints beside Satterthwaite's df (corrected, as from 3 seeds):")
-    print("| shape | " + " | ".join(f"J={j}: fiducial | J={j}: Satterthwaite" for j in TRAJECTORIES) + " |")
-    print("|---|" + "---:|" * (2 * len(TRAJECTORIES)))
-    lows = {True: 1.0, False: 1.0}
+    print("Two and three seeds: n2n's calibrated fiducial interval beside the fiducial interval at its nominal level "
+          "(what n2n printed at two seeds before) and Satterthwaite's df (corrected, as from 4 seeds; what n2n "
+          "printed at three seeds before):")
+    variants = (("calibrated", True, True), ("nominal fiducial", True, False), ("Satterthwaite", False, True))
+    print("| shape | " + " | ".join(f"k={k}, J={j}: {name}" for k in (2, 3) for j in TRAJECTORIES
+                                   for name, _, _ in variants) + " |")
+    print("|---|" + "---:|" * (2 * len(TRAJECTORIES) * len(variants)))
+    spans = {name: [1.0, 0.0] for name, _, _ in variants}
     for s in cells + pairs:
         figs = []
-        for j in TRAJECTORIES:
-            for fid in (True, False):
-                c = unit_coverage(s, 2, j, args.studies, seed=200 + j, fiducial=fid)
-                lows[fid] = min(lows[fid], c.rate)
-                figs.append(c.text())
+        for k in (2, 3):
+            for j in TRAJECTORIES:
+                for name, fid, cal in variants:
+                    c = unit_coverage(s, k, j, args.studies, seed=k * 100 + j, fiducial=fid, calibrated=cal)
+                    spans[name] = [min(spans[name][0], c.rate), max(spans[name][1], c.rate)]
+                    figs.append(c.text())
         print(f"| {s.label} | " + " | ".join(figs) + " |")
-    print(f"lowest at two seeds: fiducial {100 * lows[True]:.1f}%, Satterthwaite {100 * lows[False]:.1f}%")
+    print("at two and three seeds: " + "; ".join(f"{name} {100 * lo:.1f}-{100 * hi:.1f}%"
+                                                 for name, (lo, hi) in spans.items()))
     print()
     print(f"The same studies at the demo's structure (J=15, windows simulated), {args.old_studies} studies a cell:")
     print("| shape | k | crossed (n2n) | seeds × windows bootstrap (before) | Student-t over seed means |")

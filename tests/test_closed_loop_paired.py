@@ -28,14 +28,14 @@ def test_the_difference_pairs_seeds_by_label_and_episodes_by_seed():
     assert iv == paired_rate_interval(d)
 
 
-def test_a_rate_difference_uses_the_fiducial_df_at_three_seeds_too():
+def test_a_rate_difference_uses_the_fiducial_df_at_five_seeds_too():
     rng = np.random.default_rng(3)
-    d = (rng.random((3, 20)) < 0.6).astype(float) - (rng.random((3, 20)) < 0.4).astype(float)
+    d = (rng.random((5, 20)) < 0.6).astype(float) - (rng.random((5, 20)) < 0.4).astype(float)
     iv = paired_rate_interval(d)
     comp = components(d)
     args = (comp.k, comp.units, comp.w2, comp.seed_var, comp.unit_var, comp.residual)
-    assert iv.df == pytest.approx(float(fiducial_df(*args, measured_variance(*args)[0])[0]))
-    assert comp.variance()[1] != pytest.approx(iv.df)   # not the Satterthwaite df a cell uses from 3 seeds
+    assert iv.df == pytest.approx(float(fiducial_df(*args, measured_variance(*args)[0], calibrated=False)[0]))
+    assert comp.variance()[1] != pytest.approx(iv.df)   # not the Satterthwaite df a cell uses from 4 seeds
     assert -1.0 <= iv.low < iv.estimate < iv.high <= 1.0
 
 

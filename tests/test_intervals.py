@@ -8,8 +8,8 @@ from scipy import stats
 
 from n2n.analysis.coverage import (BinaryShape, StudyShape, binary_coverage, coverage, crossed_method,
                                    seed_t_method, unit_coverage, window_bootstrap_method)
-from n2n.analysis.intervals import (Components, Interval, crossed_mean_interval, proportion_interval,
-                                    seeds_to_resolve, wilson)
+from n2n.analysis.intervals import (Components, Interval, calibrated_level, crossed_mean_interval,
+                                    proportion_interval, seeds_to_resolve, wilson)
 
 
 def anova_by_hand(z):
@@ -30,7 +30,7 @@ def anova_by_hand(z):
     return g, var, max(df, min(k - 1, j - 1))
 
 
-@pytest.mark.parametrize("k,j,seed", [(3, 15, 0), (3, 4, 1), (5, 60, 2)])
+@pytest.mark.parametrize("k,j,seed", [(4, 15, 0), (4, 4, 1), (5, 60, 2)])
 def test_the_interval_is_the_crossed_anova_formula(k, j, seed):
     rng = np.random.default_rng(seed)
     z = rng.normal(0, 0.05, (k, 1)) + rng.normal(0, 0.1, (1, j)) + rng.normal(0, 0.03, (k, j))
@@ -41,9 +41,9 @@ def test_the_interval_is_the_crossed_anova_formula(k, j, seed):
     assert (iv.low, iv.high) == (pytest.approx(g - half, rel=1e-12), pytest.approx(g + half, rel=1e-12))
 
 
-def fiducial_half_by_hand(z, draws=400_000, seed=11):
+def fiducial_half_by_hand(z, level=0.95, draws=400_000, seed=11):
     """The generalized pivot drawn afresh: |Z| sqrt(MS_s/chi2_1 + (MS_t (J-1)/chi2_{J-1} -
-    MS_e (J-1)/chi2_{J-1}) ...) / (kJ), floored at half its seed part; its 95% quantile."""
+    MS_e (J-1)/chi2_{J-1}) ...) / (kJ), floored at half its seed part; its ``level`` quantile."""
     k, j = z.shape
     g = z.mean()
     ss_s = j * ((z.mean(axis=1) - g) ** 2).sum()
@@ -53,24 +53,50 @@ def fiducial_half_by_hand(z, draws=400_000, seed=11):
     seed_part = ss_s / rng.chisquare(k - 1, draws)
     v = seed_part + ss_t / rng.chisquare(j - 1, draws) - ss_e / rng.chisquare((k - 1) * (j - 1), draws)
     v = np.maximum(v, seed_part / 2) / (k * j)
-    return np.quantile(np.abs(rng.normal(size=draws)) * np.sqrt(v), 0.95)
+    return np.quantile(np.abs(rng.normal(size=draws)) * np.sqrt(v), level)
 
 
-@pytest.mark.parametrize("seed_sd,seed", [(0.05, 0), (0.0, 1), (0.5, 2)])
-def test_two_seeds_take_the_fiducial_interval(seed_sd, seed):
+def terms_by_hand(z):
+    """The seed, unit and residual terms of a balanced table: MS_s, MS_t and MS_e over kJ."""
+    k, j = z.shape
+    g = z.mean()
+    ss_s = j * ((z.mean(axis=1) - g) ** 2).sum()
+    ss_t = k * ((z.mean(axis=0) - g) ** 2).sum()
+    ss_e = ((z - g) ** 2).sum() - ss_s - ss_t
+    return ss_s / (k - 1) / (k * j), ss_t / (j - 1) / (k * j), ss_e / ((k - 1) * (j - 1)) / (k * j)
+
+
+@pytest.mark.parametrize("k,seed_sd,seed", [(2, 0.05, 0), (2, 0.0, 1), (2, 0.5, 2), (3, 0.05, 3)])
+def test_two_and_three_seeds_take_the_calibrated_fiducial_interval(k, seed_sd, seed):
     rng = np.random.default_rng(seed)
-    z = rng.normal(0, seed_sd, (2, 1)) + rng.normal(0, 0.1, (1, 15)) + rng.normal(0, 0.03, (2, 15))
+    z = rng.normal(0, seed_sd, (k, 1)) + rng.normal(0, 0.1, (1, 15)) + rng.normal(0, 0.03, (k, 15))
     iv = crossed_mean_interval(z)
-    assert (iv.high - iv.low) / 2 == pytest.approx(fiducial_half_by_hand(z), rel=0.015)
+    level = float(calibrated_level(k, 15, *(np.array([t]) for t in terms_by_hand(z)))[0])
+    assert 0.85 < level < 0.96
     g, var, _ = anova_by_hand(z)
+    # never below the normal interval: a quantile under 1.96 is taken as infinite df
+    expected = max(fiducial_half_by_hand(z, level), stats.norm.ppf(0.975) * math.sqrt(var))
+    assert (iv.high - iv.low) / 2 == pytest.approx(expected, rel=0.015)
     assert iv.estimate == pytest.approx(g)
-    if seed_sd == 0.5:  # the seed term is all there is: Student-t on one df, exactly
-        assert iv.df == pytest.approx(1.0, rel=0.02)
+    if seed_sd == 0.5:  # the seed term is all there is: the level is the nominal one, Student-t on one df
+        assert level == pytest.approx(0.95, abs=0.003) and iv.df == pytest.approx(1.0, rel=0.03)
+
+
+def test_the_calibrated_level_is_pinned():
+    """The level at the seed term's 85% upper bound, read off the table of simulated studies: a
+    bound of 0.8 or 0.9, or a table of other studies, moves these by more than the tolerance."""
+    level = calibrated_level(2, 15, np.array([0.05, 0.0, 1.0, 0.05]), np.array([1.0, 1.0, 0.1, 0.05]),
+                             np.array([0.05, 0.3, 0.05, 0.05]))
+    assert level == pytest.approx([0.8931, 0.8806, 0.9504, 0.9450], abs=3e-3)
+    # no seed term and no residual: the units' Student-t is exact, and the level the nominal one
+    assert calibrated_level(2, 15, np.array([0.0]), np.array([1.0]), np.array([0.0]))[0] == 0.95
+    assert calibrated_level(3, 15, np.array([0.05]), np.array([1.0]), np.array([0.05]))[0] == pytest.approx(
+        0.9148, abs=3e-3)
 
 
 def test_two_seeds_are_not_liberal_where_the_seed_term_dominates():
     """The shape where Satterthwaite's df (even corrected) covered 90%: two seeds far apart, 60
-    trajectories. The fiducial interval covers 95%."""
+    trajectories. The calibrated fiducial interval covers 95%."""
     from n2n.analysis.coverage import simulate_units
     from n2n.analysis.intervals import measured_variance
 
@@ -97,8 +123,10 @@ def test_the_df_never_fall_below_the_least_measured_terms():
     for _ in range(200):
         iv = crossed_mean_interval(rng.normal(size=(2, 5)) * rng.uniform(0, 1, (1, 5)))
         assert iv.components.variance(fiducial_seeds=0)[1] >= 1.0 and iv.high - iv.low < 1e3
-        # the two-seed fiducial interval is never narrower than t on one df over the seed term
-        assert (iv.high - iv.low) / 2 >= stats.t.ppf(0.975, 1) * math.sqrt(iv.components.seed_var / 4) * 0.999
+        # where the seed term is most of the variance, the two-seed interval is t on one df over it
+        seed_term = iv.components.seed_var / 2
+        if seed_term > 20 * iv.components.w2 * iv.components.unit_var:
+            assert (iv.high - iv.low) / 2 >= stats.t.ppf(0.975, 1) * math.sqrt(seed_term) * 0.97
 
 
 def test_weights_make_the_estimate_each_seeds_sample_mean():
@@ -161,10 +189,12 @@ def calibrated(cov) -> bool:
 
 
 def test_small_coverage_simulation_passes_the_crossed_interval_and_fails_the_old_ones():
-    for k, j in ((3, 15), (5, 60)):
+    for k, j in ((2, 15), (3, 15), (5, 60)):
         assert calibrated(unit_coverage(DEMO_LIKE, k, j, 400, seed=k)), (k, j)
-    # two seeds: never liberal, conservative where the seed term is small (as here)
-    assert 0.95 <= unit_coverage(DEMO_LIKE, 2, 15, 400, seed=2).rate <= 0.995
+    # two seeds, the same studies: the fiducial interval at its nominal level (what n2n printed
+    # before) is conservative where the seed term is small, as here; the calibrated one is not
+    nominal = unit_coverage(DEMO_LIKE, 2, 15, 400, seed=2, calibrated=False).rate
+    assert nominal >= 0.975 and nominal - unit_coverage(DEMO_LIKE, 2, 15, 400, seed=2).rate >= 0.015
     # the same studies with their windows: n2n's interval, then what it printed before
     assert calibrated(coverage(DEMO_LIKE, 3, 15, 120, crossed_method, seed=1))
     old = coverage(DEMO_LIKE, 3, 15, 120, window_bootstrap_method, seed=1)

@@ -126,7 +126,7 @@ def paired_rate_interval(differences: np.ndarray) -> Interval:
     """The interval of a rate difference from (seeds, episodes) differences of 0/1 outcomes: two
     variants, their seeds paired by label, on the same episodes. The crossed interval of the
     mean difference (``crossed_mean_interval``, its floor at the episodes' term where the seeds
-    tie included) with the fiducial df at every number of seeds, cut to [-1, 1]; its coverage is
+    tie included) with the fiducial df at every number of seeds, at its nominal level, cut to [-1, 1]; its coverage is
     bench_coverage's paired closed-loop figure. Tables that differ nowhere give no interval: the
     episodes then say nothing about a difference either way. Where one variant succeeds on every
     episode and the other on none, the table has no spread at all; its interval is the two
@@ -139,9 +139,10 @@ def paired_rate_interval(differences: np.ndarray) -> Interval:
     k, units = d.shape
     if not np.any(d != 0):
         return Interval(float(d.mean()) if d.size else 0.0, None, None, k, units, PAIRED_METHOD)
-    # the fiducial df at every k: Satterthwaite's, from three seeds on, covered 91.8-93.3% on 0/1
-    # differences over 20 episodes (bench_coverage), the fiducial 92.5-97.5%
-    iv = crossed_mean_interval(d, bounds=(-1.0, 1.0), fiducial_seeds=k, method=PAIRED_METHOD)
+    # the fiducial df at every k, at its nominal level: on 0/1 differences over 20 episodes
+    # (bench_coverage) Satterthwaite's, from three seeds on, covered 91.8-93.3%, the fiducial
+    # 93.1-98.3%, and the fiducial calibrated as the means' (a table of normal studies) 92.2-97.4%
+    iv = crossed_mean_interval(d, bounds=(-1.0, 1.0), fiducial_seeds=k, method=PAIRED_METHOD, calibrated=False)
     if iv.low is not None or iv.components is None or np.ptp(d) > 0:
         return iv
     sign = float(np.sign(d.flat[0]))   # every difference +1 (or -1): all of one side, none of the other

@@ -534,9 +534,8 @@ def two_seed_text(table: Table) -> list[str]:
     if not two:
         return []
     return [f"Two seeds ({', '.join(two)}): a seed term with one degree of freedom, so these rows' 95% intervals "
-            "are the fiducial interval, wide by design: at the demo's and the study's variance components it covered "
-            "94-99% in simulation, conservative where the seed term is small (from 3 seeds 93-97.5%; "
-            "benchmarks/bench_coverage.py). A third seed narrows them most."]
+            "are wide by design (the calibrated fiducial interval; at the demo's and the study's variance components it "
+            "covered 93.5-96.5% in simulation, benchmarks/bench_coverage.py). A third seed narrows them most."]
 
 
 def not_converged_text(table: Table) -> list[str]:

@@ -132,15 +132,16 @@ def simulate_units(shape: StudyShape, k: int, units: int, rng: np.random.Generat
 
 
 def unit_coverage(shape: StudyShape, k: int, units: int, studies: int, seed: int = 0,
-                  batch: int = 500, fiducial: bool = True) -> Coverage:
+                  batch: int = 500, fiducial: bool = True, calibrated: bool = True) -> Coverage:
     """Coverage of n2n's crossed interval (``batch_mean_intervals``, the same arithmetic as
-    ``crossed_mean_interval``; ``fiducial=False``: Satterthwaite's df at two seeds too) over
-    studies drawn with ``simulate_units``."""
+    ``crossed_mean_interval``; ``fiducial=False``: Satterthwaite's df at two and three seeds too;
+    ``calibrated=False``: the fiducial interval at its nominal level) over studies drawn with
+    ``simulate_units``."""
     rng = np.random.default_rng(seed)
     hits = 0
     for start in range(0, studies, batch):
         z, counts = simulate_units(shape, k, units, rng, min(batch, studies - start))
-        estimate, half = batch_mean_intervals(z, counts, fiducial=fiducial)
+        estimate, half = batch_mean_intervals(z, counts, fiducial=fiducial, calibrated=calibrated)
         hits += int(np.sum(np.abs(estimate) <= half))
     return Coverage(hits, studies)
 

@@ -16,7 +16,9 @@ The variance is estimated from the ANOVA mean squares (Cornfield and Tukey's cro
 spread of the seed means estimates ``sa2 + W2 sc2``, the spread of the unit means over seeds
 ``sb2 + sc2 / k`` and the two-way residual ``sc2``; the interval is Student-t with the
 Welch-Satterthwaite degrees of freedom of that linear combination, with two small-sample
-corrections (``measured_variance``). A zero spread over seeds is
+corrections (``measured_variance``); with at most ``FIDUCIAL_SEEDS`` seeds, where the seed mean
+square has one or two df, the df of the calibrated fiducial interval instead (``fiducial_df``,
+``calibrated_level``). A zero spread over seeds is
 therefore never certainty while the test set is finite: the unit term remains. A paired
 difference is the same interval over ``z_variant[s, j] - z_reference[s, j]``, paired by seed and by
 unit, so the test set's shared difficulty cancels.
@@ -45,7 +47,7 @@ from scipy import special, stats
 
 CONFIDENCE = 0.95
 POWER = 0.8  # seeds_to_resolve: the chance a study of that many seeds separates the difference
-FIDUCIAL_SEEDS = 2   # studies of at most this many seeds get the fiducial interval
+FIDUCIAL_SEEDS = 3   # studies of at most this many seeds get the (calibrated) fiducial interval
 MOST_SEEDS = 1000
 MEAN_METHOD = ("Student-t interval over seeds crossed with test trajectories (two-way random effects, "
                "Satterthwaite df)")
@@ -64,16 +66,17 @@ class Components:
     residual: float     # two-way residual mean square: estimates sc2
 
     def variance(self, k: int | None = None, fiducial_seeds: int = FIDUCIAL_SEEDS,
-                 floor: bool = True) -> tuple[float, float]:
+                 floor: bool = True, calibrated: bool = True) -> tuple[float, float]:
         """(variance of the estimate, its df) for a study of ``k`` seeds (default: this one's) on
         the same test set: this study's own as its mean's interval uses them (``mean_variance``:
-        the fiducial df up to ``fiducial_seeds`` seeds; 0: Satterthwaite's df throughout, as the
-        proportions use, with ``floor=False``: their Wilson interval is never zero-wide), or
+        the fiducial df up to ``fiducial_seeds`` seeds, ``calibrated`` or at its nominal level;
+        0: Satterthwaite's df throughout, as the proportions use, with ``floor=False``: their
+        Wilson interval is never zero-wide), or
         projected to another ``k`` with the variance components floored at zero."""
         k_now, k = self.k, self.k if k is None else k
         if k == k_now:
             var, df = mean_variance(self.k, self.units, self.w2, self.seed_var, self.unit_var, self.residual,
-                                    fiducial_seeds=fiducial_seeds, floor=floor)
+                                    fiducial_seeds=fiducial_seeds, floor=floor, calibrated=calibrated)
             return float(np.squeeze(var)), float(np.squeeze(df))
         # projected to k seeds: each component at the df it was measured with
         sc2 = self.residual
@@ -144,34 +147,113 @@ def _pivot_draws(k: int, units: int, draws: int) -> tuple[np.ndarray, np.ndarray
     return tuple(df / stats.chi2.ppf(mid if i == 0 else rng.permutation(mid), df) for i, df in enumerate(dfs))
 
 
+def _fiducial_quantile(k: int, units: int, seed_term: np.ndarray, unit_term: np.ndarray, resid_term: np.ndarray,
+                       scale: np.ndarray, level: np.ndarray, draws: int = FIDUCIAL_DRAWS) -> np.ndarray:
+    """Per study, the ``q`` with ``P(|Z| sqrt(V*) <= q scale) = level`` (``fiducial_df``'s V*)."""
+    s1, s2, s3 = _pivot_draws(k, units, draws)
+    seed_part = seed_term[:, None] * s1
+    v_star = np.maximum(seed_part + unit_term[:, None] * s2 - resid_term[:, None] * s3, seed_part / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = scale[:, None] / np.sqrt(v_star)   # P(|Z| sqrt(V*) <= q scale) = mean(2 Phi(q ratio) - 1)
+    lo, hi = np.full(len(scale), math.log(1e-3)), np.full(len(scale), math.log(1e4))
+    for _ in range(32):   # bisection on log q (to 1e-8 relative)
+        mid = (lo + hi) / 2
+        covered = np.mean(2 * special.ndtr(np.exp(mid)[:, None] * ratio) - 1, axis=1) >= level
+        lo, hi = np.where(covered, lo, mid), np.where(covered, mid, hi)
+    return np.exp((lo + hi) / 2)
+
+
 def fiducial_df(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
                 unit_var: np.ndarray | float, residual: np.ndarray | float, var: np.ndarray,
-                confidence: float = CONFIDENCE, draws: int = FIDUCIAL_DRAWS) -> np.ndarray:
+                confidence: float = CONFIDENCE, draws: int = FIDUCIAL_DRAWS,
+                calibrated: bool = True) -> np.ndarray:
     """The df whose t quantile times ``sqrt(var)`` is the generalized (fiducial) interval's
-    half-width (Weerahandi 1993; Hannig, Iyer and Patterson 2006): the ``confidence`` quantile
-    of ``|Z| sqrt(V*)``, ``V* = seed_term S1 + unit_term S2 - resid_term S3`` with each
+    half-width (Weerahandi 1993; Hannig, Iyer and Patterson 2006): a quantile of
+    ``|Z| sqrt(V*)``, ``V* = seed_term S1 + unit_term S2 - resid_term S3`` with each
     ``S = df / chi2_df``, floored at half its seed part as ``measured_variance`` is; ``Z`` is
     integrated out exactly. With two seeds the seed mean square has one df; the fiducial
     interval integrates over its chi-square instead of judging its size from the one draw, so it
     is not liberal where the seed term dominates (Satterthwaite's df, even corrected, covered 90%
-    there), at the price of being conservative where it is small (up to 99%, measured by
-    bench_coverage)."""
-    s1, s2, s3 = _pivot_draws(k, units, draws)
-    seed_term = np.atleast_1d(np.asarray(seed_var, dtype=float) / k)[:, None]
-    unit_term = np.atleast_1d(w2 * np.asarray(unit_var, dtype=float))[:, None]
-    resid_term = np.atleast_1d(w2 * np.asarray(residual, dtype=float) / k)[:, None]
-    seed_part = seed_term * s1
-    v_star = np.maximum(seed_part + unit_term * s2 - resid_term * s3, seed_part / 2)
-    scale = np.sqrt(np.atleast_1d(np.asarray(var, dtype=float)))[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = scale / np.sqrt(v_star)   # P(|Z| sqrt(V*) <= q sqrt(var)) = mean(2 Phi(q ratio) - 1)
-    lo, hi = np.full(len(scale), math.log(1e-3)), np.full(len(scale), math.log(1e4))
-    for _ in range(32):   # bisection on log q (to 1e-8 relative)
-        mid = (lo + hi) / 2
-        covered = np.mean(2 * special.ndtr(np.exp(mid)[:, None] * ratio) - 1, axis=1) >= confidence
-        lo, hi = np.where(covered, lo, mid), np.where(covered, mid, hi)
-    q = np.exp((lo + hi) / 2)
-    return _df_of_quantile(np.where(scale[:, 0] > 0, q, np.nan), confidence)
+    there). At its nominal level it is conservative where the seed term is small (up to 99%);
+    ``calibrated`` takes the quantile at ``calibrated_level`` instead, the level that covers
+    ``confidence`` at the seed term's upper confidence bound. A quantile below the normal one
+    gives infinite df (the normal interval: wider, never narrower)."""
+    seed_term = np.atleast_1d(np.asarray(seed_var, dtype=float) / k)
+    unit_term = np.atleast_1d(w2 * np.asarray(unit_var, dtype=float))
+    resid_term = np.atleast_1d(w2 * np.asarray(residual, dtype=float) / k)
+    scale = np.sqrt(np.atleast_1d(np.asarray(var, dtype=float)))
+    level = (calibrated_level(k, units, seed_term, unit_term, resid_term, confidence) if calibrated
+             else np.full(len(scale), confidence))
+    q = _fiducial_quantile(k, units, seed_term, unit_term, resid_term, scale, level, draws)
+    return _df_of_quantile(np.where(scale > 0, q, np.nan), confidence)
+
+
+# The calibration (Loh 1987, "Calibrating confidence coefficients", JASA): the fiducial level that
+# covers `confidence` in studies of known components, tabulated over the seed term's share of the
+# variance beyond the residual's (d) and the residual term's share (c), each study normalised to
+# variance 1; looked up at the seed term's one-sided CALIBRATION_BOUND upper confidence bound, the
+# side where too low a level would be liberal (Berger and Boos 1994: the nuisance parameter at the
+# edge of its confidence set, not at its one-df estimate, which is small half the time)
+CALIBRATION_BOUND = 0.85
+CALIBRATION_STUDIES = 2000
+_SHARES_D = np.linspace(0.0, 1.0, 11)
+_SHARES_C = np.linspace(0.0, 1.0, 6)
+
+
+@functools.lru_cache(maxsize=16)
+def _standard_studies(k: int, units: int, studies: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each mean square's ``chi2_df / df`` and ``|Z|`` for ``studies`` studies (a fixed PCG64 seed:
+    one table on every machine, and every node of it from the same studies, so it is smooth)."""
+    rng = np.random.default_rng(19_870_301)
+    dfs = (k - 1, units - 1, (k - 1) * (units - 1))
+    x1, x2, x3 = (rng.chisquare(df, studies) / df for df in dfs)
+    return x1, x2, x3, np.abs(rng.standard_normal(studies))
+
+
+@functools.lru_cache(maxsize=4096)
+def _calibration_node(k: int, units: int, d_index: int, c_index: int, confidence: float) -> float:
+    """The fiducial level that covers ``confidence`` of the studies at one node of the table."""
+    d = float(_SHARES_D[d_index])
+    c = min(float(_SHARES_C[c_index]), 1.0 - d)   # the unit term's mean is at least the residual's
+    if d == 0.0 and c == 0.0:   # the units' term alone: the pivot is Student-t on its df, exact
+        return confidence
+    x1, x2, x3, y = _standard_studies(k, units, CALIBRATION_STUDIES)
+    seed_term, unit_term, resid_term = (d + c) * x1, (1.0 - d) * x2, c * x3
+    s1, s2, s3 = _pivot_draws(k, units, FIDUCIAL_DRAWS)
+    level = np.empty(len(y))   # the fiducial level at which a study's interval just reaches the truth
+    for start in range(0, len(y), 250):
+        part = slice(start, start + 250)
+        seed_part = seed_term[part, None] * s1
+        v_star = np.maximum(seed_part + unit_term[part, None] * s2 - resid_term[part, None] * s3, seed_part / 2)
+        with np.errstate(divide="ignore"):
+            level[part] = np.mean(2 * special.ndtr(y[part, None] / np.sqrt(v_star)) - 1, axis=1)
+    return float(np.quantile(level, confidence))
+
+
+def calibrated_level(k: int, units: int, seed_term: np.ndarray, unit_term: np.ndarray, resid_term: np.ndarray,
+                     confidence: float = CONFIDENCE) -> np.ndarray:
+    """Per study, the fiducial level that covers ``confidence`` (bilinear in the table) at the seed
+    term's ``CALIBRATION_BOUND`` upper confidence bound ``seed_term (k-1) / chi2.ppf(1 - bound, k-1)``
+    (63 times its one-df estimate with two seeds). ``confidence`` itself where the bounded
+    variance is not positive (the floors of ``measured_variance`` then decide)."""
+    seed_term, unit_term, resid_term = (np.atleast_1d(np.asarray(t, dtype=float)) for t in
+                                        (seed_term, unit_term, resid_term))
+    bounded = seed_term * (k - 1) / stats.chi2.ppf(1 - CALIBRATION_BOUND, k - 1)
+    total = np.maximum(bounded + unit_term - resid_term, bounded / 2)
+    ok = total > 0
+    safe = np.where(ok, total, 1.0)
+    d = np.clip(np.maximum(bounded - resid_term, 0.0) / safe, 0.0, 1.0)
+    c = np.clip(resid_term / safe, 0.0, 1.0)
+    out = np.full(len(total), confidence)
+    step_d, step_c = _SHARES_D[1], _SHARES_C[1]
+    for i in np.flatnonzero(ok):
+        fd, fc = d[i] / step_d, c[i] / step_c
+        i0, j0 = min(int(fd), len(_SHARES_D) - 2), min(int(fc), len(_SHARES_C) - 2)
+        td, tc = fd - i0, fc - j0
+        node = functools.partial(_calibration_node, k, units, confidence=confidence)
+        out[i] = ((1 - td) * (1 - tc) * node(i0, j0) + td * (1 - tc) * node(i0 + 1, j0)
+                  + (1 - td) * tc * node(i0, j0 + 1) + td * tc * node(i0 + 1, j0 + 1))
+    return out
 
 
 def _df_of_quantile(q: np.ndarray, confidence: float) -> np.ndarray:
@@ -190,22 +272,25 @@ def _df_of_quantile(q: np.ndarray, confidence: float) -> np.ndarray:
 def mean_variance(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
                   unit_var: np.ndarray | float, residual: np.ndarray | float,
                   confidence: float = CONFIDENCE, fiducial_seeds: int = FIDUCIAL_SEEDS,
-                  floor: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                  floor: bool = True, calibrated: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The variance and df a mean's interval uses: ``measured_variance``, with the df of the
-    fiducial interval for studies of at most ``fiducial_seeds`` seeds (0: Satterthwaite's df
-    throughout, what bench_coverage compares it with; the paired rate differences use it at
-    every k). A zero variance (a constant table) keeps its df: no interval is made of it."""
+    calibrated fiducial interval for studies of at most ``fiducial_seeds`` seeds (0: Satterthwaite's
+    df throughout, what bench_coverage compares it with; the paired rate differences use it at
+    every k; ``calibrated=False``: the fiducial at its nominal level, as n2n printed it before). A
+    zero variance (a constant table) keeps its df: no interval is made of it."""
     var, df = measured_variance(k, units, w2, seed_var, unit_var, residual, floor)
     if k <= fiducial_seeds:
-        fid = fiducial_df(k, units, w2, seed_var, unit_var, residual, var, confidence).reshape(np.shape(var))
+        fid = fiducial_df(k, units, w2, seed_var, unit_var, residual, var, confidence,
+                          calibrated=calibrated).reshape(np.shape(var))
         df = np.where(np.asarray(var) > 0, fid, df)
     return var, df
 
 
 def batch_mean_intervals(z: np.ndarray, weights: np.ndarray, confidence: float = CONFIDENCE,
-                         fiducial: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                         fiducial: bool = True, calibrated: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """``crossed_mean_interval`` for many complete studies at once: ``z`` (studies, seeds, units),
-    ``weights`` (studies, units); returns each study's estimate and half-width."""
+    ``weights`` (studies, units); returns each study's estimate and half-width (``fiducial`` and
+    ``calibrated`` False: the intervals bench_coverage compares n2n's with)."""
     z = np.asarray(z, dtype=float)
     b, k, units = z.shape
     w = np.asarray(weights, dtype=float)
@@ -216,7 +301,7 @@ def batch_mean_intervals(z: np.ndarray, weights: np.ndarray, confidence: float =
     var, df = mean_variance(k, units, (w * w).sum(axis=1), seed_means.var(axis=1, ddof=1),
                             unit_means.var(axis=1, ddof=1),
                             (resid * resid).sum(axis=(1, 2)) / ((k - 1) * (units - 1)), confidence,
-                            FIDUCIAL_SEEDS if fiducial else 0)
+                            FIDUCIAL_SEEDS if fiducial else 0, calibrated=calibrated)
     return seed_means.mean(axis=1), stats.t.ppf((1 + confidence) / 2, df) * np.sqrt(var)
 
 
@@ -276,10 +361,11 @@ def components(values: np.ndarray, weights: np.ndarray | None = None) -> Compone
 
 def crossed_mean_interval(values: np.ndarray, weights: np.ndarray | None = None,
                           confidence: float = CONFIDENCE, bounds: tuple[float, float] | None = None,
-                          fiducial_seeds: int = FIDUCIAL_SEEDS, method: str = MEAN_METHOD) -> Interval:
+                          fiducial_seeds: int = FIDUCIAL_SEEDS, method: str = MEAN_METHOD,
+                          calibrated: bool = True) -> Interval:
     """The interval of the mean over seeds of ``values`` (seeds, units; NaN: missing) weighted by
     ``weights`` per unit (default equal): estimate +- t_df * sqrt(Var) as in the module's model
-    (the fiducial df up to ``fiducial_seeds`` seeds), cut to ``bounds``, the quantity's possible
+    (the fiducial df up to ``fiducial_seeds`` seeds, ``calibrated`` or at the nominal level), cut to ``bounds``, the quantity's possible
     range (which holds the truth, so cutting there leaves the coverage as it is: an SPL interval
     never passes 1, a distance's never 0). A table with one value throughout has no interval: it
     measures no spread of any kind."""
@@ -291,7 +377,7 @@ def crossed_mean_interval(values: np.ndarray, weights: np.ndarray | None = None,
     comp = components(z, w)
     if comp is None:
         return Interval(estimate, None, None, k, units, method)
-    var, df = comp.variance(fiducial_seeds=fiducial_seeds)
+    var, df = comp.variance(fiducial_seeds=fiducial_seeds, calibrated=calibrated)
     if not var > 0:
         return Interval(estimate, None, None, k, units, method, None, comp)
     half = float(stats.t.ppf((1 + confidence) / 2, df)) * math.sqrt(var)
