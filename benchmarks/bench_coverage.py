@@ -1,6 +1,7 @@
 """The coverage of n2n's 95% intervals, measured by simulating studies shaped like a finished sweep.
 
     python benchmarks/bench_coverage.py [SWEEP_DIR] [--studies 2000] [--metric ade] [--reference V]
+    python benchmarks/bench_coverage.py --grid    # the calibration over components no sweep showed
 
 SWEEP_DIR defaults to the demo's (runs/demo). From its predictions the variance components of
 every variant's cells (training seeds, test trajectories, their interaction, and the windows'
@@ -45,7 +46,11 @@ def main() -> None:
     ap.add_argument("--metric", default="ade")
     ap.add_argument("--reference", default="narrate2nav")
     ap.add_argument("--old-studies", type=int, default=400, help="studies for the previous methods (slow)")
+    ap.add_argument("--grid", action="store_true",
+                    help="only the calibration's grid: balanced normal studies over components no sweep showed")
     args = ap.parse_args()
+    if args.grid:
+        return grid(args.studies)
 
     from n2n.analysis.compare import find_runs
     from n2n.analysis.coverage import (BinaryShape, binary_coverage, coverage, crossed_method, paired_binary_coverage,
@@ -134,6 +139,32 @@ def main() -> None:
         figs = [paired_binary_coverage(va, vb, k, e, args.studies // 2, seed=k * 100 + e).text() for k in kp
                 for e in (20, 50)]
         print(f"| {va.label} − {vb.label} ({va.true_rate() - vb.true_rate():+.2f}) | " + " | ".join(figs) + " |")
+    print(f"\n{time.time() - t0:.0f} s")
+
+
+GRID_SEEDS = (2, 3)
+GRID_TRAJECTORIES = (3, 5, 15, 60)
+GRID_SHARES = tuple((d, c) for c in (0.0, 0.1, 0.3, 0.5) for d in (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 0.98) if c <= 1 - d)
+
+
+def grid(studies: int) -> None:
+    """The calibrated interval at two and three seeds on balanced normal studies (their mean
+    squares drawn directly) over a grid of components: the seed term's share of the variance
+    beyond the residual's (d) and the residual term's share (c), on 3-60 test units (3: a
+    scenario's trajectories)."""
+    from n2n.analysis.coverage import share_coverage
+
+    t0 = time.time()
+    print(f"Coverage of the calibrated interval over a grid of components, {studies} balanced normal studies a cell")
+    print(f"{platform.processor() or platform.machine()}, load {os.getloadavg()[0]:.1f}")
+    head = [f"d={d:g}, c={c:g}" for d, c in GRID_SHARES]
+    print("| k, J | " + " | ".join(head) + " | span |")
+    print("|---|" + "---:|" * (len(head) + 1))
+    for k in GRID_SEEDS:
+        for j in GRID_TRAJECTORIES:
+            cal = [share_coverage(k, j, d, c, studies, seed=int(1000 * d + 10 * c) + j).rate for d, c in GRID_SHARES]
+            print(f"| k={k}, J={j} | " + " | ".join(f"{100 * r:.1f}%" for r in cal) +
+                  f" | {100 * min(cal):.1f}-{100 * max(cal):.1f}% |", flush=True)
     print(f"\n{time.time() - t0:.0f} s")
 
 

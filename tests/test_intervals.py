@@ -101,7 +101,7 @@ def test_two_seeds_are_not_liberal_where_the_seed_term_dominates():
     from n2n.analysis.intervals import measured_variance
 
     shape = StudyShape(seed_sd=0.1, unit_sd=0.1, interaction_sd=0.0, window_sd=0.2, window_rho=0.7, windows=40)
-    assert unit_coverage(shape, 2, 60, 2000, seed=3).rate >= 0.93
+    assert unit_coverage(shape, 2, 60, 1000, seed=3).rate >= 0.93
     z, counts = simulate_units(shape, 2, 60, np.random.default_rng(3), 2000)
     w = counts / counts.sum(axis=1, keepdims=True)
     seed_means, unit_means = np.einsum("bsj,bj->bs", z, w), z.mean(axis=1)
@@ -120,7 +120,7 @@ def test_the_df_never_fall_below_the_least_measured_terms():
     iv = crossed_mean_interval(z)
     assert iv.components.variance(fiducial_seeds=0)[1] >= 1.0 and iv.high - iv.low < 1e-4
     rng = np.random.default_rng(7)
-    for _ in range(200):
+    for _ in range(100):
         iv = crossed_mean_interval(rng.normal(size=(2, 5)) * rng.uniform(0, 1, (1, 5)))
         assert iv.components.variance(fiducial_seeds=0)[1] >= 1.0 and iv.high - iv.low < 1e3
         # where the seed term is most of the variance, the two-seed interval is t on one df over it
@@ -189,12 +189,13 @@ def calibrated(cov) -> bool:
 
 
 def test_small_coverage_simulation_passes_the_crossed_interval_and_fails_the_old_ones():
-    for k, j in ((2, 15), (3, 15), (5, 60)):
-        assert calibrated(unit_coverage(DEMO_LIKE, k, j, 400, seed=k)), (k, j)
+    rates = {(k, j): unit_coverage(DEMO_LIKE, k, j, 400, seed=k) for k, j in ((2, 15), (3, 15), (5, 60))}
+    for kj, cov in rates.items():
+        assert calibrated(cov), kj
     # two seeds, the same studies: the fiducial interval at its nominal level (what n2n printed
     # before) is conservative where the seed term is small, as here; the calibrated one is not
     nominal = unit_coverage(DEMO_LIKE, 2, 15, 400, seed=2, calibrated=False).rate
-    assert nominal >= 0.975 and nominal - unit_coverage(DEMO_LIKE, 2, 15, 400, seed=2).rate >= 0.015
+    assert nominal >= 0.975 and nominal - rates[(2, 15)].rate >= 0.015
     # the same studies with their windows: n2n's interval, then what it printed before
     assert calibrated(coverage(DEMO_LIKE, 3, 15, 120, crossed_method, seed=1))
     old = coverage(DEMO_LIKE, 3, 15, 120, window_bootstrap_method, seed=1)

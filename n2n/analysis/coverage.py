@@ -313,3 +313,26 @@ def sweep_shapes(windows: dict[tuple[str, str], dict[str, np.ndarray]], referenc
             if got is not None:
                 pairs.append(got)
     return cells, pairs
+
+
+def share_coverage(k: int, units: int, seed_share: float, residual_share: float, studies: int, seed: int = 0,
+                   calibrated: bool = True) -> Coverage:
+    """Coverage of the crossed interval (``mean_variance``) on balanced normal studies drawn as their
+    mean squares, with the variance of the mean 1: the seed term beyond the residual's is
+    ``seed_share`` of it, the residual term ``residual_share`` (at most ``1 - seed_share``, the
+    unit term's mean being at least the residual's). Spans components no sweep has shown yet."""
+    from scipy import stats
+
+    from n2n.analysis.intervals import mean_variance
+
+    if not 0 <= residual_share <= 1 - seed_share:
+        raise ValueError(f"need 0 <= residual_share <= 1 - seed_share, got {residual_share}, {seed_share}")
+    rng = np.random.default_rng(seed)
+    dfs = (k - 1, units - 1, (k - 1) * (units - 1))
+    seed_term, unit_term, resid_term = ((seed_share + residual_share) * rng.chisquare(dfs[0], studies) / dfs[0],
+                                        (1 - seed_share) * rng.chisquare(dfs[1], studies) / dfs[1],
+                                        residual_share * rng.chisquare(dfs[2], studies) / dfs[2])
+    w2 = 1.0 / units
+    var, df = mean_variance(k, units, w2, seed_term * k, unit_term / w2, resid_term * k / w2, calibrated=calibrated)
+    half = stats.t.ppf((1 + CONFIDENCE) / 2, df) * np.sqrt(var)
+    return Coverage(int(np.sum(np.abs(rng.standard_normal(studies)) <= half)), studies)
