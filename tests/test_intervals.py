@@ -82,6 +82,23 @@ def test_two_and_three_seeds_take_the_calibrated_fiducial_interval(k, seed_sd, s
         assert level == pytest.approx(0.95, abs=0.003) and iv.df == pytest.approx(1.0, rel=0.03)
 
 
+def test_the_shipped_calibration_table_is_the_computed_one():
+    """Nodes recomputed (their own 2,000 studies) against n2n/analysis/calibration_table.py, and
+    units between the table's interpolated in 1 / (units - 1)."""
+    from n2n.analysis.calibration_table import LEVELS
+    from n2n.analysis.intervals import CALIBRATION_UNITS, _calibration_node, _units_weights
+
+    assert {(k, u) for k in (2, 3) for u in CALIBRATION_UNITS} <= set(LEVELS)
+    for k, units, i, j in ((2, 15, 3, 1), (3, 3, 7, 2), (2, 60, 10, 0)):
+        assert LEVELS[(k, units)][i][j] == pytest.approx(_calibration_node(k, units, i, j, 0.95), abs=4e-3)
+    (lo, w_lo), (hi, w_hi) = _units_weights(50)
+    assert (lo, hi) == (45, 60) and w_lo + w_hi == pytest.approx(1.0)
+    assert w_hi == pytest.approx((1 / 44 - 1 / 49) / (1 / 44 - 1 / 59))
+    assert _units_weights(15) == [(15, 1.0)] and _units_weights(500) == [(120, 1.0)]
+    with pytest.raises(ValueError, match="at least 2"):
+        _units_weights(1)
+
+
 def test_the_calibrated_level_is_pinned():
     """The level at the seed term's 85% upper bound, read off the table of simulated studies: a
     bound of 0.8 or 0.9, or a table of other studies, moves these by more than the tolerance."""

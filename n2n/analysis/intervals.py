@@ -230,30 +230,60 @@ def _calibration_node(k: int, units: int, d_index: int, c_index: int, confidence
     return float(np.quantile(level, confidence))
 
 
+# the test units the table holds (a scenario's 3 trajectories, the demo's 15, 60): others interpolate
+# linearly in 1 / (units - 1) between their neighbours, and beyond the last take the last
+CALIBRATION_UNITS = (2, 3, 4, 5, 6, 8, 10, 15, 20, 30, 45, 60, 90, 120)
+
+
+def calibration_table(k: int, units: int, confidence: float = CONFIDENCE) -> np.ndarray:
+    """The (d, c) table of calibrated levels for ``k`` seeds and ``units`` test units: the shipped
+    one (n2n/analysis/calibration_table.py, written by ``python -m n2n.analysis.calibration_table``)
+    where it has these, else computed node by node here (the same numbers)."""
+    from n2n.analysis.calibration_table import LEVELS
+
+    shipped = LEVELS.get((k, units)) if confidence == CONFIDENCE else None
+    if shipped is not None:
+        return np.asarray(shipped, dtype=float)
+    return np.array([[_calibration_node(k, units, i, j, confidence) for j in range(len(_SHARES_C))]
+                     for i in range(len(_SHARES_D))])
+
+
+def _units_weights(units: int) -> list[tuple[int, float]]:
+    """The table's units either side of ``units`` and their weights (linear in 1 / (units - 1))."""
+    grid = CALIBRATION_UNITS
+    if units in grid or units >= grid[-1]:
+        return [(min(units, grid[-1]), 1.0)]
+    if units < grid[0]:
+        raise ValueError(f"no calibration with {units} test unit(s); need at least {grid[0]}")
+    hi = next(u for u in grid if u > units)
+    lo = grid[grid.index(hi) - 1]
+    x, x0, x1 = 1 / (units - 1), 1 / (lo - 1), 1 / (hi - 1)
+    t = (x0 - x) / (x0 - x1)
+    return [(lo, 1 - t), (hi, t)]
+
+
 def calibrated_level(k: int, units: int, seed_term: np.ndarray, unit_term: np.ndarray, resid_term: np.ndarray,
                      confidence: float = CONFIDENCE) -> np.ndarray:
-    """Per study, the fiducial level that covers ``confidence`` (bilinear in the table) at the seed
-    term's ``CALIBRATION_BOUND`` upper confidence bound ``seed_term (k-1) / chi2.ppf(1 - bound, k-1)``
-    (63 times its one-df estimate with two seeds). ``confidence`` itself where the bounded
-    variance is not positive (the floors of ``measured_variance`` then decide)."""
+    """Per study, the fiducial level that covers ``confidence`` (bilinear in the table's shares,
+    linear in 1 / (units - 1) between its units) at the seed term's ``CALIBRATION_BOUND`` upper
+    confidence bound ``seed_term (k-1) / chi2.ppf(1 - bound, k-1)`` (28 times its one-df estimate
+    with two seeds). ``confidence`` itself where the bounded variance is not positive (the floors of
+    ``measured_variance`` then decide)."""
     seed_term, unit_term, resid_term = (np.atleast_1d(np.asarray(t, dtype=float)) for t in
                                         (seed_term, unit_term, resid_term))
     bounded = seed_term * (k - 1) / stats.chi2.ppf(1 - CALIBRATION_BOUND, k - 1)
     total = np.maximum(bounded + unit_term - resid_term, bounded / 2)
     ok = total > 0
     safe = np.where(ok, total, 1.0)
-    d = np.clip(np.maximum(bounded - resid_term, 0.0) / safe, 0.0, 1.0)
-    c = np.clip(resid_term / safe, 0.0, 1.0)
-    out = np.full(len(total), confidence)
-    step_d, step_c = _SHARES_D[1], _SHARES_C[1]
-    for i in np.flatnonzero(ok):
-        fd, fc = d[i] / step_d, c[i] / step_c
-        i0, j0 = min(int(fd), len(_SHARES_D) - 2), min(int(fc), len(_SHARES_C) - 2)
-        td, tc = fd - i0, fc - j0
-        node = functools.partial(_calibration_node, k, units, confidence=confidence)
-        out[i] = ((1 - td) * (1 - tc) * node(i0, j0) + td * (1 - tc) * node(i0 + 1, j0)
-                  + (1 - td) * tc * node(i0, j0 + 1) + td * tc * node(i0 + 1, j0 + 1))
-    return out
+    d = np.clip(np.maximum(bounded - resid_term, 0.0) / safe, 0.0, 1.0) / _SHARES_D[1]
+    c = np.clip(resid_term / safe, 0.0, 1.0) / _SHARES_C[1]
+    i0 = np.minimum(d.astype(int), len(_SHARES_D) - 2)
+    j0 = np.minimum(c.astype(int), len(_SHARES_C) - 2)
+    td, tc = d - i0, c - j0
+    table = sum(w * calibration_table(k, u, confidence) for u, w in _units_weights(units))
+    level = ((1 - td) * (1 - tc) * table[i0, j0] + td * (1 - tc) * table[i0 + 1, j0]
+             + (1 - td) * tc * table[i0, j0 + 1] + td * tc * table[i0 + 1, j0 + 1])
+    return np.where(ok, level, confidence)
 
 
 def _df_of_quantile(q: np.ndarray, confidence: float) -> np.ndarray:
