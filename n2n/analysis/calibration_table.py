@@ -2,8 +2,8 @@
 once: ``LEVELS[(k, units)]`` is the table over the seed share d (rows, 0-1 by 0.1) and the
 residual share c (columns, 0-1 by 0.2) for k seeds and ``units`` test units at 95% confidence.
 Each node is ``_calibration_node``: 2,000 simulated studies from a fixed PCG64 seed. Regenerate
-with ``python -m n2n.analysis.calibration_table`` after changing how a node is computed;
-tests/test_intervals.py recomputes nodes and compares."""
+with ``python -m n2n.analysis.intervals`` (``write_calibration_table``) after changing how a node
+is computed; tests/test_intervals.py recomputes nodes and compares. Data only: no imports."""
 from __future__ import annotations
 
 LEVELS: dict[tuple[int, int], tuple[tuple[float, ...], ...]] = {
@@ -372,30 +372,3 @@ LEVELS: dict[tuple[int, int], tuple[tuple[float, ...], ...]] = {
         (0.961789, 0.961789, 0.961789, 0.961789, 0.961789, 0.961789),
     ),
 }
-
-
-def main() -> None:
-    from pathlib import Path
-
-    from n2n.analysis.intervals import CALIBRATION_UNITS, FIDUCIAL_SEEDS, _SHARES_C, _SHARES_D, _calibration_node
-
-    tables = {}
-    for k in range(2, FIDUCIAL_SEEDS + 1):
-        for units in CALIBRATION_UNITS:
-            tables[(k, units)] = tuple(tuple(round(_calibration_node(k, units, i, j, 0.95), 6)
-                                             for j in range(len(_SHARES_C))) for i in range(len(_SHARES_D)))
-            print(f"k={k} units={units}", flush=True)
-    path = Path(__file__)
-    head = path.read_text().split("LEVELS: dict")[0]
-    body = "LEVELS: dict[tuple[int, int], tuple[tuple[float, ...], ...]] = {\n"
-    for key, rows in tables.items():
-        body += f"    {key}: (\n" + "".join(f"        {row},\n" for row in rows) + "    ),\n"
-    body += "}\n"
-    tail = "\n\ndef main()" + path.read_text().split("\n\ndef main()", 1)[1]
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(head + body + tail)
-    tmp.replace(path)
-
-
-if __name__ == "__main__":
-    main()

@@ -237,7 +237,7 @@ CALIBRATION_UNITS = (2, 3, 4, 5, 6, 8, 10, 15, 20, 30, 45, 60, 90, 120)
 
 def calibration_table(k: int, units: int, confidence: float = CONFIDENCE) -> np.ndarray:
     """The (d, c) table of calibrated levels for ``k`` seeds and ``units`` test units: the shipped
-    one (n2n/analysis/calibration_table.py, written by ``python -m n2n.analysis.calibration_table``)
+    one (n2n/analysis/calibration_table.py, written by ``write_calibration_table``)
     where it has these, else computed node by node here (the same numbers)."""
     from n2n.analysis.calibration_table import LEVELS
 
@@ -480,3 +480,27 @@ def seeds_to_resolve(interval: Interval, confidence: float = CONFIDENCE, power: 
         mid = (lo + hi) // 2
         lo, hi = (lo, mid) if resolves(mid) else (mid, hi)
     return float(max(hi, 2))
+
+
+def write_calibration_table() -> None:
+    """Compute every shipped node again and rewrite n2n/analysis/calibration_table.py (atomically:
+    a temporary file, then a rename)."""
+    from pathlib import Path
+
+    path = Path(__file__).with_name("calibration_table.py")
+    text = path.read_text()
+    head = text.split("LEVELS: dict")[0]
+    body = "LEVELS: dict[tuple[int, int], tuple[tuple[float, ...], ...]] = {\n"
+    for k in range(2, FIDUCIAL_SEEDS + 1):
+        for units in CALIBRATION_UNITS:
+            rows = tuple(tuple(round(_calibration_node(k, units, i, j, CONFIDENCE), 6) for j in range(len(_SHARES_C)))
+                         for i in range(len(_SHARES_D)))
+            body += f"    {(k, units)}: (\n" + "".join(f"        {row},\n" for row in rows) + "    ),\n"
+            print(f"k={k} units={units}", flush=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(head + body + "}\n")
+    tmp.replace(path)
+
+
+if __name__ == "__main__":
+    write_calibration_table()
