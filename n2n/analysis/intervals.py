@@ -147,12 +147,18 @@ def _pivot_draws(k: int, units: int, draws: int) -> tuple[np.ndarray, np.ndarray
     return tuple(df / stats.chi2.ppf(mid if i == 0 else rng.permutation(mid), df) for i, df in enumerate(dfs))
 
 
+def _v_star(seed_term: np.ndarray, unit_term: np.ndarray, resid_term: np.ndarray,
+            pivots: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """(studies, draws) draws of the generalized pivot V*, floored at half its seed part."""
+    s1, s2, s3 = pivots
+    seed_part = seed_term[:, None] * s1
+    return np.maximum(seed_part + unit_term[:, None] * s2 - resid_term[:, None] * s3, seed_part / 2)
+
+
 def _fiducial_quantile(k: int, units: int, seed_term: np.ndarray, unit_term: np.ndarray, resid_term: np.ndarray,
                        scale: np.ndarray, level: np.ndarray, draws: int = FIDUCIAL_DRAWS) -> np.ndarray:
     """Per study, the ``q`` with ``P(|Z| sqrt(V*) <= q scale) = level`` (``fiducial_df``'s V*)."""
-    s1, s2, s3 = _pivot_draws(k, units, draws)
-    seed_part = seed_term[:, None] * s1
-    v_star = np.maximum(seed_part + unit_term[:, None] * s2 - resid_term[:, None] * s3, seed_part / 2)
+    v_star = _v_star(seed_term, unit_term, resid_term, _pivot_draws(k, units, draws))
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = scale[:, None] / np.sqrt(v_star)   # P(|Z| sqrt(V*) <= q scale) = mean(2 Phi(q ratio) - 1)
     lo, hi = np.full(len(scale), math.log(1e-3)), np.full(len(scale), math.log(1e4))
@@ -219,12 +225,11 @@ def _calibration_node(k: int, units: int, d_index: int, c_index: int, confidence
         return confidence
     x1, x2, x3, y = _standard_studies(k, units, CALIBRATION_STUDIES)
     seed_term, unit_term, resid_term = (d + c) * x1, (1.0 - d) * x2, c * x3
-    s1, s2, s3 = _pivot_draws(k, units, FIDUCIAL_DRAWS)
+    pivots = _pivot_draws(k, units, FIDUCIAL_DRAWS)
     level = np.empty(len(y))   # the fiducial level at which a study's interval just reaches the truth
     for start in range(0, len(y), 250):
         part = slice(start, start + 250)
-        seed_part = seed_term[part, None] * s1
-        v_star = np.maximum(seed_part + unit_term[part, None] * s2 - resid_term[part, None] * s3, seed_part / 2)
+        v_star = _v_star(seed_term[part], unit_term[part], resid_term[part], pivots)
         with np.errstate(divide="ignore"):
             level[part] = np.mean(2 * special.ndtr(y[part, None] / np.sqrt(v_star)) - 1, axis=1)
     return float(np.quantile(level, confidence))
