@@ -257,3 +257,13 @@ def test_bounds_cut_an_interval_to_the_quantitys_range_only():
     z = np.array([[0.01, 0.02, 0.9], [0.03, 0.0, 0.8]])
     free, cut = crossed_mean_interval(z), crossed_mean_interval(z, bounds=(0.0, 1.0))
     assert free.low < 0 and cut.low == 0.0 and cut.high == min(free.high, 1.0) and cut.estimate == free.estimate
+
+
+def test_share_coverage_draws_the_grid_bench_coverage_prints():
+    """The grid's studies: a seed-dominated share covers about 95% with the calibrated interval;
+    shares that cannot be (the residual above the unit term's mean) are refused."""
+    from n2n.analysis.coverage import share_coverage
+
+    assert 0.91 <= share_coverage(2, 15, 0.9, 0.05, 400, seed=1).rate <= 0.99
+    with pytest.raises(ValueError, match="residual_share"):
+        share_coverage(2, 15, 0.9, 0.2, 10)
