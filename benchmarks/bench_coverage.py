@@ -75,12 +75,13 @@ def main() -> None:
     print("| crossed interval | " + " | ".join(head) + " |")
     print("|---|" + "---:|" * len(head))
     outside = []
+    crossed = {}   # (shape, k, J) -> n2n's coverage, reused below beside the methods it replaced
     for kind, shapes in (("cell", cells), ("paired", pairs)):
         for s in shapes:
             figs = []
             for k in SEEDS:
                 for j in TRAJECTORIES:
-                    c = unit_coverage(s, k, j, args.studies, seed=k * 100 + j)
+                    c = crossed[(s.label, k, j)] = unit_coverage(s, k, j, args.studies, seed=k * 100 + j)
                     ok = TARGET[0] <= c.rate <= TARGET[1]
                     figs.append(c.text() + ("" if ok else " ✗"))
                     if not ok:
@@ -103,7 +104,8 @@ def main() -> None:
         for k in (2, 3):
             for j in TRAJECTORIES:
                 for name, fid, cal in variants:
-                    c = unit_coverage(s, k, j, args.studies, seed=k * 100 + j, fiducial=fid, calibrated=cal)
+                    c = (crossed[(s.label, k, j)] if fid and cal else
+                         unit_coverage(s, k, j, args.studies, seed=k * 100 + j, fiducial=fid, calibrated=cal))
                     spans[name] = [min(spans[name][0], c.rate), max(spans[name][1], c.rate)]
                     figs.append(c.text())
         print(f"| {s.label} | " + " | ".join(figs) + " |")

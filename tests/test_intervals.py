@@ -12,17 +12,23 @@ from n2n.analysis.intervals import (Components, Interval, calibrated_level, cros
                                     proportion_interval, seeds_to_resolve, wilson)
 
 
-def anova_by_hand(z):
-    """Balanced two-way ANOVA from sums of squares: Var = (MS_s + MS_t - MS_e) / (kJ), at least
-    half the seed term MS_s / (kJ); Satterthwaite's df for it with the seed term at its
-    median-unbiased size (k - 1) / chi2.ppf(0.5, k - 1) (the trajectory part dropped from the df
-    when MS_t < MS_e), and never fewer df than min(k - 1, J - 1)."""
+def mean_squares_by_hand(z):
+    """Balanced two-way ANOVA from sums of squares: the grand mean and MS_s, MS_t, MS_e."""
     k, j = z.shape
     g = z.mean()
     ss_s = j * ((z.mean(axis=1) - g) ** 2).sum()
     ss_t = k * ((z.mean(axis=0) - g) ** 2).sum()
     ss_e = ((z - g) ** 2).sum() - ss_s - ss_t
-    ms_s, ms_t, ms_e = ss_s / (k - 1), ss_t / (j - 1), ss_e / ((k - 1) * (j - 1))
+    return g, ss_s / (k - 1), ss_t / (j - 1), ss_e / ((k - 1) * (j - 1))
+
+
+def anova_by_hand(z):
+    """Var = (MS_s + MS_t - MS_e) / (kJ), at least half the seed term MS_s / (kJ); Satterthwaite's
+    df for it with the seed term at its median-unbiased size (k - 1) / chi2.ppf(0.5, k - 1) (the
+    trajectory part dropped from the df when MS_t < MS_e), and never fewer df than
+    min(k - 1, J - 1)."""
+    k, j = z.shape
+    g, ms_s, ms_t, ms_e = mean_squares_by_hand(z)
     var = max(ms_s + ms_t - ms_e, ms_s / 2) / (k * j)
     terms = [(ms_s * (k - 1) / stats.chi2.ppf(0.5, k - 1), k - 1)]
     terms += [(ms_t, j - 1), (-ms_e, (k - 1) * (j - 1))] if ms_t > ms_e else []
@@ -42,16 +48,14 @@ def test_the_interval_is_the_crossed_anova_formula(k, j, seed):
 
 
 def fiducial_half_by_hand(z, level=0.95, draws=400_000, seed=11):
-    """The generalized pivot drawn afresh: |Z| sqrt(MS_s/chi2_1 + (MS_t (J-1)/chi2_{J-1} -
-    MS_e (J-1)/chi2_{J-1}) ...) / (kJ), floored at half its seed part; its ``level`` quantile."""
+    """The generalized pivot drawn afresh: |Z| sqrt(MS_s (k-1)/chi2_{k-1} + MS_t (J-1)/chi2_{J-1} -
+    MS_e (k-1)(J-1)/chi2_{(k-1)(J-1)}) / (kJ), floored at half its seed part; its ``level`` quantile."""
     k, j = z.shape
-    g = z.mean()
-    ss_s = j * ((z.mean(axis=1) - g) ** 2).sum()
-    ss_t = k * ((z.mean(axis=0) - g) ** 2).sum()
-    ss_e = ((z - g) ** 2).sum() - ss_s - ss_t
+    _, ms_s, ms_t, ms_e = mean_squares_by_hand(z)
     rng = np.random.default_rng(seed)
-    seed_part = ss_s / rng.chisquare(k - 1, draws)
-    v = seed_part + ss_t / rng.chisquare(j - 1, draws) - ss_e / rng.chisquare((k - 1) * (j - 1), draws)
+    seed_part = ms_s * (k - 1) / rng.chisquare(k - 1, draws)
+    v = (seed_part + ms_t * (j - 1) / rng.chisquare(j - 1, draws)
+         - ms_e * (k - 1) * (j - 1) / rng.chisquare((k - 1) * (j - 1), draws))
     v = np.maximum(v, seed_part / 2) / (k * j)
     return np.quantile(np.abs(rng.normal(size=draws)) * np.sqrt(v), level)
 
@@ -59,11 +63,7 @@ def fiducial_half_by_hand(z, level=0.95, draws=400_000, seed=11):
 def terms_by_hand(z):
     """The seed, unit and residual terms of a balanced table: MS_s, MS_t and MS_e over kJ."""
     k, j = z.shape
-    g = z.mean()
-    ss_s = j * ((z.mean(axis=1) - g) ** 2).sum()
-    ss_t = k * ((z.mean(axis=0) - g) ** 2).sum()
-    ss_e = ((z - g) ** 2).sum() - ss_s - ss_t
-    return ss_s / (k - 1) / (k * j), ss_t / (j - 1) / (k * j), ss_e / ((k - 1) * (j - 1)) / (k * j)
+    return tuple(ms / (k * j) for ms in mean_squares_by_hand(z)[1:])
 
 
 @pytest.mark.parametrize("k,seed_sd,seed", [(2, 0.05, 0), (2, 0.0, 1), (2, 0.5, 2), (3, 0.05, 3)])

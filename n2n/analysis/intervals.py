@@ -45,6 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import special, stats
 
+from n2n.analysis.calibration_table import LEVELS
+
 CONFIDENCE = 0.95
 POWER = 0.8  # seeds_to_resolve: the chance a study of that many seeds separates the difference
 FIDUCIAL_SEEDS = 3   # studies of at most this many seeds get the (calibrated) fiducial interval
@@ -160,13 +162,19 @@ def _fiducial_quantile(k: int, units: int, seed_term: np.ndarray, unit_term: np.
     """Per study, the ``q`` with ``P(|Z| sqrt(V*) <= q scale) = level`` (``fiducial_df``'s V*)."""
     v_star = _v_star(seed_term, unit_term, resid_term, _pivot_draws(k, units, draws))
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = scale[:, None] / np.sqrt(v_star)   # P(|Z| sqrt(V*) <= q scale) = mean(2 Phi(q ratio) - 1)
+        ratio = scale[:, None] / np.sqrt(v_star)
     lo, hi = np.full(len(scale), math.log(1e-3)), np.full(len(scale), math.log(1e4))
     for _ in range(32):   # bisection on log q (to 1e-8 relative)
         mid = (lo + hi) / 2
-        covered = np.mean(2 * special.ndtr(np.exp(mid)[:, None] * ratio) - 1, axis=1) >= level
+        covered = _pivot_level(np.exp(mid), ratio) >= level
         lo, hi = np.where(covered, lo, mid), np.where(covered, mid, hi)
     return np.exp((lo + hi) / 2)
+
+
+def _pivot_level(q: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """Per study, ``P(|Z| sqrt(V*) <= q scale) = mean over draws of 2 Phi(q ratio) - 1``, where
+    ``ratio`` (studies, draws) is ``scale / sqrt(V*)``: the fiducial level of a half-width ``q scale``."""
+    return np.mean(2 * special.ndtr(q[:, None] * ratio) - 1, axis=1)
 
 
 def fiducial_df(k: int, units: int, w2: np.ndarray | float, seed_var: np.ndarray | float,
@@ -231,7 +239,7 @@ def _calibration_node(k: int, units: int, d_index: int, c_index: int, confidence
         part = slice(start, start + 250)
         v_star = _v_star(seed_term[part], unit_term[part], resid_term[part], pivots)
         with np.errstate(divide="ignore"):
-            level[part] = np.mean(2 * special.ndtr(y[part, None] / np.sqrt(v_star)) - 1, axis=1)
+            level[part] = _pivot_level(y[part], 1 / np.sqrt(v_star))
     return float(np.quantile(level, confidence))
 
 
@@ -240,17 +248,17 @@ def _calibration_node(k: int, units: int, d_index: int, c_index: int, confidence
 CALIBRATION_UNITS = (2, 3, 4, 5, 6, 8, 10, 15, 20, 30, 45, 60, 90, 120)
 
 
+@functools.lru_cache(maxsize=64)
 def calibration_table(k: int, units: int, confidence: float = CONFIDENCE) -> np.ndarray:
-    """The (d, c) table of calibrated levels for ``k`` seeds and ``units`` test units: the shipped
-    one (n2n/analysis/calibration_table.py, written by ``write_calibration_table``)
+    """The (d, c) table of calibrated levels for ``k`` seeds and ``units`` test units (read-only):
+    the shipped one (n2n/analysis/calibration_table.py, written by ``write_calibration_table``)
     where it has these, else computed node by node here (the same numbers)."""
-    from n2n.analysis.calibration_table import LEVELS
-
     shipped = LEVELS.get((k, units)) if confidence == CONFIDENCE else None
-    if shipped is not None:
-        return np.asarray(shipped, dtype=float)
-    return np.array([[_calibration_node(k, units, i, j, confidence) for j in range(len(_SHARES_C))]
-                     for i in range(len(_SHARES_D))])
+    table = (np.asarray(shipped, dtype=float) if shipped is not None else
+             np.array([[_calibration_node(k, units, i, j, confidence) for j in range(len(_SHARES_C))]
+                       for i in range(len(_SHARES_D))]))
+    table.flags.writeable = False
+    return table
 
 
 def _units_weights(units: int) -> list[tuple[int, float]]:
