@@ -8,12 +8,16 @@ wall time of an episode is then an upper bound of a trained policy's, whose succ
 end early. Interleaved round-robin (policy by policy per scenario), so machine load hits all alike;
 the load average is printed with the figures.
 
-    python benchmarks/bench_closed_loop.py [--scenarios all] [--max-time S] [--fork]
+    python benchmarks/bench_closed_loop.py [--scenarios all] [--max-time S] [--fork] [--untraced]
 
 ``--fork``: what success without the capture costs. The oracle (the expert's future through a
 tiny Student's loop, which reaches every goal) drives each scenario's episode as a pair that shares
 its prefix (``run_episode_pair``) and as two whole episodes (capture on, capture off), CPU seconds
 of each, and checks that both give the same trajectory and outcome.
+
+``--untraced``: each policy also drives the same episodes with its deployed copy's traced
+submodules (``traced_modules``, n2n.models.baselines.common.TracedOnFirstCall) run eagerly, the two
+interleaved episode by episode; prints both, their ratio, and whether the trajectories are identical.
 """
 from __future__ import annotations
 
@@ -41,11 +45,13 @@ def main() -> None:
     from n2n.deploy.bench_policies import experiment_net
     from n2n.deploy.closed_loop import LoopParams, NavigatorDriver, camera_for, check_scenarios, episode_seed, run_episode
     from n2n.deploy.navigator import Navigator
+    from n2n.models.baselines.common import without_traces
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", default="all")
     ap.add_argument("--max-time", type=float, default=None, help="cap each episode (s); default: the scenario's limit")
     ap.add_argument("--fork", action="store_true", help="time the shared-prefix pair against two whole episodes")
+    ap.add_argument("--untraced", action="store_true", help="also drive each policy with its traced modules eager")
     args = ap.parse_args()
     if args.fork:
         return fork(check_scenarios(args.scenarios))
@@ -56,9 +62,13 @@ def main() -> None:
         made = experiment_net(path, None)
         nav = Navigator(made.net, made.cfg)
         drivers[name] = NavigatorDriver(nav, camera_for(nav), name, LoopParams(capture_m=0.0))
+        if args.untraced:
+            plain = Navigator(without_traces(nav.net), made.cfg)
+            drivers[f"{name} (untraced)"] = NavigatorDriver(plain, camera_for(plain), name, LoopParams(capture_m=0.0))
     wall = {n: 0.0 for n in drivers}
     cpu = {n: 0.0 for n in drivers}   # this process's CPU time: less sensitive to other processes' load
     sim = {n: 0.0 for n in drivers}
+    paths: dict[str, list] = {n: [] for n in drivers}
     scenarios = check_scenarios(args.scenarios)
     for scenario in scenarios:
         for name, driver in drivers.items():
@@ -67,6 +77,7 @@ def main() -> None:
             wall[name] += time.perf_counter() - t0
             cpu[name] += time.process_time() - c0
             sim[name] += res.time
+            paths[name].append(res.trajectory)
     load = open("/proc/loadavg").read().split()[:3]
     print(f"one episode of each of {len(scenarios)} scenarios per policy, 1 torch thread, load average {' '.join(load)}")
     print("| policy | wall s / episode | CPU s / episode | simulated s / episode | CPU ms / simulated s |")
@@ -75,6 +86,12 @@ def main() -> None:
         k = len(scenarios)
         print(f"| {name} | {wall[name] / k:.2f} | {cpu[name] / k:.2f} | {sim[name] / k:.1f} | "
               f"{1e3 * cpu[name] / max(sim[name], 1e-9):.0f} |")
+    if args.untraced:
+        print("\n| policy | CPU s traced / untraced | trajectories identical |\n|---|---:|---|")
+        for name in [n for n in drivers if not n.endswith("(untraced)")]:
+            other = f"{name} (untraced)"
+            same = all(a.shape == b.shape and (a == b).all() for a, b in zip(paths[name], paths[other]))
+            print(f"| {name} | {cpu[name] / max(cpu[other], 1e-9):.2f} | {'yes' if same else 'NO'} |")
 
 
 def fork(scenarios: list[str]) -> None:

@@ -52,7 +52,7 @@ class CityWalkerNet(ScaledActionsNet):
 
     streaming = True
     needs = ("goal", "past_waypoints")
-    # why `n2n export` writes no graph of it (n2n/deploy/export.py reads this)
+    traced_modules = ("encoder",)   # the frozen image encoder of a batch-1 step, without Python's dispatch
 
     def __init__(self, context_size: int = 5, len_traj_pred: int = 5, encoder: str = "vit_base_patch14_dinov2",
                  encoder_image_size: list[int] = [350, 630], pretrained: str | None = None,

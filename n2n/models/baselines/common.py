@@ -115,6 +115,69 @@ def fold_batch_norms(model: nn.Module) -> nn.Module:
     return folded
 
 
+class TracedOnFirstCall(nn.Module):
+    """A frozen inference module run as its TorchScript trace, one trace per input signature
+    (shapes, dtypes, strides) made on the first call with it. These networks are small: at batch 1
+    Python's per-module dispatch is most of a call (NoMaD's U-Net: 120 module calls a denoising
+    step), which a trace runs without. The same kernels run, so outputs are bitwise the eager
+    module's (tests/test_inference_trace.py). With gradients enabled, or past ``MAX_TRACES``
+    signatures, or where tracing fails, the eager module runs."""
+
+    MAX_TRACES = 16
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module.eval()
+        self._traces: dict[tuple, object] = {}
+
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:   # the wrapped module's own attributes (num_features, bn2, ...)
+            return getattr(super().__getattr__("module"), name)
+
+    def _apply(self, fn, recurse: bool = True):
+        self._traces.clear()   # a trace holds the tensors it was made with
+        return super()._apply(fn, recurse)
+
+    def forward(self, *args: Tensor) -> Tensor:
+        if torch.is_grad_enabled() or not all(isinstance(a, Tensor) for a in args):
+            return self.module(*args)
+        key = tuple((tuple(a.shape), a.dtype, a.stride(), a.device) for a in args)
+        trace = self._traces.get(key)
+        if trace is None:
+            if len(self._traces) >= self.MAX_TRACES:
+                return self.module(*args)
+            trace = self._traces[key] = _trace(self.module, args)
+        return trace(*args)
+
+
+def without_traces(net: nn.Module) -> nn.Module:
+    """A copy of an inference network with each ``TracedOnFirstCall`` replaced by the module it
+    wraps: the eager step, to compare the traced one against."""
+    import copy
+
+    plain = copy.deepcopy(net)
+    for name, module in list(plain.named_modules()):
+        for child_name, child in list(module.named_children()):
+            if isinstance(child, TracedOnFirstCall):
+                setattr(module, child_name, child.module)
+    return plain
+
+
+def _trace(module: nn.Module, args: tuple[Tensor, ...]):
+    """``module``'s TorchScript trace at ``args``, or the module itself where tracing fails."""
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # TorchScript's deprecation notice and its tracer warnings
+            with torch.inference_mode(False), torch.no_grad():
+                return torch.jit.trace(module, tuple(a.clone() for a in args), check_trace=False)
+    except Exception:   # noqa: BLE001 - any tracer failure: the eager module is still correct
+        return module
+
+
 def mlp(sizes: Sequence[int], final_relu: bool) -> nn.Sequential:
     """Linear layers with ReLU between them (and after the last when ``final_relu``)."""
     layers: list[nn.Module] = []
@@ -146,12 +209,15 @@ class ScaledActionsNet(NavigationNet):
     #: whether a deployed step runs NHWC (faster for MobileNetV2's depthwise convolutions here)
     inference_channels_last: bool = False
 
+    #: the submodules a deployed step runs as TorchScript traces (``TracedOnFirstCall``): plain
+    #: tensor-in, tensor-out networks with no data-dependent branches
+    traced_modules: tuple[str, ...] = ()
     #: set on the copy ``for_inference`` makes: it is its own inference network, so the Navigators
     #: built on it share it (one batch across episodes) instead of folding a copy each
     inference_copy: bool = False
 
     def for_inference(self) -> NavigationNet:
-        if self.inference_copy or (not self.folded_encoders and not self.inference_channels_last):
+        if self.inference_copy or not (self.folded_encoders or self.inference_channels_last or self.traced_modules):
             return self
         import copy
 
@@ -159,7 +225,11 @@ class ScaledActionsNet(NavigationNet):
         for name in self.folded_encoders:
             setattr(fast, name, fold_batch_norms(getattr(fast, name)))
         fast.inference_copy = True
-        return fast.to(memory_format=torch.channels_last) if self.inference_channels_last else fast
+        if self.inference_channels_last:
+            fast = fast.to(memory_format=torch.channels_last)
+        for name in self.traced_modules:   # last: each traces the module as converted
+            setattr(fast, name, TracedOnFirstCall(getattr(fast, name)))
+        return fast
 
     def to_units(self, normalised: Tensor) -> Tensor:
         return normalised * self.action_scale

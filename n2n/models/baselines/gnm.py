@@ -25,6 +25,7 @@ class GNMNet(ScaledActionsNet):
     # the deployed step: BatchNorms folded, NHWC (benchmarks/bench_published.py: 0.66x the unfolded NCHW step)
     folded_encoders = ("obs_encoder", "goal_encoder")
     inference_channels_last = True
+    traced_modules = ("obs_encoder", "goal_encoder")   # batch-1 steps: Python dispatch is most of a call
 
     def __init__(self, context_size: int = 5, len_traj_pred: int = 5, learn_angle: bool = True,
                  obs_encoding_size: int = 1024, goal_encoding_size: int = 1024,

@@ -178,6 +178,9 @@ class NoMaDNet(FrameTokens, ScaledActionsNet):
     # why `n2n export` writes no graph of it (n2n/deploy/export.py reads this)
     export_blocker = ("its actions come from a 10-step DDPM sampling loop with fresh noise at every call, which a "
                       "traced graph would freeze; deploy it with n2n's Navigator (PyTorch), which runs the loop")
+    # a deployed step: the encoders once and the U-Net ten times at batch 1, where Python's dispatch is
+    # most of each call; the sampling loop and its noise stay in Python
+    traced_modules = ("obs_encoder", "goal_encoder", "noise_net")
 
     def __init__(self, context_size: int = 3, len_traj_pred: int = 8, encoding_size: int = 256,
                  mha_num_attention_heads: int = 4, mha_num_attention_layers: int = 4, mha_ff_dim_factor: int = 4,

@@ -37,6 +37,7 @@ class ViNTNet(FrameTokens, ScaledActionsNet):
     streaming = True
     needs = ("goal_image",)
     folded_encoders = ("obs_encoder", "goal_encoder")   # the deployed step: BatchNorms folded
+    traced_modules = ("obs_encoder", "goal_encoder")   # batch-1 steps: Python dispatch is most of a call
 
     def __init__(self, context_size: int = 5, len_traj_pred: int = 5, learn_angle: bool = True,
                  obs_encoding_size: int = 512, mha_num_attention_heads: int = 4,
