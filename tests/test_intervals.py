@@ -267,3 +267,13 @@ def test_share_coverage_draws_the_grid_bench_coverage_prints():
     assert 0.91 <= share_coverage(2, 15, 0.9, 0.05, 400, seed=1).rate <= 0.99
     with pytest.raises(ValueError, match="residual_share"):
         share_coverage(2, 15, 0.9, 0.2, 10)
+
+
+def test_t_quantile_is_scipys_t_ppf_to_the_bit():
+    from scipy import stats
+
+    from n2n.analysis.intervals import t_quantile
+
+    df = np.concatenate([np.exp(np.linspace(np.log(0.05), np.log(1e7), 400)), [1, 2, 3, np.inf, 0, -1, np.nan]])
+    for p in (0.5, 0.8, 0.975, 0.995):
+        assert np.array_equal(t_quantile(p, df), stats.t.ppf(p, df), equal_nan=True)

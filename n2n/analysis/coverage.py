@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from n2n.analysis.intervals import (CONFIDENCE, batch_mean_intervals, components, crossed_mean_interval,
-                                    proportion_interval)
+                                    proportion_interval, t_quantile)
 
 # A method: (per-window values per seed, trajectory index per window) -> (low, high), or None
 Method = Callable[[list[np.ndarray], np.ndarray], "tuple[float, float] | None"]
@@ -162,12 +162,10 @@ def crossed_method(per_seed: list[np.ndarray], traj: np.ndarray) -> tuple[float,
 
 def seed_t_method(per_seed: list[np.ndarray], traj: np.ndarray) -> tuple[float, float] | None:
     """A Student-t interval over the seed means alone (ignores the shared test set)."""
-    from scipy import stats
-
     m = np.array([v.mean() for v in per_seed])
     if len(m) < 2:
         return None
-    half = stats.t.ppf((1 + CONFIDENCE) / 2, len(m) - 1) * m.std(ddof=1) / math.sqrt(len(m))
+    half = t_quantile((1 + CONFIDENCE) / 2, len(m) - 1) * m.std(ddof=1) / math.sqrt(len(m))
     return float(m.mean() - half), float(m.mean() + half)
 
 
@@ -321,8 +319,6 @@ def share_coverage(k: int, units: int, seed_share: float, residual_share: float,
     mean squares, with the variance of the mean 1: the seed term beyond the residual's is
     ``seed_share`` of it, the residual term ``residual_share`` (at most ``1 - seed_share``, the
     unit term's mean being at least the residual's). Spans components no sweep has shown yet."""
-    from scipy import stats
-
     from n2n.analysis.intervals import mean_variance
 
     if not 0 <= residual_share <= 1 - seed_share:
@@ -334,5 +330,5 @@ def share_coverage(k: int, units: int, seed_share: float, residual_share: float,
                                         residual_share * rng.chisquare(dfs[2], studies) / dfs[2])
     w2 = 1.0 / units
     var, df = mean_variance(k, units, w2, seed_term * k, unit_term / w2, resid_term * k / w2, calibrated=calibrated)
-    half = stats.t.ppf((1 + CONFIDENCE) / 2, df) * np.sqrt(var)
+    half = t_quantile((1 + CONFIDENCE) / 2, df) * np.sqrt(var)
     return Coverage(int(np.sum(np.abs(rng.standard_normal(studies)) <= half)), studies)
