@@ -94,3 +94,26 @@ def test_bench_times_in_the_shuffled_order(monkeypatch):
     monkeypatch.setattr(bp, "round_orders", spy)
     bp.run_policies("gnm,vint", image_size=[32, 32], steps=2, warmup=0, threads=1)
     assert seen == [(2, 2)]
+
+
+def _bench_patience():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_patience.py"
+    spec = importlib.util.spec_from_file_location("bench_patience", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_patience_replay_follows_the_runners_floored_rule():
+    replay = _bench_patience().replay
+    values = [5.0, 1.0, 3.0, 2.5, 2.0, 2.2, 2.1, 2.3]
+    steps = [10, 20, 30, 40, 50, 60, 70, 80]
+    # no floor: two validations after the best (index 1) end it, keeping 1.0
+    assert replay(values, steps, 2) == (3, 1.0)
+    # a floor at step 30: watching starts there (best since 3.0, then 2.5, 2.0), the kept best is still 1.0
+    assert replay(values, steps, 2, min_steps=30) == (6, 1.0)
+    # patience longer than the curve: the last validation, the best of all
+    assert replay(values, steps, 10) == (7, 1.0)
