@@ -78,6 +78,24 @@ def test_moving_the_module_drops_its_traces_and_attributes_pass_through():
         assert torch.equal(wrapped(x), lin(x))
 
 
+def test_a_traced_network_pickles_and_a_copy_traces_anew():
+    import copy
+    import io
+    import pickle
+
+    fast = tiny_net("gnm").eval().for_inference()
+    obs = _obs(1, 0)
+    with torch.inference_mode():
+        before = fast.predict(obs)
+    torch.save(fast, io.BytesIO())   # what a process pool or a whole-module save does: no TorchScript in it
+    assert pickle.dumps(fast.goal_encoder)
+    again = copy.deepcopy(fast)   # through the same __getstate__ as pickling
+    assert not again.obs_encoder._traces and len(fast.obs_encoder._traces) == 1
+    with torch.inference_mode():
+        assert torch.equal(again.predict(obs), before)
+    assert len(again.obs_encoder._traces) == 1
+
+
 def test_a_module_the_tracer_refuses_runs_eager():
     class WithNone(nn.Module):
         def forward(self, x):

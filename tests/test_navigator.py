@@ -178,3 +178,25 @@ def test_int8_and_channels_last_backends_stay_close_to_eager():
         np.testing.assert_allclose(navs["channels_last"].step(frame, (2.0, 0.5)), ref, atol=1e-5)
         got = navs["int8"].step(frame, (2.0, 0.5))
         assert np.abs(got - ref).max() < 0.1 * (np.abs(ref).max() + 1e-3) and not np.array_equal(got, ref)
+
+
+def test_a_copy_shares_the_network_and_keeps_its_own_window():
+    import copy
+
+    from fixtures import tiny_net
+
+    for nav in (Navigator(_student(tiny_cfg()), tiny_cfg()), Navigator(tiny_net("gnm").eval(), tiny_cfg())):
+        frames = _frames(6, seed=1)
+        goal_image = frames[0] if "goal_image" in nav.net.needs else None
+        for f in frames[:3]:
+            nav.step(f, (2.0, 0.5), goal_image=goal_image)
+        twin = copy.deepcopy(nav)
+        assert twin.net is nav.net and twin.frames_seen == nav.frames_seen
+        assert torch.equal(twin.window_frames(), nav.window_frames())
+        kept = nav.window_frames().clone()
+        twin.step(frames[5], (2.0, 0.5), goal_image=goal_image)   # the copy moves on alone
+        assert torch.equal(nav.window_frames(), kept) and nav.frames_seen == 3
+        a = nav.step(frames[3], (2.0, 0.5), goal_image=goal_image)
+        b = copy.deepcopy(nav).step(frames[4], (2.0, 0.5), goal_image=goal_image)
+        c = nav.step(frames[4], (2.0, 0.5), goal_image=goal_image)
+        assert np.array_equal(b, c) and not np.array_equal(a, c)

@@ -117,6 +117,21 @@ class Navigator:
         """True while the window still holds copies of the first frame."""
         return self.frames_seen < self.spec.context + 1
 
+    #: what a copy shares with its original: the frozen network, its graphs and what describes them
+    SHARED = frozenset({"net", "_graphs", "cfg", "spec", "data_info", "device", "backend"})
+
+    def __deepcopy__(self, memo: dict) -> Navigator:
+        """A copy with its own window (frames, features, goal image, positions) on the same frozen
+        network: the closed loop forks an episode at its final approach, and copying the network
+        (its traces, an ONNX Runtime session) would only cost time."""
+        import copy
+
+        twin = object.__new__(type(self))
+        memo[id(self)] = twin
+        for key, value in self.__dict__.items():
+            setattr(twin, key, value if key in self.SHARED else copy.deepcopy(value, memo))
+        return twin
+
     def reset(self) -> None:
         self._feats.zero_()
         self._frames.clear()

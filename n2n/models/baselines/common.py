@@ -140,6 +140,11 @@ class TracedOnFirstCall(nn.Module):
         self._traces.clear()   # a trace holds the tensors it was made with
         return super()._apply(fn, recurse)
 
+    def __getstate__(self) -> dict:
+        # TorchScript modules do not pickle: a pickled or deep-copied module traces anew (a
+        # Navigator's copy shares its network instead, n2n.deploy.navigator)
+        return {**self.__dict__, "_traces": {}}
+
     def forward(self, *args: Tensor) -> Tensor:
         if torch.is_grad_enabled() or not all(isinstance(a, Tensor) for a in args):
             return self.module(*args)
