@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from n2n.analysis.intervals import (CONFIDENCE, batch_mean_intervals, components, crossed_mean_interval,
-                                    proportion_interval, t_quantile)
+                                    mean_variance, proportion_interval, standard_studies, t_quantile)
 
 # A method: (per-window values per seed, trajectory index per window) -> (low, high), or None
 Method = Callable[[list[np.ndarray], np.ndarray], "tuple[float, float] | None"]
@@ -318,17 +318,13 @@ def share_coverage(k: int, units: int, seed_share: float, residual_share: float,
     """Coverage of the crossed interval (``mean_variance``) on balanced normal studies drawn as their
     mean squares, with the variance of the mean 1: the seed term beyond the residual's is
     ``seed_share`` of it, the residual term ``residual_share`` (at most ``1 - seed_share``, the
-    unit term's mean being at least the residual's). Spans components no sweep has shown yet."""
-    from n2n.analysis.intervals import mean_variance
-
+    unit term's mean being at least the residual's), drawn as the calibration's table draws its
+    own (``standard_studies``). Spans components no sweep has shown yet."""
     if not 0 <= residual_share <= 1 - seed_share:
         raise ValueError(f"need 0 <= residual_share <= 1 - seed_share, got {residual_share}, {seed_share}")
-    rng = np.random.default_rng(seed)
-    dfs = (k - 1, units - 1, (k - 1) * (units - 1))
-    seed_term, unit_term, resid_term = ((seed_share + residual_share) * rng.chisquare(dfs[0], studies) / dfs[0],
-                                        (1 - seed_share) * rng.chisquare(dfs[1], studies) / dfs[1],
-                                        residual_share * rng.chisquare(dfs[2], studies) / dfs[2])
+    x1, x2, x3, z = standard_studies(k, units, studies, seed)
+    seed_term, unit_term, resid_term = (seed_share + residual_share) * x1, (1 - seed_share) * x2, residual_share * x3
     w2 = 1.0 / units
     var, df = mean_variance(k, units, w2, seed_term * k, unit_term / w2, resid_term * k / w2, calibrated=calibrated)
     half = t_quantile((1 + CONFIDENCE) / 2, df) * np.sqrt(var)
-    return Coverage(int(np.sum(np.abs(rng.standard_normal(studies)) <= half)), studies)
+    return Coverage(int(np.sum(z <= half)), studies)

@@ -221,11 +221,16 @@ _SHARES_D = np.linspace(0.0, 1.0, 11)
 _SHARES_C = np.linspace(0.0, 1.0, 6)
 
 
+CALIBRATION_SEED = 19_870_301
+
+
 @functools.lru_cache(maxsize=16)
-def _standard_studies(k: int, units: int, studies: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Each mean square's ``chi2_df / df`` and ``|Z|`` for ``studies`` studies (a fixed PCG64 seed:
-    one table on every machine, and every node of it from the same studies, so it is smooth)."""
-    rng = np.random.default_rng(19_870_301)
+def standard_studies(k: int, units: int, studies: int, seed: int = CALIBRATION_SEED
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each mean square's ``chi2_df / df`` and ``|Z|`` for ``studies`` balanced normal studies (the
+    calibration's fixed PCG64 seed by default: one table on every machine, and every node of it
+    from the same studies, so it is smooth)."""
+    rng = np.random.default_rng(seed)
     dfs = (k - 1, units - 1, (k - 1) * (units - 1))
     x1, x2, x3 = (rng.chisquare(df, studies) / df for df in dfs)
     return x1, x2, x3, np.abs(rng.standard_normal(studies))
@@ -238,7 +243,7 @@ def _calibration_node(k: int, units: int, d_index: int, c_index: int, confidence
     c = min(float(_SHARES_C[c_index]), 1.0 - d)   # the unit term's mean is at least the residual's
     if d == 0.0 and c == 0.0:   # the units' term alone: the pivot is Student-t on its df, exact
         return confidence
-    x1, x2, x3, y = _standard_studies(k, units, CALIBRATION_STUDIES)
+    x1, x2, x3, y = standard_studies(k, units, CALIBRATION_STUDIES)
     seed_term, unit_term, resid_term = (d + c) * x1, (1.0 - d) * x2, c * x3
     pivots = _pivot_draws(k, units, FIDUCIAL_DRAWS)
     level = np.empty(len(y))   # the fiducial level at which a study's interval just reaches the truth
@@ -503,9 +508,10 @@ def seeds_to_resolve(interval: Interval, confidence: float = CONFIDENCE, power: 
 
 
 def write_calibration_table() -> None:
-    """Compute every shipped node again and rewrite n2n/analysis/calibration_table.py (atomically:
-    a temporary file, then a rename)."""
+    """Compute every shipped node again and rewrite n2n/analysis/calibration_table.py (atomically)."""
     from pathlib import Path
+
+    from n2n.io import atomic_write_text
 
     path = Path(__file__).with_name("calibration_table.py")
     text = path.read_text()
@@ -517,9 +523,7 @@ def write_calibration_table() -> None:
                          for i in range(len(_SHARES_D)))
             body += f"    {(k, units)}: (\n" + "".join(f"        {row},\n" for row in rows) + "    ),\n"
             print(f"k={k} units={units}", flush=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(head + body + "}\n")
-    tmp.replace(path)
+    atomic_write_text(path, head + body + "}\n")
 
 
 if __name__ == "__main__":
